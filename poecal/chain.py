@@ -1,0 +1,278 @@
+"""The local product-of-exponentials chain (paper eq. 5) and its named parameter vector.
+
+``g(q) = L_1 e^[s_1]q_1 L_2 e^[s_2]q_2 ... L_n e^[s_n]q_n L_tcp``
+
+Each link transform ``L_i`` is a product of parameter-twist exponentials ``e^(+-[xi_b])``. In the paper's pure
+form every link is one ``e^[xi_i]``; chains read from a URDF may need two (an upward traversal uses
+``e^-[xi]``, the inverse of the joint origin, and a link that joins two branches, e.g. left hip -> pelvis ->
+camera, is the product of two origins). Parameters are grouped in *blocks* of six, ordered
+``(wx, wy, wz, vx, vy, vz)`` like the twists; several chains of one robot share one parameter vector, so a
+block used by two chains (the camera mount of both legs) is one set of unknowns.
+
+>>> import numpy as np
+>>> c = Chain.local_poe(["j1"], [[0, 0, 1, 0, 0, 0]], [[0, 0, 0, 0, 0, 0]], [0, 0, 0, 1.0, 0, 0])
+>>> c.param_names[:3]
+('j1.wx', 'j1.wy', 'j1.wz')
+>>> np.round(c.fk([np.pi / 2])[:3, 3], 12)
+array([0., 1., 0.])
+"""
+
+from __future__ import annotations
+
+import functools
+from dataclasses import dataclass, field, replace
+from typing import Mapping, Sequence
+
+import casadi as cs
+import numpy as np
+
+from . import lie
+
+COMPONENTS = ("wx", "wy", "wz", "vx", "vy", "vz")
+COMPONENT_UNITS = ("rad", "rad", "rad", "m", "m", "m")
+
+
+def block_param_names(blocks: Sequence[str]) -> tuple[str, ...]:
+    return tuple(f"{b}.{c}" for b in blocks for c in COMPONENTS)
+
+
+@dataclass(frozen=True, eq=False)
+class Chain:
+    """A frozen serial chain in local-POE form.
+
+    Attributes:
+        name: label of the chain (e.g. ``"left"``).
+        joint_names: the n moving joints in chain order (base first).
+        screws: (n, 6) unit screws ``s_i`` in their link frames, ``(omega, v)``; revolute ``|omega| = 1``,
+            prismatic ``omega = 0, |v| = 1``.
+        links: n + 1 links, each a tuple of ``(block, sign)`` factors ``e^(sign [xi_block])``;
+            ``links[i]`` precedes joint i, ``links[n]`` is the tool (camera) link.
+        blocks: parameter block names (all chains of a model share them).
+        nominal: (6 * len(blocks),) nominal parameter vector.
+    """
+
+    name: str
+    joint_names: tuple[str, ...]
+    screws: np.ndarray
+    links: tuple[tuple[tuple[int, int], ...], ...]
+    blocks: tuple[str, ...]
+    nominal: np.ndarray
+
+    def __post_init__(self):
+        screws = np.asarray(self.screws, float).reshape(-1, 6)
+        nominal = np.asarray(self.nominal, float).reshape(-1)
+        object.__setattr__(self, "screws", screws)
+        object.__setattr__(self, "nominal", nominal)
+        object.__setattr__(self, "joint_names", tuple(self.joint_names))
+        object.__setattr__(self, "blocks", tuple(self.blocks))
+        object.__setattr__(self, "links", tuple(tuple((int(b), int(s)) for b, s in link) for link in self.links))
+        n = len(self.joint_names)
+        if screws.shape[0] != n:
+            raise ValueError(f"chain {self.name!r}: {n} joints but {screws.shape[0]} screws")
+        if len(self.links) != n + 1:
+            raise ValueError(f"chain {self.name!r}: needs {n + 1} links (one before each joint and the tool)")
+        if nominal.shape[0] != 6 * len(self.blocks):
+            raise ValueError(f"chain {self.name!r}: nominal has {nominal.shape[0]} values, need 6 per block")
+        for link in self.links:
+            for b, s in link:
+                if not 0 <= b < len(self.blocks) or s not in (1, -1):
+                    raise ValueError(f"chain {self.name!r}: bad link factor {(b, s)}")
+        for name, s in zip(self.joint_names, screws):
+            w, v = np.linalg.norm(s[:3]), np.linalg.norm(s[3:])
+            if not (abs(w - 1) < 1e-9 or (w < 1e-12 and abs(v - 1) < 1e-9)):
+                raise ValueError(f"chain {self.name!r}: screw of joint {name!r} is not a unit screw: {s}")
+        screws.setflags(write=False)
+        nominal.setflags(write=False)
+
+    # ----------------------------------------------------------------------------------------------------------
+    @classmethod
+    def local_poe(
+        cls,
+        joint_names: Sequence[str],
+        screws,
+        xi_links,
+        xi_tcp,
+        name: str = "chain",
+        tcp_name: str = "tcp",
+    ) -> "Chain":
+        """The paper's chain ``e^[xi_1] e^[s_1]q_1 ... e^[xi_n] e^[s_n]q_n e^[xi_tcp]``, one block per link
+        named after the joint that follows it (``L_KneePitch.wx``) and ``tcp`` for the last."""
+        n = len(joint_names)
+        xi = np.vstack([np.asarray(xi_links, float).reshape(n, 6), np.asarray(xi_tcp, float).reshape(1, 6)])
+        return cls(
+            name=name,
+            joint_names=tuple(joint_names),
+            screws=np.asarray(screws, float),
+            links=tuple(((i, 1),) for i in range(n + 1)),
+            blocks=tuple(joint_names) + (tcp_name,),
+            nominal=xi.reshape(-1),
+        )
+
+    # ----------------------------------------------------------------------------------------------------------
+    @property
+    def n_joints(self) -> int:
+        return len(self.joint_names)
+
+    @property
+    def n_params(self) -> int:
+        return self.nominal.shape[0]
+
+    @property
+    def param_names(self) -> tuple[str, ...]:
+        return block_param_names(self.blocks)
+
+    @property
+    def used_blocks(self) -> tuple[int, ...]:
+        """Blocks that appear in this chain (a shared model's chain may leave others unused)."""
+        return tuple(sorted({b for link in self.links for b, _ in link}))
+
+    def is_prismatic(self) -> np.ndarray:
+        return np.linalg.norm(self.screws[:, :3], axis=1) < 1e-12
+
+    def pack(self, twists: Mapping[str, Sequence[float]] | np.ndarray) -> np.ndarray:
+        """Flat parameter vector from a (n_blocks, 6) array or a ``{block: twist}`` mapping (others nominal)."""
+        if isinstance(twists, Mapping):
+            p = self.nominal.copy().reshape(-1, 6)
+            for k, v in twists.items():
+                if k not in self.blocks:
+                    raise KeyError(f"unknown parameter block {k!r}; blocks are {', '.join(self.blocks)}")
+                p[self.blocks.index(k)] = np.asarray(v, float)
+            return p.reshape(-1)
+        arr = np.asarray(twists, float)
+        if arr.size != self.n_params:
+            raise ValueError(f"need {self.n_params} parameters, got {arr.size}")
+        return arr.reshape(-1).copy()
+
+    def unpack(self, params) -> dict[str, np.ndarray]:
+        """``{block: twist}`` of a flat parameter vector."""
+        p = np.asarray(params, float).reshape(-1, 6)
+        return {b: p[i].copy() for i, b in enumerate(self.blocks)}
+
+    # ----------------------------------------------------------------------------------------------------------
+    # symbolic
+
+    def link_sym(self, i: int, p):
+        """Symbolic 4x4 link transform ``L_i`` for parameter vector ``p`` (SX or MX)."""
+        T = None
+        for b, s in self.links[i]:
+            E = lie.exp(s * p[6 * b : 6 * b + 6])
+            T = E if T is None else T @ E
+        return T if T is not None else cs.DM.eye(4)
+
+    def joint_sym(self, i: int, qi):
+        """Symbolic joint motion ``e^[s_i] q_i``."""
+        return lie.exp(cs.DM(self.screws[i]) * qi)
+
+    def fk_sym(self, q, p):
+        """Symbolic ``g(q)`` (paper eq. 5): pose of the tool frame in the base frame."""
+        T = self.link_sym(0, p)
+        for i in range(self.n_joints):
+            T = T @ self.joint_sym(i, q[i]) @ self.link_sym(i + 1, p)
+        return T
+
+    def relative_pose_sym(self, q_a, q_b, p):
+        """Symbolic ``dg = g(q_a)^-1 g(q_b)`` (paper eq. 11)."""
+        return lie.inverse(self.fk_sym(q_a, p)) @ self.fk_sym(q_b, p)
+
+    # ----------------------------------------------------------------------------------------------------------
+    # numeric (cached casadi Functions, mapped over batches)
+
+    @functools.cached_property
+    def fk_function(self) -> cs.Function:
+        """``fk(q[n], p[P]) -> T[4x4]``, built once per chain."""
+        q = cs.SX.sym("q", self.n_joints)
+        p = cs.SX.sym("p", self.n_params)
+        return cs.Function(f"fk_{_c_name(self.name)}", [q, p], [self.fk_sym(q, p)], ["q", "p"], ["T"])
+
+    @functools.cached_property
+    def relative_pose_function(self) -> cs.Function:
+        """``dg(q_a[n], q_b[n], p[P]) -> dg[4x4]``, built once per chain."""
+        qa, qb = cs.SX.sym("q_a", self.n_joints), cs.SX.sym("q_b", self.n_joints)
+        p = cs.SX.sym("p", self.n_params)
+        return cs.Function(
+            f"dg_{_c_name(self.name)}", [qa, qb, p], [self.relative_pose_sym(qa, qb, p)], ["q_a", "q_b", "p"], ["dg"]
+        )
+
+    def _params(self, params) -> np.ndarray:
+        return self.nominal if params is None else self.pack(params)
+
+    def fk(self, q, params=None) -> np.ndarray:
+        """Tool pose(s): q of shape (n,) gives (4, 4); (N, n) gives (N, 4, 4) in one mapped call."""
+        return _eval_mapped(self.fk_function, [_as_q(q, self.n_joints)], self._params(params))
+
+    def relative_pose(self, q_a, q_b, params=None) -> np.ndarray:
+        """``g(q_a)^-1 g(q_b)``; batched like :meth:`fk`."""
+        qa, qb = _as_q(q_a, self.n_joints), _as_q(q_b, self.n_joints)
+        if qa.shape != qb.shape:
+            raise ValueError(f"q_a and q_b differ in shape: {qa.shape} vs {qb.shape}")
+        return _eval_mapped(self.relative_pose_function, [qa, qb], self._params(params))
+
+    def with_nominal(self, params) -> "Chain":
+        """The same chain with another nominal parameter vector."""
+        return replace(self, nominal=self.pack(params))
+
+
+@dataclass(frozen=True, eq=False)
+class Model:
+    """Chains of one robot over one shared parameter vector (e.g. ``{"left": ..., "right": ...}``).
+
+    ``source`` carries what an importer needs to write the parameters back (see :mod:`poecal.urdf`).
+    """
+
+    blocks: tuple[str, ...]
+    nominal: np.ndarray
+    chains: Mapping[str, Chain]
+    source: object = field(default=None, repr=False)
+
+    def __post_init__(self):
+        nominal = np.asarray(self.nominal, float).reshape(-1)
+        nominal.setflags(write=False)
+        object.__setattr__(self, "nominal", nominal)
+        object.__setattr__(self, "blocks", tuple(self.blocks))
+        object.__setattr__(self, "chains", dict(self.chains))
+        for c in self.chains.values():
+            if c.blocks != self.blocks or not np.array_equal(c.nominal, nominal):
+                raise ValueError(f"chain {c.name!r} does not share the model's parameter blocks")
+
+    @property
+    def param_names(self) -> tuple[str, ...]:
+        return block_param_names(self.blocks)
+
+    @property
+    def n_params(self) -> int:
+        return self.nominal.shape[0]
+
+    def with_nominal(self, params) -> "Model":
+        p = next(iter(self.chains.values())).pack(params)
+        return replace(self, nominal=p, chains={k: c.with_nominal(p) for k, c in self.chains.items()})
+
+
+# ----------------------------------------------------------------------------------------------------------------
+
+
+def _c_name(name: str) -> str:
+    out = "".join(ch if ch.isalnum() else "_" for ch in name)
+    return out if out and not out[0].isdigit() else "c_" + out
+
+
+def _as_q(q, n: int) -> np.ndarray:
+    arr = np.asarray(q, float)
+    if arr.ndim == 1 and arr.shape[0] == n:
+        return arr
+    if arr.ndim == 2 and arr.shape[1] == n:
+        return arr
+    raise ValueError(f"joint vector(s) must have {n} entries (shape (n,) or (N, n)), got shape {arr.shape}")
+
+
+@functools.lru_cache(maxsize=256)
+def _mapped(f: cs.Function, n: int) -> cs.Function:
+    return f.map(n)
+
+
+def _eval_mapped(f: cs.Function, qs: list[np.ndarray], p: np.ndarray) -> np.ndarray:
+    """Evaluate ``f(q..., p) -> 4x4`` for one q or a batch (N, n) of them, p broadcast."""
+    if qs[0].ndim == 1:
+        return np.asarray(f(*[q.reshape(-1, 1) for q in qs], p))
+    n = qs[0].shape[0]
+    out = np.asarray(_mapped(f, n)(*[q.T for q in qs], p))  # 4 x 4N
+    return out.reshape(4, n, 4).transpose(1, 0, 2).copy()

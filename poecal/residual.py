@@ -1,0 +1,185 @@
+"""Pose residuals as plain symbolic functions, and their Jacobians (CasADi AD and the paper's closed form).
+
+Relative pose (paper eq. 11, 23): ``r = log(dg_a dg_n^-1)`` with the measured camera increment ``dg_a`` and the
+predicted one ``dg_n = g(q_a)^-1 g(q_b)``. Absolute pose (eq. 9-10): ``r = log(g_a g_n(q)^-1)``.
+
+Numeric evaluation over many pairs goes through one cached ``casadi.Function`` per chain, evaluated with
+``Function.map`` (no Python loop over pairs).
+"""
+
+from __future__ import annotations
+
+import functools
+
+import casadi as cs
+import numpy as np
+
+from . import lie
+from .chain import Chain
+
+# ----------------------------------------------------------------------------------------------------------------
+# symbolic residuals
+
+
+def relative_residual(chain: Chain, q_a, q_b, dg_meas, p):
+    """``log(dg_meas dg_n^-1)`` in se(3) (6-vector, (omega, v)); dg_n = g(q_a)^-1 g(q_b)."""
+    dg_n = chain.relative_pose_sym(q_a, q_b, p)
+    return lie.log(dg_meas @ lie.inverse(dg_n))
+
+
+def absolute_residual(chain: Chain, q, g_meas, p):
+    """``log(g_meas g_n(q)^-1)`` (paper eq. 10), for chains with a truly fixed base (arms on a table)."""
+    return lie.log(g_meas @ lie.inverse(chain.fk_sym(q, p)))
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# the paper's closed-form Jacobian (eq. 16-21)
+
+_A = (1 / 2, 0.0, -1 / 720, 1 / 20160, -1 / 1209600)  # (4 - t sin t - 4 cos t) / (2 t^2)
+_B = (1 / 6, 0.0, -1 / 5040, 1 / 181440, -1 / 13305600)  # (4 t - 5 sin t + t cos t) / (2 t^3)
+_C = (1 / 24, -1 / 360, 1 / 13440, -1 / 907200, 1 / 95800320)  # (2 - t sin t - 2 cos t) / (2 t^4)
+_D = (1 / 120, -1 / 2520, 1 / 120960, -1 / 9979200, 1 / 1245404160)  # (2 t - 3 sin t + t cos t) / (2 t^5)
+
+
+def _paper_coefficients(theta2):
+    c = lie._coeff
+    return (
+        c(theta2, lambda t: (4 - t * cs.sin(t) - 4 * cs.cos(t)) / (2 * t**2), _A),
+        c(theta2, lambda t: (4 * t - 5 * cs.sin(t) + t * cs.cos(t)) / (2 * t**3), _B),
+        c(theta2, lambda t: (2 - t * cs.sin(t) - 2 * cs.cos(t)) / (2 * t**4), _C),
+        c(theta2, lambda t: (2 * t - 3 * cs.sin(t) + t * cs.cos(t)) / (2 * t**5), _D),
+    )
+
+
+def paper_A(xi):
+    """The paper's ``A_i`` (eq. 17): ``[d(e^[xi]) e^-[xi]]^v = A dxi``, a polynomial in Omega = ad_xi.
+
+    Written as printed, with theta = |omega|. Where omega = 0 (the nominal of most links) the printed
+    coefficients are 0/0; their limits are used (Taylor series below theta^2 = 0.05, as in :mod:`poecal.lie`).
+    It equals the SE(3) left Jacobian :func:`poecal.lie.jac_left` (tested to 1e-13).
+    """
+    theta2 = cs.dot(xi[0:3], xi[0:3])
+    a1, a2, a3, a4 = _paper_coefficients(theta2)
+    W = lie.ad(xi)
+    W2 = W @ W
+    return cs.SX.eye(6) + a1 * W + a2 * W2 + a3 * (W2 @ W) + a4 * (W2 @ W2)
+
+
+def paper_B(xi):
+    """The paper's ``B_i`` (eq. 18): ``[d(e^-[xi]) e^[xi]]^v = B dxi``.
+
+    Misprint in eq. 18: the printed identity term is ``+I_6``; differentiating ``e^-[xi] e^[xi] = I`` gives
+    ``d(e^-[xi]) e^[xi] = -e^-[xi] d(e^[xi])``, i.e. ``B = -J_r(xi) = -J_l(-xi)``, whose identity term is ``-I_6``
+    (the four Omega terms are as printed). The AD cross-check fails with the printed sign.
+    """
+    theta2 = cs.dot(xi[0:3], xi[0:3])
+    a1, a2, a3, a4 = _paper_coefficients(theta2)
+    W = lie.ad(xi)
+    W2 = W @ W
+    return -cs.SX.eye(6) + a1 * W - a2 * W2 + a3 * (W2 @ W) - a4 * (W2 @ W2)
+
+
+def paper_jacobian(chain: Chain, q_a, q_b, p):
+    """``[d(dg) dg^-1]^v = sum_i (X_i A_i + Y_i B_i) dxi_i`` (paper eq. 16), 6 x P symbolic.
+
+    ``X_i = Ad(g(q_a)^-1 T_{i-1}(q_b))`` and ``Y_i = Ad(T'_i(q_a))`` with ``T'_i = g^-1 T_{i-1} e^[xi_i]``.
+    Eq. 16/19/20 print ``T_i`` and ``T'_{i+1}``; the expansion the paper gives just before (eq. 15, whose
+    link-2 terms use ``T_1`` and ``T'_2``) and the AD cross-check both require ``T_{i-1}`` and ``T'_i``: the
+    prefix that ends just before ``e^[xi_i]``, not after it. Links made of several factors, and factors
+    ``e^-[xi]`` (a URDF joint traversed upward), follow the same rule per factor, with A and B swapped for
+    the negated twist.
+
+    This is the derivative of the *predicted* increment. The derivative of the residual
+    ``r = log(dg_a dg_n^-1)`` is ``-J_r^-1(r) @ paper_jacobian`` (see :func:`paper_residual_jacobian`); the
+    paper's eq. 24 uses ``-J_r^-1(r) ~ -I`` (small residuals).
+    """
+    P = chain.n_params
+    g_a_inv = lie.inverse(chain.fk_sym(q_a, p))
+    J = cs.SX.zeros(6, P)
+    prefix_a = cs.SX.eye(4)
+    prefix_b = cs.SX.eye(4)
+    for i in range(chain.n_joints + 1):
+        for b, s in chain.links[i]:
+            xi = p[6 * b : 6 * b + 6]
+            E = lie.exp(s * xi)
+            fwd, bwd = (paper_A(xi), paper_B(xi)) if s > 0 else (paper_B(xi), paper_A(xi))
+            X = lie.adjoint(g_a_inv @ prefix_b)
+            Y = lie.adjoint(g_a_inv @ prefix_a @ E)
+            J[:, 6 * b : 6 * b + 6] += X @ fwd + Y @ bwd
+            prefix_a = prefix_a @ E
+            prefix_b = prefix_b @ E
+        if i < chain.n_joints:
+            prefix_a = prefix_a @ chain.joint_sym(i, q_a[i])
+            prefix_b = prefix_b @ chain.joint_sym(i, q_b[i])
+    return J
+
+
+def paper_residual_jacobian(chain: Chain, q_a, q_b, dg_meas, p):
+    """Closed-form ``dr/dp`` of the relative residual: ``-J_r^-1(r) sum_i (X_i A_i + Y_i B_i)``."""
+    r = relative_residual(chain, q_a, q_b, dg_meas, p)
+    return -lie.jac_right_inv(r) @ paper_jacobian(chain, q_a, q_b, p)
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# cached numeric functions
+
+
+def _symbols(chain: Chain):
+    n, P = chain.n_joints, chain.n_params
+    return cs.SX.sym("q_a", n), cs.SX.sym("q_b", n), cs.SX.sym("dg", 4, 4), cs.SX.sym("p", P)
+
+
+@functools.lru_cache(maxsize=64)
+def relative_function(chain: Chain) -> cs.Function:
+    """``(q_a, q_b, dg, p) -> (r[6], J[6xP])``, J by CasADi AD; built once per chain."""
+    qa, qb, dg, p = _symbols(chain)
+    r = relative_residual(chain, qa, qb, dg, p)
+    return cs.Function(
+        "relative_residual", [qa, qb, dg, p], [r, cs.jacobian(r, p)], ["q_a", "q_b", "dg", "p"], ["r", "J"]
+    )
+
+
+@functools.lru_cache(maxsize=64)
+def paper_function(chain: Chain) -> cs.Function:
+    """``(q_a, q_b, dg, p) -> (J_dg[6xP], J_r[6xP])`` in the paper's closed form; built once per chain."""
+    qa, qb, dg, p = _symbols(chain)
+    return cs.Function(
+        "paper_jacobian",
+        [qa, qb, dg, p],
+        [paper_jacobian(chain, qa, qb, p), paper_residual_jacobian(chain, qa, qb, dg, p)],
+        ["q_a", "q_b", "dg", "p"],
+        ["J_dg", "J_r"],
+    )
+
+
+@functools.lru_cache(maxsize=256)
+def _mapped(f: cs.Function, n: int) -> cs.Function:
+    return f.map(n)
+
+
+def _stack_poses(T: np.ndarray) -> np.ndarray:
+    """(N, 4, 4) -> 4 x 4N, the layout of a mapped 4x4 input."""
+    return np.asarray(T, float).transpose(1, 0, 2).reshape(4, -1)
+
+
+def evaluate(f: cs.Function, q_a, q_b, dg, p) -> list[np.ndarray]:
+    """Evaluate a per-pair function over N pairs in one mapped call; outputs stacked as (N, rows, cols)."""
+    q_a, q_b = np.atleast_2d(q_a), np.atleast_2d(q_b)
+    dg = np.asarray(dg, float).reshape(-1, 4, 4)
+    n = q_a.shape[0]
+    if q_b.shape != q_a.shape or dg.shape[0] != n:
+        raise ValueError(f"pairs disagree in count: q_a {q_a.shape}, q_b {q_b.shape}, dg {dg.shape}")
+    outs = _mapped(f, n)(q_a.T, q_b.T, _stack_poses(dg), np.asarray(p, float))
+    outs = outs if isinstance(outs, (list, tuple)) else [outs]
+    result = []
+    for o, size in zip(outs, [f.size_out(i) for i in range(f.n_out())]):
+        rows, cols = size
+        result.append(np.asarray(o).reshape(rows, n, cols).transpose(1, 0, 2))
+    return result
+
+
+def relative_residuals(chain: Chain, q_a, q_b, dg, p, jacobian: bool = True):
+    """Residuals (N, 6) and, if asked, AD Jacobians (N, 6, P) of N relative-pose pairs."""
+    r, J = evaluate(relative_function(chain), q_a, q_b, dg, p)
+    r = r[:, :, 0]
+    return (r, J) if jacobian else r
