@@ -93,18 +93,22 @@ class Chain:
         xi_links,
         xi_tcp,
         name: str = "chain",
-        tcp_name: str = "tcp",
+        block_names: Sequence[str] | None = None,
     ) -> "Chain":
-        """The paper's chain ``e^[xi_1] e^[s_1]q_1 ... e^[xi_n] e^[s_n]q_n e^[xi_tcp]``, one block per link
-        named after the joint that follows it (``L_KneePitch.wx``) and ``tcp`` for the last."""
+        """The paper's chain ``e^[xi_1] e^[s_1]q_1 ... e^[xi_n] e^[s_n]q_n e^[xi_tcp]``, one block per link;
+        blocks are named ``block_names`` (n + 1 names), by default after the joint that follows each link
+        (``L_KneePitch.wx``) and ``tcp`` for the last."""
         n = len(joint_names)
+        names = tuple(block_names) if block_names is not None else tuple(joint_names) + ("tcp",)
+        if len(names) != n + 1 or len(set(names)) != n + 1:
+            raise ValueError(f"need {n + 1} distinct block names, got {names}")
         xi = np.vstack([np.asarray(xi_links, float).reshape(n, 6), np.asarray(xi_tcp, float).reshape(1, 6)])
         return cls(
             name=name,
             joint_names=tuple(joint_names),
             screws=np.asarray(screws, float),
             links=tuple(((i, 1),) for i in range(n + 1)),
-            blocks=tuple(joint_names) + (tcp_name,),
+            blocks=names,
             nominal=xi.reshape(-1),
         )
 

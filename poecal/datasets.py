@@ -27,17 +27,19 @@ def path(*parts: str) -> Path:
 def paper_table1() -> pd.DataFrame:
     """The paper's Table I: local-POE link twists of DYROS-JET's left leg, nominal and "actual".
 
-    One row per paper link (1..6 and ``tcp``); ``joint`` is the joint whose screw follows the link.
+    One row per paper link (1..6 and ``tcp``); ``screw_joint`` is the joint whose screw follows the link and
+    ``origin_joint`` the URDF joint whose origin the link inverts (the chain runs from the sole upward).
     """
-    return pd.read_csv(path("dyros_jet", "paper_table1.csv"), dtype={"paper_link": str, "joint": str})
+    return pd.read_csv(path("dyros_jet", "paper_table1.csv"), dtype={"paper_link": str, "screw_joint": str})
 
 
 def paper_left_chain(actual: bool = False) -> Chain:
-    """DYROS-JET's left leg exactly as in the paper's Table I (sole -> hip yaw -> camera), one block per link.
+    """DYROS-JET's left leg exactly as in the paper's Table I (sole -> hip yaw -> camera), one block per link,
+    named after the URDF joint whose origin the link inverts (``tcp`` for the camera link).
 
     >>> c = paper_left_chain()
-    >>> c.n_params, c.param_names[3:6]
-    (42, ('L_AnkleRoll.vx', 'L_AnkleRoll.vy', 'L_AnkleRoll.vz'))
+    >>> c.n_params, c.param_names[3:6], c.param_names[-1]
+    (42, ('L_Sole_joint.vx', 'L_Sole_joint.vy', 'L_Sole_joint.vz'), 'tcp.vz')
     """
     t = paper_table1()
     legs = t[t.paper_link != "tcp"]
@@ -45,11 +47,12 @@ def paper_left_chain(actual: bool = False) -> Chain:
     cols = [f"{which}_{c}" for c in COMPONENTS]
     screws = legs[[f"screw_{c}" for c in COMPONENTS]].to_numpy(float)
     return Chain.local_poe(
-        list(legs.joint),
+        list(legs.screw_joint),
         screws,
         legs[cols].to_numpy(float),
         t[t.paper_link == "tcp"][cols].to_numpy(float)[0],
         name="left",
+        block_names=list(legs.origin_joint) + ["tcp"],
     )
 
 

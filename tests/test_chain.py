@@ -39,14 +39,17 @@ def actual():
 
 def test_table1_chain_layout(left, actual):
     assert left.n_joints == 6 and left.n_params == 42
-    assert left.param_names[:3] == ("L_AnkleRoll.wx", "L_AnkleRoll.wy", "L_AnkleRoll.wz")
+    assert left.param_names[:3] == ("L_Sole_joint.wx", "L_Sole_joint.wy", "L_Sole_joint.wz")
+    assert left.joint_names[0] == "L_AnkleRoll" and left.param_names[18:21] == (
+        "L_KneePitch.wx", "L_KneePitch.wy", "L_KneePitch.wz")
     assert left.param_names[-1] == "tcp.vz"
-    np.testing.assert_array_equal(left.unpack(left.nominal)["L_AnkleRoll"], [0, 0, 0, 0, 0, 0.075])
+    np.testing.assert_array_equal(left.unpack(left.nominal)["L_Sole_joint"], [0, 0, 0, 0, 0, 0.075])
     np.testing.assert_array_equal(left.unpack(actual)["tcp"], [0.0052, -0.0195, 0.5336, 0.0378, -0.1130, 0.7078])
     # pack/unpack round trip and the mapping form
     np.testing.assert_array_equal(left.pack(left.unpack(actual)), actual)
     p = left.pack({"L_KneePitch": np.ones(6)})
-    assert p[12:18].tolist() == [1.0] * 6 and p[18:] .tolist() == left.nominal[18:].tolist()
+    assert p[18:24].tolist() == [1.0] * 6
+    assert p[:18].tolist() == left.nominal[:18].tolist() and p[24:].tolist() == left.nominal[24:].tolist()
     with pytest.raises(KeyError, match="unknown parameter block 'L_Knee'"):
         left.pack({"L_Knee": np.ones(6)})
 

@@ -1,0 +1,460 @@
+"""URDF in and out: local-POE chains between any two links of a URDF tree, and calibrated URDF export.
+
+The only module that reads or writes XML. Files are screened with defusedxml first (no DTD, no entities, no
+network, bounded size): yourdfpy, on an XML error, silently "recovers" a partial robot, and poecal must never
+calibrate a partial robot.
+
+Parameters are named after URDF joints. A *block* is the twist ``xi`` of one joint origin in the URDF's
+parent -> child direction, ``origin = e^[xi]`` (for zero rotation, ``xi.v`` is the origin's ``xyz``). Fixed
+joints (and moving joints frozen at a value) fold into the block of the nearest moving joint below them on the
+same branch; fixed joints below the last moving joint of a branch (sole, camera mount) form an end block
+named after the joint that attaches the end link. A joint traversed upward (sole -> pelvis) enters the chain as
+``e^-[s] q`` and ``e^-[xi]``.
+"""
+
+from __future__ import annotations
+
+import difflib
+import math
+import os
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Mapping, Sequence
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from . import files, lie
+from .chain import Chain, Model
+from .errors import InputError
+
+MAX_URDF_BYTES = 64 * 1024 * 1024
+MOVING = ("revolute", "continuous", "prismatic")
+KNOWN_TYPES = MOVING + ("fixed", "floating", "planar")
+
+
+@dataclass(frozen=True)
+class Joint:
+    name: str
+    type: str
+    parent: str
+    child: str
+    origin: np.ndarray  # 4x4, parent link -> joint frame
+    axis: np.ndarray  # unit 3-vector in the joint frame
+    lower: float
+    upper: float
+    mimic: bool
+
+    @property
+    def screw(self) -> np.ndarray:
+        """Unit screw of the motion in the joint (child) frame, (omega, v)."""
+        zero = np.zeros(3)
+        return np.r_[zero, self.axis] if self.type == "prismatic" else np.r_[self.axis, zero]
+
+    def motion(self, q: float) -> np.ndarray:
+        return np.asarray(lie.exp(self.screw * q)) if self.type in MOVING else np.eye(4)
+
+
+@dataclass(frozen=True, eq=False)
+class Robot:
+    """A URDF's kinematic tree as parsed (safely) by poecal, with the original text kept for export."""
+
+    path: Path
+    name: str
+    text: str
+    joints: Mapping[str, Joint]
+    links: tuple[str, ...]
+    parent_joint: Mapping[str, str] = field(repr=False)  # child link -> joint
+
+    @property
+    def root(self) -> str:
+        return next(link for link in self.links if link not in self.parent_joint)
+
+    def moving_joints(self) -> list[str]:
+        return [j.name for j in self.joints.values() if j.type in MOVING and not j.mimic]
+
+
+@dataclass(frozen=True)
+class BlockSource:
+    """How a parameter block maps back to one URDF joint origin: ``e^[xi] = prefix @ origin @ suffix``."""
+
+    block: str
+    owner: str  # the URDF joint whose <origin> carries the calibration
+    prefix: np.ndarray
+    suffix: np.ndarray
+    joints: tuple[str, ...]  # all URDF joints folded into the block, top to bottom
+
+
+@dataclass(frozen=True, eq=False)
+class UrdfSource:
+    robot: Robot
+    blocks: Mapping[str, BlockSource]
+    frozen: Mapping[str, float]
+    ends: Mapping[str, tuple[str, str]]  # chain name -> (start link, end link)
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# parsing
+
+
+def _floats(text: str | None, n: int, where: str, default: Sequence[float]) -> np.ndarray:
+    if text is None:
+        return np.asarray(default, float)
+    try:
+        vals = [float(x) for x in text.split()]
+    except ValueError:
+        raise InputError(f"{where}: expected {n} numbers, got {text!r}; fix the attribute") from None
+    if len(vals) != n or not all(math.isfinite(v) for v in vals):
+        raise InputError(f"{where}: expected {n} finite numbers, got {text!r}; fix the attribute")
+    return np.asarray(vals)
+
+
+def rpy_matrix(rpy) -> np.ndarray:
+    """URDF ``rpy``: fixed-axis roll, pitch, yaw, i.e. ``R = Rz(yaw) Ry(pitch) Rx(roll)``."""
+    return Rotation.from_euler("xyz", rpy).as_matrix()
+
+
+def origin_matrix(xyz, rpy) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3] = rpy_matrix(rpy)
+    T[:3, 3] = xyz
+    return T
+
+
+def _screen(path: Path) -> tuple[str, object]:
+    """Read and parse a URDF with defusedxml; any DTD, entity or malformed XML is refused with one line."""
+    import defusedxml
+    import defusedxml.ElementTree as DET
+    from xml.etree.ElementTree import ParseError
+
+    try:
+        size = path.stat().st_size
+    except OSError as e:
+        raise InputError(f"{path}: cannot read URDF ({e.strerror}); check the path") from None
+    if size > MAX_URDF_BYTES:
+        raise InputError(f"{path}: {size} bytes is too large for a URDF (limit {MAX_URDF_BYTES}); check the file")
+    try:
+        text = path.read_text(encoding="utf-8")
+    except UnicodeDecodeError as e:
+        raise InputError(f"{path}: not UTF-8 text at byte {e.start}; save the URDF as UTF-8") from None
+    try:
+        root = DET.fromstring(text, forbid_dtd=True, forbid_entities=True, forbid_external=True)
+    except defusedxml.DTDForbidden:
+        raise InputError(f"{path}: the URDF has a DOCTYPE/DTD; poecal refuses DTDs and entities (remove it)") from None
+    except (defusedxml.EntitiesForbidden, defusedxml.ExternalReferenceForbidden):
+        raise InputError(f"{path}: the URDF declares or references XML entities; expand them by hand") from None
+    except ParseError as e:
+        line, col = getattr(e, "position", (0, 0))
+        raise InputError(f"{path}: malformed XML at line {line}, column {col} ({e.msg if hasattr(e, 'msg') else e}); "
+                         "fix or regenerate the file (truncated?)") from None
+    return text, root
+
+
+def load(path: str | os.PathLike) -> Robot:
+    """Parse a URDF file into a :class:`Robot` (kinematics only; meshes are never loaded)."""
+    path = Path(path)
+    text, root = _screen(path)
+    if root.tag != "robot":
+        raise InputError(f"{path}: root element is <{root.tag}>, a URDF needs <robot>; check the file")
+    links = []
+    for el in root.findall("link"):
+        name = el.get("name")
+        if not name:
+            raise InputError(f"{path}: a <link> has no name attribute; name it")
+        links.append(name)
+    dup = sorted({n for n in links if links.count(n) > 1})
+    if dup:
+        raise InputError(f"{path}: duplicate link names {dup}; make them unique")
+    link_set = set(links)
+    joints: dict[str, Joint] = {}
+    parent_joint: dict[str, str] = {}
+    for el in root.findall("joint"):
+        name, jtype = el.get("name"), el.get("type")
+        if not name:
+            raise InputError(f"{path}: a <joint> has no name attribute; name it")
+        where = f"{path}: joint {name!r}"
+        if name in joints:
+            raise InputError(f"{where}: duplicate joint name; make joint names unique")
+        if jtype not in KNOWN_TYPES:
+            raise InputError(f"{where}: unknown type {jtype!r}; use one of {', '.join(KNOWN_TYPES)}")
+        p, c = el.find("parent"), el.find("child")
+        if p is None or c is None or not p.get("link") or not c.get("link"):
+            raise InputError(f"{where}: needs <parent link=...> and <child link=...>")
+        parent, child = p.get("link"), c.get("link")
+        for role, link in (("parent", parent), ("child", child)):
+            if link not in link_set:
+                raise InputError(f"{where}: {role} link {link!r} is not defined{_suggest(link, links)}")
+        if child in parent_joint:
+            raise InputError(f"{where}: link {child!r} already has parent joint {parent_joint[child]!r}; "
+                             "a URDF must be a tree")
+        o = el.find("origin")
+        xyz = _floats(o.get("xyz") if o is not None else None, 3, f"{where} <origin xyz>", (0, 0, 0))
+        rpy = _floats(o.get("rpy") if o is not None else None, 3, f"{where} <origin rpy>", (0, 0, 0))
+        a = el.find("axis")
+        axis = _floats(a.get("xyz") if a is not None else None, 3, f"{where} <axis xyz>", (1, 0, 0))
+        if jtype in MOVING:
+            norm = np.linalg.norm(axis)
+            if norm < 1e-9:
+                raise InputError(f"{where}: <axis xyz> is zero; give the joint axis")
+            axis = axis / norm
+        lim = el.find("limit")
+        lower = upper = math.nan
+        if lim is not None:
+            lower = float(_floats(lim.get("lower"), 1, f"{where} <limit lower>", (math.nan,))[0])
+            upper = float(_floats(lim.get("upper"), 1, f"{where} <limit upper>", (math.nan,))[0])
+        if jtype == "continuous":
+            lower, upper = -math.pi, math.pi
+        joints[name] = Joint(name, jtype, parent, child, origin_matrix(xyz, rpy), axis, lower, upper,
+                             el.find("mimic") is not None)
+        parent_joint[child] = name
+    roots = [link for link in links if link not in parent_joint]
+    if len(roots) != 1:
+        raise InputError(f"{path}: the URDF must have exactly one root link, found {roots[:5]}; connect the tree")
+    robot = Robot(path, root.get("name", path.stem), text, joints, tuple(links), parent_joint)
+    for link in links:  # cycles: every link must reach the root
+        seen, cur = set(), link
+        while cur in parent_joint:
+            if cur in seen:
+                raise InputError(f"{path}: joints form a cycle through link {cur!r}; a URDF must be a tree")
+            seen.add(cur)
+            cur = joints[parent_joint[cur]].parent
+    return robot
+
+
+def _suggest(name: str, candidates: Sequence[str]) -> str:
+    close = difflib.get_close_matches(name, list(candidates), n=5, cutoff=0.4)
+    return f"; closest names: {', '.join(close)}" if close else ""
+
+
+def _ancestors(robot: Robot, link: str) -> list[str]:
+    """Joints from ``link`` up to the root, nearest first."""
+    out, cur = [], link
+    while cur in robot.parent_joint:
+        j = robot.parent_joint[cur]
+        out.append(j)
+        cur = robot.joints[j].parent
+    return out
+
+
+def path_joints(robot: Robot, start: str, end: str) -> tuple[list[str], list[str]]:
+    """(joints going up from ``start`` to the common ancestor, joints going down from it to ``end``)."""
+    for link in (start, end):
+        if link not in robot.links:
+            raise InputError(f"{robot.path}: unknown link {link!r}{_suggest(link, robot.links)}")
+    if start == end:
+        raise InputError(f"{robot.path}: chain from {start!r} to itself; give two different links")
+    up_a, up_b = _ancestors(robot, start), _ancestors(robot, end)
+    links_a = [start] + [robot.joints[j].parent for j in up_a]
+    links_b = [end] + [robot.joints[j].parent for j in up_b]
+    common = next(link for link in links_a if link in links_b)
+    return up_a[: links_a.index(common)], list(reversed(up_b[: links_b.index(common)]))
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# chains
+
+
+def _joint_transform(robot: Robot, name: str, frozen: Mapping[str, float]) -> np.ndarray:
+    j = robot.joints[name]
+    return j.origin @ j.motion(frozen.get(name, 0.0)) if name in frozen else j.origin
+
+
+def _is_moving(robot: Robot, name: str, frozen: Mapping[str, float]) -> bool:
+    return robot.joints[name].type in MOVING and name not in frozen
+
+
+def _branch_blocks(robot: Robot, joints_top_down: list[str], end_link: str, frozen) -> list:
+    """Split one branch (joints from the common ancestor down to an end link) into tokens top -> bottom:
+    ``("block", BlockSource)`` and ``("joint", name)``."""
+    tokens, pending = [], []
+    for name in joints_top_down:
+        j = robot.joints[name]
+        if j.type in ("floating", "planar"):
+            raise InputError(f"{robot.path}: joint {name!r} on the chain is {j.type}; poecal supports revolute, "
+                             "continuous, prismatic and fixed joints (freeze it or pick other links)")
+        if j.mimic and name not in frozen:
+            raise InputError(f"{robot.path}: joint {name!r} on the chain is a mimic joint; freeze it with "
+                             f"--freeze {name}=VALUE or pick other links")
+        if _is_moving(robot, name, frozen):
+            prefix = np.eye(4)
+            for f in pending:
+                prefix = prefix @ _joint_transform(robot, f, frozen)
+            tokens.append(("block", BlockSource(name, name, prefix, np.eye(4), tuple(pending) + (name,))))
+            tokens.append(("joint", name))
+            pending = []
+        else:
+            pending.append(name)
+    if pending:
+        owner = pending[-1]
+        prefix = np.eye(4)
+        for f in pending[:-1]:
+            prefix = prefix @ _joint_transform(robot, f, frozen)
+        suffix = robot.joints[owner].motion(frozen[owner]) if owner in frozen else np.eye(4)
+        tokens.append(("block", BlockSource(owner, owner, prefix, suffix, tuple(pending))))
+    return tokens
+
+
+def build_model(
+    robot: Robot,
+    chains: Mapping[str, tuple[str, str]],
+    freeze: Mapping[str, float] | None = None,
+) -> Model:
+    """One :class:`Model` over a shared parameter vector for several chains, e.g.
+    ``{"left": ("L_Sole", "Camera"), "right": ("R_Sole", "Camera")}``; joints in ``freeze`` are held at the
+    given value (radians or metres) and folded into a link."""
+    freeze = dict(freeze or {})
+    for name in freeze:
+        if name not in robot.joints:
+            raise InputError(f"{robot.path}: cannot freeze unknown joint {name!r}{_suggest(name, list(robot.joints))}")
+        if robot.joints[name].type not in MOVING:
+            raise InputError(f"{robot.path}: cannot freeze joint {name!r}: it is {robot.joints[name].type}, not moving")
+    blocks: dict[str, BlockSource] = {}
+    layouts = {}
+    on_paths = set()
+    for cname, (start, end) in chains.items():
+        up, down = path_joints(robot, start, end)
+        on_paths.update(up + down)
+        up_tokens = _branch_blocks(robot, list(reversed(up)), start, freeze)
+        down_tokens = _branch_blocks(robot, down, end, freeze)
+        seq = []  # chain order: start -> end; up tokens reversed and inverted
+        for kind, item in reversed(up_tokens):
+            seq.append((kind, item, -1))
+        for kind, item in down_tokens:
+            seq.append((kind, item, +1))
+        for kind, item, _ in seq:
+            if kind == "block":
+                prev = blocks.get(item.block)
+                if prev is not None and (prev.joints != item.joints or not np.allclose(prev.prefix, item.prefix)):
+                    raise InputError(f"{robot.path}: block {item.block!r} folds different joints in different "
+                                     f"chains ({prev.joints} vs {item.joints}); use chains with the same common link")
+                blocks.setdefault(item.block, item)
+        layouts[cname] = seq
+    unused = sorted(set(freeze) - on_paths)
+    if unused:
+        raise InputError(f"{robot.path}: frozen joints {unused} are on none of the chains; remove them from --freeze")
+    names = tuple(blocks)
+    index = {b: i for i, b in enumerate(names)}
+    nominal = np.zeros((len(names), 6))
+    for b, src in blocks.items():
+        owner = robot.joints[src.owner]
+        nominal[index[b]] = np.asarray(lie.log(src.prefix @ owner.origin @ src.suffix))
+    out = {}
+    for cname, seq in layouts.items():
+        joint_names, screws, links, current = [], [], [], []
+        for kind, item, sign in seq:
+            if kind == "block":
+                current.append((index[item.block], sign))
+            else:
+                joint_names.append(item)
+                screws.append(sign * robot.joints[item].screw)
+                links.append(tuple(current))
+                current = []
+        links.append(tuple(current))
+        out[cname] = Chain(cname, tuple(joint_names), np.asarray(screws).reshape(-1, 6), tuple(links), names,
+                           nominal.reshape(-1))
+    return Model(names, nominal.reshape(-1), out, source=UrdfSource(robot, blocks, freeze, dict(chains)))
+
+
+def build_chain(robot: Robot, start: str, end: str, freeze: Mapping[str, float] | None = None,
+                name: str = "chain") -> Chain:
+    """The local-POE chain from link ``start`` to link ``end`` (its own parameter vector)."""
+    return build_model(robot, {name: (start, end)}, freeze).chains[name]
+
+
+def joint_limits(robot: Robot, names: Sequence[str]) -> np.ndarray:
+    """(n, 2) lower/upper limits in URDF convention (NaN where the URDF gives none)."""
+    return np.array([[robot.joints[n].lower, robot.joints[n].upper] for n in names])
+
+
+def chain_joint_signs(chain: Chain, robot: Robot) -> np.ndarray:
+    """+1 where a chain joint moves like the URDF joint, -1 where it is traversed upward (screw negated).
+
+    The chain's joint variable is always the URDF joint value; the sign only records the screw direction."""
+    return np.array([1.0 if np.allclose(s, robot.joints[n].screw) else -1.0
+                     for n, s in zip(chain.joint_names, chain.screws)])
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# export
+
+
+def _format(x: float) -> str:
+    return repr(float(x)) if x != 0 else "0"
+
+
+def calibrated_origins(model: Model, params) -> dict[str, np.ndarray]:
+    """New 4x4 ``<origin>`` per URDF joint whose block differs from nominal."""
+    src: UrdfSource = model.source
+    if not isinstance(src, UrdfSource):
+        raise ValueError("model was not built from a URDF; nothing to export")
+    p = np.asarray(params, float).reshape(-1, 6)
+    nominal = model.nominal.reshape(-1, 6)
+    out = {}
+    for i, b in enumerate(model.blocks):
+        if np.array_equal(p[i], nominal[i]):
+            continue
+        bs = src.blocks[b]
+        out[bs.owner] = np.linalg.inv(bs.prefix) @ np.asarray(lie.exp(p[i])) @ np.linalg.inv(bs.suffix)
+    return out
+
+
+def _set_attr(tag: str, attr: str, value: str) -> str:
+    """Set ``attr="value"`` inside one start tag's text, keeping everything else as written."""
+    pattern = re.compile(rf"(\s{attr}\s*=\s*)([\"'])(.*?)\2", re.S)
+    if pattern.search(tag):
+        return pattern.sub(lambda m: f'{m.group(1)}"{value}"', tag, count=1)
+    end = len(tag) - (2 if tag.endswith("/>") else 1)
+    return f'{tag[:end].rstrip()} {attr}="{value}"{tag[end:]}'
+
+
+def export_text(model: Model, params) -> str:
+    """The input URDF's text with the calibrated joint origins replaced and every other byte kept.
+
+    The edit is textual (comments, formatting and unrelated elements stay as written); the result is parsed
+    again and checked: the calibrated origins as intended, all other joints unchanged."""
+    src: UrdfSource = model.source
+    origins = calibrated_origins(model, params)
+    text = src.robot.text
+    for name, T in origins.items():
+        rpy = Rotation.from_matrix(T[:3, :3]).as_euler("xyz")
+        xyz_s, rpy_s = " ".join(_format(v) for v in T[:3, 3]), " ".join(_format(v) for v in rpy)
+        opening = re.compile(rf"<joint\b[^>]*?\sname\s*=\s*([\"']){re.escape(name)}\1[^>]*>", re.S)
+        m = opening.search(text)
+        if m is None or m.group(0).endswith("/>"):
+            raise InputError(f"{src.robot.path}: cannot locate joint {name!r} in the text for export")
+        close = text.find("</joint>", m.end())
+        body = text[m.end():close]
+        o = re.search(r"<origin\b[^>]*>", body, re.S)
+        if o is None:
+            body = f'<origin xyz="{xyz_s}" rpy="{rpy_s}"/>' + body
+        else:
+            tag = _set_attr(_set_attr(o.group(0), "xyz", xyz_s), "rpy", rpy_s)
+            body = body[: o.start()] + tag + body[o.end():]
+        text = text[: m.end()] + body + text[close:]
+    if origins:
+        _check_export(src.robot, text, origins)
+    return text
+
+
+def _check_export(robot: Robot, text: str, origins: Mapping[str, np.ndarray]) -> None:
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as d:
+        p = Path(d) / robot.path.name
+        p.write_text(text, encoding="utf-8")
+        new = load(p)
+    for name, j in robot.joints.items():
+        want = origins.get(name, j.origin)
+        if not np.allclose(new.joints[name].origin, want, atol=1e-12, rtol=0):
+            raise RuntimeError(f"export self-check failed at joint {name!r}: the URDF text was not edited as intended")
+
+
+def export(model: Model, params, out_path: str | os.PathLike) -> Path:
+    """Write the calibrated URDF atomically to ``out_path`` (never over the model's input file)."""
+    out_path = Path(out_path)
+    src: UrdfSource = model.source
+    if out_path.resolve() == src.robot.path.resolve():
+        raise InputError(f"{out_path}: refusing to overwrite the input URDF; write the calibrated one elsewhere")
+    files.write_text(out_path, export_text(model, params))
+    return out_path
