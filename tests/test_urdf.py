@@ -304,3 +304,22 @@ def test_entity_and_dtd_files_are_refused(tmp_path):
             assert len(recovered.robot.links) <= 1
         except Exception:
             pass
+
+
+def test_relative_poses_see_rank_24_of_42_per_leg_and_48_of_90_for_both():
+    """First link, and rotation about / translation along each joint axis, are invisible; with both legs, the
+    shared camera mount trades with the two hip origins (6 more)."""
+    from poecal import residual
+
+    rng = np.random.default_rng(0)
+    qa = rng.uniform(-1, 1, (200, 6))
+    qb = qa + rng.uniform(-0.3, 0.3, (200, 6))
+    paper = datasets.paper_left_chain()
+    _, J = residual.relative_residuals(paper, qa, qb, paper.relative_pose(qa, qb), paper.nominal)
+    s = np.linalg.svd(J.reshape(-1, 42), compute_uv=False)
+    assert (s > 1e-9 * s[0]).sum() == 24
+    model = urdf.build_model(urdf.load(DYROS), {"left": ("L_Sole", "Camera"), "right": ("R_Sole", "Camera")})
+    Js = [residual.relative_residuals(ch, qa, qb, ch.relative_pose(qa, qb), model.nominal)[1].reshape(-1, 90)
+          for ch in model.chains.values()]
+    s = np.linalg.svd(np.vstack(Js), compute_uv=False)
+    assert (s > 1e-9 * s[0]).sum() == 48
