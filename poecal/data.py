@@ -69,19 +69,20 @@ def _read_table(path: Path, what: str) -> pd.DataFrame:
     raise InputError(f"{path}: unknown {what} format {suffix!r}; use .csv or .parquet")
 
 
-def _check_times(path: Path, t: np.ndarray, column: str, row_offset: int = 2) -> None:
-    """``row_offset``: file row of the first sample (CSV: the header is row 1)."""
+def _check_times(path: Path, t: np.ndarray, column: str, rows: np.ndarray | None = None) -> None:
+    """``rows``: file row of each sample (default: CSV rows, the header being row 1)."""
+    rows = np.arange(t.size) + 2 if rows is None else rows
     bad = np.flatnonzero(~np.isfinite(t))
     if bad.size:
-        raise InputError(f"{path}: column {column!r} row {bad[0] + row_offset} is {t[bad[0]]}; "
+        raise InputError(f"{path}: column {column!r} row {rows[bad[0]]} is {t[bad[0]]}; "
                          "remove or repair that sample")
     d = np.diff(t)
     bad = np.flatnonzero(d <= 0)
     if bad.size:
         i = bad[0] + 1
         kind = "duplicate" if d[bad[0]] == 0 else "goes backwards"
-        raise InputError(f"{path}: {column!r} is not strictly increasing: row {i + row_offset} ({t[i]:.9g}) {kind} "
-                         f"after row {i - 1 + row_offset} ({t[i - 1]:.9g}); sort the log and drop duplicate samples")
+        raise InputError(f"{path}: {column!r} is not strictly increasing: row {rows[i]} ({t[i]:.9g}) {kind} "
+                         f"after row {rows[i - 1]} ({t[i - 1]:.9g}); sort the log and drop duplicate samples")
 
 
 def _check_finite(path: Path, df: pd.DataFrame, columns: Iterable[str], row_offset: int = 2) -> None:
@@ -184,13 +185,7 @@ def read_poses(path: str | os.PathLike) -> PoseLog:
         raise InputError(f"{path}: row {row_of[r]} field {TUM_COLUMNS[c]!r} is not a finite number; "
                          "repair or drop that frame")
     t = vals[:, 0]
-    d = np.diff(t)
-    bad_t = np.flatnonzero(d <= 0)
-    if bad_t.size:
-        i = bad_t[0] + 1
-        kind = "duplicate" if d[bad_t[0]] == 0 else "goes backwards"
-        raise InputError(f"{path}: timestamps not strictly increasing: row {row_of[i]} ({t[i]:.9g}) {kind} after "
-                         f"row {row_of[i - 1]}; sort the trajectory and drop duplicate frames")
+    _check_times(path, t, "timestamp", row_of)
     quat = vals[:, 4:8]
     norms = np.linalg.norm(quat, axis=1)
     bad_q = np.flatnonzero(np.abs(norms - 1) > QUAT_NORM_TOLERANCE)

@@ -323,3 +323,24 @@ def test_relative_poses_see_rank_24_of_42_per_leg_and_48_of_90_for_both():
           for ch in model.chains.values()]
     s = np.linalg.svd(np.vstack(Js), compute_uv=False)
     assert (s > 1e-9 * s[0]).sum() == 48
+
+
+def test_prismatic_and_continuous_joints_match_yourdfpy(tmp_path):
+    text = """<?xml version="1.0"?>
+<robot name="slider">
+  <link name="base"/><link name="a"/><link name="b"/><link name="tool"/><link name="foot"/>
+  <joint name="slide" type="prismatic"><parent link="base"/><child link="a"/>
+    <origin xyz="0.1 0.2 0.3" rpy="0.1 -0.2 0.3"/><axis xyz="0 0.6 0.8"/><limit lower="-0.5" upper="0.5"/></joint>
+  <joint name="spin" type="continuous"><parent link="a"/><child link="b"/>
+    <origin xyz="0 0 0.4" rpy="0 0.5 0"/><axis xyz="1 0 0"/></joint>
+  <joint name="mount" type="fixed"><parent link="b"/><child link="tool"/><origin xyz="0.05 0 0" rpy="0 0 1"/></joint>
+  <joint name="leg" type="revolute"><parent link="base"/><child link="foot"/>
+    <origin xyz="0 -0.1 -0.5" rpy="0.2 0 0"/><axis xyz="0 1 0"/><limit lower="-1" upper="1"/></joint>
+</robot>
+"""
+    path = write(tmp_path, text, "slider.urdf")
+    robot = urdf.load(path)
+    chain = urdf.build_chain(robot, "foot", "tool")  # up the revolute leg, down the prismatic and continuous
+    assert chain.joint_names == ("leg", "slide", "spin")
+    assert chain.is_prismatic().tolist() == [False, True, False]
+    assert_chain_matches_yourdfpy(chain, ydf(path), "foot", "tool", random_configs(robot, chain.joint_names, 50))

@@ -35,7 +35,7 @@ def test_read_joints_csv_and_parquet(tmp_path):
     for path in (joints_csv(tmp_path, df), tmp_path / "j.parquet"):
         if path.suffix == ".parquet":
             df.to_parquet(path)
-        log = data.read_joints(path, ["b", "a"], frozen={"c": 0.3} if False else None)
+        log = data.read_joints(path, ["b", "a"])
         np.testing.assert_array_equal(log.q[:, 0], df.b.to_numpy())
         assert log.ignored_columns == ("extra",)
     log = data.read_joints(joints_csv(tmp_path, df), ["a", "frozen_j"], frozen={"frozen_j": 0.25})
