@@ -109,7 +109,18 @@ def read_joints(
     that look like degrees; ``keep`` names extra columns to keep as signals (e.g. contact flags).
     """
     path = Path(path)
-    df = _read_table(path, "joint log")
+    return joints_from_frame(path, _read_table(path, "joint log"), joint_names, frozen, angular, keep)
+
+
+def joints_from_frame(
+    path: Path,
+    df: pd.DataFrame,
+    joint_names: Sequence[str],
+    frozen: Mapping[str, float] | None = None,
+    angular: Iterable[str] | None = None,
+    keep: Iterable[str] = (),
+) -> JointLog:
+    """Validate a joint table (``time`` + joint columns) read from ``path``; see :func:`read_joints`."""
     frozen = dict(frozen or {})
     if "time" not in df.columns:
         raise InputError(f"{path}: no 'time' column (seconds); columns are {list(df.columns)[:8]}; "
@@ -176,9 +187,16 @@ def read_poses(path: str | os.PathLike) -> PoseLog:
                 row_of.append(lineno)
         df = pd.DataFrame(rows, columns=list(TUM_COLUMNS))
         row_of = np.asarray(row_of)
-    if len(df) < MIN_CAMERA_FRAMES:
-        raise InputError(f"{path}: only {len(df)} camera frame(s); need at least {MIN_CAMERA_FRAMES}")
-    vals = df[list(TUM_COLUMNS)].apply(pd.to_numeric, errors="coerce").to_numpy(float)
+    return poses_from_array(path, df[list(TUM_COLUMNS)].apply(pd.to_numeric, errors="coerce").to_numpy(float),
+                            row_of)
+
+
+def poses_from_array(path: Path, vals: np.ndarray, row_of: np.ndarray | None = None) -> PoseLog:
+    """Validate (N, 8) rows ``timestamp tx ty tz qx qy qz qw`` read from ``path``; see :func:`read_poses`."""
+    vals = np.asarray(vals, float).reshape(-1, 8)
+    row_of = np.arange(len(vals)) + 1 if row_of is None else np.asarray(row_of)
+    if len(vals) < MIN_CAMERA_FRAMES:
+        raise InputError(f"{path}: only {len(vals)} camera frame(s); need at least {MIN_CAMERA_FRAMES}")
     bad = np.argwhere(~np.isfinite(vals))
     if bad.size:
         r, c = bad[0]
@@ -208,3 +226,78 @@ def write_tum(path: str | os.PathLike, time_s: np.ndarray, T_world_camera: np.nd
     for t, T, q in zip(time_s, T_world_camera, quat):
         lines.append(" ".join([f"{t:.9f}"] + [repr(float(v)) for v in T[:3, 3]] + [repr(float(v)) for v in q]))
     files.write_text(path, "\n".join(lines) + "\n")
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# ROS 2 bags (optional extra: pip install 'poecal[ros]')
+
+
+def _stamp(msg, bag_ns: int) -> float:
+    h = getattr(msg, "header", None)
+    if h is not None and (h.stamp.sec or h.stamp.nanosec):
+        return h.stamp.sec + 1e-9 * h.stamp.nanosec
+    return bag_ns * 1e-9
+
+
+def read_rosbag(
+    path: str | os.PathLike,
+    joint_topic: str,
+    pose_topic: str,
+    joint_names: Sequence[str],
+    frozen: Mapping[str, float] | None = None,
+) -> tuple[JointLog, PoseLog]:
+    """Joint log and camera poses from a ROS 2 bag (sqlite3 or MCAP directory) read with ``rosbags``.
+
+    ``joint_topic`` carries ``sensor_msgs/JointState`` (positions by joint name); ``pose_topic`` carries
+    ``geometry_msgs/PoseStamped`` or ``nav_msgs/Odometry``. Times are the message header stamps (the bag's
+    receive time where a header stamp is zero). JointState messages that lack a chain joint are skipped.
+    """
+    try:
+        from rosbags.highlevel import AnyReader
+    except ImportError:
+        raise InputError(f"{path}: reading ROS 2 bags needs the rosbags package; pip install 'poecal[ros]'") from None
+    path = Path(path)
+    if not path.exists():
+        raise InputError(f"{path}: bag not found; give the bag directory (with metadata.yaml)")
+    frozen = dict(frozen or {})
+    needed = [j for j in joint_names if j not in frozen]
+    rows, poses, skipped = [], [], 0
+    try:
+        with AnyReader([path]) as reader:
+            topics = {c.topic: c for c in reader.connections}
+            for t in (joint_topic, pose_topic):
+                if t not in topics:
+                    raise InputError(f"{path}: no topic {t!r}; topics are {sorted(topics)}")
+            jt, pt = topics[joint_topic].msgtype, topics[pose_topic].msgtype
+            if not jt.endswith("JointState"):
+                raise InputError(f"{path}: topic {joint_topic!r} is {jt}, expected sensor_msgs/msg/JointState")
+            if not (pt.endswith("PoseStamped") or pt.endswith("Odometry")):
+                raise InputError(f"{path}: topic {pose_topic!r} is {pt}, expected geometry_msgs/msg/PoseStamped "
+                                 "or nav_msgs/msg/Odometry")
+            conns = [c for c in reader.connections if c.topic in (joint_topic, pose_topic)]
+            for conn, bag_ns, raw in reader.messages(connections=conns):
+                msg = reader.deserialize(raw, conn.msgtype)
+                if conn.topic == joint_topic:
+                    pos = dict(zip(msg.name, np.asarray(msg.position, float)))
+                    if any(j not in pos for j in needed):
+                        skipped += 1
+                        continue
+                    rows.append([_stamp(msg, bag_ns)] + [pos.get(j, frozen.get(j, np.nan)) for j in joint_names])
+                else:
+                    pose = msg.pose.pose if pt.endswith("Odometry") else msg.pose
+                    p, o = pose.position, pose.orientation
+                    poses.append([_stamp(msg, bag_ns), p.x, p.y, p.z, o.x, o.y, o.z, o.w])
+    except InputError:
+        raise
+    except Exception as e:  # rosbags raises its own error types for unreadable bags
+        raise InputError(f"{path}: cannot read the bag ({type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''})"
+                         ) from None
+    if not rows:
+        raise InputError(f"{path}: no JointState message on {joint_topic!r} has all of {needed[:6]}... "
+                         f"({skipped} skipped); check the joint names or freeze the missing joints")
+    df = pd.DataFrame(rows, columns=["time"] + list(joint_names)).sort_values("time", kind="stable")
+    joints = joints_from_frame(path, df.reset_index(drop=True), joint_names, frozen)
+    vals = np.asarray(poses, float)
+    if vals.size:
+        vals = vals[np.argsort(vals[:, 0], kind="stable")]
+    return joints, poses_from_array(path, vals.reshape(-1, 8))
