@@ -45,6 +45,39 @@ def cmd_chain(args) -> int:
     return 0
 
 
+def cmd_simulate(args) -> int:
+    """Simulate a walk of the actual robot and write its logs in poecal's input formats."""
+    from dataclasses import replace
+
+    from . import data, pairs
+    from . import simulate as sim_mod
+
+    robot = sim_mod.Robot.load(sim_mod.RobotSpec.from_dir(args.robot))
+    gait = sim_mod.Gait(pattern=args.pattern, duration_s=args.duration, radius_m=args.radius,
+                        step_length_m=args.step_length, step_height_m=args.step_height, tilt_rad=args.tilt,
+                        joint_rate_hz=args.joint_rate, camera_rate_hz=args.camera_rate)
+    noise = sim_mod.Noise.preset(args.noise)
+    noise = replace(noise, outlier_fraction=args.outliers, encoder_std_rad=args.encoder_noise,
+                    encoder_resolution_rad=args.encoder_resolution, clock_offset_s=args.clock_offset)
+    if args.actual == "table":
+        actual = robot.actual_parameters()
+    else:
+        actual = sim_mod.random_actual(robot.model, args.seed)
+    print(f"simulating {gait.pattern} walk, {gait.duration_s:g} s, noise {args.noise}, seed {args.seed} ...",
+          file=sys.stderr)
+    sim = sim_mod.simulate(robot, gait, noise, args.seed, actual)
+    sim_mod.write(sim, args.out)
+    wd = pairs.walking_pairs(data.read_joints(f"{args.out}/joints.csv", robot.joint_names),
+                             data.read_poses(f"{args.out}/camera.tum"), robot.support.chains["left"],
+                             robot.support.chains["right"], epsilon_m=args.epsilon, clock_offset_s=args.clock_offset)
+    print(f"wrote {args.out}: {sim.joint_time_s.size} joint samples at {gait.joint_rate_hz:g} Hz, "
+          f"{sim.camera_time_s.size} camera frames at {gait.camera_rate_hz:g} Hz")
+    print(f"single-support pairs (eps = {args.epsilon} m): left {wd.summary['pairs']['left']}, "
+          f"right {wd.summary['pairs']['right']}")
+    print("joint range [rad]: " + ", ".join(f"{k} {v:.3f}" for k, v in sim.joint_ranges().items()))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="poecal", description="Humanoid kinematic calibration from walking logs.")
     p.add_argument("--version", action="version", version=f"poecal {__version__}")
@@ -55,6 +88,28 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--to", dest="end", required=True, help="end link (e.g. the camera)")
     c.add_argument("--freeze", nargs="*", metavar="JOINT=VALUE", help="hold joints at a value")
     c.set_defaults(func=cmd_chain)
+
+    s = sub.add_parser("simulate", help="simulate a walk and its joint and camera logs")
+    s.add_argument("--robot", required=True, help="folder with robot.json (e.g. datasets/dyros_jet)")
+    s.add_argument("--pattern", default="circle", choices=["circle", "straight", "turn"])
+    s.add_argument("--duration", type=float, default=15.0, help="seconds")
+    s.add_argument("--radius", type=float, default=1.0, help="circle radius [m]")
+    s.add_argument("--step-length", type=float, default=0.12, help="footstep to footstep [m]")
+    s.add_argument("--step-height", type=float, default=0.10, help="swing foot lift [m]")
+    s.add_argument("--tilt", type=float, default=0.0, help="pelvis roll/pitch oscillation amplitude [rad]")
+    s.add_argument("--joint-rate", type=float, default=200.0, help="Hz")
+    s.add_argument("--camera-rate", type=float, default=30.0, help="Hz")
+    s.add_argument("--noise", default="paper", choices=["none", "paper", "gaussian", "keyframe"])
+    s.add_argument("--outliers", type=float, default=0.0, help="fraction of increments with a gross error")
+    s.add_argument("--encoder-noise", type=float, default=0.0, help="encoder noise std [rad]")
+    s.add_argument("--encoder-resolution", type=float, default=0.0, help="encoder quantisation step [rad]")
+    s.add_argument("--clock-offset", type=float, default=0.0, help="camera clock lag [s]")
+    s.add_argument("--actual", default="table", choices=["table", "random"],
+                   help="actual model: the robot's actual_parameters table, or a seeded random perturbation")
+    s.add_argument("--epsilon", type=float, default=0.05, help="support threshold for the printed pair count [m]")
+    s.add_argument("--seed", type=int, default=1)
+    s.add_argument("--out", required=True)
+    s.set_defaults(func=cmd_simulate)
     return p
 
 

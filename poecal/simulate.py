@@ -1,0 +1,520 @@
+"""A kinematic walk and the virtual measurements of an "actual" robot (the paper's Fig. 3 pipeline).
+
+1. **Gait**: footsteps along a path (circle, straight, turn in place), foot yaw following the heading; each
+   step is a single-support phase (the swing foot lifted with a smooth profile) then a double-support phase;
+   the pelvis moves at constant height along the path with lateral sway toward the stance foot, optional
+   pelvis tilt.
+2. **Joint angles** by numerical inverse kinematics of both legs on the *nominal* model (what the robot's
+   controller commands), batched over all samples (Newton steps on ``Function.map``), within joint limits.
+3. **Measurements** from the *actual* model: during single support the stance sole is fixed in the world;
+   when a foot lands it becomes the reference, its world pose following from the actual kinematics at that
+   instant; the camera's world pose is ``W_sole @ g_actual(q(t))``.
+4. **Noise**: increment noise integrated into the trajectory (the paper's uniform model, or Gaussian), gross
+   outliers on a fraction of increments, independent per-pose noise (keyframe odometry), encoder noise and
+   quantisation, a constant camera clock offset.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+from typing import Mapping
+
+import casadi as cs
+import numpy as np
+import pandas as pd
+
+from . import files, lie, urdf
+from .chain import COMPONENT_UNITS, COMPONENTS, Chain, Model
+from .errors import InputError
+
+PATTERNS = ("circle", "straight", "turn")
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# robot description
+
+
+@dataclass(frozen=True)
+class RobotSpec:
+    """A robot for poecal: URDF and the links that matter; read from a folder's ``robot.json``."""
+
+    urdf: Path
+    left_foot: str
+    right_foot: str
+    camera: str
+    pelvis: str
+    actual_parameters: Path | None = None  # table with columns name, actual
+    freeze: Mapping[str, float] = field(default_factory=dict)
+
+    @classmethod
+    def from_dir(cls, folder: str | os.PathLike) -> "RobotSpec":
+        folder = Path(folder)
+        meta = folder / "robot.json"
+        if not meta.exists():
+            raise InputError(f"{meta}: no robot.json; it names urdf, left_foot, right_foot, camera and pelvis")
+        try:
+            d = json.loads(meta.read_text())
+        except json.JSONDecodeError as e:
+            raise InputError(f"{meta}: invalid JSON at line {e.lineno} ({e.msg})") from None
+        missing = [k for k in ("urdf", "left_foot", "right_foot", "camera", "pelvis") if k not in d]
+        if missing:
+            raise InputError(f"{meta}: missing keys {missing}")
+        act = d.get("actual_parameters")
+        return cls(folder / d["urdf"], d["left_foot"], d["right_foot"], d["camera"], d["pelvis"],
+                   folder / act if act else None, dict(d.get("freeze", {})))
+
+
+@dataclass(frozen=True, eq=False)
+class Robot:
+    """The chains poecal needs, all over the calibration model's parameter vector where it matters."""
+
+    spec: RobotSpec
+    description: urdf.Robot
+    model: Model  # left/right: sole -> camera (what is calibrated)
+    legs: Model  # left/right: pelvis -> sole (IK and support detection, nominal)
+    support: Model  # left/right: sole -> pelvis
+
+    @classmethod
+    def load(cls, spec: RobotSpec) -> "Robot":
+        robot = urdf.load(spec.urdf)
+        model = urdf.build_model(robot, {"left": (spec.left_foot, spec.camera), "right": (spec.right_foot, spec.camera)},
+                                 spec.freeze)
+        legs = urdf.build_model(robot, {"left": (spec.pelvis, spec.left_foot), "right": (spec.pelvis, spec.right_foot)},
+                                _on(robot, spec.freeze, spec.pelvis, (spec.left_foot, spec.right_foot)))
+        support = urdf.build_model(robot, {"left": (spec.left_foot, spec.pelvis),
+                                           "right": (spec.right_foot, spec.pelvis)},
+                                   _on(robot, spec.freeze, spec.pelvis, (spec.left_foot, spec.right_foot)))
+        return cls(spec, robot, model, legs, support)
+
+    @property
+    def joint_names(self) -> tuple[str, ...]:
+        """All moving joints of both calibration chains (left leg, then right leg, then the upper body)."""
+        out = []
+        for c in self.model.chains.values():
+            out += [j for j in c.joint_names if j not in out]
+        return tuple(out)
+
+    def actual_parameters(self) -> np.ndarray:
+        """The actual parameter vector from ``spec.actual_parameters`` (a table with ``name`` and ``actual``)."""
+        if self.spec.actual_parameters is None:
+            raise InputError(f"{self.spec.urdf.parent}: robot.json names no actual_parameters table; "
+                             "use a random actual model instead")
+        t = pd.read_csv(self.spec.actual_parameters)
+        by_name = dict(zip(t["name"], t["actual"]))
+        missing = [n for n in self.model.param_names if n not in by_name]
+        if missing:
+            raise InputError(f"{self.spec.actual_parameters}: no actual value for {missing[:4]}")
+        return np.array([by_name[n] for n in self.model.param_names])
+
+
+def _on(robot, freeze, top, ends):
+    """The frozen joints that lie on the pelvis -> foot paths (the others are not on those chains)."""
+    on = set()
+    for e in ends:
+        up, down = urdf.path_joints(robot, top, e)
+        on |= set(up + down)
+    return {k: v for k, v in freeze.items() if k in on}
+
+
+def random_actual(model: Model, seed: int, trans_m: float = 0.005, rot_rad: float = 0.010,
+                  blocks: tuple[str, ...] | None = None) -> np.ndarray:
+    """Nominal plus a seeded uniform perturbation (+-rot_rad per rotation axis, +-trans_m per translation axis)
+    of every joint origin (all blocks by default)."""
+    rng = np.random.default_rng(seed)
+    p = model.nominal.copy().reshape(-1, 6)
+    for i, b in enumerate(model.blocks):
+        if blocks is None or b in blocks:
+            p[i, :3] += rng.uniform(-rot_rad, rot_rad, 3)
+            p[i, 3:] += rng.uniform(-trans_m, trans_m, 3)
+    return p.reshape(-1)
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# gait
+
+
+@dataclass(frozen=True)
+class Gait:
+    pattern: str = "circle"
+    duration_s: float = 15.0
+    radius_m: float = 1.0  # circle radius
+    step_length_m: float = 0.12  # footstep to footstep along the path
+    turn_step_rad: float = 0.20  # heading change per step for "turn"
+    single_support_s: float = 0.6
+    double_support_s: float = 0.2
+    step_height_m: float = 0.10
+    pelvis_height_m: float | None = None  # default: 0.9 x straight-leg height
+    foot_spacing_m: float | None = None  # lateral distance between the feet; default: the hips' spacing
+    sway_m: float = 0.03
+    tilt_rad: float = 0.0  # amplitude of pelvis roll/pitch oscillation
+    joint_rate_hz: float = 200.0
+    camera_rate_hz: float = 30.0
+
+    def __post_init__(self):
+        if self.pattern not in PATTERNS:
+            raise InputError(f"unknown walking pattern {self.pattern!r}; use one of {', '.join(PATTERNS)}")
+        for k in ("duration_s", "single_support_s", "double_support_s", "joint_rate_hz", "camera_rate_hz"):
+            if not getattr(self, k) > 0:
+                raise InputError(f"gait option {k} must be positive, got {getattr(self, k)}")
+
+    @property
+    def cycle_s(self) -> float:
+        return self.single_support_s + self.double_support_s
+
+
+def _path(gait: Gait, s: np.ndarray):
+    """Pelvis path point (x, y) and heading at arc parameter s."""
+    s = np.asarray(s, float)
+    if gait.pattern == "circle":
+        a = s / gait.radius_m
+        return np.c_[gait.radius_m * np.sin(a), gait.radius_m * (1 - np.cos(a))], a
+    if gait.pattern == "straight":
+        return np.c_[s, np.zeros_like(s)], np.zeros_like(s)
+    heading = s * gait.turn_step_rad / gait.step_length_m
+    return np.zeros((s.size, 2)), heading
+
+
+def _minjerk(x):
+    x = np.clip(x, 0.0, 1.0)
+    return x**3 * (10 - 15 * x + 6 * x**2)
+
+
+def _planar_pose(xy, yaw, z):
+    T = np.tile(np.eye(4), (len(yaw), 1, 1))
+    c, s = np.cos(yaw), np.sin(yaw)
+    T[:, 0, 0], T[:, 0, 1], T[:, 1, 0], T[:, 1, 1] = c, -s, s, c
+    T[:, 0, 3], T[:, 1, 3], T[:, 2, 3] = xy[:, 0], xy[:, 1], z
+    return T
+
+
+def gait_poses(gait: Gait, t: np.ndarray, pelvis_height_m: float, foot_spacing_m: float):
+    """World poses of pelvis, left and right sole at times ``t``, and the stance label and step index.
+
+    Timeline: an initial double support, then cycles of (single support, double support); the right foot
+    swings first. Step k (k = 1, 2, ...) lands footstep k at arc ``k * L`` at time ``t_ds + k * T - t_ds``.
+    """
+    t = np.asarray(t, float)
+    L, T, tss, tds = gait.step_length_m, gait.cycle_s, gait.single_support_s, gait.double_support_s
+    w = foot_spacing_m / 2
+    tau = (t - tds) / T  # cycles since the first lift-off
+    k = np.floor(np.maximum(tau, 0)).astype(int) + 1  # current step number (>= 1)
+    within = np.where(tau >= 0, (tau - (k - 1)) * T, -1.0)  # seconds since this step's lift-off
+    swinging = (within >= 0) & (within < tss)
+    right_swings = (k % 2) == 1
+
+    def foot_arc(step):  # arc of footstep `step` (0 = initial stance of both feet)
+        return np.maximum(step, 0) * L
+
+    # latest landed footstep of each foot: right feet are odd steps, left even; the initial stance is step 0
+    landed = np.where(within >= tss, k, k - 1)  # steps completed at t
+    landed = np.where(tau < 0, 0, landed)
+    last_right = np.where(landed % 2 == 1, landed, landed - 1)
+    last_left = np.where(landed % 2 == 0, landed, landed - 1)
+    last_right = np.maximum(last_right, 0)
+    last_left = np.maximum(last_left, 0)
+    alpha = np.where(swinging, _minjerk(within / tss), 0.0)
+    lift = np.where(swinging, gait.step_height_m * np.sin(np.pi * np.clip(within / tss, 0, 1)) ** 2, 0.0)
+
+    def foot(side_sign, last, swings_now):
+        s_from, s_to = foot_arc(last), foot_arc(k)
+        s_from_xy, yaw_from = _path(gait, s_from)
+        s_to_xy, yaw_to = _path(gait, s_to)
+        a = np.where(swings_now, alpha, 0.0)[:, None]
+        off_from = np.c_[-np.sin(yaw_from), np.cos(yaw_from)] * side_sign * w
+        off_to = np.c_[-np.sin(yaw_to), np.cos(yaw_to)] * side_sign * w
+        xy = (1 - a) * (s_from_xy + off_from) + a * (s_to_xy + off_to)
+        yaw = (1 - a[:, 0]) * yaw_from + a[:, 0] * yaw_to
+        z = np.where(swings_now, lift, 0.0)
+        return _planar_pose(xy, yaw, z)
+
+    T_right = foot(-1.0, last_right, swinging & right_swings)
+    T_left = foot(+1.0, last_left, swinging & ~right_swings)
+
+    # pelvis: at the midpoint of the feet after each landing, moving at constant speed; smooth first cycle
+    s_p = np.where(tau >= 1, L * (tau - 0.5), L * 0.5 * np.clip(tau, 0, 1) ** 2)
+    xy, yaw = _path(gait, s_p)
+    if gait.pattern == "turn":
+        yaw = np.where(tau >= 1, gait.turn_step_rad * (tau - 0.5), gait.turn_step_rad * 0.5 * np.clip(tau, 0, 1) ** 2)
+    mid = tss / (2 * T)
+    ramp = np.clip(tau / 0.5, 0, 1)
+    sway = gait.sway_m * ramp * np.sin(np.pi * (tau - mid + 0.5))  # + toward the left foot, peaks mid-stance
+    xy = xy + np.c_[-np.sin(yaw), np.cos(yaw)] * sway[:, None]
+    T_pelvis = _planar_pose(xy, yaw, np.full(t.size, pelvis_height_m))
+    if gait.tilt_rad:
+        roll = gait.tilt_rad * ramp * np.sin(np.pi * tau)
+        pitch = 0.5 * gait.tilt_rad * ramp * np.sin(2 * np.pi * tau)
+        T_pelvis[:, :3, :3] = T_pelvis[:, :3, :3] @ np.asarray(lie.exp_so3(np.c_[roll, pitch, 0 * roll]))
+    stance = np.where(~swinging, "double", np.where(right_swings, "left", "right"))
+    return T_pelvis, T_left, T_right, stance, k, within
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# inverse kinematics (batched Newton on the nominal model)
+
+
+def _ik_function(chain: Chain) -> cs.Function:
+    q = cs.SX.sym("q", chain.n_joints)
+    p = cs.SX.sym("p", chain.n_params)
+    Tgoal = cs.SX.sym("T", 4, 4)
+    T = chain.fk_sym(q, p)
+    e = lie.log(lie.inverse(T) @ Tgoal)  # body-frame pose error
+    return cs.Function(f"ik_{chain.name}", [q, Tgoal, p], [e, cs.jacobian(e, q)])
+
+
+def solve_ik(chain: Chain, T_goal: np.ndarray, q0: np.ndarray, limits: np.ndarray | None = None,
+             iterations: int = 30, tol: float = 1e-12) -> np.ndarray:
+    """Joint angles (N, n) with ``chain.fk(q) == T_goal`` (N, 4, 4), Newton steps for all N at once."""
+    from .residual import _mapped, _stack_poses
+
+    n = T_goal.shape[0]
+    f = _mapped(_ik_function(chain), n)
+    q = np.tile(np.asarray(q0, float), (n, 1)) if np.ndim(q0) == 1 else np.array(q0, float)
+    Tg = _stack_poses(T_goal)
+    for _ in range(iterations):
+        e, J = f(q.T, Tg, chain.nominal)
+        e = np.asarray(e).T  # (N, 6)
+        J = np.asarray(J).reshape(6, n, chain.n_joints).transpose(1, 0, 2)
+        if np.abs(e).max() < tol:
+            break
+        # damped Newton: e(q + dq) ~ e + J dq = 0
+        JT = np.transpose(J, (0, 2, 1))
+        H = JT @ J + 1e-12 * np.eye(chain.n_joints)
+        dq = -np.linalg.solve(H, (JT @ e[:, :, None]))[:, :, 0]
+        q = q + np.clip(dq, -0.5, 0.5)
+    err = np.abs(np.asarray(f(q.T, Tg, chain.nominal)[0])).max()
+    if err > 1e-9:
+        raise InputError(f"inverse kinematics of chain {chain.name!r} did not converge (pose error {err:.2g}); "
+                         "the gait asks for an unreachable foot placement (lower the pelvis or shorten steps)")
+    if limits is not None:
+        lo, hi = limits[:, 0], limits[:, 1]
+        bad = np.argwhere((q < lo - 1e-9) | (q > hi + 1e-9))
+        if bad.size:
+            i, j = bad[0]
+            raise InputError(f"the gait drives joint {chain.joint_names[j]!r} to {q[i, j]:.3f} rad, outside its "
+                             f"limits [{lo[j]:.3f}, {hi[j]:.3f}]; change the gait (step length, height, radius)")
+    return q
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# noise
+
+
+@dataclass(frozen=True)
+class Noise:
+    """Measurement noise. Rotation in rad, translation in m, per axis."""
+
+    increment: str = "none"  # none | uniform | gaussian: dg_noisy = dg e^[xi_e], integrated into the poses
+    increment_rot: float = 0.0  # uniform: half-width; gaussian: std
+    increment_trans: float = 0.0
+    outlier_fraction: float = 0.0  # increments with a gross error on top
+    outlier_rot: float = 0.02
+    outlier_trans: float = 0.02
+    pose_rot_std: float = 0.0  # independent per-pose noise T_noisy = T e^[xi] (keyframe odometry)
+    pose_trans_std: float = 0.0
+    encoder_std_rad: float = 0.0
+    encoder_resolution_rad: float = 0.0  # quantisation step (0: none)
+    clock_offset_s: float = 0.0  # the camera clock lags: stamp = true time - offset
+
+    @classmethod
+    def preset(cls, name: str) -> "Noise":
+        if name == "none":
+            return cls()
+        if name == "paper":  # +-0.1 mrad per rotation axis, +-0.2 mm per translation axis, uniform
+            return cls(increment="uniform", increment_rot=1e-4, increment_trans=2e-4)
+        if name == "gaussian":
+            return cls(increment="gaussian", increment_rot=1e-4, increment_trans=2e-4)
+        if name == "keyframe":
+            return cls(pose_rot_std=2e-4, pose_trans_std=5e-4)
+        raise InputError(f"unknown noise preset {name!r}; use none, paper, gaussian or keyframe")
+
+    def __post_init__(self):
+        if self.increment not in ("none", "uniform", "gaussian"):
+            raise InputError(f"unknown increment noise {self.increment!r}; use none, uniform or gaussian")
+        if not 0 <= self.outlier_fraction <= 1:
+            raise InputError(f"outlier fraction must be in [0, 1], got {self.outlier_fraction}")
+
+
+def increment_noise(noise: Noise, n: int, rng: np.random.Generator) -> np.ndarray:
+    """(n, 6) twists ``xi_e`` applied on the right of each camera increment."""
+    xi = np.zeros((n, 6))
+    if noise.increment == "uniform":
+        xi[:, :3] = rng.uniform(-noise.increment_rot, noise.increment_rot, (n, 3))
+        xi[:, 3:] = rng.uniform(-noise.increment_trans, noise.increment_trans, (n, 3))
+    elif noise.increment == "gaussian":
+        xi[:, :3] = rng.normal(0, noise.increment_rot, (n, 3))
+        xi[:, 3:] = rng.normal(0, noise.increment_trans, (n, 3))
+    if noise.outlier_fraction > 0:
+        hit = rng.random(n) < noise.outlier_fraction
+        m = int(hit.sum())
+        signs = rng.choice([-1.0, 1.0], (m, 6))
+        xi[hit, :3] += signs[:, :3] * noise.outlier_rot * rng.uniform(0.5, 1.0, (m, 3))
+        xi[hit, 3:] += signs[:, 3:] * noise.outlier_trans * rng.uniform(0.5, 1.0, (m, 3))
+    return xi
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# the simulation
+
+
+@dataclass(frozen=True, eq=False)
+class Simulation:
+    robot: Robot
+    gait: Gait
+    noise: Noise
+    seed: int
+    actual: np.ndarray  # actual parameter vector (robot.model's layout)
+    joint_time_s: np.ndarray
+    joint_q: np.ndarray  # (N, n) logged (with encoder noise), robot.joint_names order
+    camera_time_s: np.ndarray  # stamps on the camera clock
+    T_world_camera: np.ndarray  # measured (noisy)
+    truth_q: np.ndarray  # (M, n) exact joint angles at the camera frames
+    truth_T_world_camera: np.ndarray  # noise-free camera poses
+    reference_foot: np.ndarray  # (M,) which sole is fixed in the world at each frame
+    stance: np.ndarray  # (M,) the gait's stance label at each frame
+    increment_xi: np.ndarray  # (M - 1, 6) injected increment noise, frame k -> k + 1
+    pose_xi: np.ndarray  # (M, 6) injected per-pose noise
+
+    def joint_ranges(self) -> dict[str, float]:
+        return {j: float(np.ptp(self.truth_q[:, i])) for i, j in enumerate(self.robot.joint_names)}
+
+
+def simulate(robot: Robot, gait: Gait = Gait(), noise: Noise = Noise(), seed: int = 1,
+             actual: np.ndarray | None = None) -> Simulation:
+    """Walk the robot and measure it: the joint log (nominal IK) and the camera trajectory (actual model)."""
+    rng = np.random.default_rng(seed)
+    actual = robot.actual_parameters() if actual is None else np.asarray(actual, float)
+    legs = robot.legs
+    left_leg, right_leg = legs.chains["left"], legs.chains["right"]
+    # standing reference from the nominal zero pose: hip spacing and straight-leg height
+    T0l, T0r = left_leg.fk(np.zeros(left_leg.n_joints)), right_leg.fk(np.zeros(right_leg.n_joints))
+    spacing = gait.foot_spacing_m if gait.foot_spacing_m is not None else float(T0l[1, 3] - T0r[1, 3])
+    height = gait.pelvis_height_m if gait.pelvis_height_m is not None else 0.9 * float(-(T0l[2, 3] + T0r[2, 3]) / 2)
+
+    t_joint = np.arange(0.0, gait.duration_s + 1e-12, 1.0 / gait.joint_rate_hz)
+    t_cam = np.arange(0.0, gait.duration_s + 1e-12, 1.0 / gait.camera_rate_hz)
+    t_all = np.concatenate([t_joint, t_cam])
+    Tp, Tl, Tr, stance_all, step, within = gait_poses(gait, t_all, height, spacing)
+    inv_p = np.linalg.inv(Tp)
+    goal_l, goal_r = inv_p @ Tl, inv_p @ Tr  # sole in pelvis frame
+    # initial guess: the standing pose solved once from a slightly bent knee, then all samples
+    q_l = _ik_all(left_leg, robot.description, goal_l)
+    q_r = _ik_all(right_leg, robot.description, goal_r)
+    names = robot.joint_names
+    q_all = np.zeros((t_all.size, len(names)))
+    for chain, q in ((left_leg, q_l), (right_leg, q_r)):
+        for i, j in enumerate(chain.joint_names):
+            q_all[:, names.index(j)] = q[:, i]
+    nj = t_joint.size
+    q_joint, q_cam = q_all[:nj], q_all[nj:]
+    stance = stance_all[nj:]
+    step_cam, within_cam = step[nj:], within[nj:]
+
+    # measurements from the actual robot: reference sole fixed in the world, switched when a foot lands
+    model = robot.model
+    act_l, act_r = model.chains["left"], model.chains["right"]
+    ql = q_cam[:, [names.index(j) for j in act_l.joint_names]]
+    qr = q_cam[:, [names.index(j) for j in act_r.joint_names]]
+    g_l, g_r = act_l.fk(ql, actual), act_r.fk(qr, actual)  # sole -> camera
+    # reference: the stance foot during single support; in double support the foot that landed last
+    ref = np.where(stance == "left", "left", np.where(stance == "right", "right", ""))
+    last_landed = np.where(step_cam % 2 == 1, "right", "left")  # step k lands the right foot when k odd
+    ref = np.where(ref == "", np.where(within_cam >= gait.single_support_s, last_landed, "both"), ref)
+    ref = np.where(ref == "both", "left", ref)  # initial double support: the left sole is the world frame
+    W = np.eye(4)
+    T_true = np.zeros((t_cam.size, 4, 4))
+    for k in range(t_cam.size):  # a short sequential scan: the world pose of each new reference sole
+        if k > 0 and ref[k] != ref[k - 1]:
+            # at the switch, same configuration: W_new = W_old g_old g_new^-1 (camera pose continuous)
+            g_old = g_l[k] if ref[k - 1] == "left" else g_r[k]
+            g_new = g_l[k] if ref[k] == "left" else g_r[k]
+            W = W @ g_old @ np.linalg.inv(g_new)
+        T_true[k] = W @ (g_l[k] if ref[k] == "left" else g_r[k])
+
+    # camera noise: increments, outliers, then independent per-pose noise
+    xi_inc = increment_noise(noise, t_cam.size - 1, rng)
+    T_meas = T_true.copy()
+    if np.any(xi_inc):
+        inc = np.linalg.inv(T_true[:-1]) @ T_true[1:] @ np.asarray(lie.exp(xi_inc))
+        for k in range(1, t_cam.size):
+            T_meas[k] = T_meas[k - 1] @ inc[k - 1]
+    xi_pose = np.zeros((t_cam.size, 6))
+    if noise.pose_rot_std or noise.pose_trans_std:
+        xi_pose[:, :3] = rng.normal(0, noise.pose_rot_std, (t_cam.size, 3))
+        xi_pose[:, 3:] = rng.normal(0, noise.pose_trans_std, (t_cam.size, 3))
+        T_meas = T_meas @ np.asarray(lie.exp(xi_pose))
+    # encoders
+    q_log = q_joint.copy()
+    if noise.encoder_std_rad:
+        q_log = q_log + rng.normal(0, noise.encoder_std_rad, q_log.shape)
+    if noise.encoder_resolution_rad:
+        q_log = np.round(q_log / noise.encoder_resolution_rad) * noise.encoder_resolution_rad
+    return Simulation(robot, gait, noise, seed, actual, t_joint, q_log, t_cam - noise.clock_offset_s, T_meas,
+                      q_cam, T_true, ref, stance, xi_inc, xi_pose)
+
+
+def _ik_all(chain: Chain, robot: urdf.Robot, goals: np.ndarray) -> np.ndarray:
+    limits = urdf.joint_limits(robot, chain.joint_names)
+    # a bent-knee standing guess: solve the first goal from mid-range, then all from that solution
+    mid = np.where(np.isfinite(limits).all(1), limits.mean(1), 0.0)
+    q_first = solve_ik(chain, goals[:1], mid, None, iterations=60)
+    lim = np.where(np.isfinite(limits), limits, [-np.inf, np.inf])
+    return solve_ik(chain, goals, q_first[0], lim)
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# files
+
+
+def true_parameter_table(model: Model, actual: np.ndarray) -> pd.DataFrame:
+    blocks = np.repeat(model.blocks, 6)
+    return pd.DataFrame({
+        "name": list(model.param_names),
+        "joint": blocks,
+        "component": list(COMPONENTS) * len(model.blocks),
+        "unit": list(COMPONENT_UNITS) * len(model.blocks),
+        "nominal": model.nominal,
+        "actual": actual,
+    })
+
+
+def write(sim: Simulation, out: str | os.PathLike) -> dict:
+    """Write joints.csv, camera.tum, nominal.urdf, actual.urdf, true_parameters.parquet and meta.json."""
+    from . import data
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    robot = sim.robot
+    names = robot.joint_names
+    df = pd.DataFrame(np.c_[sim.joint_time_s, sim.joint_q], columns=["time"] + list(names))
+    csv = df.to_csv(index=False, float_format="%.17g")
+    files.write_text(out / "joints.csv", csv)
+    data.write_tum(out / "camera.tum", sim.camera_time_s, sim.T_world_camera,
+                   header=f"poecal simulate: {sim.gait.pattern} walk, seed {sim.seed}, pose of link "
+                          f"{robot.spec.camera} in the odometry world frame")
+    files.write_text(out / "nominal.urdf", robot.description.text)
+    files.write_text(out / "actual.urdf", urdf.export_text(robot.model, sim.actual))
+    files.write_parquet(out / "true_parameters.parquet", true_parameter_table(robot.model, sim.actual))
+    meta = {
+        "robot": {"urdf": "nominal.urdf", "left_foot": robot.spec.left_foot, "right_foot": robot.spec.right_foot,
+                  "camera": robot.spec.camera, "pelvis": robot.spec.pelvis, "freeze": dict(robot.spec.freeze)},
+        "gait": asdict(sim.gait),
+        "noise": asdict(sim.noise),
+        "seed": sim.seed,
+        "joint_rate_hz": sim.gait.joint_rate_hz,
+        "camera_rate_hz": sim.gait.camera_rate_hz,
+        "joint_range_rad": sim.joint_ranges(),
+        "truth": {
+            "camera_time_s": sim.camera_time_s.tolist(),
+            "joint_names": list(names),
+            "q_rad": sim.truth_q.tolist(),
+            "reference_foot": sim.reference_foot.tolist(),
+            "stance": sim.stance.tolist(),
+            "increment_noise_xi": sim.increment_xi.tolist(),
+            "pose_noise_xi": sim.pose_xi.tolist(),
+        },
+    }
+    files.write_text(out / "meta.json", json.dumps(meta, indent=1))
+    return meta
