@@ -27,6 +27,68 @@ def _parse_freeze(items):
     return out
 
 
+_LENGTH = {"mm": 1e-3, "m": 1.0, "cm": 1e-2}
+_ANGLE = {"mrad": 1e-3, "rad": 1.0, "deg": 3.141592653589793 / 180}
+
+
+def parse_tolerance(text: str, option: str) -> tuple[float, float]:
+    """'10mm,20mrad' -> (0.01 m, 0.02 rad); units mm, cm, m and mrad, rad, deg, in either order."""
+    trans = rot = None
+    for tok in text.replace(" ", "").split(","):
+        for unit in sorted({**_LENGTH, **_ANGLE}, key=len, reverse=True):
+            if tok.endswith(unit):
+                try:
+                    v = float(tok[: -len(unit)])
+                except ValueError:
+                    break
+                if unit in _ANGLE:
+                    rot = v * _ANGLE[unit]
+                else:
+                    trans = v * _LENGTH[unit]
+                break
+        else:
+            raise PoecalError(f"{option} {text!r}: cannot read {tok!r}; write e.g. {option} 10mm,20mrad")
+    if trans is None or rot is None or trans <= 0 or rot <= 0:
+        raise PoecalError(f"{option} {text!r}: give a positive length and angle, e.g. {option} 10mm,20mrad")
+    return trans, rot
+
+
+def cmd_calibrate(args) -> int:
+    """Calibrate the legs and camera mount from walking logs."""
+    from pathlib import Path
+
+    from . import calibrate, solve
+
+    inputs = calibrate.Inputs(
+        urdf=Path(args.urdf), joints=Path(args.joints), poses=Path(args.poses), left_foot=args.left_foot,
+        right_foot=args.right_foot, camera=args.camera, pelvis=args.pelvis, freeze=_parse_freeze(args.freeze),
+        epsilon_m=args.epsilon, strategy=args.pairs, max_span_s=args.max_span, interpolation=args.interpolation,
+        bandwidth_s=args.bandwidth, clock_offset_s=args.clock_offset,
+        contacts=tuple(args.contacts) if args.contacts else None, contact_threshold=args.contact_threshold)
+    noise = parse_tolerance(args.noise_std, "--noise-std")
+    settings = solve.Settings(
+        solver=args.solver, sigma_rot_rad=noise[1], sigma_trans_m=noise[0],
+        bounds=parse_tolerance(args.bounds, "--bounds") if args.bounds else None,
+        prior=parse_tolerance(args.prior, "--prior") if args.prior else None, loss=args.loss,
+        max_std=args.max_std * 1e-3, damping_matrix=args.damping)
+    summ = calibrate.run(inputs, settings, args.out, progress=lambda m: print(f"  {m}", file=sys.stderr))
+    print_summary(summ, args.out)
+    return 0
+
+
+def print_summary(summ: dict, out) -> None:
+    print(f"pairs            left {summ['pairs']['left']}, right {summ['pairs']['right']}")
+    print(f"identified       {summ['rank']} of {summ['parameters']} parameter directions "
+          f"(structural rank {summ['structural_rank']}, condition {summ['condition_number']:.3g})")
+    print(f"unidentified     {summ['unidentifiable_structural']} structural, {summ['unidentifiable_weak']} "
+          f"weakly excited by this walk (kept at nominal; names in summary.json)")
+    print(f"rms error        position {summ['rms_err_pos_mm_before']:.4g} -> {summ['rms_err_pos_mm_after']:.4g} mm, "
+          f"orientation {summ['rms_err_rot_mrad_before']:.4g} -> {summ['rms_err_rot_mrad_after']:.4g} mrad")
+    print(f"solver           {summ['solver']}: {summ['solver_status']} after {summ['iterations']} iterations, "
+          f"{summ['wall_time_s']:.2f} s")
+    print(f"wrote            {out}/calibrated.urdf and the result tables")
+
+
 def cmd_chain(args) -> int:
     """Print the local-POE chain between two URDF links and its nominal parameters."""
     import numpy as np
@@ -88,6 +150,36 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--to", dest="end", required=True, help="end link (e.g. the camera)")
     c.add_argument("--freeze", nargs="*", metavar="JOINT=VALUE", help="hold joints at a value")
     c.set_defaults(func=cmd_chain)
+
+    k = sub.add_parser("calibrate", help="calibrate legs and camera mount from joint and camera logs")
+    k.add_argument("--urdf", required=True)
+    k.add_argument("--joints", required=True, help="joint log: CSV or Parquet, 'time' [s] + one column per joint")
+    k.add_argument("--poses", required=True, help="camera poses: TUM, or CSV/Parquet with TUM columns")
+    k.add_argument("--left-foot", required=True, help="left sole link")
+    k.add_argument("--right-foot", required=True, help="right sole link")
+    k.add_argument("--camera", required=True, help="camera link whose poses the odometry gives")
+    k.add_argument("--pelvis", default=None, help="pelvis link for support detection (default: where the legs meet)")
+    k.add_argument("--out", required=True)
+    k.add_argument("--epsilon", type=float, default=0.05, help="support threshold, paper eq. 1 [m]")
+    k.add_argument("--solver", default="gn", choices=["gn", "lm", "ipopt"])
+    k.add_argument("--bounds", default=None, help="box around nominal, e.g. 10mm,20mrad (ipopt)")
+    k.add_argument("--prior", default=None, help="Gaussian prior at nominal, e.g. 2mm,5mrad")
+    k.add_argument("--loss", default="l2", choices=["l2", "huber", "cauchy"])
+    k.add_argument("--pairs", default="consecutive", choices=["consecutive", "span"])
+    k.add_argument("--max-span", type=float, default=0.5, help="span pairs: longest baseline [s]")
+    k.add_argument("--clock-offset", type=float, default=0.0, help="camera clock lag behind the joint clock [s]")
+    k.add_argument("--freeze", nargs="*", metavar="JOINT=VALUE", help="joints held at a value (torso, neck)")
+    k.add_argument("--noise-std", default="0.2mm,0.1mrad",
+                   help="odometry noise std per residual component, e.g. 0.2mm,0.1mrad")
+    k.add_argument("--max-std", type=float, default=1.0,
+                   help="identify a direction only if its std is at most this [mm-equivalent]")
+    k.add_argument("--damping", default="identity", choices=["identity", "link_length"], help="paper eq. 28 D")
+    k.add_argument("--interpolation", default="cubic", choices=["cubic", "kernel"])
+    k.add_argument("--bandwidth", type=float, default=None, help="kernel smoothing bandwidth [s]")
+    k.add_argument("--contacts", nargs=2, metavar=("LEFT", "RIGHT"), default=None,
+                   help="joint-log columns with contact flags or forces; override eq. 1")
+    k.add_argument("--contact-threshold", type=float, default=0.5)
+    k.set_defaults(func=cmd_calibrate)
 
     s = sub.add_parser("simulate", help="simulate a walk and its joint and camera logs")
     s.add_argument("--robot", required=True, help="folder with robot.json (e.g. datasets/dyros_jet)")

@@ -218,13 +218,13 @@ def poses_from_array(path: Path, vals: np.ndarray, row_of: np.ndarray | None = N
 
 
 def write_tum(path: str | os.PathLike, time_s: np.ndarray, T_world_camera: np.ndarray, header: str = "") -> None:
-    """Write poses in the TUM format (atomically), 9 significant decimals in time, full precision in pose."""
+    """Write poses in the TUM format (atomically), at full double precision."""
     from . import files
 
     quat = Rotation.from_matrix(np.asarray(T_world_camera)[:, :3, :3]).as_quat()
     lines = [f"# {line}" for line in header.splitlines()] + ["# timestamp tx ty tz qx qy qz qw"]
     for t, T, q in zip(time_s, T_world_camera, quat):
-        lines.append(" ".join([f"{t:.9f}"] + [repr(float(v)) for v in T[:3, 3]] + [repr(float(v)) for v in q]))
+        lines.append(" ".join([repr(float(t))] + [repr(float(v)) for v in T[:3, 3]] + [repr(float(v)) for v in q]))
     files.write_text(path, "\n".join(lines) + "\n")
 
 

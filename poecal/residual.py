@@ -140,6 +140,14 @@ def relative_function(chain: Chain) -> cs.Function:
 
 
 @functools.lru_cache(maxsize=64)
+def relative_value_function(chain: Chain) -> cs.Function:
+    """``(q_a, q_b, dg, p) -> r[6]`` without the Jacobian (evaluation, line searches); built once per chain."""
+    qa, qb, dg, p = _symbols(chain)
+    return cs.Function("relative_residual_value", [qa, qb, dg, p], [relative_residual(chain, qa, qb, dg, p)],
+                       ["q_a", "q_b", "dg", "p"], ["r"])
+
+
+@functools.lru_cache(maxsize=64)
 def paper_function(chain: Chain) -> cs.Function:
     """``(q_a, q_b, dg, p) -> (J_dg[6xP], J_r[6xP])`` in the paper's closed form; built once per chain."""
     qa, qb, dg, p = _symbols(chain)
@@ -180,6 +188,36 @@ def evaluate(f: cs.Function, q_a, q_b, dg, p) -> list[np.ndarray]:
 
 def relative_residuals(chain: Chain, q_a, q_b, dg, p, jacobian: bool = True):
     """Residuals (N, 6) and, if asked, AD Jacobians (N, 6, P) of N relative-pose pairs."""
+    if not jacobian:
+        return evaluate(relative_value_function(chain), q_a, q_b, dg, p)[0][:, :, 0]
     r, J = evaluate(relative_function(chain), q_a, q_b, dg, p)
-    r = r[:, :, 0]
-    return (r, J) if jacobian else r
+    return r[:, :, 0], J
+
+
+@functools.lru_cache(maxsize=64)
+def absolute_function(chain: Chain) -> cs.Function:
+    """``(q, g, p) -> (r[6], J[6xP])`` for absolute poses (eq. 10); built once per chain."""
+    q, g, p = cs.SX.sym("q", chain.n_joints), cs.SX.sym("g", 4, 4), cs.SX.sym("p", chain.n_params)
+    r = absolute_residual(chain, q, g, p)
+    return cs.Function("absolute_residual", [q, g, p], [r, cs.jacobian(r, p)], ["q", "g", "p"], ["r", "J"])
+
+
+def absolute_residuals(chain: Chain, q, g, p):
+    """Residuals (N, 6) and Jacobians (N, 6, P) of N absolute poses ``g`` (N, 4, 4) at ``q`` (N, n)."""
+    q = np.atleast_2d(q)
+    g = np.asarray(g, float).reshape(-1, 4, 4)
+    n = q.shape[0]
+    r, J = _mapped(absolute_function(chain), n)(q.T, _stack_poses(g), np.asarray(p, float))
+    P = chain.n_params
+    return np.asarray(r).T, np.asarray(J).reshape(6, n, P).transpose(1, 0, 2)
+
+
+def weights(sigma_rot_rad: float, sigma_trans_m: float) -> np.ndarray:
+    """Per-component whitening ``1 / sigma`` of a residual (omega, v): metres and radians do not mix unweighted.
+
+    >>> weights(1e-4, 2e-4)
+    array([10000., 10000., 10000.,  5000.,  5000.,  5000.])
+    """
+    if not (sigma_rot_rad > 0 and sigma_trans_m > 0):
+        raise ValueError(f"noise std must be positive, got {sigma_rot_rad} rad, {sigma_trans_m} m")
+    return np.r_[np.full(3, 1 / sigma_rot_rad), np.full(3, 1 / sigma_trans_m)]

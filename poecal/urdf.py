@@ -251,6 +251,12 @@ def path_joints(robot: Robot, start: str, end: str) -> tuple[list[str], list[str
     return up_a[: links_a.index(common)], list(reversed(up_b[: links_b.index(common)]))
 
 
+def common_ancestor(robot: Robot, a: str, b: str) -> str:
+    """The link where the paths up from ``a`` and ``b`` meet (the pelvis, for two feet)."""
+    up, _ = path_joints(robot, a, b)
+    return robot.joints[up[-1]].parent if up else a
+
+
 # ----------------------------------------------------------------------------------------------------------------
 # chains
 

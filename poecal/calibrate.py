@@ -1,0 +1,208 @@
+"""The ``poecal calibrate`` job: a URDF and walking logs in, a calibrated URDF and result tables out.
+
+Everything is computed before anything is written; each file is written atomically and ``calibrated.urdf``
+last, so a failed or killed run never leaves a calibrated URDF from a failed fit, nor half a file.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Callable, Mapping
+
+import numpy as np
+import pandas as pd
+
+from . import data, evaluate, files, pairs, solve, support, urdf
+from .chain import COMPONENT_UNITS, COMPONENTS, Model
+from .errors import InputError, SolveError
+
+MIN_PAIRS = 12  # below this a 90-parameter fit is not worth attempting
+
+
+@dataclass(frozen=True)
+class Inputs:
+    urdf: Path
+    joints: Path
+    poses: Path
+    left_foot: str
+    right_foot: str
+    camera: str
+    pelvis: str | None = None  # default: where the two legs meet
+    freeze: Mapping[str, float] = field(default_factory=dict)
+    epsilon_m: float = support.DEFAULT_EPSILON_M
+    strategy: str = "consecutive"
+    max_span_s: float = 0.5
+    interpolation: str = "cubic"
+    bandwidth_s: float | None = None
+    clock_offset_s: float = 0.0
+    min_phase_s: float = 0.0
+    margin_s: float = 0.0
+    contacts: tuple[str, str] | None = None  # joint-log columns of the left/right contact signals
+    contact_threshold: float = 0.5
+
+
+@dataclass(frozen=True, eq=False)
+class Prepared:
+    """The robot model and the measurement pairs, ready to solve."""
+
+    inputs: Inputs
+    robot: urdf.Robot
+    model: Model
+    support_model: Model
+    walking: pairs.WalkingData
+    observations: solve.Observations
+
+
+def prepare(inputs: Inputs) -> Prepared:
+    robot = urdf.load(inputs.urdf)
+    ends = {"left": (inputs.left_foot, inputs.camera), "right": (inputs.right_foot, inputs.camera)}
+    model = urdf.build_model(robot, ends, inputs.freeze)
+    pelvis = inputs.pelvis or urdf.common_ancestor(robot, inputs.left_foot, inputs.right_foot)
+    sup_ends = {"left": (inputs.left_foot, pelvis), "right": (inputs.right_foot, pelvis)}
+    on_support = set()
+    for a, b in sup_ends.values():
+        up, down = urdf.path_joints(robot, a, b)
+        on_support |= set(up + down)
+    support_model = urdf.build_model(robot, sup_ends, {k: v for k, v in inputs.freeze.items() if k in on_support})
+    names = []
+    for c in list(model.chains.values()) + list(support_model.chains.values()):
+        names += [j for j in c.joint_names if j not in names]
+    angular = [j for j in names if robot.joints[j].type != "prismatic"]
+    keep = list(inputs.contacts) if inputs.contacts else []
+    log = data.read_joints(inputs.joints, names, angular=angular, keep=keep)
+    poses = data.read_poses(inputs.poses)
+    wd = pairs.walking_pairs(log, poses, support_model.chains["left"], support_model.chains["right"],
+                             epsilon_m=inputs.epsilon_m, strategy=inputs.strategy, max_span_s=inputs.max_span_s,
+                             interpolation=inputs.interpolation, bandwidth_s=inputs.bandwidth_s,
+                             clock_offset_s=inputs.clock_offset_s, contacts=inputs.contacts,
+                             contact_threshold=inputs.contact_threshold, min_phase_s=inputs.min_phase_s,
+                             margin_s=inputs.margin_s)
+    n = len(wd.pairs)
+    if n < MIN_PAIRS:
+        raise InputError(f"{inputs.poses}: only {n} single-support pair(s) (left {wd.summary['pairs']['left']}, "
+                         f"right {wd.summary['pairs']['right']}); need at least {MIN_PAIRS}: check --epsilon "
+                         f"({inputs.epsilon_m} m), the foot links and --clock-offset, or record a longer walk")
+    obs = solve.Observations({f: pairs.arrays(wd.pairs, model.chains[f].joint_names, f) for f in ("left", "right")})
+    return Prepared(inputs, robot, model, support_model, wd, obs)
+
+
+def parameter_table(model: Model, result: solve.Result, actual: np.ndarray | None = None) -> pd.DataFrame:
+    df = pd.DataFrame({
+        "name": list(model.param_names),
+        "joint": np.repeat(model.blocks, 6),
+        "component": list(COMPONENTS) * len(model.blocks),
+        "unit": list(COMPONENT_UNITS) * len(model.blocks),
+        "nominal": model.nominal,
+        "calibrated": result.params,
+        "std": result.std,
+        "identifiable": result.identifiability.identifiable.astype(bool),
+    })
+    if actual is not None:
+        df["actual"] = actual
+    return df
+
+
+def pairs_table(prep: Prepared, result: solve.Result) -> pd.DataFrame:
+    df = prep.walking.pairs.copy()
+    for label, p in (("nominal", prep.model.nominal), ("calibrated", result.params)):
+        pos = np.zeros(len(df))
+        rot = np.zeros(len(df))
+        for foot, chain in prep.model.chains.items():
+            m = (df.foot == foot).to_numpy()
+            qa, qb, dg = pairs.arrays(df[m], chain.joint_names)
+            e = evaluate.pair_errors(chain, qa, qb, dg, p)
+            pos[m], rot[m] = e
+        df[f"err_pos_mm_{label}"] = pos
+        df[f"err_rot_mrad_{label}"] = rot
+    order = np.concatenate([np.flatnonzero((df.foot == f).to_numpy()) for f in prep.observations.pairs])
+    w = np.ones(len(df))
+    w[order] = result.pair_weights
+    df["robust_weight"] = w
+    return df
+
+
+def _rms(x):
+    return float(np.sqrt(np.mean(np.asarray(x) ** 2))) if len(x) else float("nan")
+
+
+def summary(prep: Prepared, result: solve.Result, pairs_df: pd.DataFrame, settings: solve.Settings,
+            wall_s: float) -> dict:
+    ident = result.identifiability
+    return {
+        "pairs": prep.walking.summary["pairs"],
+        "data": prep.walking.summary,
+        "parameters": len(prep.model.param_names),
+        "rank": ident.rank,
+        "structural_rank": ident.structural_rank,
+        "condition_number": ident.condition_number,
+        "unidentifiable_directions": [d["label"] for d in ident.null_directions],
+        "unidentifiable_structural": sum(d["kind"] == "structural" for d in ident.null_directions),
+        "unidentifiable_weak": sum(d["kind"] == "weak" for d in ident.null_directions),
+        "rms_err_pos_mm_before": _rms(pairs_df.err_pos_mm_nominal),
+        "rms_err_pos_mm_after": _rms(pairs_df.err_pos_mm_calibrated),
+        "rms_err_rot_mrad_before": _rms(pairs_df.err_rot_mrad_nominal),
+        "rms_err_rot_mrad_after": _rms(pairs_df.err_rot_mrad_calibrated),
+        "cost_before": result.cost_initial,
+        "cost_after": result.cost_final,
+        "sigma_scale": result.sigma_scale,
+        "solver": settings.solver,
+        "solver_status": result.status,
+        "iterations": result.iterations,
+        "settings": asdict(settings),
+        "solve_time_s": result.wall_time_s,
+        "wall_time_s": wall_s,
+    }
+
+
+def write_results(out: Path, prep: Prepared, result: solve.Result, settings: solve.Settings, wall_s: float,
+                  actual: np.ndarray | None = None, extra_summary: dict | None = None) -> dict:
+    out.mkdir(parents=True, exist_ok=True)
+    pdf = pairs_table(prep, result)
+    summ = summary(prep, result, pdf, settings, wall_s)
+    summ.update(extra_summary or {})
+    sv = pd.DataFrame({"index": np.arange(result.identifiability.singular_values.size),
+                       "singular_value": result.identifiability.singular_values})
+    files.write_parquet(out / "parameters.parquet", parameter_table(prep.model, result, actual))
+    files.write_parquet(out / "pairs.parquet", pdf)
+    files.write_parquet(out / "history.parquet", result.history)
+    files.write_parquet(out / "frames.parquet", prep.walking.frames)
+    files.write_parquet(out / "singular_values.parquet", sv)
+    files.write_text(out / "summary.json", json.dumps(summ, indent=1, default=_json_default))
+    urdf.export(prep.model, result.params, out / "calibrated.urdf")  # last: only a complete, successful fit
+    return summ
+
+
+def _json_default(o):
+    if isinstance(o, (np.integer,)):
+        return int(o)
+    if isinstance(o, (np.floating,)):
+        return float(o)
+    if isinstance(o, (np.ndarray,)):
+        return o.tolist()
+    if isinstance(o, Path):
+        return str(o)
+    raise TypeError(type(o).__name__)
+
+
+def run(inputs: Inputs, settings: solve.Settings, out: str | os.PathLike,
+        progress: Callable[[str], None] | None = None) -> dict:
+    """Prepare, solve and write; returns the summary."""
+    t0 = time.perf_counter()
+    say = progress or (lambda _msg: None)
+    say(f"reading {inputs.urdf.name}, {inputs.joints.name}, {inputs.poses.name}")
+    prep = prepare(inputs)
+    say(f"{prep.walking.summary['pairs']['left']} left / {prep.walking.summary['pairs']['right']} right pairs; "
+        "building the residual functions (first run of a robot takes a few seconds)")
+    result = solve.calibrate(prep.model, prep.observations, settings, progress=say)
+    check_result(result)
+    return write_results(Path(out), prep, result, settings, time.perf_counter() - t0)
+
+
+def check_result(result: solve.Result) -> None:
+    if result.status == "stalled" and not result.cost_final < result.cost_initial:
+        raise SolveError(f"the {result.solver} solver stalled without reducing the cost "
+                         f"({result.cost_initial:.6g}); try --solver lm or ipopt, or check the data")

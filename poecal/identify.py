@@ -1,0 +1,145 @@
+"""What the data can identify: SVD of the whitened Jacobian, rank, named null directions, base parameters.
+
+Relative poses cannot see the first link of a chain (the sole block), nor, for every joint, rotation about and
+translation along its axis (they commute with the joint's motion): 18 of the 42 parameters of one 6-joint
+leg. When two legs share the camera mount, the mount trades with both hip origins (6 more). Beyond these
+*structural* directions, a given walk may excite some combinations only weakly; their estimate would be
+noise. poecal identifies a direction only if its predicted standard deviation is at most ``max_std``
+(metre-equivalents, rotations counted at the lever ``length_m``); the others stay at nominal (or at the prior)
+and are reported by name.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Sequence
+
+import numpy as np
+import scipy.linalg
+
+#: Rotations are compared with translations at this lever arm (about a leg's length): 1 mrad ~ 0.5 mm.
+DEFAULT_LENGTH_M = 0.5
+#: A direction is identified when its predicted std is at most this (metre-equivalent).
+DEFAULT_MAX_STD = 1e-3
+#: Singular values below this fraction of the largest are structural zeros.
+STRUCTURAL_RTOL = 1e-9
+
+
+def parameter_scale(names: Sequence[str], length_m: float = DEFAULT_LENGTH_M) -> np.ndarray:
+    """Metre-equivalent size of one unit of each parameter (``length_m`` per radian, 1 per metre)."""
+    return np.array([length_m if n.rsplit(".", 1)[-1].startswith("w") else 1.0 for n in names])
+
+
+@dataclass(frozen=True, eq=False)
+class Identifiability:
+    names: tuple[str, ...]
+    singular_values: np.ndarray  # of the whitened, scaled Jacobian
+    structural_rank: int
+    rank: int  # identified directions (std <= max_std)
+    max_std: float
+    basis: np.ndarray  # (P, rank) identified directions in parameter units, orthonormal in scaled units
+    scale: np.ndarray  # (P,) metre-equivalent scale used
+    null_directions: list = field(default_factory=list)  # named, unidentified (structural first)
+    identifiable: np.ndarray = None  # (P,) bool: the parameter alone lies in the identified subspace
+    base_parameters: tuple[str, ...] = ()  # a maximal identifiable subset (QR with column pivoting)
+
+    @property
+    def condition_number(self) -> float:
+        s = self.singular_values
+        return float(s[0] / s[self.rank - 1]) if self.rank else float("inf")
+
+    def summary(self) -> dict:
+        return {
+            "parameters": len(self.names),
+            "structural_rank": self.structural_rank,
+            "rank": self.rank,
+            "condition_number": self.condition_number,
+            "max_std_m_equivalent": self.max_std,
+            "unidentifiable_directions": [d["label"] for d in self.null_directions],
+            "base_parameters": list(self.base_parameters),
+        }
+
+
+def analyse(J_whitened: np.ndarray, names: Sequence[str], max_std: float = DEFAULT_MAX_STD,
+            length_m: float = DEFAULT_LENGTH_M, sigma_scale: float = 1.0) -> Identifiability:
+    """Identifiability of the parameters from the stacked whitened Jacobian (rows = whitened residuals).
+
+    ``sigma_scale`` multiplies the assumed measurement std (e.g. a reduced chi-square estimate).
+
+    >>> J = np.array([[1.0, 1.0, 0.0], [2.0, 2.0, 0.0], [0.0, 0.0, 1e3]])
+    >>> a = analyse(J, ["a.vx", "b.vx", "c.vx"], max_std=1e-2)
+    >>> a.structural_rank, a.rank, a.null_directions[0]["label"]
+    (2, 1, '+1*a.vx -1*b.vx')
+    """
+    names = tuple(names)
+    scale = parameter_scale(names, length_m)
+    Js = J_whitened / scale[None, :]  # columns per metre-equivalent
+    _, s, Vt = np.linalg.svd(Js, full_matrices=True)
+    P = len(names)
+    s_full = np.zeros(P)
+    s_full[: s.size] = s
+    structural = int((s_full > STRUCTURAL_RTOL * s_full[0]).sum()) if s_full[0] > 0 else 0
+    std = np.where(s_full > 0, sigma_scale / np.where(s_full > 0, s_full, 1.0), np.inf)
+    rank = int(((std <= max_std) & (np.arange(P) < structural)).sum())
+    V = Vt.T
+    # parameters the data cannot see at all (zero columns up to rounding, e.g. the first link) get exactly no
+    # component, not the ~1e-11 that rounding in the SVD would give them
+    col = np.linalg.norm(Js, axis=0)
+    V[col <= STRUCTURAL_RTOL * max(col.max(), 1e-300), :rank] = 0.0
+    basis = V[:, :rank] / scale[:, None]  # parameter-unit directions
+    # per-parameter identifiability: its (scaled) unit vector lies in the identified subspace
+    proj = (V[:, :rank] ** 2).sum(1)
+    identifiable = proj > 1 - 1e-6
+    null = _named_directions(V[:, rank:structural], names, scale, "weak") + \
+        _named_directions(V[:, structural:], names, scale, "structural")
+    base = ()
+    if rank:
+        _, _, piv = scipy.linalg.qr(Js, mode="economic", pivoting=True)
+        base = tuple(names[i] for i in sorted(piv[:rank]))
+    return Identifiability(names, s_full, structural, rank, max_std, basis, scale, null, identifiable, base)
+
+
+def _named_directions(N: np.ndarray, names, scale, kind: str) -> list:
+    """Readable basis of a subspace: reduced row echelon form of its (scaled) basis, terms by parameter."""
+    if N.shape[1] == 0:
+        return []
+    R = _rref(N.T.copy())
+    out = []
+    for row in R:
+        coeffs = row / scale  # back to parameter units: a unit move of the pivot and compensating moves
+        piv = int(np.argmax(np.abs(row) > 1e-9))
+        coeffs = coeffs / coeffs[piv]
+        terms = {names[j]: float(c) for j, c in enumerate(coeffs) if abs(c) > 1e-6}
+        top = sorted(terms.items(), key=lambda kv: (kv[0] != names[piv], -abs(kv[1])))
+        label = " ".join(f"{c:+.3g}*{n}" for n, c in top[:6]) + (" ..." if len(top) > 6 else "")
+        out.append({"kind": kind, "pivot": names[piv], "terms": terms, "label": label})
+    return out
+
+
+def _rref(A: np.ndarray, tol: float = 1e-9) -> np.ndarray:
+    """Reduced row echelon form with partial pivoting (rows: independent basis vectors)."""
+    A = A.astype(float)
+    rows, cols = A.shape
+    r = 0
+    for c in range(cols):
+        if r == rows:
+            break
+        p = r + int(np.argmax(np.abs(A[r:, c])))
+        if abs(A[p, c]) < tol:
+            continue
+        A[[r, p]] = A[[p, r]]
+        A[r] /= A[r, c]
+        for i in range(rows):
+            if i != r:
+                A[i] -= A[i, c] * A[r]
+        r += 1
+    A[np.abs(A) < 1e-12] = 0.0
+    return A[:r]
+
+
+def covariance(J_whitened: np.ndarray, ident: Identifiability, sigma_scale: float = 1.0) -> np.ndarray:
+    """Covariance (P, P) of the identified combinations: ``sigma^2 (J^T W J)^+`` on the identified subspace."""
+    B = ident.basis  # (P, r)
+    JB = J_whitened @ B
+    info = JB.T @ JB
+    return sigma_scale**2 * B @ np.linalg.solve(info, B.T) if ident.rank else np.zeros((len(ident.names),) * 2)

@@ -1,0 +1,478 @@
+"""Least-squares calibration of the local-POE link twists (paper sections II-E and III-B).
+
+Solvers, all over the same whitened relative-pose residuals of both legs and one parameter vector:
+
+- ``gn``: Gauss-Newton with the paper's damping (eq. 28: ``(J^T J + sigma D) dx = -J^T r`` with
+  ``sigma = 0.01 lambda_min^+(J^T J)``; ``D = I``, or inversely proportional to link length), minimum-norm
+  steps in the identified subspace, and step halving when the cost would rise.
+- ``lm``: Levenberg-Marquardt (adaptive damping, accepted steps only), same subspace.
+- ``ipopt``: IPOPT through ``casadi.nlpsol`` with a Gauss-Newton Hessian (``hess_lag = J^T J``), box bounds
+  around nominal and a Tikhonov prior toward nominal.
+
+Directions the data cannot identify (see :mod:`poecal.identify`) are never moved: steps live in the identified
+subspace (with a prior, the prior's rows count as data). Robust losses (Huber, Cauchy) by iteratively
+reweighted least squares on each pair's whitened residual norm, scaled by a robust estimate of the noise.
+"""
+
+from __future__ import annotations
+
+import functools
+import time
+from dataclasses import dataclass, field, replace
+from typing import Callable, Mapping
+
+import casadi as cs
+import numpy as np
+import pandas as pd
+
+from . import evaluate, identify, residual
+from .chain import Model
+from .errors import InputError, SolveError
+
+SOLVERS = ("gn", "lm", "ipopt")
+LOSSES = ("l2", "huber", "cauchy")
+HUBER_K, CAUCHY_K = 1.345, 2.3849  # 95 % efficiency at the normal distribution
+MEDIAN_CHI6 = 0.94418  # median of sqrt(chi2_6 / 6): per-component RMS of a 6-vector of unit normals
+
+
+@dataclass(frozen=True)
+class Settings:
+    solver: str = "gn"
+    sigma_rot_rad: float = 1e-4  # measurement std per rotation component of a residual
+    sigma_trans_m: float = 2e-4  # per translation component
+    bounds: tuple[float, float] | None = None  # (trans_m, rot_rad): |p - nominal| box
+    prior: tuple[float, float] | None = None  # (trans_m, rot_rad): std of a Gaussian prior at nominal
+    loss: str = "l2"
+    max_std: float = identify.DEFAULT_MAX_STD
+    damping_matrix: str = "identity"  # identity | link_length
+    max_iterations: int = 50
+    tolerance: float = 1e-12  # relative cost decrease and step size (metre-equivalent) to stop
+    irls_iterations: int = 10
+    adaptive_noise: bool = True  # re-estimate the noise scale from the residuals and re-choose the rank
+    noise_rounds: int = 16
+
+    def __post_init__(self):
+        if self.solver not in SOLVERS:
+            raise InputError(f"unknown solver {self.solver!r}; use one of {', '.join(SOLVERS)}")
+        if self.loss not in LOSSES:
+            raise InputError(f"unknown loss {self.loss!r}; use one of {', '.join(LOSSES)}")
+        if self.damping_matrix not in ("identity", "link_length"):
+            raise InputError(f"unknown damping matrix {self.damping_matrix!r}; use identity or link_length")
+        if self.bounds is not None and self.solver != "ipopt":
+            raise InputError("bounds need --solver ipopt (Gauss-Newton and LM are unconstrained)")
+        for name, v in (("bounds", self.bounds), ("prior", self.prior)):
+            if v is not None and not (v[0] > 0 and v[1] > 0):
+                raise InputError(f"{name} must be positive (mm, mrad), got {v}")
+
+
+@dataclass(frozen=True, eq=False)
+class Observations:
+    """Measurement pairs per chain of a model: ``{chain name: (q_a (N, n), q_b (N, n), dg (N, 4, 4))}``."""
+
+    pairs: Mapping[str, tuple[np.ndarray, np.ndarray, np.ndarray]]
+
+    @property
+    def counts(self) -> dict[str, int]:
+        return {k: int(v[0].shape[0]) for k, v in self.pairs.items()}
+
+    @property
+    def total(self) -> int:
+        return sum(self.counts.values())
+
+
+@dataclass(frozen=True, eq=False)
+class Result:
+    params: np.ndarray
+    status: str  # converged | max_iterations | stalled
+    iterations: int
+    history: pd.DataFrame
+    identifiability: identify.Identifiability
+    covariance: np.ndarray
+    std: np.ndarray  # per parameter; NaN where not identifiable
+    sigma_scale: float  # a-posteriori factor on the assumed noise (reduced chi-square, square root)
+    pair_weights: np.ndarray  # robust weights of the pairs, chain by chain in Observations order
+    wall_time_s: float
+    solver: str
+    cost_initial: float
+    cost_final: float
+    bounds: tuple[np.ndarray, np.ndarray] | None = None
+    extra: dict = field(default_factory=dict)
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# the stacked problem
+
+
+class _Problem:
+    """Whitened residuals and Jacobians of all chains at a parameter vector (plus prior rows)."""
+
+    def __init__(self, model: Model, obs: Observations, settings: Settings):
+        unknown = [k for k in obs.pairs if k not in model.chains]
+        if unknown:
+            raise InputError(f"observations for unknown chains {unknown}; the model has {list(model.chains)}")
+        self.model, self.obs, self.settings = model, obs, settings
+        self.w = residual.weights(settings.sigma_rot_rad, settings.sigma_trans_m)
+        self.nominal = model.nominal.copy()
+        self.P = model.n_params
+        rot = np.array([n.rsplit(".", 1)[1].startswith("w") for n in model.param_names])
+        if settings.prior is not None:
+            trans_m, rot_rad = settings.prior
+            self.prior_w = np.where(rot, 1 / rot_rad, 1 / trans_m)
+        else:
+            self.prior_w = None
+        self.pair_w = np.ones(obs.total)
+
+    def residuals(self, p, jacobian=True):
+        rs, Js = [], []
+        for name, (qa, qb, dg) in self.obs.pairs.items():
+            if qa.shape[0] == 0:
+                continue
+            chain = self.model.chains[name]
+            if jacobian:
+                r, J = residual.relative_residuals(chain, qa, qb, dg, p)
+                Js.append(J * self.w[None, :, None])
+            else:
+                r = residual.relative_residuals(chain, qa, qb, dg, p, jacobian=False)
+            rs.append(r * self.w[None, :])
+        r = np.concatenate(rs) * np.sqrt(self.pair_w)[:, None]
+        r_flat = r.reshape(-1)
+        J_flat = None
+        if jacobian:
+            J = np.concatenate(Js) * np.sqrt(self.pair_w)[:, None, None]
+            J_flat = J.reshape(-1, self.P)
+        if self.prior_w is not None:
+            r_flat = np.r_[r_flat, (p - self.nominal) * self.prior_w]
+            if jacobian:
+                J_flat = np.vstack([J_flat, np.diag(self.prior_w)])
+        return r_flat, J_flat
+
+    def cost(self, p) -> float:
+        r, _ = self.residuals(p, jacobian=False)
+        return 0.5 * float(r @ r)
+
+    def pair_norms(self, p) -> np.ndarray:
+        """Per-pair RMS whitened residual component (unweighted by the robust weights)."""
+        rs = []
+        for name, (qa, qb, dg) in self.obs.pairs.items():
+            if qa.shape[0]:
+                rs.append(residual.relative_residuals(self.model.chains[name], qa, qb, dg, p, jacobian=False)
+                          * self.w[None, :])
+        r = np.concatenate(rs)
+        return np.sqrt((r**2).mean(1))
+
+    def errors(self, p) -> tuple[float, float]:
+        pos, rot = [], []
+        for name, (qa, qb, dg) in self.obs.pairs.items():
+            e = evaluate.pair_errors(self.model.chains[name], qa, qb, dg, p)
+            pos.append(e[0])
+            rot.append(e[1])
+        pos, rot = np.concatenate(pos), np.concatenate(rot)
+        return float(pos.mean()), float(rot.mean())
+
+
+def _robust_weights(u: np.ndarray, loss: str) -> np.ndarray:
+    if loss == "huber":
+        return np.where(u <= HUBER_K, 1.0, HUBER_K / np.maximum(u, 1e-300))
+    if loss == "cauchy":
+        return 1.0 / (1.0 + (u / CAUCHY_K) ** 2)
+    return np.ones_like(u)
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Gauss-Newton / Levenberg-Marquardt in the identified subspace
+
+
+def _damping_matrix(model: Model, kind: str, scale: np.ndarray) -> np.ndarray:
+    """Diagonal D in scaled (metre-equivalent) units."""
+    if kind == "identity":
+        return np.ones(model.n_params)
+    lengths = np.linalg.norm(model.nominal.reshape(-1, 6)[:, 3:], axis=1)
+    d = 1.0 / np.maximum(np.repeat(lengths, 6), 0.01)  # inversely proportional to link length
+    return d / d.mean()
+
+
+def _subspace_step(J, r, scale, B_s, sigma_rule: str, D: np.ndarray, lam: float | None = None):
+    """Minimum-norm damped step in the identified subspace: returns dp (parameter units) and predicted gain."""
+    Js = J / scale[None, :]
+    JB = Js @ B_s  # (m, k)
+    H = JB.T @ JB
+    g = JB.T @ r
+    if lam is None:  # the paper's sigma = 0.01 lambda_min^+(J^T J)
+        ev = np.linalg.eigvalsh(H)
+        pos = ev[ev > 0]
+        lam = 0.01 * (pos.min() if pos.size else 1e-8)
+    Dk = B_s.T @ (D[:, None] * B_s)
+    z = -np.linalg.solve(H + lam * Dk, g)
+    dp = (B_s @ z) / scale
+    predicted = -(g @ z + 0.5 * z @ H @ z)  # decrease of the quadratic model of 0.5 |r|^2
+    return dp, predicted, lam
+
+
+def _row_space(J, names, settings, noise):
+    """The identified directions of J at the current iterate (orthonormal, scaled units): curvature can make a
+    direction that is invisible at the nominal geometry visible near the solution, and the reverse."""
+    a = identify.analyse(J, names, settings.max_std, sigma_scale=noise)
+    return a.basis * a.scale[:, None]
+
+
+def _gauss_newton(prob: _Problem, p0, scale, settings, history, noise, lm=False):
+    """Truncated-SVD Gauss-Newton / LM: each step in the identified directions of the current Jacobian, so that
+    the iterates reach the exact fit of a curved problem while no unidentified direction receives a step."""
+    D = _damping_matrix(prob.model, settings.damping_matrix, scale)
+    names = prob.model.param_names
+    p = p0.copy()
+    r, J = prob.residuals(p)
+    cost = 0.5 * r @ r
+    status, it = "max_iterations", 0
+    lam = None
+    if lm:
+        Js = J / scale[None, :]
+        lam = 1e-3 * float(np.max(np.sum(Js * Js, axis=0)))
+    for it in range(1, settings.max_iterations + 1):
+        B_s = _row_space(J, names, settings, noise)
+        if B_s.shape[1] == 0:
+            status = "converged"
+            break
+        dp, predicted, lam_used = _subspace_step(J, r, scale, B_s, "paper", D, lam)
+        step = 1.0
+        accepted = False
+        for _ in range(30 if not lm else 1):
+            p_try = p + step * dp
+            r_try, _ = prob.residuals(p_try, jacobian=False)
+            c_try = 0.5 * r_try @ r_try
+            if np.isfinite(c_try) and c_try <= cost * (1 + 1e-15):
+                accepted = True
+                break
+            step *= 0.5
+        if lm:
+            if accepted:
+                rho = (cost - c_try) / max(predicted, 1e-300)
+                lam = lam * max(1 / 3, 1 - (2 * rho - 1) ** 3)
+            else:
+                lam = lam * 4
+                if not np.isfinite(c_try):
+                    raise SolveError("Levenberg-Marquardt diverged: the residuals became non-finite")
+                if predicted <= 1e3 * np.finfo(float).eps * max(cost, 1.0):
+                    status = "converged"  # nothing left to gain at any damping
+                    break
+                if lam > 1e20:
+                    status = "stalled"
+                    break
+                continue
+        if not accepted:
+            if not np.isfinite(c_try):
+                raise SolveError("Gauss-Newton diverged: the residuals became non-finite")
+            # at the floor of rounding: the quadratic model predicts no real decrease either
+            status = "converged" if predicted <= 1e3 * np.finfo(float).eps * max(cost, 1.0) else "stalled"
+            break
+        step_norm = float(np.linalg.norm(step * dp * scale))
+        rel = (cost - c_try) / max(cost, 1e-300)
+        p, cost = p_try, c_try
+        r, J = prob.residuals(p)
+        history.append(_hist_row(prob, it, cost, step_norm, p))
+        if rel < settings.tolerance or step_norm < settings.tolerance * (1 + np.linalg.norm(p * scale)):
+            status = "converged"
+            break
+    return p, status, it
+
+
+def _hist_row(prob, it, cost, step_norm, p):
+    pos, rot = prob.errors(p)
+    return {"iteration": it, "cost": float(cost), "step_norm_m_equivalent": float(step_norm),
+            "mean_err_pos_mm": pos, "mean_err_rot_mrad": rot}
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# IPOPT
+
+
+def _ipopt(prob: _Problem, p0, B_s, scale, settings: Settings, history, grad_ref: float | None = None):
+    model, obs = prob.model, prob.obs
+    k = B_s.shape[1]
+    if k == 0:
+        return p0.copy(), "converged", 0, None, grad_ref
+    B = B_s / scale[:, None]  # parameter-unit directions
+    z = cs.MX.sym("z", k)
+    p = cs.DM(p0) + cs.DM(B) @ z
+    cost = 0
+    H = cs.MX.zeros(model.n_params, model.n_params)
+    wdiag = cs.DM(prob.w)
+    offset = 0
+    for name, (qa, qb, dg) in obs.pairs.items():
+        n = qa.shape[0]
+        if n == 0:
+            continue
+        chain = model.chains[name]
+        pw = prob.pair_w[offset: offset + n]
+        offset += n
+        f_cost, f_hess = _reduced(chain, n)
+        data = (qa.T, qb.T, residual._stack_poses(dg))
+        cost = cost + f_cost(*data, p, wdiag, cs.DM(pw).T)
+        H = H + f_hess(*data, p, wdiag, cs.DM(pw).T)
+    if prob.prior_w is not None:
+        dev = (p - cs.DM(prob.nominal)) * cs.DM(prob.prior_w)
+        cost = cost + 0.5 * cs.dot(dev, dev)
+        H = H + cs.diag(cs.DM(prob.prior_w) ** 2)
+    # IPOPT's tolerances are absolute: scale the cost to a per-residual mean (O(1) at a good fit)
+    obj_scale = 1.0 / max(1, 6 * obs.total)
+    if grad_ref is None:
+        r_np, J_np = prob.residuals(p0)
+        grad_ref = float(np.abs(obj_scale * (B.T @ (J_np.T @ r_np))).max())
+    tol_ref = max(grad_ref, 1e-300)
+    Hz = obj_scale * (cs.DM(B).T @ H @ cs.DM(B))
+    nlp = {"x": z, "f": obj_scale * cost}
+    lbg = ubg = None
+    if settings.bounds is not None:
+        lb, ub = _box(model, settings.bounds)
+        nlp["g"] = cs.DM(B) @ z
+        lbg, ubg = lb - p0, ub - p0
+    lam_f = cs.MX.sym("lam_f")
+    lam_g = cs.MX.sym("lam_g", nlp["g"].shape[0] if "g" in nlp else 0)
+    hess = cs.Function("gn_hessian", [z, cs.MX.sym("p", 0), lam_f, lam_g], [cs.triu(lam_f * Hz)],
+                       ["x", "p", "lam_f", "lam_g"], ["hess_gamma_x_x"])
+    opts = {"hess_lag": hess, "ipopt.print_level": int(__import__("os").environ.get("POECAL_IPOPT_PRINT", 0)), "ipopt.sb": "yes", "print_time": False,
+            # the gradient at the start is the yardstick: rounding floors the gradient near 1e-9 of it
+            "ipopt.tol": 1e-8 * tol_ref, "ipopt.acceptable_tol": 1e-6 * tol_ref, "ipopt.acceptable_iter": 3,
+            "ipopt.max_iter": max(settings.max_iterations, 100),
+            "ipopt.mu_strategy": "adaptive",
+            # the Gauss-Newton Hessian varies slowly: evaluate it once per solve (the outer loop re-centres)
+            "ipopt.hessian_constant": "yes", "ipopt.jac_d_constant": "yes", "ipopt.jac_c_constant": "yes",
+            "ipopt.bound_relax_factor": 0.0}  # bounds exactly as given, not relaxed by 1e-8
+    solver = cs.nlpsol("poecal_ipopt", "ipopt", nlp, opts)
+    args = {"x0": np.zeros(k)}
+    if lbg is not None:
+        args.update(lbg=lbg, ubg=ubg)
+    sol = solver(**args)
+    stats = solver.stats()
+    zs = np.asarray(sol["x"]).ravel()
+    p_final = p0 + B @ zs
+    status = "converged" if stats["success"] else ("max_iterations" if "Maximum" in stats["return_status"]
+                                                    else "stalled")
+    history.append(_hist_row(prob, int(stats["iter_count"]), prob.cost(p_final),
+                             float(np.linalg.norm(B_s @ zs)), p_final))
+    return p_final, status, int(stats["iter_count"]), stats["return_status"], grad_ref
+
+
+def _box(model: Model, bounds) -> tuple[np.ndarray, np.ndarray]:
+    trans_m, rot_rad = bounds
+    rot = np.array([n.rsplit(".", 1)[1].startswith("w") for n in model.param_names])
+    half = np.where(rot, rot_rad, trans_m)
+    return model.nominal - half, model.nominal + half
+
+
+@functools.lru_cache(maxsize=64)
+def _pair_terms(chain) -> tuple[cs.Function, cs.Function]:
+    """Per pair: cost ``0.5 w |W r|^2`` and Gauss-Newton Hessian ``w J^T W^2 J``, as two functions so that
+    differentiating the cost (IPOPT's gradient) never touches the Hessian's graph; built once per chain."""
+    qa, qb = cs.SX.sym("q_a", chain.n_joints), cs.SX.sym("q_b", chain.n_joints)
+    dg, p = cs.SX.sym("dg", 4, 4), cs.SX.sym("p", chain.n_params)
+    w, pw = cs.SX.sym("w", 6), cs.SX.sym("pw")
+    r = residual.relative_residual(chain, qa, qb, dg, p) * w
+    J = cs.jacobian(r, p)
+    args = [qa, qb, dg, p, w, pw]
+    return (cs.Function("cost_pair", args, [0.5 * pw * cs.dot(r, r)]),
+            cs.Function("gn_hessian_pair", args, [pw * (J.T @ J)]))
+
+
+@functools.lru_cache(maxsize=256)
+def _reduced(chain, n: int) -> tuple[cs.Function, cs.Function]:
+    """:func:`_pair_terms` mapped over n pairs and summed (p and w shared by all pairs)."""
+    cost, hess = _pair_terms(chain)
+    return (cost.map("cost_pairs", "serial", n, [3, 4], [0]), hess.map("gn_hessian_pairs", "serial", n, [3, 4], [0]))
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# the calibration
+
+
+def _noise_scale(prob: _Problem, p) -> float:
+    """A-posteriori factor on the assumed noise std, robust to outliers: the median per-pair RMS whitened
+    residual over its value for unit Gaussian noise (equals sqrt of the reduced chi-square for clean data)."""
+    u = prob.pair_norms(p)
+    return float(np.clip(np.median(u) / MEDIAN_CHI6, 1e-12, 1e12))
+
+
+def _fit(prob: _Problem, p, ident, settings: Settings, history, noise: float, progress) -> tuple:
+    """One fit at a fixed noise scale: robust reweighting rounds around the chosen solver."""
+    model, obs = prob.model, prob.obs
+    B_s = ident.basis * ident.scale[:, None]  # orthonormal in scaled units
+    scale = ident.scale
+    status, iterations, ipopt_status = "converged", 0, None
+    rounds = settings.irls_iterations if settings.loss != "l2" else 1
+    for rnd in range(rounds):
+        if settings.loss != "l2":
+            u = prob.pair_norms(p)
+            s_hat = np.median(u) / MEDIAN_CHI6
+            new_w = _robust_weights(u / max(s_hat, 1e-300), settings.loss)
+            if rnd > 0 and np.max(np.abs(new_w - prob.pair_w)) < 1e-6:
+                break
+            prob.pair_w = new_w
+        if progress:
+            progress(f"{settings.solver}: {'robust round ' + str(rnd + 1) + ', ' if rounds > 1 else ''}"
+                     f"{obs.total} pairs, {ident.rank} identified directions")
+        if settings.solver in ("gn", "lm"):
+            p, status, it = _gauss_newton(prob, p, scale, settings, history, noise, lm=settings.solver == "lm")
+            iterations += it
+        else:  # IPOPT in a fixed subspace; re-centred on the current row space until it stops moving
+            B_k, g_ref = B_s, None
+            for _ in range(5):
+                p_new, status, it, ipopt_status, g_ref = _ipopt(prob, p, B_k, scale, settings, history, g_ref)
+                iterations += it
+                moved = float(np.linalg.norm((p_new - p) * scale))
+                p = p_new
+                if moved < 1e-10 or status != "converged":
+                    break
+                B_k = _row_space(prob.residuals(p)[1], model.param_names, settings, noise)
+    return p, status, iterations, ipopt_status
+
+
+def calibrate(model: Model, obs: Observations, settings: Settings = Settings(),
+              progress: Callable[[str], None] | None = None) -> Result:
+    """Fit the model's parameters to the observations; returns the calibrated parameters and diagnostics.
+
+    The noise std of ``settings`` is a starting guess: after each fit the residuals give an a-posteriori
+    scale (square root of the reduced chi-square), with which the identified directions are chosen again,
+    until the rank and the scale settle. Cleaner data than assumed thus identifies more directions, noisier
+    data fewer; the reported std uses the final scale.
+    """
+    t0 = time.perf_counter()
+    if obs.total < 2:
+        raise InputError(f"only {obs.total} measurement pair(s); a calibration needs many single-support pairs "
+                         "(walk longer, check --epsilon and the support detection)")
+    prob = _Problem(model, obs, settings)
+    names = model.param_names
+    p = model.nominal.copy()
+    history: list[dict] = []
+    r0, J = prob.residuals(p)
+    cost0 = 0.5 * float(r0 @ r0)
+    history.append(_hist_row(prob, 0, cost0, 0.0, p))
+    noise, last_rank = 1.0, None
+    status, iterations, ipopt_status = "converged", 0, None
+    prior_rows = model.n_params if prob.prior_w is not None else 0
+    for _ in range(settings.noise_rounds if settings.adaptive_noise else 1):
+        ident = identify.analyse(J, names, settings.max_std, sigma_scale=noise)
+        if ident.rank == 0:
+            measured = "" if last_rank is None else f" at the noise measured in the residuals ({noise:.3g} x assumed)"
+            raise SolveError(f"rank 0: the {obs.total} pairs identify no parameter direction to "
+                             f"{settings.max_std * 1e3:g} mm{measured}; the motion does not excite the joints or "
+                             "the odometry is too noisy for these pairs (try --pairs span, a longer walk)")
+        if ident.rank == last_rank and last_rank is not None:
+            break
+        p, status, it, ipopt_status = _fit(prob, p, ident, settings, history, noise, progress)
+        iterations += it
+        r, J = prob.residuals(p)
+        last_rank, noise = ident.rank, _noise_scale(prob, p)  # settled when the new scale keeps the rank
+    r1, J1 = prob.residuals(p)
+    ident_final = identify.analyse(J1, names, settings.max_std, sigma_scale=noise)
+    sigma_scale = _noise_scale(prob, p) if settings.adaptive_noise else 1.0
+    cov = identify.covariance(J1, ident_final, sigma_scale)
+    std = np.sqrt(np.clip(np.diag(cov), 0, None))
+    std = np.where(ident_final.identifiable, std, np.nan)
+    hist = pd.DataFrame(history)
+    hist["iteration"] = np.arange(len(hist))
+    if not np.all(np.isfinite(p)):
+        raise SolveError("the fit produced non-finite parameters")
+    return Result(p, status, iterations, hist, ident_final, cov, std, sigma_scale, prob.pair_w.copy(),
+                  time.perf_counter() - t0, settings.solver, cost0, 0.5 * float(r1 @ r1),
+                  _box(model, settings.bounds) if settings.bounds else None,
+                  {"ipopt_status": ipopt_status} if ipopt_status else {})

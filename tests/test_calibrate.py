@@ -1,0 +1,281 @@
+"""Calibration against the simulator's truth: exact recovery, noise, outliers, bounds, solvers, the command."""
+
+import json
+import subprocess
+import sys
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from poecal import data, evaluate, pairs, solve, urdf
+from poecal import simulate as S
+from poecal.errors import InputError, SolveError
+
+REPO = Path(__file__).resolve().parent.parent
+DYROS_DIR = REPO / "datasets" / "dyros_jet"
+PAPER_SIGMA = dict(sigma_rot_rad=1e-4 / np.sqrt(3), sigma_trans_m=2e-4 / np.sqrt(3))  # std of the uniform noise
+
+
+@pytest.fixture(scope="module")
+def robot():
+    return S.Robot.load(S.RobotSpec.from_dir(DYROS_DIR))
+
+
+def observations(sim, strategy="consecutive"):
+    """The walking pipeline on the simulated logs (in memory, same code path as the files)."""
+    robot = sim.robot
+    log = data.JointLog(Path("joints"), sim.joint_time_s, robot.joint_names, sim.joint_q)
+    poses = data.PoseLog(Path("camera"), sim.camera_time_s, sim.T_world_camera)
+    wd = pairs.walking_pairs(log, poses, robot.support.chains["left"], robot.support.chains["right"],
+                             strategy=strategy, clock_offset_s=sim.noise.clock_offset_s)
+    return solve.Observations({f: pairs.arrays(wd.pairs, robot.model.chains[f].joint_names, f)
+                               for f in ("left", "right")})
+
+
+def held_out_errors(robot, params, seed=2):
+    """Errors of every frame pair within each single-support phase of an independent walk (true angles,
+    noise-free camera), against the actual model."""
+    sim = S.simulate(robot, S.Gait(), S.Noise(), seed=seed)
+    out = []
+    for foot in ("left", "right"):
+        chain = robot.model.chains[foot]
+        cols = [robot.joint_names.index(j) for j in chain.joint_names]
+        st = sim.stance == foot
+        phase = np.where(st, np.cumsum(np.r_[1, np.diff(st.astype(int)) != 0]), -1)
+        idx = pairs.frame_pairs(phase, np.arange(st.size), sim.camera_time_s, "span", max_span_s=10.0)
+        qa, qb = sim.truth_q[idx[:, 0]][:, cols], sim.truth_q[idx[:, 1]][:, cols]
+        out.append(evaluate.model_errors(chain, qa, qb, params, sim.actual)[0])
+    return np.concatenate(out)
+
+
+def random_config_errors(robot, params, actual, n=400):
+    out = []
+    for k, foot in enumerate(("left", "right")):
+        chain = robot.model.chains[foot]
+        lim = urdf.joint_limits(robot.description, chain.joint_names)
+        qa = evaluate.random_configurations(lim, n, 10 + k)
+        qb = evaluate.random_configurations(lim, n, 20 + k)
+        out.append(evaluate.model_errors(chain, qa, qb, params, actual)[0])
+    return np.concatenate(out)
+
+
+@pytest.fixture(scope="module")
+def paper_fit(robot):
+    sim = S.simulate(robot, S.Gait(), S.Noise.preset("paper"), seed=1)
+    obs = observations(sim)
+    return sim, obs, solve.calibrate(robot.model, obs, solve.Settings(**PAPER_SIGMA))
+
+
+# ------------------------------------------------------------------------------------------------------------
+
+
+def test_noise_free_walk_is_recovered_exactly(robot):
+    """Camera frames on encoder samples (210 Hz = 7 x 30 Hz) make the logged data exact; the fit then
+    reproduces every within-phase relative pose of an independent walk to 1e-6 mm."""
+    sim = S.simulate(robot, S.Gait(joint_rate_hz=210.0), S.Noise(), seed=1)
+    res = solve.calibrate(robot.model, observations(sim), solve.Settings())
+    err = held_out_errors(robot, res.params)
+    nominal = held_out_errors(robot, robot.model.nominal)
+    print(f"noise-free: held-out max error {err.max():.3g} mm (nominal {nominal.max():.3g} mm)")
+    assert err.max() <= 1e-6
+    ident = res.identifiability
+    # structural analysis: 2 x 18 per leg plus 6 for the camera mount shared with both hips
+    assert ident.structural_rank == 48
+    structural = [d for d in ident.null_directions if d["kind"] == "structural"]
+    assert len(structural) == 42
+    pivots = {d["pivot"] for d in structural}
+    assert {f"{s}_Sole_joint.{c}" for s in "LR" for c in ("wx", "wy", "wz", "vx", "vy", "vz")} <= pivots
+    # the first link never moves (its columns are exactly zero), and it is reported as not identifiable
+    p, nom = res.params.reshape(-1, 6), robot.model.nominal.reshape(-1, 6)
+    for b in ("L_Sole_joint", "R_Sole_joint"):
+        i = robot.model.blocks.index(b)
+        np.testing.assert_array_equal(p[i], nom[i])
+    names = robot.model.param_names
+    assert not res.identifiability.identifiable[names.index("L_Sole_joint.vz")]
+    assert res.status == "converged"
+
+
+def test_paper_noise_beats_nominal_on_held_out_and_random_configurations(robot, paper_fit):
+    sim, obs, res = paper_fit
+    held, held_nom = held_out_errors(robot, res.params), held_out_errors(robot, robot.model.nominal)
+    print(f"paper noise: held-out mean {held.mean():.3f} mm vs nominal {held_nom.mean():.3f} mm")
+    assert held.mean() <= 0.5 * held_nom.mean()
+    rnd = random_config_errors(robot, res.params, sim.actual)
+    rnd_nom = random_config_errors(robot, robot.model.nominal, sim.actual)
+    print(f"random configurations: mean {rnd.mean():.2f} mm vs nominal {rnd_nom.mean():.2f} mm")
+    assert rnd.mean() <= rnd_nom.mean() and np.percentile(rnd, 90) <= np.percentile(rnd_nom, 90)
+    # uncertainty: finite std exactly for the identifiable parameters; the noise scale is about 1
+    assert np.isfinite(res.std[res.identifiability.identifiable]).all()
+    assert np.isnan(res.std[~res.identifiability.identifiable]).all()
+    assert 0.7 < res.sigma_scale < 1.5
+    # the history decreases
+    assert res.history.cost.iloc[-1] < res.history.cost.iloc[0]
+
+
+def test_robust_losses_resist_outliers(robot, paper_fit):
+    _, _, clean = paper_fit
+    clean_err = held_out_errors(robot, clean.params).mean()
+    sim = S.simulate(robot, S.Gait(), replace(S.Noise.preset("paper"), outlier_fraction=0.02), seed=1)
+    obs = observations(sim)
+    errs = {loss: held_out_errors(robot, solve.calibrate(robot.model, obs, solve.Settings(loss=loss, **PAPER_SIGMA))
+                                  .params).mean() for loss in ("l2", "huber", "cauchy")}
+    print(f"2 % outliers: held-out mean error {errs} (clean {clean_err:.3f} mm)")
+    assert errs["huber"] <= 1.5 * clean_err and errs["cauchy"] <= 1.5 * clean_err
+    assert errs["l2"] > 1.5 * clean_err
+
+
+def test_solvers_agree_and_ipopt_respects_bounds(robot, paper_fit):
+    _, obs, gn = paper_fit
+    info = np.linalg.pinv(gn.covariance, rcond=1e-10, hermitian=True)
+    for solver in ("lm", "ipopt"):
+        other = solve.calibrate(robot.model, obs, solve.Settings(solver=solver, **PAPER_SIGMA))
+        assert other.status == "converged"
+        d = other.params - gn.params
+        assert np.sqrt(d @ info @ d) < 0.05  # within 5 % of one standard deviation of the identified combinations
+        np.testing.assert_allclose(other.cost_final, gn.cost_final, rtol=1e-4)
+        np.testing.assert_allclose(held_out_errors(robot, other.params), held_out_errors(robot, gn.params), atol=1e-3)
+    bounds = (1e-3, 2e-3)  # 1 mm, 2 mrad
+    bounded = solve.calibrate(robot.model, obs, solve.Settings(solver="ipopt", bounds=bounds, **PAPER_SIGMA))
+    lb, ub = bounded.bounds
+    assert np.all(bounded.params >= lb - 1e-9) and np.all(bounded.params <= ub + 1e-9)
+    dev = np.abs(gn.params - robot.model.nominal)
+    half = np.where([n.rsplit(".", 1)[1][0] == "w" for n in robot.model.param_names], bounds[1], bounds[0])
+    assert np.any(dev > half)  # the unbounded fit would leave the box: the bounds are active
+    assert np.any(np.isclose(np.abs(bounded.params - robot.model.nominal), half, atol=1e-7))
+
+
+def test_prior_pulls_toward_nominal_and_gn_matches_ipopt(robot, paper_fit):
+    _, obs, gn = paper_fit
+    prior = (2e-3, 5e-3)
+    a = solve.calibrate(robot.model, obs, solve.Settings(prior=prior, **PAPER_SIGMA))
+    b = solve.calibrate(robot.model, obs, solve.Settings(solver="ipopt", prior=prior, **PAPER_SIGMA))
+    assert np.linalg.norm(a.params - robot.model.nominal) < np.linalg.norm(gn.params - robot.model.nominal)
+    d = a.params - b.params
+    assert np.sqrt(d @ np.linalg.pinv(a.covariance, rcond=1e-10, hermitian=True) @ d) < 0.05
+    np.testing.assert_allclose(a.cost_final, b.cost_final, rtol=1e-4)
+
+
+def test_span_pairs_identify_more_under_pose_noise(robot):
+    sim = S.simulate(robot, S.Gait(), S.Noise.preset("keyframe"), seed=1)
+    sig = dict(sigma_rot_rad=2e-4 * np.sqrt(2), sigma_trans_m=5e-4 * np.sqrt(2))  # a pair sees two poses' noise
+    # consecutive frames 1/30 s apart: the joints barely move, per-pose noise swamps every direction
+    with pytest.raises(SolveError, match="rank 0.*try --pairs span"):
+        solve.calibrate(robot.model, observations(sim, "consecutive"), solve.Settings(**sig))
+    span = solve.calibrate(robot.model, observations(sim, "span"), solve.Settings(**sig))
+    e_s, e_n = held_out_errors(robot, span.params).mean(), held_out_errors(robot, robot.model.nominal).mean()
+    print(f"keyframe noise: span pairs identify {span.identifiability.rank} directions; held-out {e_s:.3f} mm "
+          f"vs nominal {e_n:.3f} mm")
+    assert span.identifiability.rank >= 8 and e_s < 0.5 * e_n
+
+
+def test_too_few_pairs_and_unidentifiable_data(robot):
+    with pytest.raises(InputError, match="only 1 measurement pair"):
+        q = np.zeros((1, 6))
+        solve.calibrate(robot.model, solve.Observations({"left": (q, q, np.eye(4)[None])}))
+    q = np.tile(np.linspace(-0.1, 0.1, 6), (20, 1))
+    dg = np.tile(np.eye(4), (20, 1, 1))
+    with pytest.raises(SolveError, match="rank 0"):  # the joints never move: nothing is identifiable
+        solve.calibrate(robot.model, solve.Observations({"left": (q, q, dg)}))
+    with pytest.raises(InputError, match="bounds need --solver ipopt"):
+        solve.Settings(bounds=(1e-3, 1e-3))
+    with pytest.raises(InputError, match="unknown solver 'newton'"):
+        solve.Settings(solver="newton")
+
+
+# ------------------------------------------------------------------------------------------------------------
+# the command
+
+
+def run_cli(*args):
+    return subprocess.run([sys.executable, "-m", "poecal.cli", *map(str, args)], capture_output=True, text=True)
+
+
+@pytest.fixture(scope="module")
+def walk_files(tmp_path_factory):
+    out = tmp_path_factory.mktemp("walk")
+    r = run_cli("simulate", "--robot", DYROS_DIR, "--duration", "8", "--noise", "paper", "--seed", "3", "--out", out)
+    assert r.returncode == 0, r.stderr
+    return out
+
+
+def calibrate_args(walk, out, *extra):
+    return ("calibrate", "--urdf", walk / "nominal.urdf", "--joints", walk / "joints.csv", "--poses",
+            walk / "camera.tum", "--left-foot", "L_Sole", "--right-foot", "R_Sole", "--camera", "Camera",
+            "--out", out, *extra)
+
+
+def test_calibrate_command_writes_the_contracted_files(walk_files, tmp_path):
+    out = tmp_path / "result"
+    r = run_cli(*calibrate_args(walk_files, out, "--noise-std", "0.115mm,0.058mrad"))
+    assert r.returncode == 0, r.stderr
+    assert "identified" in r.stdout and "rms error" in r.stdout
+    params = pd.read_parquet(out / "parameters.parquet")
+    assert list(params.columns) == ["name", "joint", "component", "unit", "nominal", "calibrated", "std",
+                                    "identifiable"]
+    assert len(params) == 90 and params.identifiable.dtype == bool
+    pairs_df = pd.read_parquet(out / "pairs.parquet")
+    assert {"err_pos_mm_nominal", "err_pos_mm_calibrated", "err_rot_mrad_nominal", "err_rot_mrad_calibrated",
+            "robust_weight", "foot", "t_a_s"} <= set(pairs_df.columns)
+    hist = pd.read_parquet(out / "history.parquet")
+    assert {"iteration", "cost", "step_norm_m_equivalent", "mean_err_pos_mm", "mean_err_rot_mrad"} <= set(hist.columns)
+    summary = json.loads((out / "summary.json").read_text())
+    for key in ("pairs", "rank", "condition_number", "unidentifiable_directions", "rms_err_pos_mm_before",
+                "rms_err_pos_mm_after", "solver_status", "wall_time_s"):
+        assert key in summary
+    assert summary["rms_err_pos_mm_after"] <= summary["rms_err_pos_mm_before"]
+    # calibrated.urdf carries the calibrated parameters
+    model = urdf.build_model(urdf.load(out / "calibrated.urdf"), {"left": ("L_Sole", "Camera"),
+                                                                   "right": ("R_Sole", "Camera")})
+    np.testing.assert_allclose(model.nominal, params.calibrated.to_numpy(), atol=1e-12)
+
+
+def test_calibrate_command_options(walk_files, tmp_path):
+    r = run_cli(*calibrate_args(walk_files, tmp_path / "a", "--solver", "ipopt", "--bounds", "10mm,20mrad",
+                                "--prior", "5mm,10mrad", "--loss", "huber", "--pairs", "span"))
+    assert r.returncode == 0, r.stderr
+    s = json.loads((tmp_path / "a" / "summary.json").read_text())
+    assert s["solver"] == "ipopt" and s["settings"]["loss"] == "huber" and s["data"]["strategy"] == "span"
+    assert s["settings"]["bounds"] == [0.01, 0.02]
+
+
+@pytest.mark.parametrize("extra,match", [
+    (("--left-foot", "L_sole"), "unknown link 'L_sole'; closest names: L_Sole"),
+    (("--epsilon", "0.5"), "only 0 single-support pair"),
+    (("--bounds", "10mm"), "give a positive length and angle"),
+    (("--bounds", "10mm,20mrad"), "bounds need --solver ipopt"),
+    (("--clock-offset", "100"), "do not overlap the joint log"),
+])
+def test_calibrate_command_errors_are_one_line(walk_files, tmp_path, extra, match):
+    args = list(calibrate_args(walk_files, tmp_path / "bad"))
+    if extra[0] == "--left-foot":
+        args[args.index("--left-foot") + 1] = extra[1]
+    else:
+        args += list(extra)
+    r = run_cli(*args)
+    assert r.returncode == 2 and match in r.stderr and "Traceback" not in r.stderr
+    assert len([line for line in r.stderr.splitlines() if "error" in line]) == 1
+    assert not (tmp_path / "bad" / "calibrated.urdf").exists()
+
+
+def test_failed_fit_writes_no_calibrated_urdf(walk_files, tmp_path):
+    """Joints that never move identify nothing: a one-line error and no result files."""
+    joints = pd.read_csv(walk_files / "joints.csv")
+    still = joints.copy()
+    for c in still.columns[1:]:
+        still[c] = joints[c].iloc[0]
+    still["R_KneePitch"] = -1.2  # the right foot is lifted: the left carries the whole time
+    still["R_HipPitch"] = 0.6
+    still.to_csv(tmp_path / "still.csv", index=False)
+    lines = (walk_files / "camera.tum").read_text().splitlines()
+    first = next(line for line in lines if not line.startswith("#")).split()
+    static = [" ".join([line.split()[0]] + first[1:]) for line in lines if not line.startswith("#")]
+    (tmp_path / "static.tum").write_text("\n".join(static) + "\n")
+    out = tmp_path / "out"
+    r = run_cli("calibrate", "--urdf", walk_files / "nominal.urdf", "--joints", tmp_path / "still.csv", "--poses",
+                tmp_path / "static.tum", "--left-foot", "L_Sole", "--right-foot", "R_Sole", "--camera", "Camera",
+                "--out", out)
+    assert r.returncode == 2 and "rank 0" in r.stderr and "Traceback" not in r.stderr
+    assert not (out / "calibrated.urdf").exists() and not (out / "parameters.parquet").exists()
