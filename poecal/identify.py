@@ -68,8 +68,8 @@ def analyse(J_whitened: np.ndarray, names: Sequence[str], max_std: float = DEFAU
 
     >>> J = np.array([[1.0, 1.0, 0.0], [2.0, 2.0, 0.0], [0.0, 0.0, 1e3]])
     >>> a = analyse(J, ["a.vx", "b.vx", "c.vx"], max_std=1e-2)
-    >>> a.structural_rank, a.rank, a.null_directions[0]["label"]
-    (2, 1, '+1*a.vx -1*b.vx')
+    >>> a.structural_rank, a.rank, [(d["kind"], d["label"]) for d in a.null_directions]
+    (2, 1, [('weak', '+1*a.vx +1*b.vx'), ('structural', '+1*a.vx -1*b.vx')])
     """
     names = tuple(names)
     scale = parameter_scale(names, length_m)
