@@ -171,7 +171,7 @@ def build_parser() -> argparse.ArgumentParser:
     k.add_argument("--freeze", nargs="*", metavar="JOINT=VALUE", help="joints held at a value (torso, neck)")
     k.add_argument("--noise-std", default="0.2mm,0.1mrad",
                    help="odometry noise std per residual component, e.g. 0.2mm,0.1mrad")
-    k.add_argument("--max-std", type=float, default=1.0,
+    k.add_argument("--max-std", type=float, default=3.0,
                    help="identify a direction only if its std is at most this [mm-equivalent]")
     k.add_argument("--damping", default="identity", choices=["identity", "link_length"], help="paper eq. 28 D")
     k.add_argument("--interpolation", default="cubic", choices=["cubic", "kernel"])

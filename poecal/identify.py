@@ -19,8 +19,9 @@ import scipy.linalg
 
 #: Rotations are compared with translations at this lever arm (about a leg's length): 1 mrad ~ 0.5 mm.
 DEFAULT_LENGTH_M = 0.5
-#: A direction is identified when its predicted std is at most this (metre-equivalent).
-DEFAULT_MAX_STD = 1e-3
+#: A direction is identified when its predicted std is at most this (metre-equivalent). 3 mm balances bias
+#: against variance best in seeded studies of random +-5 mm / +-10 mrad deformations under paper noise.
+DEFAULT_MAX_STD = 3e-3
 #: Singular values below this fraction of the largest are structural zeros.
 STRUCTURAL_RTOL = 1e-9
 

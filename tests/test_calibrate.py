@@ -161,14 +161,14 @@ def test_prior_pulls_toward_nominal_and_gn_matches_ipopt(robot, paper_fit):
 def test_span_pairs_identify_more_under_pose_noise(robot):
     sim = S.simulate(robot, S.Gait(), S.Noise.preset("keyframe"), seed=1)
     sig = dict(sigma_rot_rad=2e-4 * np.sqrt(2), sigma_trans_m=5e-4 * np.sqrt(2))  # a pair sees two poses' noise
-    # consecutive frames 1/30 s apart: the joints barely move, per-pose noise swamps every direction
-    with pytest.raises(SolveError, match="rank 0.*try --pairs span"):
-        solve.calibrate(robot.model, observations(sim, "consecutive"), solve.Settings(**sig))
+    # consecutive frames 1/30 s apart: the joints barely move, per-pose noise swamps almost every direction
+    cons = solve.calibrate(robot.model, observations(sim, "consecutive"), solve.Settings(**sig))
     span = solve.calibrate(robot.model, observations(sim, "span"), solve.Settings(**sig))
-    e_s, e_n = held_out_errors(robot, span.params).mean(), held_out_errors(robot, robot.model.nominal).mean()
-    print(f"keyframe noise: span pairs identify {span.identifiability.rank} directions; held-out {e_s:.3f} mm "
-          f"vs nominal {e_n:.3f} mm")
-    assert span.identifiability.rank >= 8 and e_s < 0.5 * e_n
+    e_c, e_s = held_out_errors(robot, cons.params).mean(), held_out_errors(robot, span.params).mean()
+    e_n = held_out_errors(robot, robot.model.nominal).mean()
+    print(f"keyframe noise: rank {cons.identifiability.rank} consecutive vs {span.identifiability.rank} span; "
+          f"held-out {e_c:.3f} vs {e_s:.3f} mm (nominal {e_n:.3f} mm)")
+    assert span.identifiability.rank > 2 * cons.identifiability.rank and e_s < 0.5 * e_c
 
 
 def test_too_few_pairs_and_unidentifiable_data(robot):
@@ -177,7 +177,7 @@ def test_too_few_pairs_and_unidentifiable_data(robot):
         solve.calibrate(robot.model, solve.Observations({"left": (q, q, np.eye(4)[None])}))
     q = np.tile(np.linspace(-0.1, 0.1, 6), (20, 1))
     dg = np.tile(np.eye(4), (20, 1, 1))
-    with pytest.raises(SolveError, match="rank 0"):  # the joints never move: nothing is identifiable
+    with pytest.raises(SolveError, match="rank 0.*try --pairs span"):  # joints never move: nothing to identify
         solve.calibrate(robot.model, solve.Observations({"left": (q, q, dg)}))
     with pytest.raises(InputError, match="bounds need --solver ipopt"):
         solve.Settings(bounds=(1e-3, 1e-3))

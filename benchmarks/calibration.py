@@ -1,0 +1,128 @@
+"""Wall time of the full calibration of the paper's 15 s DYROS-JET walk (both legs), per solver, against
+scipy.optimize.least_squares with finite-difference Jacobians on the same residuals, in one run.
+
+Run by hand: ``python benchmarks/calibration.py``. Prints a table; asserts nothing.
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import sys  # noqa: E402
+import time  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import numpy as np  # noqa: E402
+import scipy.optimize  # noqa: E402
+
+from poecal import data, evaluate, pairs, residual, solve  # noqa: E402
+from poecal import simulate as S  # noqa: E402
+
+REPO = Path(__file__).resolve().parent.parent
+SIGMA = dict(sigma_rot_rad=1e-4 / np.sqrt(3), sigma_trans_m=2e-4 / np.sqrt(3))
+
+
+def best_of(fn, repeat=3):
+    times, out = [], None
+    for _ in range(repeat):
+        t = time.perf_counter()
+        out = fn()
+        times.append(time.perf_counter() - t)
+    return min(times), out
+
+
+def held_out_mm(robot, params):
+    """Mean error of all within-phase frame pairs of an independent noise-free walk (true joint angles)."""
+    sim = S.simulate(robot, S.Gait(), S.Noise(), seed=2)
+    errs = []
+    for foot in ("left", "right"):
+        chain = robot.model.chains[foot]
+        cols = [robot.joint_names.index(j) for j in chain.joint_names]
+        st = sim.stance == foot
+        phase = np.where(st, np.cumsum(np.r_[1, np.diff(st.astype(int)) != 0]), -1)
+        idx = pairs.frame_pairs(phase, np.arange(st.size), sim.camera_time_s, "span", max_span_s=10.0)
+        errs.append(evaluate.model_errors(chain, sim.truth_q[idx[:, 0]][:, cols], sim.truth_q[idx[:, 1]][:, cols],
+                                          params, sim.actual)[0])
+    return float(np.concatenate(errs).mean())
+
+
+def random_mm(robot, params, actual, n=400):
+    """Mean error on random pairs of leg configurations within the joint limits (outside the training motion)."""
+    from poecal import urdf
+
+    errs = []
+    for k, foot in enumerate(("left", "right")):
+        chain = robot.model.chains[foot]
+        lim = urdf.joint_limits(robot.description, chain.joint_names)
+        qa, qb = evaluate.random_configurations(lim, n, 10 + k), evaluate.random_configurations(lim, n, 20 + k)
+        errs.append(evaluate.model_errors(chain, qa, qb, params, actual)[0])
+    return float(np.concatenate(errs).mean())
+
+
+def main():
+    robot = S.Robot.load(S.RobotSpec.from_dir(REPO / "datasets" / "dyros_jet"))
+    sim = S.simulate(robot, S.Gait(), S.Noise.preset("paper"), seed=1)
+    log = data.JointLog(Path("joints"), sim.joint_time_s, robot.joint_names, sim.joint_q)
+    poses = data.PoseLog(Path("camera"), sim.camera_time_s, sim.T_world_camera)
+    wd = pairs.walking_pairs(log, poses, robot.support.chains["left"], robot.support.chains["right"])
+    obs = solve.Observations({f: pairs.arrays(wd.pairs, robot.model.chains[f].joint_names, f)
+                              for f in ("left", "right")})
+    model = robot.model
+    print(f"DYROS-JET 15 s circle walk, paper noise: {obs.counts['left']} + {obs.counts['right']} pairs, "
+          f"{model.n_params} parameters")
+
+    t = time.perf_counter()
+    solve.calibrate(model, obs, solve.Settings(**SIGMA))
+    build_gn = time.perf_counter() - t
+    t = time.perf_counter()
+    solve.calibrate(model, obs, solve.Settings(solver="ipopt", **SIGMA))
+    build_ipopt = time.perf_counter() - t
+
+    rows = []
+    for solver in ("gn", "lm", "ipopt"):
+        dt, res = best_of(lambda: solve.calibrate(model, obs, solve.Settings(solver=solver, **SIGMA)))
+        rows.append((solver, dt, res.cost_final, res.iterations, held_out_mm(robot, res.params),
+                     random_mm(robot, res.params, sim.actual)))
+
+    # the same whitened residuals for scipy, Jacobian by finite differences (what many toolboxes do)
+    w = residual.weights(SIGMA["sigma_rot_rad"], SIGMA["sigma_trans_m"])
+
+    def fun(p):
+        rs = [residual.relative_residuals(model.chains[f], qa, qb, dg, p, jacobian=False) * w
+              for f, (qa, qb, dg) in obs.pairs.items()]
+        return np.concatenate(rs).ravel()
+
+    def scipy_fit():
+        return scipy.optimize.least_squares(fun, model.nominal.copy(), jac="2-point", method="trf", x_scale="jac",
+                                            xtol=1e-12, ftol=1e-12, gtol=1e-12)
+
+    dt_fd, fd = best_of(scipy_fit, repeat=1)
+    rows.append(("scipy least_squares, FD", dt_fd, 0.5 * float(fd.fun @ fd.fun), fd.nfev, held_out_mm(robot, fd.x),
+                 random_mm(robot, fd.x, sim.actual)))
+
+    # per-pair residual + 6x90 Jacobian through Function.map
+    qa, qb, dg = obs.pairs["left"]
+    chain = model.chains["left"]
+    reps = 20
+    residual.relative_residuals(chain, qa, qb, dg, model.nominal)
+    t = time.perf_counter()
+    for _ in range(reps):
+        residual.relative_residuals(chain, qa, qb, dg, model.nominal)
+    per_pair_us = (time.perf_counter() - t) / (reps * qa.shape[0]) * 1e6
+
+    print(f"one-time build (first calibration of this robot): gn {build_gn:.2f} s, ipopt {build_ipopt:.2f} s")
+    print(f"residual + Jacobian per pair (SX virtual machine, Function.map): {per_pair_us:.1f} us")
+    print()
+    print(f"nominal model: held-out walk {held_out_mm(robot, model.nominal):.3f} mm, random configurations "
+          f"{random_mm(robot, model.nominal, sim.actual):.1f} mm")
+    print(f"{'solver':26s} {'wall time [s]':>13s} {'speed-up':>9s} {'final cost':>11s} {'iters/evals':>12s} "
+          f"{'held-out [mm]':>14s} {'random [mm]':>12s}")
+    for name, dt, cost, it, held, rnd in rows:
+        print(f"{name:26s} {dt:13.3f} {dt_fd / dt:8.1f}x {cost:11.2f} {it:12d} {held:14.3f} {rnd:12.1f}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
