@@ -163,6 +163,7 @@ def write_results(out: Path, prep: Prepared, result: solve.Result, settings: sol
     out.mkdir(parents=True, exist_ok=True)
     pdf = pairs_table(prep, result)
     summ = summary(prep, result, pdf, settings, wall_s)
+    summ["inputs"] = {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(prep.inputs).items()}
     summ.update(extra_summary or {})
     sv = pd.DataFrame({"index": np.arange(result.identifiability.singular_values.size),
                        "singular_value": result.identifiability.singular_values})

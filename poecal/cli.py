@@ -89,6 +89,27 @@ def print_summary(summ: dict, out) -> None:
     print(f"wrote            {out}/calibrated.urdf and the result tables")
 
 
+def cmd_demo(args) -> int:
+    """The paper's experiment end to end on the shipped DYROS-JET model."""
+    from . import demo
+
+    summ = demo.run(args.out, duration_s=args.duration, seed=args.seed, solver=args.solver,
+                    progress=lambda m: print(f"  {m}", file=sys.stderr))
+    print_summary(summ, args.out)
+    print(f"{'relative position error':26s} {'nominal':>10s} {'calibrated':>11s}")
+    for k, v in summ["evaluation"].items():
+        print(f"  {k:24s} {v['nominal_mm']:8.3f} mm {v['calibrated_mm']:8.3f} mm")
+    print(f"report           {args.out}/report.html (total {summ['wall_time_s']:.1f} s)")
+    return 0
+
+
+def cmd_report(args) -> int:
+    from . import report
+
+    print(f"wrote {report.render(args.dir)}")
+    return 0
+
+
 def cmd_chain(args) -> int:
     """Print the local-POE chain between two URDF links and its nominal parameters."""
     import numpy as np
@@ -150,6 +171,17 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--to", dest="end", required=True, help="end link (e.g. the camera)")
     c.add_argument("--freeze", nargs="*", metavar="JOINT=VALUE", help="hold joints at a value")
     c.set_defaults(func=cmd_chain)
+
+    d = sub.add_parser("demo", help="the paper's experiment end to end (simulate, calibrate, evaluate, report)")
+    d.add_argument("--out", default="poecal-demo", help="result folder (default: ./poecal-demo)")
+    d.add_argument("--duration", type=float, default=15.0, help="walk duration [s]")
+    d.add_argument("--seed", type=int, default=1)
+    d.add_argument("--solver", default="gn", choices=["gn", "lm", "ipopt"])
+    d.set_defaults(func=cmd_demo)
+
+    r = sub.add_parser("report", help="(re)generate report.html and the PNG figures of a result folder")
+    r.add_argument("dir")
+    r.set_defaults(func=cmd_report)
 
     k = sub.add_parser("calibrate", help="calibrate legs and camera mount from joint and camera logs")
     k.add_argument("--urdf", required=True)

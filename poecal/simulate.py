@@ -152,6 +152,7 @@ class Gait:
     tilt_rad: float = 0.0  # amplitude of pelvis roll/pitch oscillation
     joint_rate_hz: float = 200.0
     camera_rate_hz: float = 30.0
+    jitter: float = 0.1  # per-step random variation of step length and lift (seeded)
 
     def __post_init__(self):
         if self.pattern not in PATTERNS:
@@ -190,14 +191,29 @@ def _planar_pose(xy, yaw, z):
     return T
 
 
-def gait_poses(gait: Gait, t: np.ndarray, pelvis_height_m: float, foot_spacing_m: float):
+def step_factors(gait: Gait, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """Per-step multipliers of step length and lift height, uniform in 1 +- gait.jitter (seeded), so that
+    walks with different seeds are different walks."""
+    n = int(np.ceil(gait.duration_s / gait.cycle_s)) + 2
+    rng = np.random.default_rng([seed, 7919])  # a stream of its own: noise draws do not shift the gait
+    return 1 + gait.jitter * rng.uniform(-1, 1, n), 1 + gait.jitter * rng.uniform(-1, 1, n)
+
+
+def gait_poses(gait: Gait, t: np.ndarray, pelvis_height_m: float, foot_spacing_m: float,
+               factors: tuple[np.ndarray, np.ndarray] | None = None):
     """World poses of pelvis, left and right sole at times ``t``, and the stance label and step index.
 
     Timeline: an initial double support, then cycles of (single support, double support); the right foot
-    swings first. Step k (k = 1, 2, ...) lands footstep k at arc ``k * L`` at time ``t_ds + k * T - t_ds``.
+    swings first. Step k (k = 1, 2, ...) lands footstep k at arc ``S_k`` (the sum of the step lengths) at the
+    end of its single support. ``factors`` scale each step's length and lift (see :func:`step_factors`).
     """
     t = np.asarray(t, float)
     L, T, tss, tds = gait.step_length_m, gait.cycle_s, gait.single_support_s, gait.double_support_s
+    n_steps = int(np.ceil(np.max(t, initial=0) / T)) + 2
+    f_len, f_lift = factors if factors is not None else (np.ones(n_steps), np.ones(n_steps))
+    if f_len.size < n_steps:
+        raise ValueError(f"need {n_steps} step factors, got {f_len.size}")
+    S_arc = np.r_[0.0, np.cumsum(L * f_len[1:n_steps])]  # arc of footstep k (0: initial stance)
     w = foot_spacing_m / 2
     tau = (t - tds) / T  # cycles since the first lift-off
     k = np.floor(np.maximum(tau, 0)).astype(int) + 1  # current step number (>= 1)
@@ -206,7 +222,7 @@ def gait_poses(gait: Gait, t: np.ndarray, pelvis_height_m: float, foot_spacing_m
     right_swings = (k % 2) == 1
 
     def foot_arc(step):  # arc of footstep `step` (0 = initial stance of both feet)
-        return np.maximum(step, 0) * L
+        return S_arc[np.clip(step, 0, S_arc.size - 1)]
 
     # latest landed footstep of each foot: right feet are odd steps, left even; the initial stance is step 0
     landed = np.where(within >= tss, k, k - 1)  # steps completed at t
@@ -216,7 +232,8 @@ def gait_poses(gait: Gait, t: np.ndarray, pelvis_height_m: float, foot_spacing_m
     last_right = np.maximum(last_right, 0)
     last_left = np.maximum(last_left, 0)
     alpha = np.where(swinging, _minjerk(within / tss), 0.0)
-    lift = np.where(swinging, gait.step_height_m * np.sin(np.pi * np.clip(within / tss, 0, 1)) ** 2, 0.0)
+    height_k = gait.step_height_m * f_lift[np.clip(k, 0, f_lift.size - 1)]
+    lift = np.where(swinging, height_k * np.sin(np.pi * np.clip(within / tss, 0, 1)) ** 2, 0.0)
 
     def foot(side_sign, last, swings_now):
         s_from, s_to = foot_arc(last), foot_arc(k)
@@ -233,11 +250,10 @@ def gait_poses(gait: Gait, t: np.ndarray, pelvis_height_m: float, foot_spacing_m
     T_right = foot(-1.0, last_right, swinging & right_swings)
     T_left = foot(+1.0, last_left, swinging & ~right_swings)
 
-    # pelvis: at the midpoint of the feet after each landing, moving at constant speed; smooth first cycle
-    s_p = np.where(tau >= 1, L * (tau - 0.5), L * 0.5 * np.clip(tau, 0, 1) ** 2)
+    # pelvis: at the midpoint of the feet after each landing, moving steadily between; smooth first cycle
+    knots = 0.5 * (S_arc[:-1] + S_arc[1:])  # midpoint after landing k = 1, 2, ... at tau = k
+    s_p = np.where(tau >= 1, np.interp(tau, np.arange(1, knots.size + 1), knots), knots[0] * np.clip(tau, 0, 1) ** 2)
     xy, yaw = _path(gait, s_p)
-    if gait.pattern == "turn":
-        yaw = np.where(tau >= 1, gait.turn_step_rad * (tau - 0.5), gait.turn_step_rad * 0.5 * np.clip(tau, 0, 1) ** 2)
     mid = tss / (2 * T)
     ramp = np.clip(tau / 0.5, 0, 1)
     sway = gait.sway_m * ramp * np.sin(np.pi * (tau - mid + 0.5))  # + toward the left foot, peaks mid-stance
@@ -396,7 +412,7 @@ def simulate(robot: Robot, gait: Gait = Gait(), noise: Noise = Noise(), seed: in
     t_joint = np.arange(0.0, gait.duration_s + 1e-12, 1.0 / gait.joint_rate_hz)
     t_cam = np.arange(0.0, gait.duration_s + 1e-12, 1.0 / gait.camera_rate_hz)
     t_all = np.concatenate([t_joint, t_cam])
-    Tp, Tl, Tr, stance_all, step, within = gait_poses(gait, t_all, height, spacing)
+    Tp, Tl, Tr, stance_all, step, within = gait_poses(gait, t_all, height, spacing, step_factors(gait, seed))
     inv_p = np.linalg.inv(Tp)
     goal_l, goal_r = inv_p @ Tl, inv_p @ Tr  # sole in pelvis frame
     # initial guess: the standing pose solved once from a slightly bent knee, then all samples
