@@ -110,6 +110,28 @@ def cmd_report(args) -> int:
     return 0
 
 
+def cmd_study_run(args) -> int:
+    from . import study
+
+    spec = study.load(args.study)
+    n_total = len(study.trials(spec))
+    ran = study.run(spec, args.out, workers=args.workers, scheduler=args.scheduler, progress=not args.quiet)
+    print(f"study {spec['name']}: {ran} trial(s) run now, {n_total - ran} already finished; results in {args.out}")
+    return 0
+
+
+def cmd_study_summarize(args) -> int:
+    from . import study
+
+    table = study.summarize(args.dir, plot=not args.no_plots)
+    cols = [c for c in table.columns if c.endswith("_median") or c in ("trials", "failed")]
+    factors = [c for c in table.columns if c not in cols and not c.endswith("_iqr")]
+    show = factors + ["trials", "failed"] + [c for c in cols if c.endswith("_median")][:6]
+    print(study.format_table(table, show))
+    print(f"wrote {args.dir}/_summary/summary.csv" + ("" if args.no_plots else " and effect_*.png"))
+    return 0
+
+
 def cmd_chain(args) -> int:
     """Print the local-POE chain between two URDF links and its nominal parameters."""
     import numpy as np
@@ -182,6 +204,20 @@ def build_parser() -> argparse.ArgumentParser:
     r = sub.add_parser("report", help="(re)generate report.html and the PNG figures of a result folder")
     r.add_argument("dir")
     r.set_defaults(func=cmd_report)
+
+    st = sub.add_parser("study", help="systematic studies: run a grid of seeded trials, summarize the results")
+    st_sub = st.add_subparsers(dest="study_command", required=True)
+    sr = st_sub.add_parser("run", help="run a study file's unfinished trials")
+    sr.add_argument("study", help="study file (TOML), e.g. studies/noise.toml")
+    sr.add_argument("--out", required=True, help="results folder (one Parquet file per trial)")
+    sr.add_argument("--workers", type=int, default=max(1, (os.cpu_count() or 1)), help="local processes")
+    sr.add_argument("--scheduler", default=None, help="Dask scheduler address, e.g. tcp://HOST:8786")
+    sr.add_argument("--quiet", action="store_true", help="no progress bar")
+    sr.set_defaults(func=cmd_study_run)
+    ss = st_sub.add_parser("summarize", help="grouped tables and plots of a results folder")
+    ss.add_argument("dir")
+    ss.add_argument("--no-plots", action="store_true")
+    ss.set_defaults(func=cmd_study_summarize)
 
     k = sub.add_parser("calibrate", help="calibrate legs and camera mount from joint and camera logs")
     k.add_argument("--urdf", required=True)

@@ -101,14 +101,15 @@ def analyse(J_whitened: np.ndarray, names: Sequence[str], max_std: float = DEFAU
 
 
 def _named_directions(N: np.ndarray, names, scale, kind: str) -> list:
-    """Readable basis of a subspace: reduced row echelon form of its (scaled) basis, terms by parameter."""
+    """Readable basis of a subspace: each direction led by one parameter (a unit move of it) and the
+    compensating moves of the others, found by elimination with complete pivoting (the largest remaining
+    entry leads), so that no direction is named after a parameter it barely touches."""
     if N.shape[1] == 0:
         return []
-    R = _rref(N.T.copy())
+    R, pivots = _eliminate(N.T.copy())
     out = []
-    for row in R:
-        coeffs = row / scale  # back to parameter units: a unit move of the pivot and compensating moves
-        piv = int(np.argmax(np.abs(row) > 1e-9))
+    for row, piv in zip(R, pivots):
+        coeffs = row / scale  # back to parameter units
         coeffs = coeffs / coeffs[piv]
         terms = {names[j]: float(c) for j, c in enumerate(coeffs) if abs(c) > 1e-6}
         top = sorted(terms.items(), key=lambda kv: (kv[0] != names[piv], -abs(kv[1])))
@@ -117,25 +118,27 @@ def _named_directions(N: np.ndarray, names, scale, kind: str) -> list:
     return out
 
 
-def _rref(A: np.ndarray, tol: float = 1e-9) -> np.ndarray:
-    """Reduced row echelon form with partial pivoting (rows: independent basis vectors)."""
+def _eliminate(A: np.ndarray, tol: float = 1e-9) -> tuple[np.ndarray, list[int]]:
+    """Gauss-Jordan elimination with complete pivoting: rows with a 1 at their pivot and 0 at the others'."""
     A = A.astype(float)
     rows, cols = A.shape
-    r = 0
-    for c in range(cols):
-        if r == rows:
+    pivots: list[int] = []
+    free = np.ones(cols, bool)
+    for r in range(rows):
+        sub = np.abs(A[r:, :]) * free[None, :]
+        i, c = np.unravel_index(np.argmax(sub), sub.shape)
+        if sub[i, c] < tol:
             break
-        p = r + int(np.argmax(np.abs(A[r:, c])))
-        if abs(A[p, c]) < tol:
-            continue
+        p = r + i
         A[[r, p]] = A[[p, r]]
         A[r] /= A[r, c]
-        for i in range(rows):
-            if i != r:
-                A[i] -= A[i, c] * A[r]
-        r += 1
+        for k in range(rows):
+            if k != r:
+                A[k] -= A[k, c] * A[r]
+        pivots.append(int(c))
+        free[c] = False
     A[np.abs(A) < 1e-12] = 0.0
-    return A[:r]
+    return A[: len(pivots)], pivots
 
 
 def covariance(J_whitened: np.ndarray, ident: Identifiability, sigma_scale: float = 1.0) -> np.ndarray:

@@ -1,0 +1,439 @@
+"""Systematic studies: a declarative grid of seeded trials (simulate -> calibrate -> evaluate), one Parquet row
+per trial.
+
+A study file (TOML) has a ``[study]`` table (``name``, ``description``, ``seeds``, optional ``seed``), a
+``[fixed]`` table of factor values and a ``[grid]`` table of factor lists; the trials are the full factorial
+of the grid, times the seeds (several ``[[grid]]`` tables: the union of their factorials). Factors (defaults in :data:`DEFAULTS`):
+
+- robot and walk: ``robot`` (folder with robot.json), ``pattern``, ``radius_m``, ``duration_s``,
+  ``step_length_m``, ``tilt_rad``, ``actual`` (``table`` or ``random``);
+- measurement: ``noise`` (preset), ``noise_level`` (multiplies every noise std of the preset),
+  ``outlier_fraction``, ``clock_offset_s``;
+- calibration: ``pairs``, ``max_span_s``, ``solver``, ``loss``, ``bounds_mm``/``bounds_mrad``,
+  ``prior_mm``/``prior_mrad`` (0: none), ``max_std_mm``.
+
+Results go to a folder as one file per finished trial (``trial-<id>.parquet``, written atomically; ``id`` is a
+hash of the trial's factors and seed): a rerun skips finished trials, a killed run loses at most the trials
+in flight, and ``pandas.read_parquet(folder)`` reads the whole table. Columns are documented in
+``studies/README.md``.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import itertools
+import json
+import os
+import time
+import traceback
+from dataclasses import replace
+from pathlib import Path
+from typing import Iterable
+
+import numpy as np
+import pandas as pd
+
+from . import data, datasets, evaluate, files, pairs, solve, urdf
+from . import simulate as sim_mod
+from .errors import InputError, PoecalError
+
+DEFAULTS = {
+    "robot": "datasets/dyros_jet",
+    "pattern": "circle",
+    "radius_m": 1.0,
+    "duration_s": 15.0,
+    "step_length_m": 0.12,
+    "tilt_rad": 0.0,
+    "actual": "table",
+    "noise": "paper",
+    "noise_level": 1.0,
+    "outlier_fraction": 0.0,
+    "clock_offset_s": 0.0,
+    "pairs": "consecutive",
+    "max_span_s": 0.5,
+    "solver": "gn",
+    "loss": "l2",
+    "bounds_mm": 0.0,
+    "bounds_mrad": 0.0,
+    "prior_mm": 0.0,
+    "prior_mrad": 0.0,
+    "max_std_mm": 3.0,
+}
+#: Result columns that depend on the machine's speed, not on the trial.
+TIMING_COLUMNS = ("wall_time_s", "solve_time_s")
+
+
+def load(path: str | os.PathLike) -> dict:
+    """Read and check a study file; returns ``{"name", "description", "seeds", "seed", "fixed", "grid"}``."""
+    try:
+        import tomllib
+    except ModuleNotFoundError:  # Python 3.10
+        import tomli as tomllib
+
+    path = Path(path)
+    try:
+        doc = tomllib.loads(path.read_text())
+    except FileNotFoundError:
+        raise InputError(f"{path}: study file not found") from None
+    except tomllib.TOMLDecodeError as e:
+        raise InputError(f"{path}: invalid TOML ({e})") from None
+    study = doc.get("study", {})
+    fixed = doc.get("fixed", {})
+    grids = doc.get("grid", {})
+    grids = grids if isinstance(grids, list) else [grids]  # [grid], or several [[grid]] tables (a union)
+    for grid in grids:
+        unknown = sorted((set(fixed) | set(grid)) - set(DEFAULTS))
+        if unknown:
+            raise InputError(f"{path}: unknown factor(s) {unknown}; factors are {', '.join(DEFAULTS)}")
+        for k, v in grid.items():
+            if not isinstance(v, list) or not v:
+                raise InputError(f"{path}: [grid] {k} must be a non-empty list of values")
+        both = sorted(set(fixed) & set(grid))
+        if both:
+            raise InputError(f"{path}: factor(s) {both} are both fixed and in the grid; keep one")
+    seeds = study.get("seeds", 1)
+    if not isinstance(seeds, int) or seeds < 1:
+        raise InputError(f"{path}: [study] seeds must be a positive integer")
+    return {"name": study.get("name", path.stem), "description": study.get("description", ""), "seeds": seeds,
+            "seed": int(study.get("seed", 1)), "fixed": fixed, "grids": grids, "path": str(path)}
+
+
+def trials(spec: dict) -> list[dict]:
+    """All trials of a study: factor values (defaults, then fixed, then the grid point) and a seed; with
+    several grids, their union (a trial in two grids runs once)."""
+    out, seen = [], set()
+    for grid in spec["grids"]:
+        keys = list(grid)
+        for values in itertools.product(*[grid[k] for k in keys]):
+            for s in range(spec["seeds"]):
+                factors = {**DEFAULTS, **spec["fixed"], **dict(zip(keys, values))}
+                factors["seed"] = spec["seed"] * 1000 + s
+                factors["trial_id"] = trial_id(factors)
+                if factors["trial_id"] not in seen:
+                    seen.add(factors["trial_id"])
+                    out.append(factors)
+    return out
+
+
+def trial_id(factors: dict) -> str:
+    key = json.dumps({k: factors[k] for k in sorted(factors) if k != "trial_id"}, sort_keys=True)
+    return hashlib.sha1(key.encode()).hexdigest()[:16]
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# one trial
+
+
+def _robot(folder: str) -> sim_mod.Robot:
+    path = Path(folder)
+    if not path.is_absolute() and not path.exists():
+        path = datasets.ROOT.parent / folder
+    return sim_mod.Robot.load(sim_mod.RobotSpec.from_dir(path))
+
+
+def _noise(f: dict) -> sim_mod.Noise:
+    n = sim_mod.Noise.preset(f["noise"])
+    k = float(f["noise_level"])
+    return replace(n, increment_rot=n.increment_rot * k, increment_trans=n.increment_trans * k,
+                   pose_rot_std=n.pose_rot_std * k, pose_trans_std=n.pose_trans_std * k,
+                   outlier_fraction=float(f["outlier_fraction"]), clock_offset_s=float(f["clock_offset_s"]))
+
+
+def _noise_std(noise: sim_mod.Noise) -> tuple[float, float]:
+    """Per-component std of a pair's residual for the noise model (rot rad, trans m), for the weighting."""
+    if noise.increment == "uniform":
+        rot, trans = noise.increment_rot / np.sqrt(3), noise.increment_trans / np.sqrt(3)
+    else:
+        rot, trans = noise.increment_rot, noise.increment_trans
+    rot = np.hypot(rot, np.sqrt(2) * noise.pose_rot_std)
+    trans = np.hypot(trans, np.sqrt(2) * noise.pose_trans_std)
+    return (float(rot) if rot > 0 else 1e-6), (float(trans) if trans > 0 else 1e-6)
+
+
+def _observations(sim: sim_mod.Simulation, strategy: str, max_span_s: float) -> tuple[solve.Observations, dict]:
+    robot = sim.robot
+    log = data.JointLog(Path("simulated-joints"), sim.joint_time_s, robot.joint_names, sim.joint_q)
+    poses = data.PoseLog(Path("simulated-camera"), sim.camera_time_s, sim.T_world_camera)
+    wd = pairs.walking_pairs(log, poses, robot.support.chains["left"], robot.support.chains["right"],
+                             strategy=strategy, max_span_s=max_span_s, clock_offset_s=sim.noise.clock_offset_s)
+    obs = solve.Observations({f: pairs.arrays(wd.pairs, robot.model.chains[f].joint_names, f)
+                              for f in ("left", "right")})
+    return obs, wd.summary
+
+
+def _within_phase_pairs(sim: sim_mod.Simulation, foot: str):
+    st = sim.stance == foot
+    phase = np.where(st, np.cumsum(np.r_[1, np.diff(st.astype(int)) != 0]), -1)
+    return pairs.frame_pairs(phase, np.arange(st.size), sim.camera_time_s, "span", max_span_s=10.0)
+
+
+def _evaluate(robot, params, cov, sim_train, sim_held, obs) -> dict:
+    out = {}
+    pos_tr = {"nominal": [], "calibrated": []}
+    for foot, (qa, qb, dg) in obs.pairs.items():
+        chain = robot.model.chains[foot]
+        for k, p in (("nominal", robot.model.nominal), ("calibrated", params)):
+            pos_tr[k].append(evaluate.pair_errors(chain, qa, qb, dg, p)[0])
+    held = {"nominal": [], "calibrated": [], "rot_nominal": [], "rot_calibrated": [], "pred_std": []}
+    rnd = {"nominal": [], "calibrated": []}
+    for k_foot, foot in enumerate(("left", "right")):
+        chain = robot.model.chains[foot]
+        cols = [robot.joint_names.index(j) for j in chain.joint_names]
+        idx = _within_phase_pairs(sim_held, foot)
+        qa, qb = sim_held.truth_q[idx[:, 0]][:, cols], sim_held.truth_q[idx[:, 1]][:, cols]
+        for k, p in (("nominal", robot.model.nominal), ("calibrated", params)):
+            pos, rot = evaluate.model_errors(chain, qa, qb, p, sim_held.actual)
+            held[k].append(pos)
+            held[f"rot_{k}"].append(rot)
+        # predicted std of the calibrated prediction: J_t cov J_t^T (translation rows of the residual Jacobian)
+        from . import residual
+
+        dg_pred = chain.relative_pose(qa, qb, params)
+        _, J = residual.relative_residuals(chain, qa, qb, dg_pred, params)
+        Jt = J[:, 3:, :]
+        var = np.einsum("nip,pq,niq->n", Jt, cov, Jt)
+        held["pred_std"].append(np.sqrt(np.clip(var, 0, None)) * 1e3)
+        lim = urdf.joint_limits(robot.description, chain.joint_names)
+        qa_r = evaluate.random_configurations(lim, 300, 100 + 2 * k_foot)
+        qb_r = evaluate.random_configurations(lim, 300, 101 + 2 * k_foot)
+        for k, p in (("nominal", robot.model.nominal), ("calibrated", params)):
+            rnd[k].append(evaluate.model_errors(chain, qa_r, qb_r, p, sim_train.actual)[0])
+    cat = {k: np.concatenate(v) for k, v in held.items()}
+    err, pred = cat["calibrated"], cat["pred_std"]
+    out.update({
+        "train_err_pos_mm_nominal": float(np.concatenate(pos_tr["nominal"]).mean()),
+        "train_err_pos_mm_calibrated": float(np.concatenate(pos_tr["calibrated"]).mean()),
+        "heldout_err_pos_mm_nominal": float(cat["nominal"].mean()),
+        "heldout_err_pos_mm_calibrated": float(err.mean()),
+        "heldout_err_rot_mrad_nominal": float(cat["rot_nominal"].mean()),
+        "heldout_err_rot_mrad_calibrated": float(cat["rot_calibrated"].mean()),
+        "heldout_pred_std_pos_mm": float(pred.mean()),
+        # fraction of held-out pairs whose error lies within 2 predicted std (the 3-D norm of a Gaussian
+        # error is within 2 sigma_total about 95 % of the time)
+        "heldout_within_2std": float(np.mean(err <= 2 * np.maximum(pred, 1e-15))),
+        "random_err_pos_mm_nominal": float(np.concatenate(rnd["nominal"]).mean()),
+        "random_err_pos_mm_calibrated": float(np.concatenate(rnd["calibrated"]).mean()),
+    })
+    return out
+
+
+def run_trial(factors: dict) -> dict:
+    """Simulate, calibrate and evaluate one trial; never raises: failures become a row with ``status``."""
+    t0 = time.perf_counter()
+    row = dict(factors)
+    try:
+        robot = _robot(factors["robot"])
+        gait = sim_mod.Gait(pattern=factors["pattern"], radius_m=float(factors["radius_m"]),
+                            duration_s=float(factors["duration_s"]), step_length_m=float(factors["step_length_m"]),
+                            tilt_rad=float(factors["tilt_rad"]))
+        noise = _noise(factors)
+        seed = int(factors["seed"])
+        actual = robot.actual_parameters() if factors["actual"] == "table" else sim_mod.random_actual(robot.model,
+                                                                                                       seed)
+        sim = sim_mod.simulate(robot, gait, noise, seed, actual)
+        held = sim_mod.simulate(robot, gait, sim_mod.Noise(), seed + 500, actual)
+        obs, data_summary = _observations(sim, factors["pairs"], float(factors["max_span_s"]))
+        rot, trans = _noise_std(noise)
+        bounds = (factors["bounds_mm"] * 1e-3, factors["bounds_mrad"] * 1e-3) if factors["bounds_mm"] > 0 else None
+        prior = (factors["prior_mm"] * 1e-3, factors["prior_mrad"] * 1e-3) if factors["prior_mm"] > 0 else None
+        settings = solve.Settings(solver=factors["solver"], sigma_rot_rad=rot, sigma_trans_m=trans, bounds=bounds,
+                                  prior=prior, loss=factors["loss"], max_std=float(factors["max_std_mm"]) * 1e-3)
+        res = solve.calibrate(robot.model, obs, settings)
+        ident = res.identifiability
+        row.update({
+            "status": res.status,
+            "error": "",
+            "pairs_left": data_summary["pairs"]["left"],
+            "pairs_right": data_summary["pairs"]["right"],
+            "rank": ident.rank,
+            "structural_rank": ident.structural_rank,
+            "condition_number": ident.condition_number,
+            "unidentified_weak": int(ident.structural_rank - ident.rank),
+            "null_directions": json.dumps([d["label"] for d in ident.null_directions if d["kind"] == "weak"]),
+            "iterations": res.iterations,
+            "sigma_scale": res.sigma_scale,
+            "solve_time_s": res.wall_time_s,
+            "joint_range_min_rad": float(min(sim.joint_ranges().values())),
+        })
+        row.update(_evaluate(robot, res.params, res.covariance, sim, held, obs))
+    except PoecalError as e:
+        row.update({"status": "failed", "error": f"{type(e).__name__}: {e}"})
+    except Exception as e:  # a bug must not kill a long study; the row says what happened
+        row.update({"status": "failed", "error": f"{type(e).__name__}: {e} | "
+                                                  f"{traceback.format_exc(limit=3).splitlines()[-1]}"})
+    row["wall_time_s"] = time.perf_counter() - t0
+    return row
+
+
+def _run_trial_in_worker(factors: dict) -> dict:
+    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+    return run_trial(factors)
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# running a study
+
+
+def _part_path(out: Path, tid: str) -> Path:
+    return out / f"trial-{tid}.parquet"
+
+
+def _write_row(out: Path, row: dict) -> None:
+    files.write_parquet(_part_path(out, row["trial_id"]), pd.DataFrame([row]))
+
+
+def pending(spec: dict, out: Path) -> list[dict]:
+    return [t for t in trials(spec) if not _part_path(out, t["trial_id"]).exists()]
+
+
+def run(spec: dict, out: str | os.PathLike, workers: int = 1, scheduler: str | None = None,
+        progress: bool = True, client=None) -> int:
+    """Run the study's unfinished trials into ``out``; returns how many ran now."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    # names starting with "_" are skipped by pyarrow: pandas.read_parquet(out) reads just the trial rows
+    files.write_text(out / "_study.json", json.dumps(spec, indent=1, default=str))
+    todo = pending(spec, out)
+    total = len(trials(spec))
+    bar = _progress(total, total - len(todo), spec["name"]) if progress else None
+    try:
+        for row in _execute(todo, workers, scheduler, client):
+            _write_row(out, row)
+            if bar is not None:
+                bar.update(1)
+    finally:
+        if bar is not None:
+            bar.close()
+    return len(todo)
+
+
+def _progress(total: int, done: int, name: str):
+    from tqdm import tqdm
+
+    return tqdm(total=total, initial=done, desc=f"study {name}", unit="trial", dynamic_ncols=True)
+
+
+def _execute(todo: list[dict], workers: int, scheduler: str | None, client) -> Iterable[dict]:
+    if not todo:
+        return
+    if client is not None or scheduler:
+        yield from _execute_dask(todo, scheduler, client)
+    elif workers <= 1:
+        for f in todo:
+            yield _run_trial_in_worker(f)
+    else:
+        import concurrent.futures as cf
+        import multiprocessing
+
+        ctx = multiprocessing.get_context("spawn")  # CasADi and BLAS state are not fork-safe
+        with cf.ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
+            futures = [pool.submit(_run_trial_in_worker, f) for f in todo]
+            for fut in cf.as_completed(futures):
+                yield fut.result()
+
+
+def _execute_dask(todo, scheduler, client):
+    try:
+        from dask.distributed import Client, as_completed
+    except ImportError:
+        raise InputError("--scheduler needs dask.distributed; pip install 'poecal[dask]'") from None
+    own = client is None
+    if own:
+        try:
+            client = Client(scheduler, timeout="10s")
+        except (OSError, TimeoutError) as e:
+            raise InputError(f"cannot reach the Dask scheduler {scheduler!r} ({e}); check the address") from None
+    try:
+        futures = client.map(_run_trial_in_worker, todo, pure=False)
+        for fut in as_completed(futures):
+            yield fut.result()
+    finally:
+        if own:
+            client.close()
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# reading and summarising
+
+
+def read(out: str | os.PathLike) -> pd.DataFrame:
+    out = Path(out)
+    parts = sorted(out.glob("trial-*.parquet"))
+    if not parts:
+        raise InputError(f"{out}: no trial results; run 'poecal study run STUDY.toml --out {out}' first")
+    return pd.concat([pd.read_parquet(p) for p in parts], ignore_index=True)
+
+
+METRICS = ("heldout_err_pos_mm_calibrated", "heldout_err_pos_mm_nominal", "heldout_pred_std_pos_mm",
+           "heldout_within_2std", "random_err_pos_mm_calibrated", "random_err_pos_mm_nominal", "rank",
+           "condition_number", "iterations", "solve_time_s")
+
+
+def varying_factors(df: pd.DataFrame) -> list[str]:
+    return [f for f in DEFAULTS if f in df.columns and df[f].astype(str).nunique() > 1]
+
+
+def summarize(out: str | os.PathLike, plot: bool = True) -> pd.DataFrame:
+    """Median and interquartile range of the metrics per combination of the varying factors; writes
+    ``_summary/summary.csv`` and PNG plots ``_summary/effect_<factor>.png`` into the results folder."""
+    out = Path(out)
+    df = read(out)
+    dest = out / "_summary"
+    ok = df[df.status != "failed"]
+    factors = varying_factors(df) or ["robot"]
+    metrics = [m for m in METRICS if m in ok.columns]
+    g = ok.groupby(factors, dropna=False)[metrics]
+    med = g.median().add_suffix("_median")
+    q1, q3 = g.quantile(0.25), g.quantile(0.75)
+    iqr = (q3 - q1).add_suffix("_iqr")
+    table = pd.concat([g.size().rename("trials"), med, iqr], axis=1).reset_index()
+    failed = df.groupby(factors, dropna=False).apply(lambda x: int((x.status == "failed").sum()),
+                                                     include_groups=False).rename("failed").reset_index()
+    table = table.merge(failed, on=factors, how="right") if len(table) else failed
+    files.write_text(dest / "summary.csv", table.to_csv(index=False))
+    if plot and len(ok):
+        _plots(ok, factors, dest, out.name)
+    return table
+
+
+def _plots(df: pd.DataFrame, factors: list[str], out: Path, name: str) -> None:
+    from .report import _plt, _save
+
+    plt = _plt()
+    for f in factors:
+        levels = sorted(df[f].unique(), key=lambda v: (isinstance(v, str), v))
+        x = np.arange(len(levels))
+        fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
+        ax = axes[0]
+        for col, label, color in (("heldout_err_pos_mm_nominal", "nominal", "#7f7f7f"),
+                                  ("heldout_err_pos_mm_calibrated", "calibrated", "#2ca02c")):
+            med = [df[df[f] == lv][col].median() for lv in levels]
+            lo = [df[df[f] == lv][col].quantile(0.25) for lv in levels]
+            hi = [df[df[f] == lv][col].quantile(0.75) for lv in levels]
+            ax.plot(x, med, "o-", color=color, label=f"{label} (median, IQR)")
+            ax.fill_between(x, lo, hi, color=color, alpha=0.2)
+        pred = [df[df[f] == lv].heldout_pred_std_pos_mm.median() for lv in levels]
+        ax.plot(x, pred, "--", color="#1f77b4", label="predicted std of the calibrated prediction")
+        ax.set_xticks(x, [str(v) for v in levels])
+        ax.set_xlabel(f)
+        ax.set_ylabel("held-out relative position error [mm]")
+        ax.legend(fontsize=7)
+        ax = axes[1]
+        ranks = [df[df[f] == lv]["rank"].median() for lv in levels]
+        ax.bar(x, ranks, color="#2ca02c", label="identified")
+        ax.bar(x, [df[df[f] == lv].structural_rank.median() - r for lv, r in zip(levels, ranks)], bottom=ranks,
+               color="#ff7f0e", label="weakly excited")
+        ax.set_xticks(x, [str(v) for v in levels])
+        ax.set_xlabel(f)
+        ax.set_ylabel("directions (median)")
+        ax.legend(fontsize=7)
+        fig.suptitle(f"{name}: effect of {f}")
+        fig.tight_layout()
+        _save(fig, out / f"effect_{f}.png")
+        plt.close(fig)
+
+
+def format_table(table: pd.DataFrame, columns: Iterable[str] | None = None) -> str:
+    cols = list(columns) if columns else [c for c in table.columns if not c.endswith("_iqr")]
+    return table[cols].to_string(index=False, float_format=lambda v: f"{v:.4g}")
+
