@@ -124,11 +124,27 @@ def cmd_study_summarize(args) -> int:
     from . import study
 
     table = study.summarize(args.dir, plot=not args.no_plots)
-    cols = [c for c in table.columns if c.endswith("_median") or c in ("trials", "failed")]
-    factors = [c for c in table.columns if c not in cols and not c.endswith("_iqr")]
-    show = factors + ["trials", "failed"] + [c for c in cols if c.endswith("_median")][:6]
-    print(study.format_table(table, show))
+    wanted = ["heldout_err_pos_mm_calibrated", "heldout_err_pos_mm_nominal", "heldout_pred_std_pos_mm",
+              "random_err_pos_mm_calibrated", "random_err_pos_mm_nominal", "rank", "condition_number",
+              "solve_time_s"]
+    factors = [c for c in table.columns if not c.endswith(("_median", "_iqr")) and c not in ("trials", "failed")]
+    show = factors + ["trials", "failed"] + [f"{m}_median" for m in wanted if f"{m}_median" in table.columns]
+    renamed = table[show].rename(columns=lambda c: c.replace("_median", "").replace("_err_pos_mm", "_mm")
+                                 .replace("_calibrated", "_cal").replace("_nominal", "_nom")
+                                 .replace("heldout_pred_std_pos_mm", "heldout_pred_std_mm"))
+    print(study.format_table(renamed))
+    print("(medians over the trials; interquartile ranges and more columns in the CSV)")
     print(f"wrote {args.dir}/_summary/summary.csv" + ("" if args.no_plots else " and effect_*.png"))
+    return 0
+
+
+def cmd_codegen(args) -> int:
+    from . import codegen
+
+    model = codegen.load_result(args.result)
+    written = codegen.generate(model, args.out, prefix=args.prefix)
+    print(f"wrote {len(written)} files to {args.out}: " + ", ".join(p.name for p in written))
+    print(f"build: make -C {args.out} && {args.out}/example")
     return 0
 
 
@@ -218,6 +234,12 @@ def build_parser() -> argparse.ArgumentParser:
     ss.add_argument("dir")
     ss.add_argument("--no-plots", action="store_true")
     ss.set_defaults(func=cmd_study_summarize)
+
+    g = sub.add_parser("codegen", help="generate C code of a calibration result (forward kinematics, residual)")
+    g.add_argument("--result", required=True, help="folder written by poecal calibrate or poecal demo")
+    g.add_argument("--out", required=True, help="folder for the C sources")
+    g.add_argument("--prefix", default="poecal", help="prefix of the C symbols (sanitised)")
+    g.set_defaults(func=cmd_codegen)
 
     k = sub.add_parser("calibrate", help="calibrate legs and camera mount from joint and camera logs")
     k.add_argument("--urdf", required=True)

@@ -1,0 +1,239 @@
+"""Generated C for deployment: the calibrated forward kinematics and the per-pair residual with its Jacobian.
+
+CasADi's code generator writes the numerical kernels (``<prefix>_model.c/.h``); poecal adds a documented
+header with plain C signatures (``<prefix>_robot.h``), their implementation, a Makefile and an example
+program. Nothing from the URDF becomes a C identifier: function names come from the chain names
+(``left``, ``right``) and the sanitised ``prefix``; joint and parameter names appear only as escaped string
+literals.
+"""
+
+from __future__ import annotations
+
+import json
+import keyword
+import os
+import re
+from pathlib import Path
+
+import casadi as cs
+
+from . import files, residual, urdf
+from .chain import Chain, Model
+from .errors import InputError
+
+C_KEYWORDS = {
+    "auto", "break", "case", "char", "const", "continue", "default", "do", "double", "else", "enum", "extern",
+    "float", "for", "goto", "if", "inline", "int", "long", "register", "restrict", "return", "short", "signed",
+    "sizeof", "static", "struct", "switch", "typedef", "union", "unsigned", "void", "volatile", "while",
+    "_Bool", "_Complex", "_Imaginary", "main", "casadi",
+}
+
+
+def c_identifier(name: str, fallback: str = "poecal") -> str:
+    """A valid, lower-case C identifier from any text (letters, digits, single underscores).
+
+    >>> c_identifier('my robot"; system("x"); //')
+    'my_robot_system_x'
+    >>> c_identifier("2leg")
+    'c_2leg'
+    """
+    s = re.sub(r"[^0-9A-Za-z]+", "_", name).strip("_").lower()
+    s = re.sub(r"_+", "_", s)[:48].rstrip("_")
+    if not s:
+        s = fallback
+    if s[0].isdigit():
+        s = "c_" + s
+    if s in C_KEYWORDS or keyword.iskeyword(s):
+        s = s + "_"
+    return s
+
+
+def c_string(text: str) -> str:
+    """A C string literal of any text: printable ASCII kept, everything else escaped (octal), so a hostile
+    name cannot end the literal or inject code.
+
+    >>> c_string('a"b\\\\c*/')
+    '"a\\\\"b\\\\\\\\c*\\\\057"'
+    """
+    out = []
+    for ch in text.encode("utf-8"):
+        c = chr(ch)
+        if c == '"' or c == "\\":
+            out.append("\\" + c)
+        elif c == "/" or c == "?" or not (32 <= ch < 127):  # '/' breaks '*/' in comments, '?' trigraphs
+            out.append(f"\\{ch:03o}")
+        else:
+            out.append(c)
+    return '"' + "".join(out) + '"'
+
+
+def _fk_function(chain: Chain, name: str) -> cs.Function:
+    q = cs.SX.sym("q", chain.n_joints)
+    T = chain.fk_sym(q, cs.DM(chain.nominal))
+    # vec of T^T is row-major T; densify: generated code writes only the nonzeros of a sparse output
+    return cs.Function(name, [q], [cs.densify(cs.vec(T.T))], ["q"], ["T"])
+
+
+def _residual_function(chain: Chain, name: str) -> cs.Function:
+    n, P = chain.n_joints, chain.n_params
+    qa, qb, p = cs.SX.sym("q_a", n), cs.SX.sym("q_b", n), cs.SX.sym("p", P)
+    dg_rm = cs.SX.sym("dg", 16)
+    dg = cs.reshape(dg_rm, 4, 4).T  # row-major input
+    r = residual.relative_residual(chain, qa, qb, dg, p)
+    J = cs.jacobian(r, p)
+    return cs.Function(name, [qa, qb, dg_rm, p], [cs.densify(r), cs.densify(cs.vec(J.T))],
+                       ["q_a", "q_b", "dg", "p"], ["r", "J"])
+
+
+def load_result(result_dir: str | os.PathLike) -> Model:
+    """The calibrated model of a ``poecal calibrate`` result folder (its calibrated.urdf and summary.json)."""
+    d = Path(result_dir)
+    summ, cal = d / "summary.json", d / "calibrated.urdf"
+    for f in (summ, cal):
+        if not f.exists():
+            raise InputError(f"{d}: not a calibration result (no {f.name}); run poecal calibrate first")
+    inputs = json.loads(summ.read_text()).get("inputs")
+    if not inputs:
+        raise InputError(f"{summ}: has no 'inputs' section; rerun poecal calibrate with this version")
+    robot = urdf.load(cal)
+    ends = {"left": (inputs["left_foot"], inputs["camera"]), "right": (inputs["right_foot"], inputs["camera"])}
+    return urdf.build_model(robot, ends, inputs.get("freeze") or {})
+
+
+def generate(model: Model, out: str | os.PathLike, prefix: str = "poecal") -> list[Path]:
+    """Write the C sources for ``model`` (its nominal = the calibrated parameters) into ``out``."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    pre = c_identifier(prefix)
+    funcs = []
+    for cname, chain in model.chains.items():
+        cid = c_identifier(cname)
+        funcs.append(("fk", cid, chain, _fk_function(chain, f"{pre}_fk_{cid}_kernel")))
+        funcs.append(("residual", cid, chain, _residual_function(chain, f"{pre}_residual_{cid}_kernel")))
+    model_c = f"{pre}_model.c"
+    cg = cs.CodeGenerator(model_c, {"with_header": True, "casadi_real": "double", "casadi_int": "long long int"})
+    for *_, f in funcs:
+        cg.add(f)
+    tmp_dir = out / f".{pre}_gen"
+    tmp_dir.mkdir(exist_ok=True)
+    cg.generate(str(tmp_dir) + os.sep)
+    written = []
+    for name in (model_c, f"{pre}_model.h"):
+        files.write_text(out / name, (tmp_dir / name).read_text())
+        (tmp_dir / name).unlink()
+        written.append(out / name)
+    tmp_dir.rmdir()
+    header, source = _wrapper(model, funcs, pre)
+    for name, text in ((f"{pre}_robot.h", header), (f"{pre}_robot.c", source),
+                       ("example.c", _example(model, funcs, pre)), ("Makefile", _makefile(pre))):
+        files.write_text(out / name, text)
+        written.append(out / name)
+    return written
+
+
+def _wrapper(model: Model, funcs, pre: str) -> tuple[str, str]:
+    P = model.n_params
+    up = pre.upper()
+    names = ",\n    ".join(c_string(n) for n in model.param_names)
+    values = ",\n    ".join(", ".join(repr(float(v)) for v in model.nominal[i:i + 6]) for i in range(0, P, 6))
+    h = [f"/* {pre}_robot.h: calibrated kinematics generated by poecal. Do not edit; regenerate with",
+         " *   poecal codegen --result RESULT_DIR --out OUT_DIR",
+         " *",
+         " * Conventions: metres and radians; 4x4 poses row-major (T[4*i + j] = row i, column j); twists and",
+         " * residuals ordered (omega, v); joint values as in the URDF, in the order of <CHAIN>_JOINT_NAMES.",
+         " * Build: make (or: cc -O2 -std=c99 -c " + f"{pre}_robot.c {pre}_model.c" + ").",
+         " * All functions return 0 on success. They are reentrant (work arrays on the stack). */",
+         f"#ifndef {up}_ROBOT_H", f"#define {up}_ROBOT_H", "", "#ifdef __cplusplus", 'extern "C" {', "#endif", "",
+         f"#define {up}_N_PARAMS {P}", "",
+         "/* Parameter names (URDF joint and component) and the calibrated values, in the vector order that the",
+         " * residual functions take. */",
+         f"extern const char* const {pre}_param_names[{up}_N_PARAMS];",
+         f"extern const double {pre}_params_calibrated[{up}_N_PARAMS];", ""]
+    c = [f'#include "{pre}_robot.h"', f'#include "{pre}_model.h"', "",
+         f"const char* const {pre}_param_names[{up}_N_PARAMS] = {{\n    {names}\n}};", "",
+         f"const double {pre}_params_calibrated[{up}_N_PARAMS] = {{\n    {values}\n}};", ""]
+    for kind, cid, chain, f in funcs:
+        n = chain.n_joints
+        CID = cid.upper()
+        if kind == "fk":
+            jn = ", ".join(c_string(j) for j in chain.joint_names)
+            h += [f"#define {up}_{CID}_N_JOINTS {n}",
+                  f"extern const char* const {pre}_{cid}_joint_names[{up}_{CID}_N_JOINTS];",
+                  f"/* Pose of the camera link in the {cid} sole frame: T = g(q), 16 values row-major. */",
+                  f"int {pre}_fk_{cid}(const double q[{up}_{CID}_N_JOINTS], double T[16]);", ""]
+            c += [f"const char* const {pre}_{cid}_joint_names[{up}_{CID}_N_JOINTS] = {{{jn}}};", "",
+                  f"int {pre}_fk_{cid}(const double q[{up}_{CID}_N_JOINTS], double T[16]) {{",
+                  *_call(f, ["q"], ["T"]), "}", ""]
+        else:
+            h += [f"/* Relative-pose residual r = log(dg dg_n^-1) of one pair (paper eq. 23) with dg_n = g(q_a)^-1",
+                  " * g(q_b) predicted by parameters p, and its Jacobian J = dr/dp, 6 x N_PARAMS row-major",
+                  " * (J[N_PARAMS*i + k]). dg: the measured camera increment T_a^-1 T_b, row-major. */",
+                  f"int {pre}_residual_{cid}(const double q_a[{up}_{CID}_N_JOINTS], const double q_b[{up}_{CID}_N_JOINTS],",
+                  f"    const double dg[16], const double p[{up}_N_PARAMS], double r[6], double J[6 * {up}_N_PARAMS]);",
+                  ""]
+            c += [f"int {pre}_residual_{cid}(const double q_a[{up}_{CID}_N_JOINTS], const double q_b[{up}_{CID}_N_JOINTS],",
+                  f"    const double dg[16], const double p[{up}_N_PARAMS], double r[6], double J[6 * {up}_N_PARAMS]) {{",
+                  *_call(f, ["q_a", "q_b", "dg", "p"], ["r", "J"]), "}", ""]
+    h += ["#ifdef __cplusplus", "}", "#endif", f"#endif /* {up}_ROBOT_H */", ""]
+    return "\n".join(h), "\n".join(c)
+
+
+def _call(f: cs.Function, ins: list[str], outs: list[str]) -> list[str]:
+    name = f.name()
+    sz_iw, sz_w = max(int(f.sz_iw()), 1), max(int(f.sz_w()), 1)
+    return [f"    const double* arg[{max(f.sz_arg(), 1)}] = {{{', '.join(ins)}}};",
+            f"    double* res[{max(f.sz_res(), 1)}] = {{{', '.join(outs)}}};",
+            f"    long long int iw[{sz_iw}];",
+            f"    double w[{sz_w}];",
+            f"    return {name}(arg, res, iw, w, 0);"]
+
+
+def _example(model: Model, funcs, pre: str) -> str:
+    up = pre.upper()
+    chains = [(cid, chain) for kind, cid, chain, _ in funcs if kind == "fk"]
+    lines = ["/* Minimal use of the generated kinematics. Usage:",
+             " *   ./example                 poses of the camera at all-zero joints, and a zero residual",
+             " *   ./example - < configs.txt one line per configuration, CHAIN q1 ... qn; prints CHAIN and T (16 values) */",
+             "#include <stdio.h>", "#include <string.h>", f'#include "{pre}_robot.h"', "",
+             "static void print_pose(const char* chain, const double T[16]) {",
+             '    printf("%s", chain);',
+             '    for (int i = 0; i < 16; ++i) printf(" %.17g", T[i]);',
+             '    printf("\\n");', "}", "",
+             "int main(int argc, char** argv) {",
+             "    double T[16];",
+             "    if (argc > 1 && strcmp(argv[1], \"-\") != 0) { fprintf(stderr, \"usage: example [- < configs.txt]\\n\"); return 2; }"]
+    lines += ["    char chain[32];", "    if (argc > 1) {"]
+    lines += ['        while (scanf("%31s", chain) == 1) {']
+    for cid, chain in chains:
+        CID = cid.upper()
+        lines += [f'            if (strcmp(chain, "{cid}") == 0) {{',
+                  f"                double q[{up}_{CID}_N_JOINTS];",
+                  f"                for (int i = 0; i < {up}_{CID}_N_JOINTS; ++i) if (scanf(\"%lf\", &q[i]) != 1) return 1;",
+                  f"                if ({pre}_fk_{cid}(q, T)) return 1;",
+                  f'                print_pose("{cid}", T);',
+                  "                continue;", "            }"]
+    lines += ['            fprintf(stderr, "unknown chain %s\\n", chain);', "            return 1;", "        }",
+              "        return 0;", "    }"]
+    for cid, chain in chains:
+        CID = cid.upper()
+        lines += ["    {",
+                  f"        double q[{up}_{CID}_N_JOINTS] = {{0}};",
+                  f"        double r[6], J[6 * {up}_N_PARAMS];",
+                  "        double I[16] = {1,0,0,0, 0,1,0,0, 0,0,1,0, 0,0,0,1};",
+                  f"        if ({pre}_fk_{cid}(q, T)) return 1;",
+                  f'        print_pose("{cid}", T);',
+                  f"        if ({pre}_residual_{cid}(q, q, I, {pre}_params_calibrated, r, J)) return 1;",
+                  f'        printf("{cid} residual of a still pair: %g %g %g %g %g %g\\n", r[0], r[1], r[2], r[3], r[4], r[5]);',
+                  "    }"]
+    lines += ["    return 0;", "}", ""]
+    return "\n".join(lines)
+
+
+def _makefile(pre: str) -> str:
+    return (f"# Build the generated kinematics: make; run: ./example\n"
+            f"CC ?= cc\nCFLAGS ?= -O2 -std=c99\n\n"
+            f"all: lib{pre}_robot.a example\n\n"
+            f"lib{pre}_robot.a: {pre}_robot.o {pre}_model.o\n\tar rcs $@ $^\n\n"
+            f"%.o: %.c\n\t$(CC) $(CFLAGS) -c $< -o $@\n\n"
+            f"example: example.c lib{pre}_robot.a\n\t$(CC) $(CFLAGS) -o $@ example.c lib{pre}_robot.a -lm\n\n"
+            f"clean:\n\trm -f *.o lib{pre}_robot.a example\n\n.PHONY: all clean\n")

@@ -1,0 +1,177 @@
+"""Generated C: compiled with the system compiler, run, and compared with Python; golden files; hostile names."""
+
+import shutil
+import subprocess
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from poecal import codegen, lie, residual, urdf
+
+REPO = Path(__file__).resolve().parent.parent
+DYROS = REPO / "datasets" / "dyros_jet"
+GOLDEN = Path(__file__).resolve().parent / "golden"
+CC = shutil.which("cc") or shutil.which("gcc")
+pytestmark = pytest.mark.skipif(CC is None, reason="no C compiler")  # the python machine ships gcc
+
+HARNESS = r"""
+#include <stdio.h>
+#include <string.h>
+#include "poecal_robot.h"
+/* reads: CHAIN qa(n) qb(n) dg(16) p(P); prints r (6) and J (6 x P) */
+int main(void) {
+    char chain[16];
+    double qa[16], qb[16], dg[16], p[POECAL_N_PARAMS], r[6], J[6 * POECAL_N_PARAMS];
+    while (scanf("%15s", chain) == 1) {
+        int n = strcmp(chain, "left") == 0 ? POECAL_LEFT_N_JOINTS : POECAL_RIGHT_N_JOINTS;
+        for (int i = 0; i < n; ++i) if (scanf("%lf", &qa[i]) != 1) return 1;
+        for (int i = 0; i < n; ++i) if (scanf("%lf", &qb[i]) != 1) return 1;
+        for (int i = 0; i < 16; ++i) if (scanf("%lf", &dg[i]) != 1) return 1;
+        for (int i = 0; i < POECAL_N_PARAMS; ++i) if (scanf("%lf", &p[i]) != 1) return 1;
+        int rc = strcmp(chain, "left") == 0 ? poecal_residual_left(qa, qb, dg, p, r, J)
+                                            : poecal_residual_right(qa, qb, dg, p, r, J);
+        if (rc) return 1;
+        for (int i = 0; i < 6; ++i) printf("%.17g ", r[i]);
+        for (int i = 0; i < 6 * POECAL_N_PARAMS; ++i) printf("%.17g ", J[i]);
+        printf("\n");
+    }
+    for (int i = 0; i < POECAL_N_PARAMS; ++i) fprintf(stderr, "%s\n", poecal_param_names[i]);
+    return 0;
+}
+"""
+
+
+def dyros_model(path=DYROS / "nominal.urdf"):
+    return urdf.build_model(urdf.load(path), {"left": ("L_Sole", "Camera"), "right": ("R_Sole", "Camera")})
+
+
+def build(src: Path, harness: bool = True) -> Path:
+    objs = []
+    for name in ("poecal_model.c", "poecal_robot.c"):
+        obj = src / (name[:-2] + ".o")
+        subprocess.run([CC, "-O1", "-std=c99", "-c", str(src / name), "-o", str(obj)], check=True)
+        objs.append(str(obj))
+    subprocess.run([CC, "-O1", "-std=c99", "-o", str(src / "example"), str(src / "example.c"), *objs, "-lm"],
+                   check=True)
+    if harness:
+        (src / "harness.c").write_text(HARNESS)
+        subprocess.run([CC, "-O1", "-std=c99", "-o", str(src / "harness"), str(src / "harness.c"), *objs, "-lm"],
+                       check=True)
+    return src
+
+
+@pytest.fixture(scope="module")
+def calibrated(tmp_path_factory):
+    """A model with non-nominal parameters, as a calibration would give."""
+    model = dyros_model()
+    rng = np.random.default_rng(3)
+    p = model.nominal + rng.uniform(-0.01, 0.01, model.n_params)
+    return model.with_nominal(p)
+
+
+@pytest.fixture(scope="module")
+def compiled(tmp_path_factory, calibrated):
+    out = tmp_path_factory.mktemp("c")
+    codegen.generate(calibrated, out)
+    return build(out)
+
+
+def test_example_program_matches_python_fk(compiled, calibrated):
+    rng = np.random.default_rng(0)
+    lines, expected = [], []
+    for chain_name, chain in calibrated.chains.items():
+        lim = urdf.joint_limits(calibrated.source.robot, chain.joint_names)
+        qs = rng.uniform(lim[:, 0], lim[:, 1], (20, chain.n_joints))
+        for q in qs:
+            lines.append(chain_name + " " + " ".join(repr(float(v)) for v in q))
+        expected.append(chain.fk(qs))
+    r = subprocess.run([str(compiled / "example"), "-"], input="\n".join(lines) + "\n", capture_output=True,
+                       text=True, check=True)
+    got = np.array([[float(v) for v in line.split()[1:]] for line in r.stdout.splitlines()]).reshape(-1, 4, 4)
+    np.testing.assert_allclose(got, np.concatenate(expected), atol=1e-12, rtol=0)
+    default = subprocess.run([str(compiled / "example")], capture_output=True, text=True, check=True).stdout
+    assert "left residual of a still pair: 0 0 0 0 0 0" in default
+
+
+def test_residual_and_jacobian_match_python(compiled, calibrated):
+    rng = np.random.default_rng(1)
+    lines, expected = [], []
+    actual = calibrated.nominal + rng.uniform(-0.005, 0.005, calibrated.n_params)
+    for chain_name, chain in calibrated.chains.items():
+        qa = rng.uniform(-0.5, 0.5, (10, chain.n_joints))
+        qb = qa + rng.uniform(-0.05, 0.05, qa.shape)
+        dg = chain.relative_pose(qa, qb, actual)
+        r, J = residual.relative_residuals(chain, qa, qb, dg, calibrated.nominal)
+        for k in range(len(qa)):
+            vals = [*qa[k], *qb[k], *dg[k].reshape(-1), *calibrated.nominal]  # dg row-major
+            lines.append(chain_name + " " + " ".join(repr(float(v)) for v in vals))
+            expected.append(np.r_[r[k], J[k].reshape(-1)])  # J row-major
+    out = subprocess.run([str(compiled / "harness")], input="\n".join(lines) + "\n", capture_output=True,
+                         text=True, check=True)
+    got = np.array([[float(v) for v in line.split()] for line in out.stdout.splitlines()])
+    np.testing.assert_allclose(got, np.array(expected), atol=1e-12, rtol=0)
+    assert out.stderr.splitlines() == list(calibrated.param_names)
+
+
+def test_golden_files(tmp_path):
+    """poecal's own generated files for the shipped DYROS-JET model, byte for byte; regenerate on purpose
+    with: python -c "from tests.test_codegen import regenerate_golden; regenerate_golden()"."""
+    codegen.generate(dyros_model(), tmp_path)
+    for name in ("poecal_robot.h", "poecal_robot.c", "example.c", "Makefile"):
+        assert (tmp_path / name).read_text() == (GOLDEN / name).read_text(), f"{name} changed"
+    # CasADi's kernel file is deterministic for a given CasADi version
+    again = tmp_path / "again"
+    codegen.generate(dyros_model(), again)
+    assert (again / "poecal_model.c").read_text() == (tmp_path / "poecal_model.c").read_text()
+    assert "poecal_fk_left_kernel" in (tmp_path / "poecal_model.h").read_text()
+
+
+def regenerate_golden():
+    codegen.generate(dyros_model(), GOLDEN)
+    for name in ("poecal_model.c", "poecal_model.h"):
+        (GOLDEN / name).unlink()
+
+
+def test_hostile_names_compile_and_stay_strings(tmp_path):
+    evil = 'J1"; } int x = system("rm -rf /"); /* ??= */ const char* y = {"'
+    text = (DYROS / "nominal.urdf").read_text().replace('"L_KneePitch"', '"' + evil.replace('"', "&quot;") + '"')
+    (tmp_path / "evil.urdf").write_text(text)
+    model = dyros_model(tmp_path / "evil.urdf")
+    assert f"{evil}.wx" in model.param_names
+    out = tmp_path / "c"
+    codegen.generate(model, out, prefix='robot"; evil')
+    assert not (out / "poecal_model.c").exists() and (out / "robot_evil_robot.h").exists()
+    import re
+
+    for name in ("robot_evil_robot.c", "robot_evil_robot.h", "example.c"):
+        code = re.sub(r'"(\\.|[^"\\])*"', '""', (out / name).read_text())  # drop string literals
+        code = re.sub(r"/\*.*?\*/", "", code, flags=re.S)  # and comments
+        assert "system" not in code and "rm -rf" not in code
+    objs = []
+    for name in ("robot_evil_model.c", "robot_evil_robot.c"):
+        subprocess.run([CC, "-O0", "-std=c99", "-Wall", "-Werror=implicit-function-declaration", "-c",
+                        str(out / name), "-o", str(out / (name + ".o"))], check=True, capture_output=True)
+        objs.append(str(out / (name + ".o")))
+    prog = out / "names.c"
+    prog.write_text('#include <stdio.h>\n#include "robot_evil_robot.h"\nint main(void) {\n'
+                    '  for (int i = 0; i < ROBOT_EVIL_N_PARAMS; ++i) printf("%s\\n", robot_evil_param_names[i]);\n'
+                    '  return 0;\n}\n')
+    subprocess.run([CC, "-O0", "-std=c99", "-o", str(out / "names"), str(prog), *objs, "-lm"], check=True)
+    names = subprocess.run([str(out / "names")], capture_output=True, text=True, check=True).stdout.splitlines()
+    assert names == list(model.param_names)
+
+
+def test_codegen_command(tmp_path):
+    r = subprocess.run(["python", "-m", "poecal.cli", "codegen", "--result", str(tmp_path), "--out",
+                        str(tmp_path / "c")], capture_output=True, text=True)
+    assert r.returncode == 2 and "not a calibration result" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_identifiers():
+    assert codegen.c_identifier("int") == "int_"
+    assert codegen.c_identifier("") == "poecal"
+    assert codegen.c_identifier("Left Leg/2") == "left_leg_2"
+    lit = codegen.c_string('x"*/\\n\u00e9')
+    assert lit.startswith('"') and lit.endswith('"') and '*/' not in lit and "\u00e9" not in lit
+    np.testing.assert_allclose(lie.exp(np.zeros(6)), np.eye(4))
