@@ -1,5 +1,6 @@
 """Wall time of the full calibration of the paper's 15 s DYROS-JET walk (both legs), per solver, against
-scipy.optimize.least_squares with finite-difference Jacobians on the same residuals, in one run.
+scipy.optimize.least_squares with finite-difference Jacobians on the same residuals, in one run. The
+solvers use the compiled kernel (poecal.compiled, built and cached before timing).
 
 Run by hand: ``python benchmarks/calibration.py``. Prints a table; asserts nothing.
 """
@@ -17,7 +18,7 @@ from pathlib import Path  # noqa: E402
 import numpy as np  # noqa: E402
 import scipy.optimize  # noqa: E402
 
-from poecal import data, evaluate, pairs, residual, solve  # noqa: E402
+from poecal import compiled, data, evaluate, pairs, residual, solve  # noqa: E402
 from poecal import simulate as S  # noqa: E402
 
 REPO = Path(__file__).resolve().parent.parent
@@ -102,6 +103,20 @@ def main():
     rows.append(("scipy least_squares, FD", dt_fd, 0.5 * float(fd.fun @ fd.fun), fd.nfev, held_out_mm(robot, fd.x),
                  random_mm(robot, fd.x, sim.actual)))
 
+    # the same, with poecal's compiled kernel as the residual (a far faster residual than most toolboxes have)
+    def fun_compiled(p):
+        rs = []
+        for f, (qa, qb, dg) in obs.pairs.items():
+            E, _ = compiled.factor_function(model.chains[f])(p)
+            rs.append(compiled.evaluate_kernel(model.chains[f], qa, qb, dg, np.asarray(E))[0] * w)
+        return np.concatenate(rs).ravel()
+
+    dt_fdc, fdc = best_of(lambda: scipy.optimize.least_squares(fun_compiled, model.nominal.copy(), jac="2-point",
+                                                               method="trf", x_scale="jac", xtol=1e-12,
+                                                               ftol=1e-12, gtol=1e-12), repeat=1)
+    rows.append(("scipy FD, compiled residual", dt_fdc, 0.5 * float(fdc.fun @ fdc.fun), fdc.nfev,
+                 held_out_mm(robot, fdc.x), random_mm(robot, fdc.x, sim.actual)))
+
     # per-pair residual + 6x90 Jacobian through Function.map
     qa, qb, dg = obs.pairs["left"]
     chain = model.chains["left"]
@@ -113,7 +128,8 @@ def main():
     per_pair_us = (time.perf_counter() - t) / (reps * qa.shape[0]) * 1e6
 
     print(f"one-time build (first calibration of this robot): gn {build_gn:.2f} s, ipopt {build_ipopt:.2f} s")
-    print(f"residual + Jacobian per pair (SX virtual machine, Function.map): {per_pair_us:.1f} us")
+    print(f"residual + Jacobian per pair (SX virtual machine, Function.map): {per_pair_us:.1f} us; the compiled "
+          "kernel: see benchmarks/kernels.py")
     print()
     print(f"nominal model: held-out walk {held_out_mm(robot, model.nominal):.3f} mm, random configurations "
           f"{random_mm(robot, model.nominal, sim.actual):.1f} mm")

@@ -62,10 +62,11 @@ class Identifiability:
 
 
 def analyse(J_whitened: np.ndarray, names: Sequence[str], max_std: float = DEFAULT_MAX_STD,
-            length_m: float = DEFAULT_LENGTH_M, sigma_scale: float = 1.0) -> Identifiability:
+            length_m: float = DEFAULT_LENGTH_M, sigma_scale: float = 1.0, details: bool = True) -> Identifiability:
     """Identifiability of the parameters from the stacked whitened Jacobian (rows = whitened residuals).
 
-    ``sigma_scale`` multiplies the assumed measurement std (e.g. a reduced chi-square estimate).
+    ``sigma_scale`` multiplies the assumed measurement std (e.g. a reduced chi-square estimate);
+    ``details=False`` skips naming the null directions and the base parameters (a solver's inner loop).
 
     >>> J = np.array([[1.0, 1.0, 0.0], [2.0, 2.0, 0.0], [0.0, 0.0, 1e3]])
     >>> a = analyse(J, ["a.vx", "b.vx", "c.vx"], max_std=1e-2)
@@ -75,8 +76,11 @@ def analyse(J_whitened: np.ndarray, names: Sequence[str], max_std: float = DEFAU
     names = tuple(names)
     scale = parameter_scale(names, length_m)
     Js = J_whitened / scale[None, :]  # columns per metre-equivalent
-    _, s, Vt = np.linalg.svd(Js, full_matrices=True)
     P = len(names)
+    # U is never needed: for tall J, the SVD of its R factor has the same singular values and V (backward
+    # stable, and twice as fast); V is complete whenever there are at least P rows
+    tall = Js.shape[0] > 2 * P
+    _, s, Vt = np.linalg.svd(np.linalg.qr(Js, mode="r") if tall else Js, full_matrices=Js.shape[0] < P)
     s_full = np.zeros(P)
     s_full[: s.size] = s
     structural = int((s_full > STRUCTURAL_RTOL * s_full[0]).sum()) if s_full[0] > 0 else 0
@@ -91,10 +95,11 @@ def analyse(J_whitened: np.ndarray, names: Sequence[str], max_std: float = DEFAU
     # per-parameter identifiability: its (scaled) unit vector lies in the identified subspace
     proj = (V[:, :rank] ** 2).sum(1)
     identifiable = proj > 1 - 1e-6
-    null = _named_directions(V[:, rank:structural], names, scale, "weak") + \
-        _named_directions(V[:, structural:], names, scale, "structural")
-    base = ()
-    if rank:
+    null, base = [], ()
+    if details:
+        null = _named_directions(V[:, rank:structural], names, scale, "weak") + \
+            _named_directions(V[:, structural:], names, scale, "structural")
+    if rank and details:
         _, _, piv = scipy.linalg.qr(Js, mode="economic", pivoting=True)
         base = tuple(names[i] for i in sorted(piv[:rank]))
     return Identifiability(names, s_full, structural, rank, max_std, basis, scale, null, identifiable, base)

@@ -25,7 +25,7 @@ import casadi as cs
 import numpy as np
 import pandas as pd
 
-from . import evaluate, identify, residual
+from . import compiled, identify, lie, residual
 from .chain import Model
 from .errors import InputError, SolveError
 
@@ -48,6 +48,7 @@ class Settings:
     max_iterations: int = 50
     tolerance: float = 1e-12  # relative cost decrease and step size (metre-equivalent) to stop
     irls_iterations: int = 10
+    compiled: bool = True  # use the compiled per-pair kernel (poecal.compiled) when a C compiler exists
     adaptive_noise: bool = True  # re-estimate the noise scale from the residuals and re-choose the rank
     noise_rounds: int = 16
 
@@ -122,24 +123,35 @@ class _Problem:
             self.prior_w = None
         self.pair_w = np.ones(obs.total)
 
-    def residuals(self, p, jacobian=True):
+    def _raw(self, p, jacobian: bool):
+        """Unwhitened residuals (N, 6) of all pairs (chains in order) and, if asked, Jacobians (N, 6, P)."""
         rs, Js = [], []
         for name, (qa, qb, dg) in self.obs.pairs.items():
             if qa.shape[0] == 0:
                 continue
             chain = self.model.chains[name]
-            if jacobian:
+            if self.settings.compiled:
+                if jacobian:
+                    r, J = compiled.residuals(chain, qa, qb, dg, p)
+                else:  # the kernel's Jacobian is nearly free; the VM's residual alone is 20x slower
+                    E, _ = compiled.factor_function(chain)(p)
+                    r, _ = compiled.evaluate_kernel(chain, qa, qb, dg, np.asarray(E))
+            elif jacobian:
                 r, J = residual.relative_residuals(chain, qa, qb, dg, p)
-                Js.append(J * self.w[None, :, None])
             else:
                 r = residual.relative_residuals(chain, qa, qb, dg, p, jacobian=False)
-            rs.append(r * self.w[None, :])
-        r = np.concatenate(rs) * np.sqrt(self.pair_w)[:, None]
-        r_flat = r.reshape(-1)
+            rs.append(r)
+            if jacobian:
+                Js.append(J)
+        return np.concatenate(rs), (np.concatenate(Js) if jacobian else None)
+
+    def residuals(self, p, jacobian=True):
+        r, J = self._raw(p, jacobian)
+        sw = np.sqrt(self.pair_w)
+        r_flat = (r * self.w[None, :] * sw[:, None]).reshape(-1)
         J_flat = None
         if jacobian:
-            J = np.concatenate(Js) * np.sqrt(self.pair_w)[:, None, None]
-            J_flat = J.reshape(-1, self.P)
+            J_flat = (J * self.w[None, :, None] * sw[:, None, None]).reshape(-1, self.P)
         if self.prior_w is not None:
             r_flat = np.r_[r_flat, (p - self.nominal) * self.prior_w]
             if jacobian:
@@ -152,21 +164,17 @@ class _Problem:
 
     def pair_norms(self, p) -> np.ndarray:
         """Per-pair RMS whitened residual component (unweighted by the robust weights)."""
-        rs = []
-        for name, (qa, qb, dg) in self.obs.pairs.items():
-            if qa.shape[0]:
-                rs.append(residual.relative_residuals(self.model.chains[name], qa, qb, dg, p, jacobian=False)
-                          * self.w[None, :])
-        r = np.concatenate(rs)
-        return np.sqrt((r**2).mean(1))
+        r, _ = self._raw(p, jacobian=False)
+        return np.sqrt(((r * self.w[None, :]) ** 2).mean(1))
 
     def errors(self, p) -> tuple[float, float]:
-        pos, rot = [], []
-        for name, (qa, qb, dg) in self.obs.pairs.items():
-            e = evaluate.pair_errors(self.model.chains[name], qa, qb, dg, p)
-            pos.append(e[0])
-            rot.append(e[1])
-        pos, rot = np.concatenate(pos), np.concatenate(rot)
+        """Mean relative position (mm) and orientation (mrad) errors; from the residuals, since
+        ``dg_n = exp(-r) dg_a`` and the orientation error is ``|r_omega|``."""
+        r, _ = self._raw(p, jacobian=False)
+        dg = np.concatenate([v[2] for v in self.obs.pairs.values() if v[0].shape[0]])
+        dg_n = np.asarray(lie.exp(-r)).reshape(-1, 4, 4) @ dg
+        pos = np.linalg.norm(dg[:, :3, 3] - dg_n[:, :3, 3], axis=1) * 1e3
+        rot = np.linalg.norm(r[:, :3], axis=1) * 1e3
         return float(pos.mean()), float(rot.mean())
 
 
@@ -211,7 +219,7 @@ def _subspace_step(J, r, scale, B_s, sigma_rule: str, D: np.ndarray, lam: float 
 def _row_space(J, names, settings, noise):
     """The identified directions of J at the current iterate (orthonormal, scaled units): curvature can make a
     direction that is invisible at the nominal geometry visible near the solution, and the reverse."""
-    a = identify.analyse(J, names, settings.max_std, sigma_scale=noise)
+    a = identify.analyse(J, names, settings.max_std, sigma_scale=noise, details=False)
     return a.basis * a.scale[:, None]
 
 
@@ -450,7 +458,7 @@ def calibrate(model: Model, obs: Observations, settings: Settings = Settings(),
     status, iterations, ipopt_status = "converged", 0, None
     prior_rows = model.n_params if prob.prior_w is not None else 0
     for _ in range(settings.noise_rounds if settings.adaptive_noise else 1):
-        ident = identify.analyse(J, names, settings.max_std, sigma_scale=noise)
+        ident = identify.analyse(J, names, settings.max_std, sigma_scale=noise, details=False)
         if ident.rank == 0:
             measured = "" if last_rank is None else f" at the noise measured in the residuals ({noise:.3g} x assumed)"
             raise SolveError(f"rank 0: the {obs.total} pairs identify no parameter direction to "

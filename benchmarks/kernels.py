@@ -1,0 +1,132 @@
+"""Per-pair cost of each residual + Jacobian path, and one Gauss-Newton iteration from 150 to 150,000 pairs.
+
+Run by hand: ``python benchmarks/kernels.py``. Prints tables; asserts nothing. Single-threaded BLAS.
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import time  # noqa: E402
+
+import casadi as cs  # noqa: E402
+import numpy as np  # noqa: E402
+
+from poecal import compiled, datasets, residual, urdf  # noqa: E402
+
+
+def per_pair_us(fn, n, repeat=5):
+    fn()
+    t = time.perf_counter()
+    for _ in range(repeat):
+        fn()
+    return (time.perf_counter() - t) / repeat / n * 1e6
+
+
+def buffered(f: cs.Function, n: int, shared: list[int]):
+    fm = f.map(f"{f.name()}_b", "serial", n, shared, [])
+    return fm.buffer()
+
+
+def run_buffer(buf_run, args, outs):
+    buf, run = buf_run
+    for i, a in enumerate(args):
+        buf.set_arg(i, memoryview(a))
+    for i, o in enumerate(outs):
+        buf.set_res(i, memoryview(o))
+    run()
+
+
+def main():
+    model = urdf.build_model(urdf.load(datasets.path("dyros_jet", "nominal.urdf")),
+                             {"left": ("L_Sole", "Camera"), "right": ("R_Sole", "Camera")})
+    chain = model.chains["left"]
+    P, F6 = chain.n_params, 6 * len(compiled.factors(chain))
+    rng = np.random.default_rng(0)
+    n = 2000
+    qa = rng.uniform(-0.5, 0.5, (n, 6))
+    qb = qa + rng.uniform(-0.05, 0.05, (n, 6))
+    p = model.nominal + rng.uniform(-0.01, 0.01, P)
+    dg = chain.relative_pose(qa, qb, p)
+    dgc = np.ascontiguousarray(dg.transpose(0, 2, 1))
+    print(f"DYROS-JET left chain: {chain.n_joints} joints, {P} parameters, {F6 // 6} link factors; {n} pairs")
+
+    t = time.perf_counter()
+    ad_so = compiled._compile(residual.relative_function(chain), compiled.structure_key(chain, "ad"))
+    t_ad = time.perf_counter() - t
+    t = time.perf_counter()
+    hoisted_ad_so = compiled._compile(compiled.hoisted_kernel(chain, False), compiled.structure_key(chain, "had"))
+    t_had = time.perf_counter() - t
+    t = time.perf_counter()
+    compiled.kernel(chain)
+    t_h = time.perf_counter() - t
+    E, B = (np.asarray(x) for x in compiled.factor_function(chain)(p))
+    Ec = np.ascontiguousarray(E.T)
+
+    rows = []
+    rows.append(("CasADi VM, AD, Function.map (DM in/out)", per_pair_us(
+        lambda: residual.relative_residuals(chain, qa, qb, dg, p), n), "-"))
+    if ad_so is not None:
+        ext = cs.external("relative_residual", str(ad_so))
+        br = buffered(ext, n, [3])
+        r, J = np.empty((n, 6)), np.empty((n, P, 6))
+        rows.append(("generated C, AD, external + map", per_pair_us(
+            lambda: run_buffer(br, (qa, qb, dgc, p), (r, J)), n), f"{t_ad:.1f} s"))
+    if hoisted_ad_so is not None:
+        ext = cs.external("poecal_hoisted_ad", str(hoisted_ad_so))
+        br = buffered(ext, n, [3])
+        r, Jd = np.empty((n, 6)), np.empty((n, F6, 6))
+        rows.append(("generated C, hoisted, AD in delta", per_pair_us(
+            lambda: run_buffer(br, (qa, qb, dgc, Ec), (r, Jd)), n), f"{t_had:.1f} s"))
+    rows.append(("generated C, hoisted closed form (kernel)", per_pair_us(
+        lambda: compiled.evaluate_kernel(chain, qa, qb, dg, E), n), f"{t_h:.1f} s (cached)"))
+    rows.append(("  + J = J_delta B (BLAS), the full 6 x 90 J", per_pair_us(
+        lambda: compiled.residuals(chain, qa, qb, dg, p), n), ""))
+    vm = compiled.hoisted_kernel(chain)
+    bv = buffered(vm, n, [3])
+    r, Jd = np.empty((n, 6)), np.empty((n, F6, 6))
+    rows.append(("CasADi VM, hoisted closed form (no compiler)", per_pair_us(
+        lambda: run_buffer(bv, (qa, qb, dgc, Ec), (r, Jd)), n), "-"))
+    print()
+    print(f"{'residual + Jacobian per pair':48s} {'us/pair':>9s} {'build':>18s}")
+    for name, us, build in rows:
+        print(f"{name:48s} {us:9.2f} {build:>18s}")
+
+    # one Gauss-Newton iteration: kernel, normal equations through J_delta (never the 6N x 90 J), solve
+    w = residual.weights(1e-4, 2e-4)
+    print()
+    print(f"{'pairs':>8s} {'GN iteration [s]':>17s} {'per pair [us]':>14s}")
+    for m in (150, 1500, 15000, 150000):
+        idx = rng.integers(0, n, m)
+        qa_m, qb_m, dg_m = qa[idx], qb[idx], dg[idx]
+
+        def iteration():
+            r, Jd, Bm = compiled.residuals_and_delta(chain, qa_m, qb_m, dg_m, p)
+            rw = (r * w).reshape(-1)
+            Jw = Jd * np.tile(w, m)[:, None]
+            G = Jw.T @ Jw  # 6F x 6F
+            H = Bm.T @ G @ Bm
+            g = Bm.T @ (Jw.T @ rw)
+            ev = np.linalg.eigvalsh(H)
+            sigma = 0.01 * ev[ev > 1e-9 * ev[-1]].min()  # paper eq. 28
+            return np.linalg.lstsq(H + sigma * np.eye(P), -g, rcond=None)[0]
+
+        iteration()
+        t = time.perf_counter()
+        reps = 3 if m < 100000 else 1
+        for _ in range(reps):
+            iteration()
+        dt = (time.perf_counter() - t) / reps
+        print(f"{m:8d} {dt:17.4f} {dt / m * 1e6:14.2f}")
+    try:
+        import figaroh  # noqa: F401
+
+        print("\nFIGAROH is installed; its geometric calibration uses finite-difference Jacobians.")
+    except ImportError:
+        print("\nFIGAROH (PyPI figaroh) is not installed here; no comparison with it in this run.")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,96 @@
+"""The compiled fast path: the hoisted closed-form kernel against AD, the disk cache, the VM fallback."""
+
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from poecal import compiled, datasets, residual, urdf
+from poecal.chain import Chain
+
+pytestmark = pytest.mark.skipif(compiled.compiler() is None, reason="no C compiler")  # gcc ships here
+
+
+def dyros_model():
+    return urdf.build_model(urdf.load(datasets.path("dyros_jet", "nominal.urdf")),
+                            {"left": ("L_Sole", "Camera"), "right": ("R_Sole", "Camera")})
+
+
+def pairs(chain, n=50, seed=0):
+    rng = np.random.default_rng(seed)
+    qa = rng.uniform(-0.8, 0.8, (n, chain.n_joints))
+    qb = qa + rng.uniform(-0.1, 0.1, qa.shape)
+    p = chain.nominal + rng.uniform(-0.02, 0.02, chain.n_params)
+    dg = chain.relative_pose(qa, qb, chain.nominal + rng.uniform(-0.02, 0.02, chain.n_params))
+    return qa, qb, dg, p
+
+
+@pytest.mark.parametrize("which", ["left", "right", "paper"])
+def test_hoisted_kernel_equals_ad(which):
+    chain = datasets.paper_left_chain() if which == "paper" else dyros_model().chains[which]
+    qa, qb, dg, p = pairs(chain)
+    r0, J0 = residual.relative_residuals(chain, qa, qb, dg, p)
+    r1, J1 = compiled.residuals(chain, qa, qb, dg, p)
+    np.testing.assert_allclose(r1, r0, atol=1e-14)
+    np.testing.assert_allclose(J1, J0, atol=1e-12)
+    # at nominal (omega = 0 on most links) too: no NaN
+    r2, J2 = compiled.residuals(chain, qa, qb, dg, chain.nominal)
+    assert np.isfinite(J2).all()
+    np.testing.assert_allclose(J2, residual.relative_residuals(chain, qa, qb, dg, chain.nominal)[1], atol=1e-12)
+
+
+def test_closed_form_and_ad_kernels_agree():
+    import casadi as cs
+
+    chain = dyros_model().chains["left"]
+    qa, qb, dg, p = pairs(chain, n=5)
+    E, _ = compiled.factor_function(chain)(p)
+    a, b = compiled.hoisted_kernel(chain, True), compiled.hoisted_kernel(chain, False)
+    for k in range(5):
+        ra, Ja = a(qa[k], qb[k], dg[k], E)
+        rb, Jb = b(qa[k], qb[k], dg[k], E)
+        np.testing.assert_allclose(np.asarray(Ja), np.asarray(Jb), atol=1e-12)
+        np.testing.assert_allclose(np.asarray(ra), np.asarray(rb), atol=1e-15)
+    assert isinstance(a, cs.Function)
+
+
+def test_a_prismatic_chain():
+    chain = Chain.local_poe(["s", "r"], [[0, 0, 0, 0, 1, 0], [1, 0, 0, 0, 0, 0]],
+                            [[0.1, 0, 0, 0, 0, 0.2], [0, 0.2, 0, 0.1, 0, 0]], [0, 0, 0.3, 0.1, 0.2, 0.3], name="pr")
+    qa, qb, dg, p = pairs(chain, n=20, seed=4)
+    np.testing.assert_allclose(compiled.residuals(chain, qa, qb, dg, p)[1],
+                               residual.relative_residuals(chain, qa, qb, dg, p)[1], atol=1e-12)
+
+
+def test_cache_on_disk_and_fallback(tmp_path):
+    """A fresh process reuses the cached library (no recompile); without a compiler the VM serves."""
+    code = (
+        "import time, numpy as np\n"
+        "from poecal import compiled, datasets\n"
+        "c = datasets.paper_left_chain()\n"
+        "t = time.perf_counter(); f, ok = compiled.kernel(c); dt = time.perf_counter() - t\n"
+        "print(ok, type(f).__name__, round(dt, 3), len(list(compiled.cache_dir().glob('*.so'))))\n"
+    )
+    env = {"POECAL_CACHE": str(tmp_path), "PATH": "/usr/bin:/bin:/usr/local/bin"}
+    import os
+
+    env = {**os.environ, **env}
+    first = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
+    second = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
+    ok1, _, t1, n1 = first.stdout.split()
+    ok2, _, t2, n2 = second.stdout.split()
+    assert ok1 == ok2 == "True" and n1 == n2 == "1"
+    assert float(t2) < float(t1)  # loaded, not compiled again
+    off = subprocess.run([sys.executable, "-c", code], env={**env, "POECAL_NO_COMPILE": "1"}, capture_output=True,
+                         text=True, check=True)
+    assert off.stdout.split()[0] == "False"
+    # and the fallback computes the same numbers
+    run = ("import numpy as np\nfrom poecal import compiled, datasets\nc = datasets.paper_left_chain()\n"
+           "rng = np.random.default_rng(0); qa = rng.uniform(-1, 1, (3, 6)); qb = qa + 0.05\n"
+           "dg = c.relative_pose(qa, qb); r, J = compiled.residuals(c, qa, qb, dg, c.nominal + 0.01)\n"
+           "print(repr(float(np.abs(J).sum())))\n")
+    a = subprocess.run([sys.executable, "-c", run], env=env, capture_output=True, text=True, check=True).stdout
+    b = subprocess.run([sys.executable, "-c", run], env={**env, "POECAL_NO_COMPILE": "1"}, capture_output=True,
+                       text=True, check=True).stdout
+    np.testing.assert_allclose(float(a), float(b), rtol=1e-12)
