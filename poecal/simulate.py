@@ -153,6 +153,7 @@ class Gait:
     joint_rate_hz: float = 200.0
     camera_rate_hz: float = 30.0
     jitter: float = 0.1  # per-step random variation of step length and lift (seeded)
+    upper_body_rad: float = 0.0  # amplitude of a slow oscillation of the torso/neck joints on the camera path
 
     def __post_init__(self):
         if self.pattern not in PATTERNS:
@@ -423,6 +424,7 @@ def simulate(robot: Robot, gait: Gait = Gait(), noise: Noise = Noise(), seed: in
     for chain, q in ((left_leg, q_l), (right_leg, q_r)):
         for i, j in enumerate(chain.joint_names):
             q_all[:, names.index(j)] = q[:, i]
+    _upper_body(robot, gait, t_all, q_all)
     nj = t_joint.size
     q_joint, q_cam = q_all[:nj], q_all[nj:]
     stance = stance_all[nj:]
@@ -469,6 +471,22 @@ def simulate(robot: Robot, gait: Gait = Gait(), noise: Noise = Noise(), seed: in
         q_log = np.round(q_log / noise.encoder_resolution_rad) * noise.encoder_resolution_rad
     return Simulation(robot, gait, noise, seed, actual, t_joint, q_log, t_cam - noise.clock_offset_s, T_meas,
                       q_cam, T_true, ref, stance, xi_inc, xi_pose)
+
+
+def _upper_body(robot: Robot, gait: Gait, t: np.ndarray, q_all: np.ndarray) -> None:
+    """Torso and head motion: every chain joint that is not a leg joint (waist, neck) oscillates slowly about
+    zero, each at its own frequency (0.3 to 0.6 Hz) and phase, within its limits."""
+    legs = {j for c in robot.legs.chains.values() for j in c.joint_names}
+    names = robot.joint_names
+    others = [j for j in names if j not in legs]
+    if not others or gait.upper_body_rad <= 0:
+        return
+    lim = urdf.joint_limits(robot.description, others)
+    for k, (j, (lo, hi)) in enumerate(zip(others, lim)):
+        room = min(abs(lo) if np.isfinite(lo) else np.inf, abs(hi) if np.isfinite(hi) else np.inf)
+        amp = min(gait.upper_body_rad, 0.9 * room)
+        freq = 0.3 + 0.3 * ((k * 0.618) % 1.0)
+        q_all[:, names.index(j)] = amp * np.sin(2 * np.pi * freq * t + 1.7 * k)
 
 
 def _ik_all(chain: Chain, robot: urdf.Robot, goals: np.ndarray) -> np.ndarray:

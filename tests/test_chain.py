@@ -177,3 +177,23 @@ def test_printed_prefix_index_would_be_wrong(left, actual):
     printed = np.asarray(cs.Function("j", [qs, qt, ps], [J])(qa[0], qb[0], actual))
     J_dg, _ = residual.evaluate(residual.paper_function(left), qa, qb, left.relative_pose(qa, qb, actual), actual)
     assert np.abs(printed - J_dg[0]).max() > 1e-2
+
+
+def test_absolute_residual_for_fixed_base_arms(left, actual):
+    """Eq. 10: log(g_a g_n(q)^-1) vanishes at the true parameters; its AD Jacobian matches finite differences."""
+    rng = np.random.default_rng(8)
+    q = rng.uniform(-1, 1, (6, 6))
+    g_meas = left.fk(q, actual)
+    r, J = residual.absolute_residuals(left, q, g_meas, actual)
+    np.testing.assert_allclose(r, 0, atol=1e-14)
+    r, J = residual.absolute_residuals(left, q, g_meas, left.nominal)
+    assert np.abs(r).max() > 1e-3
+    h = 1e-6
+    for k in (3, 17, 40):
+        e = np.zeros(42)
+        e[k] = h
+        fd = (residual.absolute_residuals(left, q, g_meas, left.nominal + e)[0]
+              - residual.absolute_residuals(left, q, g_meas, left.nominal - e)[0]) / (2 * h)
+        np.testing.assert_allclose(J[:, :, k], fd, atol=1e-8)
+    # unlike relative poses, absolute poses see the first link
+    assert np.abs(J[:, :, :6]).max() > 0.1
