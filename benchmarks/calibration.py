@@ -36,30 +36,12 @@ def best_of(fn, repeat=3):
 
 def held_out_mm(robot, params):
     """Mean error of all within-phase frame pairs of an independent noise-free walk (true joint angles)."""
-    sim = S.simulate(robot, S.Gait(), S.Noise(), seed=2)
-    errs = []
-    for foot in ("left", "right"):
-        chain = robot.model.chains[foot]
-        cols = [robot.joint_names.index(j) for j in chain.joint_names]
-        st = sim.stance == foot
-        phase = np.where(st, np.cumsum(np.r_[1, np.diff(st.astype(int)) != 0]), -1)
-        idx = pairs.frame_pairs(phase, np.arange(st.size), sim.camera_time_s, "span", max_span_s=10.0)
-        errs.append(evaluate.model_errors(chain, sim.truth_q[idx[:, 0]][:, cols], sim.truth_q[idx[:, 1]][:, cols],
-                                          params, sim.actual)[0])
-    return float(np.concatenate(errs).mean())
+    return float(evaluate.walk_errors(S.simulate(robot, S.Gait(), S.Noise(), seed=2), params)[0].mean())
 
 
-def random_mm(robot, params, actual, n=400):
+def random_mm(robot, params, actual):
     """Mean error on random pairs of leg configurations within the joint limits (outside the training motion)."""
-    from poecal import urdf
-
-    errs = []
-    for k, foot in enumerate(("left", "right")):
-        chain = robot.model.chains[foot]
-        lim = urdf.joint_limits(robot.description, chain.joint_names)
-        qa, qb = evaluate.random_configurations(lim, n, 10 + k), evaluate.random_configurations(lim, n, 20 + k)
-        errs.append(evaluate.model_errors(chain, qa, qb, params, actual)[0])
-    return float(np.concatenate(errs).mean())
+    return float(evaluate.random_configuration_errors(robot, params, actual, n=400, seed=10).mean())
 
 
 def main():

@@ -165,7 +165,7 @@ def _wrapper(model: Model, funcs, pre: str) -> tuple[str, str]:
                   f"int {pre}_fk_{cid}(const double q[{up}_{CID}_N_JOINTS], double T[16]) {{",
                   *_call(f, ["q"], ["T"]), "}", ""]
         else:
-            h += [f"/* Relative-pose residual r = log(dg dg_n^-1) of one pair (paper eq. 23) with dg_n = g(q_a)^-1",
+            h += ["/* Relative-pose residual r = log(dg dg_n^-1) of one pair (paper eq. 23) with dg_n = g(q_a)^-1",
                   " * g(q_b) predicted by parameters p, and its Jacobian J = dr/dp, 6 x N_PARAMS row-major",
                   " * (J[N_PARAMS*i + k]). dg: the measured camera increment T_a^-1 T_b, row-major. */",
                   f"int {pre}_residual_{cid}(const double q_a[{up}_{CID}_N_JOINTS], const double q_b[{up}_{CID}_N_JOINTS],",

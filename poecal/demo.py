@@ -14,40 +14,11 @@ from typing import Callable
 
 import numpy as np
 
-from . import calibrate, datasets, evaluate, pairs, report, solve, urdf
+from . import calibrate, datasets, evaluate, report, solve
 from . import simulate as sim_mod
 
 #: The paper's uniform increment noise (+-0.1 mrad, +-0.2 mm) has these standard deviations.
 PAPER_STD = (2e-4 / np.sqrt(3), 1e-4 / np.sqrt(3))
-
-
-def held_out(robot: sim_mod.Robot, sim: sim_mod.Simulation, params) -> tuple[np.ndarray, np.ndarray]:
-    """Position errors (mm) of every frame pair within each single-support phase of ``sim`` (true joint
-    angles) against its actual model: (calibrated ``params``, nominal)."""
-    cal, nom = [], []
-    for foot in ("left", "right"):
-        chain = robot.model.chains[foot]
-        cols = [robot.joint_names.index(j) for j in chain.joint_names]
-        st = sim.stance == foot
-        phase = np.where(st, np.cumsum(np.r_[1, np.diff(st.astype(int)) != 0]), -1)
-        idx = pairs.frame_pairs(phase, np.arange(st.size), sim.camera_time_s, "span", max_span_s=10.0)
-        qa, qb = sim.truth_q[idx[:, 0]][:, cols], sim.truth_q[idx[:, 1]][:, cols]
-        cal.append(evaluate.model_errors(chain, qa, qb, params, sim.actual)[0])
-        nom.append(evaluate.model_errors(chain, qa, qb, robot.model.nominal, sim.actual)[0])
-    return np.concatenate(cal), np.concatenate(nom)
-
-
-def random_configurations(robot: sim_mod.Robot, params, actual, n: int = 500, seed: int = 0):
-    """Position errors (mm) on random pairs of leg configurations within the joint limits."""
-    cal, nom = [], []
-    for k, foot in enumerate(("left", "right")):
-        chain = robot.model.chains[foot]
-        lim = urdf.joint_limits(robot.description, chain.joint_names)
-        qa = evaluate.random_configurations(lim, n, seed + 2 * k)
-        qb = evaluate.random_configurations(lim, n, seed + 2 * k + 1)
-        cal.append(evaluate.model_errors(chain, qa, qb, params, actual)[0])
-        nom.append(evaluate.model_errors(chain, qa, qb, robot.model.nominal, actual)[0])
-    return np.concatenate(cal), np.concatenate(nom)
 
 
 def run(out: str | os.PathLike = "poecal-demo", duration_s: float = 15.0, seed: int = 1, solver: str = "gn",
@@ -73,8 +44,9 @@ def run(out: str | os.PathLike = "poecal-demo", duration_s: float = 15.0, seed: 
     calibrate.check_result(result)
     say("evaluating on a held-out walk and on random configurations")
     held = sim_mod.simulate(robot, gait, sim_mod.Noise(), seed=seed + 1)
-    h_cal, h_nom = held_out(robot, held, result.params)
-    r_cal, r_nom = random_configurations(robot, result.params, sim.actual)
+    h_cal, h_nom = evaluate.walk_errors(held, result.params)[0], evaluate.walk_errors(held, robot.model.nominal)[0]
+    r_cal = evaluate.random_configuration_errors(robot, result.params, sim.actual, n=500)
+    r_nom = evaluate.random_configuration_errors(robot, robot.model.nominal, sim.actual, n=500)
     train_cal = calibrate.pairs_table(prep, result)
     evaluation = {
         "training": {"nominal_mm": float(train_cal.err_pos_mm_nominal.mean()),

@@ -57,3 +57,42 @@ def summarise(pos_mm: np.ndarray, rot_mrad: np.ndarray) -> dict:
         "max_err_rot_mrad": float(rot_mrad.max()),
         "rms_err_rot_mrad": float(np.sqrt(np.mean(rot_mrad**2))),
     }
+
+
+def within_phase_pairs(stance: np.ndarray, time_s: np.ndarray, foot: str) -> np.ndarray:
+    """(P, 2) indices of every pair of frames within each single-support phase of ``foot``."""
+    from .pairs import frame_pairs
+
+    st = np.asarray(stance) == foot
+    phase = np.where(st, np.cumsum(np.r_[1, np.diff(st.astype(int)) != 0]), -1)
+    return frame_pairs(phase, np.arange(st.size), np.asarray(time_s), "span", max_span_s=np.inf)
+
+
+def walk_errors(sim, params) -> tuple[np.ndarray, np.ndarray]:
+    """(position mm, orientation mrad) errors of ``params`` on every within-phase frame pair of a simulated
+    walk, with its true joint angles, against its actual model (both feet)."""
+    robot = sim.robot
+    pos, rot = [], []
+    for foot in ("left", "right"):
+        chain = robot.model.chains[foot]
+        cols = [robot.joint_names.index(j) for j in chain.joint_names]
+        idx = within_phase_pairs(sim.stance, sim.camera_time_s, foot)
+        e = model_errors(chain, sim.truth_q[idx[:, 0]][:, cols], sim.truth_q[idx[:, 1]][:, cols], params, sim.actual)
+        pos.append(e[0])
+        rot.append(e[1])
+    return np.concatenate(pos), np.concatenate(rot)
+
+
+def random_configuration_errors(robot, params, actual, n: int = 400, seed: int = 0) -> np.ndarray:
+    """Position errors (mm) of ``params`` against ``actual`` on n random pairs of configurations within the
+    joint limits, for each foot's chain of a :class:`poecal.simulate.Robot`."""
+    from .urdf import joint_limits
+
+    out = []
+    for k, foot in enumerate(("left", "right")):
+        chain = robot.model.chains[foot]
+        lim = joint_limits(robot.description, chain.joint_names)
+        qa = random_configurations(lim, n, seed + 2 * k)
+        qb = random_configurations(lim, n, seed + 2 * k + 1)
+        out.append(model_errors(chain, qa, qb, params, actual)[0])
+    return np.concatenate(out)

@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import functools
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from typing import Callable, Mapping
 
 import casadi as cs
@@ -456,7 +456,6 @@ def calibrate(model: Model, obs: Observations, settings: Settings = Settings(),
     history.append(_hist_row(prob, 0, cost0, 0.0, p))
     noise, last_rank = 1.0, None
     status, iterations, ipopt_status = "converged", 0, None
-    prior_rows = model.n_params if prob.prior_w is not None else 0
     for _ in range(settings.noise_rounds if settings.adaptive_noise else 1):
         ident = identify.analyse(J, names, settings.max_std, sigma_scale=noise, details=False)
         if ident.rank == 0:

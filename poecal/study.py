@@ -33,7 +33,7 @@ from typing import Iterable
 import numpy as np
 import pandas as pd
 
-from . import data, datasets, evaluate, files, pairs, solve, urdf
+from . import data, datasets, evaluate, files, pairs, residual, solve
 from . import simulate as sim_mod
 from .errors import InputError, PoecalError
 
@@ -161,12 +161,6 @@ def _observations(sim: sim_mod.Simulation, strategy: str, max_span_s: float) -> 
     return obs, wd.summary
 
 
-def _within_phase_pairs(sim: sim_mod.Simulation, foot: str):
-    st = sim.stance == foot
-    phase = np.where(st, np.cumsum(np.r_[1, np.diff(st.astype(int)) != 0]), -1)
-    return pairs.frame_pairs(phase, np.arange(st.size), sim.camera_time_s, "span", max_span_s=10.0)
-
-
 def _evaluate(robot, params, cov, sim_train, sim_held, obs) -> dict:
     out = {}
     pos_tr = {"nominal": [], "calibrated": []}
@@ -176,28 +170,23 @@ def _evaluate(robot, params, cov, sim_train, sim_held, obs) -> dict:
             pos_tr[k].append(evaluate.pair_errors(chain, qa, qb, dg, p)[0])
     held = {"nominal": [], "calibrated": [], "rot_nominal": [], "rot_calibrated": [], "pred_std": []}
     rnd = {"nominal": [], "calibrated": []}
-    for k_foot, foot in enumerate(("left", "right")):
+    for foot in ("left", "right"):
         chain = robot.model.chains[foot]
         cols = [robot.joint_names.index(j) for j in chain.joint_names]
-        idx = _within_phase_pairs(sim_held, foot)
+        idx = evaluate.within_phase_pairs(sim_held.stance, sim_held.camera_time_s, foot)
         qa, qb = sim_held.truth_q[idx[:, 0]][:, cols], sim_held.truth_q[idx[:, 1]][:, cols]
         for k, p in (("nominal", robot.model.nominal), ("calibrated", params)):
             pos, rot = evaluate.model_errors(chain, qa, qb, p, sim_held.actual)
             held[k].append(pos)
             held[f"rot_{k}"].append(rot)
         # predicted std of the calibrated prediction: J_t cov J_t^T (translation rows of the residual Jacobian)
-        from . import residual
-
         dg_pred = chain.relative_pose(qa, qb, params)
         _, J = residual.relative_residuals(chain, qa, qb, dg_pred, params)
         Jt = J[:, 3:, :]
         var = np.einsum("nip,pq,niq->n", Jt, cov, Jt)
         held["pred_std"].append(np.sqrt(np.clip(var, 0, None)) * 1e3)
-        lim = urdf.joint_limits(robot.description, chain.joint_names)
-        qa_r = evaluate.random_configurations(lim, 300, 100 + 2 * k_foot)
-        qb_r = evaluate.random_configurations(lim, 300, 101 + 2 * k_foot)
-        for k, p in (("nominal", robot.model.nominal), ("calibrated", params)):
-            rnd[k].append(evaluate.model_errors(chain, qa_r, qb_r, p, sim_train.actual)[0])
+    for k, p in (("nominal", robot.model.nominal), ("calibrated", params)):
+        rnd[k].append(evaluate.random_configuration_errors(robot, p, sim_train.actual, n=300, seed=100))
     cat = {k: np.concatenate(v) for k, v in held.items()}
     err, pred = cat["calibrated"], cat["pred_std"]
     out.update({

@@ -38,28 +38,11 @@ def observations(sim, strategy="consecutive"):
 def held_out_errors(robot, params, seed=2):
     """Errors of every frame pair within each single-support phase of an independent walk (true angles,
     noise-free camera), against the actual model."""
-    sim = S.simulate(robot, S.Gait(), S.Noise(), seed=seed)
-    out = []
-    for foot in ("left", "right"):
-        chain = robot.model.chains[foot]
-        cols = [robot.joint_names.index(j) for j in chain.joint_names]
-        st = sim.stance == foot
-        phase = np.where(st, np.cumsum(np.r_[1, np.diff(st.astype(int)) != 0]), -1)
-        idx = pairs.frame_pairs(phase, np.arange(st.size), sim.camera_time_s, "span", max_span_s=10.0)
-        qa, qb = sim.truth_q[idx[:, 0]][:, cols], sim.truth_q[idx[:, 1]][:, cols]
-        out.append(evaluate.model_errors(chain, qa, qb, params, sim.actual)[0])
-    return np.concatenate(out)
+    return evaluate.walk_errors(S.simulate(robot, S.Gait(), S.Noise(), seed=seed), params)[0]
 
 
 def random_config_errors(robot, params, actual, n=400):
-    out = []
-    for k, foot in enumerate(("left", "right")):
-        chain = robot.model.chains[foot]
-        lim = urdf.joint_limits(robot.description, chain.joint_names)
-        qa = evaluate.random_configurations(lim, n, 10 + k)
-        qb = evaluate.random_configurations(lim, n, 20 + k)
-        out.append(evaluate.model_errors(chain, qa, qb, params, actual)[0])
-    return np.concatenate(out)
+    return evaluate.random_configuration_errors(robot, params, actual, n=n, seed=10)
 
 
 @pytest.fixture(scope="module")
