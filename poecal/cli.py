@@ -85,7 +85,7 @@ def print_summary(summ: dict, out) -> None:
     print(f"rms error        position {summ['rms_err_pos_mm_before']:.4g} -> {summ['rms_err_pos_mm_after']:.4g} mm, "
           f"orientation {summ['rms_err_rot_mrad_before']:.4g} -> {summ['rms_err_rot_mrad_after']:.4g} mrad")
     print(f"solver           {summ['solver']}: {summ['solver_status']} after {summ['iterations']} iterations, "
-          f"{summ['wall_time_s']:.2f} s")
+          f"{summ['solve_time_s']:.2f} s (the whole job {summ['wall_time_s']:.2f} s)")
     print(f"wrote            {out}/calibrated.urdf and the result tables")
 
 
