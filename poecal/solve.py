@@ -199,8 +199,9 @@ def _damping_matrix(model: Model, kind: str, scale: np.ndarray) -> np.ndarray:
     return d / d.mean()
 
 
-def _subspace_step(J, r, scale, B_s, sigma_rule: str, D: np.ndarray, lam: float | None = None):
-    """Minimum-norm damped step in the identified subspace: returns dp (parameter units) and predicted gain."""
+def _subspace_step(J, r, scale, B_s, D: np.ndarray, lam: float | None = None):
+    """Minimum-norm damped step in the identified subspace: returns dp (parameter units), the predicted
+    decrease of the cost, and the damping used (the paper's sigma when ``lam`` is None, else LM's)."""
     Js = J / scale[None, :]
     JB = Js @ B_s  # (m, k)
     H = JB.T @ JB
@@ -241,7 +242,7 @@ def _gauss_newton(prob: _Problem, p0, scale, settings, history, noise, lm=False)
         if B_s.shape[1] == 0:
             status = "converged"
             break
-        dp, predicted, lam_used = _subspace_step(J, r, scale, B_s, "paper", D, lam)
+        dp, predicted, _ = _subspace_step(J, r, scale, B_s, D, lam)
         step = 1.0
         accepted = False
         for _ in range(30 if not lm else 1):
