@@ -43,6 +43,7 @@ class Inputs:
     margin_s: float = 0.0
     contacts: tuple[str, str] | None = None  # joint-log columns of the left/right contact signals
     contact_threshold: float = 0.5
+    odometry: str = "increment"  # how the odometry's error behaves: per increment, or per pose (keyframes)
 
 
 @dataclass(frozen=True, eq=False)
@@ -71,7 +72,7 @@ def prepare(inputs: Inputs) -> Prepared:
     names = []
     for c in list(model.chains.values()) + list(support_model.chains.values()):
         names += [j for j in c.joint_names if j not in names]
-    angular = [j for j in names if robot.joints[j].type != "prismatic"]
+    angular = [j for j in names if robot.joints[j].type == "revolute"]  # continuous joints may wrap past 2 pi
     keep = list(inputs.contacts) if inputs.contacts else []
     log = data.read_joints(inputs.joints, names, angular=angular, keep=keep)
     poses = data.read_poses(inputs.poses)
@@ -86,7 +87,9 @@ def prepare(inputs: Inputs) -> Prepared:
         raise InputError(f"{inputs.poses}: only {n} single-support pair(s) (left {wd.summary['pairs']['left']}, "
                          f"right {wd.summary['pairs']['right']}); need at least {MIN_PAIRS}: check --epsilon "
                          f"({inputs.epsilon_m} m), the foot links and --clock-offset, or record a longer walk")
-    obs = solve.Observations({f: pairs.arrays(wd.pairs, model.chains[f].joint_names, f) for f in ("left", "right")})
+    feet = ("left", "right")
+    obs = solve.Observations({f: pairs.arrays(wd.pairs, model.chains[f].joint_names, f) for f in feet},
+                             {f: pairs.weights(wd.pairs, inputs.odometry, f) for f in feet})
     return Prepared(inputs, robot, model, support_model, wd, obs)
 
 

@@ -64,7 +64,8 @@ def cmd_calibrate(args) -> int:
         right_foot=args.right_foot, camera=args.camera, pelvis=args.pelvis, freeze=_parse_freeze(args.freeze),
         epsilon_m=args.epsilon, strategy=args.pairs, max_span_s=args.max_span, interpolation=args.interpolation,
         bandwidth_s=args.bandwidth, clock_offset_s=args.clock_offset,
-        contacts=tuple(args.contacts) if args.contacts else None, contact_threshold=args.contact_threshold)
+        contacts=tuple(args.contacts) if args.contacts else None, contact_threshold=args.contact_threshold,
+        odometry=args.odometry)
     noise = parse_tolerance(args.noise_std, "--noise-std")
     settings = solve.Settings(
         solver=args.solver, sigma_rot_rad=noise[1], sigma_trans_m=noise[0],
@@ -257,6 +258,9 @@ def build_parser() -> argparse.ArgumentParser:
     k.add_argument("--loss", default="l2", choices=["l2", "huber", "cauchy"])
     k.add_argument("--pairs", default="consecutive", choices=["consecutive", "span"])
     k.add_argument("--max-span", type=float, default=0.5, help="span pairs: longest baseline [s]")
+    k.add_argument("--odometry", default="increment", choices=["increment", "pose"],
+                   help="the odometry's error: per frame-to-frame increment (accumulates; span pairs weigh 1/k) "
+                        "or per pose (keyframe/map-based)")
     k.add_argument("--clock-offset", type=float, default=0.0, help="camera clock lag behind the joint clock [s]")
     k.add_argument("--freeze", nargs="*", metavar="JOINT=VALUE", help="joints held at a value (torso, neck)")
     k.add_argument("--noise-std", default="0.2mm,0.1mrad",

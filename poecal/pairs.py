@@ -81,6 +81,24 @@ def table(foot, phase, frame, time_s, q, joint_names: Sequence[str], T_world_cam
     return pd.DataFrame(cols)
 
 
+ODOMETRY = ("increment", "pose")
+
+
+def weights(pairs: pd.DataFrame, odometry: str = "increment", foot: str | None = None) -> np.ndarray:
+    """Per-pair weights for the solver: frame-to-frame odometry (``increment``) accumulates one increment's
+    noise per frame step, so a pair k frames apart weighs 1/k; keyframe or map-based odometry (``pose``) has
+    the same noise at any span, weight 1.
+
+    >>> weights(pd.DataFrame({"frame_a": [0, 0, 3], "frame_b": [1, 4, 5]}))
+    array([1.  , 0.25, 0.5 ])
+    """
+    if odometry not in ODOMETRY:
+        raise InputError(f"unknown odometry noise model {odometry!r}; use increment or pose")
+    df = pairs if foot is None else pairs[pairs.foot == foot]
+    k = (df.frame_b - df.frame_a).to_numpy(float)
+    return 1.0 / k if odometry == "increment" else np.ones(len(df))
+
+
 def arrays(pairs: pd.DataFrame, joint_names: Sequence[str], foot: str | None = None):
     """(q_a (N, n), q_b (N, n), dg (N, 4, 4)) for one chain's joints, optionally one foot's pairs."""
     df = pairs if foot is None else pairs[pairs.foot == foot]

@@ -68,9 +68,12 @@ class Settings:
 
 @dataclass(frozen=True, eq=False)
 class Observations:
-    """Measurement pairs per chain of a model: ``{chain name: (q_a (N, n), q_b (N, n), dg (N, 4, 4))}``."""
+    """Measurement pairs per chain of a model: ``{chain name: (q_a (N, n), q_b (N, n), dg (N, 4, 4))}``, and
+    optionally per-pair weights ``{chain name: (N,)}``, the inverse of each pair's noise variance relative to
+    the assumed std (a span pair of k frame-to-frame increments carries k increments' noise: weight 1/k)."""
 
     pairs: Mapping[str, tuple[np.ndarray, np.ndarray, np.ndarray]]
+    weights: Mapping[str, np.ndarray] | None = None
 
     @property
     def counts(self) -> dict[str, int]:
@@ -121,7 +124,18 @@ class _Problem:
             self.prior_w = np.where(rot, 1 / rot_rad, 1 / trans_m)
         else:
             self.prior_w = None
-        self.pair_w = np.ones(obs.total)
+        if obs.weights is None:
+            self.base_w = np.ones(obs.total)
+        else:
+            self.base_w = np.concatenate([np.broadcast_to(np.asarray(obs.weights.get(k, 1.0), float),
+                                                          (v[0].shape[0],)) for k, v in obs.pairs.items()])
+            if self.base_w.shape != (obs.total,) or not np.all(self.base_w > 0):
+                raise InputError("pair weights must be positive, one per pair")
+        self.robust_w = np.ones(obs.total)
+
+    @property
+    def pair_w(self) -> np.ndarray:
+        return self.base_w * self.robust_w
 
     def _raw(self, p, jacobian: bool):
         """Unwhitened residuals (N, 6) of all pairs (chains in order) and, if asked, Jacobians (N, 6, P)."""
@@ -163,9 +177,10 @@ class _Problem:
         return 0.5 * float(r @ r)
 
     def pair_norms(self, p) -> np.ndarray:
-        """Per-pair RMS whitened residual component (unweighted by the robust weights)."""
+        """Per-pair RMS whitened residual component, in units of that pair's expected noise (base weights
+        applied, robust weights not)."""
         r, _ = self._raw(p, jacobian=False)
-        return np.sqrt(((r * self.w[None, :]) ** 2).mean(1))
+        return np.sqrt(((r * self.w[None, :]) ** 2).mean(1) * self.base_w)
 
     def errors(self, p) -> tuple[float, float]:
         """Mean relative position (mm) and orientation (mrad) errors; from the residuals, since
@@ -413,9 +428,9 @@ def _fit(prob: _Problem, p, ident, settings: Settings, history, noise: float, pr
             u = prob.pair_norms(p)
             s_hat = np.median(u) / MEDIAN_CHI6
             new_w = _robust_weights(u / max(s_hat, 1e-300), settings.loss)
-            if rnd > 0 and np.max(np.abs(new_w - prob.pair_w)) < 1e-6:
+            if rnd > 0 and np.max(np.abs(new_w - prob.robust_w)) < 1e-6:
                 break
-            prob.pair_w = new_w
+            prob.robust_w = new_w
         if progress:
             progress(f"{settings.solver}: {'robust round ' + str(rnd + 1) + ', ' if rounds > 1 else ''}"
                      f"{obs.total} pairs, {ident.rank} identified directions")
@@ -480,7 +495,7 @@ def calibrate(model: Model, obs: Observations, settings: Settings = Settings(),
     hist["iteration"] = np.arange(len(hist))
     if not np.all(np.isfinite(p)):
         raise SolveError("the fit produced non-finite parameters")
-    return Result(p, status, iterations, hist, ident_final, cov, std, sigma_scale, prob.pair_w.copy(),
+    return Result(p, status, iterations, hist, ident_final, cov, std, sigma_scale, prob.robust_w.copy(),
                   time.perf_counter() - t0, settings.solver, cost0, 0.5 * float(r1 @ r1),
                   _box(model, settings.bounds) if settings.bounds else None,
                   {"ipopt_status": ipopt_status} if ipopt_status else {})

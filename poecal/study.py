@@ -51,6 +51,7 @@ DEFAULTS = {
     "clock_offset_s": 0.0,
     "pairs": "consecutive",
     "max_span_s": 0.5,
+    "odometry": "auto",  # increment or pose; auto: pose for the keyframe noise preset, else increment
     "solver": "gn",
     "loss": "l2",
     "bounds_mm": 0.0,
@@ -150,14 +151,16 @@ def _noise_std(noise: sim_mod.Noise) -> tuple[float, float]:
     return (float(rot) if rot > 0 else 1e-6), (float(trans) if trans > 0 else 1e-6)
 
 
-def _observations(sim: sim_mod.Simulation, strategy: str, max_span_s: float) -> tuple[solve.Observations, dict]:
+def _observations(sim: sim_mod.Simulation, strategy: str, max_span_s: float,
+                  odometry: str = "increment") -> tuple[solve.Observations, dict]:
     robot = sim.robot
     log = data.JointLog(Path("simulated-joints"), sim.joint_time_s, robot.joint_names, sim.joint_q)
     poses = data.PoseLog(Path("simulated-camera"), sim.camera_time_s, sim.T_world_camera)
     wd = pairs.walking_pairs(log, poses, robot.support.chains["left"], robot.support.chains["right"],
                              strategy=strategy, max_span_s=max_span_s, clock_offset_s=sim.noise.clock_offset_s)
-    obs = solve.Observations({f: pairs.arrays(wd.pairs, robot.model.chains[f].joint_names, f)
-                              for f in ("left", "right")})
+    feet = ("left", "right")
+    obs = solve.Observations({f: pairs.arrays(wd.pairs, robot.model.chains[f].joint_names, f) for f in feet},
+                             {f: pairs.weights(wd.pairs, odometry, f) for f in feet})
     return obs, wd.summary
 
 
@@ -221,7 +224,10 @@ def run_trial(factors: dict) -> dict:
                                                                                                        seed)
         sim = sim_mod.simulate(robot, gait, noise, seed, actual)
         held = sim_mod.simulate(robot, gait, sim_mod.Noise(), seed + 500, actual)
-        obs, data_summary = _observations(sim, factors["pairs"], float(factors["max_span_s"]))
+        odometry = factors["odometry"]
+        if odometry == "auto":
+            odometry = "pose" if factors["noise"] == "keyframe" else "increment"
+        obs, data_summary = _observations(sim, factors["pairs"], float(factors["max_span_s"]), odometry)
         rot, trans = _noise_std(noise)
         bounds = (factors["bounds_mm"] * 1e-3, factors["bounds_mrad"] * 1e-3) if factors["bounds_mm"] > 0 else None
         prior = (factors["prior_mm"] * 1e-3, factors["prior_mrad"] * 1e-3) if factors["prior_mm"] > 0 else None

@@ -24,15 +24,16 @@ def robot():
     return S.Robot.load(S.RobotSpec.from_dir(DYROS_DIR))
 
 
-def observations(sim, strategy="consecutive"):
+def observations(sim, strategy="consecutive", odometry="increment"):
     """The walking pipeline on the simulated logs (in memory, same code path as the files)."""
     robot = sim.robot
     log = data.JointLog(Path("joints"), sim.joint_time_s, robot.joint_names, sim.joint_q)
     poses = data.PoseLog(Path("camera"), sim.camera_time_s, sim.T_world_camera)
     wd = pairs.walking_pairs(log, poses, robot.support.chains["left"], robot.support.chains["right"],
                              strategy=strategy, clock_offset_s=sim.noise.clock_offset_s)
-    return solve.Observations({f: pairs.arrays(wd.pairs, robot.model.chains[f].joint_names, f)
-                               for f in ("left", "right")})
+    feet = ("left", "right")
+    return solve.Observations({f: pairs.arrays(wd.pairs, robot.model.chains[f].joint_names, f) for f in feet},
+                              {f: pairs.weights(wd.pairs, odometry, f) for f in feet})
 
 
 def held_out_errors(robot, params, seed=2):
@@ -145,13 +146,27 @@ def test_span_pairs_identify_more_under_pose_noise(robot):
     sim = S.simulate(robot, S.Gait(), S.Noise.preset("keyframe"), seed=1)
     sig = dict(sigma_rot_rad=2e-4 * np.sqrt(2), sigma_trans_m=5e-4 * np.sqrt(2))  # a pair sees two poses' noise
     # consecutive frames 1/30 s apart: the joints barely move, per-pose noise swamps almost every direction
-    cons = solve.calibrate(robot.model, observations(sim, "consecutive"), solve.Settings(**sig))
-    span = solve.calibrate(robot.model, observations(sim, "span"), solve.Settings(**sig))
+    cons = solve.calibrate(robot.model, observations(sim, "consecutive", "pose"), solve.Settings(**sig))
+    span = solve.calibrate(robot.model, observations(sim, "span", "pose"), solve.Settings(**sig))
     e_c, e_s = held_out_errors(robot, cons.params).mean(), held_out_errors(robot, span.params).mean()
     e_n = held_out_errors(robot, robot.model.nominal).mean()
     print(f"keyframe noise: rank {cons.identifiability.rank} consecutive vs {span.identifiability.rank} span; "
           f"held-out {e_c:.3f} vs {e_s:.3f} mm (nominal {e_n:.3f} mm)")
     assert span.identifiability.rank > 2 * cons.identifiability.rank and e_s < 0.5 * e_c
+
+
+def test_span_pairs_of_increment_noise_are_weighted_by_their_length(robot):
+    """A span pair of k frame-to-frame increments carries k increments' noise. Weighted as if it carried one,
+    the fit is overconfident and random configurations end up worse than nominal; weighted 1/k they do not."""
+    actual = S.random_actual(robot.model, 1000)
+    sim = S.simulate(robot, S.Gait(), S.Noise.preset("paper"), seed=1000, actual=actual)
+    nominal = evaluate.random_configuration_errors(robot, robot.model.nominal, actual, seed=100).mean()
+    out = {}
+    for odometry in ("increment", "pose"):
+        res = solve.calibrate(robot.model, observations(sim, "span", odometry), solve.Settings(**PAPER_SIGMA))
+        out[odometry] = evaluate.random_configuration_errors(robot, res.params, actual, seed=100).mean()
+    print(f"span pairs, increment noise: random configurations {out} mm (nominal {nominal:.2f} mm)")
+    assert out["increment"] < nominal < out["pose"]
 
 
 def test_too_few_pairs_and_unidentifiable_data(robot):
