@@ -120,13 +120,7 @@ def main():
             iteration()
         dt = (time.perf_counter() - t) / reps
         print(f"{m:8d} {dt:17.4f} {dt / m * 1e6:14.2f}")
-    try:
-        import figaroh  # noqa: F401
-
-        print("\nFIGAROH is installed; its geometric calibration uses finite-difference Jacobians.")
-    except ImportError:
-        print("\nFIGAROH (PyPI figaroh) is not installed here; no comparison with it in this run.")
-
+    print("\nagainst FIGAROH on a fixed-base calibration: benchmarks/vs_figaroh.py")
 
 if __name__ == "__main__":
     main()

@@ -1,0 +1,200 @@
+"""poecal against FIGAROH (PyPI ``figaroh``, a Python calibration toolbox on Pinocchio with finite-difference
+Jacobians) on a problem both can state: a fixed-base serial chain measured by an external tracker.
+
+FIGAROH calibrates absolute poses in one measurement frame; it has no notion of support phases, so the walking
+problem itself is not expressible in it. The comparable problem here: DYROS-JET's left leg hung from the pelvis,
+base frame ``Camera`` (rigid on the pelvis), tool ``L_Sole``; N random postures within the joint limits; a tracker
+measures the sole pose in its own frame W (unknown to both tools): ``M_k = W g_actual(q_k) e^[n_k]``, with
+independent Gaussian noise per pose (0.2 mm, 0.1 mrad per axis). The actual robot is the paper's Table I
+(``datasets/dyros_jet/actual.urdf``).
+
+- FIGAROH 1.0.2: ``BaseCalibration`` with the documented ``cost_function`` (SE(3) log residuals weighted by the
+  noise std), full_params model, unknown base and tip frames (W and the marker mount), its structural parameter
+  selection, ``solve()`` with scipy's Levenberg-Marquardt; timed from ``initialize()`` through ``solve()``.
+- poecal: the same postures in sequence as relative-pose pairs ``M_k^-1 M_k+1`` (W cancels; the pair noise is
+  sqrt(2) times the pose noise), Gauss-Newton on the compiled kernel (built and cached before timing).
+
+Both models are scored on the same held-out quantity, which neither the unknown W nor the first link affects:
+the relative pose of the sole between two held-out random postures, against the actual model.
+
+Run by hand, in an environment with figaroh (it pins Pinocchio; a separate venv keeps it apart)::
+
+    python3 -m venv --system-site-packages /tmp/figaroh-env
+    /tmp/figaroh-env/bin/pip install figaroh==1.0.2
+    /tmp/figaroh-env/bin/python benchmarks/vs_figaroh.py
+
+Prints a table; asserts nothing. Without figaroh it prints the poecal rows only.
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import contextlib  # noqa: E402
+import io  # noqa: E402
+import sys  # noqa: E402
+import tempfile  # noqa: E402
+import time  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import numpy as np  # noqa: E402
+import pandas as pd  # noqa: E402
+from scipy.spatial.transform import Rotation  # noqa: E402
+
+from poecal import evaluate, lie, solve, urdf  # noqa: E402
+
+REPO = Path(__file__).resolve().parent.parent
+DATASET = REPO / "datasets" / "dyros_jet"
+BASE, TOOL = "Camera", "L_Sole"
+SIGMA_T_M, SIGMA_R_RAD = 2e-4, 1e-4
+SIZES = (100, 1000)
+N_HELD_OUT = 400
+
+try:
+    import pinocchio as pin
+    from figaroh.calibration.base_calibration import BaseCalibration
+    from figaroh.calibration.calibration_tools import calc_updated_fkm
+    from figaroh.tools.robot import Robot as FigarohRobot
+except ImportError:  # the poecal rows still run
+    BaseCalibration = None
+
+FIGAROH_CONFIG = """\
+meta:
+  schema_version: "2.0"
+robot:
+  name: dyros_jet
+tasks:
+  calibration:
+    type: kinematic_calibration
+    kinematics:
+      base_frame: {base}
+      tool_frame: {tool}
+    measurements:
+      markers:
+        - measurable_dof: [true, true, true, true, true, true]
+    parameters:
+      calibration_level: full_params
+    data:
+      source_file: {data}
+      number_of_samples: {n}
+"""
+
+
+def problem(n: int, seed: int):
+    """Postures (n, 6), measured tool poses (n, 4, 4) in the tracker frame, the nominal and actual chains."""
+    nominal = urdf.build_model(urdf.load(DATASET / "nominal.urdf"), {"leg": (BASE, TOOL)})
+    actual = urdf.build_model(urdf.load(DATASET / "actual.urdf"), {"leg": (BASE, TOOL)})
+    chain = nominal.chains["leg"]
+    lim = urdf.joint_limits(urdf.load(DATASET / "nominal.urdf"), chain.joint_names)
+    q = evaluate.random_configurations(lim, n, seed)
+    rng = np.random.default_rng(seed + 100)
+    W = np.eye(4)
+    W[:3, :3] = Rotation.from_rotvec([0.1, -0.2, 0.3]).as_matrix()
+    W[:3, 3] = [1.0, 2.0, 0.5]
+    noise = np.c_[rng.normal(0, SIGMA_R_RAD, (n, 3)), rng.normal(0, SIGMA_T_M, (n, 3))]
+    M = W[None] @ chain.fk(q, actual.nominal) @ np.asarray(lie.exp(noise)).reshape(-1, 4, 4)
+    return q, M, nominal, actual, lim
+
+
+def held_out(lim, seed):
+    return (evaluate.random_configurations(lim, N_HELD_OUT, seed + 7),
+            evaluate.random_configurations(lim, N_HELD_OUT, seed + 8))
+
+
+def run_poecal(q, M, nominal, actual, qa_h, qb_h):
+    chain = nominal.chains["leg"]
+    dg = np.linalg.inv(M[:-1]) @ M[1:]
+    obs = solve.Observations({"leg": (q[:-1], q[1:], dg)})
+    settings = solve.Settings(sigma_rot_rad=SIGMA_R_RAD * np.sqrt(2), sigma_trans_m=SIGMA_T_M * np.sqrt(2))
+    solve.calibrate(nominal, obs, settings)  # builds (or loads) the compiled kernel
+    times = []
+    for _ in range(3):
+        t = time.perf_counter()
+        res = solve.calibrate(nominal, obs, settings)
+        times.append(time.perf_counter() - t)
+    pos, rot = evaluate.model_errors(chain, qa_h, qb_h, res.params, actual.nominal)
+    return min(times), res.identifiability.rank, pos, rot
+
+
+def run_figaroh(q, M, nominal, actual, qa_h, qb_h, workdir: Path):
+    chain = nominal.chains["leg"]
+    n = q.shape[0]
+    cols = {"x1": M[:, 0, 3], "y1": M[:, 1, 3], "z1": M[:, 2, 3]}
+    rpy = np.array([pin.rpy.matrixToRpy(m[:3, :3]) for m in M])
+    cols.update({"phix1": rpy[:, 0], "phiy1": rpy[:, 1], "phiz1": rpy[:, 2]})
+    cols.update({name: q[:, j] for j, name in enumerate(chain.joint_names)})
+    data_csv = workdir / f"poses_{n}.csv"
+    pd.DataFrame(cols).to_csv(data_csv, index=False)
+    config = workdir / f"figaroh_{n}.yaml"
+    config.write_text(FIGAROH_CONFIG.format(base=BASE, tool=TOOL, data=data_csv, n=n))
+
+    class LegCalibration(BaseCalibration):
+        def cost_function(self, var):
+            PEEe = calc_updated_fkm(self.model, self.data, var, self.q_measured, self.calib_config)
+            return self.apply_measurement_weighting(self._compute_logmap_residuals(self.PEE_measured, PEEe))
+
+    robot = FigarohRobot(str(DATASET / "nominal.urdf"), package_dirs="")
+    t = time.perf_counter()
+    with contextlib.redirect_stdout(io.StringIO()):
+        cal = LegCalibration(robot, str(config))
+        cfg = cal.calib_config
+        cfg["known_baseframe"], cfg["known_tipframe"] = False, False  # W and the marker mount are unknown
+        cfg["measurement_std"] = {"position": SIGMA_T_M, "orientation": SIGMA_R_RAD}
+        cal.initialize()
+        t_solve = time.perf_counter()
+        result = cal.solve(enable_logging=False)
+    dt, dt_solve = time.perf_counter() - t, time.perf_counter() - t_solve
+
+    def predicted(qs):
+        q_full = np.tile(pin.neutral(cal.model), (qs.shape[0], 1))
+        for j, name in enumerate(chain.joint_names):
+            q_full[:, cal.model.joints[cal.model.getJointId(name)].idx_q] = qs[:, j]
+        flat = calc_updated_fkm(cal.model, cal.data, result.x, q_full, dict(cfg, NbSample=qs.shape[0]))
+        pee = flat.reshape(6, -1).T
+        T = np.tile(np.eye(4), (qs.shape[0], 1, 1))
+        T[:, :3, 3] = pee[:, :3]
+        T[:, :3, :3] = np.array([pin.rpy.rpyToMatrix(r) for r in pee[:, 3:]])
+        return T
+
+    Ta, Tb = predicted(qa_h), predicted(qb_h)
+    truth = chain.relative_pose(qa_h, qb_h, actual.nominal)
+    pos, rot = evaluate.pose_errors(truth, np.linalg.inv(Ta) @ Tb)
+    return dt, dt_solve, len(cfg["param_name"]), bool(result.success), pos, rot
+
+
+def main():
+    rows, notes = [], []
+    with tempfile.TemporaryDirectory() as tmp:
+        for n in SIZES:
+            q, M, nominal, actual, lim = problem(n, seed=1)
+            qa_h, qb_h = held_out(lim, seed=1)
+            if n == SIZES[0]:
+                pos0, rot0 = evaluate.model_errors(nominal.chains["leg"], qa_h, qb_h, nominal.nominal,
+                                                   actual.nominal)
+                rows.append(("nominal model", "-", "-", "-", pos0, rot0))
+            dt, rank, pos, rot = run_poecal(q, M, nominal, actual, qa_h, qb_h)
+            rows.append(("poecal gn (relative pairs)", n, dt, f"{rank} directions", pos, rot))
+            if BaseCalibration is not None:
+                dt_f, dt_solve, n_par, ok, pos_f, rot_f = run_figaroh(q, M, nominal, actual, qa_h, qb_h, Path(tmp))
+                notes.append(f"figaroh, {n} postures: solve() {dt_solve:.3f} s of {dt_f:.3f} s, "
+                             f"poecal {dt_f / dt:.0f}x faster end to end, {dt_solve / dt:.0f}x on the solve alone")
+                rows.append(("figaroh lm (absolute poses)", n, dt_f, f"{n_par} parameters{'' if ok else ', FAILED'}",
+                             pos_f, rot_f))
+    print(f"DYROS-JET left leg, base {BASE}, tool {TOOL}; tracker noise {SIGMA_T_M * 1e3:g} mm, "
+          f"{SIGMA_R_RAD * 1e3:g} mrad per axis; held-out: {N_HELD_OUT} random pairs of postures")
+    if BaseCalibration is None:
+        print("figaroh is not installed here: poecal rows only (see this script's docstring)")
+    print(f"{'tool':30s} {'postures':>8s} {'wall time [s]':>13s} {'model':>20s} {'held-out mean [mm]':>19s} "
+          f"{'max [mm]':>9s} {'mean [mrad]':>12s}")
+    for name, n, dt, size, pos, rot in rows:
+        dt_s = f"{dt:13.3f}" if isinstance(dt, float) else f"{dt:>13s}"
+        print(f"{name:30s} {str(n):>8s} {dt_s} {size:>20s} {pos.mean():19.3f} {pos.max():9.3f} {rot.mean():12.3f}")
+    for line in notes:
+        print(line)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
