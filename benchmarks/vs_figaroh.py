@@ -11,8 +11,11 @@ independent Gaussian noise per pose (0.2 mm, 0.1 mrad per axis). The actual robo
 - FIGAROH 1.0.2: ``BaseCalibration`` with the documented ``cost_function`` (SE(3) log residuals weighted by the
   noise std), full_params model, unknown base and tip frames (W and the marker mount), its structural parameter
   selection, ``solve()`` with scipy's Levenberg-Marquardt; timed from ``initialize()`` through ``solve()``.
-- poecal: the same postures in sequence as relative-pose pairs ``M_k^-1 M_k+1`` (W cancels; the pair noise is
-  sqrt(2) times the pose noise), Gauss-Newton on the compiled kernel (built and cached before timing).
+- poecal, two ways: the same postures in sequence as relative-pose pairs ``M_k^-1 M_k+1`` (W cancels; the pair
+  noise is sqrt(2) times the pose noise, and neighbouring pairs share a pose), Gauss-Newton on the compiled
+  kernel; and anchored: every pose against one unknown anchor (W composed with the first link) eliminated by
+  variable projection, the exact model of independent pose noise (CasADi's virtual machine). Functions are
+  built and cached before timing.
 
 Both models are scored on the same held-out quantity, which neither the unknown W nor the first link affects:
 the relative pose of the sole between two held-out random postures, against the actual model.
@@ -103,11 +106,18 @@ def held_out(lim, seed):
             evaluate.random_configurations(lim, N_HELD_OUT, seed + 8))
 
 
-def run_poecal(q, M, nominal, actual, qa_h, qb_h):
+def run_poecal(q, M, nominal, actual, qa_h, qb_h, anchored: bool):
+    """Consecutive relative pairs, or (anchored) every pose in the tracker frame, one unknown anchor W."""
     chain = nominal.chains["leg"]
-    dg = np.linalg.inv(M[:-1]) @ M[1:]
-    obs = solve.Observations({"leg": (q[:-1], q[1:], dg)})
-    settings = solve.Settings(sigma_rot_rad=SIGMA_R_RAD * np.sqrt(2), sigma_trans_m=SIGMA_T_M * np.sqrt(2))
+    if anchored:
+        n = q.shape[0]
+        dg = np.linalg.inv(M[0])[None] @ M
+        obs = solve.Observations({"leg": (np.repeat(q[:1], n, 0), q, dg)}, groups={"leg": np.zeros(n, int)})
+        settings = solve.Settings(sigma_rot_rad=SIGMA_R_RAD, sigma_trans_m=SIGMA_T_M)
+    else:
+        dg = np.linalg.inv(M[:-1]) @ M[1:]
+        obs = solve.Observations({"leg": (q[:-1], q[1:], dg)})
+        settings = solve.Settings(sigma_rot_rad=SIGMA_R_RAD * np.sqrt(2), sigma_trans_m=SIGMA_T_M * np.sqrt(2))
     solve.calibrate(nominal, obs, settings)  # builds (or loads) the compiled kernel
     times = []
     for _ in range(3):
@@ -174,12 +184,14 @@ def main():
                 pos0, rot0 = evaluate.model_errors(nominal.chains["leg"], qa_h, qb_h, nominal.nominal,
                                                    actual.nominal)
                 rows.append(("nominal model", "-", "-", "-", pos0, rot0))
-            dt, rank, pos, rot = run_poecal(q, M, nominal, actual, qa_h, qb_h)
+            dt, rank, pos, rot = run_poecal(q, M, nominal, actual, qa_h, qb_h, anchored=False)
             rows.append(("poecal gn (relative pairs)", n, dt, f"{rank} directions", pos, rot))
+            dt_a, rank, pos, rot = run_poecal(q, M, nominal, actual, qa_h, qb_h, anchored=True)
+            rows.append(("poecal gn (anchored poses)", n, dt_a, f"{rank} directions", pos, rot))
             if BaseCalibration is not None:
                 dt_f, dt_solve, n_par, ok, pos_f, rot_f = run_figaroh(q, M, nominal, actual, qa_h, qb_h, Path(tmp))
-                notes.append(f"figaroh, {n} postures: solve() {dt_solve:.3f} s of {dt_f:.3f} s, "
-                             f"poecal {dt_f / dt:.0f}x faster end to end, {dt_solve / dt:.0f}x on the solve alone")
+                notes.append(f"figaroh, {n} postures: solve() {dt_solve:.3f} s of {dt_f:.3f} s; poecal "
+                             f"{dt_f / dt:.0f}x (relative) and {dt_f / dt_a:.0f}x (anchored) faster end to end")
                 rows.append(("figaroh lm (absolute poses)", n, dt_f, f"{n_par} parameters{'' if ok else ', FAILED'}",
                              pos_f, rot_f))
     print(f"DYROS-JET left leg, base {BASE}, tool {TOOL}; tracker noise {SIGMA_T_M * 1e3:g} mm, "

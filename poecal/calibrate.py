@@ -87,9 +87,7 @@ def prepare(inputs: Inputs) -> Prepared:
         raise InputError(f"{inputs.poses}: only {n} single-support pair(s) (left {wd.summary['pairs']['left']}, "
                          f"right {wd.summary['pairs']['right']}); need at least {MIN_PAIRS}: check --epsilon "
                          f"({inputs.epsilon_m} m), the foot links and --clock-offset, or record a longer walk")
-    feet = ("left", "right")
-    obs = solve.Observations({f: pairs.arrays(wd.pairs, model.chains[f].joint_names, f) for f in feet},
-                             {f: pairs.weights(wd.pairs, inputs.odometry, f) for f in feet})
+    obs = pairs.observations(wd, model, inputs.odometry)
     return Prepared(inputs, robot, model, support_model, wd, obs)
 
 

@@ -256,7 +256,9 @@ def build_parser() -> argparse.ArgumentParser:
     k.add_argument("--bounds", default=None, help="box around nominal, e.g. 10mm,20mrad (ipopt)")
     k.add_argument("--prior", default=None, help="Gaussian prior at nominal, e.g. 2mm,5mrad")
     k.add_argument("--loss", default="l2", choices=["l2", "huber", "cauchy"])
-    k.add_argument("--pairs", default="consecutive", choices=["consecutive", "span"])
+    k.add_argument("--pairs", default="consecutive", choices=["consecutive", "span", "anchored"],
+                   help="consecutive frames, every pair within --max-span, or every frame of a phase against an "
+                        "unknown sole pose per phase (anchored: exact for --odometry pose)")
     k.add_argument("--max-span", type=float, default=0.5, help="span pairs: longest baseline [s]")
     k.add_argument("--odometry", default="increment", choices=["increment", "pose"],
                    help="the odometry's error: per frame-to-frame increment (accumulates; span pairs weigh 1/k) "

@@ -5,6 +5,10 @@ Strategies:
   accumulates per increment; but 1/30 s apart the joints move ~0.01 rad, so each pair carries little signal.
 - ``span``: every pair of frames of one phase at most ``max_span_s`` apart. Right for keyframe odometry or
   lidar odometry whose pose error does not accumulate within a step: long baselines amplify noise far less.
+- ``anchored``: every frame of one phase against the phase's first frame, ``(first, k)`` for all k including
+  the first itself (``dg = I``). The solver fits these against one unknown pose of the support sole per phase
+  (:class:`poecal.solve.Observations` ``groups``), which is the exact model of per-pose (keyframe, map-based,
+  motion-capture) noise: each frame carries its own independent error, no pair shares one with another.
 
 The table has one row per pair: ``foot``, ``phase``, ``frame_a``, ``frame_b``, ``t_a_s``, ``t_b_s``, the joint
 angles ``q_a.<joint>`` / ``q_b.<joint>`` (rad, prismatic m) and the measured increment
@@ -25,7 +29,7 @@ from .chain import Chain
 from .data import JointLog, PoseLog
 from .errors import InputError
 
-STRATEGIES = ("consecutive", "span")
+STRATEGIES = ("consecutive", "span", "anchored")
 DG_COLUMNS = tuple(f"dg_r{i}{j}" for i in range(3) for j in range(3)) + ("dg_x_m", "dg_y_m", "dg_z_m")
 
 
@@ -37,6 +41,8 @@ def frame_pairs(phase: np.ndarray, frame: np.ndarray, time_s: np.ndarray, strate
     array([[0, 1],
            [1, 2],
            [4, 5]])
+    >>> frame_pairs(np.array([0, 0, 0, -1, 1, 1]), np.arange(6), np.arange(6) * 0.1, "anchored")[:, 1]
+    array([0, 1, 2, 4, 5])
     """
     if strategy not in STRATEGIES:
         raise InputError(f"unknown pair strategy {strategy!r}; use one of {', '.join(STRATEGIES)}")
@@ -46,6 +52,8 @@ def frame_pairs(phase: np.ndarray, frame: np.ndarray, time_s: np.ndarray, strate
         if strategy == "consecutive":
             ok = np.diff(frame[rows]) == 1
             out.append(np.c_[rows[:-1][ok], rows[1:][ok]])
+        elif strategy == "anchored":
+            out.append(np.c_[np.full(rows.size, rows[0]), rows])
         else:
             a, b = np.triu_indices(rows.size, 1)
             ok = time_s[rows[b]] - time_s[rows[a]] <= max_span_s + 1e-9
@@ -96,7 +104,33 @@ def weights(pairs: pd.DataFrame, odometry: str = "increment", foot: str | None =
         raise InputError(f"unknown odometry noise model {odometry!r}; use increment or pose")
     df = pairs if foot is None else pairs[pairs.foot == foot]
     k = (df.frame_b - df.frame_a).to_numpy(float)
-    return 1.0 / k if odometry == "increment" else np.ones(len(df))
+    if odometry == "pose":
+        return np.ones(len(df))
+    if np.any(k <= 0):
+        raise InputError("anchored pairs model per-pose odometry noise (--odometry pose); for noise that "
+                         "accumulates per increment use --pairs consecutive or span")
+    return 1.0 / k
+
+
+def groups(pairs: pd.DataFrame, foot: str | None = None) -> np.ndarray:
+    """Group id per pair for the anchored model: pairs of one phase share one unknown sole pose."""
+    df = pairs if foot is None else pairs[pairs.foot == foot]
+    return df.phase.to_numpy(np.int64)
+
+
+def observations(wd: "WalkingData", model, odometry: str = "increment"):
+    """The solver's :class:`poecal.solve.Observations` of both feet from the walking pipeline's pairs: arrays,
+    weights for the odometry's noise model and, for anchored pairs, the groups (support phases)."""
+    from .solve import Observations
+
+    feet = ("left", "right")
+    anchored = wd.summary.get("strategy") == "anchored"
+    if anchored and odometry != "pose":
+        raise InputError("anchored pairs model per-pose odometry noise: add --odometry pose (for noise that "
+                         "accumulates per increment use --pairs consecutive or span)")
+    return Observations({f: arrays(wd.pairs, model.chains[f].joint_names, f) for f in feet},
+                        {f: weights(wd.pairs, odometry, f) for f in feet},
+                        {f: groups(wd.pairs, f) for f in feet} if anchored else None)
 
 
 def arrays(pairs: pd.DataFrame, joint_names: Sequence[str], foot: str | None = None):

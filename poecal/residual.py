@@ -32,6 +32,13 @@ def absolute_residual(chain: Chain, q, g_meas, p):
     return lie.log(g_meas @ lie.inverse(chain.fk_sym(q, p)))
 
 
+def anchored_residual(chain: Chain, q, T_meas, A, delta, p):
+    """``log((A e^[delta] g(q))^-1 T_meas)``: a frame's measured pose ``T_meas`` in a frame whose pose ``A``
+    relative to the chain's base is unknown (one support phase's sole, a tracker's frame), with ``delta`` the
+    right perturbation of ``A``. In the tool's body frame, so that pose noise ``T e^[e]`` gives r = e exactly."""
+    return lie.log(lie.inverse(A @ lie.exp(delta) @ chain.fk_sym(q, p)) @ T_meas)
+
+
 # ----------------------------------------------------------------------------------------------------------------
 # the paper's closed-form Jacobian (eq. 16-21)
 
@@ -210,6 +217,35 @@ def absolute_residuals(chain: Chain, q, g, p):
     r, J = _mapped(absolute_function(chain), n)(q.T, _stack_poses(g), np.asarray(p, float))
     P = chain.n_params
     return np.asarray(r).T, np.asarray(J).reshape(6, n, P).transpose(1, 0, 2)
+
+
+@functools.lru_cache(maxsize=64)
+def anchored_function(chain: Chain, with_params: bool = True) -> cs.Function:
+    """``(q, T, A, p) -> (r[6], J_A[6x6], J_p[6xP])`` of :func:`anchored_residual` at ``delta = 0``, J_A with
+    respect to the anchor's right perturbation; without ``with_params`` J_p is left out (the anchors' own
+    fit); built once per chain."""
+    q, T, A = cs.SX.sym("q", chain.n_joints), cs.SX.sym("T", 4, 4), cs.SX.sym("A", 4, 4)
+    p, d = cs.SX.sym("p", chain.n_params), cs.SX.sym("delta", 6)
+    r = anchored_residual(chain, q, T, A, d, p)
+    outs = [r, cs.jacobian(r, d)] + ([cs.jacobian(r, p)] if with_params else [])
+    f = cs.Function("anchored_residual_d", [q, T, A, p, d], outs)
+    at_zero = [q, T, A, p]
+    return cs.Function("anchored_residual" if with_params else "anchored_residual_value", at_zero,
+                       f(*at_zero, cs.DM.zeros(6)), ["q", "T", "A", "p"], ["r", "J_A", "J_p"][: len(outs)])
+
+
+def anchored_residuals(chain: Chain, q, T, A, p, jacobian: bool = True):
+    """Residuals (N, 6), anchor Jacobians (N, 6, 6) and, if asked, parameter Jacobians (N, 6, P) of N frames
+    with measured poses ``T`` (N, 4, 4) relative to anchors ``A`` (N, 4, 4, one per frame)."""
+    q = np.atleast_2d(q)
+    n = q.shape[0]
+    f = anchored_function(chain, jacobian)
+    outs = _mapped(f, n)(q.T, _stack_poses(T), _stack_poses(A), np.asarray(p, float))
+    r = np.asarray(outs[0]).T
+    J_A = np.asarray(outs[1]).reshape(6, n, 6).transpose(1, 0, 2)
+    if not jacobian:
+        return r, J_A, None
+    return r, J_A, np.asarray(outs[2]).reshape(6, n, chain.n_params).transpose(1, 0, 2)
 
 
 def weights(sigma_rot_rad: float, sigma_trans_m: float) -> np.ndarray:

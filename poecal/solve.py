@@ -12,6 +12,12 @@ Solvers, all over the same whitened relative-pose residuals of both legs and one
 Directions the data cannot identify (see :mod:`poecal.identify`) are never moved: steps live in the identified
 subspace (with a prior, the prior's rows count as data). Robust losses (Huber, Cauchy) by iteratively
 reweighted least squares on each pair's whitened residual norm, scaled by a robust estimate of the noise.
+
+Anchored observations (``Observations.groups``; per-pose odometry noise) are fitted against one unknown pose
+per group, by variable projection: at each parameter vector the anchors are solved for exactly (a small
+Gauss-Newton per group), and the Jacobian is projected onto the complement of the anchors' columns, so that
+Gauss-Newton on the parameters alone takes the steps, and identifiability and covariance see the information,
+of the joint problem with the anchors eliminated (its Schur complement).
 """
 
 from __future__ import annotations
@@ -74,6 +80,9 @@ class Observations:
 
     pairs: Mapping[str, tuple[np.ndarray, np.ndarray, np.ndarray]]
     weights: Mapping[str, np.ndarray] | None = None
+    # anchored chains: {chain name: (N,) group ids}; the pairs of a group share frame a (q_a, dg = T_a^-1 T_b)
+    # and each is one frame b measured in the group's frame, fitted against one unknown pose of that frame
+    groups: Mapping[str, np.ndarray] | None = None
 
     @property
     def counts(self) -> dict[str, int]:
@@ -132,10 +141,67 @@ class _Problem:
             if self.base_w.shape != (obs.total,) or not np.all(self.base_w > 0):
                 raise InputError("pair weights must be positive, one per pair")
         self.robust_w = np.ones(obs.total)
+        self.rows = {}  # chain name -> slice of its pairs in the stacked order
+        offset = 0
+        for name, v in obs.pairs.items():
+            self.rows[name] = slice(offset, offset + v[0].shape[0])
+            offset += v[0].shape[0]
+        self.anchored = {}  # chain name -> (group index per pair (N,), group sizes (G,))
+        self.anchors = {}  # chain name -> current anchor poses (G, 4, 4), a warm start for the next fit
+        for name, g in (obs.groups or {}).items():
+            if name not in obs.pairs:
+                raise InputError(f"groups for chain {name!r}, which has no pairs")
+            g = np.asarray(g)
+            if g.shape != (obs.pairs[name][0].shape[0],):
+                raise InputError(f"groups of chain {name!r}: one id per pair expected, got shape {g.shape}")
+            if g.size == 0:
+                continue
+            ids, index, sizes = np.unique(g, return_inverse=True, return_counts=True)
+            qa, qb, dg = obs.pairs[name]
+            first = np.unique(index, return_index=True)[1]
+            chain = model.chains[name]
+            # start: each group's frame where its first pair puts it at nominal, A = T g(q)^-1
+            self.anchors[name] = dg[first] @ np.linalg.inv(chain.fk(qb[first], self.nominal))
+            self.anchored[name] = (index, sizes)
 
     @property
     def pair_w(self) -> np.ndarray:
         return self.base_w * self.robust_w
+
+    def _anchored_raw(self, name, p, jacobian: bool):
+        """Residuals of an anchored chain at the anchors that minimise its cost for ``p``, and the Jacobian
+        projected onto the complement of the anchors' columns (variable projection), both unwhitened."""
+        qa, qb, dg = self.obs.pairs[name]
+        chain = self.model.chains[name]
+        index, sizes = self.anchored[name]
+        G = sizes.size
+        sw = self.w[None, :] * np.sqrt(self.pair_w[self.rows[name]])[:, None]  # (N, 6) whitening
+        A = self.anchors[name]
+        for _ in range(30):
+            r, J_A, _ = residual.anchored_residuals(chain, qb, dg, A[index], p, jacobian=False)
+            rw, JAw = r * sw, J_A * sw[:, :, None]
+            H = np.zeros((G, 6, 6))
+            np.add.at(H, index, np.einsum("nki,nkj->nij", JAw, JAw))
+            b = np.zeros((G, 6))
+            np.add.at(b, index, np.einsum("nki,nk->ni", JAw, rw))
+            d = -np.linalg.solve(H, b[:, :, None])[:, :, 0]
+            if not np.all(np.isfinite(d)):
+                raise SolveError(f"the anchor poses of chain {name!r} became non-finite")
+            if np.abs(d).max() < 1e-13:
+                break
+            A = A @ np.asarray(lie.exp(d)).reshape(-1, 4, 4)
+        self.anchors[name] = A
+        if not jacobian:
+            return r, None
+        r, J_A, J_p = residual.anchored_residuals(chain, qb, dg, A[index], p)
+        JAw, Jpw = J_A * sw[:, :, None], J_p * sw[:, :, None]
+        H = np.zeros((G, 6, 6))
+        np.add.at(H, index, np.einsum("nki,nkj->nij", JAw, JAw))
+        C = np.zeros((G, 6, self.P))
+        np.add.at(C, index, np.einsum("nki,nkj->nij", JAw, Jpw))
+        X = np.linalg.solve(H, C)  # (G, 6, P): the anchors' least-squares response to each parameter
+        J_red = Jpw - np.einsum("nki,nij->nkj", JAw, X[index])
+        return r, J_red / sw[:, :, None]
 
     def _raw(self, p, jacobian: bool):
         """Unwhitened residuals (N, 6) of all pairs (chains in order) and, if asked, Jacobians (N, 6, P)."""
@@ -144,7 +210,9 @@ class _Problem:
             if qa.shape[0] == 0:
                 continue
             chain = self.model.chains[name]
-            if self.settings.compiled:
+            if name in self.anchored:
+                r, J = self._anchored_raw(name, p, jacobian)
+            elif self.settings.compiled:
                 if jacobian:
                     r, J = compiled.residuals(chain, qa, qb, dg, p)
                 else:  # the kernel's Jacobian is nearly free; the VM's residual alone is 20x slower
@@ -180,16 +248,29 @@ class _Problem:
         """Per-pair RMS whitened residual component, in units of that pair's expected noise (base weights
         applied, robust weights not)."""
         r, _ = self._raw(p, jacobian=False)
-        return np.sqrt(((r * self.w[None, :]) ** 2).mean(1) * self.base_w)
+        u = np.sqrt(((r * self.w[None, :]) ** 2).mean(1) * self.base_w)
+        for name, (index, sizes) in self.anchored.items():
+            # a group of n frames spends 6 of its 6n degrees of freedom on its anchor
+            n = sizes[index].astype(float)
+            u[self.rows[name]] *= np.sqrt(n / np.maximum(n - 1, 1))
+        return u
 
     def errors(self, p) -> tuple[float, float]:
         """Mean relative position (mm) and orientation (mrad) errors; from the residuals, since
         ``dg_n = exp(-r) dg_a`` and the orientation error is ``|r_omega|``."""
         r, _ = self._raw(p, jacobian=False)
         dg = np.concatenate([v[2] for v in self.obs.pairs.values() if v[0].shape[0]])
+        keep = np.ones(r.shape[0], bool)
+        for name in self.anchored:  # the pairs' own relative residuals, not the frames' anchored ones
+            qa, qb, _ = self.obs.pairs[name]
+            rows = self.rows[name]
+            r[rows] = residual.relative_residuals(self.model.chains[name], qa, qb, dg[rows], p, jacobian=False)
+            keep[rows] = np.any(qa != qb, axis=1)  # a group's first frame paired with itself says nothing
         dg_n = np.asarray(lie.exp(-r)).reshape(-1, 4, 4) @ dg
-        pos = np.linalg.norm(dg[:, :3, 3] - dg_n[:, :3, 3], axis=1) * 1e3
-        rot = np.linalg.norm(r[:, :3], axis=1) * 1e3
+        pos = (np.linalg.norm(dg[:, :3, 3] - dg_n[:, :3, 3], axis=1) * 1e3)[keep]
+        rot = (np.linalg.norm(r[:, :3], axis=1) * 1e3)[keep]
+        if pos.size == 0:
+            return 0.0, 0.0
         return float(pos.mean()), float(rot.mean())
 
 
@@ -463,6 +544,9 @@ def calibrate(model: Model, obs: Observations, settings: Settings = Settings(),
     if obs.total < 2:
         raise InputError(f"only {obs.total} measurement pair(s); a calibration needs many single-support pairs "
                          "(walk longer, check --epsilon and the support detection)")
+    if obs.groups and settings.solver == "ipopt":
+        raise InputError("anchored pairs (per-pose odometry) are solved by --solver gn or lm; IPOPT and its bounds "
+                         "take consecutive or span pairs")
     prob = _Problem(model, obs, settings)
     names = model.param_names
     p = model.nominal.copy()

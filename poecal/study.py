@@ -140,14 +140,16 @@ def _noise(f: dict) -> sim_mod.Noise:
                    outlier_fraction=float(f["outlier_fraction"]), clock_offset_s=float(f["clock_offset_s"]))
 
 
-def _noise_std(noise: sim_mod.Noise) -> tuple[float, float]:
-    """Per-component std of a pair's residual for the noise model (rot rad, trans m), for the weighting."""
+def _noise_std(noise: sim_mod.Noise, anchored: bool = False) -> tuple[float, float]:
+    """Per-component std of a pair's residual for the noise model (rot rad, trans m), for the weighting: a
+    pair sees two poses' noise, an anchored frame one."""
     if noise.increment == "uniform":
         rot, trans = noise.increment_rot / np.sqrt(3), noise.increment_trans / np.sqrt(3)
     else:
         rot, trans = noise.increment_rot, noise.increment_trans
-    rot = np.hypot(rot, np.sqrt(2) * noise.pose_rot_std)
-    trans = np.hypot(trans, np.sqrt(2) * noise.pose_trans_std)
+    poses = 1.0 if anchored else np.sqrt(2)
+    rot = np.hypot(rot, poses * noise.pose_rot_std)
+    trans = np.hypot(trans, poses * noise.pose_trans_std)
     return (float(rot) if rot > 0 else 1e-6), (float(trans) if trans > 0 else 1e-6)
 
 
@@ -158,10 +160,7 @@ def _observations(sim: sim_mod.Simulation, strategy: str, max_span_s: float,
     poses = data.PoseLog(Path("simulated-camera"), sim.camera_time_s, sim.T_world_camera)
     wd = pairs.walking_pairs(log, poses, robot.support.chains["left"], robot.support.chains["right"],
                              strategy=strategy, max_span_s=max_span_s, clock_offset_s=sim.noise.clock_offset_s)
-    feet = ("left", "right")
-    obs = solve.Observations({f: pairs.arrays(wd.pairs, robot.model.chains[f].joint_names, f) for f in feet},
-                             {f: pairs.weights(wd.pairs, odometry, f) for f in feet})
-    return obs, wd.summary
+    return pairs.observations(wd, robot.model, odometry), wd.summary
 
 
 def _evaluate(robot, params, cov, sim_train, sim_held, obs) -> dict:
@@ -228,7 +227,7 @@ def run_trial(factors: dict) -> dict:
         if odometry == "auto":
             odometry = "pose" if factors["noise"] == "keyframe" else "increment"
         obs, data_summary = _observations(sim, factors["pairs"], float(factors["max_span_s"]), odometry)
-        rot, trans = _noise_std(noise)
+        rot, trans = _noise_std(noise, factors["pairs"] == "anchored")
         bounds = (factors["bounds_mm"] * 1e-3, factors["bounds_mrad"] * 1e-3) if factors["bounds_mm"] > 0 else None
         prior = (factors["prior_mm"] * 1e-3, factors["prior_mrad"] * 1e-3) if factors["prior_mm"] > 0 else None
         settings = solve.Settings(solver=factors["solver"], sigma_rot_rad=rot, sigma_trans_m=trans, bounds=bounds,

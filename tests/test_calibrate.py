@@ -10,7 +10,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from poecal import data, evaluate, pairs, solve, urdf
+from poecal import data, evaluate, pairs, residual, solve, urdf
 from poecal import simulate as S
 from poecal.errors import InputError, SolveError
 
@@ -31,9 +31,7 @@ def observations(sim, strategy="consecutive", odometry="increment"):
     poses = data.PoseLog(Path("camera"), sim.camera_time_s, sim.T_world_camera)
     wd = pairs.walking_pairs(log, poses, robot.support.chains["left"], robot.support.chains["right"],
                              strategy=strategy, clock_offset_s=sim.noise.clock_offset_s)
-    feet = ("left", "right")
-    return solve.Observations({f: pairs.arrays(wd.pairs, robot.model.chains[f].joint_names, f) for f in feet},
-                              {f: pairs.weights(wd.pairs, odometry, f) for f in feet})
+    return pairs.observations(wd, robot.model, odometry)
 
 
 def held_out_errors(robot, params, seed=2):
@@ -155,6 +153,83 @@ def test_span_pairs_identify_more_under_pose_noise(robot):
     assert span.identifiability.rank > 2 * cons.identifiability.rank and e_s < 0.5 * e_c
 
 
+def chi2_per_rank(res, actual):
+    """The calibrated parameters' error in the identified directions, in units of the reported covariance:
+    about 1 when the reported std is right, larger when it is optimistic."""
+    sc = res.identifiability.scale
+    d, C = (res.params - actual) * sc, res.covariance * sc[:, None] * sc[None, :]
+    return float(d @ np.linalg.pinv(C, rcond=1e-10, hermitian=True) @ d) / res.identifiability.rank
+
+
+def test_anchored_pairs_are_the_exact_model_of_pose_noise(robot):
+    """Per-pose noise: span pairs share frames, and their reported std is optimistic; anchored frames (one
+    unknown sole pose per phase) carry independent noise, and their reported std is right."""
+    sim = S.simulate(robot, S.Gait(), S.Noise.preset("keyframe"), seed=1)
+    pose_sig = dict(sigma_rot_rad=2e-4, sigma_trans_m=5e-4)
+    pair_sig = {k: v * np.sqrt(2) for k, v in pose_sig.items()}
+    span = solve.calibrate(robot.model, observations(sim, "span", "pose"), solve.Settings(**pair_sig))
+    anch = solve.calibrate(robot.model, observations(sim, "anchored", "pose"), solve.Settings(**pose_sig))
+    e_s, e_a = held_out_errors(robot, span.params).mean(), held_out_errors(robot, anch.params).mean()
+    e_n = held_out_errors(robot, robot.model.nominal).mean()
+    c_s, c_a = chi2_per_rank(span, sim.actual), chi2_per_rank(anch, sim.actual)
+    print(f"keyframe noise: held-out span {e_s:.3f} / anchored {e_a:.3f} mm (nominal {e_n:.3f}); "
+          f"chi2 per identified direction {c_s:.2f} / {c_a:.2f}; ranks {span.identifiability.rank} / "
+          f"{anch.identifiability.rank}; noise scale {anch.sigma_scale:.3f}")
+    assert e_a < 0.5 * e_n and e_a < 1.2 * e_s
+    assert 0.25 < c_a < 2.0 < c_s
+    assert 0.8 < anch.sigma_scale < 1.25 and anch.status == "converged"
+    # the training-pair errors in the history are the pairs' own (the anchor's self-pair left out)
+    assert anch.history.mean_err_pos_mm.iloc[-1] < anch.history.mean_err_pos_mm.iloc[0]
+
+
+def test_anchored_noise_free_walk_is_recovered_exactly(robot):
+    sim = S.simulate(robot, S.Gait(joint_rate_hz=210.0), S.Noise(), seed=1)
+    res = solve.calibrate(robot.model, observations(sim, "anchored", "pose"), solve.Settings())
+    err = held_out_errors(robot, res.params)
+    assert err.max() <= 1e-6 and res.identifiability.rank == 48
+
+
+def test_variable_projection_is_the_schur_complement(robot):
+    """At any parameter vector the anchors minimise the cost (their gradient vanishes), and the projected
+    Jacobian's information equals the joint problem's information with the anchors eliminated, computed
+    densely here from the joint Jacobian."""
+    sim = S.simulate(robot, S.Gait(duration_s=4.0), S.Noise.preset("keyframe"), seed=3)
+    obs = observations(sim, "anchored", "pose")
+    prob = solve._Problem(robot.model, obs, solve.Settings(sigma_rot_rad=2e-4, sigma_trans_m=5e-4))
+    p = robot.model.nominal + np.random.default_rng(0).normal(0, 1e-3, robot.model.n_params)
+    r, J_red = prob._raw(p, jacobian=True)
+    start = 0
+    for name, (qa, qb, dg) in obs.pairs.items():
+        n = qa.shape[0]
+        index, sizes = prob.anchored[name]
+        A = prob.anchors[name]
+        rr, J_A, J_p = residual.anchored_residuals(robot.model.chains[name], qb, dg, A[index], p)
+        w = prob.w
+        G = sizes.size
+        J_full = np.zeros((6 * n, robot.model.n_params + 6 * G))
+        for k in range(n):
+            J_full[6 * k: 6 * k + 6, : robot.model.n_params] = J_p[k] * w[:, None]
+            J_full[6 * k: 6 * k + 6, robot.model.n_params + 6 * index[k]:][:, :6] = J_A[k] * w[:, None]
+        rw = (rr * w).ravel()
+        np.testing.assert_allclose(rr, r[start: start + n], atol=1e-15)
+        grad_A = J_full[:, robot.model.n_params:].T @ rw
+        assert np.abs(grad_A).max() <= 1e-8 * np.abs(J_full.T @ rw).max()
+        Pn = robot.model.n_params
+        H = J_full.T @ J_full
+        schur = H[:Pn, :Pn] - H[:Pn, Pn:] @ np.linalg.solve(H[Pn:, Pn:], H[Pn:, :Pn])
+        Jr = (J_red[start: start + n] * w[None, :, None]).reshape(-1, Pn)
+        np.testing.assert_allclose(Jr.T @ Jr, schur, atol=1e-8 * np.abs(schur).max())
+        start += n
+
+
+def test_anchored_pairs_need_pose_noise_and_gauss_newton(robot):
+    sim = S.simulate(robot, S.Gait(), S.Noise.preset("keyframe"), seed=1)
+    with pytest.raises(InputError, match="add --odometry pose"):
+        observations(sim, "anchored", "increment")
+    with pytest.raises(InputError, match="--solver gn or lm"):
+        solve.calibrate(robot.model, observations(sim, "anchored", "pose"), solve.Settings(solver="ipopt"))
+
+
 def test_span_pairs_of_increment_noise_are_weighted_by_their_length(robot):
     """A span pair of k frame-to-frame increments carries k increments' noise. Weighted as if it carried one,
     the fit is overconfident and random configurations end up worse than nominal; weighted 1/k they do not."""
@@ -237,6 +312,13 @@ def test_calibrate_command_options(walk_files, tmp_path):
     s = json.loads((tmp_path / "a" / "summary.json").read_text())
     assert s["solver"] == "ipopt" and s["settings"]["loss"] == "huber" and s["data"]["strategy"] == "span"
     assert s["settings"]["bounds"] == [0.01, 0.02]
+    r = run_cli(*calibrate_args(walk_files, tmp_path / "b", "--pairs", "anchored", "--odometry", "pose"))
+    assert r.returncode == 0, r.stderr
+    s = json.loads((tmp_path / "b" / "summary.json").read_text())
+    pairs_df = pd.read_parquet(tmp_path / "b" / "pairs.parquet")
+    # one row per frame used: each phase's frames against its first
+    assert s["data"]["strategy"] == "anchored" and len(pairs_df) == s["data"]["frames_used"]
+    assert (pairs_df.groupby("phase").frame_a.nunique() == 1).all()
 
 
 @pytest.mark.parametrize("extra,match", [
@@ -245,6 +327,7 @@ def test_calibrate_command_options(walk_files, tmp_path):
     (("--bounds", "10mm"), "give a positive length and angle"),
     (("--bounds", "10mm,20mrad"), "bounds need --solver ipopt"),
     (("--clock-offset", "100"), "do not overlap the joint log"),
+    (("--pairs", "anchored"), "add --odometry pose"),
 ])
 def test_calibrate_command_errors_are_one_line(walk_files, tmp_path, extra, match):
     args = list(calibrate_args(walk_files, tmp_path / "bad"))

@@ -197,3 +197,30 @@ def test_absolute_residual_for_fixed_base_arms(left, actual):
         np.testing.assert_allclose(J[:, :, k], fd, atol=1e-8)
     # unlike relative poses, absolute poses see the first link
     assert np.abs(J[:, :, :6]).max() > 0.1
+
+
+def test_anchored_residual_is_the_body_frame_pose_noise(left, actual):
+    """log((A g(q))^-1 T) is exactly the body-frame noise e of a measured pose T = A g(q) e^[e]; its anchor
+    and parameter Jacobians match finite differences."""
+    rng = np.random.default_rng(9)
+    q = rng.uniform(-1, 1, (5, 6))
+    A = np.asarray(lie.exp(rng.normal(0, 0.5, (5, 6)))).reshape(-1, 4, 4)
+    e = rng.normal(0, 1e-2, (5, 6))
+    T = A @ left.fk(q, actual) @ np.asarray(lie.exp(e)).reshape(-1, 4, 4)
+    r, J_A, J_p = residual.anchored_residuals(left, q, T, A, actual)
+    np.testing.assert_allclose(r, e, atol=1e-14)
+    h = 1e-6
+    for k in (0, 4):
+        d = np.zeros(6)
+        d[k] = h
+        plus = A @ np.asarray(lie.exp(d)).reshape(4, 4)
+        minus = A @ np.asarray(lie.exp(-d)).reshape(4, 4)
+        fd = (residual.anchored_residuals(left, q, T, plus, actual, jacobian=False)[0]
+              - residual.anchored_residuals(left, q, T, minus, actual, jacobian=False)[0]) / (2 * h)
+        np.testing.assert_allclose(J_A[:, :, k], fd, atol=1e-8)
+    for k in (3, 17, 40):
+        d = np.zeros(42)
+        d[k] = h
+        fd = (residual.anchored_residuals(left, q, T, A, actual + d, jacobian=False)[0]
+              - residual.anchored_residuals(left, q, T, A, actual - d, jacobian=False)[0]) / (2 * h)
+        np.testing.assert_allclose(J_p[:, :, k], fd, atol=1e-8)
