@@ -14,7 +14,7 @@ independent Gaussian noise per pose (0.2 mm, 0.1 mrad per axis). The actual robo
 - poecal, two ways: the same postures in sequence as relative-pose pairs ``M_k^-1 M_k+1`` (W cancels; the pair
   noise is sqrt(2) times the pose noise, and neighbouring pairs share a pose), Gauss-Newton on the compiled
   kernel; and anchored: every pose against one unknown anchor (W composed with the first link) eliminated by
-  variable projection, the exact model of independent pose noise (CasADi's virtual machine). Functions are
+  variable projection, the exact model of independent pose noise (its own compiled kernel). Kernels are
   built and cached before timing.
 
 Both models are scored on the same held-out quantity, which neither the unknown W nor the first link affects:

@@ -7,6 +7,9 @@ the residual and its derivative with respect to a right perturbation of each fac
 ``E_f -> E_f e^[delta_f]``. The parameter Jacobian is then ``J = J_delta B`` with
 ``B[f, b] = s_f J_r(s_f xi_b)`` (since ``e^(s(xi + dxi)) = e^(s xi) e^(J_r(s xi) s dxi)``), one BLAS product.
 
+Anchored frames (:func:`poecal.residual.anchored_residual`) have a kernel of the same kind, with the
+derivative with respect to the anchor's right perturbation as a third output.
+
 Cache: ``$POECAL_CACHE`` or ``~/.cache/poecal``, keyed by a hash of the chain structure (joint screws,
 factor layout), CasADi's version, the compiler and its flags.
 """
@@ -135,6 +138,27 @@ def hoisted_kernel(chain: Chain, closed_form: bool = True) -> cs.Function:
     return cs.Function(name, [qa, qb, dg, E], [r, J], ["q_a", "q_b", "dg", "E"], ["r", "J_delta"])
 
 
+def anchored_kernel(chain: Chain) -> cs.Function:
+    """``(q, T, A, E[4 x 4F]) -> (r[6], J_A[6x6], J_delta[6 x 6F])`` for anchored frames,
+    ``r = log((A g(q))^-1 T)`` (:func:`poecal.residual.anchored_residual`).
+
+    Closed form: a right perturbation of ``E_f`` is ``g -> g e^[Ad(S_f^-1) delta]`` and one of ``A`` is
+    ``A g -> A g e^[Ad(g^-1) delta]``; both enter ``r`` on the left, so ``dr/d delta_f = -J_l^-1(r) Ad(S_f^-1)``
+    and ``dr/d delta_A = -J_l^-1(r) Ad(g^-1)``.
+    """
+    n, F = chain.n_joints, len(factors(chain))
+    q = cs.SX.sym("q", n)
+    T, A = cs.SX.sym("T", 4, 4), cs.SX.sym("A", 4, 4)
+    E = cs.SX.sym("E", 4, 4 * F)
+    el, where = _elements(chain, q, E)
+    S, g = _suffixes(el)
+    r = lie.log(lie.inverse(A @ g) @ T)
+    Jl_inv = lie.jac_left_inv(r)
+    J_A = -Jl_inv @ lie.adjoint(lie.inverse(g))
+    J = cs.horzcat(*[-Jl_inv @ lie.adjoint(lie.inverse(S[k])) for k in where])
+    return cs.Function("poecal_anchored", [q, T, A, E], [r, J_A, J], ["q", "T", "A", "E"], ["r", "J_A", "J_delta"])
+
+
 @functools.lru_cache(maxsize=64)
 def factor_function(chain: Chain) -> cs.Function:
     """``p -> (E[4 x 4F], B[6F x P])``: the link factors and the chain rule from right perturbations to twists."""
@@ -191,6 +215,16 @@ def kernel(chain: Chain) -> tuple[cs.Function, bool]:
     return cs.external(f.name(), str(so)), True
 
 
+@functools.lru_cache(maxsize=64)
+def anchored(chain: Chain) -> tuple[cs.Function, bool]:
+    """The anchored-frame kernel for ``chain``, compiled if possible: (function, is_compiled)."""
+    f = anchored_kernel(chain)
+    so = _compile(f, structure_key(chain, "anchored"))
+    if so is None:
+        return f, False
+    return cs.external(f.name(), str(so)), True
+
+
 @functools.lru_cache(maxsize=256)
 def _buffered(f: cs.Function, n: int, threads: int):
     """``f`` mapped over n pairs with a raw buffer: arguments and results are numpy memory, no DM copies
@@ -222,6 +256,28 @@ def evaluate_kernel(chain: Chain, q_a, q_b, dg, E: np.ndarray, threads: int = 1)
     buf.set_res(1, memoryview(Jt))
     run()
     return r, Jt.transpose(0, 2, 1)
+
+
+def evaluate_anchored(chain: Chain, q, T, A, E: np.ndarray):
+    """(r (N, 6), J_A (N, 6, 6), J_delta (N, 6, 6F)) of N anchored frames (poses T, anchors A, both (N, 4, 4))
+    for the link factors E (4, 4F)."""
+    f, _ = anchored(chain)
+    q = np.ascontiguousarray(np.atleast_2d(q), dtype=float)
+    n = q.shape[0]
+    F6 = E.shape[1] // 4 * 6
+    Tc = np.ascontiguousarray(np.asarray(T, float).reshape(-1, 4, 4).transpose(0, 2, 1))
+    Ac = np.ascontiguousarray(np.asarray(A, float).reshape(-1, 4, 4).transpose(0, 2, 1))
+    Ec = np.ascontiguousarray(np.asarray(E, float).T)
+    r = np.empty((n, 6))
+    JA = np.empty((n, 6, 6))
+    Jt = np.empty((n, F6, 6))
+    buf, run = _buffered(f, n, 1)
+    for i, a in enumerate((q, Tc, Ac, Ec)):
+        buf.set_arg(i, memoryview(a))
+    for i, a in enumerate((r, JA, Jt)):
+        buf.set_res(i, memoryview(a))
+    run()
+    return r, JA.transpose(0, 2, 1), Jt.transpose(0, 2, 1)
 
 
 def residuals(chain: Chain, q_a, q_b, dg, p, threads: int = 1):

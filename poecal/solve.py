@@ -177,8 +177,18 @@ class _Problem:
         G = sizes.size
         sw = self.w[None, :] * np.sqrt(self.pair_w[self.rows[name]])[:, None]  # (N, 6) whitening
         A = self.anchors[name]
+        if self.settings.compiled:
+            E, B = (np.asarray(x) for x in compiled.factor_function(chain)(p))
+
+        def frames(A, with_params):
+            if self.settings.compiled:
+                r, J_A, J_d = compiled.evaluate_anchored(chain, qb, dg, A[index], E)
+                return r, J_A, ((J_d.reshape(-1, B.shape[0]) @ B).reshape(r.shape[0], 6, -1) if with_params else None)
+            return residual.anchored_residuals(chain, qb, dg, A[index], p, jacobian=with_params)
+
+        cheap_jacobian = jacobian and self.settings.compiled  # the kernel returns J_delta anyway
         for _ in range(30):
-            r, J_A, _ = residual.anchored_residuals(chain, qb, dg, A[index], p, jacobian=False)
+            r, J_A, J_p = frames(A, cheap_jacobian)
             rw, JAw = r * sw, J_A * sw[:, :, None]
             H = np.zeros((G, 6, 6))
             np.add.at(H, index, np.einsum("nki,nkj->nij", JAw, JAw))
@@ -190,10 +200,13 @@ class _Problem:
             if np.abs(d).max() < 1e-13:
                 break
             A = A @ np.asarray(lie.exp(d)).reshape(-1, 4, 4)
+        else:
+            r, J_A, J_p = frames(A, cheap_jacobian)  # the last update moved the anchors: evaluate there
         self.anchors[name] = A
         if not jacobian:
             return r, None
-        r, J_A, J_p = residual.anchored_residuals(chain, qb, dg, A[index], p)
+        if J_p is None:
+            r, J_A, J_p = frames(A, True)
         JAw, Jpw = J_A * sw[:, :, None], J_p * sw[:, :, None]
         H = np.zeros((G, 6, 6))
         np.add.at(H, index, np.einsum("nki,nkj->nij", JAw, JAw))

@@ -40,6 +40,40 @@ def test_hoisted_kernel_equals_ad(which):
     np.testing.assert_allclose(J2, residual.relative_residuals(chain, qa, qb, dg, chain.nominal)[1], atol=1e-12)
 
 
+@pytest.mark.parametrize("which", ["left", "right"])
+def test_anchored_kernel_equals_ad(which):
+    from poecal import lie
+
+    chain = dyros_model().chains[which]
+    rng = np.random.default_rng(4)
+    q = rng.uniform(-0.8, 0.8, (40, chain.n_joints))
+    A = np.asarray(lie.exp(rng.normal(0, 0.5, (40, 6)))).reshape(-1, 4, 4)
+    T = A @ chain.fk(q, chain.nominal + rng.uniform(-0.02, 0.02, chain.n_params))
+    for p in (chain.nominal + rng.uniform(-0.02, 0.02, chain.n_params), chain.nominal):
+        r0, JA0, Jp0 = residual.anchored_residuals(chain, q, T, A, p)
+        E, B = compiled.factor_function(chain)(p)
+        r1, JA1, Jd = compiled.evaluate_anchored(chain, q, T, A, np.asarray(E))
+        np.testing.assert_allclose(r1, r0, atol=1e-14)
+        np.testing.assert_allclose(JA1, JA0, atol=1e-12)
+        np.testing.assert_allclose((Jd.reshape(-1, Jd.shape[2]) @ np.asarray(B)).reshape(Jp0.shape), Jp0, atol=1e-12)
+
+
+def test_anchored_fit_is_the_same_compiled_or_not():
+    from poecal import pairs as pairs_mod
+    from poecal import simulate as S
+    from poecal import solve, study
+
+    robot = S.Robot.load(S.RobotSpec.from_dir(datasets.path("dyros_jet")))
+    sim = S.simulate(robot, S.Gait(duration_s=6.0), S.Noise.preset("keyframe"), seed=2)
+    obs, _ = study._observations(sim, "anchored", 0.5, "pose")
+    assert obs.groups is not None and pairs_mod.STRATEGIES[-1] == "anchored"
+    fits = [solve.calibrate(robot.model, obs, solve.Settings(sigma_rot_rad=2e-4, sigma_trans_m=5e-4, compiled=c))
+            for c in (True, False)]
+    # the same iterates up to rounding; the stopping tolerance leaves ~1e-9 in weakly determined directions
+    np.testing.assert_allclose(fits[0].params, fits[1].params, atol=1e-8)
+    assert fits[0].identifiability.rank == fits[1].identifiability.rank
+
+
 def test_closed_form_and_ad_kernels_agree():
     import casadi as cs
 
