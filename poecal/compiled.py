@@ -205,24 +205,23 @@ def _compile(f: cs.Function, key: str) -> Path | None:
     return so
 
 
-@functools.lru_cache(maxsize=64)
-def kernel(chain: Chain) -> tuple[cs.Function, bool]:
-    """The hoisted kernel for ``chain``, compiled if possible: (function, is_compiled)."""
-    f = hoisted_kernel(chain)
-    so = _compile(f, structure_key(chain, "hoisted"))
+def _load(f: cs.Function, key: str) -> tuple[cs.Function, bool]:
+    so = _compile(f, key)
     if so is None:
         return f, False
     return cs.external(f.name(), str(so)), True
+
+
+@functools.lru_cache(maxsize=64)
+def kernel(chain: Chain) -> tuple[cs.Function, bool]:
+    """The hoisted kernel for ``chain``, compiled if possible: (function, is_compiled)."""
+    return _load(hoisted_kernel(chain), structure_key(chain, "hoisted"))
 
 
 @functools.lru_cache(maxsize=64)
 def anchored(chain: Chain) -> tuple[cs.Function, bool]:
     """The anchored-frame kernel for ``chain``, compiled if possible: (function, is_compiled)."""
-    f = anchored_kernel(chain)
-    so = _compile(f, structure_key(chain, "anchored"))
-    if so is None:
-        return f, False
-    return cs.external(f.name(), str(so)), True
+    return _load(anchored_kernel(chain), structure_key(chain, "anchored"))
 
 
 @functools.lru_cache(maxsize=256)
@@ -237,6 +236,16 @@ def _buffered(f: cs.Function, n: int, threads: int):
     return fm.buffer()
 
 
+def _run(f: cs.Function, n: int, threads: int, args, results) -> None:
+    """Evaluate ``f`` over n items straight from and into numpy arrays (column-major layouts)."""
+    buf, run = _buffered(f, n, threads)
+    for i, a in enumerate(args):
+        buf.set_arg(i, memoryview(a))
+    for i, a in enumerate(results):
+        buf.set_res(i, memoryview(a))
+    run()
+
+
 def evaluate_kernel(chain: Chain, q_a, q_b, dg, E: np.ndarray, threads: int = 1):
     """(r (N, 6), J_delta (N, 6, 6F)) of N pairs for the link factors E (4, 4F)."""
     f, _ = kernel(chain)
@@ -249,12 +258,7 @@ def evaluate_kernel(chain: Chain, q_a, q_b, dg, E: np.ndarray, threads: int = 1)
     Ec = np.ascontiguousarray(np.asarray(E, float).T)  # 4 x 4F column-major == (4F, 4) C order
     r = np.empty((n, 6))
     Jt = np.empty((n, F6, 6))  # column-major 6 x 6F per pair == (6F, 6) C order
-    buf, run = _buffered(f, n, threads)
-    for i, a in enumerate((q_a, q_b, dgc, Ec)):
-        buf.set_arg(i, memoryview(a))
-    buf.set_res(0, memoryview(r))
-    buf.set_res(1, memoryview(Jt))
-    run()
+    _run(f, n, threads, (q_a, q_b, dgc, Ec), (r, Jt))
     return r, Jt.transpose(0, 2, 1)
 
 
@@ -271,12 +275,7 @@ def evaluate_anchored(chain: Chain, q, T, A, E: np.ndarray):
     r = np.empty((n, 6))
     JA = np.empty((n, 6, 6))
     Jt = np.empty((n, F6, 6))
-    buf, run = _buffered(f, n, 1)
-    for i, a in enumerate((q, Tc, Ac, Ec)):
-        buf.set_arg(i, memoryview(a))
-    for i, a in enumerate((r, JA, Jt)):
-        buf.set_res(i, memoryview(a))
-    run()
+    _run(f, n, 1, (q, Tc, Ac, Ec), (r, JA, Jt))
     return r, JA.transpose(0, 2, 1), Jt.transpose(0, 2, 1)
 
 
