@@ -23,6 +23,7 @@ of the joint problem with the anchors eliminated (its Schur complement).
 from __future__ import annotations
 
 import functools
+import os
 import time
 from dataclasses import dataclass, field
 from typing import Callable, Mapping
@@ -448,7 +449,8 @@ def _ipopt(prob: _Problem, p0, B_s, scale, settings: Settings, history, grad_ref
     lam_g = cs.MX.sym("lam_g", nlp["g"].shape[0] if "g" in nlp else 0)
     hess = cs.Function("gn_hessian", [z, cs.MX.sym("p", 0), lam_f, lam_g], [cs.triu(lam_f * Hz)],
                        ["x", "p", "lam_f", "lam_g"], ["hess_gamma_x_x"])
-    opts = {"hess_lag": hess, "ipopt.print_level": int(__import__("os").environ.get("POECAL_IPOPT_PRINT", 0)), "ipopt.sb": "yes", "print_time": False,
+    opts = {"hess_lag": hess, "ipopt.print_level": int(os.environ.get("POECAL_IPOPT_PRINT", 0)), "ipopt.sb": "yes",
+            "print_time": False,
             # the gradient at the start is the yardstick: rounding floors the gradient near 1e-9 of it
             "ipopt.tol": 1e-8 * tol_ref, "ipopt.acceptable_tol": 1e-6 * tol_ref, "ipopt.acceptable_iter": 3,
             "ipopt.max_iter": max(settings.max_iterations, 100),

@@ -222,6 +222,30 @@ def test_variable_projection_is_the_schur_complement(robot):
         start += n
 
 
+def test_anchored_frames_with_outliers_and_a_lone_frame(robot):
+    """Gross pose outliers (2 % of the frames off by ~2 cm) are down-weighted by a robust loss as with pairs;
+    a phase of a single frame (which only fixes its own anchor) is harmless."""
+    sim = S.simulate(robot, S.Gait(), S.Noise.preset("keyframe"), seed=1)
+    rng = np.random.default_rng(5)
+    T = sim.T_world_camera.copy()
+    bad = rng.choice(T.shape[0], T.shape[0] // 50, replace=False)
+    T[bad, :3, 3] += rng.normal(0, 0.02, (bad.size, 3))
+    sig = dict(sigma_rot_rad=2e-4, sigma_trans_m=5e-4)
+    clean = observations(sim, "anchored", "pose")
+    dirty = observations(replace(sim, T_world_camera=T), "anchored", "pose")
+    e = {}
+    for name, obs, loss in (("clean", clean, "l2"), ("l2", dirty, "l2"), ("huber", dirty, "huber")):
+        res = solve.calibrate(robot.model, obs, solve.Settings(loss=loss, **sig))
+        e[name] = held_out_errors(robot, res.params).mean()
+    print(f"anchored frames with outliers: held-out {e} mm")
+    assert e["huber"] < 0.5 * e["l2"] and e["huber"] < 1.2 * e["clean"]
+    groups = dict(clean.groups)
+    groups["left"] = groups["left"].copy()
+    groups["left"][-1] = 10**6  # the last left frame alone in its phase
+    res = solve.calibrate(robot.model, solve.Observations(clean.pairs, clean.weights, groups), solve.Settings(**sig))
+    assert res.status == "converged" and np.isfinite(res.params).all()
+
+
 def test_anchored_pairs_need_pose_noise_and_gauss_newton(robot):
     sim = S.simulate(robot, S.Gait(), S.Noise.preset("keyframe"), seed=1)
     with pytest.raises(InputError, match="add --odometry pose"):
