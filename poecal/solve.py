@@ -7,7 +7,8 @@ Solvers, all over the same whitened relative-pose residuals of both legs and one
   steps in the identified subspace, and step halving when the cost would rise.
 - ``lm``: Levenberg-Marquardt (adaptive damping, accepted steps only), same subspace.
 - ``ipopt``: IPOPT through ``casadi.nlpsol`` with a Gauss-Newton Hessian (``hess_lag = J^T J``), box bounds
-  around nominal and a Tikhonov prior toward nominal.
+  around nominal and a Tikhonov prior toward nominal; cost and gradient come from the same numeric residuals
+  as Gauss-Newton's (compiled kernels, anchors by variable projection) through a ``casadi.Callback``.
 
 Directions the data cannot identify (see :mod:`poecal.identify`) are never moved: steps live in the identified
 subspace (with a prior, the prior's rows count as data). Robust losses (Huber, Cauchy) by iteratively
@@ -22,7 +23,6 @@ of the joint problem with the anchors eliminated (its Schur complement).
 
 from __future__ import annotations
 
-import functools
 import os
 import time
 from dataclasses import dataclass, field
@@ -405,41 +405,91 @@ def _hist_row(prob, it, cost, step_norm, p):
 # IPOPT
 
 
+class _Objective(cs.Callback):
+    """IPOPT's objective as a black box over the subspace coordinates z: the cost and its gradient come from
+    the numeric problem (compiled kernels, anchors by variable projection), not from a second symbolic graph."""
+
+    def __init__(self, k: int, evaluate: Callable[[np.ndarray, bool], tuple]):
+        cs.Callback.__init__(self)
+        self.k, self.evaluate = k, evaluate
+        self.construct("poecal_cost", {"enable_fd": False})
+
+    def get_n_in(self):
+        return 1
+
+    def get_n_out(self):
+        return 1
+
+    def get_sparsity_in(self, i):
+        return cs.Sparsity.dense(self.k, 1)
+
+    def get_sparsity_out(self, i):
+        return cs.Sparsity.dense(1, 1)
+
+    def eval(self, arg):
+        return [self.evaluate(np.asarray(arg[0], float).ravel(), False)[0]]
+
+    def has_jacobian(self):
+        return True
+
+    def get_jacobian(self, name, inames, onames, opts):
+        self._gradient = _Gradient(name, self.k, self.evaluate, opts)  # held: CasADi does not own it
+        return self._gradient
+
+
+class _Gradient(cs.Callback):
+    def __init__(self, name, k: int, evaluate, opts):
+        cs.Callback.__init__(self)
+        self.k, self.evaluate = k, evaluate
+        self.construct(name, opts)
+
+    def get_n_in(self):
+        return 2  # z and the objective's (unused) nominal output
+
+    def get_n_out(self):
+        return 1
+
+    def get_sparsity_in(self, i):
+        return cs.Sparsity.dense(self.k, 1) if i == 0 else cs.Sparsity.dense(1, 1)
+
+    def get_sparsity_out(self, i):
+        return cs.Sparsity.dense(1, self.k)
+
+    def eval(self, arg):
+        return [self.evaluate(np.asarray(arg[0], float).ravel(), True)[1].reshape(1, -1)]
+
+
 def _ipopt(prob: _Problem, p0, B_s, scale, settings: Settings, history, grad_ref: float | None = None):
+    """IPOPT in the subspace ``p = p0 + B z``: cost and gradient from the numeric problem through a callback,
+    the Gauss-Newton Hessian at p0 held constant (the caller re-centres), box bounds as linear constraints."""
     model, obs = prob.model, prob.obs
     k = B_s.shape[1]
     if k == 0:
         return p0.copy(), "converged", 0, None, grad_ref
     B = B_s / scale[:, None]  # parameter-unit directions
-    z = cs.MX.sym("z", k)
-    p = cs.DM(p0) + cs.DM(B) @ z
-    cost = 0
-    H = cs.MX.zeros(model.n_params, model.n_params)
-    wdiag = cs.DM(prob.w)
-    offset = 0
-    for name, (qa, qb, dg) in obs.pairs.items():
-        n = qa.shape[0]
-        if n == 0:
-            continue
-        chain = model.chains[name]
-        pw = prob.pair_w[offset: offset + n]
-        offset += n
-        f_cost, f_hess = _reduced(chain, n)
-        data = (qa.T, qb.T, residual._stack_poses(dg))
-        cost = cost + f_cost(*data, p, wdiag, cs.DM(pw).T)
-        H = H + f_hess(*data, p, wdiag, cs.DM(pw).T)
-    if prob.prior_w is not None:
-        dev = (p - cs.DM(prob.nominal)) * cs.DM(prob.prior_w)
-        cost = cost + 0.5 * cs.dot(dev, dev)
-        H = H + cs.diag(cs.DM(prob.prior_w) ** 2)
     # IPOPT's tolerances are absolute: scale the cost to a per-residual mean (O(1) at a good fit)
     obj_scale = 1.0 / max(1, 6 * obs.total)
+    r0, J0 = prob.residuals(p0)
+    JB = J0 @ B
+    Hz = obj_scale * (JB.T @ JB)
+    last: dict = {}
+
+    def evaluate(z, with_gradient):
+        # IPOPT asks for the cost and the gradient at the same point: one evaluation serves both
+        if last.get("z") is not None and np.array_equal(last["z"], z) and (last["g"] is not None
+                                                                           or not with_gradient):
+            return last["f"], last["g"]
+        r, J = prob.residuals(p0 + B @ z, jacobian=with_gradient)
+        g = obj_scale * (B.T @ (J.T @ r)) if with_gradient else None
+        last.update(z=z.copy(), f=obj_scale * 0.5 * float(r @ r), g=g)
+        return last["f"], g
+
     if grad_ref is None:
-        r_np, J_np = prob.residuals(p0)
-        grad_ref = float(np.abs(obj_scale * (B.T @ (J_np.T @ r_np))).max())
+        grad_ref = float(np.abs(obj_scale * (B.T @ (J0.T @ r0))).max())
     tol_ref = max(grad_ref, 1e-300)
-    Hz = obj_scale * (cs.DM(B).T @ H @ cs.DM(B))
-    nlp = {"x": z, "f": obj_scale * cost}
+    z = cs.MX.sym("z", k)
+    objective = _Objective(k, evaluate)
+    nlp = {"x": z, "f": objective(z)}
     lbg = ubg = None
     if settings.bounds is not None:
         lb, ub = _box(model, settings.bounds)
@@ -447,7 +497,7 @@ def _ipopt(prob: _Problem, p0, B_s, scale, settings: Settings, history, grad_ref
         lbg, ubg = lb - p0, ub - p0
     lam_f = cs.MX.sym("lam_f")
     lam_g = cs.MX.sym("lam_g", nlp["g"].shape[0] if "g" in nlp else 0)
-    hess = cs.Function("gn_hessian", [z, cs.MX.sym("p", 0), lam_f, lam_g], [cs.triu(lam_f * Hz)],
+    hess = cs.Function("gn_hessian", [z, cs.MX.sym("p", 0), lam_f, lam_g], [cs.triu(lam_f * cs.DM(Hz))],
                        ["x", "p", "lam_f", "lam_g"], ["hess_gamma_x_x"])
     opts = {"hess_lag": hess, "ipopt.print_level": int(os.environ.get("POECAL_IPOPT_PRINT", 0)), "ipopt.sb": "yes",
             "print_time": False,
@@ -478,27 +528,6 @@ def _box(model: Model, bounds) -> tuple[np.ndarray, np.ndarray]:
     rot = np.array([n.rsplit(".", 1)[1].startswith("w") for n in model.param_names])
     half = np.where(rot, rot_rad, trans_m)
     return model.nominal - half, model.nominal + half
-
-
-@functools.lru_cache(maxsize=64)
-def _pair_terms(chain) -> tuple[cs.Function, cs.Function]:
-    """Per pair: cost ``0.5 w |W r|^2`` and Gauss-Newton Hessian ``w J^T W^2 J``, as two functions so that
-    differentiating the cost (IPOPT's gradient) never touches the Hessian's graph; built once per chain."""
-    qa, qb = cs.SX.sym("q_a", chain.n_joints), cs.SX.sym("q_b", chain.n_joints)
-    dg, p = cs.SX.sym("dg", 4, 4), cs.SX.sym("p", chain.n_params)
-    w, pw = cs.SX.sym("w", 6), cs.SX.sym("pw")
-    r = residual.relative_residual(chain, qa, qb, dg, p) * w
-    J = cs.jacobian(r, p)
-    args = [qa, qb, dg, p, w, pw]
-    return (cs.Function("cost_pair", args, [0.5 * pw * cs.dot(r, r)]),
-            cs.Function("gn_hessian_pair", args, [pw * (J.T @ J)]))
-
-
-@functools.lru_cache(maxsize=256)
-def _reduced(chain, n: int) -> tuple[cs.Function, cs.Function]:
-    """:func:`_pair_terms` mapped over n pairs and summed (p and w shared by all pairs)."""
-    cost, hess = _pair_terms(chain)
-    return (cost.map("cost_pairs", "serial", n, [3, 4], [0]), hess.map("gn_hessian_pairs", "serial", n, [3, 4], [0]))
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -559,9 +588,6 @@ def calibrate(model: Model, obs: Observations, settings: Settings = Settings(),
     if obs.total < 2:
         raise InputError(f"only {obs.total} measurement pair(s); a calibration needs many single-support pairs "
                          "(walk longer, check --epsilon and the support detection)")
-    if obs.groups and settings.solver == "ipopt":
-        raise InputError("anchored pairs (per-pose odometry) are solved by --solver gn or lm; IPOPT and its bounds "
-                         "take consecutive or span pairs")
     prob = _Problem(model, obs, settings)
     names = model.param_names
     p = model.nominal.copy()

@@ -246,12 +246,19 @@ def test_anchored_frames_with_outliers_and_a_lone_frame(robot):
     assert res.status == "converged" and np.isfinite(res.params).all()
 
 
-def test_anchored_pairs_need_pose_noise_and_gauss_newton(robot):
+def test_anchored_pairs_need_pose_noise_and_take_every_solver(robot):
     sim = S.simulate(robot, S.Gait(), S.Noise.preset("keyframe"), seed=1)
     with pytest.raises(InputError, match="add --odometry pose"):
         observations(sim, "anchored", "increment")
-    with pytest.raises(InputError, match="--solver gn or lm"):
-        solve.calibrate(robot.model, observations(sim, "anchored", "pose"), solve.Settings(solver="ipopt"))
+    obs = observations(sim, "anchored", "pose")
+    sig = dict(sigma_rot_rad=2e-4, sigma_trans_m=5e-4)
+    fits = {s: solve.calibrate(robot.model, obs, solve.Settings(solver=s, **sig)) for s in ("gn", "lm", "ipopt")}
+    for s in ("lm", "ipopt"):  # the same fit, well within its own uncertainty
+        assert np.sqrt(chi2_per_rank(fits["gn"], fits[s].params)) < 0.05, s
+    bounded = solve.calibrate(robot.model, obs, solve.Settings(solver="ipopt", bounds=(1e-3, 2e-3), **sig))
+    lb, ub = bounded.bounds
+    assert np.all(bounded.params >= lb - 1e-12) and np.all(bounded.params <= ub + 1e-12)
+    assert np.any(np.isclose(bounded.params, lb, atol=1e-9) | np.isclose(bounded.params, ub, atol=1e-9))
 
 
 def test_span_pairs_of_increment_noise_are_weighted_by_their_length(robot):
