@@ -133,6 +133,7 @@ def _rms(x):
 def summary(prep: Prepared, result: solve.Result, pairs_df: pd.DataFrame, settings: solve.Settings,
             wall_s: float) -> dict:
     ident = result.identifiability
+    pairs_df = pairs_df[pairs_df.frame_a != pairs_df.frame_b]  # an anchored phase's first frame with itself
     return {
         "pairs": prep.walking.summary["pairs"],
         "data": prep.walking.summary,

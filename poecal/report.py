@@ -127,7 +127,7 @@ def fig_residuals(d, plt):
     pr = d["pairs"]
     fig, axes = plt.subplots(2, 2, figsize=(9, 5.5))
     for i, foot in enumerate(("left", "right")):
-        sub = pr[pr.foot == foot]
+        sub = pr[(pr.foot == foot) & (pr.frame_a != pr.frame_b)]  # not an anchored phase's self-pair
         for j, (kind, unit) in enumerate((("pos", "mm"), ("rot", "mrad"))):
             ax = axes[i, j]
             before, after = sub[f"err_{kind}_{unit}_nominal"], sub[f"err_{kind}_{unit}_calibrated"]

@@ -350,6 +350,8 @@ def test_calibrate_command_options(walk_files, tmp_path):
     # one row per frame used: each phase's frames against its first
     assert s["data"]["strategy"] == "anchored" and len(pairs_df) == s["data"]["frames_used"]
     assert (pairs_df.groupby("phase").frame_a.nunique() == 1).all()
+    moved = pairs_df[pairs_df.frame_a != pairs_df.frame_b]  # the rms leaves out each phase's self-pair
+    assert s["rms_err_pos_mm_after"] == pytest.approx(np.sqrt(np.mean(moved.err_pos_mm_calibrated ** 2)))
 
 
 @pytest.mark.parametrize("extra,match", [
