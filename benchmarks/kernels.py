@@ -84,6 +84,16 @@ def main():
         lambda: compiled.evaluate_kernel(chain, qa, qb, dg, E), n), f"{t_h:.1f} s (cached)"))
     rows.append(("  + J = J_delta B (BLAS), the full 6 x 90 J", per_pair_us(
         lambda: compiled.residuals(chain, qa, qb, dg, p), n), ""))
+    # anchored frames (per-pose odometry): residual, anchor Jacobian and J_delta in one kernel
+    A = np.tile(np.eye(4), (n, 1, 1))
+    T = chain.fk(qb, p)
+    rows.append(("CasADi VM, anchored frame, AD, Function.map", per_pair_us(
+        lambda: residual.anchored_residuals(chain, qb, T, A, p), n), "-"))
+    t = time.perf_counter()
+    compiled.anchored(chain)
+    t_a = time.perf_counter() - t
+    rows.append(("generated C, anchored frame closed form", per_pair_us(
+        lambda: compiled.evaluate_anchored(chain, qb, T, A, E), n), f"{t_a:.1f} s (cached)"))
     vm = compiled.hoisted_kernel(chain)
     bv = buffered(vm, n, [3])
     r, Jd = np.empty((n, 6)), np.empty((n, F6, 6))
