@@ -199,11 +199,11 @@ class _Problem:
             if not np.all(np.isfinite(d)):
                 raise SolveError(f"the anchor poses of chain {name!r} became non-finite")
             if np.abs(d).max() < 1e-13:
+                self.anchors[name] = A  # the warm start for the next evaluation
                 break
             A = A @ np.asarray(lie.exp(d)).reshape(-1, 4, 4)
         else:
             r, J_A, J_p = frames(A, cheap_jacobian)  # the last update moved the anchors: evaluate there
-        self.anchors[name] = A
         if not jacobian:
             return r, None
         if J_p is None:
@@ -479,7 +479,10 @@ def _ipopt(prob: _Problem, p0, B_s, scale, settings: Settings, history, grad_ref
         if last.get("z") is not None and np.array_equal(last["z"], z) and (last["g"] is not None
                                                                            or not with_gradient):
             return last["f"], last["g"]
-        r, J = prob.residuals(p0 + B @ z, jacobian=with_gradient)
+        try:
+            r, J = prob.residuals(p0 + B @ z, jacobian=with_gradient)
+        except SolveError:  # e.g. anchors that do not settle at a wild trial point: IPOPT backtracks on NaN
+            return float("nan"), np.full(k, np.nan)
         g = obj_scale * (B.T @ (J.T @ r)) if with_gradient else None
         last.update(z=z.copy(), f=obj_scale * 0.5 * float(r @ r), g=g)
         return last["f"], g

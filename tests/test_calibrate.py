@@ -261,6 +261,22 @@ def test_anchored_pairs_need_pose_noise_and_take_every_solver(robot):
     assert np.any(np.isclose(bounded.params, lb, atol=1e-9) | np.isclose(bounded.params, ub, atol=1e-9))
 
 
+def test_ipopt_failures_inside_its_callback_stay_one_line_errors(robot, paper_fit, monkeypatch):
+    """A residual evaluation that fails inside IPOPT (anchors that do not settle) is an evaluation error to
+    IPOPT, never an exception escaping through CasADi; the fit then ends in poecal's own SolveError."""
+    _, obs, _ = paper_fit
+    raw = solve._Problem._raw
+
+    def fragile(self, p, jacobian):
+        if not jacobian:  # every cost-only evaluation fails
+            raise SolveError("the anchor poses of chain 'left' became non-finite")
+        return raw(self, p, jacobian)
+
+    monkeypatch.setattr(solve._Problem, "_raw", fragile)
+    with pytest.raises(SolveError, match="became non-finite"):
+        solve.calibrate(robot.model, obs, solve.Settings(solver="ipopt", **PAPER_SIGMA))
+
+
 def test_span_pairs_of_increment_noise_are_weighted_by_their_length(robot):
     """A span pair of k frame-to-frame increments carries k increments' noise. Weighted as if it carried one,
     the fit is overconfident and random configurations end up worse than nominal; weighted 1/k they do not."""
