@@ -110,9 +110,7 @@ def run_poecal(q, M, nominal, actual, qa_h, qb_h, anchored: bool):
     """Consecutive relative pairs, or (anchored) every pose in the tracker frame, one unknown anchor W."""
     chain = nominal.chains["leg"]
     if anchored:
-        n = q.shape[0]
-        dg = np.linalg.inv(M[0])[None] @ M
-        obs = solve.Observations({"leg": (np.repeat(q[:1], n, 0), q, dg)}, groups={"leg": np.zeros(n, int)})
+        obs = solve.Observations.from_poses({"leg": (q, M)})  # one tracker frame, unknown
         settings = solve.Settings(sigma_rot_rad=SIGMA_R_RAD, sigma_trans_m=SIGMA_T_M)
     else:
         dg = np.linalg.inv(M[:-1]) @ M[1:]

@@ -85,6 +85,35 @@ class Observations:
     # and each is one frame b measured in the group's frame, fitted against one unknown pose of that frame
     groups: Mapping[str, np.ndarray] | None = None
 
+    @classmethod
+    def from_poses(cls, poses: Mapping[str, tuple[np.ndarray, np.ndarray]],
+                   groups: Mapping[str, np.ndarray] | None = None) -> "Observations":
+        """Anchored observations from measured tool poses: ``{chain: (q (N, n), T (N, 4, 4))}``, each pose in
+        the frame of its group (a tracker, one support phase's world), whose pose relative to the chain's base
+        is unknown and fitted. Without ``groups`` all poses of a chain share one frame (a fixed-base arm
+        measured by one tracker). Pose noise is taken per pose, independent (``T e^[e]``).
+
+        >>> import numpy as np
+        >>> q, T = np.zeros((3, 2)), np.tile(np.eye(4), (3, 1, 1))
+        >>> Observations.from_poses({"arm": (q, T)}).counts
+        {'arm': 3}
+        """
+        pairs, out_groups = {}, {}
+        for name, (q, T) in poses.items():
+            q, T = np.atleast_2d(np.asarray(q, float)), np.asarray(T, float).reshape(-1, 4, 4)
+            if q.shape[0] != T.shape[0]:
+                raise InputError(f"chain {name!r}: {q.shape[0]} postures but {T.shape[0]} poses")
+            g = np.zeros(q.shape[0], np.int64) if groups is None or name not in groups else np.asarray(groups[name])
+            if g.shape != (q.shape[0],):
+                raise InputError(f"chain {name!r}: one group id per pose expected, got shape {g.shape}")
+            _, first = np.unique(g, return_index=True)
+            ref = np.empty(q.shape[0], np.int64)
+            for i in first:  # per group, not per pose
+                ref[g == g[i]] = i
+            pairs[name] = (q[ref], q, np.linalg.inv(T[ref]) @ T)
+            out_groups[name] = g
+        return cls(pairs, None, out_groups)
+
     @property
     def counts(self) -> dict[str, int]:
         return {k: int(v[0].shape[0]) for k, v in self.pairs.items()}

@@ -1,0 +1,34 @@
+"""The README's Python example runs as printed and calibrates exactly on its noise-free poses."""
+
+import os
+import re
+from pathlib import Path
+
+import numpy as np
+
+from poecal import evaluate, urdf
+
+REPO = Path(__file__).resolve().parent.parent
+
+
+def test_readme_python_example_runs(tmp_path, capsys):
+    text = (REPO / "README.md").read_text()
+    block = re.search(r"<!-- example: tests/test_readme.py runs this block -->\n```python\n(.*?)```", text, re.S)
+    assert block, "the README's Python example is missing its marker"
+    code = block.group(1).replace('"datasets/', f'"{REPO}/datasets/')
+    cwd = os.getcwd()
+    os.chdir(tmp_path)  # the example writes leg_calibrated.urdf next to itself
+    try:
+        scope: dict = {}
+        exec(compile(code, "README.md", "exec"), scope)
+    finally:
+        os.chdir(cwd)
+    assert capsys.readouterr().out.strip() == "converged 24 identified directions"
+    # the exported URDF reproduces the actual leg's relative poses (noise-free poses: exact recovery)
+    build = {"leg": ("Camera", "L_Sole")}
+    exported = urdf.build_model(urdf.load(tmp_path / "leg_calibrated.urdf"), build).chains["leg"]
+    actual = urdf.build_model(urdf.load(REPO / "datasets/dyros_jet/actual.urdf"), build)
+    lim = urdf.joint_limits(urdf.load(REPO / "datasets/dyros_jet/nominal.urdf"), exported.joint_names)
+    qa, qb = (evaluate.random_configurations(lim, 100, s) for s in (1, 2))
+    err = evaluate.model_errors(exported, qa, qb, exported.nominal, actual.nominal)[0]
+    assert err.max() < 1e-6 and np.isfinite(err).all()
