@@ -1,4 +1,5 @@
-"""Generated C for deployment: the calibrated forward kinematics and the per-pair residual with its Jacobian.
+"""Generated C for deployment: the calibrated forward kinematics, the per-pair residual with its Jacobian and the
+anchored-frame residual (per-pose odometry) with its Jacobians.
 
 CasADi's code generator writes the numerical kernels (``<prefix>_model.c/.h``); poecal adds a documented
 header with plain C signatures (``<prefix>_robot.h``), their implementation, a Makefile and an example
@@ -85,6 +86,16 @@ def _residual_function(chain: Chain, name: str) -> cs.Function:
                        ["q_a", "q_b", "dg", "p"], ["r", "J"])
 
 
+def _anchored_function(chain: Chain, name: str) -> cs.Function:
+    n, P = chain.n_joints, chain.n_params
+    q, p = cs.SX.sym("q", n), cs.SX.sym("p", P)
+    T_rm, A_rm, d = cs.SX.sym("T", 16), cs.SX.sym("A", 16), cs.SX.sym("delta", 6)
+    r_d = residual.anchored_residual(chain, q, cs.reshape(T_rm, 4, 4).T, cs.reshape(A_rm, 4, 4).T, d, p)
+    r, J_A, J = cs.substitute([r_d, cs.jacobian(r_d, d), cs.jacobian(r_d, p)], [d], [cs.SX.zeros(6)])
+    return cs.Function(name, [q, T_rm, A_rm, p], [cs.densify(r), cs.densify(cs.vec(J_A.T)), cs.densify(cs.vec(J.T))],
+                       ["q", "T", "A", "p"], ["r", "J_A", "J"])
+
+
 def load_result(result_dir: str | os.PathLike) -> Model:
     """The calibrated model of a ``poecal calibrate`` result folder (its calibrated.urdf and summary.json)."""
     d = Path(result_dir)
@@ -110,6 +121,7 @@ def generate(model: Model, out: str | os.PathLike, prefix: str = "poecal") -> li
         cid = c_identifier(cname)
         funcs.append(("fk", cid, chain, _fk_function(chain, f"{pre}_fk_{cid}_kernel")))
         funcs.append(("residual", cid, chain, _residual_function(chain, f"{pre}_residual_{cid}_kernel")))
+        funcs.append(("anchored", cid, chain, _anchored_function(chain, f"{pre}_anchored_residual_{cid}_kernel")))
     model_c = f"{pre}_model.c"
     cg = cs.CodeGenerator(model_c, {"with_header": True, "casadi_real": "double", "casadi_int": "long long int"})
     for *_, f in funcs:
@@ -164,6 +176,19 @@ def _wrapper(model: Model, funcs, pre: str) -> tuple[str, str]:
             c += [f"const char* const {pre}_{cid}_joint_names[{up}_{CID}_N_JOINTS] = {{{jn}}};", "",
                   f"int {pre}_fk_{cid}(const double q[{up}_{CID}_N_JOINTS], double T[16]) {{",
                   *_call(f, ["q"], ["T"]), "}", ""]
+        elif kind == "anchored":
+            h += ["/* Anchored-frame residual r = log((A g(q))^-1 T) of one frame, for per-pose odometry (keyframe,",
+                  " * map-based) or a tracker: T the measured camera pose in the frame of its support phase (or",
+                  " * tracker), A that frame's pose in the sole frame (unknown: estimated along with p), both",
+                  " * row-major. J_A = dr/d delta for A -> A e^[delta], 6 x 6 row-major; J = dr/dp, 6 x N_PARAMS",
+                  " * row-major. Pose noise T e^[e] gives r = e. */",
+                  f"int {pre}_anchored_residual_{cid}(const double q[{up}_{CID}_N_JOINTS], const double T[16],",
+                  f"    const double A[16], const double p[{up}_N_PARAMS], double r[6], double J_A[36],",
+                  f"    double J[6 * {up}_N_PARAMS]);", ""]
+            c += [f"int {pre}_anchored_residual_{cid}(const double q[{up}_{CID}_N_JOINTS], const double T[16],",
+                  f"    const double A[16], const double p[{up}_N_PARAMS], double r[6], double J_A[36],",
+                  f"    double J[6 * {up}_N_PARAMS]) {{",
+                  *_call(f, ["q", "T", "A", "p"], ["r", "J_A", "J"]), "}", ""]
         else:
             h += ["/* Relative-pose residual r = log(dg dg_n^-1) of one pair (paper eq. 23) with dg_n = g(q_a)^-1",
                   " * g(q_b) predicted by parameters p, and its Jacobian J = dr/dp, 6 x N_PARAMS row-major",

@@ -42,6 +42,33 @@ int main(void) {
 """
 
 
+HARNESS_ANCHORED = r"""
+#include <stdio.h>
+#include <string.h>
+#include "poecal_robot.h"
+/* reads: CHAIN q(n) T(16) A(16) p(P); prints r (6), J_A (6 x 6) and J (6 x P) */
+int main(void) {
+    char chain[16];
+    double q[16], T[16], A[16], p[POECAL_N_PARAMS], r[6], JA[36], J[6 * POECAL_N_PARAMS];
+    while (scanf("%15s", chain) == 1) {
+        int n = strcmp(chain, "left") == 0 ? POECAL_LEFT_N_JOINTS : POECAL_RIGHT_N_JOINTS;
+        for (int i = 0; i < n; ++i) if (scanf("%lf", &q[i]) != 1) return 1;
+        for (int i = 0; i < 16; ++i) if (scanf("%lf", &T[i]) != 1) return 1;
+        for (int i = 0; i < 16; ++i) if (scanf("%lf", &A[i]) != 1) return 1;
+        for (int i = 0; i < POECAL_N_PARAMS; ++i) if (scanf("%lf", &p[i]) != 1) return 1;
+        int rc = strcmp(chain, "left") == 0 ? poecal_anchored_residual_left(q, T, A, p, r, JA, J)
+                                            : poecal_anchored_residual_right(q, T, A, p, r, JA, J);
+        if (rc) return 1;
+        for (int i = 0; i < 6; ++i) printf("%.17g ", r[i]);
+        for (int i = 0; i < 36; ++i) printf("%.17g ", JA[i]);
+        for (int i = 0; i < 6 * POECAL_N_PARAMS; ++i) printf("%.17g ", J[i]);
+        printf("\n");
+    }
+    return 0;
+}
+"""
+
+
 def dyros_model(path=DYROS / "nominal.urdf"):
     return urdf.build_model(urdf.load(path), {"left": ("L_Sole", "Camera"), "right": ("R_Sole", "Camera")})
 
@@ -55,9 +82,10 @@ def build(src: Path, harness: bool = True) -> Path:
     subprocess.run([CC, "-O1", "-std=c99", "-o", str(src / "example"), str(src / "example.c"), *objs, "-lm"],
                    check=True)
     if harness:
-        (src / "harness.c").write_text(HARNESS)
-        subprocess.run([CC, "-O1", "-std=c99", "-o", str(src / "harness"), str(src / "harness.c"), *objs, "-lm"],
-                       check=True)
+        for name, text in (("harness", HARNESS), ("harness_anchored", HARNESS_ANCHORED)):
+            (src / f"{name}.c").write_text(text)
+            subprocess.run([CC, "-O1", "-std=c99", "-o", str(src / name), str(src / f"{name}.c"), *objs, "-lm"],
+                           check=True)
     return src
 
 
@@ -112,6 +140,26 @@ def test_residual_and_jacobian_match_python(compiled, calibrated):
     got = np.array([[float(v) for v in line.split()] for line in out.stdout.splitlines()])
     np.testing.assert_allclose(got, np.array(expected), atol=1e-12, rtol=0)
     assert out.stderr.splitlines() == list(calibrated.param_names)
+
+
+def test_anchored_residual_matches_python(compiled, calibrated):
+    from poecal import lie
+
+    rng = np.random.default_rng(2)
+    lines, expected = [], []
+    for chain_name, chain in calibrated.chains.items():
+        q = rng.uniform(-0.5, 0.5, (10, chain.n_joints))
+        A = np.asarray(lie.exp(rng.normal(0, 0.3, (10, 6)))).reshape(-1, 4, 4)
+        T = A @ chain.fk(q, calibrated.nominal + rng.uniform(-0.005, 0.005, calibrated.n_params))
+        r, J_A, J = residual.anchored_residuals(chain, q, T, A, calibrated.nominal)
+        for k in range(len(q)):
+            vals = [*q[k], *T[k].reshape(-1), *A[k].reshape(-1), *calibrated.nominal]
+            lines.append(chain_name + " " + " ".join(repr(float(v)) for v in vals))
+            expected.append(np.r_[r[k], J_A[k].reshape(-1), J[k].reshape(-1)])
+    out = subprocess.run([str(compiled / "harness_anchored")], input="\n".join(lines) + "\n", capture_output=True,
+                         text=True, check=True)
+    got = np.array([[float(v) for v in line.split()] for line in out.stdout.splitlines()])
+    np.testing.assert_allclose(got, np.array(expected), atol=1e-12, rtol=0)
 
 
 def test_golden_files(tmp_path):

@@ -131,6 +131,16 @@ int poecal_residual_left(const double q_a[POECAL_LEFT_N_JOINTS], const double q_
     return poecal_residual_left_kernel(arg, res, iw, w, 0);
 }
 
+int poecal_anchored_residual_left(const double q[POECAL_LEFT_N_JOINTS], const double T[16],
+    const double A[16], const double p[POECAL_N_PARAMS], double r[6], double J_A[36],
+    double J[6 * POECAL_N_PARAMS]) {
+    const double* arg[4] = {q, T, A, p};
+    double* res[3] = {r, J_A, J};
+    long long int iw[1];
+    double w[1189];
+    return poecal_anchored_residual_left_kernel(arg, res, iw, w, 0);
+}
+
 const char* const poecal_right_joint_names[POECAL_RIGHT_N_JOINTS] = {"R_AnkleRoll", "R_AnklePitch", "R_KneePitch", "R_HipPitch", "R_HipRoll", "R_HipYaw"};
 
 int poecal_fk_right(const double q[POECAL_RIGHT_N_JOINTS], double T[16]) {
@@ -148,4 +158,14 @@ int poecal_residual_right(const double q_a[POECAL_RIGHT_N_JOINTS], const double 
     long long int iw[1];
     double w[2195];
     return poecal_residual_right_kernel(arg, res, iw, w, 0);
+}
+
+int poecal_anchored_residual_right(const double q[POECAL_RIGHT_N_JOINTS], const double T[16],
+    const double A[16], const double p[POECAL_N_PARAMS], double r[6], double J_A[36],
+    double J[6 * POECAL_N_PARAMS]) {
+    const double* arg[4] = {q, T, A, p};
+    double* res[3] = {r, J_A, J};
+    long long int iw[1];
+    double w[1192];
+    return poecal_anchored_residual_right_kernel(arg, res, iw, w, 0);
 }

@@ -30,6 +30,15 @@ int poecal_fk_left(const double q[POECAL_LEFT_N_JOINTS], double T[16]);
 int poecal_residual_left(const double q_a[POECAL_LEFT_N_JOINTS], const double q_b[POECAL_LEFT_N_JOINTS],
     const double dg[16], const double p[POECAL_N_PARAMS], double r[6], double J[6 * POECAL_N_PARAMS]);
 
+/* Anchored-frame residual r = log((A g(q))^-1 T) of one frame, for per-pose odometry (keyframe,
+ * map-based) or a tracker: T the measured camera pose in the frame of its support phase (or
+ * tracker), A that frame's pose in the sole frame (unknown: estimated along with p), both
+ * row-major. J_A = dr/d delta for A -> A e^[delta], 6 x 6 row-major; J = dr/dp, 6 x N_PARAMS
+ * row-major. Pose noise T e^[e] gives r = e. */
+int poecal_anchored_residual_left(const double q[POECAL_LEFT_N_JOINTS], const double T[16],
+    const double A[16], const double p[POECAL_N_PARAMS], double r[6], double J_A[36],
+    double J[6 * POECAL_N_PARAMS]);
+
 #define POECAL_RIGHT_N_JOINTS 6
 extern const char* const poecal_right_joint_names[POECAL_RIGHT_N_JOINTS];
 /* Pose of the camera link in the right sole frame: T = g(q), 16 values row-major. */
@@ -40,6 +49,15 @@ int poecal_fk_right(const double q[POECAL_RIGHT_N_JOINTS], double T[16]);
  * (J[N_PARAMS*i + k]). dg: the measured camera increment T_a^-1 T_b, row-major. */
 int poecal_residual_right(const double q_a[POECAL_RIGHT_N_JOINTS], const double q_b[POECAL_RIGHT_N_JOINTS],
     const double dg[16], const double p[POECAL_N_PARAMS], double r[6], double J[6 * POECAL_N_PARAMS]);
+
+/* Anchored-frame residual r = log((A g(q))^-1 T) of one frame, for per-pose odometry (keyframe,
+ * map-based) or a tracker: T the measured camera pose in the frame of its support phase (or
+ * tracker), A that frame's pose in the sole frame (unknown: estimated along with p), both
+ * row-major. J_A = dr/d delta for A -> A e^[delta], 6 x 6 row-major; J = dr/dp, 6 x N_PARAMS
+ * row-major. Pose noise T e^[e] gives r = e. */
+int poecal_anchored_residual_right(const double q[POECAL_RIGHT_N_JOINTS], const double T[16],
+    const double A[16], const double p[POECAL_N_PARAMS], double r[6], double J_A[36],
+    double J[6 * POECAL_N_PARAMS]);
 
 #ifdef __cplusplus
 }
