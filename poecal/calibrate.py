@@ -9,14 +9,14 @@ from __future__ import annotations
 import json
 import os
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Callable, Mapping
 
 import numpy as np
 import pandas as pd
 
-from . import data, evaluate, files, pairs, solve, support, urdf
+from . import data, evaluate, files, pairs, solve, support, sync, urdf
 from .chain import COMPONENT_UNITS, COMPONENTS, Model
 from .errors import InputError, SolveError
 
@@ -38,7 +38,8 @@ class Inputs:
     max_span_s: float = 0.5
     interpolation: str = "cubic"
     bandwidth_s: float | None = None
-    clock_offset_s: float = 0.0
+    clock_offset_s: float = 0.0  # the camera clock's lag behind the joint clock (the start of a search)
+    clock_offset_search_s: float | None = None  # estimate the lag within this distance of clock_offset_s
     min_phase_s: float = 0.0
     margin_s: float = 0.0
     contacts: tuple[str, str] | None = None  # joint-log columns of the left/right contact signals
@@ -56,6 +57,7 @@ class Prepared:
     support_model: Model
     walking: pairs.WalkingData
     observations: solve.Observations
+    joints: data.JointLog | None = None  # the joint log read, for re-synchronisation (clock offset search)
 
 
 def prepare(inputs: Inputs) -> Prepared:
@@ -88,7 +90,87 @@ def prepare(inputs: Inputs) -> Prepared:
                          f"right {wd.summary['pairs']['right']}); need at least {MIN_PAIRS}: check --epsilon "
                          f"({inputs.epsilon_m} m), the foot links and --clock-offset, or record a longer walk")
     obs = pairs.observations(wd, model, inputs.odometry)
-    return Prepared(inputs, robot, model, support_model, wd, obs)
+    return Prepared(inputs, robot, model, support_model, wd, obs, log)
+
+
+@dataclass(frozen=True, eq=False)
+class ClockOffset:
+    """An estimated camera clock lag behind the joint clock, its std, and the profile it was read from."""
+
+    offset_s: float
+    std_s: float
+    profile: pd.DataFrame  # offset_s, cost: the calibrated cost at each offset tried
+
+
+def _resynchronised(prep: Prepared, offset_s: float, rows: np.ndarray) -> pairs.WalkingData:
+    """The prepared pairs (rows of them) with the joint angles interpolated again at ``offset_s``."""
+    log = prep.joints
+    df = prep.walking.pairs.iloc[rows].copy()
+    names = list(log.joint_names)
+    interp = prep.inputs.interpolation
+    for end in ("a", "b"):
+        t = df[f"t_{end}_s"].to_numpy() + offset_s
+        q = (sync.cubic(log.time_s, log.q, t) if interp == "cubic"
+             else sync.kernel(log.time_s, log.q, t, prep.inputs.bandwidth_s or 2 * float(np.median(np.diff(log.time_s)))))
+        for k, j in enumerate(names):
+            df[f"q_{end}.{j}"] = q[:, k]
+    return replace(prep.walking, pairs=df)
+
+
+def estimate_clock_offset(prep: Prepared, settings: solve.Settings, search_s: float = 0.2,
+                          progress: Callable[[str], None] | None = None) -> ClockOffset:
+    """The camera clock's lag that best explains the walk, within ``search_s`` of the prepared offset.
+
+    The support phases and pairs of the prepared offset are kept fixed; at each offset tried the joint angles
+    are interpolated again at the shifted camera times and the link twists fitted again (Gauss-Newton), so the
+    profile ``cost(offset)`` is the calibration's own cost with the kinematics free: a 10 ms grid, then
+    Brent's method around its minimum. The std is ``sigma_scale / sqrt(cost'')`` (the profile's curvature is
+    the offset's information with the twists eliminated). A wrong offset biases every twist; the estimate
+    needs the joints to move fast enough at the camera times (any walk does).
+    """
+    import scipy.optimize
+
+    if prep.joints is None:
+        raise InputError("estimating the clock offset needs the joint log: prepare the inputs with calibrate.prepare")
+    base = prep.inputs.clock_offset_s
+    t = prep.joints.time_s
+    df = prep.walking.pairs
+    rows = np.flatnonzero(((df.t_a_s + base - search_s) >= t[0]).to_numpy()
+                          & ((df.t_b_s + base + search_s) <= t[-1]).to_numpy())
+    if rows.size < MIN_PAIRS:
+        raise InputError(f"{prep.inputs.poses}: only {rows.size} pairs lie {search_s} s inside the joint log; "
+                         "record a longer log or narrow the clock offset search")
+    fit = replace(settings, solver="gn", bounds=None, adaptive_noise=False)
+    seen: dict[float, float] = {}
+
+    def cost(delta: float) -> float:
+        if delta not in seen:
+            wd = _resynchronised(prep, base + delta, rows)
+            seen[delta] = solve.calibrate(prep.model, pairs.observations(wd, prep.model, prep.inputs.odometry),
+                                          fit).cost_final
+        return seen[delta]
+
+    say = progress or (lambda _m: None)
+    say(f"clock offset: searching {base - search_s:+.3f} .. {base + search_s:+.3f} s on {rows.size} pairs")
+    grid = np.linspace(-search_s, search_s, max(5, int(round(2 * search_s / 0.01)) + 1))  # ~10 ms apart
+    costs = np.array([cost(float(d)) for d in grid])
+    k = int(np.argmin(costs))
+    if k in (0, grid.size - 1):
+        raise InputError(f"clock offset: the best fit lies at the edge of the search ({base + grid[k]:+.3f} s); "
+                         "give --clock-offset near the camera's lag and search again, or check the logs")
+    best = scipy.optimize.minimize_scalar(cost, bounds=(grid[k - 1], grid[k + 1]), method="bounded",
+                                          options={"xatol": 1e-6})
+    d, h = float(best.x), 1e-3
+    curvature = (cost(d + h) - 2 * cost(d) + cost(d - h)) / h**2
+    # the residuals' own noise scale: reduced chi-square at the optimum (6 rows per pair)
+    wd = _resynchronised(prep, base + d, rows)
+    res = solve.calibrate(prep.model, pairs.observations(wd, prep.model, prep.inputs.odometry), fit)
+    dof = max(6 * rows.size - res.identifiability.rank - 1, 1)
+    scale = float(np.sqrt(2 * res.cost_final / dof))
+    std = scale / float(np.sqrt(curvature)) if curvature > 0 else float("inf")
+    profile = pd.DataFrame(sorted(seen.items()), columns=["offset_s", "cost"])
+    profile["offset_s"] += base
+    return ClockOffset(base + d, std, profile)
 
 
 def parameter_table(model: Model, result: solve.Result, actual: np.ndarray | None = None) -> pd.DataFrame:
@@ -161,11 +243,14 @@ def summary(prep: Prepared, result: solve.Result, pairs_df: pd.DataFrame, settin
 
 
 def write_results(out: Path, prep: Prepared, result: solve.Result, settings: solve.Settings, wall_s: float,
-                  actual: np.ndarray | None = None, extra_summary: dict | None = None) -> dict:
+                  actual: np.ndarray | None = None, extra_summary: dict | None = None,
+                  clock: ClockOffset | None = None) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     pdf = pairs_table(prep, result)
     summ = summary(prep, result, pdf, settings, wall_s)
     summ["inputs"] = {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(prep.inputs).items()}
+    summ["clock_offset"] = {"offset_s": prep.inputs.clock_offset_s, "estimated": clock is not None,
+                            "std_s": clock.std_s if clock is not None else None}
     summ.update(extra_summary or {})
     sv = pd.DataFrame({"index": np.arange(result.identifiability.singular_values.size),
                        "singular_value": result.identifiability.singular_values})
@@ -174,6 +259,10 @@ def write_results(out: Path, prep: Prepared, result: solve.Result, settings: sol
     files.write_parquet(out / "history.parquet", result.history)
     files.write_parquet(out / "frames.parquet", prep.walking.frames)
     files.write_parquet(out / "singular_values.parquet", sv)
+    if clock is not None:
+        files.write_parquet(out / "clock_offset.parquet", clock.profile)
+    else:  # a profile from an earlier run in this folder would not describe this one
+        (out / "clock_offset.parquet").unlink(missing_ok=True)
     files.write_text(out / "summary.json", json.dumps(summ, indent=1, default=_json_default))
     urdf.export(prep.model, result.params, out / "calibrated.urdf")  # last: only a complete, successful fit
     return summ
@@ -200,9 +289,14 @@ def run(inputs: Inputs, settings: solve.Settings, out: str | os.PathLike,
     prep = prepare(inputs)
     say(f"{prep.walking.summary['pairs']['left']} left / {prep.walking.summary['pairs']['right']} right pairs; "
         "building the residual functions (first run of a robot takes a few seconds)")
+    clock = None
+    if inputs.clock_offset_search_s is not None:
+        clock = estimate_clock_offset(prep, settings, inputs.clock_offset_search_s, say)
+        say(f"clock offset: camera lags {clock.offset_s * 1e3:.2f} +- {clock.std_s * 1e3:.2f} ms; pairs again there")
+        prep = prepare(replace(inputs, clock_offset_s=clock.offset_s))  # support and pairs at that offset
     result = solve.calibrate(prep.model, prep.observations, settings, progress=say)
     check_result(result)
-    return write_results(Path(out), prep, result, settings, time.perf_counter() - t0)
+    return write_results(Path(out), prep, result, settings, time.perf_counter() - t0, clock=clock)
 
 
 def check_result(result: solve.Result) -> None:

@@ -27,6 +27,17 @@ def _parse_freeze(items):
     return out
 
 
+def _parse_clock_offset(text: str) -> tuple[float, bool]:
+    """'0.03' -> (0.03, False): a known lag; 'auto' -> (0.0, True): estimate it."""
+    if text.strip().lower() == "auto":
+        return 0.0, True
+    try:
+        return float(text), False
+    except ValueError:
+        raise PoecalError(f"--clock-offset {text!r}: give the camera clock's lag in seconds (e.g. 0.03) or auto") \
+            from None
+
+
 _LENGTH = {"mm": 1e-3, "m": 1.0, "cm": 1e-2}
 _ANGLE = {"mrad": 1e-3, "rad": 1.0, "deg": 3.141592653589793 / 180}
 
@@ -59,11 +70,15 @@ def cmd_calibrate(args) -> int:
 
     from . import calibrate, solve
 
+    clock_offset_s, estimate = _parse_clock_offset(args.clock_offset)
+    if not args.clock_offset_search > 0:
+        raise PoecalError(f"--clock-offset-search {args.clock_offset_search}: give a positive time in seconds")
     inputs = calibrate.Inputs(
         urdf=Path(args.urdf), joints=Path(args.joints), poses=Path(args.poses), left_foot=args.left_foot,
         right_foot=args.right_foot, camera=args.camera, pelvis=args.pelvis, freeze=_parse_freeze(args.freeze),
         epsilon_m=args.epsilon, strategy=args.pairs, max_span_s=args.max_span, interpolation=args.interpolation,
-        bandwidth_s=args.bandwidth, clock_offset_s=args.clock_offset,
+        bandwidth_s=args.bandwidth, clock_offset_s=clock_offset_s,
+        clock_offset_search_s=args.clock_offset_search if estimate else None,
         contacts=tuple(args.contacts) if args.contacts else None, contact_threshold=args.contact_threshold,
         odometry=args.odometry)
     noise = parse_tolerance(args.noise_std, "--noise-std")
@@ -85,6 +100,10 @@ def print_summary(summ: dict, out) -> None:
           f"weakly excited by this walk (kept at nominal; names in summary.json)")
     print(f"rms error        position {summ['rms_err_pos_mm_before']:.4g} -> {summ['rms_err_pos_mm_after']:.4g} mm, "
           f"orientation {summ['rms_err_rot_mrad_before']:.4g} -> {summ['rms_err_rot_mrad_after']:.4g} mrad")
+    clock = summ.get("clock_offset") or {}
+    if clock.get("estimated"):
+        print(f"clock offset     camera lags {clock['offset_s'] * 1e3:.2f} +- {clock['std_s'] * 1e3:.2f} ms "
+              "(estimated; profile in clock_offset.parquet)")
     print(f"solver           {summ['solver']}: {summ['solver_status']} after {summ['iterations']} iterations, "
           f"{summ['solve_time_s']:.2f} s (the whole job {summ['wall_time_s']:.2f} s)")
     print(f"wrote            {out}/calibrated.urdf and the result tables")
@@ -263,7 +282,9 @@ def build_parser() -> argparse.ArgumentParser:
     k.add_argument("--odometry", default="increment", choices=["increment", "pose"],
                    help="the odometry's error: per frame-to-frame increment (accumulates; span pairs weigh 1/k) "
                         "or per pose (keyframe/map-based)")
-    k.add_argument("--clock-offset", type=float, default=0.0, help="camera clock lag behind the joint clock [s]")
+    k.add_argument("--clock-offset", default="0", help="camera clock lag behind the joint clock [s], or auto: "
+                                                      "estimate it (within --clock-offset-search of 0)")
+    k.add_argument("--clock-offset-search", type=float, default=0.2, help="auto clock offset: search range [s]")
     k.add_argument("--freeze", nargs="*", metavar="JOINT=VALUE", help="joints held at a value (torso, neck)")
     k.add_argument("--noise-std", default="0.2mm,0.1mrad",
                    help="odometry noise std per residual component, e.g. 0.2mm,0.1mrad")

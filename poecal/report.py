@@ -48,6 +48,8 @@ def _load(folder: Path) -> dict:
         "pairs": pd.read_parquet(folder / "pairs.parquet"),
         "frames": pd.read_parquet(folder / "frames.parquet"),
         "singular_values": pd.read_parquet(folder / "singular_values.parquet"),
+        "clock_offset": (pd.read_parquet(folder / "clock_offset.parquet")
+                         if (folder / "clock_offset.parquet").exists() else None),
     }
 
 
@@ -162,17 +164,37 @@ def fig_support(d, plt):
     return fig
 
 
+def fig_clock_offset(d, plt):
+    """The calibrated cost over the camera clock offsets tried, with the estimate and its std."""
+    prof, clock = d["clock_offset"], d["summary"]["clock_offset"]
+    fig, (ax, zoom) = plt.subplots(1, 2, figsize=(10, 3.2))
+    ms, best, std = prof.offset_s * 1e3, clock["offset_s"] * 1e3, clock["std_s"] * 1e3
+    near = (ms - best).abs() <= max(10 * std, 5.0)
+    for a, m in ((ax, slice(None)), (zoom, near.to_numpy())):
+        a.plot(ms[m], prof.cost[m], "o-", ms=3, color="k", lw=1)
+        a.axvspan(best - std, best + std, color=COLORS["calibrated"], alpha=0.25, label="estimate +- std")
+        a.axvline(best, color=COLORS["calibrated"], lw=1.5)
+        a.set_xlabel("camera clock lag behind the joints [ms]")
+    ax.set_ylabel("calibrated cost")
+    ax.set_title("Clock offset: the calibration's cost at each offset")
+    zoom.set_title(f"near the estimate: {best:.2f} +- {std:.2f} ms")
+    zoom.legend(fontsize=7)
+    return fig
+
+
 def _table(df: pd.DataFrame) -> str:
     return df.to_html(index=False, float_format=lambda v: f"{v:.6g}", border=0, classes="t", na_rep="-")
 
 
 def render(folder: str | os.PathLike) -> Path:
-    """Write the five PNG figures and ``report.html`` (images embedded) into a result folder."""
+    """Write the five PNG figures (six with an estimated clock offset) and ``report.html`` (images embedded)
+    into a result folder."""
     folder = Path(folder)
     d = _load(folder)
     plt = _plt()
     images = {}
-    for name in FIGURES:
+    names = FIGURES + (("clock_offset",) if d["clock_offset"] is not None else ())
+    for name in names:
         fig = globals()[f"fig_{name}"](d, plt)
         images[name] = _save(fig, folder / f"{name}.png")
         plt.close(fig)
@@ -199,6 +221,11 @@ def render(folder: str | os.PathLike) -> Path:
         b64 = base64.b64encode(images[name]).decode("ascii")
         return f'<figure><img src="data:image/png;base64,{b64}" alt="{name}"><figcaption>{caption}</figcaption></figure>'
 
+    clock_html = ""
+    if d["clock_offset"] is not None:
+        clock_html = "<h2>Clock offset</h2>\n" + img(
+            "clock_offset", "The calibration's cost (link twists fitted again) at each camera clock lag tried; "
+            "the estimate is its minimum, the band its std.")
     page = f"""<!DOCTYPE html>
 <html lang="en"><head><meta charset="utf-8"><title>poecal calibration report</title>
 <style>
@@ -224,6 +251,7 @@ details {{ margin: 1em 0; }} code {{ font-size: 11px; }}
 {img("residuals", "Relative-pose errors of the training pairs before and after calibration, per support foot.")}
 <h2>Support detection</h2>
 {img("support", "Pelvis height difference over the two soles; single support beyond +-eps, double support dropped.")}
+{clock_html}
 </body></html>
 """
     out = folder / "report.html"

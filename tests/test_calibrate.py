@@ -291,6 +291,29 @@ def test_span_pairs_of_increment_noise_are_weighted_by_their_length(robot):
     assert out["increment"] < nominal < out["pose"]
 
 
+def test_clock_offset_is_estimated_from_the_walk(robot, tmp_path):
+    """A camera lagging 23 ms behind the encoders: the profile of the calibrated cost over the offset has its
+    minimum there, and the reported std covers the error; outside the search range it says so."""
+    from poecal import calibrate
+
+    sim = S.simulate(robot, S.Gait(), replace(S.Noise.preset("paper"), clock_offset_s=0.023), seed=1)
+    S.write(sim, tmp_path)
+    inputs = calibrate.Inputs(urdf=tmp_path / "nominal.urdf", joints=tmp_path / "joints.csv",
+                              poses=tmp_path / "camera.tum", left_foot="L_Sole", right_foot="R_Sole",
+                              camera="Camera")
+    prep = calibrate.prepare(inputs)
+    est = calibrate.estimate_clock_offset(prep, solve.Settings(**PAPER_SIGMA))
+    print(f"clock offset: {est.offset_s * 1e3:.2f} +- {est.std_s * 1e3:.2f} ms (true 23 ms)")
+    assert abs(est.offset_s - 0.023) < max(3 * est.std_s, 1e-4) and est.std_s < 3e-3
+    prof = est.profile
+    assert list(prof.columns) == ["offset_s", "cost"] and prof.offset_s.is_monotonic_increasing
+    assert abs(prof.offset_s[prof.cost.idxmin()] - est.offset_s) < 2e-3
+    assert prof.cost.iloc[0] > 3 * prof.cost.min() and prof.cost.iloc[-1] > 3 * prof.cost.min()
+    with pytest.raises(InputError, match="edge of the search"):
+        calibrate.estimate_clock_offset(calibrate.prepare(replace(inputs, clock_offset_s=-0.05)),
+                                        solve.Settings(**PAPER_SIGMA), search_s=0.03)
+
+
 def test_too_few_pairs_and_unidentifiable_data(robot):
     with pytest.raises(InputError, match="only 1 measurement pair"):
         q = np.zeros((1, 6))
@@ -359,6 +382,16 @@ def test_calibrate_command_options(walk_files, tmp_path):
     s = json.loads((tmp_path / "a" / "summary.json").read_text())
     assert s["solver"] == "ipopt" and s["settings"]["loss"] == "huber" and s["data"]["strategy"] == "span"
     assert s["settings"]["bounds"] == [0.01, 0.02]
+    r = run_cli(*calibrate_args(walk_files, tmp_path / "c", "--clock-offset", "auto"))
+    assert r.returncode == 0, r.stderr
+    s = json.loads((tmp_path / "c" / "summary.json").read_text())
+    clock = s["clock_offset"]  # this walk's camera has no lag
+    assert clock["estimated"] and abs(clock["offset_s"]) < max(3 * clock["std_s"], 1e-4) and "clock offset" in r.stdout
+    assert (tmp_path / "c" / "clock_offset.parquet").exists()
+    r = run_cli("report", tmp_path / "c")
+    assert r.returncode == 0, r.stderr
+    assert (tmp_path / "c" / "clock_offset.png").stat().st_size > 10000
+    assert "<h2>Clock offset</h2>" in (tmp_path / "c" / "report.html").read_text()
     r = run_cli(*calibrate_args(walk_files, tmp_path / "b", "--pairs", "anchored", "--odometry", "pose"))
     assert r.returncode == 0, r.stderr
     s = json.loads((tmp_path / "b" / "summary.json").read_text())
@@ -377,6 +410,7 @@ def test_calibrate_command_options(walk_files, tmp_path):
     (("--bounds", "10mm,20mrad"), "bounds need --solver ipopt"),
     (("--clock-offset", "100"), "do not overlap the joint log"),
     (("--pairs", "anchored"), "add --odometry pose"),
+    (("--clock-offset", "soon"), "give the camera clock's lag in seconds"),
 ])
 def test_calibrate_command_errors_are_one_line(walk_files, tmp_path, extra, match):
     args = list(calibrate_args(walk_files, tmp_path / "bad"))
