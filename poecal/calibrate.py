@@ -21,6 +21,15 @@ from .chain import COMPONENT_UNITS, COMPONENTS, Model
 from .errors import InputError, SolveError
 
 MIN_PAIRS = 12  # below this a 90-parameter fit is not worth attempting
+# pair strategies that do not match the odometry's noise: allowed, with the reason to reconsider
+PAIRS_NOTES = {
+    ("span", "increment"): "span pairs of frame-to-frame odometry share increments, which least squares does not "
+                           "model: the reported std is optimistic; consecutive pairs carry the same information",
+    ("consecutive", "pose"): "consecutive pairs of per-pose odometry share frames, and 1/30 s apart carry little "
+                             "signal; --pairs anchored models per-pose noise exactly",
+    ("span", "pose"): "span pairs of per-pose odometry share frames: the reported std is optimistic; "
+                      "--pairs anchored models per-pose noise exactly",
+}
 
 
 @dataclass(frozen=True)
@@ -286,6 +295,9 @@ def run(inputs: Inputs, settings: solve.Settings, out: str | os.PathLike,
     t0 = time.perf_counter()
     say = progress or (lambda _msg: None)
     say(f"reading {inputs.urdf.name}, {inputs.joints.name}, {inputs.poses.name}")
+    note = PAIRS_NOTES.get((inputs.strategy, inputs.odometry))
+    if note:
+        say(f"note: {note}")
     prep = prepare(inputs)
     say(f"{prep.walking.summary['pairs']['left']} left / {prep.walking.summary['pairs']['right']} right pairs; "
         "building the residual functions (first run of a robot takes a few seconds)")

@@ -382,6 +382,7 @@ def test_calibrate_command_options(walk_files, tmp_path):
     s = json.loads((tmp_path / "a" / "summary.json").read_text())
     assert s["solver"] == "ipopt" and s["settings"]["loss"] == "huber" and s["data"]["strategy"] == "span"
     assert s["settings"]["bounds"] == [0.01, 0.02]
+    assert "note: span pairs of frame-to-frame odometry share increments" in r.stderr  # a mismatch is named
     r = run_cli(*calibrate_args(walk_files, tmp_path / "c", "--clock-offset", "auto"))
     assert r.returncode == 0, r.stderr
     s = json.loads((tmp_path / "c" / "summary.json").read_text())
