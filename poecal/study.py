@@ -24,6 +24,7 @@ import hashlib
 import itertools
 import json
 import os
+import tempfile
 import time
 import traceback
 from dataclasses import replace
@@ -49,6 +50,7 @@ DEFAULTS = {
     "noise_level": 1.0,
     "outlier_fraction": 0.0,
     "clock_offset_s": 0.0,
+    "clock_offset_mode": "known",  # known: the lag is given; zero: ignored; auto: estimated (--clock-offset auto)
     "pairs": "consecutive",
     "max_span_s": 0.5,
     "odometry": "auto",  # increment or pose; auto: pose for the keyframe noise preset, else increment
@@ -154,13 +156,34 @@ def _noise_std(noise: sim_mod.Noise, anchored: bool = False) -> tuple[float, flo
 
 
 def _observations(sim: sim_mod.Simulation, strategy: str, max_span_s: float,
-                  odometry: str = "increment") -> tuple[solve.Observations, dict]:
+                  odometry: str = "increment", clock_offset_s: float | None = None) -> tuple[solve.Observations, dict]:
+    """The walking pipeline in memory; the camera lag is the true one unless given."""
     robot = sim.robot
     log = data.JointLog(Path("simulated-joints"), sim.joint_time_s, robot.joint_names, sim.joint_q)
     poses = data.PoseLog(Path("simulated-camera"), sim.camera_time_s, sim.T_world_camera)
+    lag = sim.noise.clock_offset_s if clock_offset_s is None else clock_offset_s
     wd = pairs.walking_pairs(log, poses, robot.support.chains["left"], robot.support.chains["right"],
-                             strategy=strategy, max_span_s=max_span_s, clock_offset_s=sim.noise.clock_offset_s)
+                             strategy=strategy, max_span_s=max_span_s, clock_offset_s=lag)
     return pairs.observations(wd, robot.model, odometry), wd.summary
+
+
+def _estimated_lag_observations(sim: sim_mod.Simulation, factors: dict, odometry: str,
+                                settings: solve.Settings) -> tuple[solve.Observations, dict, dict]:
+    """What ``poecal calibrate --clock-offset auto`` does, on the trial's files: estimate the lag, then pair."""
+    from . import calibrate
+
+    spec = sim.robot.spec
+    with tempfile.TemporaryDirectory() as tmp:
+        sim_mod.write(sim, tmp)
+        d = Path(tmp)
+        inputs = calibrate.Inputs(urdf=d / "nominal.urdf", joints=d / "joints.csv", poses=d / "camera.tum",
+                                  left_foot=spec.left_foot, right_foot=spec.right_foot, camera=spec.camera,
+                                  pelvis=spec.pelvis, freeze=dict(spec.freeze), strategy=factors["pairs"],
+                                  max_span_s=float(factors["max_span_s"]), odometry=odometry)
+        est = calibrate.estimate_clock_offset(calibrate.prepare(inputs), settings)
+        prep = calibrate.prepare(replace(inputs, clock_offset_s=est.offset_s))
+    return prep.observations, prep.walking.summary, {"clock_offset_est_s": est.offset_s,
+                                                     "clock_offset_std_s": est.std_s}
 
 
 def _evaluate(robot, params, cov, sim_train, sim_held, obs) -> dict:
@@ -226,12 +249,22 @@ def run_trial(factors: dict) -> dict:
         odometry = factors["odometry"]
         if odometry == "auto":
             odometry = "pose" if factors["noise"] == "keyframe" else "increment"
-        obs, data_summary = _observations(sim, factors["pairs"], float(factors["max_span_s"]), odometry)
         rot, trans = _noise_std(noise, factors["pairs"] == "anchored")
         bounds = (factors["bounds_mm"] * 1e-3, factors["bounds_mrad"] * 1e-3) if factors["bounds_mm"] > 0 else None
         prior = (factors["prior_mm"] * 1e-3, factors["prior_mrad"] * 1e-3) if factors["prior_mm"] > 0 else None
         settings = solve.Settings(solver=factors["solver"], sigma_rot_rad=rot, sigma_trans_m=trans, bounds=bounds,
                                   prior=prior, loss=factors["loss"], max_std=float(factors["max_std_mm"]) * 1e-3)
+        mode = factors["clock_offset_mode"]
+        clock = {"clock_offset_est_s": float("nan"), "clock_offset_std_s": float("nan")}  # set by mode auto
+        if mode == "auto":
+            obs, data_summary, clock = _estimated_lag_observations(sim, factors, odometry, settings)
+        elif mode in ("known", "zero"):
+            obs, data_summary = _observations(sim, factors["pairs"], float(factors["max_span_s"]), odometry,
+                                              None if mode == "known" else 0.0)
+        else:
+            raise InputError(f"clock_offset_mode {mode!r}: use known, zero or auto")
+        clock["clock_offset_err_s"] = clock["clock_offset_est_s"] - float(factors["clock_offset_s"])
+        row.update(clock)
         res = solve.calibrate(robot.model, obs, settings)
         ident = res.identifiability
         row.update({

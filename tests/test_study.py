@@ -123,6 +123,18 @@ def test_failed_trials_are_rows_with_an_error(tmp_path):
     assert df.status.tolist() == ["failed"] and "bounds need --solver ipopt" in df.error[0]
 
 
+def test_clock_offset_modes():
+    """A 30 ms camera lag: estimated (auto) within its std, as the command would; ignored (zero), it spoils
+    the fit; an unknown mode is a failed row that says so."""
+    base = {**study.DEFAULTS, "duration_s": 8.0, "clock_offset_s": 0.03, "seed": 7}
+    rows = {m: study.run_trial({**base, "clock_offset_mode": m}) for m in ("auto", "zero", "nonsense")}
+    auto, zero = rows["auto"], rows["zero"]
+    assert auto["status"] == "converged" and zero["status"] == "converged", (auto["error"], zero["error"])
+    assert abs(auto["clock_offset_err_s"]) < 3 * auto["clock_offset_std_s"] < 0.01
+    assert auto["heldout_err_pos_mm_calibrated"] < 0.5 * zero["heldout_err_pos_mm_calibrated"]
+    assert rows["nonsense"]["status"] == "failed" and "use known, zero or auto" in rows["nonsense"]["error"]
+
+
 def test_bad_study_files(tmp_path):
     cases = {
         "[study]\nseeds = 0\n": "seeds must be a positive integer",
@@ -142,4 +154,4 @@ def test_bad_study_files(tmp_path):
 def test_shipped_studies_load():
     root = Path(__file__).resolve().parent.parent / "studies"
     counts = {p.stem: len(study.trials(study.load(p))) for p in sorted(root.glob("*.toml"))}
-    assert counts == {"identifiability": 12, "noise": 15, "pairs": 15, "solvers": 24}
+    assert counts == {"clock": 27, "identifiability": 12, "noise": 15, "pairs": 15, "solvers": 24}
