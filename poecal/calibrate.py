@@ -176,7 +176,10 @@ def estimate_clock_offset(prep: Prepared, settings: solve.Settings, search_s: fl
     res = solve.calibrate(prep.model, pairs.observations(wd, prep.model, prep.inputs.odometry), fit)
     dof = max(6 * rows.size - res.identifiability.rank - 1, 1)
     scale = float(np.sqrt(2 * res.cost_final / dof))
-    std = scale / float(np.sqrt(curvature)) if curvature > 0 else float("inf")
+    if not curvature > 0:
+        raise InputError(f"clock offset: the calibrated cost does not rise around {base + d:+.4f} s, so the walk "
+                         "does not determine the camera's lag; give --clock-offset in seconds")
+    std = scale / float(np.sqrt(curvature))
     profile = pd.DataFrame(sorted(seen.items()), columns=["offset_s", "cost"])
     profile["offset_s"] += base
     return ClockOffset(base + d, std, profile)

@@ -314,6 +314,33 @@ def test_clock_offset_is_estimated_from_the_walk(robot, tmp_path):
                                         solve.Settings(**PAPER_SIGMA), search_s=0.03)
 
 
+def test_clock_offset_that_the_walk_does_not_determine_is_an_error(walk_files, monkeypatch):
+    """A flat cost profile (joints that barely move at the camera times) gives an error, not a made-up lag."""
+    from types import SimpleNamespace
+
+    from poecal import calibrate
+
+    inputs = calibrate.Inputs(urdf=walk_files / "nominal.urdf", joints=walk_files / "joints.csv",
+                              poses=walk_files / "camera.tum", left_foot="L_Sole", right_foot="R_Sole",
+                              camera="Camera")
+    prep = calibrate.prepare(inputs)
+    tried = {}
+    resync = calibrate._resynchronised
+
+    def remember(prep, offset_s, rows):
+        tried["offset_s"] = offset_s
+        return resync(prep, offset_s, rows)
+
+    def flat_near_zero(*args, **kwargs):  # the cost of a walk that cannot tell lags within 20 ms apart
+        cost = 100.0 + 1e3 * max(abs(tried["offset_s"]) - 0.02, 0.0)
+        return SimpleNamespace(cost_final=cost, identifiability=SimpleNamespace(rank=10))
+
+    monkeypatch.setattr(calibrate, "_resynchronised", remember)
+    monkeypatch.setattr(calibrate.solve, "calibrate", flat_near_zero)
+    with pytest.raises(InputError, match="does not determine the camera's lag"):
+        calibrate.estimate_clock_offset(prep, solve.Settings(), search_s=0.05)
+
+
 def test_too_few_pairs_and_unidentifiable_data(robot):
     with pytest.raises(InputError, match="only 1 measurement pair"):
         q = np.zeros((1, 6))
