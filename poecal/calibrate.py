@@ -113,15 +113,11 @@ class ClockOffset:
 
 def _resynchronised(prep: Prepared, offset_s: float, rows: np.ndarray) -> pairs.WalkingData:
     """The prepared pairs (rows of them) with the joint angles interpolated again at ``offset_s``."""
-    log = prep.joints
     df = prep.walking.pairs.iloc[rows].copy()
-    names = list(log.joint_names)
-    interp = prep.inputs.interpolation
     for end in ("a", "b"):
-        t = df[f"t_{end}_s"].to_numpy() + offset_s
-        q = (sync.cubic(log.time_s, log.q, t) if interp == "cubic"
-             else sync.kernel(log.time_s, log.q, t, prep.inputs.bandwidth_s or 2 * float(np.median(np.diff(log.time_s)))))
-        for k, j in enumerate(names):
+        q = sync.at_times(prep.joints, df[f"t_{end}_s"].to_numpy() + offset_s, prep.inputs.interpolation,
+                          prep.inputs.bandwidth_s)
+        for k, j in enumerate(prep.joints.joint_names):
             df[f"q_{end}.{j}"] = q[:, k]
     return replace(prep.walking, pairs=df)
 
@@ -132,9 +128,9 @@ def estimate_clock_offset(prep: Prepared, settings: solve.Settings, search_s: fl
 
     The support phases and pairs of the prepared offset are kept fixed; at each offset tried the joint angles
     are interpolated again at the shifted camera times and the link twists fitted again (Gauss-Newton), so the
-    profile ``cost(offset)`` is the calibration's own cost with the kinematics free: a 10 ms grid, then
-    Brent's method around its minimum. The std is ``sigma_scale / sqrt(cost'')`` (the profile's curvature is
-    the offset's information with the twists eliminated). A wrong offset biases every twist; the estimate
+    profile ``cost(offset)`` is the calibration's own cost with the kinematics free: a ~10 ms grid, then
+    Brent's method around its minimum. The std is ``s / sqrt(cost'')`` with s the residuals' noise scale (the
+    profile's curvature is the offset's information with the twists eliminated). A wrong offset biases every twist; the estimate
     needs the joints to move fast enough at the camera times (any walk does).
     """
     import scipy.optimize
@@ -150,14 +146,13 @@ def estimate_clock_offset(prep: Prepared, settings: solve.Settings, search_s: fl
         raise InputError(f"{prep.inputs.poses}: only {rows.size} pairs lie {search_s} s inside the joint log; "
                          "record a longer log or narrow the clock offset search")
     fit = replace(settings, solver="gn", bounds=None, adaptive_noise=False)
-    seen: dict[float, float] = {}
+    fits: dict[float, solve.Result] = {}
 
     def cost(delta: float) -> float:
-        if delta not in seen:
+        if delta not in fits:
             wd = _resynchronised(prep, base + delta, rows)
-            seen[delta] = solve.calibrate(prep.model, pairs.observations(wd, prep.model, prep.inputs.odometry),
-                                          fit).cost_final
-        return seen[delta]
+            fits[delta] = solve.calibrate(prep.model, pairs.observations(wd, prep.model, prep.inputs.odometry), fit)
+        return fits[delta].cost_final
 
     say = progress or (lambda _m: None)
     say(f"clock offset: searching {base - search_s:+.3f} .. {base + search_s:+.3f} s on {rows.size} pairs")
@@ -171,16 +166,13 @@ def estimate_clock_offset(prep: Prepared, settings: solve.Settings, search_s: fl
                                           options={"xatol": 1e-6})
     d, h = float(best.x), 1e-3
     curvature = (cost(d + h) - 2 * cost(d) + cost(d - h)) / h**2
-    # the residuals' own noise scale: reduced chi-square at the optimum (6 rows per pair)
-    wd = _resynchronised(prep, base + d, rows)
-    res = solve.calibrate(prep.model, pairs.observations(wd, prep.model, prep.inputs.odometry), fit)
-    dof = max(6 * rows.size - res.identifiability.rank - 1, 1)
-    scale = float(np.sqrt(2 * res.cost_final / dof))
     if not curvature > 0:
         raise InputError(f"clock offset: the calibrated cost does not rise around {base + d:+.4f} s, so the walk "
                          "does not determine the camera's lag; give --clock-offset in seconds")
-    std = scale / float(np.sqrt(curvature))
-    profile = pd.DataFrame(sorted(seen.items()), columns=["offset_s", "cost"])
+    # the residuals' own noise scale: reduced chi-square at the optimum (6 rows per pair)
+    dof = max(6 * rows.size - fits[d].identifiability.rank - 1, 1)
+    std = float(np.sqrt(2 * fits[d].cost_final / dof)) / float(np.sqrt(curvature))
+    profile = pd.DataFrame(sorted((k, f.cost_final) for k, f in fits.items()), columns=["offset_s", "cost"])
     profile["offset_s"] += base
     return ClockOffset(base + d, std, profile)
 

@@ -106,9 +106,9 @@ def weights(pairs: pd.DataFrame, odometry: str = "increment", foot: str | None =
     k = (df.frame_b - df.frame_a).to_numpy(float)
     if odometry == "pose":
         return np.ones(len(df))
-    if np.any(k <= 0):
-        raise InputError("anchored pairs model per-pose odometry noise (--odometry pose); for noise that "
-                         "accumulates per increment use --pairs consecutive or span")
+    if np.any(k <= 0):  # anchored pairs: a phase's first frame with itself
+        raise InputError("anchored pairs model per-pose odometry noise: add --odometry pose (for noise that "
+                         "accumulates per increment use --pairs consecutive or span)")
     return 1.0 / k
 
 
@@ -125,9 +125,6 @@ def observations(wd: "WalkingData", model, odometry: str = "increment"):
 
     feet = ("left", "right")
     anchored = wd.summary.get("strategy") == "anchored"
-    if anchored and odometry != "pose":
-        raise InputError("anchored pairs model per-pose odometry noise: add --odometry pose (for noise that "
-                         "accumulates per increment use --pairs consecutive or span)")
     return Observations({f: arrays(wd.pairs, model.chains[f].joint_names, f) for f in feet},
                         {f: weights(wd.pairs, odometry, f) for f in feet},
                         {f: groups(wd.pairs, f) for f in feet} if anchored else None)

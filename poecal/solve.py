@@ -103,13 +103,15 @@ class Observations:
             q, T = np.atleast_2d(np.asarray(q, float)), np.asarray(T, float).reshape(-1, 4, 4)
             if q.shape[0] != T.shape[0]:
                 raise InputError(f"chain {name!r}: {q.shape[0]} postures but {T.shape[0]} poses")
+            bad = np.flatnonzero(~(np.isfinite(q).all(1) & np.isfinite(T).all((1, 2))))
+            if bad.size:
+                raise InputError(f"chain {name!r}: NaN or inf in pose/posture {bad[0]} ({bad.size} in all); "
+                                 "drop those samples")
             g = np.zeros(q.shape[0], np.int64) if groups is None or name not in groups else np.asarray(groups[name])
             if g.shape != (q.shape[0],):
                 raise InputError(f"chain {name!r}: one group id per pose expected, got shape {g.shape}")
-            _, first = np.unique(g, return_index=True)
-            ref = np.empty(q.shape[0], np.int64)
-            for i in first:  # per group, not per pose
-                ref[g == g[i]] = i
+            _, first, index = np.unique(g, return_index=True, return_inverse=True)
+            ref = first[index]  # each pose's group's first pose
             pairs[name] = (q[ref], q, np.linalg.inv(T[ref]) @ T)
             out_groups[name] = g
         return cls(pairs, None, out_groups)
@@ -186,9 +188,8 @@ class _Problem:
                 raise InputError(f"groups of chain {name!r}: one id per pair expected, got shape {g.shape}")
             if g.size == 0:
                 continue
-            ids, index, sizes = np.unique(g, return_inverse=True, return_counts=True)
+            _, first, index, sizes = np.unique(g, return_index=True, return_inverse=True, return_counts=True)
             qa, qb, dg = obs.pairs[name]
-            first = np.unique(index, return_index=True)[1]
             chain = model.chains[name]
             # start: each group's frame where its first pair puts it at nominal, A = T g(q)^-1
             self.anchors[name] = dg[first] @ np.linalg.inv(chain.fk(qb[first], self.nominal))
@@ -201,7 +202,7 @@ class _Problem:
     def _anchored_raw(self, name, p, jacobian: bool):
         """Residuals of an anchored chain at the anchors that minimise its cost for ``p``, and the Jacobian
         projected onto the complement of the anchors' columns (variable projection), both unwhitened."""
-        qa, qb, dg = self.obs.pairs[name]
+        _, qb, dg = self.obs.pairs[name]
         chain = self.model.chains[name]
         index, sizes = self.anchored[name]
         G = sizes.size
@@ -216,15 +217,16 @@ class _Problem:
                 return r, J_A, ((J_d.reshape(-1, B.shape[0]) @ B).reshape(r.shape[0], 6, -1) if with_params else None)
             return residual.anchored_residuals(chain, qb, dg, A[index], p, jacobian=with_params)
 
+        def group_sum(X, Y):  # sum over each group's frames of X^T Y (whitened 6-row blocks)
+            out = np.zeros((G, X.shape[2], Y.shape[2]))
+            np.add.at(out, index, np.einsum("nki,nkj->nij", X, Y))
+            return out
+
         cheap_jacobian = jacobian and self.settings.compiled  # the kernel returns J_delta anyway
         for _ in range(30):
             r, J_A, J_p = frames(A, cheap_jacobian)
-            rw, JAw = r * sw, J_A * sw[:, :, None]
-            H = np.zeros((G, 6, 6))
-            np.add.at(H, index, np.einsum("nki,nkj->nij", JAw, JAw))
-            b = np.zeros((G, 6))
-            np.add.at(b, index, np.einsum("nki,nk->ni", JAw, rw))
-            d = -np.linalg.solve(H, b[:, :, None])[:, :, 0]
+            JAw = J_A * sw[:, :, None]
+            d = -np.linalg.solve(group_sum(JAw, JAw), group_sum(JAw, (r * sw)[:, :, None]))[:, :, 0]
             if not np.all(np.isfinite(d)):
                 raise SolveError(f"the anchor poses of chain {name!r} became non-finite")
             if np.abs(d).max() < 1e-13:
@@ -238,11 +240,8 @@ class _Problem:
         if J_p is None:
             r, J_A, J_p = frames(A, True)
         JAw, Jpw = J_A * sw[:, :, None], J_p * sw[:, :, None]
-        H = np.zeros((G, 6, 6))
-        np.add.at(H, index, np.einsum("nki,nkj->nij", JAw, JAw))
-        C = np.zeros((G, 6, self.P))
-        np.add.at(C, index, np.einsum("nki,nkj->nij", JAw, Jpw))
-        X = np.linalg.solve(H, C)  # (G, 6, P): the anchors' least-squares response to each parameter
+        # (G, 6, P): the anchors' least-squares response to each parameter
+        X = np.linalg.solve(group_sum(JAw, JAw), group_sum(JAw, Jpw))
         J_red = Jpw - np.einsum("nki,nij->nkj", JAw, X[index])
         return r, J_red / sw[:, :, None]
 

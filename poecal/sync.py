@@ -65,6 +65,22 @@ def kernel(t: np.ndarray, q: np.ndarray, t_query: np.ndarray, bandwidth_s: float
     return (s2[:, None] * t0 - s1[:, None] * t1) / det[:, None]
 
 
+def _bandwidth(time_s: np.ndarray, bandwidth_s: float | None) -> float:
+    """The kernel bandwidth: as given, else two joint periods."""
+    return bandwidth_s if bandwidth_s is not None else 2 * float(np.median(np.diff(time_s)))
+
+
+def at_times(joints: JointLog, t_query: np.ndarray, method: str = "cubic",
+             bandwidth_s: float | None = None) -> np.ndarray:
+    """Joint angles (M, n) at joint-clock times ``t_query`` by ``method``; the kernel's bandwidth defaults to
+    two joint periods."""
+    if method == "cubic":
+        return cubic(joints.time_s, joints.q, t_query)
+    if method == "kernel":
+        return kernel(joints.time_s, joints.q, t_query, _bandwidth(joints.time_s, bandwidth_s))
+    raise InputError(f"unknown interpolation {method!r}; use 'cubic' or 'kernel'")
+
+
 def synchronise(
     joints: JointLog,
     camera_time_s: np.ndarray,
@@ -82,16 +98,11 @@ def synchronise(
     j = np.clip(np.searchsorted(t, tq, side="right"), 1, t.size - 1)
     in_gap = inside & (t[j] - t[j - 1] > max_gap)
     if method == "kernel":  # the kernel reaches 4 bandwidths: no gap may lie inside that window either
-        bw = bandwidth_s if bandwidth_s is not None else 2 * period
+        bw = _bandwidth(t, bandwidth_s)
         gaps = np.flatnonzero(np.diff(t) > max_gap)
         for g in gaps:
             in_gap |= inside & (tq > t[g] - 4 * bw) & (tq < t[g + 1] + 4 * bw)
     keep = inside & ~in_gap
     frames = np.flatnonzero(keep)
-    if method == "cubic":
-        q = cubic(t, joints.q, tq[frames])
-    elif method == "kernel":
-        q = kernel(t, joints.q, tq[frames], bw)
-    else:
-        raise InputError(f"unknown interpolation {method!r}; use 'cubic' or 'kernel'")
+    q = at_times(joints, tq[frames], method, bandwidth_s)
     return Synced(frames, np.asarray(camera_time_s, float)[frames], q, int((~inside).sum()), int(in_gap.sum()))

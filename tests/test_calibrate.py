@@ -246,6 +246,23 @@ def test_anchored_frames_with_outliers_and_a_lone_frame(robot):
     assert res.status == "converged" and np.isfinite(res.params).all()
 
 
+def test_anchored_observations_reject_bad_input(robot):
+    q, T = np.zeros((4, 6)), np.tile(np.eye(4), (4, 1, 1))
+    with pytest.raises(InputError, match="4 postures but 3 poses"):
+        solve.Observations.from_poses({"left": (q, T[:3])})
+    with pytest.raises(InputError, match="one group id per pose"):
+        solve.Observations.from_poses({"left": (q, T)}, groups={"left": np.zeros(3)})
+    T_nan = T.copy()
+    T_nan[2, 0, 3] = np.nan
+    with pytest.raises(InputError, match="NaN or inf in pose/posture 2"):
+        solve.Observations.from_poses({"left": (q, T_nan)})
+    obs = solve.Observations.from_poses({"left": (q, T)})
+    with pytest.raises(InputError, match="groups for chain 'arm', which has no pairs"):
+        solve.calibrate(robot.model, solve.Observations(obs.pairs, None, {"arm": np.zeros(4)}))
+    with pytest.raises(InputError, match="one id per pair expected"):
+        solve.calibrate(robot.model, solve.Observations(obs.pairs, None, {"left": np.zeros(2)}))
+
+
 def test_anchored_pairs_need_pose_noise_and_take_every_solver(robot):
     sim = S.simulate(robot, S.Gait(), S.Noise.preset("keyframe"), seed=1)
     with pytest.raises(InputError, match="add --odometry pose"):
@@ -439,6 +456,7 @@ def test_calibrate_command_options(walk_files, tmp_path):
     (("--clock-offset", "100"), "do not overlap the joint log"),
     (("--pairs", "anchored"), "add --odometry pose"),
     (("--clock-offset", "soon"), "give the camera clock's lag in seconds"),
+    (("--clock-offset", "auto", "--clock-offset-search", "0"), "give a positive time in seconds"),
 ])
 def test_calibrate_command_errors_are_one_line(walk_files, tmp_path, extra, match):
     args = list(calibrate_args(walk_files, tmp_path / "bad"))
