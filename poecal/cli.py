@@ -1,45 +1,83 @@
-"""poecal's command line: argument parsing only; the work is done by the library."""
+"""poecal's command line: argument parsing only; the work is done by the library.
+
+Choices and defaults come from the library; an error is printed as one line, its option references rendered
+as this command line's flags (:data:`FLAGS`); a warning as one ``poecal: warning:`` line.
+"""
 
 from __future__ import annotations
 
+import argparse
+import math
 import os
+import sys
+import warnings
 
-for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
-    os.environ.setdefault(_var, "1")  # before numpy loads: threaded BLAS is far slower on these small matrices
+from . import __version__
+from .errors import PoecalError, PoecalWarning, render
 
-import argparse  # noqa: E402
-import sys  # noqa: E402
+#: Library option name -> command-line flag, for error and warning messages.
+FLAGS = {
+    "epsilon_m": "--epsilon", "strategy": "--pairs", "max_span_s": "--max-span", "odometry": "--odometry",
+    "interpolation": "--interpolation", "bandwidth_s": "--bandwidth", "clock_offset_s": "--clock-offset",
+    "clock_offset_search_s": "--clock-offset-search", "contacts": "--contacts",
+    "contact_threshold": "--contact-threshold", "min_phase_s": "--min-phase", "margin_s": "--margin",
+    "freeze": "--freeze", "time_unit": "--time-unit", "solver": "--solver", "bounds": "--bounds",
+    "prior": "--prior", "loss": "--loss", "max_std": "--max-std", "sigma_rot_rad": "--noise-std",
+    "sigma_trans_m": "--noise-std", "damping_matrix": "--damping", "accept_misfit": "--accept-misfit",
+    "prefix": "--prefix",
+}
 
-from . import __version__  # noqa: E402
-from .errors import PoecalError  # noqa: E402
+_LENGTH = {"mm": 1e-3, "m": 1.0, "cm": 1e-2}
+_ANGLE = {"mrad": 1e-3, "rad": 1.0, "deg": math.pi / 180}
 
 
-def _parse_freeze(items):
+def number(text: str) -> float:
+    """A finite number (argparse type): ``nan`` and ``inf`` are refused."""
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not math.isfinite(v):
+        raise argparse.ArgumentTypeError(f"{text!r} is not a finite number")
+    return v
+
+
+def positive(text: str) -> float:
+    v = number(text)
+    if v <= 0:
+        raise argparse.ArgumentTypeError(f"{text!r} must be positive")
+    return v
+
+
+def non_negative(text: str) -> float:
+    v = number(text)
+    if v < 0:
+        raise argparse.ArgumentTypeError(f"{text!r} must not be negative")
+    return v
+
+
+def parse_freeze(items) -> dict[str, float]:
     out = {}
     for item in items or []:
         name, sep, value = item.partition("=")
         try:
-            if not sep:
+            if not sep or not name:
                 raise ValueError
-            out[name] = float(value)
-        except ValueError:
+            out[name] = number(value)
+        except (ValueError, argparse.ArgumentTypeError):
             raise PoecalError(f"--freeze {item!r}: expected JOINT=VALUE (radians or metres)") from None
     return out
 
 
-def _parse_clock_offset(text: str) -> tuple[float, bool]:
+def parse_clock_offset(text: str) -> tuple[float, bool]:
     """'0.03' -> (0.03, False): a known lag; 'auto' -> (0.0, True): estimate it."""
     if text.strip().lower() == "auto":
         return 0.0, True
     try:
-        return float(text), False
-    except ValueError:
+        return number(text), False
+    except argparse.ArgumentTypeError:
         raise PoecalError(f"--clock-offset {text!r}: give the camera clock's lag in seconds (e.g. 0.03) or auto") \
             from None
-
-
-_LENGTH = {"mm": 1e-3, "m": 1.0, "cm": 1e-2}
-_ANGLE = {"mrad": 1e-3, "rad": 1.0, "deg": 3.141592653589793 / 180}
 
 
 def parse_tolerance(text: str, option: str) -> tuple[float, float]:
@@ -59,35 +97,55 @@ def parse_tolerance(text: str, option: str) -> tuple[float, float]:
                 break
         else:
             raise PoecalError(f"{option} {text!r}: cannot read {tok!r}; write e.g. {option} 10mm,20mrad")
-    if trans is None or rot is None or trans <= 0 or rot <= 0:
-        raise PoecalError(f"{option} {text!r}: give a positive length and angle, e.g. {option} 10mm,20mrad")
+    if trans is None or rot is None or not (0 < trans < math.inf and 0 < rot < math.inf):
+        raise PoecalError(f"{option} {text!r}: give a positive finite length and angle, e.g. {option} 10mm,20mrad")
     return trans, rot
+
+
+def _say(message: str) -> None:
+    print(f"  {render(message, FLAGS)}", file=sys.stderr)
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# commands
+
+
+def _pair_options(args):
+    from .options import PairOptions
+
+    offset, _ = parse_clock_offset(args.clock_offset)
+    return PairOptions(
+        epsilon_m=args.epsilon, strategy=args.pairs, max_span_s=args.max_span, odometry=args.odometry,
+        interpolation=args.interpolation, bandwidth_s=args.bandwidth, clock_offset_s=offset,
+        contacts=tuple(args.contacts) if args.contacts else None, contact_threshold=args.contact_threshold,
+        min_phase_s=args.min_phase, margin_s=args.margin)
+
+
+def _settings(args):
+    from .options import Settings
+
+    noise = parse_tolerance(args.noise_std, "--noise-std")
+    return Settings(
+        solver=args.solver, sigma_rot_rad=noise[1], sigma_trans_m=noise[0],
+        bounds=parse_tolerance(args.bounds, "--bounds") if args.bounds else None,
+        prior=parse_tolerance(args.prior, "--prior") if args.prior else None, loss=args.loss,
+        max_std=args.max_std * 1e-3, damping_matrix=args.damping)
 
 
 def cmd_calibrate(args) -> int:
     """Calibrate the legs and camera mount from walking logs."""
     from pathlib import Path
 
-    from . import calibrate, solve
+    from .geometry.robot import RobotSpec
+    from .jobs import calibrate
 
-    clock_offset_s, estimate = _parse_clock_offset(args.clock_offset)
-    if not args.clock_offset_search > 0:
-        raise PoecalError(f"--clock-offset-search {args.clock_offset_search}: give a positive time in seconds")
-    inputs = calibrate.Inputs(
-        urdf=Path(args.urdf), joints=Path(args.joints), poses=Path(args.poses), left_foot=args.left_foot,
-        right_foot=args.right_foot, camera=args.camera, pelvis=args.pelvis, freeze=_parse_freeze(args.freeze),
-        epsilon_m=args.epsilon, strategy=args.pairs, max_span_s=args.max_span, interpolation=args.interpolation,
-        bandwidth_s=args.bandwidth, clock_offset_s=clock_offset_s,
-        clock_offset_search_s=args.clock_offset_search if estimate else None,
-        contacts=tuple(args.contacts) if args.contacts else None, contact_threshold=args.contact_threshold,
-        odometry=args.odometry)
-    noise = parse_tolerance(args.noise_std, "--noise-std")
-    settings = solve.Settings(
-        solver=args.solver, sigma_rot_rad=noise[1], sigma_trans_m=noise[0],
-        bounds=parse_tolerance(args.bounds, "--bounds") if args.bounds else None,
-        prior=parse_tolerance(args.prior, "--prior") if args.prior else None, loss=args.loss,
-        max_std=args.max_std * 1e-3, damping_matrix=args.damping)
-    summ = calibrate.run(inputs, settings, args.out, progress=lambda m: print(f"  {m}", file=sys.stderr))
+    _, estimate = parse_clock_offset(args.clock_offset)
+    spec = RobotSpec(Path(args.urdf), args.left_foot, args.right_foot, args.camera, args.pelvis,
+                     parse_freeze(args.freeze))
+    inputs = calibrate.Inputs(robot=spec, joints=Path(args.joints), poses=Path(args.poses), pairs=_pair_options(args),
+                              time_unit=args.time_unit,
+                              clock_offset_search_s=args.clock_offset_search if estimate else None)
+    summ = calibrate.run(inputs, _settings(args), args.out, progress=_say, report=not args.no_report)
     print_summary(summ, args.out)
     return 0
 
@@ -111,10 +169,9 @@ def print_summary(summ: dict, out) -> None:
 
 def cmd_demo(args) -> int:
     """The paper's experiment end to end on the shipped DYROS-JET model."""
-    from . import demo
+    from .jobs import demo
 
-    summ = demo.run(args.out, duration_s=args.duration, seed=args.seed, solver=args.solver,
-                    progress=lambda m: print(f"  {m}", file=sys.stderr))
+    summ = demo.run(args.out, duration_s=args.duration, seed=args.seed, solver=args.solver, progress=_say)
     print_summary(summ, args.out)
     print(f"{'relative position error':26s} {'nominal':>10s} {'calibrated':>11s}")
     for k, v in summ["evaluation"].items():
@@ -124,14 +181,14 @@ def cmd_demo(args) -> int:
 
 
 def cmd_report(args) -> int:
-    from . import report
+    from .outputs import report
 
     print(f"wrote {report.render(args.dir)}")
     return 0
 
 
 def cmd_study_run(args) -> int:
-    from . import study
+    from .jobs import study
 
     spec = study.load(args.study)
     n_total = len(study.trials(spec))
@@ -141,28 +198,19 @@ def cmd_study_run(args) -> int:
 
 
 def cmd_study_summarize(args) -> int:
-    from . import study
+    from .jobs import study
 
     table = study.summarize(args.dir, plot=not args.no_plots)
-    wanted = ["heldout_err_pos_mm_calibrated", "heldout_err_pos_mm_nominal", "heldout_pred_std_pos_mm",
-              "random_err_pos_mm_calibrated", "random_err_pos_mm_nominal", "rank", "condition_number",
-              "solve_time_s"]
-    factors = [c for c in table.columns if not c.endswith(("_median", "_iqr")) and c not in ("trials", "failed")]
-    show = factors + ["trials", "failed"] + [f"{m}_median" for m in wanted if f"{m}_median" in table.columns]
-    renamed = table[show].rename(columns=lambda c: c.replace("_median", "").replace("_err_pos_mm", "_mm")
-                                 .replace("_calibrated", "_cal").replace("_nominal", "_nom")
-                                 .replace("heldout_pred_std_pos_mm", "heldout_pred_std_mm"))
-    print(study.format_table(renamed))
+    print(study.printed_table(table))
     print("(medians over the trials; interquartile ranges and more columns in the CSV)")
     print(f"wrote {args.dir}/_summary/summary.csv" + ("" if args.no_plots else " and effect_*.png"))
     return 0
 
 
 def cmd_codegen(args) -> int:
-    from . import codegen
+    from .outputs import codegen
 
-    model = codegen.load_result(args.result)
-    written = codegen.generate(model, args.out, prefix=args.prefix)
+    written = codegen.generate_for_result(args.result, args.out, prefix=args.prefix)
     print(f"wrote {len(written)} files to {args.out}: " + ", ".join(p.name for p in written))
     print(f"build: make -C {args.out} && {args.out}/example")
     return 0
@@ -172,10 +220,10 @@ def cmd_chain(args) -> int:
     """Print the local-POE chain between two URDF links and its nominal parameters."""
     import numpy as np
 
-    from . import urdf
+    from .geometry import urdf
 
     robot = urdf.load(args.urdf)
-    chain = urdf.build_chain(robot, args.start, args.end, _parse_freeze(args.freeze), name="chain")
+    chain = urdf.build_chain(robot, args.start, args.end, parse_freeze(args.freeze), name="chain")
     print(f"{robot.name}: {args.start} -> {args.end}, {chain.n_joints} joints, {chain.n_params} parameters")
     for i, name in enumerate(chain.joint_names):
         print(f"  joint {i + 1:2d} {name:24s} screw {np.array2string(chain.screws[i] + 0.0, precision=3)}")
@@ -190,39 +238,45 @@ def cmd_simulate(args) -> int:
     """Simulate a walk of the actual robot and write its logs in poecal's input formats."""
     from dataclasses import replace
 
-    from . import data, pairs
     from . import simulate as sim_mod
+    from .jobs import simulation
+    from .options import PairOptions
 
-    robot = sim_mod.Robot.load(sim_mod.RobotSpec.from_dir(args.robot))
     gait = sim_mod.Gait(pattern=args.pattern, duration_s=args.duration, radius_m=args.radius,
                         step_length_m=args.step_length, step_height_m=args.step_height, tilt_rad=args.tilt,
                         joint_rate_hz=args.joint_rate, camera_rate_hz=args.camera_rate)
-    noise = sim_mod.Noise.preset(args.noise)
-    noise = replace(noise, outlier_fraction=args.outliers, encoder_std_rad=args.encoder_noise,
-                    encoder_resolution_rad=args.encoder_resolution, clock_offset_s=args.clock_offset)
-    if args.actual == "table":
-        actual = robot.actual_parameters()
-    else:
-        actual = sim_mod.random_actual(robot.model, args.seed)
+    noise = replace(sim_mod.Noise.preset(args.noise), outlier_fraction=args.outliers,
+                    encoder_std_rad=args.encoder_noise, encoder_resolution_rad=args.encoder_resolution,
+                    clock_offset_s=args.clock_offset)
     print(f"simulating {gait.pattern} walk, {gait.duration_s:g} s, noise {args.noise}, seed {args.seed} ...",
           file=sys.stderr)
-    sim = sim_mod.simulate(robot, gait, noise, args.seed, actual)
-    sim_mod.write(sim, args.out)
-    wd = pairs.walking_pairs(data.read_joints(f"{args.out}/joints.csv", robot.joint_names),
-                             data.read_poses(f"{args.out}/camera.tum"), robot.support.chains["left"],
-                             robot.support.chains["right"], epsilon_m=args.epsilon, clock_offset_s=args.clock_offset)
+    done = simulation.run(args.robot, gait, noise, args.seed, args.actual, args.out,
+                          PairOptions(epsilon_m=args.epsilon, clock_offset_s=args.clock_offset))
+    sim = done.simulation
     print(f"wrote {args.out}: {sim.joint_time_s.size} joint samples at {gait.joint_rate_hz:g} Hz, "
           f"{sim.camera_time_s.size} camera frames at {gait.camera_rate_hz:g} Hz")
-    print(f"single-support pairs (eps = {args.epsilon} m): left {wd.summary['pairs']['left']}, "
-          f"right {wd.summary['pairs']['right']}")
+    print(f"single-support pairs (eps = {args.epsilon} m): left {done.pairs['left']}, right {done.pairs['right']}")
     print("joint range [rad]: " + ", ".join(f"{k} {v:.3f}" for k, v in sim.joint_ranges().items()))
     return 0
 
 
+# ----------------------------------------------------------------------------------------------------------------
+# the parser
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse with one-line errors: ``poecal calibrate: error: ...; see poecal calibrate --help``."""
+
+    def error(self, message):
+        self.exit(2, f"{self.prog}: error: {message}; see {self.prog} --help\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="poecal", description="Humanoid kinematic calibration from walking logs.")
+    from . import options
+
+    p = _Parser(prog="poecal", description="Humanoid kinematic calibration from walking logs.")
     p.add_argument("--version", action="version", version=f"poecal {__version__}")
-    sub = p.add_subparsers(dest="command", required=True)
+    sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
     c = sub.add_parser("chain", help="show the local-POE chain between two links of a URDF")
     c.add_argument("--urdf", required=True)
     c.add_argument("--from", dest="start", required=True, help="start link (e.g. the sole)")
@@ -232,9 +286,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     d = sub.add_parser("demo", help="the paper's experiment end to end (simulate, calibrate, evaluate, report)")
     d.add_argument("--out", default="poecal-demo", help="result folder (default: ./poecal-demo)")
-    d.add_argument("--duration", type=float, default=15.0, help="walk duration [s]")
+    d.add_argument("--duration", type=positive, default=15.0, help="walk duration [s]")
     d.add_argument("--seed", type=int, default=1)
-    d.add_argument("--solver", default="gn", choices=["gn", "lm", "ipopt"])
+    d.add_argument("--solver", default="gn", choices=options.SOLVERS)
     d.set_defaults(func=cmd_demo)
 
     r = sub.add_parser("report", help="(re)generate report.html and the PNG figures of a result folder")
@@ -242,7 +296,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.set_defaults(func=cmd_report)
 
     st = sub.add_parser("study", help="systematic studies: run a grid of seeded trials, summarize the results")
-    st_sub = st.add_subparsers(dest="study_command", required=True)
+    st_sub = st.add_subparsers(dest="study_command", required=True, parser_class=_Parser)
     sr = st_sub.add_parser("run", help="run a study file's unfinished trials")
     sr.add_argument("study", help="study file (TOML), e.g. studies/noise.toml")
     sr.add_argument("--out", required=True, help="results folder (one Parquet file per trial)")
@@ -261,6 +315,7 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--prefix", default="poecal", help="prefix of the C symbols (sanitised)")
     g.set_defaults(func=cmd_codegen)
 
+    defaults = options.PairOptions()
     k = sub.add_parser("calibrate", help="calibrate legs and camera mount from joint and camera logs")
     k.add_argument("--urdf", required=True)
     k.add_argument("--joints", required=True, help="joint log: CSV or Parquet, 'time' [s] + one column per joint")
@@ -270,64 +325,83 @@ def build_parser() -> argparse.ArgumentParser:
     k.add_argument("--camera", required=True, help="camera link whose poses the odometry gives")
     k.add_argument("--pelvis", default=None, help="pelvis link for support detection (default: where the legs meet)")
     k.add_argument("--out", required=True)
-    k.add_argument("--epsilon", type=float, default=0.05, help="support threshold, paper eq. 1 [m]")
-    k.add_argument("--solver", default="gn", choices=["gn", "lm", "ipopt"])
+    k.add_argument("--time-unit", default="s", choices=list(options.TIME_UNITS), help="unit of both logs' stamps")
+    k.add_argument("--epsilon", type=positive, default=options.DEFAULT_EPSILON_M,
+                   help="support threshold, paper eq. 1 [m]")
+    k.add_argument("--solver", default="gn", choices=options.SOLVERS)
     k.add_argument("--bounds", default=None, help="box around nominal, e.g. 10mm,20mrad (ipopt)")
     k.add_argument("--prior", default=None, help="Gaussian prior at nominal, e.g. 2mm,5mrad")
-    k.add_argument("--loss", default="l2", choices=["l2", "huber", "cauchy"])
-    k.add_argument("--pairs", default="consecutive", choices=["consecutive", "span", "anchored"],
+    k.add_argument("--loss", default="l2", choices=options.LOSSES)
+    k.add_argument("--pairs", default=defaults.strategy, choices=options.STRATEGIES,
                    help="consecutive frames, every pair within --max-span, or every frame of a phase against an "
                         "unknown sole pose per phase (anchored: exact for --odometry pose)")
-    k.add_argument("--max-span", type=float, default=0.5, help="span pairs: longest baseline [s]")
-    k.add_argument("--odometry", default="increment", choices=["increment", "pose"],
+    k.add_argument("--max-span", type=positive, default=defaults.max_span_s, help="span pairs: longest baseline [s]")
+    k.add_argument("--odometry", default=defaults.odometry, choices=options.ODOMETRY,
                    help="the odometry's error: per frame-to-frame increment (accumulates; span pairs weigh 1/k) "
                         "or per pose (keyframe/map-based)")
     k.add_argument("--clock-offset", default="0", help="camera clock lag behind the joint clock [s], or auto: "
                                                       "estimate it (within --clock-offset-search of 0)")
-    k.add_argument("--clock-offset-search", type=float, default=0.2, help="auto clock offset: search range [s]")
+    k.add_argument("--clock-offset-search", type=positive, default=0.2, help="auto clock offset: search range [s]")
     k.add_argument("--freeze", nargs="*", metavar="JOINT=VALUE", help="joints held at a value (torso, neck)")
     k.add_argument("--noise-std", default="0.2mm,0.1mrad",
                    help="odometry noise std per residual component, e.g. 0.2mm,0.1mrad")
-    k.add_argument("--max-std", type=float, default=3.0,
+    k.add_argument("--max-std", type=positive, default=options.DEFAULT_MAX_STD * 1e3,
                    help="identify a direction only if its std is at most this [mm-equivalent]")
-    k.add_argument("--damping", default="identity", choices=["identity", "link_length"], help="paper eq. 28 D")
-    k.add_argument("--interpolation", default="cubic", choices=["cubic", "kernel"])
-    k.add_argument("--bandwidth", type=float, default=None, help="kernel smoothing bandwidth [s]")
+    k.add_argument("--damping", default="identity", choices=options.DAMPING, help="paper eq. 28 D")
+    k.add_argument("--interpolation", default=defaults.interpolation, choices=options.INTERPOLATIONS)
+    k.add_argument("--bandwidth", type=positive, default=None, help="kernel smoothing bandwidth [s]")
     k.add_argument("--contacts", nargs=2, metavar=("LEFT", "RIGHT"), default=None,
                    help="joint-log columns with contact flags or forces; override eq. 1")
-    k.add_argument("--contact-threshold", type=float, default=0.5)
+    k.add_argument("--contact-threshold", type=number, default=defaults.contact_threshold)
+    k.add_argument("--min-phase", type=non_negative, default=defaults.min_phase_s,
+                   help="drop single-support phases shorter than this [s]")
+    k.add_argument("--margin", type=non_negative, default=defaults.margin_s,
+                   help="drop frames this close to a support switch [s]")
+    k.add_argument("--no-report", action="store_true", help="skip report.html and its figures")
     k.set_defaults(func=cmd_calibrate)
 
     s = sub.add_parser("simulate", help="simulate a walk and its joint and camera logs")
-    s.add_argument("--robot", required=True, help="folder with robot.json (e.g. datasets/dyros_jet)")
-    s.add_argument("--pattern", default="circle", choices=["circle", "straight", "turn"])
-    s.add_argument("--duration", type=float, default=15.0, help="seconds")
-    s.add_argument("--radius", type=float, default=1.0, help="circle radius [m]")
-    s.add_argument("--step-length", type=float, default=0.12, help="footstep to footstep [m]")
-    s.add_argument("--step-height", type=float, default=0.10, help="swing foot lift [m]")
-    s.add_argument("--tilt", type=float, default=0.0, help="pelvis roll/pitch oscillation amplitude [rad]")
-    s.add_argument("--joint-rate", type=float, default=200.0, help="Hz")
-    s.add_argument("--camera-rate", type=float, default=30.0, help="Hz")
-    s.add_argument("--noise", default="paper", choices=["none", "paper", "gaussian", "keyframe"])
-    s.add_argument("--outliers", type=float, default=0.0, help="fraction of increments with a gross error")
-    s.add_argument("--encoder-noise", type=float, default=0.0, help="encoder noise std [rad]")
-    s.add_argument("--encoder-resolution", type=float, default=0.0, help="encoder quantisation step [rad]")
-    s.add_argument("--clock-offset", type=float, default=0.0, help="camera clock lag [s]")
+    s.add_argument("--robot", required=True, help="a shipped robot (dyros_jet) or a folder with robot.json")
+    s.add_argument("--pattern", default="circle", choices=options.PATTERNS)
+    s.add_argument("--duration", type=positive, default=15.0, help="seconds")
+    s.add_argument("--radius", type=positive, default=1.0, help="circle radius [m]")
+    s.add_argument("--step-length", type=positive, default=0.12, help="footstep to footstep [m]")
+    s.add_argument("--step-height", type=positive, default=0.10, help="swing foot lift [m]")
+    s.add_argument("--tilt", type=non_negative, default=0.0, help="pelvis roll/pitch oscillation amplitude [rad]")
+    s.add_argument("--joint-rate", type=positive, default=200.0, help="Hz")
+    s.add_argument("--camera-rate", type=positive, default=30.0, help="Hz")
+    s.add_argument("--noise", default="paper", choices=options.NOISE_PRESETS)
+    s.add_argument("--outliers", type=non_negative, default=0.0, help="fraction of increments with a gross error")
+    s.add_argument("--encoder-noise", type=non_negative, default=0.0, help="encoder noise std [rad]")
+    s.add_argument("--encoder-resolution", type=non_negative, default=0.0, help="encoder quantisation step [rad]")
+    s.add_argument("--clock-offset", type=number, default=0.0, help="camera clock lag [s]")
     s.add_argument("--actual", default="table", choices=["table", "random"],
                    help="actual model: the robot's actual_parameters table, or a seeded random perturbation")
-    s.add_argument("--epsilon", type=float, default=0.05, help="support threshold for the printed pair count [m]")
+    s.add_argument("--epsilon", type=positive, default=options.DEFAULT_EPSILON_M,
+                   help="support threshold for the printed pair count [m]")
     s.add_argument("--seed", type=int, default=1)
     s.add_argument("--out", required=True)
     s.set_defaults(func=cmd_simulate)
     return p
 
 
+def _show_warning(message, category, filename, lineno, file=None, line=None):
+    if issubclass(category, PoecalWarning):
+        print(f"poecal: warning: {render(str(message), FLAGS)}", file=sys.stderr)
+    else:
+        print(warnings.formatwarning(message, category, filename, lineno, line), end="", file=sys.stderr)
+
+
 def main(argv=None) -> int:
+    if argv is None and len(sys.argv) == 2 and sys.argv[1] in ("--version", "-V"):
+        print(f"poecal {__version__}")  # without building the parser (which imports the library)
+        return 0
     args = build_parser().parse_args(argv)
+    warnings.showwarning = _show_warning
     try:
         return args.func(args)
     except PoecalError as e:
-        print(f"poecal: error: {e}", file=sys.stderr)
+        print(f"poecal: error: {e.render(FLAGS)}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("poecal: interrupted", file=sys.stderr)

@@ -1,35 +1,75 @@
-"""The reference data shipped in the repository's ``datasets/`` folder (the paper's DYROS-JET case)."""
+"""The datasets shipped with poecal (top-level ``datasets/`` of the repository, installed as package data):
+the paper's DYROS-JET case and its Table I.
+
+>>> sorted(robots())
+['dyros_jet']
+>>> robot_spec("dyros_jet").camera
+'Camera'
+"""
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import numpy as np
-import pandas as pd
 
-from .chain import COMPONENTS, Chain
+from .errors import InputError
+from .geometry.chain import COMPONENTS, Chain
+from .geometry.robot import RobotSpec
 
-#: ``datasets/`` next to the package (an editable install or a source checkout).
-ROOT = Path(__file__).resolve().parent.parent / "datasets"
+#: The package that holds the shipped datasets in an installed poecal (mapped to ``datasets/`` in the source).
+PACKAGE = "poecal.datasets_files"
+
+
+def root() -> Path:
+    """The folder of the shipped datasets: the installed package data, else ``datasets/`` of a source tree."""
+    from importlib import resources
+
+    try:
+        p = Path(str(resources.files(PACKAGE)))
+        if (p / "dyros_jet").is_dir():
+            return p
+    except ModuleNotFoundError:
+        pass
+    return Path(__file__).resolve().parent.parent / "datasets"
 
 
 def path(*parts: str) -> Path:
-    """Path of a shipped dataset file, with a clear error when the checkout does not have it."""
-    p = ROOT.joinpath(*parts)
+    """Path of a shipped dataset file, with a clear error when this installation does not have it."""
+    p = root().joinpath(*parts)
     if not p.exists():
-        raise FileNotFoundError(
-            f"{p}: shipped dataset not found; poecal's datasets/ folder comes with a source checkout "
-            "(install with `pip install -e .` from the repository)"
-        )
+        raise InputError(f"{p}: shipped dataset not found; reinstall poecal (pip install poecal) or run from a "
+                         "source checkout")
     return p
 
 
-def paper_table1() -> pd.DataFrame:
+def robots() -> list[str]:
+    """Names of the shipped robots (folders with a robot.json)."""
+    return [d.name for d in sorted(root().iterdir()) if (d / "robot.json").is_file()]
+
+
+def robot_spec(name_or_folder: str | os.PathLike) -> RobotSpec:
+    """The :class:`RobotSpec` of a shipped robot (``dyros_jet``) or of a folder with a ``robot.json``."""
+    folder = Path(name_or_folder)
+    if (folder / "robot.json").is_file():
+        return RobotSpec.from_dir(folder)
+    if str(name_or_folder) in robots():
+        return RobotSpec.from_dir(root() / str(name_or_folder))
+    if folder.name in robots() and not folder.exists():  # e.g. datasets/dyros_jet from another folder
+        return RobotSpec.from_dir(root() / folder.name)
+    raise InputError(f"{name_or_folder}: neither a shipped robot ({', '.join(robots())}) nor a folder with "
+                     "robot.json; give one of those")
+
+
+def paper_table1():
     """The paper's Table I: local-POE link twists of DYROS-JET's left leg, nominal and "actual".
 
     One row per paper link (1..6 and ``tcp``); ``screw_joint`` is the joint whose screw follows the link and
     ``origin_joint`` the URDF joint whose origin the link inverts (the chain runs from the sole upward).
     """
+    import pandas as pd
+
     return pd.read_csv(path("dyros_jet", "paper_table1.csv"), dtype={"paper_link": str, "screw_joint": str})
 
 

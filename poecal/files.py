@@ -1,12 +1,27 @@
-"""Atomic writes: a result file is either the old one or the complete new one, never half a file."""
+"""Atomic writes: a file is either the old one or the complete new one, and a folder of results is replaced as
+a whole, never mixed.
+
+A single file is written to a temporary name beside it, fsynced and renamed over it. A folder is written
+into a staging folder beside it (``.NAME.poecal-PID-XXXX``), fsynced, and exchanged with the target in one
+step (Linux ``renameat2(RENAME_EXCHANGE)``; where that is unavailable, the old folder is renamed aside and the
+new one into place, so that a reader finds the complete old folder, the complete new one, or, for an
+instant, none). The old content is then deleted. A run killed at any point leaves the target complete and at
+most a staging folder beside it, which the next write to that target removes.
+"""
 
 from __future__ import annotations
 
 import contextlib
+import ctypes
+import ctypes.util
+import errno
 import os
+import shutil
 import tempfile
 from pathlib import Path
 from typing import Iterator
+
+STAGING = ".poecal-"  # marker in the names of staging folders: .NAME.poecal-PID-RANDOM
 
 
 @contextlib.contextmanager
@@ -29,14 +44,14 @@ def atomic_path(target: str | os.PathLike) -> Iterator[Path]:
         yield tmp_path
         with open(tmp_path, "rb") as f:
             os.fsync(f.fileno())
-        os.chmod(tmp_path, 0o666 & ~_umask())  # mkstemp makes 0600; results get the usual permissions
+        os.chmod(tmp_path, 0o666 & ~umask())  # mkstemp makes 0600; results get the usual permissions
         os.replace(tmp_path, target)
     finally:
         if tmp_path.exists():
             tmp_path.unlink()
 
 
-def _umask() -> int:
+def umask() -> int:
     mask = os.umask(0)
     os.umask(mask)
     return mask
@@ -52,7 +67,139 @@ def write_bytes(target: str | os.PathLike, data: bytes) -> None:
         tmp.write_bytes(data)
 
 
-def write_parquet(target: str | os.PathLike, frame) -> None:
-    """Write a pandas DataFrame as Parquet atomically (pyarrow engine, no index)."""
+def write_table(target: str | os.PathLike, columns) -> None:
+    """Write a table as Parquet atomically: a mapping of column name -> 1-D array, or a pandas DataFrame."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    if hasattr(columns, "to_dict") and hasattr(columns, "columns"):  # a DataFrame
+        table = pa.Table.from_pandas(columns, preserve_index=False)
+    else:
+        table = pa.table({k: _arrow_column(v) for k, v in columns.items()})
     with atomic_path(target) as tmp:
-        frame.to_parquet(tmp, engine="pyarrow", index=False)
+        pq.write_table(table, tmp)
+
+
+def _arrow_column(v):
+    import numpy as np
+    import pyarrow as pa
+
+    a = np.asarray(v)
+    if a.dtype.kind in ("U", "S", "O"):
+        return pa.array([None if x is None else str(x) for x in a.tolist()], type=pa.string())
+    return pa.array(a)
+
+
+def fsync_tree(folder: Path) -> None:
+    """fsync every file and folder below ``folder`` (and itself), so that a rename publishes durable content."""
+    for dirpath, _, names in os.walk(folder):
+        for n in names:
+            p = os.path.join(dirpath, n)
+            if os.path.islink(p):
+                continue
+            fd = os.open(p, os.O_RDONLY)
+            try:
+                os.fsync(fd)
+            finally:
+                os.close(fd)
+        fsync_dir(Path(dirpath))
+
+
+def fsync_dir(folder: Path) -> None:
+    try:
+        fd = os.open(folder, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+_RENAME_EXCHANGE = 2
+_AT_FDCWD = -100
+
+
+def _renameat2():
+    lib = ctypes.util.find_library("c")
+    if lib is None:
+        return None
+    try:
+        fn = ctypes.CDLL(lib, use_errno=True).renameat2
+    except (OSError, AttributeError):
+        return None
+    fn.argtypes = [ctypes.c_int, ctypes.c_char_p, ctypes.c_int, ctypes.c_char_p, ctypes.c_uint]
+    return fn
+
+
+def exchange(a: Path, b: Path) -> bool:
+    """Swap the two paths in one atomic step (both must exist); False where the system cannot."""
+    fn = _renameat2()
+    if fn is None:
+        return False
+    if fn(_AT_FDCWD, os.fsencode(a), _AT_FDCWD, os.fsencode(b), _RENAME_EXCHANGE) == 0:
+        return True
+    err = ctypes.get_errno()
+    if err in (errno.EINVAL, errno.ENOSYS, errno.ENOTSUP, errno.EOPNOTSUPP):
+        return False
+    raise OSError(err, os.strerror(err), str(b))
+
+
+def staging_folders(target: Path) -> list[Path]:
+    """Staging folders left beside ``target`` by runs that are no longer alive."""
+    out = []
+    prefix = f".{target.name}{STAGING}"
+    try:
+        entries = list(target.parent.iterdir())
+    except OSError:
+        return out
+    for p in entries:
+        if not p.name.startswith(prefix) or not p.is_dir() or p.is_symlink():
+            continue
+        pid = p.name[len(prefix):].split("-", 1)[0]
+        if pid.isdigit() and _alive(int(pid)):
+            continue
+        out.append(p)
+    return out
+
+
+def _alive(pid: int) -> bool:
+    if pid == os.getpid():
+        return True
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+@contextlib.contextmanager
+def staged_folder(target: str | os.PathLike) -> Iterator[Path]:
+    """Yield an empty staging folder beside ``target``; when the block completes, the staging folder replaces
+    ``target`` as a whole (see the module docstring); when it raises, ``target`` is left exactly as it was."""
+    target = Path(target)
+    target.parent.mkdir(parents=True, exist_ok=True)
+    for old in staging_folders(target):
+        shutil.rmtree(old, ignore_errors=True)
+    stage = Path(tempfile.mkdtemp(prefix=f".{target.name}{STAGING}{os.getpid()}-", dir=target.parent))
+    try:
+        yield stage
+        os.chmod(stage, 0o777 & ~umask())
+        fsync_tree(stage)
+        if target.exists():
+            if not exchange(stage, target):
+                aside = Path(tempfile.mkdtemp(prefix=f".{target.name}{STAGING}{os.getpid()}-", dir=target.parent))
+                os.rmdir(aside)
+                os.rename(target, aside)
+                os.rename(stage, target)
+                stage = aside
+        else:
+            os.rename(stage, target)
+        fsync_dir(target.parent)
+    finally:
+        if stage.exists():
+            shutil.rmtree(stage, ignore_errors=True)

@@ -16,107 +16,24 @@
 
 from __future__ import annotations
 
+import csv
+import io
 import json
 import os
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Mapping
 
 import casadi as cs
 import numpy as np
-import pandas as pd
 
-from . import files, lie, urdf
-from .chain import COMPONENT_UNITS, COMPONENTS, Chain, Model
+from . import files
 from .errors import InputError
+from .geometry import batch, lie, urdf
+from .geometry.chain import COMPONENT_UNITS, COMPONENTS, Chain, Model
+from .geometry.robot import Robot
+from .options import NOISE_PRESETS, PATTERNS
+from .walking import data
 
-PATTERNS = ("circle", "straight", "turn")
-
-
-# ----------------------------------------------------------------------------------------------------------------
-# robot description
-
-
-@dataclass(frozen=True)
-class RobotSpec:
-    """A robot for poecal: URDF and the links that matter; read from a folder's ``robot.json``."""
-
-    urdf: Path
-    left_foot: str
-    right_foot: str
-    camera: str
-    pelvis: str
-    actual_parameters: Path | None = None  # table with columns name, actual
-    freeze: Mapping[str, float] = field(default_factory=dict)
-
-    @classmethod
-    def from_dir(cls, folder: str | os.PathLike) -> "RobotSpec":
-        folder = Path(folder)
-        meta = folder / "robot.json"
-        if not meta.exists():
-            raise InputError(f"{meta}: no robot.json; it names urdf, left_foot, right_foot, camera and pelvis")
-        try:
-            d = json.loads(meta.read_text())
-        except json.JSONDecodeError as e:
-            raise InputError(f"{meta}: invalid JSON at line {e.lineno} ({e.msg})") from None
-        missing = [k for k in ("urdf", "left_foot", "right_foot", "camera", "pelvis") if k not in d]
-        if missing:
-            raise InputError(f"{meta}: missing keys {missing}")
-        act = d.get("actual_parameters")
-        return cls(folder / d["urdf"], d["left_foot"], d["right_foot"], d["camera"], d["pelvis"],
-                   folder / act if act else None, dict(d.get("freeze", {})))
-
-
-@dataclass(frozen=True, eq=False)
-class Robot:
-    """The chains poecal needs, all over the calibration model's parameter vector where it matters."""
-
-    spec: RobotSpec
-    description: urdf.Robot
-    model: Model  # left/right: sole -> camera (what is calibrated)
-    legs: Model  # left/right: pelvis -> sole (IK and support detection, nominal)
-    support: Model  # left/right: sole -> pelvis
-
-    @classmethod
-    def load(cls, spec: RobotSpec) -> "Robot":
-        robot = urdf.load(spec.urdf)
-        model = urdf.build_model(robot, {"left": (spec.left_foot, spec.camera), "right": (spec.right_foot, spec.camera)},
-                                 spec.freeze)
-        legs = urdf.build_model(robot, {"left": (spec.pelvis, spec.left_foot), "right": (spec.pelvis, spec.right_foot)},
-                                _on(robot, spec.freeze, spec.pelvis, (spec.left_foot, spec.right_foot)))
-        support = urdf.build_model(robot, {"left": (spec.left_foot, spec.pelvis),
-                                           "right": (spec.right_foot, spec.pelvis)},
-                                   _on(robot, spec.freeze, spec.pelvis, (spec.left_foot, spec.right_foot)))
-        return cls(spec, robot, model, legs, support)
-
-    @property
-    def joint_names(self) -> tuple[str, ...]:
-        """All moving joints of both calibration chains (left leg, then right leg, then the upper body)."""
-        out = []
-        for c in self.model.chains.values():
-            out += [j for j in c.joint_names if j not in out]
-        return tuple(out)
-
-    def actual_parameters(self) -> np.ndarray:
-        """The actual parameter vector from ``spec.actual_parameters`` (a table with ``name`` and ``actual``)."""
-        if self.spec.actual_parameters is None:
-            raise InputError(f"{self.spec.urdf.parent}: robot.json names no actual_parameters table; "
-                             "use a random actual model instead")
-        t = pd.read_csv(self.spec.actual_parameters)
-        by_name = dict(zip(t["name"], t["actual"]))
-        missing = [n for n in self.model.param_names if n not in by_name]
-        if missing:
-            raise InputError(f"{self.spec.actual_parameters}: no actual value for {missing[:4]}")
-        return np.array([by_name[n] for n in self.model.param_names])
-
-
-def _on(robot, freeze, top, ends):
-    """The frozen joints that lie on the pelvis -> foot paths (the others are not on those chains)."""
-    on = set()
-    for e in ends:
-        up, down = urdf.path_joints(robot, top, e)
-        on |= set(up + down)
-    return {k: v for k, v in freeze.items() if k in on}
 
 
 def random_actual(model: Model, seed: int, trans_m: float = 0.005, rot_rad: float = 0.010,
@@ -284,12 +201,10 @@ def _ik_function(chain: Chain) -> cs.Function:
 def solve_ik(chain: Chain, T_goal: np.ndarray, q0: np.ndarray, limits: np.ndarray | None = None,
              iterations: int = 30, tol: float = 1e-12) -> np.ndarray:
     """Joint angles (N, n) with ``chain.fk(q) == T_goal`` (N, 4, 4), Newton steps for all N at once."""
-    from .residual import _mapped, _stack_poses
-
     n = T_goal.shape[0]
-    f = _mapped(_ik_function(chain), n)
+    f = batch.mapped(_ik_function(chain), n)
     q = np.tile(np.asarray(q0, float), (n, 1)) if np.ndim(q0) == 1 else np.array(q0, float)
-    Tg = _stack_poses(T_goal)
+    Tg = batch.stack_poses(T_goal)
     for _ in range(iterations):
         e, J = f(q.T, Tg, chain.nominal)
         e = np.asarray(e).T  # (N, 6)
@@ -345,7 +260,7 @@ class Noise:
             return cls(increment="gaussian", increment_rot=1e-4, increment_trans=2e-4)
         if name == "keyframe":
             return cls(pose_rot_std=2e-4, pose_trans_std=5e-4)
-        raise InputError(f"unknown noise preset {name!r}; use none, paper, gaussian or keyframe")
+        raise InputError(f"unknown noise preset {name!r}; use one of {', '.join(NOISE_PRESETS)}")
 
     def __post_init__(self):
         if self.increment not in ("none", "uniform", "gaussian"):
@@ -396,6 +311,14 @@ class Simulation:
 
     def joint_ranges(self) -> dict[str, float]:
         return {j: float(np.ptp(self.truth_q[:, i])) for i, j in enumerate(self.robot.joint_names)}
+
+    def joint_log(self) -> data.JointLog:
+        """The logged joint angles, as :func:`poecal.data.read_joints` would read them from ``joints.csv``."""
+        return data.JointLog(Path("simulated-joints"), self.joint_time_s, self.robot.joint_names, self.joint_q)
+
+    def pose_log(self) -> data.PoseLog:
+        """The measured camera poses, as :func:`poecal.data.read_poses` would read them from ``camera.tum``."""
+        return data.PoseLog(Path("simulated-camera"), self.camera_time_s, self.T_world_camera)
 
 
 def simulate(robot: Robot, gait: Gait = Gait(), noise: Noise = Noise(), seed: int = 1,
@@ -489,7 +412,7 @@ def _upper_body(robot: Robot, gait: Gait, t: np.ndarray, q_all: np.ndarray) -> N
         q_all[:, names.index(j)] = amp * np.sin(2 * np.pi * freq * t + 1.7 * k)
 
 
-def _ik_all(chain: Chain, robot: urdf.Robot, goals: np.ndarray) -> np.ndarray:
+def _ik_all(chain: Chain, robot: urdf.Description, goals: np.ndarray) -> np.ndarray:
     limits = urdf.joint_limits(robot, chain.joint_names)
     # a bent-knee standing guess: solve the first goal from mid-range, then all from that solution
     mid = np.where(np.isfinite(limits).all(1), limits.mean(1), 0.0)
@@ -502,38 +425,46 @@ def _ik_all(chain: Chain, robot: urdf.Robot, goals: np.ndarray) -> np.ndarray:
 # files
 
 
-def true_parameter_table(model: Model, actual: np.ndarray) -> pd.DataFrame:
-    blocks = np.repeat(model.blocks, 6)
-    return pd.DataFrame({
-        "name": list(model.param_names),
-        "joint": blocks,
-        "component": list(COMPONENTS) * len(model.blocks),
-        "unit": list(COMPONENT_UNITS) * len(model.blocks),
+def true_parameter_table(model: Model, actual: np.ndarray) -> dict:
+    return {
+        "name": np.array(model.param_names),
+        "joint": np.repeat(np.array(model.blocks), 6),
+        "component": np.array(list(COMPONENTS) * len(model.blocks)),
+        "unit": np.array(list(COMPONENT_UNITS) * len(model.blocks)),
         "nominal": model.nominal,
-        "actual": actual,
-    })
+        "actual": np.asarray(actual, float),
+    }
+
+
+def write_joint_csv(path: Path, time_s: np.ndarray, joint_names, q: np.ndarray) -> None:
+    """A joint log as CSV (``time`` + one column per joint), every value round-tripping exactly."""
+    import pyarrow as pa
+    import pyarrow.csv as pcsv
+
+    table = pa.table({"time": np.asarray(time_s, float), **{j: q[:, k] for k, j in enumerate(joint_names)}})
+    with files.atomic_path(path) as tmp:
+        with open(tmp, "wb") as f:
+            header = io.StringIO()
+            csv.writer(header, lineterminator="\n").writerow(["time", *joint_names])
+            f.write(header.getvalue().encode())
+            pcsv.write_csv(table, f, pcsv.WriteOptions(include_header=False, quoting_style="none"))
 
 
 def write(sim: Simulation, out: str | os.PathLike) -> dict:
     """Write joints.csv, camera.tum, nominal.urdf, actual.urdf, true_parameters.parquet and meta.json."""
-    from . import data
-
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     robot = sim.robot
     names = robot.joint_names
-    df = pd.DataFrame(np.c_[sim.joint_time_s, sim.joint_q], columns=["time"] + list(names))
-    csv = df.to_csv(index=False, float_format="%.17g")
-    files.write_text(out / "joints.csv", csv)
+    write_joint_csv(out / "joints.csv", sim.joint_time_s, names, sim.joint_q)
     data.write_tum(out / "camera.tum", sim.camera_time_s, sim.T_world_camera,
                    header=f"poecal simulate: {sim.gait.pattern} walk, seed {sim.seed}, pose of link "
                           f"{robot.spec.camera} in the odometry world frame")
     files.write_text(out / "nominal.urdf", robot.description.text)
     files.write_text(out / "actual.urdf", urdf.export_text(robot.model, sim.actual))
-    files.write_parquet(out / "true_parameters.parquet", true_parameter_table(robot.model, sim.actual))
+    files.write_table(out / "true_parameters.parquet", true_parameter_table(robot.model, sim.actual))
     meta = {
-        "robot": {"urdf": "nominal.urdf", "left_foot": robot.spec.left_foot, "right_foot": robot.spec.right_foot,
-                  "camera": robot.spec.camera, "pelvis": robot.spec.pelvis, "freeze": dict(robot.spec.freeze)},
+        "robot": {**robot.spec.to_json(), "urdf": "nominal.urdf", "actual_parameters": None},
         "gait": asdict(sim.gait),
         "noise": asdict(sim.noise),
         "seed": sim.seed,

@@ -176,9 +176,12 @@ def test_golden_files(tmp_path):
 
 
 def regenerate_golden():
-    codegen.generate(dyros_model(), GOLDEN)
-    for name in ("poecal_model.c", "poecal_model.h"):
-        (GOLDEN / name).unlink()
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as d:
+        codegen.generate(dyros_model(), Path(d) / "c")
+        for name in ("poecal_robot.h", "poecal_robot.c", "example.c", "Makefile"):
+            (GOLDEN / name).write_text((Path(d) / "c" / name).read_text())
 
 
 def test_hostile_names_compile_and_stay_strings(tmp_path):
@@ -213,7 +216,7 @@ def test_hostile_names_compile_and_stay_strings(tmp_path):
 def test_codegen_command(tmp_path):
     r = subprocess.run(["python", "-m", "poecal.cli", "codegen", "--result", str(tmp_path), "--out",
                         str(tmp_path / "c")], capture_output=True, text=True)
-    assert r.returncode == 2 and "not a calibration result" in r.stderr and "Traceback" not in r.stderr
+    assert r.returncode == 2 and "not a poecal result folder" in r.stderr and "Traceback" not in r.stderr
 
 
 def test_identifiers():

@@ -58,16 +58,16 @@ def test_anchored_kernel_equals_ad(which):
         np.testing.assert_allclose((Jd.reshape(-1, Jd.shape[2]) @ np.asarray(B)).reshape(Jp0.shape), Jp0, atol=1e-12)
 
 
-def test_anchored_fit_is_the_same_compiled_or_not():
-    from poecal import pairs as pairs_mod
-    from poecal import simulate as S
-    from poecal import solve, study
+def test_anchored_fit_is_the_same_compiled_or_not(dyros):
+    from helpers import observations
 
-    robot = S.Robot.load(S.RobotSpec.from_dir(datasets.path("dyros_jet")))
-    sim = S.simulate(robot, S.Gait(duration_s=6.0), S.Noise.preset("keyframe"), seed=2)
-    obs, _ = study._observations(sim, "anchored", 0.5, "pose")
-    assert obs.groups is not None and pairs_mod.STRATEGIES[-1] == "anchored"
-    fits = [solve.calibrate(robot.model, obs, solve.Settings(sigma_rot_rad=2e-4, sigma_trans_m=5e-4, compiled=c))
+    from poecal import simulate as S
+    from poecal import solve
+
+    sim = S.simulate(dyros, S.Gait(duration_s=6.0), S.Noise.preset("keyframe"), seed=2)
+    obs = observations(sim, "anchored", "pose")
+    assert obs.groups is not None
+    fits = [solve.fit(dyros.model, obs, solve.Settings(sigma_rot_rad=2e-4, sigma_trans_m=5e-4, compiled=c))
             for c in (True, False)]
     # the same iterates up to rounding; the stopping tolerance leaves ~1e-9 in weakly determined directions
     np.testing.assert_allclose(fits[0].params, fits[1].params, atol=1e-8)

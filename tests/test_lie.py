@@ -11,7 +11,7 @@ from scipy.spatial.transform import Rotation
 from poecal import lie, residual
 
 RNG = np.random.default_rng(12345)
-SWITCH = np.sqrt(lie._SMALL)
+SWITCH = np.sqrt(lie.SMALL)
 
 
 def twist_with_angle(theta, rng=RNG, v_scale=0.5):
@@ -218,10 +218,10 @@ def test_paper_B_as_printed_is_wrong():
 
 def test_coefficient_series_match_exact_forms_at_the_switch():
     t2 = cs.SX.sym("t2")
-    fns = [lie.sinc, lie.cosc, lie.sinc3, lie._jinv_coeff, lie._q2_coeff, lie._q3_coeff]
+    fns = [lie.sinc, lie.cosc, lie.sinc3, lie.jinv_coefficient, lie.q2_coefficient, lie.q3_coefficient]
     f = cs.Function("c", [t2], [cs.vertcat(*[g(t2) for g in fns])])
     df = cs.Function("dc", [t2], [cs.jacobian(cs.vertcat(*[g(t2) for g in fns]), t2)])
-    lo, hi = lie._SMALL * (1 - 1e-12), lie._SMALL * (1 + 1e-12)
+    lo, hi = lie.SMALL * (1 - 1e-12), lie.SMALL * (1 + 1e-12)
     # (2t - 3 sin t + t cos t) / (2 t^5) cancels ~eps / t^4 = 4e-14 at the switch; it multiplies t^4-sized terms
     np.testing.assert_allclose(np.asarray(f(lo)), np.asarray(f(hi)), rtol=1e-12, atol=1e-13)
     np.testing.assert_allclose(np.asarray(df(lo)), np.asarray(df(hi)), rtol=1e-8)

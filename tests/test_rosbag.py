@@ -1,10 +1,11 @@
-"""ROS 2 bags (sqlite3 and MCAP) written with rosbags' own writer, read back through poecal.data."""
+"""ROS 2 bags (sqlite3 and MCAP) written with rosbags' own writer, read back through poecal.rosbag."""
 
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from poecal import data
+from poecal import rosbag
+from poecal.rosbag import BagSource
 from poecal.errors import InputError
 
 rosbags = pytest.importorskip("rosbags")  # in the test extra; always installed by .ci/run
@@ -62,7 +63,8 @@ def write_bag(path, plugin, odometry=False, drop_joint_every=0):
 @pytest.mark.parametrize("odometry", [False, True], ids=["PoseStamped", "Odometry"])
 def test_read_rosbag(tmp_path, plugin, odometry):
     t_j, q, t_c, pos, quat = write_bag(tmp_path / "bag", plugin, odometry)
-    joints, poses = data.read_rosbag(tmp_path / "bag", "/joint_states", "/vo/pose", ["hip", "knee"])
+    walk = rosbag.read(BagSource(tmp_path / "bag", "/joint_states", "/vo/pose"), ["hip", "knee"])
+    joints, poses = walk.joints, walk.poses
     np.testing.assert_allclose(joints.time_s, t_j, atol=1e-9)  # header stamps, not the bag's receive time
     np.testing.assert_array_equal(joints.q, q[:, ::-1])
     np.testing.assert_allclose(poses.time_s, t_c, atol=1e-9)
@@ -72,13 +74,15 @@ def test_read_rosbag(tmp_path, plugin, odometry):
 
 def test_rosbag_errors(tmp_path):
     write_bag(tmp_path / "bag", StoragePlugin.SQLITE3, drop_joint_every=2)
-    joints, _ = data.read_rosbag(tmp_path / "bag", "/joint_states", "/vo/pose", ["hip", "knee"])
-    assert joints.time_s.size == 20  # messages without the chain joints are skipped
-    with pytest.raises(InputError, match=r"no topic '/odom'; topics are \['/joint_states', '/vo/pose'\]"):
-        data.read_rosbag(tmp_path / "bag", "/joint_states", "/odom", ["hip"])
-    with pytest.raises(InputError, match="is sensor_msgs/msg/JointState, expected geometry_msgs"):
-        data.read_rosbag(tmp_path / "bag", "/joint_states", "/joint_states", ["hip"])
-    with pytest.raises(InputError, match="no JointState message .* has all of"):
-        data.read_rosbag(tmp_path / "bag", "/joint_states", "/vo/pose", ["ankle"])
+    walk = rosbag.read(BagSource(tmp_path / "bag"), ["hip", "knee"])
+    assert walk.joints.time_s.size == 20  # messages without the chain joints are skipped, and counted
+    assert walk.report["joint_topic"]["skipped_missing_joints"] == 20
+    with pytest.raises(InputError, match=r"no topic '/odom' for the poses; the bag has /joint_states \(JointState\), "
+                                         r"/vo/pose \(PoseStamped\)"):
+        rosbag.read(BagSource(tmp_path / "bag", pose_topic="/odom"), ["hip"])
+    with pytest.raises(InputError, match="is sensor_msgs/msg/JointState, expected one of geometry_msgs"):
+        rosbag.read(BagSource(tmp_path / "bag", pose_topic="/joint_states"), ["hip"])
+    with pytest.raises(InputError, match=r"joint\(s\) \['ankle'\] never appear on '/joint_states'"):
+        rosbag.read(BagSource(tmp_path / "bag"), ["ankle"])
     with pytest.raises(InputError, match="bag not found"):
-        data.read_rosbag(tmp_path / "nobag", "/joint_states", "/vo/pose", ["hip"])
+        rosbag.read(BagSource(tmp_path / "nobag"), ["hip"])

@@ -120,7 +120,7 @@ def test_failed_trials_are_rows_with_an_error(tmp_path):
     spec = study.load(tmp_path / "bad.toml")
     study.run(spec, tmp_path / "out", progress=False)
     df = study.read(tmp_path / "out")
-    assert df.status.tolist() == ["failed"] and "bounds need --solver ipopt" in df.error[0]
+    assert df.status.tolist() == ["failed"] and "bounds need solver='ipopt'" in df.error[0]
 
 
 def test_clock_offset_modes():
@@ -137,16 +137,30 @@ def test_clock_offset_modes():
 
 def test_bad_study_files(tmp_path):
     cases = {
-        "[study]\nseeds = 0\n": "seeds must be a positive integer",
-        "[grid]\nnoise_levl = [1]\n": r"unknown factor\(s\) \['noise_levl'\]",
+        "[study]\nseeds = 0\n": r"\[study\] seeds = 0; it must be a positive whole number",
+        "[study]\nseeds = 100000000\n": "at most 1000 seeds",
+        "[study]\nseed = 'abc'\n": r"\[study\] seed = 'abc'; it must be a non-negative whole number",
+        "[study]\nseedz = 3\n": r"unknown key 'seedz' in \[study\] \(did you mean 'seed' or 'seeds'\?\)",
+        "[fixd]\nsolver = 'gn'\n": r"unknown table \[fixd\] \(did you mean 'fixed'",
+        "[grid]\nnoise_levl = [1]\n": r"unknown factor 'noise_levl' in \[grid\] \(did you mean 'noise_level'",
         "[grid]\nnoise_level = 1\n": "must be a non-empty list",
+        "[grid]\nnoise_level = ['high']\n": "noise_level = 'high'; it must be a finite number",
+        "[grid]\nsolver = ['newton']\n": "solver = 'newton'; use one of gn, lm, ipopt",
+        "[fixed]\nduration_s = -3.0\n": "duration_s = -3.0; it must not be negative",
         "[fixed]\nsolver='gn'\n[grid]\nsolver = ['lm']\n": "both fixed and in the grid",
+        "[grid]\nnoise_level = " + str(list(range(400))) + "\nradius_m = " + str(list(range(1, 400))) + "\n":
+            "more than 100000 trials",
         "[study\n": "invalid TOML",
     }
     for text, match in cases.items():
         (tmp_path / "s.toml").write_text(text)
         with pytest.raises(InputError, match=match):
             study.load(tmp_path / "s.toml")
+    (tmp_path / "latin1.toml").write_bytes(b"[study]\nname = '\xe9t\xe9'\n")
+    with pytest.raises(InputError, match="not UTF-8"):
+        study.load(tmp_path / "latin1.toml")
+    with pytest.raises(InputError, match="is a folder"):
+        study.load(tmp_path)
     with pytest.raises(InputError, match="no trial results"):
         study.read(tmp_path)
 

@@ -5,13 +5,14 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pytest
+from helpers import DYROS_DIR
 from scipy.spatial.transform import Rotation
 
 from poecal import data, lie, pairs, support, sync, urdf
+from poecal.chain import Model
 from poecal.errors import InputError
 
-REPO = Path(__file__).resolve().parent.parent
-DYROS = REPO / "datasets" / "dyros_jet" / "nominal.urdf"
+DYROS = DYROS_DIR / "nominal.urdf"
 RNG = np.random.default_rng(4)
 
 
@@ -44,7 +45,7 @@ def test_read_joints_csv_and_parquet(tmp_path):
 
 @pytest.mark.parametrize("mutate,match", [
     (lambda d: d.rename(columns={"time": "stamp"}), r"no 'time' column.*rename"),
-    (lambda d: d.drop(columns=["b"]), r"missing joint column\(s\) \['b'\].*--freeze"),
+    (lambda d: d.drop(columns=["b"]), r"missing joint column\(s\) \['b'\].*freeze='JOINT=VALUE'"),
     (lambda d: d.rename(columns={"b": "bb"}), r"'b' ~ \['bb'\]"),
     (lambda d: d.assign(a=d.a.where(d.index != 5, np.nan)), r"column 'a' row 7 is nan"),
     (lambda d: d.assign(a=d.a.where(d.index != 3, np.inf)), r"column 'a' row 5 is inf"),
@@ -123,14 +124,13 @@ def test_tum_comments_and_blank_lines(tmp_path):
 
 
 @pytest.fixture(scope="module")
-def dyros_support():
+def dyros_support() -> Model:
     robot = urdf.load(DYROS)
-    m = urdf.build_model(robot, {"left": ("L_Sole", "base_link"), "right": ("R_Sole", "base_link")})
-    return m.chains["left"], m.chains["right"]
+    return urdf.build_model(robot, {"left": ("L_Sole", "base_link"), "right": ("R_Sole", "base_link")})
 
 
 def test_support_rule_hand_computed(dyros_support):
-    left, right = dyros_support
+    left, right = dyros_support.chains["left"], dyros_support.chains["right"]
     z_l, z_r = support.pelvis_heights(left, right, np.zeros(6), np.zeros(6))
     # straight legs: hip 0.1119 + knee 0.339 + ankle 0.368 + sole 0.075 below the pelvis
     np.testing.assert_allclose([z_l[0], z_r[0]], [0.8939, 0.8939], atol=1e-15)
@@ -230,19 +230,27 @@ def test_pairs_equal_known_relative_poses(tmp_path):
     foot = np.where(phase == 0, "left", np.where(phase == 1, "right", "double"))
     frame, t = np.arange(n), np.arange(n) / 30
     q = RNG.normal(size=(n, 2))
+
+    def table(idx):
+        a, b = idx[:, 0], idx[:, 1]
+        return pairs.PairTable(("a", "b"), foot[a], phase[a], frame[a], frame[b], t[a], t[b], q[a], q[b],
+                               pairs.relative_poses(T[a], T[b]))
+
     idx = pairs.frame_pairs(phase, frame, t)
-    df = pairs.table(foot, phase, frame, t, q, ["a", "b"], T, idx)
-    assert len(df) == 5 + 4 and (df.foot == "left").sum() == 5
-    qa, qb, dg = pairs.arrays(df, ["a", "b"])
+    tab = table(idx)
+    assert len(tab) == 5 + 4 and tab.counts()["left"] == 5
+    qa, qb, dg = tab.arrays(["a", "b"])
     np.testing.assert_allclose(dg, increments[idx[:, 0]], atol=1e-12)
     np.testing.assert_array_equal(qa, q[idx[:, 0]])
-    df.to_parquet(tmp_path / "p.parquet")
+    pd.DataFrame(tab.columns()).to_parquet(tmp_path / "p.parquet")
     back = pd.read_parquet(tmp_path / "p.parquet")
-    pd.testing.assert_frame_equal(back, df)
     assert {"t_a_s", "dg_x_m", "q_a.a", "q_b.b"} <= set(back.columns)
+    again = pairs.PairTable.from_columns({c: back[c].to_numpy() for c in back.columns})
+    for k in ("foot", "phase", "frame_a", "frame_b", "t_a_s", "t_b_s", "q_a", "q_b", "dg"):
+        np.testing.assert_array_equal(getattr(again, k), getattr(tab, k))
     span = pairs.frame_pairs(phase, frame, t, "span", max_span_s=0.1)
     assert len(span) == (5 + 4) + (4 + 3) + (3 + 2)  # lags 1, 2, 3 frames (0.1 s) in phases of 6 and 5
-    _, _, dg_span = pairs.arrays(pairs.table(foot, phase, frame, t, q, ["a", "b"], T, span), ["a", "b"])
+    _, _, dg_span = table(span).arrays(["a", "b"])
     for (a, b), d in zip(span, dg_span):
         np.testing.assert_allclose(d, np.linalg.inv(T[a]) @ T[b], atol=1e-12)
     with pytest.raises(InputError, match="unknown pair strategy 'all'"):
@@ -266,13 +274,12 @@ def test_walking_pipeline_end_to_end(dyros_support, tmp_path):
     cam_t = t[::6]  # 33.3 Hz, on joint samples: interpolation is exact
     T = model.chains["left"].fk(q[::6, :6])
     data.write_tum(tmp_path / "camera.tum", cam_t, T)
-    wd = pairs.walking_pairs(data.read_joints(jp, names), data.read_poses(tmp_path / "camera.tum"),
-                             *dyros_support)
+    wd = pairs.walking_pairs(data.read_joints(jp, names), data.read_poses(tmp_path / "camera.tum"), dyros_support)
     assert wd.summary["pairs"]["left"] > 10 and wd.summary["pairs"]["right"] == 0
     assert wd.summary["dropped_double_support"] > 0
     assert wd.summary["frames_used"] + wd.summary["dropped_double_support"] == cam_t.size
-    qa, qb, dg = pairs.arrays(wd.pairs, model.chains["left"].joint_names, foot="left")
+    qa, qb, dg = wd.pairs.of_foot("left").arrays(model.chains["left"].joint_names)
     np.testing.assert_allclose(dg, model.chains["left"].relative_pose(qa, qb), atol=1e-12)
     with pytest.raises(InputError, match="do not overlap the joint log"):
-        pairs.walking_pairs(data.read_joints(jp, names), data.read_poses(tmp_path / "camera.tum"),
-                            *dyros_support, clock_offset_s=100.0)
+        pairs.walking_pairs(data.read_joints(jp, names), data.read_poses(tmp_path / "camera.tum"), dyros_support,
+                            pairs.PairOptions(clock_offset_s=100.0))

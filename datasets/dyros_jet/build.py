@@ -27,8 +27,8 @@ HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parent.parent))
 
 from poecal import lie  # noqa: E402
-from poecal.chain import COMPONENTS, COMPONENT_UNITS  # noqa: E402
-from poecal.urdf import _format  # noqa: E402
+from poecal.geometry.chain import COMPONENTS, COMPONENT_UNITS  # noqa: E402
+from poecal.geometry.urdf import format_number  # noqa: E402
 
 MIRROR = np.diag([1.0, -1.0, 1.0, 1.0])
 
@@ -66,8 +66,8 @@ def origin_xml(T: np.ndarray) -> str:
     from scipy.spatial.transform import Rotation
 
     rpy = Rotation.from_matrix(T[:3, :3]).as_euler("xyz")
-    return (f'<origin xyz="{" ".join(_format(v) for v in T[:3, 3])}" '
-            f'rpy="{" ".join(_format(v) for v in rpy)}"/>')
+    return (f'<origin xyz="{" ".join(format_number(v) for v in T[:3, 3])}" '
+            f'rpy="{" ".join(format_number(v) for v in rpy)}"/>')
 
 
 def urdf_text(origins: dict[str, np.ndarray]) -> str:

@@ -9,7 +9,7 @@ called with numbers (lists, numpy arrays, ``DM``) it evaluates the same expressi
 evaluated with ``Function.map`` in one call.
 
 Singularities are handled branch-free in the style of jaxlie: every formula that divides by ``theta`` is
-split at ``theta**2 < _SMALL`` into its Taylor series and its exact form, and the exact form is fed a *safe
+split at ``theta**2 < SMALL`` into its Taylor series and its exact form, and the exact form is fed a *safe
 argument* (``theta = sqrt(if_else(small, 1, theta2))``). CasADi computes both branches of ``if_else``; the
 safe argument keeps the untaken branch finite so that no ``0 * inf`` reaches a reverse-mode derivative.
 
@@ -32,6 +32,8 @@ from typing import Callable, Sequence
 import casadi as cs
 import numpy as np
 
+from . import batch
+
 __all__ = [
     "hat3",
     "vee3",
@@ -51,12 +53,14 @@ __all__ = [
     "jac_right",
     "jac_right_inv",
     "quat_from_matrix",
+    "matrix_from_quat",
+    "coefficient",
 ]
 
 #: theta**2 below which the Taylor series is used. With five series terms the truncation error at the
 #: switch is < 1e-16 and the worst cancellation of the exact forms (``(2 t - 3 sin t + t cos t) / t^5``)
 #: is ~ eps / theta**4 = 4e-14; both sides of the switch agree to ~1e-13.
-_SMALL = 0.05
+SMALL = 0.05
 
 #: Quaternion vector norm squared below which ``atan2(n, w) / n`` uses its series (u = n^2 / w^2).
 _SMALL_QUAT = 1e-3
@@ -112,11 +116,11 @@ def _op(*shapes: tuple) -> Callable:
                 return fn(*[a if _is_symbolic(a) else cs.DM(np.asarray(a, float)) for a in args])
             f = _function(fn.__name__, fn, shapes)
             mats, ns = zip(*[_to_casadi_batch(np.asarray(a, float), s) for a, s in zip(args, shapes)])
-            batch = {n for n in ns if n is not None}
-            if len(batch) > 1:
-                raise ValueError(f"{fn.__name__}: inconsistent batch sizes {sorted(batch)}")
-            n = batch.pop() if batch else None
-            fm = f if n is None else f.map(n)
+            sizes = {n for n in ns if n is not None}
+            if len(sizes) > 1:
+                raise ValueError(f"{fn.__name__}: inconsistent batch sizes {sorted(sizes)}")
+            n = sizes.pop() if sizes else None
+            fm = f if n is None else batch.mapped(f, n)
             return _from_casadi(np.asarray(fm(*mats)), n)
 
         wrapper.symbolic = fn
@@ -137,13 +141,15 @@ def _series(theta2, coeffs: Sequence[float]):
     return acc
 
 
-def _safe_theta(theta2, small: float = _SMALL):
+def _safe_theta(theta2, small: float = SMALL):
     """(is_small, theta) with theta evaluated at a safe argument where the series is used."""
     is_small = theta2 < small
     return is_small, cs.sqrt(cs.if_else(is_small, 1.0, theta2))
 
 
-def _coeff(theta2, exact: Callable, coeffs: Sequence[float]):
+def coefficient(theta2, exact: Callable, coeffs: Sequence[float]):
+    """A scalar function of ``theta`` that is 0/0 at zero, branch-free: its Taylor series in ``theta**2``
+    (``coeffs``) below :data:`SMALL`, ``exact(theta)`` at a safe argument above."""
     is_small, theta = _safe_theta(theta2)
     return cs.if_else(is_small, _series(theta2, coeffs), exact(theta))
 
@@ -158,28 +164,28 @@ _Q3 = (1 / 120, -1 / 2520, 1 / 120960, -1 / 9979200, 1 / 1245404160)  # (2t - 3 
 
 
 def sinc(theta2):
-    return _coeff(theta2, lambda t: cs.sin(t) / t, _SINC)
+    return coefficient(theta2, lambda t: cs.sin(t) / t, _SINC)
 
 
 def cosc(theta2):
-    return _coeff(theta2, lambda t: (1 - cs.cos(t)) / t**2, _COSC)
+    return coefficient(theta2, lambda t: (1 - cs.cos(t)) / t**2, _COSC)
 
 
 def sinc3(theta2):
-    return _coeff(theta2, lambda t: (t - cs.sin(t)) / t**3, _SINC3)
+    return coefficient(theta2, lambda t: (t - cs.sin(t)) / t**3, _SINC3)
 
 
-def _jinv_coeff(theta2):
+def jinv_coefficient(theta2):
     # 1/t^2 - (1 + cos t) / (2 t sin t), written with sin t / (1 - cos t) so that theta = pi is finite.
-    return _coeff(theta2, lambda t: 1 / t**2 - cs.sin(t) / (2 * t * (1 - cs.cos(t))), _JINV)
+    return coefficient(theta2, lambda t: 1 / t**2 - cs.sin(t) / (2 * t * (1 - cs.cos(t))), _JINV)
 
 
-def _q2_coeff(theta2):
-    return _coeff(theta2, lambda t: (t**2 + 2 * cs.cos(t) - 2) / (2 * t**4), _Q2)
+def q2_coefficient(theta2):
+    return coefficient(theta2, lambda t: (t**2 + 2 * cs.cos(t) - 2) / (2 * t**4), _Q2)
 
 
-def _q3_coeff(theta2):
-    return _coeff(theta2, lambda t: (2 * t - 3 * cs.sin(t) + t * cs.cos(t)) / (2 * t**5), _Q3)
+def q3_coefficient(theta2):
+    return coefficient(theta2, lambda t: (2 * t - 3 * cs.sin(t) + t * cs.cos(t)) / (2 * t**5), _Q3)
 
 
 # --------------------------------------------------------------------------------------------------------------
@@ -316,6 +322,24 @@ def quat_from_matrix(R):
     return cs.if_else(q[0] < 0, -1.0, 1.0) * q
 
 
+@_op((4, 1))
+def matrix_from_quat(q):
+    """Rotation matrix of a quaternion ``(w, x, y, z)``, normalised first (any non-zero scale).
+
+    >>> np.round(matrix_from_quat([np.cos(np.pi / 4), 0, 0, np.sin(np.pi / 4)]), 12) + 0.0
+    array([[ 0., -1.,  0.],
+           [ 1.,  0.,  0.],
+           [ 0.,  0.,  1.]])
+    """
+    q = q / cs.sqrt(cs.dot(q, q))
+    w, x, y, z = q[0], q[1], q[2], q[3]
+    return cs.vertcat(
+        cs.horzcat(1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)),
+        cs.horzcat(2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)),
+        cs.horzcat(2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)),
+    )
+
+
 @_op((3, 3))
 def log_so3(R):
     """Rotation vector of a rotation matrix, angle in [0, pi], via the Shepperd quaternion.
@@ -412,7 +436,7 @@ def jac_left_so3(omega):
 def _left_jacobian_so3_inv_sym(omega):
     theta2 = cs.dot(omega, omega)
     W = hat3.symbolic(omega)
-    return _eye(omega, 3) - 0.5 * W + _jinv_coeff(theta2) * (W @ W)
+    return _eye(omega, 3) - 0.5 * W + jinv_coefficient(theta2) * (W @ W)
 
 
 @_op((3, 1))
@@ -435,8 +459,8 @@ def _q_matrix(xi):
     return (
         0.5 * V
         + sinc3(theta2) * (WV + VW + WVW)
-        + _q2_coeff(theta2) * (W @ WV + VW @ W - 3 * WVW)
-        + _q3_coeff(theta2) * (WVW @ W + W @ WVW)
+        + q2_coefficient(theta2) * (W @ WV + VW @ W - 3 * WVW)
+        + q3_coefficient(theta2) * (WVW @ W + W @ WVW)
     )
 
 

@@ -10,50 +10,44 @@ from __future__ import annotations
 import base64
 import html
 import io
-import json
 import os
 from pathlib import Path
 
 import numpy as np
-import pandas as pd
 
-from . import files
-from .errors import InputError
+from .. import files
+from . import results
 
-FIGURES = ("convergence", "parameters", "singular_values", "residuals", "support")
 COLORS = {"left": "#1f77b4", "right": "#d62728", "nominal": "#7f7f7f", "calibrated": "#2ca02c", "actual": "#ff7f0e"}
 
 
-def _plt():
+def pyplot():
+    """matplotlib's pyplot, off-screen, in the report's style; text is never read as math (URDF names may hold
+    ``$`` and backslashes)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    plt.rcParams.update({"figure.dpi": 110, "axes.grid": True, "grid.alpha": 0.3, "font.size": 9})
+    plt.rcParams.update({"figure.dpi": 110, "axes.grid": True, "grid.alpha": 0.3, "font.size": 9,
+                         "text.parse_math": False, "text.usetex": False})
     return plt
 
 
-def _load(folder: Path) -> dict:
-    need = ["summary.json", "history.parquet", "parameters.parquet", "pairs.parquet", "frames.parquet",
-            "singular_values.parquet"]
-    missing = [n for n in need if not (folder / n).exists()]
-    if missing:
-        raise InputError(f"{folder}: not a poecal result folder (missing {', '.join(missing)}); "
-                         "run poecal calibrate or poecal demo first")
+def _load(res: results.ResultFolder) -> dict:
     return {
-        "summary": json.loads((folder / "summary.json").read_text()),
-        "history": pd.read_parquet(folder / "history.parquet"),
-        "parameters": pd.read_parquet(folder / "parameters.parquet"),
-        "pairs": pd.read_parquet(folder / "pairs.parquet"),
-        "frames": pd.read_parquet(folder / "frames.parquet"),
-        "singular_values": pd.read_parquet(folder / "singular_values.parquet"),
-        "clock_offset": (pd.read_parquet(folder / "clock_offset.parquet")
-                         if (folder / "clock_offset.parquet").exists() else None),
+        "summary": res.summary,
+        "history": res.table("history"),
+        "parameters": res.table("parameters"),
+        "pairs": res.table("pairs"),
+        "frames": res.table("frames"),
+        "singular_values": res.table("singular_values"),
+        "clock_offset": res.table("clock_offset") if res.has("clock_offset") else None,
     }
 
 
-def _save(fig, path: Path) -> bytes:
+def save_png(fig, path: Path) -> bytes:
+    """Write a figure as PNG (atomically) and return its bytes."""
     buf = io.BytesIO()
     fig.savefig(buf, format="png", bbox_inches="tight")
     data = buf.getvalue()
@@ -148,7 +142,7 @@ def fig_residuals(d, plt):
 
 def fig_support(d, plt):
     fr = d["frames"]
-    eps = d["summary"].get("inputs", {}).get("epsilon_m", 0.05)
+    eps = d["summary"]["pair_options"]["epsilon_m"]
     fig, ax = plt.subplots(figsize=(10, 3.2))
     dz = (fr.z_left_m - fr.z_right_m).to_numpy()
     ax.plot(fr.t_s, dz, color="k", lw=1, label="Z_left - Z_right")
@@ -182,21 +176,41 @@ def fig_clock_offset(d, plt):
     return fig
 
 
-def _table(df: pd.DataFrame) -> str:
+#: The report's figures, in page order: name -> function(data, pyplot) -> figure.
+FIGURES = {
+    "convergence": fig_convergence,
+    "parameters": fig_parameters,
+    "singular_values": fig_singular_values,
+    "residuals": fig_residuals,
+    "support": fig_support,
+}
+
+
+def _table(df) -> str:
     return df.to_html(index=False, float_format=lambda v: f"{v:.6g}", border=0, classes="t", na_rep="-")
 
 
 def render(folder: str | os.PathLike) -> Path:
-    """Write the five PNG figures (six with an estimated clock offset) and ``report.html`` (images embedded)
-    into a result folder."""
-    folder = Path(folder)
-    d = _load(folder)
-    plt = _plt()
+    """(Re)write the report of a result folder: its PNG figures and ``report.html`` (images embedded)."""
+    res = results.read(folder)
+    names = render_into(res.folder, res.summary)
+    results.register_derived(res.folder, names)
+    return res.folder / results.REPORT
+
+
+def render_into(folder: Path, summary: dict) -> list[str]:
+    """Write the figures and ``report.html`` into ``folder`` (a result folder or its staging folder) from its
+    tables and ``summary``; returns the names written."""
+    res = results.ResultFolder(Path(folder), summary, {})
+    d = _load(res)
+    plt = pyplot()
     images = {}
-    names = FIGURES + (("clock_offset",) if d["clock_offset"] is not None else ())
-    for name in names:
-        fig = globals()[f"fig_{name}"](d, plt)
-        images[name] = _save(fig, folder / f"{name}.png")
+    figures = dict(FIGURES)
+    if d["clock_offset"] is not None:
+        figures["clock_offset"] = fig_clock_offset
+    for name, draw in figures.items():
+        fig = draw(d, plt)
+        images[name] = save_png(fig, folder / f"{name}.png")
         plt.close(fig)
     summ = d["summary"]
     evaluation = summ.get("evaluation")
@@ -254,6 +268,5 @@ details {{ margin: 1em 0; }} code {{ font-size: 11px; }}
 {clock_html}
 </body></html>
 """
-    out = folder / "report.html"
-    files.write_text(out, page)
-    return out
+    files.write_text(folder / results.REPORT, page)
+    return [f"{name}.png" for name in figures] + [results.REPORT]

@@ -14,6 +14,7 @@ named after the joint that attaches the end link. A joint traversed upward (sole
 
 from __future__ import annotations
 
+import collections
 import difflib
 import math
 import os
@@ -23,11 +24,11 @@ from pathlib import Path
 from typing import Mapping, Sequence
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
-from . import files, lie
+from .. import files
+from ..errors import InputError, option
+from . import lie
 from .chain import Chain, Model
-from .errors import InputError
 
 MAX_URDF_BYTES = 64 * 1024 * 1024
 MOVING = ("revolute", "continuous", "prismatic")
@@ -57,7 +58,7 @@ class Joint:
 
 
 @dataclass(frozen=True, eq=False)
-class Robot:
+class Description:
     """A URDF's kinematic tree as parsed (safely) by poecal, with the original text kept for export."""
 
     path: Path
@@ -66,13 +67,15 @@ class Robot:
     joints: Mapping[str, Joint]
     links: tuple[str, ...]
     parent_joint: Mapping[str, str] = field(repr=False)  # child link -> joint
+    link_set: frozenset = field(default=frozenset(), repr=False)
+
+    def __post_init__(self):
+        if not self.link_set:
+            object.__setattr__(self, "link_set", frozenset(self.links))
 
     @property
     def root(self) -> str:
         return next(link for link in self.links if link not in self.parent_joint)
-
-    def moving_joints(self) -> list[str]:
-        return [j.name for j in self.joints.values() if j.type in MOVING and not j.mimic]
 
 
 @dataclass(frozen=True)
@@ -88,7 +91,7 @@ class BlockSource:
 
 @dataclass(frozen=True, eq=False)
 class UrdfSource:
-    robot: Robot
+    robot: Description
     blocks: Mapping[str, BlockSource]
     frozen: Mapping[str, float]
     ends: Mapping[str, tuple[str, str]]  # chain name -> (start link, end link)
@@ -111,14 +114,44 @@ def _floats(text: str | None, n: int, where: str, default: Sequence[float]) -> n
 
 
 def rpy_matrix(rpy) -> np.ndarray:
-    """URDF ``rpy``: fixed-axis roll, pitch, yaw, i.e. ``R = Rz(yaw) Ry(pitch) Rx(roll)``."""
-    return Rotation.from_euler("xyz", rpy).as_matrix()
+    """URDF ``rpy``: fixed-axis roll, pitch, yaw, i.e. ``R = Rz(yaw) Ry(pitch) Rx(roll)``; (3,) or (N, 3).
+
+    >>> np.round(rpy_matrix([0, 0, np.pi / 2]), 12) + 0.0
+    array([[ 0., -1.,  0.],
+           [ 1.,  0.,  0.],
+           [ 0.,  0.,  1.]])
+    """
+    a = np.asarray(rpy, float)
+    r, p, y = a[..., 0], a[..., 1], a[..., 2]
+    cr, sr, cp, sp, cy, sy = np.cos(r), np.sin(r), np.cos(p), np.sin(p), np.cos(y), np.sin(y)
+    R = np.empty(a.shape[:-1] + (3, 3))
+    R[..., 0, 0], R[..., 0, 1], R[..., 0, 2] = cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr
+    R[..., 1, 0], R[..., 1, 1], R[..., 1, 2] = sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr
+    R[..., 2, 0], R[..., 2, 1], R[..., 2, 2] = -sp, cp * sr, cp * cr
+    return R
+
+
+def rpy_from_matrix(R) -> np.ndarray:
+    """The URDF ``rpy`` of a rotation matrix (pitch in [-pi/2, pi/2]); at gimbal lock the roll is 0.
+
+    >>> np.round(rpy_from_matrix(rpy_matrix([0.1, -0.2, 0.3])), 12)
+    array([ 0.1, -0.2,  0.3])
+    """
+    R = np.asarray(R, float)
+    cp = np.hypot(R[0, 0], R[1, 0])
+    p = np.arctan2(-R[2, 0], cp)
+    if cp < 1e-9:  # gimbal lock: only yaw - roll (or yaw + roll) is defined
+        return np.array([0.0, p, np.arctan2(-R[0, 1], R[1, 1])])
+    return np.array([np.arctan2(R[2, 1], R[2, 2]), p, np.arctan2(R[1, 0], R[0, 0])])
 
 
 def origin_matrix(xyz, rpy) -> np.ndarray:
-    T = np.eye(4)
-    T[:3, :3] = rpy_matrix(rpy)
-    T[:3, 3] = xyz
+    """The 4x4 transform of a URDF ``<origin xyz rpy>``; (3,) or batched (N, 3)."""
+    xyz = np.asarray(xyz, float)
+    T = np.zeros(xyz.shape[:-1] + (4, 4))
+    T[..., :3, :3] = rpy_matrix(rpy)
+    T[..., :3, 3] = xyz
+    T[..., 3, 3] = 1.0
     return T
 
 
@@ -129,6 +162,8 @@ def _screen(path: Path) -> tuple[str, object]:
     from xml.etree.ElementTree import ParseError
 
     try:
+        if path.is_dir():
+            raise InputError(f"{path}: is a folder; give the URDF file")
         size = path.stat().st_size
     except OSError as e:
         raise InputError(f"{path}: cannot read URDF ({e.strerror}); check the path") from None
@@ -138,8 +173,10 @@ def _screen(path: Path) -> tuple[str, object]:
         text = path.read_text(encoding="utf-8")
     except UnicodeDecodeError as e:
         raise InputError(f"{path}: not UTF-8 text at byte {e.start}; save the URDF as UTF-8") from None
+    except OSError as e:
+        raise InputError(f"{path}: cannot read URDF ({e.strerror}); check the path") from None
     try:
-        root = DET.fromstring(text, forbid_dtd=True, forbid_entities=True, forbid_external=True)
+        root = DET.fromstring(text.encode("utf-8"), forbid_dtd=True, forbid_entities=True, forbid_external=True)
     except defusedxml.DTDForbidden:
         raise InputError(f"{path}: the URDF has a DOCTYPE/DTD; poecal refuses DTDs and entities (remove it)") from None
     except (defusedxml.EntitiesForbidden, defusedxml.ExternalReferenceForbidden):
@@ -151,31 +188,37 @@ def _screen(path: Path) -> tuple[str, object]:
     return text, root
 
 
-def load(path: str | os.PathLike) -> Robot:
-    """Parse a URDF file into a :class:`Robot` (kinematics only; meshes are never loaded)."""
+def load(path: str | os.PathLike) -> Description:
+    """Parse a URDF file into a :class:`Description` (kinematics only; meshes are never loaded).
+
+    Linear in the file's size: one pass over the elements, one vectorised pass over the origins, and a tree
+    check that visits every link once.
+    """
     path = Path(path)
     text, root = _screen(path)
     if root.tag != "robot":
         raise InputError(f"{path}: root element is <{root.tag}>, a URDF needs <robot>; check the file")
     links = []
-    for el in root.findall("link"):
+    for el in root.iterfind("link"):
         name = el.get("name")
         if not name:
             raise InputError(f"{path}: a <link> has no name attribute; name it")
         links.append(name)
-    dup = sorted({n for n in links if links.count(n) > 1})
-    if dup:
-        raise InputError(f"{path}: duplicate link names {dup}; make them unique")
     link_set = set(links)
-    joints: dict[str, Joint] = {}
+    if len(link_set) != len(links):
+        dup = sorted(n for n, k in collections.Counter(links).items() if k > 1)
+        raise InputError(f"{path}: duplicate link names {dup[:8]}; make them unique")
+    rows = []  # (name, type, parent, child, xyz, rpy, axis, lower, upper, mimic)
     parent_joint: dict[str, str] = {}
-    for el in root.findall("joint"):
+    names: set[str] = set()
+    for el in root.iterfind("joint"):
         name, jtype = el.get("name"), el.get("type")
         if not name:
             raise InputError(f"{path}: a <joint> has no name attribute; name it")
         where = f"{path}: joint {name!r}"
-        if name in joints:
+        if name in names:
             raise InputError(f"{where}: duplicate joint name; make joint names unique")
+        names.add(name)
         if jtype not in KNOWN_TYPES:
             raise InputError(f"{where}: unknown type {jtype!r}; use one of {', '.join(KNOWN_TYPES)}")
         p, c = el.find("parent"), el.find("child")
@@ -205,21 +248,29 @@ def load(path: str | os.PathLike) -> Robot:
             upper = float(_floats(lim.get("upper"), 1, f"{where} <limit upper>", (math.nan,))[0])
         if jtype == "continuous":
             lower, upper = -math.pi, math.pi
-        joints[name] = Joint(name, jtype, parent, child, origin_matrix(xyz, rpy), axis, lower, upper,
-                             el.find("mimic") is not None)
+        rows.append((name, jtype, parent, child, xyz, rpy, axis, lower, upper, el.find("mimic") is not None))
         parent_joint[child] = name
     roots = [link for link in links if link not in parent_joint]
     if len(roots) != 1:
         raise InputError(f"{path}: the URDF must have exactly one root link, found {roots[:5]}; connect the tree")
-    robot = Robot(path, root.get("name", path.stem), text, joints, tuple(links), parent_joint)
-    for link in links:  # cycles: every link must reach the root
-        seen, cur = set(), link
-        while cur in parent_joint:
-            if cur in seen:
+    origins = origin_matrix(np.array([r[4] for r in rows]).reshape(-1, 3), np.array([r[5] for r in rows]).reshape(-1, 3))
+    joints = {r[0]: Joint(r[0], r[1], r[2], r[3], origins[k], r[6], r[7], r[8], r[9]) for k, r in enumerate(rows)}
+    _check_tree(path, links, parent_joint, joints)
+    return Description(path, root.get("name", path.stem), text, joints, tuple(links), parent_joint, frozenset(link_set))
+
+
+def _check_tree(path: Path, links, parent_joint, joints) -> None:
+    """Every link reaches the root: walk up from each link, stopping at links already known to reach it."""
+    reaches: set[str] = set()
+    for link in links:
+        trail, on_trail, cur = [], set(), link
+        while cur in parent_joint and cur not in reaches:
+            if cur in on_trail:
                 raise InputError(f"{path}: joints form a cycle through link {cur!r}; a URDF must be a tree")
-            seen.add(cur)
+            trail.append(cur)
+            on_trail.add(cur)
             cur = joints[parent_joint[cur]].parent
-    return robot
+        reaches.update(trail)
 
 
 def _suggest(name: str, candidates: Sequence[str]) -> str:
@@ -227,7 +278,7 @@ def _suggest(name: str, candidates: Sequence[str]) -> str:
     return f"; closest names: {', '.join(close)}" if close else ""
 
 
-def _ancestors(robot: Robot, link: str) -> list[str]:
+def _ancestors(robot: Description, link: str) -> list[str]:
     """Joints from ``link`` up to the root, nearest first."""
     out, cur = [], link
     while cur in robot.parent_joint:
@@ -237,21 +288,22 @@ def _ancestors(robot: Robot, link: str) -> list[str]:
     return out
 
 
-def path_joints(robot: Robot, start: str, end: str) -> tuple[list[str], list[str]]:
+def path_joints(robot: Description, start: str, end: str) -> tuple[list[str], list[str]]:
     """(joints going up from ``start`` to the common ancestor, joints going down from it to ``end``)."""
     for link in (start, end):
-        if link not in robot.links:
+        if link not in robot.link_set:
             raise InputError(f"{robot.path}: unknown link {link!r}{_suggest(link, robot.links)}")
     if start == end:
         raise InputError(f"{robot.path}: chain from {start!r} to itself; give two different links")
     up_a, up_b = _ancestors(robot, start), _ancestors(robot, end)
     links_a = [start] + [robot.joints[j].parent for j in up_a]
     links_b = [end] + [robot.joints[j].parent for j in up_b]
-    common = next(link for link in links_a if link in links_b)
+    on_b = set(links_b)
+    common = next(link for link in links_a if link in on_b)
     return up_a[: links_a.index(common)], list(reversed(up_b[: links_b.index(common)]))
 
 
-def common_ancestor(robot: Robot, a: str, b: str) -> str:
+def common_ancestor(robot: Description, a: str, b: str) -> str:
     """The link where the paths up from ``a`` and ``b`` meet (the pelvis, for two feet)."""
     up, _ = path_joints(robot, a, b)
     return robot.joints[up[-1]].parent if up else a
@@ -261,16 +313,16 @@ def common_ancestor(robot: Robot, a: str, b: str) -> str:
 # chains
 
 
-def _joint_transform(robot: Robot, name: str, frozen: Mapping[str, float]) -> np.ndarray:
+def _joint_transform(robot: Description, name: str, frozen: Mapping[str, float]) -> np.ndarray:
     j = robot.joints[name]
     return j.origin @ j.motion(frozen.get(name, 0.0)) if name in frozen else j.origin
 
 
-def _is_moving(robot: Robot, name: str, frozen: Mapping[str, float]) -> bool:
+def _is_moving(robot: Description, name: str, frozen: Mapping[str, float]) -> bool:
     return robot.joints[name].type in MOVING and name not in frozen
 
 
-def _branch_blocks(robot: Robot, joints_top_down: list[str], end_link: str, frozen) -> list:
+def _branch_blocks(robot: Description, joints_top_down: list[str], end_link: str, frozen) -> list:
     """Split one branch (joints from the common ancestor down to an end link) into tokens top -> bottom:
     ``("block", BlockSource)`` and ``("joint", name)``."""
     tokens, pending = [], []
@@ -281,7 +333,7 @@ def _branch_blocks(robot: Robot, joints_top_down: list[str], end_link: str, froz
                              "continuous, prismatic and fixed joints (freeze it or pick other links)")
         if j.mimic and name not in frozen:
             raise InputError(f"{robot.path}: joint {name!r} on the chain is a mimic joint; freeze it with "
-                             f"--freeze {name}=VALUE or pick other links")
+                             f"{option('freeze', name + '=VALUE')} or pick other links")
         if _is_moving(robot, name, frozen):
             prefix = np.eye(4)
             for f in pending:
@@ -302,7 +354,7 @@ def _branch_blocks(robot: Robot, joints_top_down: list[str], end_link: str, froz
 
 
 def build_model(
-    robot: Robot,
+    robot: Description,
     chains: Mapping[str, tuple[str, str]],
     freeze: Mapping[str, float] | None = None,
 ) -> Model:
@@ -338,7 +390,8 @@ def build_model(
         layouts[cname] = seq
     unused = sorted(set(freeze) - on_paths)
     if unused:
-        raise InputError(f"{robot.path}: frozen joints {unused} are on none of the chains; remove them from --freeze")
+        raise InputError(f"{robot.path}: frozen joints {unused} are on none of the chains; remove them from "
+                         f"{option('freeze')}")
     names = tuple(blocks)
     index = {b: i for i, b in enumerate(names)}
     nominal = np.zeros((len(names), 6))
@@ -362,30 +415,23 @@ def build_model(
     return Model(names, nominal.reshape(-1), out, source=UrdfSource(robot, blocks, freeze, dict(chains)))
 
 
-def build_chain(robot: Robot, start: str, end: str, freeze: Mapping[str, float] | None = None,
+def build_chain(robot: Description, start: str, end: str, freeze: Mapping[str, float] | None = None,
                 name: str = "chain") -> Chain:
     """The local-POE chain from link ``start`` to link ``end`` (its own parameter vector)."""
     return build_model(robot, {name: (start, end)}, freeze).chains[name]
 
 
-def joint_limits(robot: Robot, names: Sequence[str]) -> np.ndarray:
+def joint_limits(robot: Description, names: Sequence[str]) -> np.ndarray:
     """(n, 2) lower/upper limits in URDF convention (NaN where the URDF gives none)."""
     return np.array([[robot.joints[n].lower, robot.joints[n].upper] for n in names])
-
-
-def chain_joint_signs(chain: Chain, robot: Robot) -> np.ndarray:
-    """+1 where a chain joint moves like the URDF joint, -1 where it is traversed upward (screw negated).
-
-    The chain's joint variable is always the URDF joint value; the sign only records the screw direction."""
-    return np.array([1.0 if np.allclose(s, robot.joints[n].screw) else -1.0
-                     for n, s in zip(chain.joint_names, chain.screws)])
 
 
 # ----------------------------------------------------------------------------------------------------------------
 # export
 
 
-def _format(x: float) -> str:
+def format_number(x: float) -> str:
+    """A float as URDF text: the shortest repr that reads back exactly, and 0 as ``0``."""
     return repr(float(x)) if x != 0 else "0"
 
 
@@ -414,6 +460,56 @@ def _set_attr(tag: str, attr: str, value: str) -> str:
     return f'{tag[:end].rstrip()} {attr}="{value}"{tag[end:]}'
 
 
+def _tag_end(data: bytes, start: int) -> int:
+    """Index just after the ``>`` that closes the start tag beginning at ``data[start]`` (quotes respected)."""
+    quote = None
+    for i in range(start + 1, len(data)):
+        ch = data[i]
+        if quote is not None:
+            if ch == quote:
+                quote = None
+        elif ch in (0x22, 0x27):  # " or '
+            quote = ch
+        elif ch == 0x3E:  # >
+            return i + 1
+    raise ValueError("unterminated start tag")
+
+
+def joint_origin_spans(text: str) -> dict[str, tuple[int, int, tuple[int, int] | None]]:
+    """Byte spans in the UTF-8 text of each ``<joint>`` that is a child of ``<robot>``: joint name ->
+    (start, end of its start tag, (start, end) of its ``<origin>`` start tag or None).
+
+    Found by an XML parser, so that joints inside comments, CDATA or ``<transmission>`` blocks (which also
+    contain ``<joint name=...>``) are never taken for the kinematic ones.
+    """
+    import xml.parsers.expat
+
+    data = text.encode("utf-8")
+    depth, current, out = 0, None, {}
+    parser = xml.parsers.expat.ParserCreate()
+
+    def start(tag, attrs):
+        nonlocal depth, current
+        depth += 1
+        pos = parser.CurrentByteIndex
+        if depth == 2 and tag == "joint":
+            current = attrs.get("name")
+            out[current] = (pos, _tag_end(data, pos), None)
+        elif depth == 3 and tag == "origin" and current is not None and out[current][2] is None:
+            s0, e0, _ = out[current]
+            out[current] = (s0, e0, (pos, _tag_end(data, pos)))
+
+    def end(tag):
+        nonlocal depth, current
+        if depth == 2:
+            current = None
+        depth -= 1
+
+    parser.StartElementHandler, parser.EndElementHandler = start, end
+    parser.Parse(data, True)
+    return out
+
+
 def export_text(model: Model, params) -> str:
     """The input URDF's text with the calibrated joint origins replaced and every other byte kept.
 
@@ -422,38 +518,43 @@ def export_text(model: Model, params) -> str:
     src: UrdfSource = model.source
     origins = calibrated_origins(model, params)
     text = src.robot.text
+    if not origins:
+        return text
+    data = text.encode("utf-8")
+    spans = joint_origin_spans(text)
+    edits = []  # (start, end, replacement bytes), applied back to front
     for name, T in origins.items():
-        rpy = Rotation.from_matrix(T[:3, :3]).as_euler("xyz")
-        xyz_s, rpy_s = " ".join(_format(v) for v in T[:3, 3]), " ".join(_format(v) for v in rpy)
-        opening = re.compile(rf"<joint\b[^>]*?\sname\s*=\s*([\"']){re.escape(name)}\1[^>]*>", re.S)
-        m = opening.search(text)
-        if m is None or m.group(0).endswith("/>"):
+        if name not in spans:
             raise InputError(f"{src.robot.path}: cannot locate joint {name!r} in the text for export")
-        close = text.find("</joint>", m.end())
-        body = text[m.end():close]
-        o = re.search(r"<origin\b[^>]*>", body, re.S)
-        if o is None:
-            body = f'<origin xyz="{xyz_s}" rpy="{rpy_s}"/>' + body
+        xyz_s = " ".join(format_number(v) for v in T[:3, 3])
+        rpy_s = " ".join(format_number(v) for v in rpy_from_matrix(T[:3, :3]))
+        j_start, j_end, origin = spans[name]
+        if origin is None:
+            if data[j_end - 2: j_end] == b"/>":
+                raise InputError(f"{src.robot.path}: joint {name!r} is an empty element; cannot add its origin")
+            edits.append((j_end, j_end, f'<origin xyz="{xyz_s}" rpy="{rpy_s}"/>'.encode()))
         else:
-            tag = _set_attr(_set_attr(o.group(0), "xyz", xyz_s), "rpy", rpy_s)
-            body = body[: o.start()] + tag + body[o.end():]
-        text = text[: m.end()] + body + text[close:]
-    if origins:
-        _check_export(src.robot, text, origins)
-    return text
+            tag = data[origin[0]: origin[1]].decode("utf-8")
+            edits.append((origin[0], origin[1], _set_attr(_set_attr(tag, "xyz", xyz_s), "rpy", rpy_s).encode()))
+    for a, b, rep in sorted(edits, reverse=True):
+        data = data[:a] + rep + data[b:]
+    out = data.decode("utf-8")
+    _check_export(src.robot, out, origins)
+    return out
 
 
-def _check_export(robot: Robot, text: str, origins: Mapping[str, np.ndarray]) -> None:
+def _check_export(robot: Description, text: str, origins: Mapping[str, np.ndarray]) -> None:
     import tempfile
 
     with tempfile.TemporaryDirectory() as d:
-        p = Path(d) / robot.path.name
+        p = Path(d) / "check.urdf"
         p.write_text(text, encoding="utf-8")
         new = load(p)
     for name, j in robot.joints.items():
         want = origins.get(name, j.origin)
-        if not np.allclose(new.joints[name].origin, want, atol=1e-12, rtol=0):
-            raise RuntimeError(f"export self-check failed at joint {name!r}: the URDF text was not edited as intended")
+        if not np.allclose(new.joints[name].origin, want, atol=1e-10, rtol=0):
+            raise InputError(f"{robot.path}: the calibrated URDF did not reproduce joint {name!r} when read back; "
+                             "the file's text could not be edited safely (report this file)")
 
 
 def export(model: Model, params, out_path: str | os.PathLike) -> Path:

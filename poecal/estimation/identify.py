@@ -15,20 +15,19 @@ from dataclasses import dataclass, field
 from typing import Sequence
 
 import numpy as np
-import scipy.linalg
+
+from ..geometry.chain import is_rotation
+from ..options import DEFAULT_MAX_STD
 
 #: Rotations are compared with translations at this lever arm (about a leg's length): 1 mrad ~ 0.5 mm.
 DEFAULT_LENGTH_M = 0.5
-#: A direction is identified when its predicted std is at most this (metre-equivalent). 3 mm balances bias
-#: against variance best in seeded studies of random +-5 mm / +-10 mrad deformations under paper noise.
-DEFAULT_MAX_STD = 3e-3
 #: Singular values below this fraction of the largest are structural zeros.
 STRUCTURAL_RTOL = 1e-9
 
 
 def parameter_scale(names: Sequence[str], length_m: float = DEFAULT_LENGTH_M) -> np.ndarray:
     """Metre-equivalent size of one unit of each parameter (``length_m`` per radian, 1 per metre)."""
-    return np.array([length_m if n.rsplit(".", 1)[-1].startswith("w") else 1.0 for n in names])
+    return np.where(is_rotation(names), length_m, 1.0)
 
 
 @dataclass(frozen=True, eq=False)
@@ -49,21 +48,11 @@ class Identifiability:
         s = self.singular_values
         return float(s[0] / s[self.rank - 1]) if self.rank else float("inf")
 
-    def summary(self) -> dict:
-        return {
-            "parameters": len(self.names),
-            "structural_rank": self.structural_rank,
-            "rank": self.rank,
-            "condition_number": self.condition_number,
-            "max_std_m_equivalent": self.max_std,
-            "unidentifiable_directions": [d["label"] for d in self.null_directions],
-            "base_parameters": list(self.base_parameters),
-        }
-
 
 def analyse(J_whitened: np.ndarray, names: Sequence[str], max_std: float = DEFAULT_MAX_STD,
             length_m: float = DEFAULT_LENGTH_M, sigma_scale: float = 1.0, details: bool = True) -> Identifiability:
-    """Identifiability of the parameters from the stacked whitened Jacobian (rows = whitened residuals).
+    """Identifiability of the parameters from the stacked whitened Jacobian (rows = whitened residuals), or any
+    matrix with the same Gram ``J^T J`` (the square-root form of :meth:`poecal.problem.Problem.linearise`).
 
     ``sigma_scale`` multiplies the assumed measurement std (e.g. a reduced chi-square estimate);
     ``details=False`` skips naming the null directions and the base parameters (a solver's inner loop).
@@ -100,9 +89,30 @@ def analyse(J_whitened: np.ndarray, names: Sequence[str], max_std: float = DEFAU
         null = _named_directions(V[:, rank:structural], names, scale, "weak") + \
             _named_directions(V[:, structural:], names, scale, "structural")
     if rank and details:
-        _, _, piv = scipy.linalg.qr(Js, mode="economic", pivoting=True)
-        base = tuple(names[i] for i in sorted(piv[:rank]))
+        base = tuple(names[i] for i in sorted(pivoted_columns(Js, rank)))
     return Identifiability(names, s_full, structural, rank, max_std, basis, scale, null, identifiable, base)
+
+
+def pivoted_columns(M: np.ndarray, k: int) -> list[int]:
+    """The first ``k`` columns QR with column pivoting picks (the largest remaining norm after projecting out
+    the columns already picked): a maximal well-conditioned subset. Any matrix with ``M^T M`` equal to a
+    Jacobian's Gram picks the same columns.
+
+    >>> pivoted_columns(np.array([[1.0, 2.0, 0.0], [0.0, 0.0, 1.0]]), 2)
+    [1, 2]
+    """
+    M = np.array(M, float)
+    chosen: list[int] = []
+    for _ in range(min(k, M.shape[1])):
+        norms = (M * M).sum(0)
+        norms[chosen] = -1.0
+        j = int(np.argmax(norms))
+        if norms[j] <= 0:
+            break
+        q = M[:, j] / np.sqrt(norms[j])
+        M -= np.outer(q, q @ M)
+        chosen.append(j)
+    return chosen
 
 
 def _named_directions(N: np.ndarray, names, scale, kind: str) -> list:

@@ -7,9 +7,10 @@ orientation ``|log(R_a R_n^T)|`` in mrad (the paper's Fig. 5 measures).
 from __future__ import annotations
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
-from .chain import Chain
+from ..geometry import lie
+from ..geometry.chain import Chain
+from ..walking.pairs import frame_pairs
 
 
 def pose_errors(dg_ref: np.ndarray, dg_pred: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -23,7 +24,7 @@ def pose_errors(dg_ref: np.ndarray, dg_pred: np.ndarray) -> tuple[np.ndarray, np
     dg_ref, dg_pred = np.asarray(dg_ref).reshape(-1, 4, 4), np.asarray(dg_pred).reshape(-1, 4, 4)
     pos = np.linalg.norm(dg_ref[:, :3, 3] - dg_pred[:, :3, 3], axis=1) * 1e3
     dR = dg_ref[:, :3, :3] @ np.transpose(dg_pred[:, :3, :3], (0, 2, 1))
-    rot = Rotation.from_matrix(dR).magnitude() * 1e3
+    rot = np.linalg.norm(np.asarray(lie.log_so3(dR)).reshape(-1, 3), axis=1) * 1e3
     return pos, rot
 
 
@@ -45,24 +46,8 @@ def random_configurations(limits: np.ndarray, n: int, seed: int) -> np.ndarray:
     return np.random.default_rng(seed).uniform(lim[:, 0], lim[:, 1], (n, lim.shape[0]))
 
 
-def summarise(pos_mm: np.ndarray, rot_mrad: np.ndarray) -> dict:
-    if pos_mm.size == 0:
-        return {"pairs": 0}
-    return {
-        "pairs": int(pos_mm.size),
-        "mean_err_pos_mm": float(pos_mm.mean()),
-        "max_err_pos_mm": float(pos_mm.max()),
-        "rms_err_pos_mm": float(np.sqrt(np.mean(pos_mm**2))),
-        "mean_err_rot_mrad": float(rot_mrad.mean()),
-        "max_err_rot_mrad": float(rot_mrad.max()),
-        "rms_err_rot_mrad": float(np.sqrt(np.mean(rot_mrad**2))),
-    }
-
-
 def within_phase_pairs(stance: np.ndarray, time_s: np.ndarray, foot: str) -> np.ndarray:
     """(P, 2) indices of every pair of frames within each single-support phase of ``foot``."""
-    from .pairs import frame_pairs
-
     st = np.asarray(stance) == foot
     phase = np.where(st, np.cumsum(np.r_[1, np.diff(st.astype(int)) != 0]), -1)
     return frame_pairs(phase, np.arange(st.size), np.asarray(time_s), "span", max_span_s=np.inf)
@@ -85,13 +70,11 @@ def walk_errors(sim, params) -> tuple[np.ndarray, np.ndarray]:
 
 def random_configuration_errors(robot, params, actual, n: int = 400, seed: int = 0) -> np.ndarray:
     """Position errors (mm) of ``params`` against ``actual`` on n random pairs of configurations within the
-    joint limits, for each foot's chain of a :class:`poecal.simulate.Robot`."""
-    from .urdf import joint_limits
-
+    joint limits, for each foot's chain of a :class:`poecal.robot.Robot`."""
     out = []
     for k, foot in enumerate(("left", "right")):
         chain = robot.model.chains[foot]
-        lim = joint_limits(robot.description, chain.joint_names)
+        lim = robot.limits(chain.joint_names)
         qa = random_configurations(lim, n, seed + 2 * k)
         qb = random_configurations(lim, n, seed + 2 * k + 1)
         out.append(model_errors(chain, qa, qb, params, actual)[0])

@@ -20,11 +20,12 @@ in flight, and ``pandas.read_parquet(folder)`` reads the whole table. Columns ar
 
 from __future__ import annotations
 
+import difflib
 import hashlib
 import itertools
 import json
+import math
 import os
-import tempfile
 import time
 import traceback
 from dataclasses import replace
@@ -32,14 +33,17 @@ from pathlib import Path
 from typing import Iterable
 
 import numpy as np
-import pandas as pd
 
-from . import data, datasets, evaluate, files, pairs, residual, solve
-from . import simulate as sim_mod
-from .errors import InputError, PoecalError
+from .. import datasets, files, options
+from .. import simulate as sim_mod
+from ..errors import InputError, PoecalError
+from ..estimation import evaluate, residual, solve
+from ..geometry.robot import Robot
+from ..walking import pairs
+from . import calibrate, clock
 
 DEFAULTS = {
-    "robot": "datasets/dyros_jet",
+    "robot": "dyros_jet",  # a shipped robot, or a folder with robot.json
     "pattern": "circle",
     "radius_m": 1.0,
     "duration_s": 15.0,
@@ -62,43 +66,108 @@ DEFAULTS = {
     "prior_mrad": 0.0,
     "max_std_mm": 3.0,
 }
+#: The values a factor may take beyond its default's type.
+CHOICES = {
+    "pattern": options.PATTERNS, "actual": ("table", "random"), "noise": options.NOISE_PRESETS,
+    "clock_offset_mode": ("known", "zero", "auto"), "pairs": options.STRATEGIES,
+    "odometry": ("auto",) + options.ODOMETRY, "solver": options.SOLVERS, "loss": options.LOSSES,
+}
+STUDY_KEYS = ("name", "description", "seeds", "seed")
+#: A study expands to at most this many trials (a bigger grid is an error before anything is allocated).
+MAX_TRIALS = 100_000
 #: Result columns that depend on the machine's speed, not on the trial.
 TIMING_COLUMNS = ("wall_time_s", "solve_time_s")
 
 
+def _closest(name: str, names: Iterable[str]) -> str:
+    close = difflib.get_close_matches(name, list(names), n=2, cutoff=0.6)
+    return f" (did you mean {' or '.join(repr(c) for c in close)}?)" if close else ""
+
+
+def _check_value(path: Path, where: str, factor: str, value) -> None:
+    default = DEFAULTS[factor]
+    if isinstance(default, str):
+        ok = isinstance(value, str)
+        if ok and factor in CHOICES and value not in CHOICES[factor]:
+            raise InputError(f"{path}: {where} {factor} = {value!r}; use one of {', '.join(CHOICES[factor])}")
+    else:
+        ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+        if ok and value < 0 and factor not in ("clock_offset_s",):
+            raise InputError(f"{path}: {where} {factor} = {value!r}; it must not be negative")
+    if not ok:
+        kind = "a string" if isinstance(default, str) else "a finite number"
+        raise InputError(f"{path}: {where} {factor} = {value!r}; it must be {kind}")
+
+
 def load(path: str | os.PathLike) -> dict:
-    """Read and check a study file; returns ``{"name", "description", "seeds", "seed", "fixed", "grid"}``."""
+    """Read and check a study file; returns ``{"name", "description", "seeds", "seed", "fixed", "grids"}``.
+
+    The schema is strict: unknown tables or keys are errors naming the closest known one, every value is
+    checked against its factor's type and choices, and the size of the grid is bounded before it is expanded.
+    """
     try:
         import tomllib
     except ModuleNotFoundError:  # Python 3.10
         import tomli as tomllib
 
     path = Path(path)
+    if path.is_dir():
+        raise InputError(f"{path}: is a folder; give a study file (TOML), e.g. studies/noise.toml")
     try:
-        doc = tomllib.loads(path.read_text())
+        doc = tomllib.loads(path.read_text(encoding="utf-8"))
     except FileNotFoundError:
         raise InputError(f"{path}: study file not found") from None
+    except UnicodeDecodeError as e:
+        raise InputError(f"{path}: not UTF-8 text at byte {e.start}; save the study file as UTF-8") from None
+    except OSError as e:
+        raise InputError(f"{path}: cannot read the study file ({e.strerror})") from None
     except tomllib.TOMLDecodeError as e:
         raise InputError(f"{path}: invalid TOML ({e})") from None
-    study = doc.get("study", {})
-    fixed = doc.get("fixed", {})
-    grids = doc.get("grid", {})
+    for k in doc:
+        if k not in ("study", "fixed", "grid"):
+            raise InputError(f"{path}: unknown table [{k}]{_closest(k, ('study', 'fixed', 'grid'))}; a study has "
+                             "[study], [fixed] and [grid]")
+    study, fixed, grids = doc.get("study", {}), doc.get("fixed", {}), doc.get("grid", {})
     grids = grids if isinstance(grids, list) else [grids]  # [grid], or several [[grid]] tables (a union)
+    for name, table in (("study", study), ("fixed", fixed)):
+        if not isinstance(table, dict):
+            raise InputError(f"{path}: [{name}] must be a table")
+    for k in study:
+        if k not in STUDY_KEYS:
+            raise InputError(f"{path}: unknown key {k!r} in [study]{_closest(k, STUDY_KEYS)}; keys are "
+                             f"{', '.join(STUDY_KEYS)}")
+    for k, v in fixed.items():
+        if k not in DEFAULTS:
+            raise InputError(f"{path}: unknown factor {k!r} in [fixed]{_closest(k, DEFAULTS)}")
+        _check_value(path, "[fixed]", k, v)
+    seeds, seed = study.get("seeds", 1), study.get("seed", 1)
+    for k, v in (("seeds", seeds), ("seed", seed)):
+        if not isinstance(v, int) or isinstance(v, bool) or v < (1 if k == "seeds" else 0):
+            raise InputError(f"{path}: [study] {k} = {v!r}; it must be a {'positive' if k == 'seeds' else 'non-negative'} "
+                             "whole number")
+    if seeds > 1000:
+        raise InputError(f"{path}: [study] seeds = {seeds}; at most 1000 seeds per study (seed * 1000 + k)")
+    total = 0
     for grid in grids:
-        unknown = sorted((set(fixed) | set(grid)) - set(DEFAULTS))
-        if unknown:
-            raise InputError(f"{path}: unknown factor(s) {unknown}; factors are {', '.join(DEFAULTS)}")
+        if not isinstance(grid, dict):
+            raise InputError(f"{path}: [grid] must be a table of factor lists")
+        size = seeds
         for k, v in grid.items():
+            if k not in DEFAULTS:
+                raise InputError(f"{path}: unknown factor {k!r} in [grid]{_closest(k, DEFAULTS)}")
             if not isinstance(v, list) or not v:
                 raise InputError(f"{path}: [grid] {k} must be a non-empty list of values")
+            for x in v:
+                _check_value(path, "[grid]", k, x)
+            size *= len(v)
         both = sorted(set(fixed) & set(grid))
         if both:
             raise InputError(f"{path}: factor(s) {both} are both fixed and in the grid; keep one")
-    seeds = study.get("seeds", 1)
-    if not isinstance(seeds, int) or seeds < 1:
-        raise InputError(f"{path}: [study] seeds must be a positive integer")
-    return {"name": study.get("name", path.stem), "description": study.get("description", ""), "seeds": seeds,
-            "seed": int(study.get("seed", 1)), "fixed": fixed, "grids": grids, "path": str(path)}
+        total += size
+        if total > MAX_TRIALS:
+            raise InputError(f"{path}: the study has more than {MAX_TRIALS} trials; split it or use fewer seeds")
+    return {"name": str(study.get("name", path.stem)), "description": str(study.get("description", "")),
+            "seeds": seeds, "seed": seed, "fixed": fixed, "grids": grids, "path": str(path)}
 
 
 def trials(spec: dict) -> list[dict]:
@@ -127,11 +196,8 @@ def trial_id(factors: dict) -> str:
 # one trial
 
 
-def _robot(folder: str) -> sim_mod.Robot:
-    path = Path(folder)
-    if not path.is_absolute() and not path.exists():
-        path = datasets.ROOT.parent / folder
-    return sim_mod.Robot.load(sim_mod.RobotSpec.from_dir(path))
+def _robot(name: str) -> Robot:
+    return Robot.load(datasets.robot_spec(name))
 
 
 def _noise(f: dict) -> sim_mod.Noise:
@@ -155,33 +221,18 @@ def _noise_std(noise: sim_mod.Noise, anchored: bool = False) -> tuple[float, flo
     return (float(rot) if rot > 0 else 1e-6), (float(trans) if trans > 0 else 1e-6)
 
 
-def _observations(sim: sim_mod.Simulation, strategy: str, max_span_s: float,
-                  odometry: str = "increment", clock_offset_s: float | None = None) -> tuple[solve.Observations, dict]:
-    """The walking pipeline in memory; the camera lag is the true one unless given."""
-    robot = sim.robot
-    log = data.JointLog(Path("simulated-joints"), sim.joint_time_s, robot.joint_names, sim.joint_q)
-    poses = data.PoseLog(Path("simulated-camera"), sim.camera_time_s, sim.T_world_camera)
-    lag = sim.noise.clock_offset_s if clock_offset_s is None else clock_offset_s
-    wd = pairs.walking_pairs(log, poses, robot.support.chains["left"], robot.support.chains["right"],
-                             strategy=strategy, max_span_s=max_span_s, clock_offset_s=lag)
-    return pairs.observations(wd, robot.model, odometry), wd.summary
+def _observations(sim: sim_mod.Simulation, options: pairs.PairOptions) -> tuple[solve.Observations, dict]:
+    """The walking pipeline on the simulated logs, in memory."""
+    prep = calibrate.prepare_logs(sim.robot, sim.joint_log(), sim.pose_log(), options)
+    return prep.observations, prep.walking.summary
 
 
-def _estimated_lag_observations(sim: sim_mod.Simulation, factors: dict, odometry: str,
+def _estimated_lag_observations(sim: sim_mod.Simulation, options: pairs.PairOptions,
                                 settings: solve.Settings) -> tuple[solve.Observations, dict, dict]:
-    """What ``poecal calibrate --clock-offset auto`` does, on the trial's files: estimate the lag, then pair."""
-    from . import calibrate
-
-    spec = sim.robot.spec
-    with tempfile.TemporaryDirectory() as tmp:
-        sim_mod.write(sim, tmp)
-        d = Path(tmp)
-        inputs = calibrate.Inputs(urdf=d / "nominal.urdf", joints=d / "joints.csv", poses=d / "camera.tum",
-                                  left_foot=spec.left_foot, right_foot=spec.right_foot, camera=spec.camera,
-                                  pelvis=spec.pelvis, freeze=dict(spec.freeze), strategy=factors["pairs"],
-                                  max_span_s=float(factors["max_span_s"]), odometry=odometry)
-        est = calibrate.estimate_clock_offset(calibrate.prepare(inputs), settings)
-        prep = calibrate.prepare(replace(inputs, clock_offset_s=est.offset_s))
+    """What ``poecal calibrate --clock-offset auto`` does: estimate the lag, then pair again there."""
+    joints, poses = sim.joint_log(), sim.pose_log()
+    est = clock.estimate_clock_offset(calibrate.prepare_logs(sim.robot, joints, poses, options), settings)
+    prep = calibrate.prepare_logs(sim.robot, joints, poses, replace(options, clock_offset_s=est.offset_s))
     return prep.observations, prep.walking.summary, {"clock_offset_est_s": est.offset_s,
                                                      "clock_offset_std_s": est.std_s}
 
@@ -255,17 +306,19 @@ def run_trial(factors: dict) -> dict:
         settings = solve.Settings(solver=factors["solver"], sigma_rot_rad=rot, sigma_trans_m=trans, bounds=bounds,
                                   prior=prior, loss=factors["loss"], max_std=float(factors["max_std_mm"]) * 1e-3)
         mode = factors["clock_offset_mode"]
-        clock = {"clock_offset_est_s": float("nan"), "clock_offset_std_s": float("nan")}  # set by mode auto
+        lag = {"clock_offset_est_s": float("nan"), "clock_offset_std_s": float("nan")}  # set by mode auto
+        options = pairs.PairOptions(strategy=factors["pairs"], max_span_s=float(factors["max_span_s"]),
+                                    odometry=odometry,
+                                    clock_offset_s=noise.clock_offset_s if mode == "known" else 0.0)
         if mode == "auto":
-            obs, data_summary, clock = _estimated_lag_observations(sim, factors, odometry, settings)
+            obs, data_summary, lag = _estimated_lag_observations(sim, options, settings)
         elif mode in ("known", "zero"):
-            obs, data_summary = _observations(sim, factors["pairs"], float(factors["max_span_s"]), odometry,
-                                              None if mode == "known" else 0.0)
+            obs, data_summary = _observations(sim, options)
         else:
             raise InputError(f"clock_offset_mode {mode!r}: use known, zero or auto")
-        clock["clock_offset_err_s"] = clock["clock_offset_est_s"] - float(factors["clock_offset_s"])
-        row.update(clock)
-        res = solve.calibrate(robot.model, obs, settings)
+        lag["clock_offset_err_s"] = lag["clock_offset_est_s"] - float(factors["clock_offset_s"])
+        row.update(lag)
+        res = solve.fit(robot.model, obs, settings)
         ident = res.identifiability
         row.update({
             "status": res.status,
@@ -293,8 +346,20 @@ def run_trial(factors: dict) -> dict:
 
 
 def _run_trial_in_worker(factors: dict) -> dict:
-    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
     return run_trial(factors)
+
+
+def _watch_parent(parent_pid: int) -> None:
+    """In a worker: exit as soon as the process that started it is gone (killed), instead of computing on."""
+    import threading
+
+    def watch():
+        while True:
+            if os.getppid() != parent_pid:
+                os._exit(1)
+            time.sleep(0.5)
+
+    threading.Thread(target=watch, daemon=True, name="poecal-parent-watch").start()
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -306,7 +371,7 @@ def _part_path(out: Path, tid: str) -> Path:
 
 
 def _write_row(out: Path, row: dict) -> None:
-    files.write_parquet(_part_path(out, row["trial_id"]), pd.DataFrame([row]))
+    files.write_table(_part_path(out, row["trial_id"]), {k: [v] for k, v in row.items()})
 
 
 def pending(spec: dict, out: Path) -> list[dict]:
@@ -353,7 +418,8 @@ def _execute(todo: list[dict], workers: int, scheduler: str | None, client) -> I
         import multiprocessing
 
         ctx = multiprocessing.get_context("spawn")  # CasADi and BLAS state are not fork-safe
-        with cf.ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
+        with cf.ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_watch_parent,
+                                    initargs=(os.getpid(),)) as pool:
             futures = [pool.submit(_run_trial_in_worker, f) for f in todo]
             for fut in cf.as_completed(futures):
                 yield fut.result()
@@ -383,7 +449,10 @@ def _execute_dask(todo, scheduler, client):
 # reading and summarising
 
 
-def read(out: str | os.PathLike) -> pd.DataFrame:
+def read(out: str | os.PathLike):
+    """All finished trials of a results folder as one pandas DataFrame."""
+    import pandas as pd
+
     out = Path(out)
     parts = sorted(out.glob("trial-*.parquet"))
     if not parts:
@@ -396,13 +465,15 @@ METRICS = ("heldout_err_pos_mm_calibrated", "heldout_err_pos_mm_nominal", "heldo
            "condition_number", "iterations", "solve_time_s")
 
 
-def varying_factors(df: pd.DataFrame) -> list[str]:
+def varying_factors(df) -> list[str]:
     return [f for f in DEFAULTS if f in df.columns and df[f].astype(str).nunique() > 1]
 
 
-def summarize(out: str | os.PathLike, plot: bool = True) -> pd.DataFrame:
+def summarize(out: str | os.PathLike, plot: bool = True):
     """Median and interquartile range of the metrics per combination of the varying factors; writes
     ``_summary/summary.csv`` and PNG plots ``_summary/effect_<factor>.png`` into the results folder."""
+    import pandas as pd
+
     out = Path(out)
     df = read(out)
     dest = out / "_summary"
@@ -423,10 +494,10 @@ def summarize(out: str | os.PathLike, plot: bool = True) -> pd.DataFrame:
     return table
 
 
-def _plots(df: pd.DataFrame, factors: list[str], out: Path, name: str) -> None:
-    from .report import _plt, _save
+def _plots(df, factors: list[str], out: Path, name: str) -> None:
+    from ..outputs.report import pyplot, save_png
 
-    plt = _plt()
+    plt = pyplot()
     for f in factors:
         levels = sorted(df[f].unique(), key=lambda v: (isinstance(v, str), v))
         x = np.arange(len(levels))
@@ -456,11 +527,29 @@ def _plots(df: pd.DataFrame, factors: list[str], out: Path, name: str) -> None:
         ax.legend(fontsize=7)
         fig.suptitle(f"{name}: effect of {f}")
         fig.tight_layout()
-        _save(fig, out / f"effect_{f}.png")
+        save_png(fig, out / f"effect_{f}.png")
         plt.close(fig)
 
 
-def format_table(table: pd.DataFrame, columns: Iterable[str] | None = None) -> str:
+def format_table(table, columns: Iterable[str] | None = None) -> str:
     cols = list(columns) if columns else [c for c in table.columns if not c.endswith("_iqr")]
     return table[cols].to_string(index=False, float_format=lambda v: f"{v:.4g}")
+
+
+#: The metrics ``poecal study summarize`` prints, and their short column names.
+PRINTED = {
+    "heldout_err_pos_mm_calibrated": "heldout_mm_cal", "heldout_err_pos_mm_nominal": "heldout_mm_nom",
+    "heldout_pred_std_pos_mm": "heldout_pred_std_mm", "random_err_pos_mm_calibrated": "random_mm_cal",
+    "random_err_pos_mm_nominal": "random_mm_nom", "rank": "rank", "condition_number": "condition_number",
+    "solve_time_s": "solve_time_s",
+}
+
+
+def printed_table(table) -> str:
+    """The summary table as ``poecal study summarize`` prints it: the factors, the trial counts and the
+    medians of :data:`PRINTED` under short names."""
+    factors = [c for c in table.columns if not c.endswith(("_median", "_iqr")) and c not in ("trials", "failed")]
+    show = factors + ["trials", "failed"] + [f"{m}_median" for m in PRINTED if f"{m}_median" in table.columns]
+    names = {f"{m}_median": short for m, short in PRINTED.items()}
+    return format_table(table[show].rename(columns=names))
 

@@ -1,4 +1,5 @@
-"""Joint angles at camera times (paper eq. 2-3): cubic spline or Gaussian kernel smoothing, never extrapolated.
+"""Joint angles at camera times (paper eq. 2-3): local cubic interpolation or Gaussian kernel smoothing, never
+extrapolated.
 
 ``clock_offset_s`` is the camera clock's lag: a frame stamped ``t`` on the camera clock was taken at
 ``t + clock_offset_s`` on the joint clock. Frames outside the joint log, or inside a gap of the joint log
@@ -10,10 +11,11 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.interpolate import CubicSpline
 
+from ..errors import InputError
+from ..options import INTERPOLATIONS
 from .data import JointLog
-from .errors import InputError
+
 
 
 @dataclass(frozen=True, eq=False)
@@ -27,14 +29,60 @@ class Synced:
     dropped_gap: int
 
 
+def stencil_slopes(t: np.ndarray, q: np.ndarray, knots: np.ndarray) -> np.ndarray:
+    """dq/dt (K, n) at the samples ``t[knots]``: the derivative of the polynomial through the five samples
+    around each (one-sided at the ends, fewer when the log is that short), exact for quartics.
+
+    >>> t = np.array([0.0, 0.1, 0.3, 0.4, 0.7, 0.8])
+    >>> np.round(stencil_slopes(t, np.c_[t**4], np.array([0, 2, 5]))[:, 0], 12) + 0.0
+    array([0.   , 0.108, 2.048])
+    """
+    N, m = t.size, min(5, t.size)
+    lo = np.clip(knots - m // 2, 0, N - m)
+    x = t[lo[:, None] + np.arange(m)[None, :]]  # (K, m)
+    c = knots - lo  # the knot's place in its stencil
+    xc = t[knots]
+    w = np.zeros_like(x)
+    for k in range(m):
+        others = [j for j in range(m) if j != k]
+        # L_k'(x_c) for k != c: prod_{j != k, c} (x_c - x_j) / prod_{j != k} (x_k - x_j)
+        num = np.ones(x.shape[0])
+        for j in others:
+            num = num * np.where(j == c, 1.0, xc - x[:, j])
+        den = np.prod([x[:, k] - x[:, j] for j in others], axis=0)
+        w[:, k] = num / den
+    own = np.zeros(x.shape[0])  # L_c'(x_c) = sum_{j != c} 1 / (x_c - x_j)
+    for j in range(m):
+        own = own + np.where(j == c, 0.0, 1.0 / np.where(j == c, 1.0, xc - x[:, j]))
+    w[np.arange(x.shape[0]), c] = own
+    return np.einsum("km,kmn->kn", w, q[lo[:, None] + np.arange(m)[None, :]])
+
+
 def cubic(t: np.ndarray, q: np.ndarray, t_query: np.ndarray) -> np.ndarray:
-    """Not-a-knot cubic spline through the samples (C2; for clean encoders).
+    """Piecewise cubic Hermite interpolation with fourth-order slopes (C1; for clean encoders): exact at the
+    samples and for cubics, with a spline's error order (``h^4 max|q''''| / 384``), and local, so that each
+    query costs the same however long the log. NaN outside the log.
 
     >>> t = np.linspace(0, 1, 11); q = np.c_[t**3]
     >>> float(np.round(cubic(t, q, np.array([0.55]))[0, 0], 12))
     0.166375
     """
-    return CubicSpline(t, q, axis=0, extrapolate=False)(t_query)
+    t, q, tq = np.asarray(t, float), np.asarray(q, float), np.asarray(t_query, float)
+    out = np.full((tq.size, q.shape[1]), np.nan)
+    inside = (tq >= t[0]) & (tq <= t[-1])
+    if not inside.any():
+        return out
+    x = tq[inside]
+    i = np.clip(np.searchsorted(t, x, side="right") - 1, 0, t.size - 2)
+    knots, where = np.unique(np.r_[i, i + 1], return_inverse=True)
+    slopes = stencil_slopes(t, q, knots)
+    m0, m1 = slopes[where[: i.size]], slopes[where[i.size:]]
+    h = (t[i + 1] - t[i])[:, None]
+    s = ((x - t[i]) / h[:, 0])[:, None]
+    s2, s3 = s * s, s * s * s
+    out[inside] = ((2 * s3 - 3 * s2 + 1) * q[i] + (s3 - 2 * s2 + s) * h * m0
+                   + (-2 * s3 + 3 * s2) * q[i + 1] + (s3 - s2) * h * m1)
+    return out
 
 
 def kernel(t: np.ndarray, q: np.ndarray, t_query: np.ndarray, bandwidth_s: float) -> np.ndarray:
@@ -78,7 +126,7 @@ def at_times(joints: JointLog, t_query: np.ndarray, method: str = "cubic",
         return cubic(joints.time_s, joints.q, t_query)
     if method == "kernel":
         return kernel(joints.time_s, joints.q, t_query, _bandwidth(joints.time_s, bandwidth_s))
-    raise InputError(f"unknown interpolation {method!r}; use 'cubic' or 'kernel'")
+    raise InputError(f"unknown interpolation {method!r}; use one of {', '.join(INTERPOLATIONS)}")
 
 
 def synchronise(

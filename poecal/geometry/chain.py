@@ -26,7 +26,7 @@ from typing import Mapping, Sequence
 import casadi as cs
 import numpy as np
 
-from . import lie
+from . import batch, lie
 
 COMPONENTS = ("wx", "wy", "wz", "vx", "vy", "vz")
 COMPONENT_UNITS = ("rad", "rad", "rad", "m", "m", "m")
@@ -34,6 +34,15 @@ COMPONENT_UNITS = ("rad", "rad", "rad", "m", "m", "m")
 
 def block_param_names(blocks: Sequence[str]) -> tuple[str, ...]:
     return tuple(f"{b}.{c}" for b in blocks for c in COMPONENTS)
+
+
+def is_rotation(param_names: Sequence[str]) -> np.ndarray:
+    """True for the rotation components (``wx wy wz``) of parameter names ``block.component``.
+
+    >>> is_rotation(["hip.wx", "hip.vz"])
+    array([ True, False])
+    """
+    return np.array([n.rsplit(".", 1)[-1].startswith("w") for n in param_names], dtype=bool)
 
 
 @dataclass(frozen=True, eq=False)
@@ -124,11 +133,6 @@ class Chain:
     @property
     def param_names(self) -> tuple[str, ...]:
         return block_param_names(self.blocks)
-
-    @property
-    def used_blocks(self) -> tuple[int, ...]:
-        """Blocks that appear in this chain (a shared model's chain may leave others unused)."""
-        return tuple(sorted({b for link in self.links for b, _ in link}))
 
     def is_prismatic(self) -> np.ndarray:
         return np.linalg.norm(self.screws[:, :3], axis=1) < 1e-12
@@ -268,15 +272,10 @@ def _as_q(q, n: int) -> np.ndarray:
     raise ValueError(f"joint vector(s) must have {n} entries (shape (n,) or (N, n)), got shape {arr.shape}")
 
 
-@functools.lru_cache(maxsize=256)
-def _mapped(f: cs.Function, n: int) -> cs.Function:
-    return f.map(n)
-
-
 def _eval_mapped(f: cs.Function, qs: list[np.ndarray], p: np.ndarray) -> np.ndarray:
     """Evaluate ``f(q..., p) -> 4x4`` for one q or a batch (N, n) of them, p broadcast."""
     if qs[0].ndim == 1:
         return np.asarray(f(*[q.reshape(-1, 1) for q in qs], p))
     n = qs[0].shape[0]
-    out = np.asarray(_mapped(f, n)(*[q.T for q in qs], p))  # 4 x 4N
+    out = np.asarray(batch.mapped(f, n)(*[q.T for q in qs], p))  # 4 x 4N
     return out.reshape(4, n, 4).transpose(1, 0, 2).copy()

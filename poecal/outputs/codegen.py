@@ -10,7 +10,6 @@ literals.
 
 from __future__ import annotations
 
-import json
 import keyword
 import os
 import re
@@ -18,9 +17,11 @@ from pathlib import Path
 
 import casadi as cs
 
-from . import files, residual, urdf
-from .chain import Chain, Model
-from .errors import InputError
+from .. import files
+from ..estimation import residual
+from ..geometry.chain import Chain, Model
+from ..geometry.robot import Robot
+from . import results
 
 C_KEYWORDS = {
     "auto", "break", "case", "char", "const", "continue", "default", "do", "double", "else", "enum", "extern",
@@ -97,24 +98,13 @@ def _anchored_function(chain: Chain, name: str) -> cs.Function:
 
 
 def load_result(result_dir: str | os.PathLike) -> Model:
-    """The calibrated model of a ``poecal calibrate`` result folder (its calibrated.urdf and summary.json)."""
-    d = Path(result_dir)
-    summ, cal = d / "summary.json", d / "calibrated.urdf"
-    for f in (summ, cal):
-        if not f.exists():
-            raise InputError(f"{d}: not a calibration result (no {f.name}); run poecal calibrate first")
-    inputs = json.loads(summ.read_text()).get("inputs")
-    if not inputs:
-        raise InputError(f"{summ}: has no 'inputs' section; rerun poecal calibrate with this version")
-    robot = urdf.load(cal)
-    ends = {"left": (inputs["left_foot"], inputs["camera"]), "right": (inputs["right_foot"], inputs["camera"])}
-    return urdf.build_model(robot, ends, inputs.get("freeze") or {})
+    """The calibrated model of a result folder (its calibrated.urdf and the robot setup of its run)."""
+    return Robot.load(results.read(result_dir).robot_spec("calibrated")).model
 
 
 def generate(model: Model, out: str | os.PathLike, prefix: str = "poecal") -> list[Path]:
-    """Write the C sources for ``model`` (its nominal = the calibrated parameters) into ``out``."""
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
+    """Write the C sources for ``model`` (its nominal = the calibrated parameters) into the folder ``out``,
+    replaced as a whole (all-or-nothing, like a result folder)."""
     pre = c_identifier(prefix)
     funcs = []
     for cname, chain in model.chains.items():
@@ -126,20 +116,25 @@ def generate(model: Model, out: str | os.PathLike, prefix: str = "poecal") -> li
     cg = cs.CodeGenerator(model_c, {"with_header": True, "casadi_real": "double", "casadi_int": "long long int"})
     for *_, f in funcs:
         cg.add(f)
-    tmp_dir = out / f".{pre}_gen"
-    tmp_dir.mkdir(exist_ok=True)
-    cg.generate(str(tmp_dir) + os.sep)
-    written = []
-    for name in (model_c, f"{pre}_model.h"):
-        files.write_text(out / name, (tmp_dir / name).read_text())
-        (tmp_dir / name).unlink()
-        written.append(out / name)
-    tmp_dir.rmdir()
     header, source = _wrapper(model, funcs, pre)
-    for name, text in ((f"{pre}_robot.h", header), (f"{pre}_robot.c", source),
-                       ("example.c", _example(model, funcs, pre)), ("Makefile", _makefile(pre))):
-        files.write_text(out / name, text)
-        written.append(out / name)
+    names = [model_c, f"{pre}_model.h", f"{pre}_robot.h", f"{pre}_robot.c", "example.c", "Makefile"]
+    with results.writing(out, "c") as w:
+        cg.generate(str(w.folder) + os.sep)
+        for name, text in ((f"{pre}_robot.h", header), (f"{pre}_robot.c", source),
+                           ("example.c", _example(model, funcs, pre)), ("Makefile", _makefile(pre))):
+            files.write_text(w.folder / name, text)
+        for name in names:
+            w.path(name)
+    return [Path(out) / n for n in names]
+
+
+def generate_for_result(result_dir: str | os.PathLike, out: str | os.PathLike, prefix: str = "poecal") -> list[Path]:
+    """:func:`generate` for the calibrated model of a result folder; C code written inside the result folder
+    is recorded there (and replaced with it by the next run)."""
+    written = generate(load_result(result_dir), out, prefix)
+    res, dest = Path(result_dir).resolve(), Path(out).resolve()
+    if res in dest.parents:
+        results.register_derived(res, [str(dest.relative_to(res))])
     return written
 
 

@@ -14,8 +14,8 @@ import functools
 import casadi as cs
 import numpy as np
 
-from . import lie
-from .chain import Chain
+from ..geometry import batch, lie
+from ..geometry.chain import Chain
 
 # ----------------------------------------------------------------------------------------------------------------
 # symbolic residuals
@@ -49,7 +49,7 @@ _D = (1 / 120, -1 / 2520, 1 / 120960, -1 / 9979200, 1 / 1245404160)  # (2 t - 3 
 
 
 def _paper_coefficients(theta2):
-    c = lie._coeff
+    c = lie.coefficient
     return (
         c(theta2, lambda t: (4 - t * cs.sin(t) - 4 * cs.cos(t)) / (2 * t**2), _A),
         c(theta2, lambda t: (4 * t - 5 * cs.sin(t) + t * cs.cos(t)) / (2 * t**3), _B),
@@ -167,16 +167,6 @@ def paper_function(chain: Chain) -> cs.Function:
     )
 
 
-@functools.lru_cache(maxsize=256)
-def _mapped(f: cs.Function, n: int) -> cs.Function:
-    return f.map(n)
-
-
-def _stack_poses(T: np.ndarray) -> np.ndarray:
-    """(N, 4, 4) -> 4 x 4N, the layout of a mapped 4x4 input."""
-    return np.asarray(T, float).transpose(1, 0, 2).reshape(4, -1)
-
-
 def evaluate(f: cs.Function, q_a, q_b, dg, p) -> list[np.ndarray]:
     """Evaluate a per-pair function over N pairs in one mapped call; outputs stacked as (N, rows, cols)."""
     q_a, q_b = np.atleast_2d(q_a), np.atleast_2d(q_b)
@@ -184,7 +174,7 @@ def evaluate(f: cs.Function, q_a, q_b, dg, p) -> list[np.ndarray]:
     n = q_a.shape[0]
     if q_b.shape != q_a.shape or dg.shape[0] != n:
         raise ValueError(f"pairs disagree in count: q_a {q_a.shape}, q_b {q_b.shape}, dg {dg.shape}")
-    outs = _mapped(f, n)(q_a.T, q_b.T, _stack_poses(dg), np.asarray(p, float))
+    outs = batch.mapped(f, n)(q_a.T, q_b.T, batch.stack_poses(dg), np.asarray(p, float))
     outs = outs if isinstance(outs, (list, tuple)) else [outs]
     result = []
     for o, size in zip(outs, [f.size_out(i) for i in range(f.n_out())]):
@@ -214,7 +204,7 @@ def absolute_residuals(chain: Chain, q, g, p):
     q = np.atleast_2d(q)
     g = np.asarray(g, float).reshape(-1, 4, 4)
     n = q.shape[0]
-    r, J = _mapped(absolute_function(chain), n)(q.T, _stack_poses(g), np.asarray(p, float))
+    r, J = batch.mapped(absolute_function(chain), n)(q.T, batch.stack_poses(g), np.asarray(p, float))
     P = chain.n_params
     return np.asarray(r).T, np.asarray(J).reshape(6, n, P).transpose(1, 0, 2)
 
@@ -240,7 +230,7 @@ def anchored_residuals(chain: Chain, q, T, A, p, jacobian: bool = True):
     q = np.atleast_2d(q)
     n = q.shape[0]
     f = anchored_function(chain, jacobian)
-    outs = _mapped(f, n)(q.T, _stack_poses(T), _stack_poses(A), np.asarray(p, float))
+    outs = batch.mapped(f, n)(q.T, batch.stack_poses(T), batch.stack_poses(A), np.asarray(p, float))
     r = np.asarray(outs[0]).T
     J_A = np.asarray(outs[1]).reshape(6, n, 6).transpose(1, 0, 2)
     if not jacobian:
@@ -254,6 +244,4 @@ def weights(sigma_rot_rad: float, sigma_trans_m: float) -> np.ndarray:
     >>> weights(1e-4, 2e-4)
     array([10000., 10000., 10000.,  5000.,  5000.,  5000.])
     """
-    if not (sigma_rot_rad > 0 and sigma_trans_m > 0):
-        raise ValueError(f"noise std must be positive, got {sigma_rot_rad} rad, {sigma_trans_m} m")
     return np.r_[np.full(3, 1 / sigma_rot_rad), np.full(3, 1 / sigma_trans_m)]

@@ -13,10 +13,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .chain import Chain
+from ..geometry.chain import Chain
+from ..options import DEFAULT_EPSILON_M
 
 LEFT, RIGHT, DOUBLE = "left", "right", "double"
-DEFAULT_EPSILON_M = 0.05
 
 
 @dataclass(frozen=True, eq=False)
@@ -67,25 +67,24 @@ def phases(foot: np.ndarray, time_s: np.ndarray, frame: np.ndarray | None = None
     """
     foot = np.asarray(foot)
     n = foot.size
+    time_s = np.asarray(time_s, float)
     frame = np.arange(n) if frame is None else np.asarray(frame)
     ids = np.full(n, -1)
+    if n == 0:
+        return ids, 0, 0
     starts = np.ones(n, bool)
     starts[1:] = (foot[1:] != foot[:-1]) | (np.diff(frame) != 1)
     run = np.cumsum(starts) - 1
-    next_id, short, margin = 0, 0, 0
-    for r in np.unique(run):
-        members = np.flatnonzero(run == r)
-        if foot[members[0]] == DOUBLE:
-            continue
-        t0, t1 = time_s[members[0]], time_s[members[-1]]
-        if t1 - t0 < min_phase_s:
-            short += members.size
-            continue
-        inner = members[(time_s[members] >= t0 + margin_s) & (time_s[members] <= t1 - margin_s)]
-        margin += members.size - inner.size
-        if inner.size:
-            ids[inner] = next_id
-            next_id += 1
+    first = np.flatnonzero(starts)
+    last = np.r_[first[1:] - 1, n - 1]
+    t0, t1 = time_s[first][run], time_s[last][run]  # each frame's run start and end time
+    single = foot != DOUBLE
+    long_enough = (time_s[last] - time_s[first] >= min_phase_s)[run]
+    short = int((single & ~long_enough).sum())
+    inner = single & long_enough & (time_s >= t0 + margin_s) & (time_s <= t1 - margin_s)
+    margin = int((single & long_enough & ~inner).sum())
+    kept_runs = np.unique(run[inner])
+    ids[inner] = np.searchsorted(kept_runs, run[inner])
     return ids, short, margin
 
 

@@ -1,0 +1,439 @@
+"""The compiled fast path: per-pair kernels as generated C, compiled once per chain structure and cached on
+disk, with CasADi's virtual machine as the fallback when no C compiler exists.
+
+The hoisted kernel keeps all parameter-only work out of the per-pair loop. Each link factor
+``E_f = e^(s_f [xi_b])`` is computed once per evaluation; the kernel takes the factors as inputs and returns
+the residual and its derivative with respect to a right perturbation of each factor,
+``E_f -> E_f e^[delta_f]``. The parameter Jacobian is then ``J = J_delta B`` with
+``B[f, b] = s_f J_r(s_f xi_b)`` (since ``e^(s(xi + dxi)) = e^(s xi) e^(J_r(s xi) s dxi)``), one BLAS product.
+
+Anchored frames (:func:`poecal.residual.anchored_residual`) have a kernel of the same kind, with the
+derivative with respect to the anchor's right perturbation as a third output.
+
+Cache: ``$POECAL_CACHE``, ``$XDG_CACHE_HOME/poecal`` or ``~/.cache/poecal``, keyed by a hash of the chain
+structure (joint screws, factor layout), the code that writes the kernels, CasADi's version, the compiler and
+its flags. It is trusted only as far as it is private: the folder is created 0700, a folder or file owned by
+someone else or writable by group or others is refused, and every library is checked against the SHA-256
+recorded when it was built before it is loaded (a mismatch is rebuilt). A cache that cannot be written falls
+back to a private temporary folder for the run; without a C compiler the same kernels run in CasADi's virtual
+machine.
+"""
+
+from __future__ import annotations
+
+import atexit
+import functools
+import hashlib
+import json
+import os
+import platform
+import shutil
+import stat
+import subprocess
+import tempfile
+import warnings
+from pathlib import Path
+
+import casadi as cs
+import numpy as np
+
+from .. import files
+from ..errors import InputError, PoecalWarning, SolveError
+from ..geometry import lie
+from ..geometry.chain import Chain
+
+# -O3 compiles 10x slower and runs no faster; -march=native runs 18 % faster than a portable build, so the
+# key names the CPU (a cache shared between machines never loads code built for another instruction set)
+CFLAGS = ("-O2", "-march=native", "-fPIC", "-shared", "-std=c99")
+
+
+def cache_dir() -> Path:
+    """``$POECAL_CACHE``, else ``$XDG_CACHE_HOME/poecal``, else ``~/.cache/poecal``."""
+    if os.environ.get("POECAL_CACHE"):
+        return Path(os.environ["POECAL_CACHE"])
+    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    return Path(base) / "poecal"
+
+
+def compiler() -> str | None:
+    """The C compiler to use (``$CC``, else cc/gcc/clang on PATH), or None: then the VM is used."""
+    if os.environ.get("POECAL_NO_COMPILE"):
+        return None
+    cc = os.environ.get("CC")
+    if cc and shutil.which(cc):
+        return cc
+    for name in ("cc", "gcc", "clang"):
+        if shutil.which(name):
+            return name
+    return None
+
+
+def factors(chain: Chain) -> list[tuple[int, int]]:
+    """The (block, sign) factors of a chain in chain order."""
+    return [f for link in chain.links for f in link]
+
+
+@functools.lru_cache(maxsize=None)
+def cpu_identity() -> str:
+    """The CPU model and instruction-set flags (Linux ``/proc/cpuinfo``), else what the platform reports."""
+    try:
+        info = Path("/proc/cpuinfo").read_text(errors="replace").splitlines()
+    except OSError:
+        info = []
+    wanted = ("model name", "flags", "Features", "CPU part", "isa")
+    seen = {}
+    for line in info:
+        k, _, v = line.partition(":")
+        if k.strip() in wanted and k.strip() not in seen:
+            seen[k.strip()] = v.strip()
+    return repr(sorted(seen.items())) if seen else f"{platform.machine()} {platform.processor()}"
+
+
+@functools.lru_cache(maxsize=None)
+def _code_version() -> bytes:
+    """The source of the modules that write the kernels' code: a change to them is a new kernel."""
+    here = Path(__file__).resolve()
+    return b"".join(p.read_bytes() for p in (here, here.parent.parent / "geometry" / "lie.py"))
+
+
+def structure_key(chain: Chain, kind: str) -> str:
+    """The cache key of a kernel: what it computes (the chain structure, the code that writes it, CasADi's
+    version) and how it is built (compiler, flags, machine)."""
+    h = hashlib.sha256()
+    h.update(kind.encode())
+    h.update(np.asarray(chain.screws, float).round(15).tobytes())
+    h.update(repr([[(int(s)) for _, s in link] for link in chain.links]).encode())
+    h.update(cs.__version__.encode())
+    h.update(_code_version())
+    h.update(platform.machine().encode())
+    h.update(cpu_identity().encode())
+    h.update(" ".join((compiler() or "",) + CFLAGS).encode())
+    return h.hexdigest()[:24]
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# the hoisted per-pair kernel (symbolic)
+
+
+def _elements(chain: Chain, q, E):
+    """The chain as a list of 4x4 SX factors in order, and the index of each link factor in that list."""
+    out, where, f = [], [], 0
+    for i in range(chain.n_joints + 1):
+        for _ in chain.links[i]:
+            where.append(len(out))
+            out.append(E[:, 4 * f: 4 * f + 4])
+            f += 1
+        if i < chain.n_joints:
+            out.append(chain.joint_sym(i, q[i]))
+    return out, where
+
+
+def _suffixes(elements):
+    """S[k] = product of elements after k (S[-1] = I)."""
+    S = [None] * len(elements)
+    acc = cs.SX.eye(4)
+    for k in range(len(elements) - 1, -1, -1):
+        S[k] = acc
+        acc = elements[k] @ acc
+    return S, acc  # acc: the whole product g(q)
+
+
+def hoisted_kernel(chain: Chain, closed_form: bool = True) -> cs.Function:
+    """``(q_a, q_b, dg, E[4 x 4F]) -> (r[6], J_delta[6 x 6F])``: residual and its derivative with respect to
+    right perturbations ``E_f -> E_f e^[delta_f]`` of the F link factors.
+
+    Closed form (default): with ``S_f(q)`` the product of the chain after ``E_f``,
+    ``dr/d delta_f = J_r^-1(r) Ad(S_f(q_a)^-1) - J_l^-1(r) Ad(dg S_f(q_b)^-1)`` (right perturbation of
+    ``g(q_a)`` enters ``r = log(dg g(q_b)^-1 g(q_a))`` on the right, of ``g(q_b)`` on the left). The AD form
+    (``closed_form=False``) differentiates the same residual; tests check that both agree.
+    """
+    n, F = chain.n_joints, len(factors(chain))
+    qa, qb = cs.SX.sym("q_a", n), cs.SX.sym("q_b", n)
+    dg = cs.SX.sym("dg", 4, 4)
+    E = cs.SX.sym("E", 4, 4 * F)
+    if closed_form:
+        el_a, where = _elements(chain, qa, E)
+        el_b, _ = _elements(chain, qb, E)
+        S_a, g_a = _suffixes(el_a)
+        S_b, g_b = _suffixes(el_b)
+        r = lie.log(dg @ lie.inverse(g_b) @ g_a)
+        Jr_inv, Jl_inv = lie.jac_right_inv(r), lie.jac_left_inv(r)
+        blocks = [Jr_inv @ lie.adjoint(lie.inverse(S_a[k])) - Jl_inv @ lie.adjoint(dg @ lie.inverse(S_b[k]))
+                  for k in where]
+        J = cs.horzcat(*blocks)
+    else:
+        delta = cs.SX.sym("delta", 6 * F)
+
+        def fk(q):
+            T = cs.SX.eye(4)
+            f = 0
+            for i in range(n + 1):
+                for _ in chain.links[i]:
+                    # first order in delta is exact for the derivative at delta = 0
+                    T = T @ E[:, 4 * f: 4 * f + 4] @ (cs.SX.eye(4) + lie.hat(delta[6 * f: 6 * f + 6]))
+                    f += 1
+                if i < n:
+                    T = T @ chain.joint_sym(i, q[i])
+            return T
+
+        r_d = lie.log(dg @ lie.inverse(fk(qb)) @ fk(qa))
+        r, J = cs.substitute([r_d, cs.jacobian(r_d, delta)], [delta], [cs.DM.zeros(6 * F)])
+    name = "poecal_hoisted" if closed_form else "poecal_hoisted_ad"
+    return cs.Function(name, [qa, qb, dg, E], [r, J], ["q_a", "q_b", "dg", "E"], ["r", "J_delta"])
+
+
+def anchored_kernel(chain: Chain) -> cs.Function:
+    """``(q, T, A, E[4 x 4F]) -> (r[6], J_A[6x6], J_delta[6 x 6F])`` for anchored frames,
+    ``r = log((A g(q))^-1 T)`` (:func:`poecal.residual.anchored_residual`).
+
+    Closed form: a right perturbation of ``E_f`` is ``g -> g e^[Ad(S_f^-1) delta]`` and one of ``A`` is
+    ``A g -> A g e^[Ad(g^-1) delta]``; both enter ``r`` on the left, so ``dr/d delta_f = -J_l^-1(r) Ad(S_f^-1)``
+    and ``dr/d delta_A = -J_l^-1(r) Ad(g^-1)``.
+    """
+    n, F = chain.n_joints, len(factors(chain))
+    q = cs.SX.sym("q", n)
+    T, A = cs.SX.sym("T", 4, 4), cs.SX.sym("A", 4, 4)
+    E = cs.SX.sym("E", 4, 4 * F)
+    el, where = _elements(chain, q, E)
+    S, g = _suffixes(el)
+    r = lie.log(lie.inverse(A @ g) @ T)
+    Jl_inv = lie.jac_left_inv(r)
+    J_A = -Jl_inv @ lie.adjoint(lie.inverse(g))
+    J = cs.horzcat(*[-Jl_inv @ lie.adjoint(lie.inverse(S[k])) for k in where])
+    return cs.Function("poecal_anchored", [q, T, A, E], [r, J_A, J], ["q", "T", "A", "E"], ["r", "J_A", "J_delta"])
+
+
+@functools.lru_cache(maxsize=64)
+def factor_function(chain: Chain) -> cs.Function:
+    """``p -> (E[4 x 4F], B[6F x P])``: the link factors and the chain rule from right perturbations to twists."""
+    p = cs.SX.sym("p", chain.n_params)
+    Es, rows = [], []
+    for b, s in factors(chain):
+        xi = p[6 * b: 6 * b + 6]
+        Es.append(lie.exp(s * xi))
+        Brow = cs.SX.zeros(6, chain.n_params)
+        Brow[:, 6 * b: 6 * b + 6] = s * lie.jac_right(s * xi)
+        rows.append(Brow)
+    return cs.Function("poecal_factors", [p], [cs.horzcat(*Es), cs.vertcat(*rows)], ["p"], ["E", "B"])
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# compile and cache
+
+
+class CacheRefused(InputError):
+    """A kernel cache that others could write: poecal will not load code from it."""
+
+
+def _check_private(path: Path, what: str) -> None:
+    """Refuse ``path`` unless it is owned by this user and writable by no one else."""
+    st = path.lstat()
+    if stat.S_ISLNK(st.st_mode):
+        raise CacheRefused(f"{path}: the kernel {what} is a symbolic link; poecal loads compiled code only from "
+                           f"a private folder: remove it or set POECAL_CACHE to a folder only you can write")
+    if hasattr(os, "geteuid") and st.st_uid != os.geteuid():
+        raise CacheRefused(f"{path}: the kernel {what} belongs to uid {st.st_uid}, not to you; poecal loads "
+                           "compiled code only from a folder only you can write: set POECAL_CACHE to one")
+    if st.st_mode & (stat.S_IWGRP | stat.S_IWOTH):
+        raise CacheRefused(f"{path}: the kernel {what} is writable by group or others; check its content, then "
+                           f"chmod go-w it (or remove it), or set POECAL_CACHE to a private folder")
+
+
+@functools.lru_cache(maxsize=None)
+def _temporary_cache() -> Path:
+    d = Path(tempfile.mkdtemp(prefix="poecal-kernels-"))  # 0700, this process only
+    atexit.register(shutil.rmtree, d, True)
+    return d
+
+
+def _usable_cache() -> tuple[Path, bool]:
+    """(folder, writable): the user's kernel cache, created 0700 if missing, checked to be private; a temporary
+    private folder for this run when the cache cannot be used (said once)."""
+    d = cache_dir()
+    try:
+        if not d.exists():
+            d.mkdir(mode=0o700, parents=True)
+        elif not d.is_dir():
+            raise NotADirectoryError(f"{d} is not a folder")
+    except OSError as e:
+        _note(f"kernel cache {d} cannot be used ({e.strerror or e}); compiling into a temporary folder for this "
+              "run (set POECAL_CACHE to a writable folder to keep them)")
+        return _temporary_cache(), True
+    _check_private(d, "cache folder")
+    return d, os.access(d, os.W_OK | os.X_OK)
+
+
+def _note(message: str) -> None:
+    warnings.warn(message, PoecalWarning, stacklevel=3)
+
+
+def _digest(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def _verified(so: Path, record: Path) -> bool:
+    """True when ``so`` is the library recorded in ``record`` (both private to this user)."""
+    if not (so.exists() and record.exists()):
+        return False
+    _check_private(so, "file")
+    _check_private(record, "file")
+    try:
+        want = json.loads(record.read_text())["sha256"]
+    except (ValueError, KeyError, OSError):
+        return False
+    return _digest(so) == want
+
+
+def _write_durably(path: Path, data: bytes) -> None:
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    try:
+        os.write(fd, data)
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+    os.replace(tmp, path)
+
+
+def _build(f: cs.Function, d: Path, so: Path, record: Path) -> bool:
+    """Generate and compile ``f`` into ``so`` with its digest in ``record``; False when no compiler works."""
+    cc = compiler()
+    if cc is None:
+        return False
+    with tempfile.TemporaryDirectory(dir=d) as tmp:
+        src = Path(tmp) / f"{f.name()}.c"
+        cg = cs.CodeGenerator(src.name, {"casadi_real": "double"})
+        cg.add(f)
+        cg.generate(tmp + os.sep)
+        out = Path(tmp) / so.name
+        try:
+            subprocess.run([cc, *CFLAGS, str(src), "-o", str(out), "-lm"], check=True, capture_output=True,
+                           timeout=600)
+        except (subprocess.CalledProcessError, subprocess.TimeoutExpired, OSError):
+            return False  # no usable compiler: the caller falls back to the virtual machine
+        data = out.read_bytes()
+    # the library first, then its record: a reader that finds a record finds the library it describes
+    _write_durably(so, data)
+    _write_durably(record, json.dumps({"sha256": hashlib.sha256(data).hexdigest(), "function": f.name(),
+                                       "cflags": list(CFLAGS), "compiler": cc}).encode())
+    files.fsync_dir(d)
+    return True
+
+
+def _same_signature(a: cs.Function, b: cs.Function) -> bool:
+    if (a.n_in(), a.n_out()) != (b.n_in(), b.n_out()):
+        return False
+    return all(a.sparsity_in(i) == b.sparsity_in(i) for i in range(a.n_in())) and \
+        all(a.sparsity_out(i) == b.sparsity_out(i) for i in range(a.n_out()))
+
+
+def _load(f: cs.Function, key: str) -> tuple[cs.Function, bool]:
+    """``f`` from the kernel cache (compiled on first use), or ``f`` itself (the virtual machine) when no
+    compiler works. A cached library is loaded only when it is private to this user and its content matches
+    the digest recorded when it was built; a corrupt one is rebuilt."""
+    if compiler() is None:
+        return f, False
+    d, writable = _usable_cache()
+    name = f"{f.name()}_{key}"
+    so, record = d / f"{name}.so", d / f"{name}.json"
+    if not _verified(so, record):
+        if so.exists() or record.exists():
+            _note(f"kernel cache: {so.name} does not match its recorded digest; rebuilding it")
+        if not writable:
+            d = _temporary_cache()
+            so, record = d / f"{name}.so", d / f"{name}.json"
+            _note(f"kernel cache {cache_dir()} is read-only; compiling {f.name()} into a temporary folder")
+        if not _build(f, d, so, record):
+            return f, False
+        if not _verified(so, record):
+            raise SolveError(f"{so}: the kernel just built does not match its digest; the cache folder is being "
+                             "changed by another process: set POECAL_CACHE to a private folder")
+    ext = cs.external(f.name(), str(so))
+    if not _same_signature(ext, f):
+        raise SolveError(f"{so}: the cached kernel does not have the expected inputs and outputs; remove the "
+                         f"cache folder {d} and run again")
+    return ext, True
+
+
+@functools.lru_cache(maxsize=128)
+def kernel(chain: Chain, compile: bool = True) -> tuple[cs.Function, bool]:
+    """The hoisted kernel for ``chain``: (function, is_compiled); the virtual machine when ``compile`` is off
+    or no compiler works."""
+    f = hoisted_kernel(chain)
+    return _load(f, structure_key(chain, "hoisted")) if compile else (f, False)
+
+
+@functools.lru_cache(maxsize=128)
+def anchored(chain: Chain, compile: bool = True) -> tuple[cs.Function, bool]:
+    """The anchored-frame kernel for ``chain``: (function, is_compiled)."""
+    f = anchored_kernel(chain)
+    return _load(f, structure_key(chain, "anchored")) if compile else (f, False)
+
+
+def factors_at(chain: Chain, p) -> tuple[np.ndarray, np.ndarray]:
+    """(E (4, 4F), B (6F, P)): the link factors at ``p`` and the chain rule to the twists."""
+    E, B = factor_function(chain)(np.asarray(p, float))
+    return np.asarray(E), np.asarray(B)
+
+
+@functools.lru_cache(maxsize=256)
+def _buffered(f: cs.Function, n: int):
+    """``f`` mapped over n pairs with a raw buffer: arguments and results are numpy memory, no DM copies
+    (a DM -> numpy conversion costs ~120 ns per element, more than the kernel). Serial: a threaded map of the
+    external kernel is far slower here."""
+    # input 3 (the link factors) is shared by all pairs, not repeated
+    return f.map(f"{f.name()}_map", "serial", n, [3], []).buffer()
+
+
+def _run(f: cs.Function, n: int, args, results) -> None:
+    """Evaluate ``f`` over n items straight from and into numpy arrays (column-major layouts)."""
+    buf, run = _buffered(f, n)
+    for i, a in enumerate(args):
+        buf.set_arg(i, memoryview(a))
+    for i, a in enumerate(results):
+        buf.set_res(i, memoryview(a))
+    run()
+
+
+def _poses_column_major(T) -> np.ndarray:
+    """(N, 4, 4) -> the memory of a 4 x 4N column-major matrix: per pose the transposed 4x4 in C order."""
+    return np.ascontiguousarray(np.asarray(T, float).reshape(-1, 4, 4).transpose(0, 2, 1))
+
+
+def evaluate_kernel(chain: Chain, q_a, q_b, dg, E: np.ndarray, compile: bool = True):
+    """(r (N, 6), J_delta (N, 6, 6F)) of N pairs for the link factors E (4, 4F)."""
+    f, _ = kernel(chain, compile)
+    q_a = np.ascontiguousarray(np.atleast_2d(q_a), dtype=float)  # (N, n) C order == n x N column-major
+    q_b = np.ascontiguousarray(np.atleast_2d(q_b), dtype=float)
+    n = q_a.shape[0]
+    F6 = E.shape[1] // 4 * 6
+    Ec = np.ascontiguousarray(np.asarray(E, float).T)  # 4 x 4F column-major == (4F, 4) C order
+    r = np.empty((n, 6))
+    Jt = np.empty((n, F6, 6))  # column-major 6 x 6F per pair == (6F, 6) C order
+    if n:
+        _run(f, n, (q_a, q_b, _poses_column_major(dg), Ec), (r, Jt))
+    return r, Jt.transpose(0, 2, 1)
+
+
+def evaluate_anchored(chain: Chain, q, T, A, E: np.ndarray, compile: bool = True):
+    """(r (N, 6), J_A (N, 6, 6), J_delta (N, 6, 6F)) of N anchored frames (poses T, anchors A, both (N, 4, 4))
+    for the link factors E (4, 4F)."""
+    f, _ = anchored(chain, compile)
+    q = np.ascontiguousarray(np.atleast_2d(q), dtype=float)
+    n = q.shape[0]
+    F6 = E.shape[1] // 4 * 6
+    Ec = np.ascontiguousarray(np.asarray(E, float).T)
+    r = np.empty((n, 6))
+    JA = np.empty((n, 6, 6))
+    Jt = np.empty((n, F6, 6))
+    if n:
+        _run(f, n, (q, _poses_column_major(T), _poses_column_major(A), Ec), (r, JA, Jt))
+    return r, JA.transpose(0, 2, 1), Jt.transpose(0, 2, 1)
+
+
+def residuals(chain: Chain, q_a, q_b, dg, p, compile: bool = True):
+    """Residuals (N, 6) and Jacobians (N, 6, P) through the hoisted kernel (compiled when possible)."""
+    E, B = factors_at(chain, p)
+    r, Jd = evaluate_kernel(chain, q_a, q_b, dg, E, compile)
+    n, F6 = Jd.shape[0], B.shape[0]
+    return r, (Jd.reshape(-1, F6) @ B).reshape(n, 6, -1)

@@ -1,0 +1,361 @@
+"""The stacked least-squares problem: observations of several chains, whitened residuals, and their
+linearisation in square-root form.
+
+A :class:`Problem` is immutable (the model, the observations, the noise whitening, the pair weights and the
+kernels, chosen once: compiled when a C compiler exists, CasADi's virtual machine otherwise); what changes
+during a fit lives in a :class:`Workspace` (the anchors' warm starts), as Pinocchio keeps a constant ``model``
+and a separate ``data``.
+
+:meth:`Problem.linearise` never forms the full Jacobian: pairs are evaluated in chunks by the kernels, each
+chunk's whitened rows are folded into an upper-triangular factor by QR (``[R; J_chunk] -> R'``), so that
+the result, ``A`` (m x P, m <= 6 factors per chain + P) and ``z`` with ``A^T A = J^T W J`` and
+``A^T z = J^T W r``, carries all the information of any number of pairs in bounded memory.
+
+Anchored observations (``Observations.groups``; per-pose odometry noise) are fitted against one unknown pose
+per group by variable projection: at each parameter vector the anchors are solved for exactly (a small
+Gauss-Newton per group), and the Jacobian is projected onto the complement of the anchors' columns, so that
+the information is the joint problem's with the anchors eliminated (its Schur complement).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+from typing import Mapping
+
+import numpy as np
+
+from ..errors import InputError, SolveError
+from ..geometry import lie
+from ..geometry.chain import Model, is_rotation
+from . import compiled, residual
+
+#: Pairs evaluated per kernel call: bounded memory (a chunk's Jacobian is ~20 MB) at full kernel speed.
+CHUNK = 8192
+
+
+@dataclass(frozen=True, eq=False)
+class Observations:
+    """Measurement pairs per chain of a model: ``{chain name: (q_a (N, n), q_b (N, n), dg (N, 4, 4))}``, and
+    optionally per-pair weights ``{chain name: (N,)}``, the inverse of each pair's noise variance relative to
+    the assumed std (a span pair of k frame-to-frame increments carries k increments' noise: weight 1/k)."""
+
+    pairs: Mapping[str, tuple[np.ndarray, np.ndarray, np.ndarray]]
+    weights: Mapping[str, np.ndarray] | None = None
+    # anchored chains: {chain name: (N,) group ids}; the pairs of a group share frame a (q_a, dg = T_a^-1 T_b)
+    # and each is one frame b measured in the group's frame, fitted against one unknown pose of that frame
+    groups: Mapping[str, np.ndarray] | None = None
+
+    @classmethod
+    def from_walking(cls, walking, model: Model) -> "Observations":
+        """Both feet's observations from the walking pipeline (:class:`poecal.pairs.WalkingData`): arrays,
+        weights for the odometry's noise model and, for anchored pairs, the groups (support phases)."""
+        opts = walking.options
+        pairs, weights, groups = {}, {}, {}
+        for foot in ("left", "right"):
+            t = walking.pairs.of_foot(foot)
+            pairs[foot] = t.arrays(model.chains[foot].joint_names)
+            weights[foot] = t.weights(opts.odometry)
+            groups[foot] = t.phase
+        return cls(pairs, weights, groups if opts.strategy == "anchored" else None)
+
+    @classmethod
+    def from_poses(cls, poses: Mapping[str, tuple[np.ndarray, np.ndarray]],
+                   groups: Mapping[str, np.ndarray] | None = None) -> "Observations":
+        """Anchored observations from measured tool poses: ``{chain: (q (N, n), T (N, 4, 4))}``, each pose in
+        the frame of its group (a tracker, one support phase's world), whose pose relative to the chain's base
+        is unknown and fitted. Without ``groups`` all poses of a chain share one frame (a fixed-base arm
+        measured by one tracker). Pose noise is taken per pose, independent (``T e^[e]``).
+
+        >>> import numpy as np
+        >>> q, T = np.zeros((3, 2)), np.tile(np.eye(4), (3, 1, 1))
+        >>> Observations.from_poses({"arm": (q, T)}).counts
+        {'arm': 3}
+        """
+        pairs, out_groups = {}, {}
+        for name, (q, T) in poses.items():
+            q, T = np.atleast_2d(np.asarray(q, float)), np.asarray(T, float).reshape(-1, 4, 4)
+            if q.shape[0] != T.shape[0]:
+                raise InputError(f"chain {name!r}: {q.shape[0]} postures but {T.shape[0]} poses")
+            bad = np.flatnonzero(~(np.isfinite(q).all(1) & np.isfinite(T).all((1, 2))))
+            if bad.size:
+                raise InputError(f"chain {name!r}: NaN or inf in pose/posture {bad[0]} ({bad.size} in all); "
+                                 "drop those samples")
+            g = np.zeros(q.shape[0], np.int64) if groups is None or name not in groups else np.asarray(groups[name])
+            if g.shape != (q.shape[0],):
+                raise InputError(f"chain {name!r}: one group id per pose expected, got shape {g.shape}")
+            _, first, index = np.unique(g, return_index=True, return_inverse=True)
+            ref = first[index]  # each pose's group's first pose
+            pairs[name] = (q[ref], q, np.linalg.inv(T[ref]) @ T)
+            out_groups[name] = g
+        return cls(pairs, None, out_groups)
+
+    @property
+    def counts(self) -> dict[str, int]:
+        return {k: int(v[0].shape[0]) for k, v in self.pairs.items()}
+
+    @property
+    def total(self) -> int:
+        return sum(self.counts.values())
+
+
+@dataclass
+class Workspace:
+    """What a fit changes as it goes: the anchor poses of anchored chains (a warm start for the next
+    evaluation). One per fit; a :class:`Problem` is shared."""
+
+    anchors: dict = field(default_factory=dict)  # chain name -> (G, 4, 4)
+
+
+@dataclass(frozen=True, eq=False)
+class Linearisation:
+    """The whitened problem at one parameter vector, in square-root form: ``0.5 |A dp + z|^2 + 0.5 rho2`` is
+    the cost's Gauss-Newton model (prior rows included), ``r`` the whitened residuals per pair (unweighted by
+    the robust weights)."""
+
+    A: np.ndarray  # (m, P)
+    z: np.ndarray  # (m,)
+    rho2: float  # the squared residual outside A's range
+    cost: float  # 0.5 |r_w|^2 (prior included)
+    rows: int  # residual rows (6 per pair), not counting the prior
+    anchors: int  # anchor parameters eliminated (6 per group)
+
+    @property
+    def gradient(self) -> np.ndarray:
+        return self.A.T @ self.z
+
+    @property
+    def information(self) -> np.ndarray:
+        return self.A.T @ self.A
+
+
+@dataclass(frozen=True, eq=False)
+class _Anchored:
+    index: np.ndarray  # group of each frame (N,)
+    sizes: np.ndarray  # frames per group (G,)
+    first: np.ndarray  # each group's first frame (G,)
+
+
+@dataclass(frozen=True, eq=False)
+class Problem:
+    """Whitened residuals of all chains at a parameter vector (plus prior rows); see the module docstring.
+
+    ``prior_w``: per-parameter prior precision square roots (1 / std), or None; ``robust_w``: per-pair robust
+    weights (all chains stacked in ``obs.pairs`` order), or None for all 1.
+    """
+
+    model: Model
+    obs: Observations
+    w: np.ndarray  # (6,) whitening per residual component
+    base_w: Mapping[str, np.ndarray]  # chain -> (N,) pair weights of the noise model
+    prior_w: np.ndarray | None = None
+    robust_w: Mapping[str, np.ndarray] | None = None
+    compile: bool = True
+    anchored: Mapping[str, _Anchored] = field(default_factory=dict)
+
+    @classmethod
+    def build(cls, model: Model, obs: Observations, sigma_rot_rad: float, sigma_trans_m: float,
+              prior: tuple[float, float] | np.ndarray | None = None, compile: bool = True) -> "Problem":
+        """``prior``: (trans_m, rot_rad) std of a Gaussian prior at nominal, or a per-parameter std vector."""
+        unknown = [k for k in obs.pairs if k not in model.chains]
+        if unknown:
+            raise InputError(f"observations for unknown chains {unknown}; the model has {list(model.chains)}")
+        base = {}
+        for name, (qa, _, _) in obs.pairs.items():
+            n = qa.shape[0]
+            w = np.ones(n) if obs.weights is None or name not in obs.weights else \
+                np.broadcast_to(np.asarray(obs.weights[name], float), (n,)).copy()
+            if w.shape != (n,) or not np.all(w > 0):
+                raise InputError("pair weights must be positive, one per pair")
+            base[name] = w
+        anchored = {}
+        for name, g in (obs.groups or {}).items():
+            if name not in obs.pairs:
+                raise InputError(f"groups for chain {name!r}, which has no pairs")
+            g = np.asarray(g)
+            if g.shape != (obs.pairs[name][0].shape[0],):
+                raise InputError(f"groups of chain {name!r}: one id per pair expected, got shape {g.shape}")
+            if g.size == 0:
+                continue
+            _, first, index, sizes = np.unique(g, return_index=True, return_inverse=True, return_counts=True)
+            anchored[name] = _Anchored(index, sizes, first)
+        prob = cls(model, obs, residual.weights(sigma_rot_rad, sigma_trans_m), base, None, None, compile, anchored)
+        return prob.with_prior(prior)
+
+    def with_prior(self, prior) -> "Problem":
+        """The same problem with another prior: None, (trans_m, rot_rad), or a per-parameter std vector."""
+        if prior is None:
+            return replace(self, prior_w=None)
+        std = np.asarray(prior, float)
+        if std.shape == (2,):
+            std = np.where(is_rotation(self.model.param_names), std[1], std[0])
+        return replace(self, prior_w=1.0 / std)
+
+    def with_robust_weights(self, w: Mapping[str, np.ndarray] | None) -> "Problem":
+        return replace(self, robust_w=None if w is None else dict(w))
+
+    @property
+    def chains(self) -> list[str]:
+        """Chains with observations, in stacking order."""
+        return [k for k, v in self.obs.pairs.items() if v[0].shape[0]]
+
+    def pair_weights(self, name: str) -> np.ndarray:
+        w = self.base_w[name]
+        return w * self.robust_w[name] if self.robust_w is not None else w
+
+    def workspace(self) -> Workspace:
+        """A fresh workspace: each group's frame where its first pair puts it at nominal, A = T g(q)^-1."""
+        ws = Workspace()
+        for name, a in self.anchored.items():
+            _, qb, dg = self.obs.pairs[name]
+            chain = self.model.chains[name]
+            ws.anchors[name] = dg[a.first] @ np.linalg.inv(chain.fk(qb[a.first], self.model.nominal))
+        return ws
+
+    # ----------------------------------------------------------------------------------------------------------
+    # per chain
+
+    def _kernel(self, name):
+        return compiled.kernel(self.model.chains[name], self.compile)[0]
+
+    def _relative(self, name, p, E, rows: slice):
+        qa, qb, dg = self.obs.pairs[name]
+        return compiled.evaluate_kernel(self.model.chains[name], qa[rows], qb[rows], dg[rows], E, self.compile)
+
+    def _anchored_fit(self, name, E, ws: Workspace):
+        """Residuals (N, 6), anchor Jacobians (N, 6, 6) and J_delta (N, 6, 6F) of an anchored chain at the
+        anchors that minimise its cost for the link factors E (warm-started from and written to ``ws``)."""
+        _, qb, dg = self.obs.pairs[name]
+        chain = self.model.chains[name]
+        a = self.anchored[name]
+        G = a.sizes.size
+        sw = self.w[None, :] * np.sqrt(self.pair_weights(name))[:, None]  # (N, 6) whitening
+        A = ws.anchors[name]
+        for _ in range(30):
+            r, J_A, J_d = compiled.evaluate_anchored(chain, qb, dg, A[a.index], E, self.compile)
+            JAw = J_A * sw[:, :, None]
+            d = -np.linalg.solve(group_sum(JAw, JAw, a.index, G), group_sum(JAw, (r * sw)[:, :, None], a.index, G))
+            d = d[:, :, 0]
+            if not np.all(np.isfinite(d)):
+                raise SolveError(f"the anchor poses of chain {name!r} became non-finite")
+            if np.abs(d).max() < 1e-13:
+                ws.anchors[name] = A
+                return r, J_A, J_d
+            A = A @ np.asarray(lie.exp(d)).reshape(-1, 4, 4)
+        r, J_A, J_d = compiled.evaluate_anchored(chain, qb, dg, A[a.index], E, self.compile)
+        ws.anchors[name] = A
+        return r, J_A, J_d
+
+    def residuals(self, p, ws: Workspace) -> dict[str, np.ndarray]:
+        """Unwhitened residuals (N, 6) per chain (anchored chains at their best anchors)."""
+        out = {}
+        for name in self.chains:
+            chain = self.model.chains[name]
+            E, _ = compiled.factors_at(chain, p)
+            if name in self.anchored:
+                out[name] = self._anchored_fit(name, E, ws)[0]
+            else:
+                n = self.obs.pairs[name][0].shape[0]
+                out[name] = np.concatenate([self._relative(name, p, E, slice(i, i + CHUNK))[0]
+                                            for i in range(0, n, CHUNK)])
+        return out
+
+    def cost(self, p, ws: Workspace) -> float:
+        """0.5 |r_w|^2 (robust weights and prior included)."""
+        return self._cost(p, self.residuals(p, ws))
+
+    def _cost(self, p, res: Mapping[str, np.ndarray]) -> float:
+        c = 0.0
+        for name, r in res.items():
+            c += float(np.sum(((r * self.w[None, :]) ** 2).sum(1) * self.pair_weights(name)))
+        if self.prior_w is not None:
+            c += float(np.sum(((p - self.model.nominal) * self.prior_w) ** 2))
+        return 0.5 * c
+
+    def linearise(self, p, ws: Workspace) -> Linearisation:
+        """The Gauss-Newton model at ``p`` in square-root form (see :class:`Linearisation`)."""
+        blocks, zs = [], []
+        rho2, cost, rows, anchors = 0.0, 0.0, 0, 0
+        for name in self.chains:
+            chain = self.model.chains[name]
+            E, B = compiled.factors_at(chain, p)
+            qa = self.obs.pairs[name][0]
+            n = qa.shape[0]
+            pw = np.sqrt(self.pair_weights(name))
+            sw = self.w[None, :] * pw[:, None]  # (N, 6)
+            F6 = B.shape[0]
+            R = np.zeros((0, F6 + 1))
+            if name in self.anchored:
+                a = self.anchored[name]
+                r, J_A, J_d = self._anchored_fit(name, E, ws)
+                G = a.sizes.size
+                JAw, Jdw = J_A * sw[:, :, None], J_d * sw[:, :, None]
+                # the anchors' least-squares response to each link factor perturbation: (G, 6, 6F)
+                X = np.linalg.solve(group_sum(JAw, JAw, a.index, G), group_sum(JAw, Jdw, a.index, G))
+                Jd_red = Jdw - np.einsum("nki,nij->nkj", JAw, X[a.index])
+                R = _fold(R, Jd_red.reshape(-1, F6), (r * sw).reshape(-1))
+                anchors += 6 * G
+            else:
+                for i in range(0, n, CHUNK):
+                    sl = slice(i, i + CHUNK)
+                    r, J_d = self._relative(name, p, E, sl)
+                    R = _fold(R, (J_d * sw[sl, :, None]).reshape(-1, F6), (r * sw[sl]).reshape(-1))
+            k = min(R.shape[0], F6)
+            blocks.append(R[:k, :F6] @ B)
+            zs.append(R[:k, F6])
+            rho2 += float(R[F6, F6] ** 2) if R.shape[0] > F6 else 0.0
+            rows += 6 * n
+        A = np.vstack(blocks) if blocks else np.zeros((0, self.model.n_params))
+        z = np.concatenate(zs) if zs else np.zeros(0)
+        if self.prior_w is not None:
+            A = np.vstack([A, np.diag(self.prior_w)])
+            z = np.r_[z, (p - self.model.nominal) * self.prior_w]
+        cost = 0.5 * (float(z @ z) + rho2)
+        return Linearisation(A, z, rho2, cost, rows, anchors)
+
+    # ----------------------------------------------------------------------------------------------------------
+    # diagnostics
+
+    def pair_norms(self, p, ws: Workspace) -> dict[str, np.ndarray]:
+        """Per-pair RMS whitened residual component, in units of that pair's expected noise (noise-model
+        weights applied, robust weights not)."""
+        out = {}
+        for name, r in self.residuals(p, ws).items():
+            u = np.sqrt(((r * self.w[None, :]) ** 2).mean(1) * self.base_w[name])
+            if name in self.anchored:  # a group of n frames spends 6 of its 6n degrees of freedom on its anchor
+                a = self.anchored[name]
+                n = a.sizes[a.index].astype(float)
+                u = u * np.sqrt(n / np.maximum(n - 1, 1))
+            out[name] = u
+        return out
+
+    def errors(self, p, ws: Workspace) -> tuple[float, float]:
+        """Mean relative position (mm) and orientation (mrad) errors of the pairs; from the residuals, since
+        ``dg_n = exp(-r) dg_a`` and the orientation error is ``|r_omega|``."""
+        pos, rot = [], []
+        res = self.residuals(p, ws)
+        for name, r in res.items():
+            qa, qb, dg = self.obs.pairs[name]
+            keep = np.ones(r.shape[0], bool)
+            if name in self.anchored:  # the pairs' own relative residuals, not the frames' anchored ones
+                r = np.concatenate([self._relative(name, p, compiled.factors_at(self.model.chains[name], p)[0],
+                                                   slice(i, i + CHUNK))[0] for i in range(0, qa.shape[0], CHUNK)])
+                keep = np.any(qa != qb, axis=1)  # a group's first frame paired with itself says nothing
+            dg_n = np.asarray(lie.exp(-r)).reshape(-1, 4, 4) @ dg
+            pos.append((np.linalg.norm(dg[:, :3, 3] - dg_n[:, :3, 3], axis=1) * 1e3)[keep])
+            rot.append((np.linalg.norm(r[:, :3], axis=1) * 1e3)[keep])
+        pos, rot = np.concatenate(pos) if pos else np.zeros(0), np.concatenate(rot) if rot else np.zeros(0)
+        if pos.size == 0:
+            return 0.0, 0.0
+        return float(pos.mean()), float(rot.mean())
+
+
+def group_sum(X: np.ndarray, Y: np.ndarray, index: np.ndarray, G: int) -> np.ndarray:
+    """Per group, the sum over its frames of ``X^T Y`` (6-row blocks): (G, cols X, cols Y)."""
+    out = np.zeros((G, X.shape[2], Y.shape[2]))
+    np.add.at(out, index, np.einsum("nki,nkj->nij", X, Y))
+    return out
+
+
+def _fold(R: np.ndarray, J: np.ndarray, r: np.ndarray) -> np.ndarray:
+    """The triangular factor of ``[R; [J r]]``: information of more rows added to a square-root form."""
+    return np.linalg.qr(np.vstack([R, np.c_[J, r]]), mode="r")

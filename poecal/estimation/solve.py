@@ -1,0 +1,422 @@
+"""Least-squares calibration of the local-POE link twists (paper sections II-E and III-B).
+
+Solvers, all over the same whitened relative-pose residuals of both legs and one parameter vector
+(:class:`poecal.problem.Problem`, in square-root form):
+
+- ``gn``: Gauss-Newton with the paper's damping (eq. 28: ``(J^T J + sigma D) dx = -J^T r`` with
+  ``sigma = 0.01 lambda_min^+(J^T J)``; ``D = I``, or inversely proportional to link length), minimum-norm
+  steps in the identified subspace, and step halving when the cost would rise.
+- ``lm``: Levenberg-Marquardt (adaptive damping, accepted steps only), same subspace.
+- ``ipopt``: IPOPT through ``casadi.nlpsol`` with a Gauss-Newton Hessian (``hess_lag = J^T J``), box bounds
+  around nominal and a Tikhonov prior toward nominal; cost and gradient come from the same numeric residuals
+  as Gauss-Newton's (compiled kernels, anchors by variable projection) through a ``casadi.Callback``.
+
+Directions the data cannot identify (see :mod:`poecal.identify`) are never moved: steps live in the identified
+subspace (with a prior, the prior's rows count as data). Robust losses (Huber, Cauchy) by iteratively
+reweighted least squares on each pair's whitened residual norm, scaled by a robust estimate of the noise.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from dataclasses import dataclass, field
+from typing import Callable
+
+import casadi as cs
+import numpy as np
+
+from ..errors import InputError, SolveError, option
+from ..geometry.chain import Model, is_rotation
+from ..options import DAMPING, LOSSES, SOLVERS, Settings
+from . import identify
+from .problem import Linearisation, Observations, Problem, Workspace
+
+__all__ = ["SOLVERS", "LOSSES", "Settings", "Observations", "Result", "fit"]
+
+HUBER_K, CAUCHY_K = 1.345, 2.3849  # 95 % efficiency at the normal distribution
+MEDIAN_CHI6 = 0.94418  # median of sqrt(chi2_6 / 6): per-component RMS of a 6-vector of unit normals
+
+
+@dataclass(frozen=True, eq=False)
+class Result:
+    params: np.ndarray
+    status: str  # converged | max_iterations | stalled
+    iterations: int
+    history: dict  # per iteration: iteration, cost, step_norm_m_equivalent, mean_err_pos_mm, mean_err_rot_mrad
+    identifiability: identify.Identifiability
+    covariance: np.ndarray
+    std: np.ndarray  # per parameter; NaN where not identifiable
+    sigma_scale: float  # a-posteriori factor on the assumed noise (reduced chi-square, square root)
+    pair_weights: dict  # chain -> (N,) robust weights of its pairs
+    wall_time_s: float
+    solver: str
+    cost_initial: float
+    cost_final: float
+    bounds: tuple[np.ndarray, np.ndarray] | None = None
+    extra: dict = field(default_factory=dict)
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# helpers
+
+
+def robust_weights(u: np.ndarray, loss: str) -> np.ndarray:
+    """IRLS weights of pairs whose whitened residual norm is ``u`` noise units.
+
+    >>> robust_weights(np.array([0.5, 2.69]), "huber")
+    array([1. , 0.5])
+    """
+    if loss == "huber":
+        return np.where(u <= HUBER_K, 1.0, HUBER_K / np.maximum(u, 1e-300))
+    if loss == "cauchy":
+        return 1.0 / (1.0 + (u / CAUCHY_K) ** 2)
+    return np.ones_like(u)
+
+
+def _damping_matrix(model: Model, kind: str, scale: np.ndarray) -> np.ndarray:
+    """Diagonal D in scaled (metre-equivalent) units."""
+    if kind == "identity":
+        return np.ones(model.n_params)
+    lengths = np.linalg.norm(model.nominal.reshape(-1, 6)[:, 3:], axis=1)
+    d = 1.0 / np.maximum(np.repeat(lengths, 6), 0.01)  # inversely proportional to link length
+    return d / d.mean()
+
+
+def _subspace_step(lin: Linearisation, scale, B_s, D: np.ndarray, lam: float | None = None):
+    """Minimum-norm damped step in the identified subspace: returns dp (parameter units), the predicted
+    decrease of the cost, and the damping used (the paper's sigma when ``lam`` is None, else LM's)."""
+    AB = (lin.A / scale[None, :]) @ B_s  # (m, k)
+    H = AB.T @ AB
+    g = AB.T @ lin.z
+    if lam is None:  # the paper's sigma = 0.01 lambda_min^+(J^T J)
+        ev = np.linalg.eigvalsh(H)
+        pos = ev[ev > 0]
+        lam = 0.01 * (pos.min() if pos.size else 1e-8)
+    Dk = B_s.T @ (D[:, None] * B_s)
+    z = -np.linalg.solve(H + lam * Dk, g)
+    dp = (B_s @ z) / scale
+    predicted = -(g @ z + 0.5 * z @ H @ z)  # decrease of the quadratic model of 0.5 |r|^2
+    return dp, predicted, lam
+
+
+def _row_space(lin: Linearisation, names, settings, noise):
+    """The identified directions at the current iterate (orthonormal, scaled units): curvature can make a
+    direction that is invisible at the nominal geometry visible near the solution, and the reverse."""
+    a = identify.analyse(lin.A, names, settings.max_std, sigma_scale=noise, details=False)
+    return a.basis * a.scale[:, None]
+
+
+class _History:
+    """Per-iteration record of a fit: cost, step size and the pairs' mean errors."""
+
+    def __init__(self):
+        self.rows: list[tuple] = []
+
+    def add(self, prob: Problem, ws: Workspace, cost: float, step_norm: float, p) -> None:
+        pos, rot = prob.errors(p, ws)
+        self.rows.append((float(cost), float(step_norm), pos, rot))
+
+    def table(self) -> dict:
+        cols = list(zip(*self.rows)) if self.rows else [(), (), (), ()]
+        return {"iteration": np.arange(len(self.rows)), "cost": np.array(cols[0], float),
+                "step_norm_m_equivalent": np.array(cols[1], float), "mean_err_pos_mm": np.array(cols[2], float),
+                "mean_err_rot_mrad": np.array(cols[3], float)}
+
+
+def _gauss_newton(prob: Problem, ws: Workspace, p0, scale, settings, history: _History, noise, lm=False):
+    """Truncated-SVD Gauss-Newton / LM: each step in the identified directions of the current Jacobian, so that
+    the iterates reach the exact fit of a curved problem while no unidentified direction receives a step."""
+    D = _damping_matrix(prob.model, settings.damping_matrix, scale)
+    names = prob.model.param_names
+    p = p0.copy()
+    lin = prob.linearise(p, ws)
+    cost = lin.cost
+    status, it = "max_iterations", 0
+    lam = None
+    if lm:
+        As = lin.A / scale[None, :]
+        lam = 1e-3 * float(np.max(np.sum(As * As, axis=0)))
+    for it in range(1, settings.max_iterations + 1):
+        B_s = _row_space(lin, names, settings, noise)
+        if B_s.shape[1] == 0:
+            status = "converged"
+            break
+        dp, predicted, _ = _subspace_step(lin, scale, B_s, D, lam)
+        step = 1.0
+        accepted = False
+        for _ in range(30 if not lm else 1):
+            p_try = p + step * dp
+            c_try = prob.cost(p_try, ws)
+            if np.isfinite(c_try) and c_try <= cost * (1 + 1e-15):
+                accepted = True
+                break
+            step *= 0.5
+        if lm:
+            if accepted:
+                rho = (cost - c_try) / max(predicted, 1e-300)
+                lam = lam * max(1 / 3, 1 - (2 * rho - 1) ** 3)
+            else:
+                lam = lam * 4
+                if not np.isfinite(c_try):
+                    raise SolveError("Levenberg-Marquardt diverged: the residuals became non-finite")
+                if predicted <= 1e3 * np.finfo(float).eps * max(cost, 1.0):
+                    status = "converged"  # nothing left to gain at any damping
+                    break
+                if lam > 1e20:
+                    status = "stalled"
+                    break
+                continue
+        if not accepted:
+            if not np.isfinite(c_try):
+                raise SolveError("Gauss-Newton diverged: the residuals became non-finite")
+            # at the floor of rounding: the quadratic model predicts no real decrease either
+            status = "converged" if predicted <= 1e3 * np.finfo(float).eps * max(cost, 1.0) else "stalled"
+            break
+        step_norm = float(np.linalg.norm(step * dp * scale))
+        rel = (cost - c_try) / max(cost, 1e-300)
+        p, cost = p_try, c_try
+        lin = prob.linearise(p, ws)
+        history.add(prob, ws, cost, step_norm, p)
+        if rel < settings.tolerance or step_norm < settings.tolerance * (1 + np.linalg.norm(p * scale)):
+            status = "converged"
+            break
+    return p, status, it
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# IPOPT
+
+
+class _Objective(cs.Callback):
+    """IPOPT's objective as a black box over the subspace coordinates z: the cost and its gradient come from
+    the numeric problem (compiled kernels, anchors by variable projection), not from a second symbolic graph."""
+
+    def __init__(self, k: int, evaluate: Callable[[np.ndarray, bool], tuple]):
+        cs.Callback.__init__(self)
+        self.k, self.evaluate = k, evaluate
+        self.construct("poecal_cost", {"enable_fd": False})
+
+    def get_n_in(self):
+        return 1
+
+    def get_n_out(self):
+        return 1
+
+    def get_sparsity_in(self, i):
+        return cs.Sparsity.dense(self.k, 1)
+
+    def get_sparsity_out(self, i):
+        return cs.Sparsity.dense(1, 1)
+
+    def eval(self, arg):
+        return [self.evaluate(np.asarray(arg[0], float).ravel(), False)[0]]
+
+    def has_jacobian(self):
+        return True
+
+    def get_jacobian(self, name, inames, onames, opts):
+        self._gradient = _Gradient(name, self.k, self.evaluate, opts)  # held: CasADi does not own it
+        return self._gradient
+
+
+class _Gradient(cs.Callback):
+    def __init__(self, name, k: int, evaluate, opts):
+        cs.Callback.__init__(self)
+        self.k, self.evaluate = k, evaluate
+        self.construct(name, opts)
+
+    def get_n_in(self):
+        return 2  # z and the objective's (unused) nominal output
+
+    def get_n_out(self):
+        return 1
+
+    def get_sparsity_in(self, i):
+        return cs.Sparsity.dense(self.k, 1) if i == 0 else cs.Sparsity.dense(1, 1)
+
+    def get_sparsity_out(self, i):
+        return cs.Sparsity.dense(1, self.k)
+
+    def eval(self, arg):
+        return [self.evaluate(np.asarray(arg[0], float).ravel(), True)[1].reshape(1, -1)]
+
+
+def _ipopt(prob: Problem, ws: Workspace, p0, B_s, scale, settings: Settings, history: _History,
+           grad_ref: float | None = None):
+    """IPOPT in the subspace ``p = p0 + B z``: cost and gradient from the numeric problem through a callback,
+    the Gauss-Newton Hessian at p0 held constant (the caller re-centres), box bounds as linear constraints."""
+    k = B_s.shape[1]
+    if k == 0:
+        return p0.copy(), "converged", 0, None, grad_ref
+    B = B_s / scale[:, None]  # parameter-unit directions
+    # IPOPT's tolerances are absolute: scale the cost to a per-residual mean (O(1) at a good fit)
+    obj_scale = 1.0 / max(1, 6 * prob.obs.total)
+    lin0 = prob.linearise(p0, ws)
+    AB = lin0.A @ B
+    Hz = obj_scale * (AB.T @ AB)
+    last: dict = {}
+
+    def evaluate(z, with_gradient):
+        # IPOPT asks for the cost and the gradient at the same point: one evaluation serves both
+        if last.get("z") is not None and np.array_equal(last["z"], z) and (last["g"] is not None
+                                                                           or not with_gradient):
+            return last["f"], last["g"]
+        try:
+            p = p0 + B @ z
+            if with_gradient:
+                lin = prob.linearise(p, ws)
+                f, g = lin.cost, obj_scale * (B.T @ lin.gradient)
+            else:
+                f, g = prob.cost(p, ws), None
+        except SolveError:  # e.g. anchors that do not settle at a wild trial point: IPOPT backtracks on NaN
+            return float("nan"), np.full(k, np.nan)
+        last.update(z=z.copy(), f=obj_scale * f, g=g)
+        return last["f"], g
+
+    if grad_ref is None:
+        grad_ref = float(np.abs(obj_scale * (B.T @ lin0.gradient)).max())
+    tol_ref = max(grad_ref, 1e-300)
+    z = cs.MX.sym("z", k)
+    objective = _Objective(k, evaluate)
+    nlp = {"x": z, "f": objective(z)}
+    lbg = ubg = None
+    if settings.bounds is not None:
+        lb, ub = box(prob.model, settings.bounds)
+        nlp["g"] = cs.DM(B) @ z
+        lbg, ubg = lb - p0, ub - p0
+    lam_f = cs.MX.sym("lam_f")
+    lam_g = cs.MX.sym("lam_g", nlp["g"].shape[0] if "g" in nlp else 0)
+    hess = cs.Function("gn_hessian", [z, cs.MX.sym("p", 0), lam_f, lam_g], [cs.triu(lam_f * cs.DM(Hz))],
+                       ["x", "p", "lam_f", "lam_g"], ["hess_gamma_x_x"])
+    opts = {"hess_lag": hess, "ipopt.print_level": int(os.environ.get("POECAL_IPOPT_PRINT", 0)), "ipopt.sb": "yes",
+            "print_time": False,
+            # the gradient at the start is the yardstick: rounding floors the gradient near 1e-9 of it
+            "ipopt.tol": 1e-8 * tol_ref, "ipopt.acceptable_tol": 1e-6 * tol_ref, "ipopt.acceptable_iter": 3,
+            "ipopt.max_iter": max(settings.max_iterations, 100),
+            "ipopt.mu_strategy": "adaptive",
+            # the Gauss-Newton Hessian varies slowly: evaluate it once per solve (the outer loop re-centres)
+            "ipopt.hessian_constant": "yes", "ipopt.jac_d_constant": "yes", "ipopt.jac_c_constant": "yes",
+            "ipopt.bound_relax_factor": 0.0}  # bounds exactly as given, not relaxed by 1e-8
+    solver = cs.nlpsol("poecal_ipopt", "ipopt", nlp, opts)
+    args = {"x0": np.zeros(k)}
+    if lbg is not None:
+        args.update(lbg=lbg, ubg=ubg)
+    sol = solver(**args)
+    stats = solver.stats()
+    zs = np.asarray(sol["x"]).ravel()
+    p_final = p0 + B @ zs
+    status = "converged" if stats["success"] else ("max_iterations" if "Maximum" in stats["return_status"]
+                                                    else "stalled")
+    history.add(prob, ws, prob.cost(p_final, ws), float(np.linalg.norm(B_s @ zs)), p_final)
+    return p_final, status, int(stats["iter_count"]), stats["return_status"], grad_ref
+
+
+def box(model: Model, bounds) -> tuple[np.ndarray, np.ndarray]:
+    """(lower, upper) of ``|p - nominal| <= (trans_m, rot_rad)``."""
+    trans_m, rot_rad = bounds
+    half = np.where(is_rotation(model.param_names), rot_rad, trans_m)
+    return model.nominal - half, model.nominal + half
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# the calibration
+
+
+def _pooled(norms: dict) -> np.ndarray:
+    return np.concatenate(list(norms.values())) if norms else np.zeros(0)
+
+
+def _noise_scale(prob: Problem, ws: Workspace, p) -> float:
+    """A-posteriori factor on the assumed noise std, robust to outliers: the median per-pair RMS whitened
+    residual over its value for unit Gaussian noise (equals sqrt of the reduced chi-square for clean data)."""
+    u = _pooled(prob.pair_norms(p, ws))
+    return float(np.clip(np.median(u) / MEDIAN_CHI6, 1e-12, 1e12))
+
+
+def _fit(prob: Problem, ws: Workspace, p, ident, settings: Settings, history: _History, noise: float,
+         say) -> tuple:
+    """One fit at a fixed noise scale: robust reweighting rounds around the chosen solver."""
+    B_s = ident.basis * ident.scale[:, None]  # orthonormal in scaled units
+    scale = ident.scale
+    status, iterations, ipopt_status = "converged", 0, None
+    rounds = settings.irls_iterations if settings.loss != "l2" else 1
+    for rnd in range(rounds):
+        if settings.loss != "l2":
+            norms = prob.pair_norms(p, ws)
+            s_hat = np.median(_pooled(norms)) / MEDIAN_CHI6
+            new_w = {k: robust_weights(u / max(s_hat, 1e-300), settings.loss) for k, u in norms.items()}
+            if rnd > 0 and max(np.max(np.abs(new_w[k] - prob.robust_w[k])) for k in new_w) < 1e-6:
+                break
+            prob = prob.with_robust_weights(new_w)
+        say(f"{settings.solver}: {'robust round ' + str(rnd + 1) + ', ' if rounds > 1 else ''}"
+            f"{prob.obs.total} pairs, {ident.rank} identified directions")
+        if settings.solver in ("gn", "lm"):
+            p, status, it = _gauss_newton(prob, ws, p, scale, settings, history, noise, lm=settings.solver == "lm")
+            iterations += it
+        else:  # IPOPT in a fixed subspace; re-centred on the current row space until it stops moving
+            B_k, g_ref = B_s, None
+            for _ in range(5):
+                p_new, status, it, ipopt_status, g_ref = _ipopt(prob, ws, p, B_k, scale, settings, history, g_ref)
+                iterations += it
+                moved = float(np.linalg.norm((p_new - p) * scale))
+                p = p_new
+                if moved < 1e-10 or status != "converged":
+                    break
+                B_k = _row_space(prob.linearise(p, ws), prob.model.param_names, settings, noise)
+    return p, status, iterations, ipopt_status, prob
+
+
+def fit(model: Model, obs: Observations, settings: Settings = Settings(),
+        progress: Callable[[str], None] | None = None) -> Result:
+    """Fit the model's parameters to the observations; returns the calibrated parameters and diagnostics.
+
+    The noise std of ``settings`` is a starting guess: after each fit the residuals give an a-posteriori
+    scale (square root of the reduced chi-square), with which the identified directions are chosen again,
+    until the rank and the scale settle. Cleaner data than assumed thus identifies more directions, noisier
+    data fewer; the reported std uses the final scale.
+    """
+    t0 = time.perf_counter()
+    say = progress or (lambda _m: None)
+    if obs.total < 2:
+        raise InputError(f"only {obs.total} measurement pair(s); a calibration needs many single-support pairs "
+                         f"(walk longer, check {option('epsilon_m')} and the support detection)")
+    prob = Problem.build(model, obs, settings.sigma_rot_rad, settings.sigma_trans_m, settings.prior,
+                         settings.compiled)
+    ws = prob.workspace()
+    names = model.param_names
+    p = model.nominal.copy()
+    history = _History()
+    lin = prob.linearise(p, ws)
+    cost0 = lin.cost
+    history.add(prob, ws, cost0, 0.0, p)
+    noise, last_rank = 1.0, None
+    status, iterations, ipopt_status = "converged", 0, None
+    for _ in range(settings.noise_rounds if settings.adaptive_noise else 1):
+        ident = identify.analyse(lin.A, names, settings.max_std, sigma_scale=noise, details=False)
+        if ident.rank == 0:
+            measured = "" if last_rank is None else f" at the noise measured in the residuals ({noise:.3g} x assumed)"
+            raise SolveError(f"rank 0: the {obs.total} pairs identify no parameter direction to "
+                             f"{settings.max_std * 1e3:g} mm{measured}; the motion does not excite the joints or "
+                             f"the odometry is too noisy for these pairs (try {option('strategy', 'span')}, a "
+                             "longer walk)")
+        if ident.rank == last_rank and last_rank is not None:
+            break
+        p, status, it, ipopt_status, prob = _fit(prob, ws, p, ident, settings, history, noise, say)
+        iterations += it
+        lin = prob.linearise(p, ws)
+        last_rank, noise = ident.rank, _noise_scale(prob, ws, p)  # settled when the new scale keeps the rank
+    lin = prob.linearise(p, ws)
+    ident_final = identify.analyse(lin.A, names, settings.max_std, sigma_scale=noise)
+    sigma_scale = _noise_scale(prob, ws, p) if settings.adaptive_noise else 1.0
+    cov = identify.covariance(lin.A, ident_final, sigma_scale)
+    std = np.sqrt(np.clip(np.diag(cov), 0, None))
+    std = np.where(ident_final.identifiable, std, np.nan)
+    if not np.all(np.isfinite(p)):
+        raise SolveError("the fit produced non-finite parameters")
+    robust = prob.robust_w or {}
+    weights = {k: (robust[k].copy() if k in robust else np.ones(v[0].shape[0])) for k, v in obs.pairs.items()}
+    return Result(p, status, iterations, history.table(), ident_final, cov, std, sigma_scale, weights,
+                  time.perf_counter() - t0, settings.solver, cost0, lin.cost,
+                  box(model, settings.bounds) if settings.bounds else None,
+                  {"ipopt_status": ipopt_status} if ipopt_status else {})

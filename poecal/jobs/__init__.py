@@ -1,0 +1,1 @@
+"""The jobs behind the commands: ``calibrate``, ``clock`` (camera lag), ``demo``, ``study`` and the others."""

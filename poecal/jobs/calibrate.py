@@ -1,0 +1,265 @@
+"""The ``poecal calibrate`` job: a URDF and walking logs in, a calibrated URDF and result tables out.
+
+:func:`prepare` reads the files and hands the logs to :func:`prepare_logs`, the walking pipeline from memory
+(the simulator, the studies and the clock search call it directly). Everything is computed before anything is
+written, and the result folder is replaced as a whole (:mod:`poecal.results`).
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from ..errors import InputError, SolveError, option
+from ..estimation import evaluate, solve
+from ..estimation.problem import Observations
+from ..geometry import urdf
+from ..geometry.chain import COMPONENT_UNITS, COMPONENTS, Model
+from ..geometry.robot import Robot, RobotSpec
+from ..outputs import results
+from ..walking import data, pairs
+
+MIN_PAIRS = 12  # below this a 90-parameter fit is not worth attempting
+# pair strategies that do not match the odometry's noise: allowed, with the reason to reconsider
+PAIRS_NOTES = {
+    ("span", "increment"): "span pairs of frame-to-frame odometry share increments, which least squares does not "
+                           "model: the reported std is optimistic; consecutive pairs carry the same information",
+    ("consecutive", "pose"): "consecutive pairs of per-pose odometry share frames, and 1/30 s apart carry little "
+                             f"signal; {option('strategy', 'anchored')} models per-pose noise exactly",
+    ("span", "pose"): "span pairs of per-pose odometry share frames: the reported std is optimistic; "
+                      f"{option('strategy', 'anchored')} models per-pose noise exactly",
+}
+
+
+@dataclass(frozen=True)
+class Inputs:
+    """What ``poecal calibrate`` reads: the robot, its logs, and how they become pairs."""
+
+    robot: RobotSpec
+    joints: Path | None = None
+    poses: Path | None = None
+    pairs: pairs.PairOptions = field(default_factory=pairs.PairOptions)
+    time_unit: str = "s"  # of both logs' stamps: s, ms, us, ns
+    clock_offset_search_s: float | None = None  # estimate the camera's lag within this distance of the given one
+
+    def files(self) -> list[Path]:
+        return [p for p in (self.robot.urdf, self.joints, self.poses) if p is not None]
+
+    def to_json(self) -> dict:
+        return {"robot": self.robot.to_json(), "joints": str(self.joints), "poses": str(self.poses),
+                "pairs": asdict(self.pairs), "time_unit": self.time_unit,
+                "clock_offset_search_s": self.clock_offset_search_s}
+
+
+@dataclass(frozen=True, eq=False)
+class Prepared:
+    """The robot setup and the measurement pairs, ready to solve."""
+
+    robot: Robot
+    walking: pairs.WalkingData
+    observations: Observations
+    joints: data.JointLog  # the joint log read, for re-synchronisation (clock offset search)
+    poses: data.PoseLog
+    inputs: Inputs | None = None
+
+    @property
+    def model(self) -> Model:
+        return self.robot.model
+
+    @property
+    def options(self) -> pairs.PairOptions:
+        return self.walking.options
+
+
+def read_logs(inputs: Inputs, robot: Robot) -> tuple[data.JointLog, data.PoseLog]:
+    """The joint log and camera poses of ``inputs``, with the columns ``robot`` needs."""
+    names = list(robot.joint_names) + [j for j in robot.leg_joint_names if j not in robot.joint_names]
+    keep = list(inputs.pairs.contacts) if inputs.pairs.contacts else []
+    joints = data.read_joints(inputs.joints, names, frozen=robot.spec.freeze, angular=robot.angular_joints,
+                              keep=keep, time_unit=inputs.time_unit)
+    poses = data.read_poses(inputs.poses, time_unit=inputs.time_unit)
+    return joints, poses
+
+
+def prepare_logs(robot: Robot, joints: data.JointLog, poses: data.PoseLog,
+                 options: pairs.PairOptions = pairs.PairOptions(), inputs: Inputs | None = None) -> Prepared:
+    """The walking pipeline from memory: logs -> support phases -> pairs -> the solver's observations."""
+    wd = pairs.walking_pairs(joints, poses, robot.support, options)
+    n = len(wd.pairs)
+    if n < MIN_PAIRS:
+        c = wd.pairs.counts()
+        raise InputError(f"{poses.path}: only {n} single-support pair(s) (left {c['left']}, right {c['right']}); "
+                         f"need at least {MIN_PAIRS}: check {option('epsilon_m')} ({options.epsilon_m} m), the "
+                         f"foot links and {option('clock_offset_s')}, or record a longer walk")
+    return Prepared(robot, wd, Observations.from_walking(wd, robot.model), joints, poses, inputs)
+
+
+def prepare(inputs: Inputs) -> Prepared:
+    """Read the URDF and the logs of ``inputs`` and run the walking pipeline."""
+    robot = Robot.load(inputs.robot)
+    joints, poses = read_logs(inputs, robot)
+    return prepare_logs(robot, joints, poses, inputs.pairs, inputs)
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# the result
+
+
+def parameter_table(model: Model, result: solve.Result, actual: np.ndarray | None = None) -> dict:
+    cols = {
+        "name": np.array(model.param_names),
+        "joint": np.repeat(np.array(model.blocks), 6),
+        "component": np.array(list(COMPONENTS) * len(model.blocks)),
+        "unit": np.array(list(COMPONENT_UNITS) * len(model.blocks)),
+        "nominal": model.nominal,
+        "calibrated": result.params,
+        "std": result.std,
+        "identifiable": result.identifiability.identifiable.astype(bool),
+    }
+    if actual is not None:
+        cols["actual"] = np.asarray(actual, float)
+    return cols
+
+
+def pair_errors(prep: Prepared, params) -> tuple[np.ndarray, np.ndarray]:
+    """(position mm, orientation mrad) errors of ``params`` on every training pair, in table order."""
+    t = prep.walking.pairs
+    pos, rot = np.zeros(len(t)), np.zeros(len(t))
+    for foot, chain in prep.model.chains.items():
+        m = t.foot == foot
+        qa, qb, dg = t.select(m).arrays(chain.joint_names)
+        pos[m], rot[m] = evaluate.pair_errors(chain, qa, qb, dg, params)
+    return pos, rot
+
+
+def pairs_table(prep: Prepared, result: solve.Result) -> dict:
+    t = prep.walking.pairs
+    cols = t.columns()
+    for label, p in (("nominal", prep.model.nominal), ("calibrated", result.params)):
+        cols[f"err_pos_mm_{label}"], cols[f"err_rot_mrad_{label}"] = pair_errors(prep, p)
+    w = np.ones(len(t))
+    for foot, rw in result.pair_weights.items():
+        w[t.foot == foot] = rw
+    cols["robust_weight"] = w
+    return cols
+
+
+def _rms(x) -> float:
+    x = np.asarray(x)
+    return float(np.sqrt(np.mean(x**2))) if x.size else float("nan")
+
+
+def fit_summary(model: Model, result: solve.Result, settings: solve.Settings) -> dict:
+    """What the fit decided, in the names every output uses."""
+    ident = result.identifiability
+    return {
+        "parameters": len(model.param_names),
+        "rank": ident.rank,
+        "structural_rank": ident.structural_rank,
+        "condition_number": ident.condition_number,
+        "unidentifiable_directions": [d["label"] for d in ident.null_directions],
+        "unidentifiable_structural": sum(d["kind"] == "structural" for d in ident.null_directions),
+        "unidentifiable_weak": sum(d["kind"] == "weak" for d in ident.null_directions),
+        "base_parameters": list(ident.base_parameters),
+        "cost_before": result.cost_initial,
+        "cost_after": result.cost_final,
+        "sigma_scale": result.sigma_scale,
+        "solver": settings.solver,
+        "solver_status": result.status,
+        "iterations": result.iterations,
+        "settings": asdict(settings),
+        "solve_time_s": result.wall_time_s,
+    }
+
+
+def summary(prep: Prepared, result: solve.Result, pairs_cols: dict, settings: solve.Settings) -> dict:
+    moved = pairs_cols["frame_a"] != pairs_cols["frame_b"]  # not an anchored phase's first frame with itself
+    out = {"pairs": prep.walking.summary["pairs"], "data": prep.walking.summary,
+           "pair_options": asdict(prep.options)}
+    out.update(fit_summary(prep.model, result, settings))
+    out.update({
+        "rms_err_pos_mm_before": _rms(pairs_cols["err_pos_mm_nominal"][moved]),
+        "rms_err_pos_mm_after": _rms(pairs_cols["err_pos_mm_calibrated"][moved]),
+        "rms_err_rot_mrad_before": _rms(pairs_cols["err_rot_mrad_nominal"][moved]),
+        "rms_err_rot_mrad_after": _rms(pairs_cols["err_rot_mrad_calibrated"][moved]),
+    })
+    return out
+
+
+def write_results(out: str | os.PathLike, prep: Prepared, result: solve.Result, settings: solve.Settings,
+                  t_start: float, actual: np.ndarray | None = None, extra_summary: dict | None = None,
+                  clock=None, extra_files: Callable[[Path], list[str]] | None = None, report: bool = True) -> dict:
+    """Write the result folder of a walking calibration (all-or-nothing); returns the summary.
+
+    ``extra_files(staging_folder)`` may write more files into the result and return their names."""
+    pdf = pairs_table(prep, result)
+    summ = summary(prep, result, pdf, settings)
+    spec = prep.robot.spec
+    summ["robot"] = {**spec.to_json(), "urdf": results.NOMINAL_URDF, "source_urdf": str(spec.urdf),
+                     "actual_parameters": None}
+    summ["inputs"] = prep.inputs.to_json() if prep.inputs is not None else None
+    summ["clock_offset"] = {"offset_s": prep.options.clock_offset_s, "estimated": clock is not None,
+                            "std_s": clock.std_s if clock is not None else None}
+    summ.update(extra_summary or {})
+    sv = {"index": np.arange(result.identifiability.singular_values.size),
+          "singular_value": result.identifiability.singular_values}
+    inputs = prep.inputs.files() if prep.inputs is not None else []
+    with results.writing(out, "walking", inputs) as w:
+        if extra_files is not None:
+            for name in extra_files(w.folder):
+                w.path(name)
+        w.table("parameters", parameter_table(prep.model, result, actual))
+        w.table("pairs", pdf)
+        w.table("history", result.history)
+        w.table("frames", prep.walking.frames)
+        w.table("singular_values", sv)
+        if clock is not None:
+            w.table("clock_offset", clock.profile)
+        w.text(results.NOMINAL_URDF, prep.robot.description.text)
+        w.text(results.CALIBRATED_URDF, urdf.export_text(prep.model, result.params))
+        summ["wall_time_s"] = time.perf_counter() - t_start
+        w.json(results.SUMMARY, summ)
+        if report:
+            from ..outputs import report as report_mod
+
+            w.derived += report_mod.render_into(w.folder, summ)
+    return summ
+
+
+def check_result(result: solve.Result) -> None:
+    if result.status == "stalled" and not result.cost_final < result.cost_initial:
+        raise SolveError(f"the {result.solver} solver stalled without reducing the cost "
+                         f"({result.cost_initial:.6g}); try {option('solver', 'lm')} or ipopt, or check the data")
+
+
+def run(inputs: Inputs, settings: solve.Settings, out: str | os.PathLike,
+        progress: Callable[[str], None] | None = None, report: bool = True) -> dict:
+    """Prepare, solve and write; returns the summary."""
+    from . import clock as clock_mod
+
+    t0 = time.perf_counter()
+    say = progress or (lambda _msg: None)
+    results.check_destination(out, inputs.files())
+    say(f"reading {inputs.robot.urdf.name}, {inputs.joints.name}, {inputs.poses.name}")
+    note = PAIRS_NOTES.get((inputs.pairs.strategy, inputs.pairs.odometry))
+    if note:
+        say(f"note: {note}")
+    prep = prepare(inputs)
+    c = prep.walking.summary["pairs"]
+    say(f"{c['left']} left / {c['right']} right pairs; building the residual functions (first run of a robot "
+        "takes a few seconds)")
+    clock = None
+    if inputs.clock_offset_search_s is not None:
+        clock = clock_mod.estimate_clock_offset(prep, settings, inputs.clock_offset_search_s, say)
+        say(f"clock offset: camera lags {clock.offset_s * 1e3:.2f} +- {clock.std_s * 1e3:.2f} ms; pairs again there")
+        prep = prepare_logs(prep.robot, prep.joints, prep.poses,
+                            replace(inputs.pairs, clock_offset_s=clock.offset_s), inputs)
+    result = solve.fit(prep.model, prep.observations, settings, progress=say)
+    check_result(result)
+    say("writing the result")
+    return write_results(out, prep, result, settings, t0, clock=clock, report=report)

@@ -1,0 +1,83 @@
+"""The camera clock's lag behind the joint clock, estimated from the walk itself (``--clock-offset auto``)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+from typing import Callable
+
+import numpy as np
+
+from ..errors import InputError, option
+from ..estimation import solve
+from ..estimation.problem import Observations
+from .calibrate import MIN_PAIRS, Prepared
+
+
+@dataclass(frozen=True, eq=False)
+class ClockOffset:
+    """An estimated camera clock lag behind the joint clock, its std, and the profile it was read from."""
+
+    offset_s: float
+    std_s: float
+    profile: dict  # offset_s, cost: the calibrated cost at each offset tried
+
+
+def resynchronised(prep: Prepared, offset_s: float, rows: np.ndarray) -> Observations:
+    """The prepared pairs (rows of them) with the joint angles interpolated again at ``offset_s``."""
+    o = prep.options
+    t = prep.walking.pairs.select(rows).resynchronised(prep.joints, offset_s, o.interpolation, o.bandwidth_s)
+    return Observations.from_walking(replace(prep.walking, pairs=t), prep.model)
+
+
+def estimate_clock_offset(prep: Prepared, settings: solve.Settings, search_s: float = 0.2,
+                          progress: Callable[[str], None] | None = None) -> ClockOffset:
+    """The camera clock's lag that best explains the walk, within ``search_s`` of the prepared offset.
+
+    The support phases and pairs of the prepared offset are kept fixed; at each offset tried the joint angles
+    are interpolated again at the shifted camera times and the link twists fitted again (Gauss-Newton), so the
+    profile ``cost(offset)`` is the calibration's own cost with the kinematics free: a ~10 ms grid, then a
+    Brent's method around its minimum. The std is ``s / sqrt(cost'')`` with s the residuals' noise
+    scale (the profile's curvature is the offset's information with the twists eliminated). A wrong offset
+    biases every twist; the estimate needs the joints to move fast enough at the camera times (any walk does).
+    """
+    if not (np.isfinite(search_s) and search_s > 0):
+        raise InputError(f"{option('clock_offset_search_s')} {search_s}: give a positive time in seconds")
+    base = prep.options.clock_offset_s
+    t = prep.joints.time_s
+    pt = prep.walking.pairs
+    rows = np.flatnonzero((pt.t_a_s + base - search_s >= t[0]) & (pt.t_b_s + base + search_s <= t[-1]))
+    if rows.size < MIN_PAIRS:
+        raise InputError(f"{prep.poses.path}: only {rows.size} pairs lie {search_s} s inside the joint log; "
+                         "record a longer log or narrow the clock offset search")
+    fit = replace(settings, solver="gn", bounds=None, adaptive_noise=False)
+    fits: dict[float, solve.Result] = {}
+
+    def cost(delta: float) -> float:
+        if delta not in fits:
+            fits[delta] = solve.fit(prep.model, resynchronised(prep, base + delta, rows), fit)
+        return fits[delta].cost_final
+
+    say = progress or (lambda _m: None)
+    say(f"clock offset: searching {base - search_s:+.3f} .. {base + search_s:+.3f} s on {rows.size} pairs")
+    grid = np.linspace(-search_s, search_s, max(5, int(round(2 * search_s / 0.01)) + 1))  # ~10 ms apart
+    costs = np.array([cost(float(d)) for d in grid])
+    k = int(np.argmin(costs))
+    if k in (0, grid.size - 1):
+        raise InputError(f"clock offset: the best fit lies at the edge of the search ({base + grid[k]:+.3f} s); "
+                         f"give {option('clock_offset_s')} near the camera's lag and search again, or check the logs")
+    import scipy.optimize  # here only: the default path never pays for importing scipy
+
+    best = scipy.optimize.minimize_scalar(cost, bounds=(grid[k - 1], grid[k + 1]), method="bounded",
+                                          options={"xatol": 1e-6})
+    d, h = float(best.x), 1e-3
+    curvature = (cost(d + h) - 2 * cost(d) + cost(d - h)) / h**2
+    if not curvature > 0:
+        raise InputError(f"clock offset: the calibrated cost does not rise around {base + d:+.4f} s, so the walk "
+                         f"does not determine the camera's lag; give {option('clock_offset_s')} in seconds")
+    # the residuals' own noise scale: reduced chi-square at the optimum (6 rows per pair)
+    dof = max(6 * rows.size - fits[d].identifiability.rank - 1, 1)
+    std = float(np.sqrt(2 * fits[d].cost_final / dof)) / float(np.sqrt(curvature))
+    tried = sorted((k, f.cost_final) for k, f in fits.items())
+    profile = {"offset_s": np.array([k for k, _ in tried]) + base, "cost": np.array([c for _, c in tried])}
+    return ClockOffset(base + d, std, profile)
+

@@ -1,0 +1,113 @@
+"""The options of poecal's jobs, their choices and defaults, validated on construction: one owner for every
+front end (the command line reads its choices and defaults here). Standard library only, so that the command
+line starts without loading numpy or CasADi.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from .errors import InputError, option
+
+#: Support threshold of paper eq. 1 [m].
+DEFAULT_EPSILON_M = 0.05
+STRATEGIES = ("consecutive", "span", "anchored")
+ODOMETRY = ("increment", "pose")
+INTERPOLATIONS = ("cubic", "kernel")
+TIME_UNITS = {"s": 1.0, "ms": 1e-3, "us": 1e-6, "ns": 1e-9}
+SOLVERS = ("gn", "lm", "ipopt")
+LOSSES = ("l2", "huber", "cauchy")
+DAMPING = ("identity", "link_length")
+#: Truncation: a direction is identified when its predicted std is at most this (metre-equivalent). 3 mm
+#: balances bias against variance best in seeded studies of random +-5 mm / +-10 mrad deformations.
+DEFAULT_MAX_STD = 3e-3
+PATTERNS = ("circle", "straight", "turn")
+NOISE_PRESETS = ("none", "paper", "gaussian", "keyframe")
+
+
+def _is_positive(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v > 0
+
+
+def _finite(name: str, value, positive: bool = False, nonnegative: bool = False) -> None:
+    ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+    if ok and positive:
+        ok = value > 0
+    if ok and nonnegative:
+        ok = value >= 0
+    if not ok:
+        need = "a positive" if positive else "a non-negative" if nonnegative else "a finite"
+        raise InputError(f"{option(name)} is {value!r}; give {need} number")
+
+
+@dataclass(frozen=True)
+class PairOptions:
+    """How a walk's logs become measurement pairs (support detection, synchronisation, pairing, weights)."""
+
+    epsilon_m: float = DEFAULT_EPSILON_M  # support threshold of paper eq. 1
+    strategy: str = "consecutive"
+    max_span_s: float = 0.5  # span pairs: the longest baseline
+    odometry: str = "increment"  # how the odometry's error behaves: per increment, or per pose (keyframes)
+    interpolation: str = "cubic"
+    bandwidth_s: float | None = None  # kernel smoothing; default two joint periods
+    clock_offset_s: float = 0.0  # the camera clock's lag behind the joint clock
+    contacts: tuple[str, str] | None = None  # joint-log columns of the left/right contact signals
+    contact_threshold: float = 0.5
+    min_phase_s: float = 0.0
+    margin_s: float = 0.0
+
+    def __post_init__(self):
+        _finite("epsilon_m", self.epsilon_m, positive=True)
+        _finite("max_span_s", self.max_span_s, positive=True)
+        _finite("clock_offset_s", self.clock_offset_s)
+        _finite("contact_threshold", self.contact_threshold)
+        _finite("min_phase_s", self.min_phase_s, nonnegative=True)
+        _finite("margin_s", self.margin_s, nonnegative=True)
+        if self.bandwidth_s is not None:
+            _finite("bandwidth_s", self.bandwidth_s, positive=True)
+        for name, value, choices in (("strategy", self.strategy, STRATEGIES), ("odometry", self.odometry, ODOMETRY),
+                                     ("interpolation", self.interpolation, INTERPOLATIONS)):
+            if value not in choices:
+                raise InputError(f"unknown {option(name)} {value!r}; use one of {', '.join(choices)}")
+        if self.strategy == "anchored" and self.odometry != "pose":
+            raise InputError(f"anchored pairs model per-pose odometry noise: set {option('odometry', 'pose')} "
+                             f"(for noise that accumulates per increment use {option('strategy', 'consecutive')})")
+        if self.contacts is not None:
+            object.__setattr__(self, "contacts", tuple(self.contacts))
+
+
+@dataclass(frozen=True)
+class Settings:
+    solver: str = "gn"
+    sigma_rot_rad: float = 1e-4  # measurement std per rotation component of a residual
+    sigma_trans_m: float = 2e-4  # per translation component
+    bounds: tuple[float, float] | None = None  # (trans_m, rot_rad): |p - nominal| box
+    prior: tuple[float, float] | None = None  # (trans_m, rot_rad): std of a Gaussian prior at nominal
+    loss: str = "l2"
+    max_std: float = DEFAULT_MAX_STD
+    damping_matrix: str = "identity"  # identity | link_length
+    max_iterations: int = 50
+    tolerance: float = 1e-12  # relative cost decrease and step size (metre-equivalent) to stop
+    irls_iterations: int = 10
+    compiled: bool = True  # use the compiled per-pair kernel (poecal.compiled) when a C compiler exists
+    adaptive_noise: bool = True  # re-estimate the noise scale from the residuals and re-choose the rank
+    noise_rounds: int = 16
+
+    def __post_init__(self):
+        for name, value, choices in (("solver", self.solver, SOLVERS), ("loss", self.loss, LOSSES),
+                                     ("damping_matrix", self.damping_matrix, DAMPING)):
+            if value not in choices:
+                raise InputError(f"unknown {option(name)} {value!r}; use one of {', '.join(choices)}")
+        for name in ("sigma_rot_rad", "sigma_trans_m", "max_std", "tolerance"):
+            if not _is_positive(getattr(self, name)):
+                raise InputError(f"{option(name)} is {getattr(self, name)!r}; give a positive finite number")
+        for name in ("max_iterations", "irls_iterations", "noise_rounds"):
+            v = getattr(self, name)
+            if not (isinstance(v, int) and v >= 1):
+                raise InputError(f"{option(name)} is {v!r}; give a positive whole number")
+        if self.bounds is not None and self.solver != "ipopt":
+            raise InputError(f"bounds need {option('solver', 'ipopt')} (Gauss-Newton and LM are unconstrained)")
+        for name, v in (("bounds", self.bounds), ("prior", self.prior)):
+            if v is not None and not (len(v) == 2 and all(_is_positive(x) for x in v)):
+                raise InputError(f"{option(name)} must be a positive length and angle, got {v}")

@@ -1,0 +1,1 @@
+"""Outputs: the result folder (``results``), the report (``report``), generated C (``codegen``)."""

@@ -1,0 +1,364 @@
+"""Reading and validating walking logs: joint encoders and camera (visual/lidar odometry) poses.
+
+Joint log: CSV or Parquet with a ``time`` column and one column per joint named as in the URDF (radians;
+prismatic joints in metres). Camera poses: the TUM trajectory format (``timestamp tx ty tz qx qy qz qw``,
+space separated, ``#`` comments; the pose of the camera link in the odometry's world frame), or CSV/Parquet
+with those column names. Times are seconds unless ``time_unit`` says otherwise (``ms``, ``us``, ``ns``: ROS
+stamps); a log whose sample spacing is implausible in seconds is refused with the unit it looks like.
+
+Every problem is one :class:`~poecal.errors.InputError` naming the file, the row or column, and the fix.
+Files are read with pyarrow (linear time, columns as numpy arrays, no copy through pandas).
+"""
+
+from __future__ import annotations
+
+import csv
+import difflib
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Iterable, Mapping, Sequence
+
+import numpy as np
+
+from .. import files
+from ..errors import InputError, option
+from ..geometry import lie
+from ..options import TIME_UNITS
+
+TUM_COLUMNS = ("timestamp", "tx", "ty", "tz", "qx", "qy", "qz", "qw")
+MIN_JOINT_SAMPLES = 4  # a cubic interpolation needs four
+MIN_CAMERA_FRAMES = 2
+QUAT_NORM_TOLERANCE = 1e-3
+#: A frozen joint whose logged value leaves its frozen value by more than this (rad or m) is moving.
+FROZEN_TOLERANCE = 5e-3
+#: Plausible median sample spacing in seconds: joint encoders 1 Hz .. 100 kHz, cameras 0.05 Hz .. 10 kHz.
+JOINT_SPACING_S = (1e-5, 1.0)
+CAMERA_SPACING_S = (1e-4, 20.0)
+
+
+@dataclass(frozen=True, eq=False)
+class JointLog:
+    """Encoder samples: ``time_s`` (N,) strictly increasing, ``q`` (N, n) in the order of ``joint_names``."""
+
+    path: Path
+    time_s: np.ndarray
+    joint_names: tuple[str, ...]
+    q: np.ndarray
+    ignored_columns: tuple[str, ...] = ()
+    signals: Mapping[str, np.ndarray] = field(default_factory=dict)  # extra columns kept on request (contacts)
+
+    def column(self, name: str) -> np.ndarray:
+        return self.q[:, self.joint_names.index(name)]
+
+
+@dataclass(frozen=True, eq=False)
+class PoseLog:
+    """Camera poses ``T_world_camera`` (N, 4, 4) at ``time_s`` (N,), strictly increasing."""
+
+    path: Path
+    time_s: np.ndarray
+    T_world_camera: np.ndarray
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# tables
+
+
+def _suffix(path: Path) -> str:
+    return path.suffix.lower()
+
+
+def _exists(path: Path, what: str) -> None:
+    if not path.exists():
+        raise InputError(f"{path}: {what} file not found; check the path")
+    if path.is_dir():
+        raise InputError(f"{path}: is a folder; give the {what} file")
+
+
+def _leading_comments(path: Path) -> int:
+    """Number of lines starting with ``#`` before a CSV's header."""
+    n = 0
+    with open(path, encoding="utf-8-sig", errors="replace") as f:
+        for line in f:
+            if not line.lstrip().startswith("#"):
+                break
+            n += 1
+    return n
+
+
+def _first_bad_row(path: Path, column: str, skip: int) -> tuple[int, str]:
+    """(file line, raw text) of the first value of ``column`` that is not a number (slow path, errors only)."""
+    with open(path, encoding="utf-8-sig", errors="replace", newline="") as f:
+        for _ in range(skip):
+            f.readline()
+        reader = csv.reader(f, skipinitialspace=True)
+        header = next(reader, [])
+        k = header.index(column)
+        for lineno, row in enumerate(reader, skip + 2):
+            raw = row[k] if k < len(row) else ""
+            try:
+                float(raw)
+            except ValueError:
+                return lineno, raw
+    return -1, ""
+
+
+def read_columns(path: Path, what: str, wanted: Sequence[str], required: Sequence[str] = ()
+                 ) -> tuple[dict[str, np.ndarray], list[str], int]:
+    """The numeric columns ``wanted`` of a CSV or Parquet table that has them (float64 numpy arrays), all
+    the table's column names, and the file line of the first data row (for messages).
+
+    ``required`` columns must be present; the others of ``wanted`` are read when present.
+    """
+    _exists(path, what)
+    suffix = _suffix(path)
+    try:
+        if suffix in (".parquet", ".pq"):
+            import pyarrow.parquet as pq
+
+            names = list(pq.read_schema(path).names)
+            take = [c for c in wanted if c in names]
+            table, first_row = pq.read_table(path, columns=take), 1
+            skip = 0
+        elif suffix in (".csv", ".txt", ""):
+            import pyarrow as pa
+            import pyarrow.csv as pcsv
+
+            skip = _leading_comments(path)
+            with open(path, encoding="utf-8-sig", errors="replace") as f:
+                for _ in range(skip):
+                    f.readline()
+                header = f.readline()
+            names = [c.strip() for c in next(csv.reader([header]), [])]
+            take = [c for c in wanted if c in names]
+            missing = [c for c in required if c not in names]
+            if missing:
+                return {}, names, skip + 2
+            if len(set(names)) != len(names):
+                dup = sorted({c for c in names if names.count(c) > 1})
+                raise InputError(f"{path}: duplicate column names {dup[:5]}; make the header unique")
+            table = pcsv.read_csv(
+                path, read_options=pcsv.ReadOptions(skip_rows=skip + 1, column_names=names, encoding="utf8"),
+                parse_options=pcsv.ParseOptions(newlines_in_values=False),
+                convert_options=pcsv.ConvertOptions(include_columns=take, strings_can_be_null=True,
+                                                    column_types={c: pa.float64() for c in take}))
+            first_row = skip + 2
+        else:
+            raise InputError(f"{path}: unknown {what} format {suffix!r}; use .csv or .parquet")
+    except InputError:
+        raise
+    except Exception as e:  # pyarrow's own errors: conversion, ragged rows, bad files
+        msg = str(e).splitlines()[0] if str(e) else type(e).__name__
+        if suffix not in (".parquet", ".pq") and "conversion error" in msg:
+            col_no = msg.split("#", 1)[1].split(":", 1)[0] if "#" in msg else ""
+            col = take[int(col_no)] if col_no.isdigit() and int(col_no) < len(take) else None
+            if col is not None:
+                line, raw = _first_bad_row(path, col, skip)
+                raise InputError(f"{path}: column {col!r} line {line} is {raw!r}, not a number; repair or drop that "
+                                 "row") from None
+        raise InputError(f"{path}: cannot parse the {what} ({msg[:160]}); check the file format") from None
+    out = {}
+    for c in take:
+        col = table.column(c)
+        try:
+            out[c] = np.asarray(col.to_numpy(zero_copy_only=False), dtype=float)
+        except (TypeError, ValueError):
+            raise InputError(f"{path}: column {c!r} is not numeric; it must hold numbers") from None
+    return out, names, first_row
+
+
+def _check_times(path: Path, t: np.ndarray, column: str, first_row: int = 2) -> None:
+    rows = np.arange(t.size) + first_row
+    bad = np.flatnonzero(~np.isfinite(t))
+    if bad.size:
+        raise InputError(f"{path}: column {column!r} row {rows[bad[0]]} is {t[bad[0]]}; "
+                         "remove or repair that sample")
+    d = np.diff(t)
+    bad = np.flatnonzero(d <= 0)
+    if bad.size:
+        i = bad[0] + 1
+        kind = "duplicate" if d[bad[0]] == 0 else "goes backwards"
+        raise InputError(f"{path}: {column!r} is not strictly increasing: row {rows[i]} ({t[i]:.9g}) {kind} "
+                         f"after row {rows[i - 1]} ({t[i - 1]:.9g}); sort the log and drop duplicate samples")
+
+
+def to_seconds(path: Path, t: np.ndarray, column: str, unit: str, spacing: tuple[float, float],
+               what: str) -> np.ndarray:
+    """Stamps in ``unit`` as seconds, refused when their spacing is implausible in seconds (another unit)."""
+    if unit not in TIME_UNITS:
+        raise InputError(f"unknown time unit {unit!r}; use one of {', '.join(TIME_UNITS)}")
+    t_s = t * TIME_UNITS[unit]
+    if t_s.size >= 2:
+        dt = float(np.median(np.diff(t_s)))
+        lo, hi = spacing
+        if dt > 0 and not lo <= dt <= hi:
+            fits = [u for u, k in TIME_UNITS.items() if lo <= dt / TIME_UNITS[unit] * k <= hi]
+            guess = f"; it looks like {fits[-1] if dt > hi else fits[0]}: set {option('time_unit', fits[-1] if dt > hi else fits[0])}" \
+                if fits else ""
+            raise InputError(f"{path}: {what} column {column!r} advances {dt:.4g} s per sample read as {unit}, "
+                             f"not plausible for a {what} ({lo:g} to {hi:g} s){guess}")
+    return t_s
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# joint logs
+
+
+def read_joints(
+    path: str | os.PathLike,
+    joint_names: Sequence[str],
+    frozen: Mapping[str, float] | None = None,
+    angular: Iterable[str] | None = None,
+    keep: Iterable[str] = (),
+    time_unit: str = "s",
+) -> JointLog:
+    """Read a joint log with the columns ``time`` and ``joint_names``.
+
+    ``frozen`` joints may be missing (their value is used; a logged column that moves is an error);
+    ``angular`` (default: all) are checked for values that look like degrees; ``keep`` names extra columns to
+    keep as signals (e.g. contact flags).
+    """
+    path = Path(path)
+    frozen = dict(frozen or {})
+    keep = list(keep)
+    wanted = ["time"] + list(dict.fromkeys(list(joint_names) + list(frozen) + keep))
+    cols, names, first_row = read_columns(path, "joint log", wanted, required=["time"])
+    return joints_from_columns(path, cols, names, joint_names, frozen, angular, keep, time_unit, first_row)
+
+
+def joints_from_columns(path: Path, cols: Mapping[str, np.ndarray], all_names: Sequence[str],
+                        joint_names: Sequence[str], frozen: Mapping[str, float] | None = None,
+                        angular: Iterable[str] | None = None, keep: Iterable[str] = (), time_unit: str = "s",
+                        first_row: int = 2) -> JointLog:
+    """Validate joint columns read from ``path`` (``all_names``: every column the source has)."""
+    frozen = dict(frozen or {})
+    if "time" not in cols:
+        raise InputError(f"{path}: no 'time' column; columns are {list(all_names)[:8]}; "
+                         "rename the time column to 'time'")
+    missing = [j for j in joint_names if j not in cols and j not in frozen]
+    if missing:
+        hints = []
+        for m in missing[:3]:
+            close = difflib.get_close_matches(m, [str(c) for c in all_names], n=2, cutoff=0.6)
+            if close:
+                hints.append(f"{m!r} ~ {close}")
+        hint = f" (close: {'; '.join(hints)})" if hints else ""
+        raise InputError(f"{path}: missing joint column(s) {missing[:8]}{hint}; add them or freeze each with "
+                         f"{option('freeze', 'JOINT=VALUE')}")
+    keep = list(keep)
+    for k in keep:
+        if k not in cols:
+            raise InputError(f"{path}: signal column {k!r} not found; columns are {list(all_names)[:8]}")
+    t = to_seconds(path, cols["time"], "time", time_unit, JOINT_SPACING_S, "joint log")
+    _check_times(path, t, "time", first_row)
+    if t.size < MIN_JOINT_SAMPLES:
+        raise InputError(f"{path}: only {t.size} joint samples; need at least {MIN_JOINT_SAMPLES} to interpolate")
+    present = [j for j in joint_names if j in cols]
+    for c in present:
+        bad = np.flatnonzero(~np.isfinite(cols[c]))
+        if bad.size:
+            raise InputError(f"{path}: column {c!r} row {bad[0] + first_row} is {cols[c][bad[0]]} (not a finite "
+                             f"number); {bad.size} such row(s): repair them or cut the log")
+    for j, value in frozen.items():
+        if j in cols:
+            dev = np.abs(cols[j] - value)
+            dev = dev[np.isfinite(dev)]
+            if dev.size and dev.max() > FROZEN_TOLERANCE:
+                lo, hi = np.nanmin(cols[j]), np.nanmax(cols[j])
+                raise InputError(f"{path}: joint {j!r} is frozen at {value:g} but the log has it at {lo:.4g} .. "
+                                 f"{hi:.4g}; freeze it at its logged value, or do not freeze a joint that moves")
+    q = np.column_stack([cols[j] if j in cols and j not in frozen else np.full(t.size, frozen[j])
+                         for j in joint_names]) if joint_names else np.zeros((t.size, 0))
+    for j in set(angular if angular is not None else joint_names) & set(present):
+        peak = np.abs(q[:, list(joint_names).index(j)]).max()
+        if peak > 2 * np.pi:
+            raise InputError(f"{path}: column {j!r} reaches {peak:.4g}, more than 2 pi: it looks like degrees; "
+                             "joint angles must be radians")
+    ignored = tuple(str(c) for c in all_names if c not in set(joint_names) | {"time"} | set(keep) | set(frozen))
+    signals = {k: cols[k] for k in keep}
+    return JointLog(path, t, tuple(joint_names), q, ignored, signals)
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# camera poses
+
+
+def _read_tum_text(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    """(N, 8) values and the file line of each row; a fast vectorised read, a line-by-line one for errors."""
+    try:
+        with open(path, encoding="utf-8-sig") as f:
+            text = f.read()
+    except UnicodeDecodeError as e:
+        raise InputError(f"{path}: not UTF-8 text at byte {e.start}; save the poses as UTF-8") from None
+    lines = text.splitlines()
+    body = [(k, ln.split("#", 1)[0].replace(",", " ").split()) for k, ln in enumerate(lines, 1)]
+    body = [(k, parts) for k, parts in body if parts]
+    for lineno, parts in body:
+        if len(parts) != 8:
+            raise InputError(f"{path}: line {lineno} has {len(parts)} fields, TUM format needs 8 "
+                             "(timestamp tx ty tz qx qy qz qw)")
+    try:
+        vals = np.array([parts for _, parts in body], dtype=float).reshape(-1, 8)
+    except ValueError:
+        for lineno, parts in body:
+            try:
+                [float(x) for x in parts]
+            except ValueError:
+                raise InputError(f"{path}: line {lineno} has a non-numeric field: "
+                                 f"{' '.join(parts)[:60]!r}") from None
+        raise
+    return vals, np.array([k for k, _ in body], dtype=np.int64)
+
+
+def read_poses(path: str | os.PathLike, time_unit: str = "s") -> PoseLog:
+    """Read camera poses: TUM text (``.tum``, ``.txt``), or CSV/Parquet with the TUM column names."""
+    path = Path(path)
+    _exists(path, "camera pose")
+    if _suffix(path) in (".parquet", ".pq", ".csv"):
+        cols, names, first_row = read_columns(path, "camera pose", TUM_COLUMNS, required=TUM_COLUMNS)
+        missing = [c for c in TUM_COLUMNS if c not in cols]
+        if missing:
+            raise InputError(f"{path}: missing column(s) {missing}; camera poses need {' '.join(TUM_COLUMNS)}")
+        vals = np.column_stack([cols[c] for c in TUM_COLUMNS])
+        row_of = np.arange(len(vals)) + first_row
+    else:
+        vals, row_of = _read_tum_text(path)
+    return poses_from_array(path, vals, row_of, time_unit)
+
+
+def poses_from_array(path: Path, vals: np.ndarray, row_of: np.ndarray | None = None,
+                     time_unit: str = "s") -> PoseLog:
+    """Validate (N, 8) rows ``timestamp tx ty tz qx qy qz qw`` read from ``path``; see :func:`read_poses`."""
+    vals = np.asarray(vals, float).reshape(-1, 8)
+    row_of = np.arange(len(vals)) + 1 if row_of is None else np.asarray(row_of)
+    if len(vals) < MIN_CAMERA_FRAMES:
+        raise InputError(f"{path}: only {len(vals)} camera frame(s); need at least {MIN_CAMERA_FRAMES}")
+    bad = np.argwhere(~np.isfinite(vals))
+    if bad.size:
+        r, c = bad[0]
+        raise InputError(f"{path}: row {row_of[r]} field {TUM_COLUMNS[c]!r} is not a finite number; "
+                         "repair or drop that frame")
+    t = to_seconds(path, vals[:, 0], "timestamp", time_unit, CAMERA_SPACING_S, "camera pose log")
+    _check_times(path, t, "timestamp", int(row_of[0]) if row_of.size else 1)
+    quat = vals[:, 4:8]
+    norms = np.linalg.norm(quat, axis=1)
+    bad_q = np.flatnonzero(np.abs(norms - 1) > QUAT_NORM_TOLERANCE)
+    if bad_q.size:
+        i = bad_q[0]
+        raise InputError(f"{path}: row {row_of[i]} quaternion norm is {norms[i]:.6g}, not 1; the file must hold "
+                         "unit quaternions qx qy qz qw (in that order)")
+    T = np.tile(np.eye(4), (len(t), 1, 1))
+    T[:, :3, :3] = lie.matrix_from_quat(quat[:, [3, 0, 1, 2]])  # file order x y z w; lie's w x y z
+    T[:, :3, 3] = vals[:, 1:4]
+    return PoseLog(path, t, T)
+
+
+def write_tum(path: str | os.PathLike, time_s: np.ndarray, T_world_camera: np.ndarray, header: str = "") -> None:
+    """Write poses in the TUM format (atomically), at full double precision."""
+    T = np.asarray(T_world_camera, float).reshape(-1, 4, 4)
+    q = np.asarray(lie.quat_from_matrix(T[:, :3, :3])).reshape(-1, 4)[:, [1, 2, 3, 0]]  # w x y z -> x y z w
+    lines = [f"# {line}" for line in header.splitlines()] + ["# timestamp tx ty tz qx qy qz qw"]
+    rows = np.column_stack([np.asarray(time_s, float), T[:, :3, 3], q])
+    lines += [" ".join(repr(float(v)) for v in row) for row in rows]
+    files.write_text(path, "\n".join(lines) + "\n")

@@ -1,0 +1,60 @@
+"""The camera clock's lag, estimated from the walk (``--clock-offset auto``)."""
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+from helpers import PAPER_SIGMA
+
+from poecal import calibrate, clock, solve
+from poecal import simulate as S
+from poecal.errors import InputError
+from poecal.options import PairOptions
+from poecal.robot import RobotSpec
+
+
+def inputs_of(folder, **options):
+    spec = RobotSpec(folder / "nominal.urdf", "L_Sole", "R_Sole", "Camera")
+    return calibrate.Inputs(robot=spec, joints=folder / "joints.csv", poses=folder / "camera.tum",
+                            pairs=PairOptions(**options))
+
+
+def test_clock_offset_is_estimated_from_the_walk(dyros, tmp_path):
+    """A camera lagging 23 ms behind the encoders: the profile of the calibrated cost over the offset has its
+    minimum there, and the reported std covers the error; outside the search range it says so."""
+    sim = S.simulate(dyros, S.Gait(), replace(S.Noise.preset("paper"), clock_offset_s=0.023), seed=1)
+    S.write(sim, tmp_path)
+    inputs = inputs_of(tmp_path)
+    prep = calibrate.prepare(inputs)
+    est = clock.estimate_clock_offset(prep, solve.Settings(**PAPER_SIGMA))
+    print(f"clock offset: {est.offset_s * 1e3:.2f} +- {est.std_s * 1e3:.2f} ms (true 23 ms)")
+    assert abs(est.offset_s - 0.023) < max(3 * est.std_s, 1e-4) and est.std_s < 3e-3
+    prof = est.profile
+    assert list(prof) == ["offset_s", "cost"] and (np.diff(prof["offset_s"]) > 0).all()
+    assert abs(prof["offset_s"][np.argmin(prof["cost"])] - est.offset_s) < 2e-3
+    assert prof["cost"][0] > 3 * prof["cost"].min() and prof["cost"][-1] > 3 * prof["cost"].min()
+    with pytest.raises(InputError, match="edge of the search"):
+        clock.estimate_clock_offset(calibrate.prepare(replace(inputs, pairs=PairOptions(clock_offset_s=-0.05))),
+                                    solve.Settings(**PAPER_SIGMA), search_s=0.03)
+
+
+def test_clock_offset_that_the_walk_does_not_determine_is_an_error(walk_files, monkeypatch):
+    """A flat cost profile (joints that barely move at the camera times) gives an error, not a made-up lag."""
+    from types import SimpleNamespace
+
+    prep = calibrate.prepare(inputs_of(walk_files))
+    tried = {}
+    resync = clock.resynchronised
+
+    def remember(prep, offset_s, rows):
+        tried["offset_s"] = offset_s
+        return resync(prep, offset_s, rows)
+
+    def flat_near_zero(*args, **kwargs):  # the cost of a walk that cannot tell lags within 20 ms apart
+        cost = 100.0 + 1e3 * max(abs(tried["offset_s"]) - 0.02, 0.0)
+        return SimpleNamespace(cost_final=cost, identifiability=SimpleNamespace(rank=10))
+
+    monkeypatch.setattr(clock, "resynchronised", remember)
+    monkeypatch.setattr(clock.solve, "fit", flat_near_zero)
+    with pytest.raises(InputError, match="does not determine the camera's lag"):
+        clock.estimate_clock_offset(prep, solve.Settings(), search_s=0.05)
