@@ -152,10 +152,8 @@ def cmd_calibrate(args) -> int:
 
 def print_summary(summ: dict, out) -> None:
     print(f"pairs            left {summ['pairs']['left']}, right {summ['pairs']['right']}")
-    print(f"identified       {summ['rank']} of {summ['parameters']} parameter directions "
-          f"(structural rank {summ['structural_rank']}, condition {summ['condition_number']:.3g})")
-    print(f"unidentified     {summ['unidentifiable_structural']} structural, {summ['unidentifiable_weak']} "
-          f"weakly excited by this walk (kept at nominal; names in summary.json)")
+    for line in directions_lines(summ):
+        print(line)
     print(f"rms error        position {summ['rms_err_pos_mm_before']:.4g} -> {summ['rms_err_pos_mm_after']:.4g} mm, "
           f"orientation {summ['rms_err_rot_mrad_before']:.4g} -> {summ['rms_err_rot_mrad_after']:.4g} mrad")
     clock = summ.get("clock_offset") or {}
@@ -165,6 +163,31 @@ def print_summary(summ: dict, out) -> None:
     print(f"solver           {summ['solver']}: {summ['solver_status']} after {summ['iterations']} iterations, "
           f"{summ['solve_time_s']:.2f} s (the whole job {summ['wall_time_s']:.2f} s)")
     print(f"wrote            {out}/calibrated.urdf and the result tables")
+
+
+def directions_lines(summ: dict) -> list[str]:
+    """What the data decided and what the prior (or the truncation) decided, as the summary prints it."""
+    est = summ.get("estimator") or {"kind": "truncate"}
+    P, k, weak, invisible = summ["parameters"], summ["rank"], summ["unidentifiable_weak"], \
+        summ["unidentifiable_structural"]
+    if est["kind"] == "truncate":
+        return [f"identified       {k} of {P} parameter directions (std at most "
+                f"{est.get('max_std_m_equivalent', 0) * 1e3:g} mm; structural rank {summ['structural_rank']}, "
+                f"condition {summ['condition_number']:.3g})",
+                f"unidentified     {invisible} structural, {weak} weakly excited by this walk (kept at nominal; "
+                "names in summary.json)"]
+    std = est["prior_std"]
+    if "metre_equivalent" in std:
+        scale = f"{std['metre_equivalent'] * 1e3:.3g} mm (rotations {2 * std['metre_equivalent'] * 1e3:.3g} mrad)"
+    elif "translation" in std:
+        scale = f"{std['translation'] * 1e3:.3g} mm, {std['rotation'] * 1e3:.3g} mrad"
+    else:
+        scale = f"{len(std)} scales, per joint (summary.json)"
+    how = "chosen by the data (evidence)" if est["kind"] == "evidence" else "fixed"
+    return [f"determined       {k} of {P} directions by the data (posterior std below half the prior's); the "
+            f"prior holds {weak} the walk sees weakly; {invisible} are invisible to relative poses (names in "
+            "summary.json)",
+            f"prior            {how}: {scale}; noise {est['noise_scale']:.3g} x the stated"]
 
 
 def cmd_demo(args) -> int:

@@ -22,6 +22,8 @@ DAMPING = ("identity", "link_length")
 #: Truncation: a direction is identified when its predicted std is at most this (metre-equivalent). 3 mm
 #: balances bias against variance best in seeded studies of random +-5 mm / +-10 mrad deformations.
 DEFAULT_MAX_STD = 3e-3
+PRIOR_GROUPS = ("tied", "component", "joint")
+ESTIMATORS = ("evidence", "prior", "truncate")
 PATTERNS = ("circle", "straight", "turn")
 NOISE_PRESETS = ("none", "paper", "gaussian", "keyframe")
 
@@ -79,13 +81,19 @@ class PairOptions:
 
 @dataclass(frozen=True)
 class Settings:
+    """How a calibration is solved. The estimator follows from ``prior`` and ``max_std``: by default
+    (``evidence``) a Gaussian prior on the joint-origin deviations whose scale the data choose; a given
+    ``prior`` fixes its scale (``prior``); a given ``max_std`` truncates instead (``truncate``: directions
+    whose std exceeds it stay at nominal, the prior's rows, if any, counting as data)."""
+
     solver: str = "gn"
     sigma_rot_rad: float = 1e-4  # measurement std per rotation component of a residual
     sigma_trans_m: float = 2e-4  # per translation component
     bounds: tuple[float, float] | None = None  # (trans_m, rot_rad): |p - nominal| box
     prior: tuple[float, float] | None = None  # (trans_m, rot_rad): std of a Gaussian prior at nominal
     loss: str = "l2"
-    max_std: float = DEFAULT_MAX_STD
+    max_std: float | None = None  # truncation: identify a direction only if its std is at most this (m-eq)
+    prior_groups: str = "tied"  # the data-chosen prior's scales: tied (one, metre-equivalent), component, joint
     damping_matrix: str = "identity"  # identity | link_length
     max_iterations: int = 50
     tolerance: float = 1e-12  # relative cost decrease and step size (metre-equivalent) to stop
@@ -99,7 +107,11 @@ class Settings:
                                      ("damping_matrix", self.damping_matrix, DAMPING)):
             if value not in choices:
                 raise InputError(f"unknown {option(name)} {value!r}; use one of {', '.join(choices)}")
-        for name in ("sigma_rot_rad", "sigma_trans_m", "max_std", "tolerance"):
+        if self.prior_groups not in PRIOR_GROUPS:
+            raise InputError(f"unknown {option('prior_groups')} {self.prior_groups!r}; use one of "
+                             f"{', '.join(PRIOR_GROUPS)}")
+        for name in ("sigma_rot_rad", "sigma_trans_m", "tolerance") + (("max_std",) if self.max_std is not None
+                                                                        else ()):
             if not _is_positive(getattr(self, name)):
                 raise InputError(f"{option(name)} is {getattr(self, name)!r}; give a positive finite number")
         for name in ("max_iterations", "irls_iterations", "noise_rounds"):
@@ -111,3 +123,10 @@ class Settings:
         for name, v in (("bounds", self.bounds), ("prior", self.prior)):
             if v is not None and not (len(v) == 2 and all(_is_positive(x) for x in v)):
                 raise InputError(f"{option(name)} must be a positive length and angle, got {v}")
+
+    @property
+    def estimator(self) -> str:
+        """``evidence`` (the default), ``prior`` (a fixed prior scale) or ``truncate``."""
+        if self.max_std is not None:
+            return "truncate"
+        return "prior" if self.prior is not None else "evidence"

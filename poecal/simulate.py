@@ -20,7 +20,7 @@ import csv
 import io
 import json
 import os
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import casadi as cs
@@ -32,6 +32,9 @@ from .geometry import batch, lie, urdf
 from .geometry.chain import COMPONENT_UNITS, COMPONENTS, Chain, Model
 from .geometry.robot import Robot
 from .options import NOISE_PRESETS, PATTERNS
+
+#: DYROS-JET's pelvis height over its soles with straight legs [m]: the gait's default lengths are for it.
+REFERENCE_LEG_HEIGHT_M = 0.8939
 from .walking import data
 
 
@@ -71,6 +74,7 @@ class Gait:
     camera_rate_hz: float = 30.0
     jitter: float = 0.1  # per-step random variation of step length and lift (seeded)
     upper_body_rad: float = 0.0  # amplitude of a slow oscillation of the torso/neck joints on the camera path
+    scale_to_robot: bool = True  # step length, lift and sway in proportion to the robot's leg (DYROS-JET: 1)
 
     def __post_init__(self):
         if self.pattern not in PATTERNS:
@@ -82,6 +86,15 @@ class Gait:
     @property
     def cycle_s(self) -> float:
         return self.single_support_s + self.double_support_s
+
+    def for_leg(self, leg_height_m: float) -> "Gait":
+        """The gait for a robot whose pelvis stands ``leg_height_m`` above its soles with straight legs: the
+        lengths in proportion to DYROS-JET's (for which the defaults are set), to 1 %."""
+        if not self.scale_to_robot:
+            return self
+        k = round(leg_height_m / REFERENCE_LEG_HEIGHT_M, 2)
+        return replace(self, step_length_m=self.step_length_m * k, step_height_m=self.step_height_m * k,
+                       sway_m=self.sway_m * k, scale_to_robot=False)
 
 
 def _path(gait: Gait, s: np.ndarray):
@@ -330,18 +343,28 @@ def simulate(robot: Robot, gait: Gait = Gait(), noise: Noise = Noise(), seed: in
     left_leg, right_leg = legs.chains["left"], legs.chains["right"]
     # standing reference from the nominal zero pose: hip spacing and straight-leg height
     T0l, T0r = left_leg.fk(np.zeros(left_leg.n_joints)), right_leg.fk(np.zeros(right_leg.n_joints))
+    leg_height = float(-(T0l[2, 3] + T0r[2, 3]) / 2)
+    gait = gait.for_leg(leg_height)
     spacing = gait.foot_spacing_m if gait.foot_spacing_m is not None else float(T0l[1, 3] - T0r[1, 3])
-    height = gait.pelvis_height_m if gait.pelvis_height_m is not None else 0.9 * float(-(T0l[2, 3] + T0r[2, 3]) / 2)
 
     t_joint = np.arange(0.0, gait.duration_s + 1e-12, 1.0 / gait.joint_rate_hz)
     t_cam = np.arange(0.0, gait.duration_s + 1e-12, 1.0 / gait.camera_rate_hz)
     t_all = np.concatenate([t_joint, t_cam])
-    Tp, Tl, Tr, stance_all, step, within = gait_poses(gait, t_all, height, spacing, step_factors(gait, seed))
-    inv_p = np.linalg.inv(Tp)
-    goal_l, goal_r = inv_p @ Tl, inv_p @ Tr  # sole in pelvis frame
-    # initial guess: the standing pose solved once from a slightly bent knee, then all samples
-    q_l = _ik_all(left_leg, robot.description, goal_l)
-    q_r = _ik_all(right_leg, robot.description, goal_r)
+    # the pelvis 10 % below straight legs, or less deep where a robot's joint limits need it (G1's ankles)
+    crouches = [gait.pelvis_height_m] if gait.pelvis_height_m is not None else \
+        [c * leg_height for c in (0.90, 0.92, 0.94, 0.96)]
+    for k, height in enumerate(crouches):
+        Tp, Tl, Tr, stance_all, step, within = gait_poses(gait, t_all, height, spacing, step_factors(gait, seed))
+        inv_p = np.linalg.inv(Tp)
+        goal_l, goal_r = inv_p @ Tl, inv_p @ Tr  # sole in pelvis frame
+        try:  # initial guess: the standing pose solved once from a slightly bent knee, then all samples
+            q_l = _ik_all(left_leg, robot.description, goal_l)
+            q_r = _ik_all(right_leg, robot.description, goal_r)
+            break
+        except InputError:
+            if k == len(crouches) - 1:
+                raise
+    gait = replace(gait, pelvis_height_m=height)
     names = robot.joint_names
     q_all = np.zeros((t_all.size, len(names)))
     for chain, q in ((left_leg, q_l), (right_leg, q_r)):

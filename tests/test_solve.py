@@ -32,18 +32,22 @@ def paper_fit(robot):
 # ------------------------------------------------------------------------------------------------------------
 
 
-def test_noise_free_walk_is_recovered_exactly(robot):
+TRUNCATE = dict(max_std=3e-3)  # the former default: directions with std above 3 mm stay at nominal
+
+
+@pytest.mark.parametrize("estimator", [{}, TRUNCATE], ids=["evidence", "truncate"])
+def test_noise_free_walk_is_recovered_exactly(robot, estimator):
     """Camera frames on encoder samples (210 Hz = 7 x 30 Hz) make the logged data exact; the fit then
     reproduces every within-phase relative pose of an independent walk to 1e-6 mm."""
     sim = S.simulate(robot, S.Gait(joint_rate_hz=210.0), S.Noise(), seed=1)
-    res = solve.fit(robot.model, observations(sim), solve.Settings())
+    res = solve.fit(robot.model, observations(sim), solve.Settings(**estimator))
     err = held_out_errors(robot, res.params)
     nominal = held_out_errors(robot, robot.model.nominal)
-    print(f"noise-free: held-out max error {err.max():.3g} mm (nominal {nominal.max():.3g} mm)")
+    print(f"noise-free ({res.extra['estimator']}): held-out max error {err.max():.3g} mm (nominal {nominal.max():.3g} mm)")
     assert err.max() <= 1e-6
     ident = res.identifiability
     # structural analysis: 2 x 18 per leg plus 6 for the camera mount shared with both hips
-    assert ident.structural_rank == 48
+    assert ident.structural_rank == 48 and ident.rank == 48  # noise-free: the data determine every visible one
     structural = [d for d in ident.null_directions if d["kind"] == "structural"]
     assert len(structural) == 42
     pivots = {d["pivot"] for d in structural}
@@ -67,10 +71,15 @@ def test_paper_noise_beats_nominal_on_held_out_and_random_configurations(robot, 
     rnd_nom = random_config_errors(robot, robot.model.nominal, sim.actual)
     print(f"random configurations: mean {rnd.mean():.2f} mm vs nominal {rnd_nom.mean():.2f} mm")
     assert rnd.mean() <= rnd_nom.mean() and np.percentile(rnd, 90) <= np.percentile(rnd_nom, 90)
-    # uncertainty: finite std exactly for the identifiable parameters; the noise scale is about 1
-    assert np.isfinite(res.std[res.identifiability.identifiable]).all()
-    assert np.isnan(res.std[~res.identifiability.identifiable]).all()
-    assert 0.7 < res.sigma_scale < 1.5
+    # the posterior: a std for every parameter, the prior's own where the data see nothing (the soles), far
+    # below it where the data determine the parameter; the noise scale is about 1
+    tau = res.extra["prior_std"]["metre_equivalent"]
+    prior_std = np.where([n.rsplit(".", 1)[1][0] == "w" for n in robot.model.param_names], 2 * tau, tau)
+    assert np.isfinite(res.std).all() and np.all(res.std <= prior_std * (1 + 1e-9))
+    sole = [k for k, n in enumerate(robot.model.param_names) if n.startswith("L_Sole_joint.")]
+    np.testing.assert_allclose(res.std[sole], prior_std[sole], rtol=1e-12)
+    assert np.all(res.std[res.identifiability.identifiable] < 0.5 * prior_std[res.identifiability.identifiable])
+    assert 0.8 < res.sigma_scale < 1.25 and 1e-3 < tau < 1e-2 and res.status == "converged"
     # the history decreases
     assert res.history["cost"][-1] < res.history["cost"][0]
 
@@ -81,20 +90,28 @@ def test_robust_losses_resist_outliers(robot, paper_fit):
     sim = S.simulate(robot, S.Gait(), replace(S.Noise.preset("paper"), outlier_fraction=0.02), seed=1)
     obs = observations(sim)
     errs = {loss: held_out_errors(robot, solve.fit(robot.model, obs, solve.Settings(loss=loss, **PAPER_SIGMA))
-                                  .params).mean() for loss in ("l2", "huber", "cauchy")}
+                                  .params).mean() for loss in ("huber", "cauchy")}
     print(f"2 % outliers: held-out mean error {errs} (clean {clean_err:.3f} mm)")
     assert errs["huber"] <= 1.5 * clean_err and errs["cauchy"] <= 1.5 * clean_err
-    assert errs["l2"] > 1.5 * clean_err
+    # least squares: the outliers inflate the noise until the data determine nothing, and it says why
+    with pytest.raises(SolveError, match=r"heavy-tailed .* outliers\? use loss='huber'"):
+        solve.fit(robot.model, obs, solve.Settings(**PAPER_SIGMA))
+    truncated = solve.fit(robot.model, obs, solve.Settings(**TRUNCATE, **PAPER_SIGMA))  # truncation fits them
+    assert held_out_errors(robot, truncated.params).mean() > 1.5 * clean_err
+
+
+def mahalanobis(res, other_params):
+    """The distance of ``other_params`` from a fit's estimate in its posterior covariance."""
+    d = other_params - res.params
+    return float(np.sqrt(d @ np.linalg.pinv(res.covariance, rcond=1e-10, hermitian=True) @ d))
 
 
 def test_solvers_agree_and_ipopt_respects_bounds(robot, paper_fit):
     _, obs, gn = paper_fit
-    info = np.linalg.pinv(gn.covariance, rcond=1e-10, hermitian=True)
     for solver in ("lm", "ipopt"):
         other = solve.fit(robot.model, obs, solve.Settings(solver=solver, **PAPER_SIGMA))
         assert other.status == "converged"
-        d = other.params - gn.params
-        assert np.sqrt(d @ info @ d) < 0.05  # within 5 % of one standard deviation of the identified combinations
+        assert mahalanobis(gn, other.params) < 0.05  # within 5 % of one posterior standard deviation
         np.testing.assert_allclose(other.cost_final, gn.cost_final, rtol=1e-4)
         np.testing.assert_allclose(held_out_errors(robot, other.params), held_out_errors(robot, gn.params), atol=1e-3)
     bounds = (1e-3, 2e-3)  # 1 mm, 2 mrad
@@ -105,16 +122,21 @@ def test_solvers_agree_and_ipopt_respects_bounds(robot, paper_fit):
     half = np.where([n.rsplit(".", 1)[1][0] == "w" for n in robot.model.param_names], bounds[1], bounds[0])
     assert np.any(dev > half)  # the unbounded fit would leave the box: the bounds are active
     assert np.any(np.isclose(np.abs(bounded.params - robot.model.nominal), half, atol=1e-7))
+    # truncation keeps working with every solver too
+    t_gn = solve.fit(robot.model, obs, solve.Settings(**TRUNCATE, **PAPER_SIGMA))
+    t_ip = solve.fit(robot.model, obs, solve.Settings(solver="ipopt", **TRUNCATE, **PAPER_SIGMA))
+    assert t_gn.extra["estimator"] == "truncate" and mahalanobis(t_gn, t_ip.params) < 0.05
 
 
-def test_prior_pulls_toward_nominal_and_gn_matches_ipopt(robot, paper_fit):
-    _, obs, gn = paper_fit
-    prior = (2e-3, 5e-3)
+def test_a_fixed_prior_and_gn_matches_ipopt(robot, paper_fit):
+    """A prior tighter than the data-chosen one keeps the fit nearer nominal; GN and IPOPT reach one MAP."""
+    _, obs, chosen = paper_fit
+    prior = (1e-3, 2e-3)
     a = solve.fit(robot.model, obs, solve.Settings(prior=prior, **PAPER_SIGMA))
     b = solve.fit(robot.model, obs, solve.Settings(solver="ipopt", prior=prior, **PAPER_SIGMA))
-    assert np.linalg.norm(a.params - robot.model.nominal) < np.linalg.norm(gn.params - robot.model.nominal)
-    d = a.params - b.params
-    assert np.sqrt(d @ np.linalg.pinv(a.covariance, rcond=1e-10, hermitian=True) @ d) < 0.05
+    assert a.extra["estimator"] == "prior" and a.extra["prior_std"] == {"translation": 1e-3, "rotation": 2e-3}
+    assert np.linalg.norm(a.params - robot.model.nominal) < np.linalg.norm(chosen.params - robot.model.nominal)
+    assert mahalanobis(a, b.params) < 0.05
     np.testing.assert_allclose(a.cost_final, b.cost_final, rtol=1e-4)
 
 
@@ -126,17 +148,19 @@ def test_span_pairs_identify_more_under_pose_noise(robot):
     span = solve.fit(robot.model, observations(sim, "span", "pose"), solve.Settings(**sig))
     e_c, e_s = held_out_errors(robot, cons.params).mean(), held_out_errors(robot, span.params).mean()
     e_n = held_out_errors(robot, robot.model.nominal).mean()
-    print(f"keyframe noise: rank {cons.identifiability.rank} consecutive vs {span.identifiability.rank} span; "
+    print(f"keyframe noise: determined {cons.identifiability.rank} consecutive vs {span.identifiability.rank} span; "
           f"held-out {e_c:.3f} vs {e_s:.3f} mm (nominal {e_n:.3f} mm)")
     assert span.identifiability.rank > 2 * cons.identifiability.rank and e_s < 0.5 * e_c
 
 
-def chi2_per_rank(res, actual):
-    """The calibrated parameters' error in the identified directions, in units of the reported covariance:
-    about 1 when the reported std is right, larger when it is optimistic."""
+def chi2_per_direction(res, actual):
+    """The error of the calibrated parameters in the directions the data determine, in units of the reported
+    covariance: about 1 when the reported std is right, larger when it is optimistic."""
+    B = res.identifiability.basis * res.identifiability.scale[:, None]  # orthonormal in scaled units
     sc = res.identifiability.scale
-    d, C = (res.params - actual) * sc, res.covariance * sc[:, None] * sc[None, :]
-    return float(d @ np.linalg.pinv(C, rcond=1e-10, hermitian=True) @ d) / res.identifiability.rank
+    e = B.T @ ((res.params - actual) * sc)
+    C = B.T @ (res.covariance * sc[:, None] * sc[None, :]) @ B
+    return float(e @ np.linalg.solve(C, e)) / B.shape[1]
 
 
 def test_anchored_pairs_are_the_exact_model_of_pose_noise(robot):
@@ -149,9 +173,9 @@ def test_anchored_pairs_are_the_exact_model_of_pose_noise(robot):
     anch = solve.fit(robot.model, observations(sim, "anchored", "pose"), solve.Settings(**pose_sig))
     e_s, e_a = held_out_errors(robot, span.params).mean(), held_out_errors(robot, anch.params).mean()
     e_n = held_out_errors(robot, robot.model.nominal).mean()
-    c_s, c_a = chi2_per_rank(span, sim.actual), chi2_per_rank(anch, sim.actual)
+    c_s, c_a = chi2_per_direction(span, sim.actual), chi2_per_direction(anch, sim.actual)
     print(f"keyframe noise: held-out span {e_s:.3f} / anchored {e_a:.3f} mm (nominal {e_n:.3f}); "
-          f"chi2 per identified direction {c_s:.2f} / {c_a:.2f}; ranks {span.identifiability.rank} / "
+          f"chi2 per determined direction {c_s:.2f} / {c_a:.2f}; determined {span.identifiability.rank} / "
           f"{anch.identifiability.rank}; noise scale {anch.sigma_scale:.3f}")
     assert e_a < 0.5 * e_n and e_a < 1.2 * e_s
     assert 0.25 < c_a < 2.0 < c_s
@@ -164,7 +188,7 @@ def test_anchored_noise_free_walk_is_recovered_exactly(robot):
     sim = S.simulate(robot, S.Gait(joint_rate_hz=210.0), S.Noise(), seed=1)
     res = solve.fit(robot.model, observations(sim, "anchored", "pose"), solve.Settings())
     err = held_out_errors(robot, res.params)
-    assert err.max() <= 1e-6 and res.identifiability.rank == 48
+    assert err.max() <= 1e-6 and res.identifiability.rank == 48 and res.status == "converged"
 
 
 def test_variable_projection_is_the_schur_complement(robot):
@@ -251,7 +275,7 @@ def test_anchored_pairs_need_pose_noise_and_take_every_solver(robot):
     sig = dict(sigma_rot_rad=2e-4, sigma_trans_m=5e-4)
     fits = {s: solve.fit(robot.model, obs, solve.Settings(solver=s, **sig)) for s in ("gn", "lm", "ipopt")}
     for s in ("lm", "ipopt"):  # the same fit, well within its own uncertainty
-        assert np.sqrt(chi2_per_rank(fits["gn"], fits[s].params)) < 0.05, s
+        assert mahalanobis(fits["gn"], fits[s].params) < 0.05, s
     bounded = solve.fit(robot.model, obs, solve.Settings(solver="ipopt", bounds=(1e-3, 2e-3), **sig))
     lb, ub = bounded.bounds
     assert np.all(bounded.params >= lb - 1e-12) and np.all(bounded.params <= ub + 1e-12)
@@ -290,8 +314,9 @@ def test_too_few_pairs_and_unidentifiable_data(robot):
         solve.fit(robot.model, solve.Observations({"left": (q, q, np.eye(4)[None])}))
     q = np.tile(np.linspace(-0.1, 0.1, 6), (20, 1))
     dg = np.tile(np.eye(4), (20, 1, 1))
-    with pytest.raises(SolveError, match="rank 0.*try strategy='span'"):  # joints never move: nothing to identify
-        solve.fit(robot.model, solve.Observations({"left": (q, q, dg)}))
+    for estimator in ({}, TRUNCATE):  # joints never move: nothing to identify
+        with pytest.raises(SolveError, match="rank 0.*try strategy='span'"):
+            solve.fit(robot.model, solve.Observations({"left": (q, q, dg)}), solve.Settings(**estimator))
     with pytest.raises(InputError, match="bounds need solver='ipopt'"):
         solve.Settings(bounds=(1e-3, 1e-3))
     with pytest.raises(InputError, match="unknown solver 'newton'"):

@@ -79,3 +79,32 @@ def random_configuration_errors(robot, params, actual, n: int = 400, seed: int =
         qb = random_configurations(lim, n, seed + 2 * k + 1)
         out.append(model_errors(chain, qa, qb, params, actual)[0])
     return np.concatenate(out)
+
+
+def position_covariance(chain: Chain, q_a, q_b, params, covariance: np.ndarray) -> np.ndarray:
+    """(N, 3, 3) covariance of the predicted relative position ``p(dg_n)`` (in frame a) given the parameters'
+    covariance: with the residual ``r = log(dg dg_n^-1) = J dp`` to first order, the position error of
+    ``dg = e^[r] dg_n`` is ``v + w x p_n = [-[p_n], I] r``."""
+    from .residual import relative_residuals
+
+    q_a, q_b = np.atleast_2d(q_a), np.atleast_2d(q_b)
+    pred = chain.relative_pose(q_a, q_b, params).reshape(-1, 4, 4)
+    _, J = relative_residuals(chain, q_a, q_b, pred, params)
+    p = pred[:, :3, 3]
+    M = np.zeros((p.shape[0], 3, 6))
+    M[:, :, 3:] = np.eye(3)
+    M[:, 0, 1], M[:, 0, 2] = p[:, 2], -p[:, 1]  # -[p] (rows of -hat(p))
+    M[:, 1, 0], M[:, 1, 2] = -p[:, 2], p[:, 0]
+    M[:, 2, 0], M[:, 2, 1] = p[:, 1], -p[:, 0]
+    MJ = M @ J
+    return np.einsum("nip,pq,njq->nij", MJ, covariance, MJ)
+
+
+def coverage(chain: Chain, q_a, q_b, params, covariance: np.ndarray, true_params) -> tuple[float, np.ndarray]:
+    """Share of the position-error components of the predictions ``params`` (against ``true_params``) within
+    2 predicted std (about 95 % when the std is right), and the predicted std of each prediction's position
+    (the square root of the covariance's trace, mm)."""
+    C = position_covariance(chain, q_a, q_b, params, covariance)
+    e = chain.relative_pose(q_a, q_b, true_params)[..., :3, 3] - chain.relative_pose(q_a, q_b, params)[..., :3, 3]
+    sd = np.sqrt(np.clip(np.einsum("nii->ni", C), 1e-300, None))
+    return float(np.mean(np.abs(e.reshape(-1, 3)) <= 2 * sd)), np.sqrt(np.clip(np.einsum("nii->n", C), 0, None)) * 1e3

@@ -162,3 +162,52 @@ def covariance(J_whitened: np.ndarray, ident: Identifiability, sigma_scale: floa
     JB = J_whitened @ B
     info = JB.T @ JB
     return sigma_scale**2 * B @ np.linalg.solve(info, B.T) if ident.rank else np.zeros((len(ident.names),) * 2)
+
+
+def classify(A: np.ndarray, names: Sequence[str], prior_std: np.ndarray, noise_scale: float,
+             determined: float = 0.5, length_m: float = DEFAULT_LENGTH_M, details: bool = True) -> Identifiability:
+    """What the data decided and what the prior decided, from the square-root form ``A`` of the whitened
+    Jacobian and a Gaussian prior of std ``prior_std`` (per parameter) at noise scale ``noise_scale``.
+
+    In prior-scaled coordinates ``u = d / prior_std`` each right singular vector of ``A diag(prior_std)``
+    is a direction whose posterior std is ``s / sqrt(sigma^2 + s^2)`` of its prior std. A direction is
+    *determined* by the data when that ratio is at most ``determined`` (``rank`` counts them), *weak* (the
+    prior holds it) when it is larger but the direction is visible, *structural* when relative poses cannot
+    see it at all (``sigma`` below :data:`STRUCTURAL_RTOL` of the largest). ``singular_values`` are
+    ``sigma / s``: the data's information relative to the prior's, per direction.
+
+    >>> a = classify(np.array([[1e3, 0.0], [0.0, 1e-1]]), ["a.vx", "b.vx"], np.array([1e-2, 1e-2]), 1.0)
+    >>> a.rank, a.structural_rank, [d["kind"] for d in a.null_directions]
+    (1, 2, ['weak'])
+    """
+    names = tuple(names)
+    P = len(names)
+    scale = parameter_scale(names, length_m)
+    tau = np.asarray(prior_std, float)
+    Au = A * tau[None, :]
+    _, s, Vt = np.linalg.svd(Au, full_matrices=Au.shape[0] < P)
+    V = Vt.T
+    s_full = np.zeros(P)
+    s_full[: s.size] = s
+    structural = int((s_full > STRUCTURAL_RTOL * s_full[0]).sum()) if s_full[0] > 0 else 0
+    ratio = noise_scale / np.sqrt(s_full**2 + noise_scale**2)  # posterior std / prior std
+    rank = int(((ratio <= determined) & (np.arange(P) < structural)).sum())
+    W = scale[:, None] * (tau[:, None] * V)  # the directions in scaled (metre-equivalent) units
+
+    def orth(M):
+        return np.linalg.qr(M)[0] if M.shape[1] else M
+
+    col = np.linalg.norm(A / scale[None, :], axis=0)
+    invisible = col <= STRUCTURAL_RTOL * max(col.max(), 1e-300)
+    Q_det = orth(W[:, :rank])
+    Q_det[invisible] = 0.0
+    basis = Q_det / scale[:, None]
+    identifiable = (Q_det**2).sum(1) > 1 - 1e-6
+    null, base = [], ()
+    if details:
+        null = _named_directions(orth(W[:, rank:structural]), names, scale, "weak") + \
+            _named_directions(orth(W[:, structural:]), names, scale, "structural")
+        if rank:
+            base = tuple(names[i] for i in sorted(pivoted_columns(A / scale[None, :], rank)))
+    return Identifiability(names, s_full / max(noise_scale, 1e-300), structural, rank, float("nan"), basis, scale,
+                           null, identifiable, base)

@@ -30,6 +30,7 @@ from ..errors import InputError, SolveError, option
 from ..geometry.chain import Model, is_rotation
 from ..options import DAMPING, LOSSES, SOLVERS, Settings
 from . import identify
+from . import prior as prior_mod
 from .problem import Linearisation, Observations, Problem, Workspace
 
 __all__ = ["SOLVERS", "LOSSES", "Settings", "Observations", "Result", "fit"]
@@ -124,9 +125,11 @@ class _History:
                 "mean_err_rot_mrad": np.array(cols[3], float)}
 
 
-def _gauss_newton(prob: Problem, ws: Workspace, p0, scale, settings, history: _History, noise, lm=False):
+def _gauss_newton(prob: Problem, ws: Workspace, p0, scale, settings, history: _History, noise, lm=False,
+                  full_space: bool = False):
     """Truncated-SVD Gauss-Newton / LM: each step in the identified directions of the current Jacobian, so that
-    the iterates reach the exact fit of a curved problem while no unidentified direction receives a step."""
+    the iterates reach the exact fit of a curved problem while no unidentified direction receives a step
+    (``full_space``: every direction, for a problem whose prior rows make it well posed)."""
     D = _damping_matrix(prob.model, settings.damping_matrix, scale)
     names = prob.model.param_names
     p = p0.copy()
@@ -138,7 +141,7 @@ def _gauss_newton(prob: Problem, ws: Workspace, p0, scale, settings, history: _H
         As = lin.A / scale[None, :]
         lam = 1e-3 * float(np.max(np.sum(As * As, axis=0)))
     for it in range(1, settings.max_iterations + 1):
-        B_s = _row_space(lin, names, settings, noise)
+        B_s = np.eye(len(names)) if full_space else _row_space(lin, names, settings, noise)
         if B_s.shape[1] == 0:
             status = "converged"
             break
@@ -350,7 +353,8 @@ def _fit(prob: Problem, ws: Workspace, p, ident, settings: Settings, history: _H
                 break
             prob = prob.with_robust_weights(new_w)
         say(f"{settings.solver}: {'robust round ' + str(rnd + 1) + ', ' if rounds > 1 else ''}"
-            f"{prob.obs.total} pairs, {ident.rank} identified directions")
+            f"{prob.obs.total} pairs, {ident.rank} identified directions"
+            + (f" (again at the noise the residuals show, {noise:.3g}x the stated)" if noise != 1.0 else ""))
         if settings.solver in ("gn", "lm"):
             p, status, it = _gauss_newton(prob, ws, p, scale, settings, history, noise, lm=settings.solver == "lm")
             iterations += it
@@ -371,16 +375,27 @@ def fit(model: Model, obs: Observations, settings: Settings = Settings(),
         progress: Callable[[str], None] | None = None) -> Result:
     """Fit the model's parameters to the observations; returns the calibrated parameters and diagnostics.
 
+    The estimator follows from the settings (:attr:`poecal.options.Settings.estimator`): by default a
+    Gaussian prior whose scale the data choose (:func:`_fit_evidence`), a fixed prior, or truncation
+    (:func:`_fit_truncated`).
+    """
+    if obs.total < 2:
+        raise InputError(f"only {obs.total} measurement pair(s); a calibration needs many single-support pairs "
+                         f"(walk longer, check {option('epsilon_m')} and the support detection)")
+    if settings.estimator == "truncate":
+        return _fit_truncated(model, obs, settings, progress or (lambda _m: None))
+    return _fit_evidence(model, obs, settings, progress or (lambda _m: None))
+
+
+def _fit_truncated(model: Model, obs: Observations, settings: Settings, say) -> Result:
+    """Truncation: each fit in the directions whose std is at most ``max_std``, the others at nominal.
+
     The noise std of ``settings`` is a starting guess: after each fit the residuals give an a-posteriori
     scale (square root of the reduced chi-square), with which the identified directions are chosen again,
     until the rank and the scale settle. Cleaner data than assumed thus identifies more directions, noisier
     data fewer; the reported std uses the final scale.
     """
     t0 = time.perf_counter()
-    say = progress or (lambda _m: None)
-    if obs.total < 2:
-        raise InputError(f"only {obs.total} measurement pair(s); a calibration needs many single-support pairs "
-                         f"(walk longer, check {option('epsilon_m')} and the support detection)")
     prob = Problem.build(model, obs, settings.sigma_rot_rad, settings.sigma_trans_m, settings.prior,
                          settings.compiled)
     ws = prob.workspace()
@@ -419,4 +434,135 @@ def fit(model: Model, obs: Observations, settings: Settings = Settings(),
     return Result(p, status, iterations, history.table(), ident_final, cov, std, sigma_scale, weights,
                   time.perf_counter() - t0, settings.solver, cost0, lin.cost,
                   box(model, settings.bounds) if settings.bounds else None,
-                  {"ipopt_status": ipopt_status} if ipopt_status else {})
+                  {"estimator": "truncate", **({"ipopt_status": ipopt_status} if ipopt_status else {})})
+
+
+def _fit_evidence(model: Model, obs: Observations, settings: Settings, say) -> Result:
+    """The MAP estimate under a Gaussian prior on the deviations from nominal, its scale chosen by the data
+    (maximum evidence, :mod:`poecal.prior`) unless ``settings.prior`` fixes it, the noise scale estimated
+    along.
+
+    Each iteration linearises at the current estimate, maximises the evidence of that linear model over the
+    prior std and the noise scale, and steps to the posterior mean (a Gauss-Newton step on the MAP objective
+    ``0.5 (|r_w|^2 + s^2 |d / tau|^2)``, halved while it would raise it), until step and scales settle.
+    ``lm`` then polishes the MAP with Levenberg-Marquardt, ``ipopt`` solves it under the bounds; the scales
+    stay as chosen.
+    """
+    t0 = time.perf_counter()
+    names = model.param_names
+    groups = prior_mod.Groups.make(settings.prior_groups, names)
+    fit_std = settings.prior is None
+    if fit_std:
+        std = groups.start()
+    else:  # a fixed prior is exactly the std given, translations and rotations apart
+        groups = prior_mod.Groups.make("component", names)
+        std = groups.of(*settings.prior)
+    s = 1.0
+    prob = Problem.build(model, obs, settings.sigma_rot_rad, settings.sigma_trans_m, None, settings.compiled)
+    ws = prob.workspace()
+    nom = model.nominal
+    p = nom.copy()
+    history = _History()
+    lin = prob.linearise(p, ws)
+    cost0 = lin.cost
+    history.add(prob, ws, cost0, 0.0, p)
+    robust = settings.loss != "l2"
+    scale_m = identify.parameter_scale(names)
+    status, it = "max_iterations", 0
+    say(f"{settings.solver}: {obs.total} pairs, {model.n_params} parameters, "
+        f"{'the prior scale chosen by the data' if fit_std else 'a fixed prior'}")
+    post = None
+    for it in range(1, settings.max_iterations + 1):
+        if robust:  # reweight (IRLS) at the current fit and a robust noise scale (the median pair), which then
+            # stands for the noise: outliers would inflate a sum of squares, even down-weighted
+            norms = prob.pair_norms(p, ws)
+            s = float(np.clip(np.median(_pooled(norms)) / MEDIAN_CHI6, 1e-12, 1e12)) if settings.adaptive_noise else s
+            prob = prob.with_robust_weights({k: robust_weights(u / s, settings.loss) for k, u in norms.items()})
+            lin = prob.linearise(p, ws)
+        d = p - nom
+        post = prior_mod.posterior(lin.A, lin.A @ d - lin.z, lin.rho2, lin.rows - lin.anchors, groups, std, s,
+                                   fit_std=fit_std, fit_noise=settings.adaptive_noise and not robust)
+        moved = np.max(np.abs(np.log(post.std) - np.log(std))) if fit_std else 0.0
+        moved = max(moved, abs(np.log(post.noise_scale) - np.log(s)))
+        std, s = post.std, post.noise_scale
+        tau = groups.expand(std)
+
+        def map_cost(q, c=None):
+            return (prob.cost(q, ws) if c is None else c) + 0.5 * s * s * float(np.sum(((q - nom) / tau) ** 2))
+
+        c_now = map_cost(p, lin.cost)
+        step = post.mean - d
+        t = 1.0
+        for _ in range(30):
+            c_try = map_cost(p + t * step)
+            if np.isfinite(c_try) and c_try <= c_now * (1 + 1e-15):
+                break
+            t *= 0.5
+        else:
+            if not np.isfinite(c_try):
+                raise SolveError("the fit diverged: the residuals became non-finite")
+            # at the floor of rounding the quadratic model predicts no real decrease either: converged
+            q0 = float(np.sum((lin.A @ np.zeros_like(d) + lin.z) ** 2)) + s * s * float(np.sum((d / tau) ** 2))
+            q1 = float(np.sum((lin.A @ step + lin.z) ** 2)) + s * s * float(np.sum(((d + step) / tau) ** 2))
+            status = "converged" if 0.5 * (q0 - q1) <= 1e3 * np.finfo(float).eps * max(c_now, 1.0) else "stalled"
+            break
+        p = p + t * step
+        lin = prob.linearise(p, ws)
+        sd = np.sqrt(np.clip(np.diag(post.covariance), 1e-300, None))
+        size = float(np.max(np.abs(t * step) / sd))
+        step_m = float(np.linalg.norm(t * step * scale_m))
+        history.add(prob, ws, lin.cost, step_m, p)
+        # converged: the step is far below the posterior std and the scales have settled, or the step is at the
+        # rounding floor (a noise-free fit, whose noise scale then only wanders far below the stated noise)
+        if (size < 1e-6 and moved < 1e-6) or step_m < settings.tolerance * (1 + float(np.linalg.norm(p * scale_m))):
+            status = "converged"
+            break
+    # the posterior at the estimate, with the scales as chosen
+    post = prior_mod.posterior(lin.A, lin.A @ (p - nom) - lin.z, lin.rho2, lin.rows - lin.anchors, groups, std, s,
+                               fit_std=False, fit_noise=False)
+    tau = groups.expand(std)
+    ipopt_status = None
+    iterations = it
+    if settings.solver != "gn":  # polish the MAP with the chosen solver, the scales fixed
+        mapped = prob.with_prior(tau / s)
+        scale = identify.parameter_scale(names)
+        if settings.solver == "lm":
+            p, status, extra_it = _gauss_newton(mapped, ws, p, scale, settings, history, 1.0, lm=True, full_space=True)
+        else:
+            start = np.clip(p, *box(model, settings.bounds)) if settings.bounds else p
+            # IPOPT's tolerance against the gradient at nominal (at the MAP start it is ~0)
+            g_ref = float(np.abs(mapped.linearise(nom, mapped.workspace()).gradient).max()) / max(1, 6 * obs.total)
+            p, status, extra_it, ipopt_status, _ = _ipopt(mapped, ws, start, np.diag(scale), scale, settings, history,
+                                                          g_ref)
+            for _ in range(4):  # re-centre the constant Gauss-Newton Hessian at the solution
+                p_new, status, k, ipopt_status, _ = _ipopt(mapped, ws, p, np.diag(scale), scale, settings, history,
+                                                           g_ref)
+                extra_it += k
+                shift, p = float(np.linalg.norm((p_new - p) * scale)), p_new
+                if shift < 1e-10 or status != "converged":
+                    break
+        iterations += extra_it
+        lin = prob.linearise(p, ws)
+        post = prior_mod.posterior(lin.A, lin.A @ (p - nom) - lin.z, lin.rho2, lin.rows - lin.anchors, groups, std,
+                                   s, fit_std=False, fit_noise=False)
+    if not np.all(np.isfinite(p)):
+        raise SolveError("the fit produced non-finite parameters")
+    ident = identify.classify(lin.A, names, tau, s, prior_mod.DETERMINED)
+    if ident.rank == 0:
+        median = _noise_scale(prob, ws, p)
+        tails = (f"; the residuals are heavy-tailed (their RMS is {s:.3g}x the stated noise, their median "
+                 f"{median:.3g}x): outliers? use {option('loss', 'huber')}") if s > 2 * median else ""
+        raise SolveError(f"rank 0: the {obs.total} pairs determine no parameter direction better than the prior; "
+                         f"the motion does not excite the joints or the odometry is too noisy for these pairs "
+                         f"(try {option('strategy', 'span')}, a longer walk){tails}")
+    robust_w = prob.robust_w or {}
+    weights = {k: (robust_w[k].copy() if k in robust_w else np.ones(v[0].shape[0])) for k, v in obs.pairs.items()}
+    cov = post.covariance
+    extra = {"estimator": settings.estimator, "prior_std": dict(zip(groups.names, map(float, std))),
+             "prior_groups": settings.prior_groups, "log_evidence": post.log_evidence,
+             "effective_parameters": dict(zip(groups.names, map(float, post.effective)))}
+    if ipopt_status:
+        extra["ipopt_status"] = ipopt_status
+    return Result(p, status, iterations, history.table(), ident, cov, np.sqrt(np.clip(np.diag(cov), 0, None)), s,
+                  weights, time.perf_counter() - t0, settings.solver, cost0, lin.cost,
+                  box(model, settings.bounds) if settings.bounds else None, extra)

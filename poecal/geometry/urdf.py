@@ -188,6 +188,21 @@ def _screen(path: Path) -> tuple[str, object]:
     return text, root
 
 
+def with_links(robot: Description, xml: str) -> Description:
+    """The description with ``xml`` (links and joints) added at the end of its ``<robot>``, parsed again."""
+    import tempfile
+
+    end = robot.text.rfind("</robot>")
+    if end < 0:
+        raise InputError(f"{robot.path}: no </robot> to add links to")
+    text = robot.text[:end] + xml + robot.text[end:]
+    with tempfile.TemporaryDirectory() as d:
+        p = Path(d) / robot.path.name
+        p.write_text(text, encoding="utf-8")
+        new = load(p)
+    return Description(robot.path, new.name, text, new.joints, new.links, new.parent_joint, new.link_set)
+
+
 def load(path: str | os.PathLike) -> Description:
     """Parse a URDF file into a :class:`Description` (kinematics only; meshes are never loaded).
 

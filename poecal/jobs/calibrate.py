@@ -155,10 +155,21 @@ def _rms(x) -> float:
 
 
 def fit_summary(model: Model, result: solve.Result, settings: solve.Settings) -> dict:
-    """What the fit decided, in the names every output uses."""
+    """What the fit decided, in the names every output uses: ``rank`` directions the data determine (std at
+    most half the prior's, or within ``max_std`` when truncating), ``unidentifiable_weak`` the walk sees but
+    does not determine (the prior holds them, or truncation keeps them at nominal), ``unidentifiable_structural``
+    that relative poses cannot see."""
     ident = result.identifiability
+    x = result.extra
+    estimator = {"kind": x.get("estimator", settings.estimator), "noise_scale": result.sigma_scale}
+    if "prior_std" in x:
+        estimator.update(prior_std=x["prior_std"], prior_groups=x.get("prior_groups"),
+                         log_evidence=x.get("log_evidence"))
+    if estimator["kind"] == "truncate":
+        estimator["max_std_m_equivalent"] = settings.max_std
     return {
         "parameters": len(model.param_names),
+        "estimator": estimator,
         "rank": ident.rank,
         "structural_rank": ident.structural_rank,
         "condition_number": ident.condition_number,
