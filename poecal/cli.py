@@ -22,7 +22,7 @@ FLAGS = {
     "clock_offset_search_s": "--clock-offset-search", "contacts": "--contacts",
     "contact_threshold": "--contact-threshold", "min_phase_s": "--min-phase", "margin_s": "--margin",
     "freeze": "--freeze", "time_unit": "--time-unit", "solver": "--solver", "bounds": "--bounds",
-    "prior": "--prior", "loss": "--loss", "max_std": "--max-std", "sigma_rot_rad": "--noise-std",
+    "prior": "--prior", "prior_groups": "--prior-groups", "loss": "--loss", "max_std": "--max-std", "sigma_rot_rad": "--noise-std",
     "sigma_trans_m": "--noise-std", "damping_matrix": "--damping", "accept_misfit": "--accept-misfit",
     "prefix": "--prefix",
 }
@@ -125,11 +125,12 @@ def _settings(args):
     from .options import Settings
 
     noise = parse_tolerance(args.noise_std, "--noise-std")
+    prior = None if args.prior.strip().lower() == "auto" else parse_tolerance(args.prior, "--prior")
     return Settings(
         solver=args.solver, sigma_rot_rad=noise[1], sigma_trans_m=noise[0],
-        bounds=parse_tolerance(args.bounds, "--bounds") if args.bounds else None,
-        prior=parse_tolerance(args.prior, "--prior") if args.prior else None, loss=args.loss,
-        max_std=args.max_std * 1e-3, damping_matrix=args.damping)
+        bounds=parse_tolerance(args.bounds, "--bounds") if args.bounds else None, prior=prior, loss=args.loss,
+        max_std=args.max_std * 1e-3 if args.max_std is not None else None, prior_groups=args.prior_groups,
+        damping_matrix=args.damping)
 
 
 def cmd_calibrate(args) -> int:
@@ -353,7 +354,12 @@ def build_parser() -> argparse.ArgumentParser:
                    help="support threshold, paper eq. 1 [m]")
     k.add_argument("--solver", default="gn", choices=options.SOLVERS)
     k.add_argument("--bounds", default=None, help="box around nominal, e.g. 10mm,20mrad (ipopt)")
-    k.add_argument("--prior", default=None, help="Gaussian prior at nominal, e.g. 2mm,5mrad")
+    k.add_argument("--prior", default="auto",
+                   help="Gaussian prior on the deviations from nominal: auto (its scale chosen by the data) or a "
+                        "fixed std, e.g. 2mm,5mrad")
+    k.add_argument("--prior-groups", default=options.Settings().prior_groups, choices=options.PRIOR_GROUPS,
+                   help="auto prior: one scale (rotations at a 0.5 m lever), translations and rotations apart, or "
+                        "one per joint")
     k.add_argument("--loss", default="l2", choices=options.LOSSES)
     k.add_argument("--pairs", default=defaults.strategy, choices=options.STRATEGIES,
                    help="consecutive frames, every pair within --max-span, or every frame of a phase against an "
@@ -368,8 +374,9 @@ def build_parser() -> argparse.ArgumentParser:
     k.add_argument("--freeze", nargs="*", metavar="JOINT=VALUE", help="joints held at a value (torso, neck)")
     k.add_argument("--noise-std", default="0.2mm,0.1mrad",
                    help="odometry noise std per residual component, e.g. 0.2mm,0.1mrad")
-    k.add_argument("--max-std", type=positive, default=options.DEFAULT_MAX_STD * 1e3,
-                   help="identify a direction only if its std is at most this [mm-equivalent]")
+    k.add_argument("--max-std", type=positive, default=None,
+                   help="truncate instead of a prior: identify a direction only if its std is at most this "
+                        f"[mm-equivalent], e.g. {options.DEFAULT_MAX_STD * 1e3:g}; the others stay at nominal")
     k.add_argument("--damping", default="identity", choices=options.DAMPING, help="paper eq. 28 D")
     k.add_argument("--interpolation", default=defaults.interpolation, choices=options.INTERPOLATIONS)
     k.add_argument("--bandwidth", type=positive, default=None, help="kernel smoothing bandwidth [s]")

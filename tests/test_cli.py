@@ -22,7 +22,8 @@ def test_calibrate_command_writes_the_contracted_files(walk_files, tmp_path):
     out = tmp_path / "result"
     r = run_cli(*calibrate_args(walk_files, out, "--noise-std", "0.115mm,0.058mrad"))
     assert r.returncode == 0, r.stderr
-    assert "identified" in r.stdout and "rms error" in r.stdout
+    assert "determined " in r.stdout and "prior            chosen by the data" in r.stdout and "rms error" in r.stdout
+    assert r.stderr.count("  gn: ") == 1  # one solve, one line
     params = pd.read_parquet(out / "parameters.parquet")
     assert list(params.columns) == ["name", "joint", "component", "unit", "nominal", "calibrated", "std",
                                     "identifiable"]
@@ -34,9 +35,18 @@ def test_calibrate_command_writes_the_contracted_files(walk_files, tmp_path):
     assert {"iteration", "cost", "step_norm_m_equivalent", "mean_err_pos_mm", "mean_err_rot_mrad"} <= set(hist.columns)
     summary = json.loads((out / "summary.json").read_text())
     for key in ("pairs", "rank", "condition_number", "unidentifiable_directions", "rms_err_pos_mm_before",
-                "rms_err_pos_mm_after", "solver_status", "wall_time_s"):
+                "rms_err_pos_mm_after", "solver_status", "wall_time_s", "estimator"):
         assert key in summary
     assert summary["rms_err_pos_mm_after"] <= summary["rms_err_pos_mm_before"]
+    est = summary["estimator"]  # what the data decided (rank) and what the prior decided
+    assert est["kind"] == "evidence" and 1e-3 < est["prior_std"]["metre_equivalent"] < 2e-2
+    assert summary["rank"] + summary["unidentifiable_weak"] + summary["unidentifiable_structural"] == 90
+    assert summary["unidentifiable_structural"] == 42 and np.isfinite(params["std"]).all()
+    r = run_cli(*calibrate_args(walk_files, tmp_path / "t", "--max-std", "3"))  # truncation, as before
+    assert r.returncode == 0, r.stderr
+    assert "identified       " in r.stdout and "(std at most 3 mm" in r.stdout
+    t = json.loads((tmp_path / "t" / "summary.json").read_text())
+    assert t["estimator"]["kind"] == "truncate" and t["rank"] < summary["rank"] + summary["unidentifiable_weak"]
     # calibrated.urdf carries the calibrated parameters
     model = urdf.build_model(urdf.load(out / "calibrated.urdf"), {"left": ("L_Sole", "Camera"),
                                                                    "right": ("R_Sole", "Camera")})

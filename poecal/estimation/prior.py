@@ -40,6 +40,9 @@ LEVER_M = 0.5
 STD_RANGE = (1e-9, 1.0)
 #: A direction is determined by the data when its posterior std is at most this fraction of its prior std.
 DETERMINED = 0.5
+#: The noise is never taken below this fraction of the stated: residuals that vanish (a noise-free simulation,
+#: or data that cannot tell any model apart) must not make rounding-level Jacobians look informative.
+NOISE_FLOOR = 1e-6
 
 
 @dataclass(frozen=True)
@@ -172,7 +175,7 @@ def posterior(A: np.ndarray, yc: np.ndarray, rho2: float, rows: float, groups: G
         if fit_noise:
             resid = float(np.sum((yc - A @ mean) ** 2)) + rho2
             dof = max(rows - float(gamma.sum()), 1.0)
-            s = float(np.sqrt(max(resid, 0.0) / dof)) or 1e-150
+            s = max(float(np.sqrt(max(resid, 0.0) / dof)), NOISE_FLOOR)
         new_std, new_s = np.log(std), np.log(max(s, 1e-300))
         done = np.max(np.abs(new_std - log_std), initial=0.0) < tol and abs(new_s - log_s) < tol
         log_std, log_s = new_std, new_s

@@ -476,7 +476,8 @@ def _fit_evidence(model: Model, obs: Observations, settings: Settings, say) -> R
         if robust:  # reweight (IRLS) at the current fit and a robust noise scale (the median pair), which then
             # stands for the noise: outliers would inflate a sum of squares, even down-weighted
             norms = prob.pair_norms(p, ws)
-            s = float(np.clip(np.median(_pooled(norms)) / MEDIAN_CHI6, 1e-12, 1e12)) if settings.adaptive_noise else s
+            s = float(np.clip(np.median(_pooled(norms)) / MEDIAN_CHI6, prior_mod.NOISE_FLOOR, 1e12)) \
+                if settings.adaptive_noise else s
             prob = prob.with_robust_weights({k: robust_weights(u / s, settings.loss) for k, u in norms.items()})
             lin = prob.linearise(p, ws)
         d = p - nom
