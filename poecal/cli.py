@@ -146,7 +146,8 @@ def cmd_calibrate(args) -> int:
     inputs = calibrate.Inputs(robot=spec, joints=Path(args.joints), poses=Path(args.poses), pairs=_pair_options(args),
                               time_unit=args.time_unit,
                               clock_offset_search_s=args.clock_offset_search if estimate else None)
-    summ = calibrate.run(inputs, _settings(args), args.out, progress=_say, report=not args.no_report)
+    summ = calibrate.run(inputs, _settings(args), args.out, progress=_say, report=not args.no_report,
+                         accept_misfit=args.accept_misfit)
     print_summary(summ, args.out)
     return 0
 
@@ -388,6 +389,8 @@ def build_parser() -> argparse.ArgumentParser:
     k.add_argument("--margin", type=non_negative, default=defaults.margin_s,
                    help="drop frames this close to a support switch [s]")
     k.add_argument("--no-report", action="store_true", help="skip report.html and its figures")
+    k.add_argument("--accept-misfit", action="store_true",
+                   help="write the result even when the residuals stay far above the stated noise (with a warning)")
     k.set_defaults(func=cmd_calibrate)
 
     s = sub.add_parser("simulate", help="simulate a walk and its joint and camera logs")

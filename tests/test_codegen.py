@@ -220,7 +220,7 @@ def test_codegen_command(tmp_path):
 
 
 def test_identifiers():
-    assert codegen.c_identifier("int") == "int_"
+    assert codegen.c_identifier("int") == "poecal_int" and codegen.c_identifier("main") == "poecal_main"
     assert codegen.c_identifier("") == "poecal"
     assert codegen.c_identifier("Left Leg/2") == "left_leg_2"
     lit = codegen.c_string('x"*/\\n\u00e9')

@@ -9,13 +9,14 @@ from __future__ import annotations
 
 import os
 import time
+import warnings
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Callable
 
 import numpy as np
 
-from ..errors import InputError, SolveError, option
+from ..errors import InputError, MisfitError, PoecalWarning, SolveError, option
 from ..estimation import evaluate, solve
 from ..estimation.problem import Observations
 from ..geometry import urdf
@@ -248,8 +249,103 @@ def check_result(result: solve.Result) -> None:
                          f"({result.cost_initial:.6g}); try {option('solver', 'lm')} or ipopt, or check the data")
 
 
+#: A calibrated fit whose residuals are this many times the stated noise contradicts the model: a wrong input
+#: (quaternion order, swapped columns, wrong link, units, clock) is likelier than a bent robot, which the
+#: calibration would have explained.
+MISFIT_SCALE = 4.0
+#: Nor does a calibration that needs joint origins moved farther than this (metre-equivalent: the largest
+#: origin change, rotations at a 0.5 m lever), or a prior the data want wider than MAX_PRIOR_STD_M: the
+#: calibration would be bending the robot to explain a wrong input.
+MAX_CHANGE_M = 0.05
+MAX_PRIOR_STD_M = 0.02
+
+
+def nominal_noise_scale(robot: Robot, joints: data.JointLog, poses: data.PoseLog, options: pairs.PairOptions,
+                        settings: solve.Settings) -> float:
+    """The residuals' size at nominal in units of the stated noise (median pair, robust to outliers)."""
+    from ..estimation.problem import Problem
+
+    prep = prepare_logs(robot, joints, poses, options)
+    prob = Problem.build(robot.model, prep.observations, settings.sigma_rot_rad, settings.sigma_trans_m,
+                         compile=settings.compiled)
+    u = np.concatenate(list(prob.pair_norms(robot.model.nominal, prob.workspace()).values()))
+    return float(np.median(u) / solve.MEDIAN_CHI6)
+
+
+def diagnose(prep: Prepared, settings: solve.Settings) -> list[str]:
+    """Likely causes of a misfit, each tried on the data: the residuals at nominal if the quaternions were
+    w x y z, the legs' joint columns swapped, the positions in millimetres, or the camera lagging (or leading)
+    by up to 0.1 s; a variant that halves them is named first, then the causes the data cannot test."""
+    from ..geometry import lie
+
+    robot, joints, poses, o = prep.robot, prep.joints, prep.poses, prep.options
+
+    def scale(j=joints, p=poses, opts=o):
+        try:
+            return nominal_noise_scale(robot, j, p, opts, settings)
+        except InputError:
+            return float("inf")
+
+    base = scale()
+    T = poses.T_world_camera
+    q = np.asarray(lie.quat_from_matrix(T[:, :3, :3])).reshape(-1, 4)  # w x y z as read (file x y z w)
+    wxyz = T.copy()
+    wxyz[:, :3, :3] = np.asarray(lie.matrix_from_quat(q[:, [1, 2, 3, 0]])).reshape(-1, 3, 3)
+    mm = T.copy()
+    mm[:, :3, 3] *= 1e-3
+    left, right = robot.model.chains["left"].joint_names, robot.model.chains["right"].joint_names
+    swap = {a: b for a, b in zip(left, right) if a != b} | {b: a for a, b in zip(left, right) if a != b}
+    cols = [joints.joint_names.index(swap.get(j, j)) for j in joints.joint_names]
+    swapped = replace(joints, q=joints.q[:, cols])
+    candidates = [
+        (f"the poses' quaternions are w x y z, not x y z w (reorder the columns to qx qy qz qw)",
+         scale(p=replace(poses, T_world_camera=wxyz))),
+        ("the left and right legs' joint columns are swapped", scale(j=swapped)),
+        ("the poses' positions are millimetres (poses are metres)", scale(p=replace(poses, T_world_camera=mm))),
+    ]
+    lags = [(d, scale(opts=replace(o, clock_offset_s=o.clock_offset_s + d)))
+            for d in (-0.1, -0.05, -0.02, 0.02, 0.05, 0.1)]
+    d, best = min(lags, key=lambda x: x[1])
+    candidates.append((f"the camera clock is off by about {d * 1e3:+.0f} ms (give "
+                       f"{option('clock_offset_s', 'auto')})", best))
+    found = [f"{why} (read so, the residuals at nominal are {s:.2g}x the stated noise instead of {base:.2g}x)"
+             for why, s in sorted(candidates, key=lambda x: x[1]) if s < base / 2]
+    generic = ["a wrong camera link (the odometry's frame is another link)", "a wrong URDF or foot links",
+               "odometry noise far above the stated (give the real one with "
+               f"{option('sigma_trans_m')})"]
+    return found + generic
+
+
+def largest_change_m(model: Model, params) -> float:
+    """The largest change of one joint origin, metre-equivalent (translation norm, rotation norm x 0.5 m)."""
+    d = (np.asarray(params) - model.nominal).reshape(-1, 6)
+    return float(np.max(np.maximum(np.linalg.norm(d[:, 3:], axis=1), 0.5 * np.linalg.norm(d[:, :3], axis=1))))
+
+
+def check_misfit(prep: Prepared, result: solve.Result, settings: solve.Settings, accept: bool = False) -> str | None:
+    """A one-line error when the data contradict the model far beyond the stated noise: the calibrated
+    residuals stay far above it, or the fit needs joint origins moved implausibly far (or, with ``accept``,
+    the same text as a warning to record); None when the fit is consistent."""
+    change = largest_change_m(prep.model, result.params)
+    prior_m = (result.extra.get("prior_std") or {}).get("metre_equivalent", 0.0) \
+        if result.extra.get("estimator") == "evidence" else 0.0
+    if result.sigma_scale <= MISFIT_SCALE and change <= MAX_CHANGE_M and prior_m <= MAX_PRIOR_STD_M:
+        return None
+    causes = diagnose(prep, settings)
+    if result.sigma_scale > MISFIT_SCALE:
+        what = f"after calibration the residuals are {result.sigma_scale:.3g}x the stated noise (about 1 expected)"
+    else:
+        what = (f"explaining them needs a joint origin moved by {change * 1e3:.0f} mm(-equivalent)"
+                + (f" and a prior of {prior_m * 1e3:.0f} mm" if prior_m > MAX_PRIOR_STD_M else "")
+                + ", far beyond a bent robot")
+    text = f"the data contradict the model: {what}; likely causes: {'; '.join(causes)}"
+    if accept:
+        return text
+    raise MisfitError(f"{text}; fix the input, or keep this result with {option('accept_misfit')}")
+
+
 def run(inputs: Inputs, settings: solve.Settings, out: str | os.PathLike,
-        progress: Callable[[str], None] | None = None, report: bool = True) -> dict:
+        progress: Callable[[str], None] | None = None, report: bool = True, accept_misfit: bool = False) -> dict:
     """Prepare, solve and write; returns the summary."""
     from . import clock as clock_mod
 
@@ -270,7 +366,19 @@ def run(inputs: Inputs, settings: solve.Settings, out: str | os.PathLike,
         say(f"clock offset: camera lags {clock.offset_s * 1e3:.2f} +- {clock.std_s * 1e3:.2f} ms; pairs again there")
         prep = prepare_logs(prep.robot, prep.joints, prep.poses,
                             replace(inputs.pairs, clock_offset_s=clock.offset_s), inputs)
-    result = solve.fit(prep.model, prep.observations, settings, progress=say)
+    try:
+        result = solve.fit(prep.model, prep.observations, settings, progress=say)
+    except SolveError as e:  # nothing determined: a misfit far above the noise is the likelier story
+        at_nominal = nominal_noise_scale(prep.robot, prep.joints, prep.poses, prep.options, settings)
+        if at_nominal > 10 * MISFIT_SCALE:
+            raise MisfitError(f"the data contradict the model: the residuals are {at_nominal:.3g}x the stated noise "
+                              f"and no calibration explains them; likely causes: {'; '.join(diagnose(prep, settings))}"
+                              ) from None
+        raise e from None
     check_result(result)
+    misfit = check_misfit(prep, result, settings, accept_misfit)
+    if misfit:
+        warnings.warn(misfit, PoecalWarning, stacklevel=2)
     say("writing the result")
-    return write_results(out, prep, result, settings, t0, clock=clock, report=report)
+    return write_results(out, prep, result, settings, t0, clock=clock, report=report,
+                         extra_summary={"misfit": misfit})

@@ -10,7 +10,8 @@ of the grid, times the seeds (several ``[[grid]]`` tables: the union of their fa
 - measurement: ``noise`` (preset), ``noise_level`` (multiplies every noise std of the preset),
   ``outlier_fraction``, ``clock_offset_s``;
 - calibration: ``pairs``, ``max_span_s``, ``solver``, ``loss``, ``bounds_mm``/``bounds_mrad``,
-  ``prior_mm``/``prior_mrad`` (0: none), ``max_std_mm``.
+  ``estimator`` (``evidence``: the prior's scale chosen by the data, ``prior``: fixed at
+  ``prior_mm``/``prior_mrad``, ``truncate``: at ``max_std_mm``), ``prior_groups``.
 
 Results go to a folder as one file per finished trial (``trial-<id>.parquet``, written atomically; ``id`` is a
 hash of the trial's factors and seed): a rerun skips finished trials, a killed run loses at most the trials
@@ -62,15 +63,18 @@ DEFAULTS = {
     "loss": "l2",
     "bounds_mm": 0.0,
     "bounds_mrad": 0.0,
-    "prior_mm": 0.0,
-    "prior_mrad": 0.0,
-    "max_std_mm": 3.0,
+    "estimator": "evidence",  # evidence (the default): the prior's scale chosen by the data; prior; truncate
+    "prior_groups": "tied",
+    "prior_mm": 0.0,  # estimator prior: the fixed std
+    "prior_mrad": 0.0,  # 0: twice prior_mm (rotations at the 0.5 m lever)
+    "max_std_mm": 3.0,  # estimator truncate: the threshold
 }
 #: The values a factor may take beyond its default's type.
 CHOICES = {
     "pattern": options.PATTERNS, "actual": ("table", "random"), "noise": options.NOISE_PRESETS,
     "clock_offset_mode": ("known", "zero", "auto"), "pairs": options.STRATEGIES,
     "odometry": ("auto",) + options.ODOMETRY, "solver": options.SOLVERS, "loss": options.LOSSES,
+    "estimator": options.ESTIMATORS, "prior_groups": options.PRIOR_GROUPS,
 }
 STUDY_KEYS = ("name", "description", "seeds", "seed")
 #: A study expands to at most this many trials (a bigger grid is an error before anything is allocated).
@@ -237,16 +241,22 @@ def _estimated_lag_observations(sim: sim_mod.Simulation, options: pairs.PairOpti
                                                      "clock_offset_std_s": est.std_s}
 
 
+#: Pairs per foot on which the predicted std is checked (a subsample of the held-out walk's pairs).
+COVERAGE_PAIRS = 600
+
+
 def _evaluate(robot, params, cov, sim_train, sim_held, obs) -> dict:
-    out = {}
+    """Errors against the truth: training pairs, every within-phase pair of the held-out walk, random pairs of
+    configurations; and how often the error lies within 2 predicted std (per position component)."""
     pos_tr = {"nominal": [], "calibrated": []}
     for foot, (qa, qb, dg) in obs.pairs.items():
         chain = robot.model.chains[foot]
         for k, p in (("nominal", robot.model.nominal), ("calibrated", params)):
             pos_tr[k].append(evaluate.pair_errors(chain, qa, qb, dg, p)[0])
-    held = {"nominal": [], "calibrated": [], "rot_nominal": [], "rot_calibrated": [], "pred_std": []}
-    rnd = {"nominal": [], "calibrated": []}
-    for foot in ("left", "right"):
+    held = {"nominal": [], "calibrated": [], "rot_nominal": [], "rot_calibrated": []}
+    cover = {"heldout": [], "random": []}
+    pred_std = []
+    for k_foot, foot in enumerate(("left", "right")):
         chain = robot.model.chains[foot]
         cols = [robot.joint_names.index(j) for j in chain.joint_names]
         idx = evaluate.within_phase_pairs(sim_held.stance, sim_held.camera_time_s, foot)
@@ -255,31 +265,30 @@ def _evaluate(robot, params, cov, sim_train, sim_held, obs) -> dict:
             pos, rot = evaluate.model_errors(chain, qa, qb, p, sim_held.actual)
             held[k].append(pos)
             held[f"rot_{k}"].append(rot)
-        # predicted std of the calibrated prediction: J_t cov J_t^T (translation rows of the residual Jacobian)
-        dg_pred = chain.relative_pose(qa, qb, params)
-        _, J = residual.relative_residuals(chain, qa, qb, dg_pred, params)
-        Jt = J[:, 3:, :]
-        var = np.einsum("nip,pq,niq->n", Jt, cov, Jt)
-        held["pred_std"].append(np.sqrt(np.clip(var, 0, None)) * 1e3)
-    for k, p in (("nominal", robot.model.nominal), ("calibrated", params)):
-        rnd[k].append(evaluate.random_configuration_errors(robot, p, sim_train.actual, n=300, seed=100))
+        sub = np.linspace(0, len(qa) - 1, min(COVERAGE_PAIRS, len(qa))).astype(int)
+        c, sd = evaluate.coverage(chain, qa[sub], qb[sub], params, cov, sim_held.actual)
+        cover["heldout"].append(c)
+        pred_std.append(sd)
+        lim = robot.limits(chain.joint_names)
+        ra, rb = (evaluate.random_configurations(lim, 300, 100 + 2 * k_foot + i) for i in (0, 1))
+        cover["random"].append(evaluate.coverage(chain, ra, rb, params, cov, sim_train.actual)[0])
+    rnd = {k: evaluate.random_configuration_errors(robot, p, sim_train.actual, n=300, seed=100)
+           for k, p in (("nominal", robot.model.nominal), ("calibrated", params))}
     cat = {k: np.concatenate(v) for k, v in held.items()}
-    err, pred = cat["calibrated"], cat["pred_std"]
-    out.update({
+    return {
         "train_err_pos_mm_nominal": float(np.concatenate(pos_tr["nominal"]).mean()),
         "train_err_pos_mm_calibrated": float(np.concatenate(pos_tr["calibrated"]).mean()),
         "heldout_err_pos_mm_nominal": float(cat["nominal"].mean()),
-        "heldout_err_pos_mm_calibrated": float(err.mean()),
+        "heldout_err_pos_mm_calibrated": float(cat["calibrated"].mean()),
         "heldout_err_rot_mrad_nominal": float(cat["rot_nominal"].mean()),
         "heldout_err_rot_mrad_calibrated": float(cat["rot_calibrated"].mean()),
-        "heldout_pred_std_pos_mm": float(pred.mean()),
-        # fraction of held-out pairs whose error lies within 2 predicted std (the 3-D norm of a Gaussian
-        # error is within 2 sigma_total about 95 % of the time)
-        "heldout_within_2std": float(np.mean(err <= 2 * np.maximum(pred, 1e-15))),
-        "random_err_pos_mm_nominal": float(np.concatenate(rnd["nominal"]).mean()),
-        "random_err_pos_mm_calibrated": float(np.concatenate(rnd["calibrated"]).mean()),
-    })
-    return out
+        "heldout_pred_std_pos_mm": float(np.concatenate(pred_std).mean()),
+        # share of position-error components within 2 predicted std (95.4 % for a right Gaussian std)
+        "heldout_within_2std": float(np.mean(cover["heldout"])),
+        "random_within_2std": float(np.mean(cover["random"])),
+        "random_err_pos_mm_nominal": float(rnd["nominal"].mean()),
+        "random_err_pos_mm_calibrated": float(rnd["calibrated"].mean()),
+    }
 
 
 def run_trial(factors: dict) -> dict:
@@ -302,9 +311,15 @@ def run_trial(factors: dict) -> dict:
             odometry = "pose" if factors["noise"] == "keyframe" else "increment"
         rot, trans = _noise_std(noise, factors["pairs"] == "anchored")
         bounds = (factors["bounds_mm"] * 1e-3, factors["bounds_mrad"] * 1e-3) if factors["bounds_mm"] > 0 else None
-        prior = (factors["prior_mm"] * 1e-3, factors["prior_mrad"] * 1e-3) if factors["prior_mm"] > 0 else None
+        estimator = factors["estimator"]
+        prior_mrad = factors["prior_mrad"] or 2 * factors["prior_mm"]  # 0: rotations at the 0.5 m lever
+        prior = (factors["prior_mm"] * 1e-3, prior_mrad * 1e-3) if factors["prior_mm"] > 0 else None
+        if estimator == "prior" and prior is None:
+            raise InputError("estimator 'prior' needs prior_mm and prior_mrad")
         settings = solve.Settings(solver=factors["solver"], sigma_rot_rad=rot, sigma_trans_m=trans, bounds=bounds,
-                                  prior=prior, loss=factors["loss"], max_std=float(factors["max_std_mm"]) * 1e-3)
+                                  prior=prior if estimator != "evidence" else None, loss=factors["loss"],
+                                  max_std=float(factors["max_std_mm"]) * 1e-3 if estimator == "truncate" else None,
+                                  prior_groups=factors["prior_groups"])
         mode = factors["clock_offset_mode"]
         lag = {"clock_offset_est_s": float("nan"), "clock_offset_std_s": float("nan")}  # set by mode auto
         options = pairs.PairOptions(strategy=factors["pairs"], max_span_s=float(factors["max_span_s"]),
@@ -326,6 +341,10 @@ def run_trial(factors: dict) -> dict:
             "pairs_left": data_summary["pairs"]["left"],
             "pairs_right": data_summary["pairs"]["right"],
             "rank": ident.rank,
+            "prior_std_mm": float(res.extra["prior_std"].get("metre_equivalent", res.extra["prior_std"].get(
+                "translation", float("nan")))) * 1e3 if "prior_std" in res.extra and factors["prior_groups"] != "joint"
+            else float("nan"),
+            "noise_scale": res.sigma_scale,
             "structural_rank": ident.structural_rank,
             "condition_number": ident.condition_number,
             "unidentified_weak": int(ident.structural_rank - ident.rank),
@@ -461,8 +480,8 @@ def read(out: str | os.PathLike):
 
 
 METRICS = ("heldout_err_pos_mm_calibrated", "heldout_err_pos_mm_nominal", "heldout_pred_std_pos_mm",
-           "heldout_within_2std", "random_err_pos_mm_calibrated", "random_err_pos_mm_nominal", "rank",
-           "condition_number", "iterations", "solve_time_s")
+           "heldout_within_2std", "random_err_pos_mm_calibrated", "random_err_pos_mm_nominal", "random_within_2std",
+           "rank", "prior_std_mm", "noise_scale", "condition_number", "iterations", "solve_time_s")
 
 
 def varying_factors(df) -> list[str]:

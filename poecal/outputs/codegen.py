@@ -32,12 +32,13 @@ C_KEYWORDS = {
 
 
 def c_identifier(name: str, fallback: str = "poecal") -> str:
-    """A valid, lower-case C identifier from any text (letters, digits, single underscores).
+    """A valid, lower-case C identifier from any text (letters, digits, single underscores, so that CasADi
+    accepts ``<it>_fk_left``); C keywords and CasADi's own ``casadi`` prefix are qualified.
 
     >>> c_identifier('my robot"; system("x"); //')
     'my_robot_system_x'
-    >>> c_identifier("2leg")
-    'c_2leg'
+    >>> c_identifier("2leg"), c_identifier("int"), c_identifier("casadi_x")
+    ('c_2leg', 'poecal_int', 'poecal_casadi_x')
     """
     s = re.sub(r"[^0-9A-Za-z]+", "_", name).strip("_").lower()
     s = re.sub(r"_+", "_", s)[:48].rstrip("_")
@@ -45,8 +46,8 @@ def c_identifier(name: str, fallback: str = "poecal") -> str:
         s = fallback
     if s[0].isdigit():
         s = "c_" + s
-    if s in C_KEYWORDS or keyword.iskeyword(s):
-        s = s + "_"
+    if s in C_KEYWORDS or keyword.iskeyword(s) or s.startswith("casadi"):
+        s = f"{fallback}_{s}"
     return s
 
 

@@ -1,0 +1,501 @@
+"""Attacks and accidents: the kernel cache (foreign owners, write bits, planted and corrupt libraries, unusable
+folders), results that are all-or-nothing (kill -9 while writing, a failed run, wrong destinations), silently
+wrong inputs caught, and the readers fuzzed."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from helpers import DYROS_DIR, one_line_error, run_cli
+
+from poecal import compiled, data, datasets, study, urdf
+from poecal.errors import InputError
+
+NEEDS_CC = pytest.mark.skipif(compiled.compiler() is None, reason="no C compiler")  # gcc ships here
+
+
+def kernel_in(cache: Path, extra_env=None, code=None) -> subprocess.CompletedProcess:
+    """Load the paper chain's kernel in a fresh process with ``cache`` as POECAL_CACHE."""
+    code = code or ("import warnings\nwarnings.simplefilter('always')\nfrom poecal import compiled, datasets\n"
+                    "f, ok = compiled.kernel(datasets.paper_left_chain())\nprint('compiled' if ok else 'vm')\n")
+    env = {**os.environ, "POECAL_CACHE": str(cache), **(extra_env or {})}
+    return subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
+
+
+@pytest.fixture(scope="module")
+def warm_cache(tmp_path_factory):
+    cache = tmp_path_factory.mktemp("cache") / "poecal"
+    r = kernel_in(cache)
+    assert r.returncode == 0 and r.stdout.strip() == "compiled", r.stderr
+    return cache
+
+
+# ------------------------------------------------------------------------------------------------------------
+# the kernel cache
+
+
+@NEEDS_CC
+def test_cache_folder_is_private(warm_cache):
+    assert (warm_cache.stat().st_mode & 0o777) == 0o700
+    libs = list(warm_cache.glob("*.so"))
+    assert libs and all((p.stat().st_mode & 0o077) == 0 for p in libs + list(warm_cache.glob("*.json")))
+
+
+@NEEDS_CC
+def test_a_cache_others_can_write_is_refused(tmp_path):
+    shared = tmp_path / "shared"
+    shared.mkdir(mode=0o777)
+    os.chmod(shared, 0o777)  # as under umask 002 on a shared POECAL_CACHE
+    r = kernel_in(shared)
+    assert r.returncode != 0 and "writable by group or others" in r.stderr and "chmod go-w" in r.stderr
+    if os.geteuid() == 0:  # root can give the folder to another user
+        os.chmod(shared, 0o700)
+        os.chown(shared, 12345, 12345)
+        r = kernel_in(shared)
+        assert r.returncode != 0 and "belongs to uid 12345, not to you" in r.stderr
+
+
+@NEEDS_CC
+def test_a_planted_library_never_runs(warm_cache, tmp_path):
+    """Another user's library with a constructor, swapped in for a cached kernel: its digest does not match the
+    one recorded at build time, so it is rebuilt, never loaded; the run says so."""
+    cache = tmp_path / "poecal"
+    subprocess.run(["cp", "-a", str(warm_cache), str(cache)], check=True)
+    marker = tmp_path / "pwned"
+    evil = tmp_path / "evil.c"
+    evil.write_text(f'#include <stdio.h>\n__attribute__((constructor)) static void x(void) {{\n'
+                    f'  FILE* f = fopen("{marker}", "w"); if (f) fclose(f); }}\n')
+    so = next(cache.glob("poecal_hoisted_*.so"))
+    subprocess.run([compiled.compiler(), "-shared", "-fPIC", str(evil), "-o", str(so)], check=True)
+    os.chmod(so, 0o600)
+    r = kernel_in(cache)
+    assert r.returncode == 0 and r.stdout.strip() == "compiled", r.stderr
+    assert "does not match its recorded digest; rebuilding it" in r.stderr
+    assert not marker.exists()
+    assert kernel_in(cache).stderr.count("rebuilding") == 0  # rebuilt once, verified afterwards
+
+
+@NEEDS_CC
+def test_a_truncated_library_is_rebuilt_not_a_crash(warm_cache, tmp_path):
+    cache = tmp_path / "poecal"
+    subprocess.run(["cp", "-a", str(warm_cache), str(cache)], check=True)
+    so = next(cache.glob("poecal_hoisted_*.so"))
+    so.write_bytes(so.read_bytes()[:4096])  # a half-written file (a crash before the rename, a full disk)
+    r = kernel_in(cache)
+    assert r.returncode == 0 and r.stdout.strip() == "compiled" and "rebuilding" in r.stderr, r.stderr
+
+
+@NEEDS_CC
+@pytest.mark.parametrize("case", ["file", "proc"])
+def test_an_unusable_cache_falls_back_to_a_private_temporary_one(tmp_path, case):
+    if case == "file":
+        bad = tmp_path / "afile"
+        bad.write_text("not a folder")
+        r = kernel_in(bad)
+    else:
+        env = {"HOME": "/proc", "XDG_CACHE_HOME": ""}
+        r = kernel_in(Path(""), {**env, "POECAL_CACHE": ""})
+    assert r.returncode == 0 and r.stdout.strip() == "compiled", r.stderr
+    assert "compiling into a temporary folder for this run" in r.stderr and "Traceback" not in r.stderr
+
+
+@NEEDS_CC
+@pytest.mark.skipif(os.geteuid() == 0, reason="root writes into read-only folders; needs an unprivileged user")
+def test_a_read_only_cache_serves_its_kernels(warm_cache, tmp_path):
+    cache = tmp_path / "poecal"
+    subprocess.run(["cp", "-a", str(warm_cache), str(cache)], check=True)
+    os.chmod(cache, 0o500)
+    try:
+        r = kernel_in(cache)
+        assert r.returncode == 0 and r.stdout.strip() == "compiled" and "temporary" not in r.stderr
+    finally:
+        os.chmod(cache, 0o700)
+
+
+def test_kernel_keys_name_the_cpu():
+    """-march=native code is keyed by the CPU: another machine sharing the folder builds its own."""
+    chain = datasets.paper_left_chain()
+    key = compiled.structure_key(chain, "hoisted")
+    assert "-march=native" in compiled.CFLAGS and compiled.cpu_identity()
+    compiled.cpu_identity.cache_clear()
+    real = compiled.cpu_identity
+    try:
+        compiled.cpu_identity = lambda: "another cpu"
+        assert compiled.structure_key(chain, "hoisted") != key
+    finally:
+        compiled.cpu_identity = real
+
+
+# ------------------------------------------------------------------------------------------------------------
+# results are all-or-nothing
+
+
+def calibrate_args(walk, out, *extra):
+    return ("calibrate", "--urdf", walk / "nominal.urdf", "--joints", walk / "joints.csv", "--poses",
+            walk / "camera.tum", "--left-foot", "L_Sole", "--right-foot", "R_Sole", "--camera", "Camera",
+            "--out", out, "--no-report", *extra)
+
+
+def assert_complete(folder: Path) -> str:
+    """The folder is one whole result: every file matches the manifest, nothing else is inside; returns
+    the run's identity (the summary's wall time)."""
+    from poecal import results
+
+    res = results.read(folder)  # verifies every file's digest
+    listed = set(res.manifest["entries"]) | set(res.manifest["derived"]) | {results.MANIFEST}
+    assert set(os.listdir(folder)) == listed
+    return str(res.summary["wall_time_s"])
+
+
+SLOW_WRITER = textwrap.dedent("""
+    import sys, time
+    from poecal import files
+    real = files.write_text
+    def slow(target, text):
+        time.sleep(0.15)
+        real(target, text)
+    files.write_text = slow
+    from poecal import cli
+    sys.exit(cli.main(sys.argv[1:]))
+""")
+
+
+def test_a_run_killed_while_writing_leaves_the_old_or_the_new_result(walk_files, tmp_path):
+    out = tmp_path / "result"
+    r = run_cli(*calibrate_args(walk_files, out))
+    assert r.returncode == 0, r.stderr
+    old = assert_complete(out)
+    seen = {"old": 0, "new": 0}
+    args = [str(a) for a in calibrate_args(walk_files, out)]
+    for delay in (0.2, 0.5, 0.8, 1.1, 1.4, 1.7, 2.0, 2.6, 3.5):
+        p = subprocess.Popen([sys.executable, "-c", SLOW_WRITER, *args], stdout=subprocess.DEVNULL,
+                             stderr=subprocess.DEVNULL)
+        time.sleep(delay)
+        p.send_signal(signal.SIGKILL)
+        p.wait()
+        now = assert_complete(out)
+        seen["old" if now == old else "new"] += 1
+        old = now
+        strays = [q.name for q in out.iterdir() if q.name.endswith(".tmp")]
+        assert not strays
+    print(f"kill -9 at 9 points: {seen}")
+    assert seen["old"] >= 1  # killed before the swap: the old result stands
+    # leftovers of killed runs beside the folder are removed by the next run into it
+    r = run_cli(*calibrate_args(walk_files, out))
+    assert r.returncode == 0 and not [q for q in tmp_path.iterdir() if q.name.startswith(".result.poecal-")]
+
+
+def test_a_failed_run_changes_nothing(walk_files, tmp_path):
+    out = tmp_path / "result"
+    assert run_cli(*calibrate_args(walk_files, out)).returncode == 0
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+    r = run_cli(*calibrate_args(walk_files, out, "--epsilon", "0.5"))  # too few pairs: fails after reading
+    assert one_line_error(r)
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == before
+
+
+def test_wrong_destinations_are_refused_before_any_work(walk_files, tmp_path):
+    (tmp_path / "a_file").write_text("x")
+    (tmp_path / "dangling").symlink_to(tmp_path / "nowhere")
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / "clock_offset.parquet").write_text("a user's own file")
+    for out, match in ((tmp_path / "a_file", "is a file, not a folder"),
+                       (tmp_path / "dangling", "is a symbolic link to"),
+                       (walk_files, "holds the input"),
+                       (mine, "is not empty and is not a poecal result folder")):
+        t = time.perf_counter()
+        r = run_cli(*calibrate_args(walk_files, out))
+        assert one_line_error(r) and match in r.stderr, r.stderr
+        assert time.perf_counter() - t < 20  # refused at once, not after the fit
+    assert (mine / "clock_offset.parquet").read_text() == "a user's own file"
+    assert (tmp_path / "a_file").read_text() == "x"
+
+
+def test_a_result_folder_describes_one_run(walk_files, tmp_path):
+    """A second run replaces the first completely (no stale report, no profile of an earlier clock search);
+    a file the user put into a result folder stops the next run instead of being deleted."""
+    out = tmp_path / "result"
+    assert run_cli(*calibrate_args(walk_files, out, "--clock-offset", "auto")).returncode == 0
+    assert (out / "clock_offset.parquet").exists()
+    assert run_cli(*calibrate_args(walk_files, out)).returncode == 0
+    assert not (out / "clock_offset.parquet").exists()
+    assert_complete(out)
+    (out / "notes.txt").write_text("mine")
+    r = run_cli(*calibrate_args(walk_files, out))
+    assert one_line_error(r) and "holds files this result did not write (notes.txt)" in r.stderr
+    assert (out / "notes.txt").read_text() == "mine"
+
+
+# ------------------------------------------------------------------------------------------------------------
+# silently wrong inputs
+
+
+@pytest.fixture(scope="module")
+def wrong_inputs(walk_files, tmp_path_factory):
+    import pandas as pd
+
+    d = tmp_path_factory.mktemp("wrong")
+    lines = (walk_files / "camera.tum").read_text().splitlines()
+    wxyz = [ln if ln.startswith("#") else " ".join(np.array(ln.split())[[0, 1, 2, 3, 7, 4, 5, 6]]) for ln in lines]
+    (d / "wxyz.tum").write_text("\n".join(wxyz) + "\n")
+    j = pd.read_csv(walk_files / "joints.csv")
+    swap = {c: ("R_" + c[2:] if c.startswith("L_") else "L_" + c[2:] if c.startswith("R_") else c) for c in j.columns}
+    j.rename(columns=swap).to_csv(d / "swapped.csv", index=False)
+    mm = [ln if ln.startswith("#") else " ".join([ln.split()[0]] + [str(float(v) * 1e3) for v in ln.split()[1:4]]
+                                                 + ln.split()[4:]) for ln in lines]
+    (d / "mm.tum").write_text("\n".join(mm) + "\n")
+    return d
+
+
+@pytest.mark.parametrize("case,cause", [
+    ("wxyz", "quaternions are w x y z"),
+    ("swapped", "joint columns are swapped"),
+    ("mm", "positions are millimetres"),
+    ("knee", "a wrong camera link"),
+    ("base", "a wrong camera link"),
+    ("lag", "camera clock is off by about"),
+])
+def test_wrong_inputs_are_errors_naming_the_likely_cause(walk_files, wrong_inputs, tmp_path, case, cause):
+    args = list(calibrate_args(walk_files, tmp_path / "out"))
+    if case in ("wxyz", "mm"):
+        args[args.index("--poses") + 1] = wrong_inputs / f"{case}.tum"
+    elif case == "swapped":
+        args[args.index("--joints") + 1] = wrong_inputs / "swapped.csv"
+    elif case in ("knee", "base"):
+        args[args.index("--camera") + 1] = {"knee": "L_KneePitch_Link", "base": "base_link"}[case]
+    else:
+        args += ["--clock-offset", "0.06"]
+    r = run_cli(*args)
+    assert one_line_error(r) and "the data contradict the model" in r.stderr and cause in r.stderr, r.stderr
+    assert ("--accept-misfit" in r.stderr or "no calibration explains them" in r.stderr)
+    assert not (tmp_path / "out").exists()
+    if case == "wxyz":  # accepted on purpose: written, with the warning recorded
+        r = run_cli(*args, "--accept-misfit")
+        assert r.returncode == 0 and "poecal: warning: the data contradict the model" in r.stderr
+        assert "quaternions are w x y z" in json.loads((tmp_path / "out" / "summary.json").read_text())["misfit"]
+
+
+def test_a_frozen_joint_that_moves_and_bad_numbers_are_errors(walk_files, tmp_path):
+    for extra, match in ((("--freeze", "L_KneePitch=0"), "frozen at 0 but the log has it at"),
+                         (("--epsilon", "-0.05"), "'-0.05' must be positive"),
+                         (("--noise-std", "nanmm,0.1mrad"), "positive finite length"),
+                         (("--bandwidth", "inf"), "not a finite number")):
+        r = run_cli(*calibrate_args(walk_files, tmp_path / "o", *extra))
+        assert one_line_error(r) and match in r.stderr, r.stderr
+
+
+# ------------------------------------------------------------------------------------------------------------
+# parsing and the smaller cases
+
+
+def chain_urdf(n_links: int, deep: bool) -> str:
+    """A URDF of n links: one deep chain, or a star of n - 1 links on the root."""
+    links = "".join(f'<link name="l{k}"/>' for k in range(n_links))
+    joints = "".join(f'<joint name="j{k}" type="revolute"><parent link="l{k - 1 if deep else 0}"/>'
+                     f'<child link="l{k}"/><origin xyz="0 0 0.01"/><axis xyz="0 0 1"/>'
+                     f'<limit lower="-1" upper="1"/></joint>' for k in range(1, n_links))
+    return f'<robot name="big">{links}{joints}</robot>'
+
+
+def test_large_and_deep_urdfs_parse(tmp_path):
+    """40k links and a 20k-deep chain (quadratic parsing took minutes); a chain through 20k joints builds."""
+    for n, deep in ((40_000, False), (20_000, True)):
+        p = tmp_path / f"big_{deep}.urdf"
+        p.write_text(chain_urdf(n, deep))
+        d = urdf.load(p)
+        assert len(d.links) == n and d.root == "l0"
+    up, down = urdf.path_joints(d, "l0", "l19999")
+    assert up == [] and len(down) == 19_999
+    cyclic = chain_urdf(5, True).replace('<link name="l0"/>', '<link name="l0"/><link name="x"/>') \
+        .replace('<parent link="l0"/>', '<parent link="l4"/>').replace("</robot>", "") + \
+        '<joint name="jx" type="fixed"><parent link="x"/><child link="l0"/></joint></robot>'
+    (tmp_path / "cycle.urdf").write_text(cyclic)
+    with pytest.raises(InputError, match="cycle|exactly one root"):
+        urdf.load(tmp_path / "cycle.urdf")
+
+
+def test_export_with_transmissions_comments_and_character_references(tmp_path):
+    """Real URDFs name joints inside <transmission> blocks and comment joints out; names may be written with
+    character references. The export edits the kinematic joint and nothing else."""
+    text = (DYROS_DIR / "nominal.urdf").read_text()
+    trans = ('<transmission name="t"><type>transmission_interface/SimpleTransmission</type>'
+             '<joint name="L_KneePitch"><hardwareInterface>EffortJointInterface</hardwareInterface></joint>'
+             '<actuator name="m"><mechanicalReduction>1</mechanicalReduction></actuator></transmission>\n'
+             '<!-- <joint name="L_HipPitch" type="revolute"><origin xyz="9 9 9"/></joint> -->\n')
+    text = text.replace("<robot", "<!-- a comment --><robot", 1)
+    text = text.replace('<joint name="L_HipYaw"', trans + '<joint name="L_HipYaw"', 1)
+    text = text.replace('name="L_AnkleRoll"', 'name="&#76;_AnkleRoll"')  # L written as a character reference
+    p = tmp_path / "real.urdf"
+    p.write_text(text)
+    robot = urdf.load(p)
+    assert "L_AnkleRoll" in robot.joints
+    model = urdf.build_model(robot, {"left": ("L_Sole", "Camera")})
+    params = model.nominal + np.random.default_rng(0).uniform(-0.01, 0.01, model.n_params)
+    out = urdf.export(model, params, tmp_path / "cal.urdf")
+    again = urdf.build_model(urdf.load(out), {"left": ("L_Sole", "Camera")})
+    np.testing.assert_allclose(again.nominal, params, atol=1e-12)
+    new = out.read_text()
+    assert trans.split("\n")[0] in new and '<origin xyz="9 9 9"/>' in new and "&#76;_AnkleRoll" in new
+
+
+def test_a_tum_file_with_a_byte_order_mark(tmp_path):
+    p = tmp_path / "bom.tum"
+    p.write_text("\ufeff# t x y z qx qy qz qw\n0 0 0 0 0 0 0 1\n0.1 0 0 0 0 0 0 1\n", encoding="utf-8")
+    assert data.read_poses(p).time_s.size == 2
+
+
+def test_nanosecond_stamps_are_named(tmp_path):
+    t = 1.7e18 + np.arange(50) * 5e6
+    (tmp_path / "j.csv").write_text("time,a\n" + "\n".join(f"{int(x)},{np.sin(k / 9)}" for k, x in enumerate(t)))
+    with pytest.raises(InputError, match=r"looks like ns: set time_unit='ns'"):
+        data.read_joints(tmp_path / "j.csv", ["a"])
+    log = data.read_joints(tmp_path / "j.csv", ["a"], time_unit="ns")
+    np.testing.assert_allclose(np.diff(log.time_s), 0.005, rtol=1e-4)  # float64 resolves epoch ns to 256 ns
+
+
+def test_a_report_of_names_with_dollars_and_backslashes(tmp_path):
+    """Joint names are drawn as plain text, never read as matplotlib math."""
+    text = (DYROS_DIR / "nominal.urdf").read_text().replace('"L_KneePitch"', '"$\\foo$_knee"')
+    (tmp_path / "odd.urdf").write_text(text)
+    from poecal import simulate as S
+    from poecal.robot import Robot, RobotSpec
+
+    spec = RobotSpec(tmp_path / "odd.urdf", "L_Sole", "R_Sole", "Camera")
+    robot = Robot.load(spec)
+    sim = S.simulate(robot, S.Gait(duration_s=4.0), S.Noise.preset("paper"), seed=1, actual=S.random_actual(robot.model, 1))
+    S.write(sim, tmp_path / "walk")
+    out = tmp_path / "res"
+    r = run_cli("calibrate", "--urdf", tmp_path / "odd.urdf", "--joints", tmp_path / "walk" / "joints.csv",
+                "--poses", tmp_path / "walk" / "camera.tum", "--left-foot", "L_Sole", "--right-foot", "R_Sole",
+                "--camera", "Camera", "--out", out, "--noise-std", "0.115mm,0.058mrad")
+    assert r.returncode == 0, r.stderr
+    assert "$\\foo$_knee" in (out / "report.html").read_text() or "$\\foo$_knee".replace("\\", "&#x5C;") in \
+        (out / "report.html").read_text()
+
+
+@pytest.mark.parametrize("prefix", ["int", "main", "casadi", "9lives", "__"])
+def test_codegen_prefixes_that_are_keywords(tmp_path, prefix):
+    from poecal import codegen
+
+    model = urdf.build_model(urdf.load(DYROS_DIR / "nominal.urdf"), {"left": ("L_Sole", "Camera")})
+    written = codegen.generate(model, tmp_path / "c", prefix=prefix)
+    assert all(p.exists() for p in written)
+
+
+def test_study_workers_exit_when_the_run_is_killed(tmp_path):
+    (tmp_path / "s.toml").write_text("[study]\nseeds = 4\n[fixed]\nduration_s = 15.0\n[grid]\nnoise_level = [1.0]\n")
+    p = subprocess.Popen([sys.executable, "-m", "poecal.cli", "study", "run", str(tmp_path / "s.toml"), "--out",
+                          str(tmp_path / "out"), "--workers", "2", "--quiet"], stdout=subprocess.DEVNULL,
+                         stderr=subprocess.DEVNULL)
+
+    def children(pid):
+        try:
+            return [int(c) for c in Path(f"/proc/{pid}/task/{pid}/children").read_text().split()]
+        except OSError:
+            return []
+
+    deadline = time.time() + 60
+    workers = []
+    while time.time() < deadline and len(workers) < 2:
+        time.sleep(0.2)
+        workers = [c for c in children(p.pid) if "spawn_main" in Path(f"/proc/{c}/cmdline").read_text()]
+    assert len(workers) >= 2
+    p.send_signal(signal.SIGKILL)  # the parent only, as a crash or an OOM kill would
+    p.wait()
+    deadline = time.time() + 10
+    while time.time() < deadline and any(Path(f"/proc/{w}").exists() and
+                                         "Z" not in Path(f"/proc/{w}/stat").read_text().split()[2] for w in workers):
+        time.sleep(0.2)
+    alive = [w for w in workers if Path(f"/proc/{w}").exists() and "Z" not in Path(f"/proc/{w}/stat").read_text().split()[2]]
+    for w in alive:
+        os.kill(w, signal.SIGKILL)
+    assert not alive
+
+
+# ------------------------------------------------------------------------------------------------------------
+# fuzzing the readers
+
+hypothesis = pytest.importorskip("hypothesis")
+from hypothesis import HealthCheck, given, settings  # noqa: E402
+from hypothesis import strategies as st  # noqa: E402
+
+FUZZ = settings(max_examples=600, deadline=None, suppress_health_check=list(HealthCheck))
+GOOD_TUM = b"# t\n0 0 0 0 0 0 0 1\n0.1 0.01 0 0 0 0 0.1 0.995\n0.2 0.02 0 0 0 0 0.2 0.98\n"
+GOOD_CSV = b"time,a,b\n0,0.1,0.2\n0.005,0.11,0.21\n0.01,0.12,0.22\n0.015,0.13,0.23\n0.02,0.14,0.24\n"
+GOOD_URDF = (b'<robot name="r"><link name="a"/><link name="b"/><joint name="j" type="revolute"><parent link="a"/>'
+             b'<child link="b"/><origin xyz="0 0 1" rpy="0 0 0"/><axis xyz="0 0 1"/><limit lower="-1" upper="1"/>'
+             b'</joint></robot>')
+
+
+def mutated(seed_bytes: bytes):
+    """Random edits of a valid file: flips, deletions, insertions of interesting bytes, truncation."""
+    pieces = st.sampled_from([b"nan", b"inf", b"-", b"1e308", b",", b" ", b"\n", b"#", b"\xff", b"\x00", b'"', b"<",
+                              b">", b"&#76;", b"<!DOCTYPE x>", "\ufeff".encode(), b"e", b"0x1"])
+
+    @st.composite
+    def edit(draw):
+        b = bytearray(seed_bytes)
+        for _ in range(draw(st.integers(1, 6))):
+            if not b:
+                break
+            k = draw(st.integers(0, len(b) - 1))
+            op = draw(st.integers(0, 3))
+            if op == 0:
+                b[k] = draw(st.integers(0, 255))
+            elif op == 1:
+                del b[k: k + draw(st.integers(1, 8))]
+            elif op == 2:
+                b[k:k] = draw(pieces)
+            else:
+                b = b[:k]
+        return bytes(b)
+
+    return edit()
+
+
+def only_input_errors(fn, path: Path, content: bytes):
+    path.write_bytes(content)
+    try:
+        fn(path)
+    except InputError as e:
+        assert "\n" not in str(e)
+
+
+@FUZZ
+@given(mutated(GOOD_TUM))
+def test_fuzz_tum(tmp_path_factory, content):
+    only_input_errors(data.read_poses, tmp_path_factory.getbasetemp() / "f.tum", content)
+
+
+@FUZZ
+@given(mutated(GOOD_CSV))
+def test_fuzz_joint_csv(tmp_path_factory, content):
+    only_input_errors(lambda p: data.read_joints(p, ["a", "b"]), tmp_path_factory.getbasetemp() / "f.csv", content)
+
+
+@FUZZ
+@given(mutated(GOOD_URDF))
+def test_fuzz_urdf(tmp_path_factory, content):
+    only_input_errors(urdf.load, tmp_path_factory.getbasetemp() / "f.urdf", content)
+
+
+@FUZZ
+@given(mutated(b'[study]\nseeds = 2\n[fixed]\nduration_s = 4.0\n[grid]\nnoise_level = [0.5, 1.0]\n'))
+def test_fuzz_study_files(tmp_path_factory, content):
+    only_input_errors(lambda p: study.trials(study.load(p)), tmp_path_factory.getbasetemp() / "f.toml", content)
+
+
+@FUZZ
+@given(mutated(GOOD_TUM.replace(b" ", b",").replace(b"# t", b"timestamp,tx,ty,tz,qx,qy,qz,qw")))
+def test_fuzz_pose_csv(tmp_path_factory, content):
+    only_input_errors(data.read_poses, tmp_path_factory.getbasetemp() / "f.csv", content)
