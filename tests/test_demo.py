@@ -6,6 +6,7 @@ import re
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
 from poecal import demo, report
@@ -36,15 +37,28 @@ def test_demo_beats_nominal_on_the_held_out_walk(demo_dir):
         assert (demo_dir / name).exists(), name
 
 
-def test_report_embeds_all_five_figures(demo_dir):
+def test_report_embeds_every_figure_and_answers_the_questions(demo_dir):
     page = (demo_dir / "report.html").read_text()
     images = re.findall(r'src="data:image/png;base64,([A-Za-z0-9+/=]+)"', page)
-    assert len(images) == 5
+    assert len(images) == len(report.FIGURES) == 5
     for b64 in images:
         assert base64.b64decode(b64).startswith(PNG)
     for name in report.FIGURES:
         assert (demo_dir / f"{name}.png").read_bytes().startswith(PNG)
-    assert "unidentified directions" in page and "L_Sole_joint" in page
+    assert "http://" not in page and "https://" not in page  # nothing fetched from outside
+    # the verdict, the determined combinations (with the truth in simulation), the error distributions
+    s = json.loads((demo_dir / "summary.json").read_text())
+    assert f"This walk determines {s['rank']} of the 90" in page and "poecal plan" in page
+    assert "directions not determined, by name" in page and "L_Sole_joint" in page
+    import pandas as pd
+
+    d = pd.read_parquet(demo_dir / "directions.parquet")
+    assert len(d) == s["rank"] and (d.std_mm > 0).all() and d.std_mm.is_monotonic_increasing
+    z = (d.estimate_mm - d.actual_mm) / d.std_mm  # the truth lies within the reported std, as it should
+    assert np.mean(np.abs(z) <= 2) >= 0.75
+    ev = pd.read_parquet(demo_dir / "evaluation.parquet")
+    assert set(ev.kind) == {"held-out walk", "random configurations"} and (ev.pred_std_pos_mm > 0).all()
+    assert s["demo"]["same_as"].startswith("poecal calibrate --urdf inputs/nominal.urdf")
 
 
 def test_report_command_regenerates(demo_dir):
@@ -66,3 +80,22 @@ def test_demo_library_call_is_deterministic(tmp_path):
     a = demo.run(tmp_path / "a", duration_s=4.0, seed=3)
     b = demo.run(tmp_path / "b", duration_s=4.0, seed=3)
     assert a["evaluation"] == b["evaluation"]
+
+
+def test_the_demo_command_it_names_gives_the_same_calibration(demo_dir, tmp_path):
+    """One set of numbers: ``poecal calibrate`` on the demo's inputs, as the demo's summary writes it, gives
+    the same parameters, iterations and determined directions."""
+    import shlex
+
+    import pandas as pd
+
+    s = json.loads((demo_dir / "summary.json").read_text())
+    args = shlex.split(s["demo"]["same_as"].replace("OUT", str(tmp_path / "again")))[1:]
+    r = subprocess.run([sys.executable, "-m", "poecal.cli", *args], capture_output=True, text=True, cwd=demo_dir)
+    assert r.returncode == 0, r.stderr
+    again = json.loads((tmp_path / "again" / "summary.json").read_text())
+    assert (again["iterations"], again["rank"], again["solver_status"]) == (s["iterations"], s["rank"],
+                                                                            s["solver_status"])
+    a = pd.read_parquet(demo_dir / "parameters.parquet").calibrated.to_numpy()
+    b = pd.read_parquet(tmp_path / "again" / "parameters.parquet").calibrated.to_numpy()
+    np.testing.assert_allclose(b, a, atol=1e-12)

@@ -108,3 +108,32 @@ def coverage(chain: Chain, q_a, q_b, params, covariance: np.ndarray, true_params
     e = chain.relative_pose(q_a, q_b, true_params)[..., :3, 3] - chain.relative_pose(q_a, q_b, params)[..., :3, 3]
     sd = np.sqrt(np.clip(np.einsum("nii->ni", C), 1e-300, None))
     return float(np.mean(np.abs(e.reshape(-1, 3)) <= 2 * sd)), np.sqrt(np.clip(np.einsum("nii->n", C), 0, None)) * 1e3
+
+
+def truth_table(robot, params, covariance, held, actual, n_random: int = 400, seed: int = 0,
+                pairs_per_foot: int | None = None) -> dict:
+    """Per-pair errors against the truth, nominal and calibrated, with the calibrated prediction's std: every
+    within-phase pair of the held-out walk ``held`` (or an even subsample of ``pairs_per_foot`` per foot)
+    and ``n_random`` random pairs of configurations per foot. Columns: kind, foot, err_pos_mm_nominal,
+    err_pos_mm_calibrated, pred_std_pos_mm."""
+    cols = {k: [] for k in ("kind", "foot", "err_pos_mm_nominal", "err_pos_mm_calibrated", "pred_std_pos_mm")}
+
+    def add(kind, foot, chain, qa, qb):
+        cols["kind"].append(np.full(len(qa), kind))
+        cols["foot"].append(np.full(len(qa), foot))
+        for label, p in (("nominal", robot.model.nominal), ("calibrated", params)):
+            cols[f"err_pos_mm_{label}"].append(model_errors(chain, qa, qb, p, actual)[0])
+        cov = position_covariance(chain, qa, qb, params, covariance)
+        cols["pred_std_pos_mm"].append(np.sqrt(np.clip(np.einsum("nii->n", cov), 0, None)) * 1e3)
+
+    for k, foot in enumerate(("left", "right")):
+        chain = robot.model.chains[foot]
+        c = [robot.joint_names.index(j) for j in chain.joint_names]
+        idx = within_phase_pairs(held.stance, held.camera_time_s, foot)
+        if pairs_per_foot is not None and len(idx) > pairs_per_foot:
+            idx = idx[np.linspace(0, len(idx) - 1, pairs_per_foot).astype(int)]
+        add("held-out walk", foot, chain, held.truth_q[idx[:, 0]][:, c], held.truth_q[idx[:, 1]][:, c])
+        lim = robot.limits(chain.joint_names)
+        add("random configurations", foot, chain, random_configurations(lim, n_random, seed + 2 * k),
+            random_configurations(lim, n_random, seed + 2 * k + 1))
+    return {k: np.concatenate(v) for k, v in cols.items()}

@@ -211,3 +211,35 @@ def classify(A: np.ndarray, names: Sequence[str], prior_std: np.ndarray, noise_s
             base = tuple(names[i] for i in sorted(pivoted_columns(A / scale[None, :], rank)))
     return Identifiability(names, s_full / max(noise_scale, 1e-300), structural, rank, float("nan"), basis, scale,
                            null, identifiable, base)
+
+
+def determined_directions(ident: Identifiability, params, nominal, covariance: np.ndarray,
+                          prior_std: np.ndarray | None = None, actual=None, top: int = 4) -> list[dict]:
+    """The combinations of parameters the data determine, best determined first: the principal axes of the
+    posterior covariance inside the determined subspace, each a unit vector in metre-equivalent units with
+    its estimate, std, prior std (when there is a prior) and true value (when known), all metre-equivalent,
+    and a label of its ``top`` largest terms."""
+    B = ident.basis * ident.scale[:, None]  # orthonormal in scaled units
+    if B.shape[1] == 0:
+        return []
+    sc = ident.scale
+    C = covariance * sc[:, None] * sc[None, :]
+    w, U = np.linalg.eigh(B.T @ C @ B)
+    D = B @ U  # principal axes, unit in scaled units, in order of increasing posterior variance
+    dev = (np.asarray(params) - nominal) * sc
+    true = None if actual is None else (np.asarray(actual) - nominal) * sc
+    out = []
+    for k in range(D.shape[1]):
+        v = D[:, k] * (1.0 if D[np.argmax(np.abs(D[:, k])), k] > 0 else -1.0)  # the largest term positive
+        order = np.argsort(-np.abs(v))[:top]
+        label = " ".join(f"{v[i]:+.2f}*{ident.names[i]}" for i in order if abs(v[i]) > 0.05)
+        if np.sum(np.abs(v) > 0.05) > top:
+            label += " ..."
+        d = {"direction": k, "label": label, "lead": ident.names[order[0]],
+             "estimate_mm": float(v @ dev) * 1e3, "std_mm": float(np.sqrt(max(w[k], 0.0))) * 1e3,
+             "prior_std_mm": float(np.sqrt(v**2 @ (np.asarray(prior_std) * sc) ** 2)) * 1e3
+             if prior_std is not None else float("nan"),
+             "actual_mm": float(v @ true) * 1e3 if true is not None else float("nan"),
+             "terms": {ident.names[i]: float(v[i]) for i in np.flatnonzero(np.abs(v) > 1e-3)}}
+        out.append(d)
+    return out

@@ -56,6 +56,12 @@ class Result:
     cost_final: float
     bounds: tuple[np.ndarray, np.ndarray] | None = None
     extra: dict = field(default_factory=dict)
+    prior_std: np.ndarray | None = None  # (P,) the prior's std per parameter (None: truncation)
+
+    def directions(self, nominal, actual=None) -> list[dict]:
+        """The combinations the data determine, best first (:func:`poecal.identify.determined_directions`)."""
+        return identify.determined_directions(self.identifiability, self.params, nominal, self.covariance,
+                                              self.prior_std, actual)
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -566,4 +572,4 @@ def _fit_evidence(model: Model, obs: Observations, settings: Settings, say) -> R
         extra["ipopt_status"] = ipopt_status
     return Result(p, status, iterations, history.table(), ident, cov, np.sqrt(np.clip(np.diag(cov), 0, None)), s,
                   weights, time.perf_counter() - t0, settings.solver, cost0, lin.cost,
-                  box(model, settings.bounds) if settings.bounds else None, extra)
+                  box(model, settings.bounds) if settings.bounds else None, extra, tau)

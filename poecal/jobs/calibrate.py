@@ -127,6 +127,17 @@ def parameter_table(model: Model, result: solve.Result, actual: np.ndarray | Non
     return cols
 
 
+def directions_table(directions: list[dict]) -> dict:
+    """The determined combinations as a table: label, lead parameter, estimate, std, prior std, actual (mm-eq)
+    and the terms (JSON)."""
+    import json
+
+    keys = ("direction", "label", "lead", "estimate_mm", "std_mm", "prior_std_mm", "actual_mm")
+    cols = {k: np.array([d[k] for d in directions]) for k in keys}
+    cols["terms"] = np.array([json.dumps(d["terms"]) for d in directions])
+    return cols
+
+
 def pair_errors(prep: Prepared, params) -> tuple[np.ndarray, np.ndarray]:
     """(position mm, orientation mrad) errors of ``params`` on every training pair, in table order."""
     t = prep.walking.pairs
@@ -205,7 +216,8 @@ def summary(prep: Prepared, result: solve.Result, pairs_cols: dict, settings: so
 
 def write_results(out: str | os.PathLike, prep: Prepared, result: solve.Result, settings: solve.Settings,
                   t_start: float, actual: np.ndarray | None = None, extra_summary: dict | None = None,
-                  clock=None, extra_files: Callable[[Path], list[str]] | None = None, report: bool = True) -> dict:
+                  clock=None, extra_files: Callable[[Path], list[str]] | None = None, report: bool = True,
+                  evaluation: dict | None = None) -> dict:
     """Write the result folder of a walking calibration (all-or-nothing); returns the summary.
 
     ``extra_files(staging_folder)`` may write more files into the result and return their names."""
@@ -220,6 +232,7 @@ def write_results(out: str | os.PathLike, prep: Prepared, result: solve.Result, 
     summ.update(extra_summary or {})
     sv = {"index": np.arange(result.identifiability.singular_values.size),
           "singular_value": result.identifiability.singular_values}
+    directions = result.directions(prep.model.nominal, actual)
     inputs = prep.inputs.files() if prep.inputs is not None else []
     with results.writing(out, "walking", inputs) as w:
         if extra_files is not None:
@@ -230,6 +243,9 @@ def write_results(out: str | os.PathLike, prep: Prepared, result: solve.Result, 
         w.table("history", result.history)
         w.table("frames", prep.walking.frames)
         w.table("singular_values", sv)
+        w.table("directions", directions_table(directions))
+        if evaluation is not None:
+            w.table("evaluation", evaluation)
         if clock is not None:
             w.table("clock_offset", clock.profile)
         w.text(results.NOMINAL_URDF, prep.robot.description.text)

@@ -44,9 +44,10 @@ def run(out: str | os.PathLike = "poecal-demo", duration_s: float = 15.0, seed: 
     calibrate.check_result(result)
     say("evaluating on a held-out walk and on random configurations")
     held = sim_mod.simulate(robot, gait, sim_mod.Noise(), seed=seed + 1)
-    h_cal, h_nom = evaluate.walk_errors(held, result.params)[0], evaluate.walk_errors(held, robot.model.nominal)[0]
-    r_cal = evaluate.random_configuration_errors(robot, result.params, sim.actual, n=500)
-    r_nom = evaluate.random_configuration_errors(robot, robot.model.nominal, sim.actual, n=500)
+    table = evaluate.truth_table(robot, result.params, result.covariance, held, sim.actual, n_random=500)
+    h_nom, h_cal = (table[c][table["kind"] == "held-out walk"] for c in ("err_pos_mm_nominal", "err_pos_mm_calibrated"))
+    r_nom, r_cal = (table[c][table["kind"] == "random configurations"]
+                    for c in ("err_pos_mm_nominal", "err_pos_mm_calibrated"))
     train_nom, train_cal = (calibrate.pair_errors(prep, p)[0] for p in (robot.model.nominal, result.params))
     evaluation = {
         "training": {"nominal_mm": float(train_nom.mean()), "calibrated_mm": float(train_cal.mean())},
@@ -61,5 +62,13 @@ def run(out: str | os.PathLike = "poecal-demo", duration_s: float = 15.0, seed: 
     say("writing the result and the report")
     return calibrate.write_results(out, prep, result, settings, t0, actual=sim.actual,
                                    extra_summary={"evaluation": evaluation,
-                                                  "demo": {"seed": seed, "duration_s": duration_s}},
-                                   extra_files=inputs)
+                                                  "demo": {"seed": seed, "duration_s": duration_s,
+                                                           "same_as": same_command(duration_s, seed, solver)}},
+                                   extra_files=inputs, evaluation=table)
+
+
+def same_command(duration_s: float, seed: int, solver: str) -> str:
+    """The ``poecal calibrate`` command that gives this demo's calibration from its ``inputs/``."""
+    return ("poecal calibrate --urdf inputs/nominal.urdf --joints inputs/joints.csv --poses inputs/camera.tum "
+            "--left-foot L_Sole --right-foot R_Sole --camera Camera --pelvis base_link "
+            f"--noise-std {PAPER_STD[0] * 1e3:.17g}mm,{PAPER_STD[1] * 1e3:.17g}mrad --solver {solver} --out OUT")

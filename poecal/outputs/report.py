@@ -1,8 +1,11 @@
 """The calibration report: PNG figures and one self-contained HTML page, from a result folder's files.
 
-Figures: convergence (paper Fig. 5), parameters (paper Table II, with the actual values when known),
-singular-value spectrum with the rank cut, residual histograms before/after per foot, and the support
-timeline ``Z_left - Z_right`` with +-eps and the phases used (paper Fig. 1c).
+What a calibration engineer asks, in that order: a verdict in plain words (what the walk determines, what it
+cannot, which motions would), the numbers (errors before and after; in simulation or validation against the
+truth, as distributions), the combinations of parameters the data determine with their std (and their true
+values when known), how uncertain the calibrated model's predictions are, and how the fit got there
+(convergence, the information per direction, the support phases, the clock offset). Every figure is embedded;
+nothing is fetched; every name from the URDF is escaped (and drawn as plain text, never as math).
 """
 
 from __future__ import annotations
@@ -18,20 +21,26 @@ import numpy as np
 from .. import files
 from . import results
 
-COLORS = {"left": "#1f77b4", "right": "#d62728", "nominal": "#7f7f7f", "calibrated": "#2ca02c", "actual": "#ff7f0e"}
+COLORS = {"left": "#1f77b4", "right": "#d62728", "nominal": "#7f7f7f", "calibrated": "#2ca02c", "actual": "#ff7f0e",
+          "prior": "#9467bd"}
 
 
 def pyplot():
-    """matplotlib's pyplot, off-screen, in the report's style; text is never read as math (URDF names may hold
-    ``$`` and backslashes)."""
+    """matplotlib's pyplot, off-screen, in the report's style."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     plt.rcParams.update({"figure.dpi": 110, "axes.grid": True, "grid.alpha": 0.3, "font.size": 9,
-                         "text.parse_math": False, "text.usetex": False})
+                         "text.usetex": False})
     return plt
+
+
+def plain(texts) -> None:
+    """Draw these text objects as plain text, never as math: URDF names may hold ``$`` and backslashes."""
+    for t in texts:
+        t.set_parse_math(False)
 
 
 def _load(res: results.ResultFolder) -> dict:
@@ -39,9 +48,11 @@ def _load(res: results.ResultFolder) -> dict:
         "summary": res.summary,
         "history": res.table("history"),
         "parameters": res.table("parameters"),
-        "pairs": res.table("pairs"),
-        "frames": res.table("frames"),
+        "pairs": res.table("pairs") if res.has("pairs") else None,
+        "frames": res.table("frames") if res.has("frames") else None,
         "singular_values": res.table("singular_values"),
+        "directions": res.table("directions") if res.has("directions") else None,
+        "evaluation": res.table("evaluation") if res.has("evaluation") else None,
         "clock_offset": res.table("clock_offset") if res.has("clock_offset") else None,
     }
 
@@ -55,6 +66,90 @@ def save_png(fig, path: Path) -> bytes:
     return data
 
 
+def _cdf(ax, x, **kw):
+    x = np.sort(np.asarray(x, float))
+    if x.size:
+        ax.plot(x, np.arange(1, x.size + 1) / x.size, **kw)
+
+
+def fig_errors(d, plt):
+    """Error distributions before and after: the training pairs, and held-out / random configurations when
+    the truth is known (simulation, validation)."""
+    panels = [("training pairs (measured)", d["pairs"], "err_pos_mm_nominal", "err_pos_mm_calibrated")]
+    ev = d["evaluation"]
+    if ev is not None:
+        for kind in dict.fromkeys(ev.kind):
+            panels.append((str(kind), ev[ev.kind == kind], "err_pos_mm_nominal", "err_pos_mm_calibrated"))
+    panels = [pn for pn in panels if pn[1] is not None and len(pn[1])]
+    fig, axes = plt.subplots(1, len(panels), figsize=(4.2 * len(panels), 3.4), squeeze=False)
+    for ax, (title, df, nom, cal) in zip(axes[0], panels):
+        if "frame_a" in df.columns:
+            df = df[df.frame_a != df.frame_b]  # not an anchored phase's first frame with itself
+        _cdf(ax, df[nom], color=COLORS["nominal"], lw=2, label=f"nominal (mean {df[nom].mean():.3g} mm)")
+        _cdf(ax, df[cal], color=COLORS["calibrated"], lw=2, label=f"calibrated (mean {df[cal].mean():.3g} mm)")
+        if "pred_std_pos_mm" in df.columns:
+            _cdf(ax, 2 * df["pred_std_pos_mm"], color=COLORS["prior"], ls="--", lw=1.2, label="2 x predicted std")
+        ax.set_xscale("log")
+        ax.xaxis.set_minor_formatter(plt.NullFormatter())
+        ax.set_xlabel("relative position error [mm]")
+        ax.set_ylabel("share of pairs")
+        ax.set_title(title)
+        ax.legend(fontsize=8, loc="lower right")
+    fig.suptitle("Errors before and after calibration (cumulative distributions)")
+    fig.tight_layout()
+    return fig
+
+
+def fig_directions(d, plt):
+    """The combinations the data determine: estimate +- 2 std, the prior's 2 std, and the truth when known."""
+    dr = d["directions"]
+    n = len(dr)
+    fig, ax = plt.subplots(figsize=(10, max(2.5, 0.32 * n + 1.2)))
+    y = np.arange(n)[::-1]
+    est, sd = dr.estimate_mm.to_numpy(), dr.std_mm.to_numpy()
+    if np.isfinite(dr.prior_std_mm).any():
+        ax.barh(y, 4 * dr.prior_std_mm, left=-2 * dr.prior_std_mm, height=0.6, color=COLORS["prior"], alpha=0.15,
+                label="prior, 2 std")
+    ax.errorbar(est, y, xerr=2 * sd, fmt="o", color=COLORS["calibrated"], ms=4, capsize=2,
+                label="calibrated, 2 std")
+    if np.isfinite(dr.actual_mm).any():
+        ax.plot(dr.actual_mm, y, "x", color=COLORS["actual"], ms=7, mew=2, label="actual (simulation)")
+    ax.axvline(0, color="k", lw=0.6)
+    ax.set_yticks(y, [f"{k + 1}: {lbl[:60]}" for k, lbl in enumerate(dr.label)], fontsize=8)
+    plain(ax.get_yticklabels())
+    ax.set_xlabel("deviation from nominal [mm-equivalent; rotations at 0.5 m]")
+    ax.set_title(f"The {n} combinations the data determine, best determined first")
+    ax.legend(fontsize=8, loc="lower right")
+    return fig
+
+
+def fig_information(d, plt):
+    """Per direction, the data's information relative to the prior's (or the std, when truncating)."""
+    s = d["singular_values"].singular_value.to_numpy()
+    summ = d["summary"]
+    rank, structural = summ["rank"], summ["structural_rank"]
+    truncate = (summ.get("estimator") or {}).get("kind") == "truncate"
+    fig, ax = plt.subplots(figsize=(9, 3.4))
+    idx = np.arange(1, s.size + 1)
+    v = np.maximum(s / (s.max() if truncate and s.size else 1.0), 1e-18)
+    ax.semilogy(idx[:rank], v[:rank], "o", color=COLORS["calibrated"], label=f"determined by the data ({rank})")
+    ax.semilogy(idx[rank:structural], v[rank:structural], "o", color=COLORS["prior"],
+                label=f"seen weakly, {'kept at nominal' if truncate else 'held by the prior'} ({structural - rank})")
+    ax.semilogy(idx[structural:], v[structural:], "o", color=COLORS["nominal"],
+                label=f"invisible to relative poses ({s.size - structural})")
+    if not truncate:
+        ax.axhline(np.sqrt(3.0), color="k", ls="--", lw=1)
+        ax.text(s.size * 0.55, np.sqrt(3.0) * 1.3, "posterior std = prior std / 2", fontsize=8)
+        ax.set_ylabel("data / prior information (sigma / s)")
+    else:
+        ax.axvline(rank + 0.5, color="k", ls="--", lw=1)
+        ax.set_ylabel("singular value / largest")
+    ax.set_xlabel("direction")
+    ax.set_title("What the walk can tell apart")
+    ax.legend(fontsize=8, loc="lower left")
+    return fig
+
+
 def fig_convergence(d, plt):
     h = d["history"]
     fig, axes = plt.subplots(1, 2, figsize=(9, 3.2))
@@ -65,78 +160,6 @@ def fig_convergence(d, plt):
         ax.set_ylabel(label)
         ax.set_ylim(bottom=0)
     fig.suptitle("Convergence on the training pairs (paper Fig. 5)")
-    return fig
-
-
-def fig_parameters(d, plt):
-    p = d["parameters"]
-    has_actual = "actual" in p.columns
-    mask = p.calibrated != p.nominal
-    if has_actual:
-        mask |= p.actual != p.nominal
-    moved = p[mask] if mask.any() else p
-    scale = 1e3  # m -> mm, rad -> mrad
-    x = np.arange(len(moved))
-    fig, ax = plt.subplots(figsize=(max(6, 0.22 * len(moved) + 2), 3.8))
-    delta = (moved.calibrated - moved.nominal).to_numpy() * scale
-    ax.bar(x - 0.2 if has_actual else x, delta, width=0.4, color=COLORS["calibrated"], label="calibrated - nominal")
-    if has_actual:
-        ax.bar(x + 0.2, (moved.actual - moved.nominal).to_numpy() * scale, width=0.4, color=COLORS["actual"],
-               label="actual - nominal")
-    std = moved["std"].to_numpy() * scale
-    ok = np.isfinite(std)
-    if ok.any():
-        ax.errorbar((x - 0.2 if has_actual else x)[ok], delta[ok], yerr=std[ok], fmt="none", ecolor="k", capsize=2,
-                    label="1 std (identifiable parameters)")
-    ax.set_xticks(x, moved.name, rotation=90, fontsize=6)
-    ax.set_ylabel("change [mm or mrad]")
-    ax.axhline(0, color="k", lw=0.5)
-    ax.legend(fontsize=7)
-    ax.set_title("Parameter changes (paper Table II); unidentifiable combinations stay at nominal")
-    return fig
-
-
-def fig_singular_values(d, plt):
-    s = d["singular_values"].singular_value.to_numpy()
-    summ = d["summary"]
-    rank, structural = summ["rank"], summ["structural_rank"]
-    fig, ax = plt.subplots(figsize=(8, 3.4))
-    idx = np.arange(1, s.size + 1)
-    smax = s.max() if s.size else 1.0
-    sv = np.maximum(s / smax, 1e-18)
-    ax.semilogy(idx[:rank], sv[:rank], "o", color=COLORS["calibrated"], label=f"identified ({rank})")
-    ax.semilogy(idx[rank:structural], sv[rank:structural], "o", color=COLORS["actual"],
-                label=f"weakly excited, kept at nominal ({structural - rank})")
-    ax.semilogy(idx[structural:], sv[structural:], "o", color=COLORS["nominal"],
-                label=f"structurally invisible ({s.size - structural})")
-    ax.axvline(rank + 0.5, color="k", ls="--", lw=1)
-    ax.text(rank + 0.7, sv[0] * 0.3, "rank cut", fontsize=8)
-    ax.set_xlabel("direction")
-    ax.set_ylabel("singular value / largest")
-    ax.set_title(f"Singular values of the whitened Jacobian (condition number of the identified part "
-                 f"{summ['condition_number']:.3g})")
-    ax.legend(fontsize=7, loc="lower left")
-    return fig
-
-
-def fig_residuals(d, plt):
-    pr = d["pairs"]
-    fig, axes = plt.subplots(2, 2, figsize=(9, 5.5))
-    for i, foot in enumerate(("left", "right")):
-        sub = pr[(pr.foot == foot) & (pr.frame_a != pr.frame_b)]  # not an anchored phase's self-pair
-        for j, (kind, unit) in enumerate((("pos", "mm"), ("rot", "mrad"))):
-            ax = axes[i, j]
-            before, after = sub[f"err_{kind}_{unit}_nominal"], sub[f"err_{kind}_{unit}_calibrated"]
-            if len(sub):
-                bins = np.linspace(0, max(before.max(), after.max()) * 1.05 + 1e-12, 30)
-                ax.hist(before, bins=bins, alpha=0.6, color=COLORS["nominal"], label=f"nominal (mean {before.mean():.3g})")
-                ax.hist(after, bins=bins, alpha=0.6, color=COLORS["calibrated"],
-                        label=f"calibrated (mean {after.mean():.3g})")
-                ax.legend(fontsize=7)
-            ax.set_xlabel(f"relative {'position' if kind == 'pos' else 'orientation'} error [{unit}]")
-            ax.set_ylabel(f"{foot} pairs")
-    fig.suptitle("Residuals of the training pairs, before and after calibration")
-    fig.tight_layout()
     return fig
 
 
@@ -176,18 +199,85 @@ def fig_clock_offset(d, plt):
     return fig
 
 
-#: The report's figures, in page order: name -> function(data, pyplot) -> figure.
+#: The report's figures, in page order: name -> function(data, pyplot) -> figure (None: not drawn).
 FIGURES = {
+    "errors": fig_errors,
+    "directions": fig_directions,
+    "information": fig_information,
     "convergence": fig_convergence,
-    "parameters": fig_parameters,
-    "singular_values": fig_singular_values,
-    "residuals": fig_residuals,
     "support": fig_support,
 }
 
 
 def _table(df) -> str:
     return df.to_html(index=False, float_format=lambda v: f"{v:.6g}", border=0, classes="t", na_rep="-")
+
+
+def _rows(summ: dict) -> list[tuple[str, str]]:
+    est = summ.get("estimator") or {}
+    rows = [("pairs (left / right)", f"{summ['pairs']['left']} / {summ['pairs']['right']}")]
+    if est.get("kind") == "truncate":
+        rows.append(("estimator", f"truncation: directions whose std exceeds "
+                                  f"{est.get('max_std_m_equivalent', 0) * 1e3:g} mm stay at nominal"))
+    elif est:
+        std = est.get("prior_std") or {}
+        scale = (f"{std['metre_equivalent'] * 1e3:.3g} mm, rotations {2 * std['metre_equivalent'] * 1e3:.3g} mrad"
+                 if "metre_equivalent" in std else ", ".join(f"{k} {v * 1e3:.3g}" for k, v in std.items()))
+        rows.append(("estimator", f"Gaussian prior on the origins' deviations, {scale} "
+                                  f"({'chosen by the data' if est['kind'] == 'evidence' else 'fixed'}); "
+                                  f"noise {est['noise_scale']:.3g}x the stated"))
+    rows += [("directions", f"{summ['rank']} determined by the data, {summ['unidentifiable_weak']} seen weakly, "
+                            f"{summ['unidentifiable_structural']} invisible (of {summ['parameters']})"),
+             ("rms position error, training", f"{summ['rms_err_pos_mm_before']:.4g} -> {summ['rms_err_pos_mm_after']:.4g} mm"),
+             ("rms orientation error, training",
+              f"{summ['rms_err_rot_mrad_before']:.4g} -> {summ['rms_err_rot_mrad_after']:.4g} mrad"),
+             ("solver", f"{summ['solver']}: {summ['solver_status']} after {summ['iterations']} iterations; "
+                        f"solve {summ['solve_time_s']:.2f} s, the whole job {summ['wall_time_s']:.2f} s")]
+    for k, v in (summ.get("evaluation") or {}).items():
+        rows.append((f"mean position error, {k}", f"{v['nominal_mm']:.4g} -> {v['calibrated_mm']:.4g} mm"))
+    if summ.get("misfit"):
+        rows.append(("warning", summ["misfit"]))
+    return rows
+
+
+#: Which motion excites which kind of joint, for the verdict's advice.
+MOTIONS = (("Yaw", "turning (the hip yaw joints)"), ("Roll", "side sway and pelvis roll"),
+           ("Pitch", "deeper knee bends and pelvis pitch"), ("Knee", "deeper knee bends"))
+
+
+def verdict(d) -> str:
+    """What the walk determines, what it cannot, and which motions would determine more, in plain words."""
+    summ = d["summary"]
+    dr = d["directions"]
+    joints: dict[str, int] = {}
+    if dr is not None:
+        for lead in dr.lead:
+            j = str(lead).rsplit(".", 1)[0]
+            joints[j] = joints.get(j, 0) + 1
+    top = ", ".join(sorted(joints, key=lambda j: -joints[j])[:4]) or "no joint"
+    weak = [s for s in summ.get("unidentifiable_directions", [])][: summ.get("unidentifiable_weak", 0)]
+    weak_joints: dict[str, int] = {}
+    for label in weak:
+        for term in label.split():
+            if "*" in term:
+                j = term.split("*", 1)[1].rsplit(".", 1)[0]
+                weak_joints[j] = weak_joints.get(j, 0) + 1
+    advice = []
+    for key, motion in MOTIONS:
+        if any(key in j for j in weak_joints) and motion not in advice:
+            advice.append(motion)
+    held = "held by the prior" if (summ.get("estimator") or {}).get("kind") != "truncate" else "kept at nominal"
+    text = (f"This walk determines {summ['rank']} of the {summ['parameters']} parameter directions, led by "
+            f"{top}. It sees {summ['unidentifiable_weak']} more too weakly to determine them ({held}), and "
+            f"{summ['unidentifiable_structural']} are invisible to relative poses (the soles, rotation about and "
+            "translation along each joint axis).")
+    if advice:
+        text += (f" The weak directions involve {', '.join(sorted(weak_joints, key=lambda j: -weak_joints[j])[:4])}: "
+                 f"motions with more {', '.join(advice[:3])} would determine them; poecal plan designs such a "
+                 "motion.")
+    if summ.get("misfit"):
+        text += " Warning: " + summ["misfit"]
+    return text
 
 
 def render(folder: str | os.PathLike) -> Path:
@@ -198,75 +288,81 @@ def render(folder: str | os.PathLike) -> Path:
     return res.folder / results.REPORT
 
 
+CAPTIONS = {
+    "errors": "Relative position errors before (grey) and after (green) calibration. Training pairs are "
+              "measured (odometry noise included); held-out walks and random configurations are against the "
+              "truth, with the calibrated model's own 2-std prediction (dashed): the errors should lie left of it "
+              "about 95 % of the time.",
+    "directions": "Each row is a combination of joint-origin parameters the data determine (label: its largest "
+                  "terms); its estimate with 2 std, against the prior's 2 std (shaded) and, in simulation, the "
+                  "true value. Single parameters are rarely determined alone.",
+    "information": "Per direction, how much the data know relative to the prior. Above the line the data "
+                   "determine the direction; below it the prior does; grey ones relative poses cannot see.",
+    "convergence": "Mean relative position and orientation error of the training pairs per iteration.",
+    "support": "Pelvis height difference over the two soles; single support beyond +-eps, double support dropped.",
+    "clock_offset": "The calibration's cost (link twists fitted again) at each camera clock lag tried; the "
+                    "estimate is its minimum, the band its std.",
+}
+
+
 def render_into(folder: Path, summary: dict) -> list[str]:
     """Write the figures and ``report.html`` into ``folder`` (a result folder or its staging folder) from its
     tables and ``summary``; returns the names written."""
     res = results.ResultFolder(Path(folder), summary, {})
     d = _load(res)
     plt = pyplot()
-    images = {}
     figures = dict(FIGURES)
+    if d["directions"] is None or not len(d["directions"]):
+        figures.pop("directions")
+    if d["frames"] is None:
+        figures.pop("support")
     if d["clock_offset"] is not None:
         figures["clock_offset"] = fig_clock_offset
+    images = {}
     for name, draw in figures.items():
         fig = draw(d, plt)
         images[name] = save_png(fig, folder / f"{name}.png")
         plt.close(fig)
     summ = d["summary"]
-    evaluation = summ.get("evaluation")
-    rows = [("pairs (left / right)", f"{summ['pairs']['left']} / {summ['pairs']['right']}"),
-            ("identified directions", f"{summ['rank']} of {summ['parameters']} (structural rank "
-                                      f"{summ['structural_rank']})"),
-            ("rms position error, training", f"{summ['rms_err_pos_mm_before']:.4g} -> {summ['rms_err_pos_mm_after']:.4g} mm"),
-            ("rms orientation error, training",
-             f"{summ['rms_err_rot_mrad_before']:.4g} -> {summ['rms_err_rot_mrad_after']:.4g} mrad"),
-            ("solver", f"{summ['solver']}: {summ['solver_status']}, {summ['iterations']} iterations, "
-                       f"{summ['wall_time_s']:.2f} s")]
-    if evaluation:
-        for k, v in evaluation.items():
-            rows.append((f"mean position error, {k}", f"{v['nominal_mm']:.4g} -> {v['calibrated_mm']:.4g} mm"))
-    summary_html = "".join(f"<tr><th>{html.escape(a)}</th><td>{html.escape(b)}</td></tr>" for a, b in rows)
+    summary_html = "".join(f"<tr><th>{html.escape(a)}</th><td>{html.escape(b)}</td></tr>" for a, b in _rows(summ))
     nulls = "".join(f"<li><code>{html.escape(n)}</code></li>" for n in summ["unidentifiable_directions"])
     params = d["parameters"].copy()
     for c in ("nominal", "calibrated", "std") + (("actual",) if "actual" in params.columns else ()):
         params[c] = params[c].astype(float)
 
-    def img(name, caption):
+    def img(name):
         b64 = base64.b64encode(images[name]).decode("ascii")
-        return f'<figure><img src="data:image/png;base64,{b64}" alt="{name}"><figcaption>{caption}</figcaption></figure>'
+        return (f'<figure><img src="data:image/png;base64,{b64}" alt="{html.escape(name)}">'
+                f"<figcaption>{html.escape(CAPTIONS[name])}</figcaption></figure>")
 
-    clock_html = ""
-    if d["clock_offset"] is not None:
-        clock_html = "<h2>Clock offset</h2>\n" + img(
-            "clock_offset", "The calibration's cost (link twists fitted again) at each camera clock lag tried; "
-            "the estimate is its minimum, the band its std.")
+    sections = [("Errors", "errors"), ("What the data determine", "directions"), ("Information", "information"),
+                ("Convergence", "convergence"), ("Support detection", "support"), ("Clock offset", "clock_offset")]
+    body = "\n".join(f"<h2>{title}</h2>\n{img(name)}" for title, name in sections if name in images)
+    directions_html = ""
+    if d["directions"] is not None and len(d["directions"]):
+        cols = [c for c in ("label", "estimate_mm", "std_mm", "prior_std_mm", "actual_mm") if c in d["directions"]]
+        directions_html = (f"<details><summary>The {len(d['directions'])} determined combinations (mm-equivalent)"
+                           f"</summary>{_table(d['directions'][cols])}</details>")
     page = f"""<!DOCTYPE html>
 <html lang="en"><head><meta charset="utf-8"><title>poecal calibration report</title>
 <style>
-body {{ font-family: sans-serif; max-width: 1100px; margin: 2em auto; color: #222; }}
-table.t, table.s {{ border-collapse: collapse; font-size: 12px; }}
-table.t td, table.t th, table.s td, table.s th {{ padding: 2px 8px; border-bottom: 1px solid #ddd; text-align: right; }}
-table.s th {{ text-align: left; }}
-figure {{ margin: 1.5em 0; }} img {{ max-width: 100%; }} figcaption {{ font-size: 12px; color: #555; }}
-details {{ margin: 1em 0; }} code {{ font-size: 11px; }}
+body {{ font-family: sans-serif; max-width: 1100px; margin: 2em auto; color: #222; line-height: 1.4; }}
+table.t, table.s {{ border-collapse: collapse; font-size: 13px; }}
+table.t td, table.t th, table.s td, table.s th {{ padding: 3px 8px; border-bottom: 1px solid #ddd; text-align: right; }}
+table.s th {{ text-align: left; }} table.s td {{ text-align: left; }}
+p.verdict {{ font-size: 15px; background: #f3f7f3; padding: 0.8em 1em; border-left: 4px solid #2ca02c; }}
+figure {{ margin: 1.2em 0; }} img {{ max-width: 100%; }} figcaption {{ font-size: 13px; color: #555; }}
+details {{ margin: 1em 0; }} code {{ font-size: 12px; }}
 </style></head><body>
 <h1>poecal calibration report</h1>
+<p class="verdict">{html.escape(verdict(d))}</p>
 <table class="s">{summary_html}</table>
-<h2>Convergence</h2>
-{img("convergence", "Mean relative position and orientation error of the training pairs per iteration.")}
-<h2>Parameters</h2>
-{img("parameters", "Change of each parameter that moved (or whose actual value differs), mm / mrad.")}
-<details><summary>All parameters (nominal, calibrated, actual when known, std, identifiable)</summary>
+{body}
+{directions_html}
+<details><summary>All {len(params)} parameters (nominal, calibrated, posterior std, actual when known)</summary>
 {_table(params)}</details>
-<h2>Identifiability</h2>
-{img("singular_values", "Directions left of the cut are identified; the others stay at nominal.")}
-<details><summary>{len(summ["unidentifiable_directions"])} unidentified directions, by name</summary><ul>{nulls}</ul></details>
-<h2>Residuals</h2>
-{img("residuals", "Relative-pose errors of the training pairs before and after calibration, per support foot.")}
-<h2>Support detection</h2>
-{img("support", "Pelvis height difference over the two soles; single support beyond +-eps, double support dropped.")}
-{clock_html}
+<details><summary>{len(summ["unidentifiable_directions"])} directions not determined, by name</summary><ul>{nulls}</ul></details>
 </body></html>
 """
     files.write_text(folder / results.REPORT, page)
-    return [f"{name}.png" for name in figures] + [results.REPORT]
+    return [f"{name}.png" for name in images] + [results.REPORT]
