@@ -15,6 +15,7 @@ import casadi as cs  # noqa: E402
 import numpy as np  # noqa: E402
 
 from poecal import compiled, datasets, residual, urdf  # noqa: E402
+from poecal.problem import Observations, Problem  # noqa: E402
 
 
 def per_pair_us(fn, n, repeat=5):
@@ -54,10 +55,12 @@ def main():
     print(f"DYROS-JET left chain: {chain.n_joints} joints, {P} parameters, {F6 // 6} link factors; {n} pairs")
 
     t = time.perf_counter()
-    ad_so = compiled._compile(residual.relative_function(chain), compiled.structure_key(chain, "ad"))
+    ad_ext, ad_ok = compiled.load_kernel(lambda: residual.relative_function(chain), "relative_residual",
+                                         compiled.structure_key(chain, "ad"))
     t_ad = time.perf_counter() - t
     t = time.perf_counter()
-    hoisted_ad_so = compiled._compile(compiled.hoisted_kernel(chain, False), compiled.structure_key(chain, "had"))
+    had_ext, had_ok = compiled.load_kernel(lambda: compiled.hoisted_kernel(chain, False), "poecal_hoisted_ad",
+                                           compiled.structure_key(chain, "had"))
     t_had = time.perf_counter() - t
     t = time.perf_counter()
     compiled.kernel(chain)
@@ -68,20 +71,18 @@ def main():
     rows = []
     rows.append(("CasADi VM, AD, Function.map (DM in/out)", per_pair_us(
         lambda: residual.relative_residuals(chain, qa, qb, dg, p), n), "-"))
-    if ad_so is not None:
-        ext = cs.external("relative_residual", str(ad_so))
-        br = buffered(ext, n, [3])
+    if ad_ok:
+        br = buffered(ad_ext, n, [3])
         r, J = np.empty((n, 6)), np.empty((n, P, 6))
         rows.append(("generated C, AD, external + map", per_pair_us(
             lambda: run_buffer(br, (qa, qb, dgc, p), (r, J)), n), f"{t_ad:.1f} s"))
-    if hoisted_ad_so is not None:
-        ext = cs.external("poecal_hoisted_ad", str(hoisted_ad_so))
-        br = buffered(ext, n, [3])
+    if had_ok:
+        br = buffered(had_ext, n, [3])
         r, Jd = np.empty((n, 6)), np.empty((n, F6, 6))
         rows.append(("generated C, hoisted, AD in delta", per_pair_us(
             lambda: run_buffer(br, (qa, qb, dgc, Ec), (r, Jd)), n), f"{t_had:.1f} s"))
     rows.append(("generated C, hoisted closed form (kernel)", per_pair_us(
-        lambda: compiled.evaluate_kernel(chain, qa, qb, dg, E), n), f"{t_h:.1f} s (cached)"))
+        lambda: compiled.evaluate_kernel(chain, qa, qb, dg, E), n), f"{t_h:.1f} s"))
     rows.append(("  + J = J_delta B (BLAS), the full 6 x 90 J", per_pair_us(
         lambda: compiled.residuals(chain, qa, qb, dg, p), n), ""))
     # anchored frames (per-pose odometry): residual, anchor Jacobian and J_delta in one kernel
@@ -104,24 +105,22 @@ def main():
     for name, us, build in rows:
         print(f"{name:48s} {us:9.2f} {build:>18s}")
 
-    # one Gauss-Newton iteration: kernel, normal equations through J_delta (never the 6N x 90 J), solve
-    w = residual.weights(1e-4, 2e-4)
+    # one Gauss-Newton iteration as poecal runs it: the kernel in chunks folded into the square-root form
+    # (never the 6N x 90 Jacobian), then a damped step on the few rows left
     print()
     print(f"{'pairs':>8s} {'GN iteration [s]':>17s} {'per pair [us]':>14s}")
     for m in (150, 1500, 15000, 150000):
         idx = rng.integers(0, n, m)
-        qa_m, qb_m, dg_m = qa[idx], qb[idx], dg[idx]
+        obs = Observations({"left": (qa[idx], qb[idx], dg[idx])})
+        prob = Problem.build(model, obs, 1e-4, 2e-4)
+        ws = prob.workspace()
 
         def iteration():
-            r, Jd, Bm = compiled.residuals_and_delta(chain, qa_m, qb_m, dg_m, p)
-            rw = (r * w).reshape(-1)
-            Jw = Jd * np.tile(w, m)[:, None]
-            G = Jw.T @ Jw  # 6F x 6F
-            H = Bm.T @ G @ Bm
-            g = Bm.T @ (Jw.T @ rw)
+            lin = prob.linearise(p, ws)
+            H, g = lin.information, lin.gradient
             ev = np.linalg.eigvalsh(H)
             sigma = 0.01 * ev[ev > 1e-9 * ev[-1]].min()  # paper eq. 28
-            return np.linalg.lstsq(H + sigma * np.eye(P), -g, rcond=None)[0]
+            return np.linalg.solve(H + sigma * np.eye(P), -g)
 
         iteration()
         t = time.perf_counter()

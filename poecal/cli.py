@@ -24,7 +24,7 @@ FLAGS = {
     "freeze": "--freeze", "time_unit": "--time-unit", "solver": "--solver", "bounds": "--bounds",
     "prior": "--prior", "prior_groups": "--prior-groups", "loss": "--loss", "max_std": "--max-std", "sigma_rot_rad": "--noise-std",
     "sigma_trans_m": "--noise-std", "damping_matrix": "--damping", "accept_misfit": "--accept-misfit",
-    "prefix": "--prefix",
+    "prefix": "--prefix", "pose_frames": "--pose-frames",
 }
 
 _LENGTH = {"mm": 1e-3, "m": 1.0, "cm": 1e-2}
@@ -143,13 +143,42 @@ def cmd_calibrate(args) -> int:
     _, estimate = parse_clock_offset(args.clock_offset)
     spec = RobotSpec(Path(args.urdf), args.left_foot, args.right_foot, args.camera, args.pelvis,
                      parse_freeze(args.freeze))
-    inputs = calibrate.Inputs(robot=spec, joints=Path(args.joints), poses=Path(args.poses), pairs=_pair_options(args),
+    joints, poses, bag = walk_source(args)
+    inputs = calibrate.Inputs(robot=spec, joints=joints, poses=poses, bag=bag, pairs=_pair_options(args),
                               time_unit=args.time_unit,
                               clock_offset_search_s=args.clock_offset_search if estimate else None)
     summ = calibrate.run(inputs, _settings(args), args.out, progress=_say, report=not args.no_report,
                          accept_misfit=args.accept_misfit)
     print_summary(summ, args.out)
     return 0
+
+
+def walk_source(args):
+    """(joints, poses, bag) from --joints/--poses or --bag with its topics."""
+    from pathlib import Path
+
+    from .walking.rosbag import BagSource
+
+    if args.bag:
+        if args.joints or args.poses:
+            raise PoecalError("give --bag, or --joints and --poses, not both")
+        return None, None, BagSource(Path(args.bag), args.joint_topic, args.pose_topic,
+                                     tuple(args.pose_frames) if args.pose_frames else None)
+    if not (args.joints and args.poses):
+        raise PoecalError("give the walk: --joints JOINTS.csv and --poses CAMERA.tum, or --bag BAG")
+    return Path(args.joints), Path(args.poses), None
+
+
+def add_walk_arguments(parser) -> None:
+    """The options that name a walk's logs: files, or a ROS 2 bag with its topics."""
+    parser.add_argument("--joints", default=None, help="joint log: CSV or Parquet, 'time' + one column per joint")
+    parser.add_argument("--poses", default=None, help="camera poses: TUM, or CSV/Parquet with TUM columns")
+    parser.add_argument("--bag", default=None, help="instead of --joints/--poses: a ROS 2 bag (folder, .mcap or .db3)")
+    parser.add_argument("--joint-topic", default="/joint_states", help="bag: sensor_msgs/JointState topic")
+    parser.add_argument("--pose-topic", default="/vo/pose",
+                        help="bag: PoseStamped, Odometry or TFMessage (/tf) topic of the camera's poses")
+    parser.add_argument("--pose-frames", nargs=2, metavar=("PARENT", "CHILD"), default=None,
+                        help="bag, TFMessage poses: the transform PARENT -> CHILD (the camera)")
 
 
 def print_summary(summ: dict, out) -> None:
@@ -275,8 +304,11 @@ def cmd_simulate(args) -> int:
                     clock_offset_s=args.clock_offset)
     print(f"simulating {gait.pattern} walk, {gait.duration_s:g} s, noise {args.noise}, seed {args.seed} ...",
           file=sys.stderr)
+    bag = None
+    if args.format == "bag":
+        bag = simulation.BagFormat(args.bag_storage, args.pose_type, args.stamp_start)
     done = simulation.run(args.robot, gait, noise, args.seed, args.actual, args.out,
-                          PairOptions(epsilon_m=args.epsilon, clock_offset_s=args.clock_offset))
+                          PairOptions(epsilon_m=args.epsilon, clock_offset_s=args.clock_offset), bag=bag)
     sim = done.simulation
     print(f"wrote {args.out}: {sim.joint_time_s.size} joint samples at {gait.joint_rate_hz:g} Hz, "
           f"{sim.camera_time_s.size} camera frames at {gait.camera_rate_hz:g} Hz")
@@ -343,8 +375,7 @@ def build_parser() -> argparse.ArgumentParser:
     defaults = options.PairOptions()
     k = sub.add_parser("calibrate", help="calibrate legs and camera mount from joint and camera logs")
     k.add_argument("--urdf", required=True)
-    k.add_argument("--joints", required=True, help="joint log: CSV or Parquet, 'time' [s] + one column per joint")
-    k.add_argument("--poses", required=True, help="camera poses: TUM, or CSV/Parquet with TUM columns")
+    add_walk_arguments(k)
     k.add_argument("--left-foot", required=True, help="left sole link")
     k.add_argument("--right-foot", required=True, help="right sole link")
     k.add_argument("--camera", required=True, help="camera link whose poses the odometry gives")
@@ -413,6 +444,12 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--epsilon", type=positive, default=options.DEFAULT_EPSILON_M,
                    help="support threshold for the printed pair count [m]")
     s.add_argument("--seed", type=int, default=1)
+    s.add_argument("--format", default="files", choices=["files", "bag"],
+                   help="files: joints.csv and camera.tum; bag: also bag/, a ROS 2 bag of both")
+    s.add_argument("--bag-storage", default="mcap", choices=["mcap", "sqlite3"])
+    s.add_argument("--pose-type", default="PoseStamped", choices=["PoseStamped", "Odometry", "TFMessage"])
+    s.add_argument("--stamp-start", type=number, default=0.0,
+                   help="bag: stamps start here [s] (ROS time, e.g. 1.7e9; the CSV/TUM keep 0)")
     s.add_argument("--out", required=True)
     s.set_defaults(func=cmd_simulate)
     return p

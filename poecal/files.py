@@ -75,19 +75,53 @@ def write_table(target: str | os.PathLike, columns) -> None:
     if hasattr(columns, "to_dict") and hasattr(columns, "columns"):  # a DataFrame
         table = pa.Table.from_pandas(columns, preserve_index=False)
     else:
-        table = pa.table({k: _arrow_column(v) for k, v in columns.items()})
+        names = list(columns)
+        table = pa.Table.from_arrays([arrow_array(columns[k]) for k in names], names=names)
     with atomic_path(target) as tmp:
         pq.write_table(table, tmp)
 
 
-def _arrow_column(v):
+def arrow_array(v):
+    """A 1-D numpy array (numbers, booleans or strings) as an Arrow array, built from its buffers: pyarrow's
+    own conversion imports pandas (0.3 s), which a calibration does not otherwise need."""
     import numpy as np
     import pyarrow as pa
 
     a = np.asarray(v)
+    if a.ndim != 1:
+        a = a.reshape(-1)
+    n = a.size
+    if a.dtype.kind == "b":
+        return pa.Array.from_buffers(pa.bool_(), n, [None, pa.py_buffer(np.packbits(a, bitorder="little"))])
     if a.dtype.kind in ("U", "S", "O"):
-        return pa.array([None if x is None else str(x) for x in a.tolist()], type=pa.string())
-    return pa.array(a)
+        encoded = [b"" if x is None else str(x).encode("utf-8") for x in a.tolist()]
+        offsets = np.zeros(n + 1, np.int64)
+        offsets[1:] = np.cumsum([len(x) for x in encoded])
+        return pa.Array.from_buffers(pa.large_string(), n, [None, pa.py_buffer(offsets),
+                                                            pa.py_buffer(b"".join(encoded))]).cast(pa.string())
+    if a.dtype.kind in ("i", "u"):
+        a = np.ascontiguousarray(a, np.int64)
+        return pa.Array.from_buffers(pa.int64(), n, [None, pa.py_buffer(a)])
+    a = np.ascontiguousarray(a, np.float64)
+    return pa.Array.from_buffers(pa.float64(), n, [None, pa.py_buffer(a)])
+
+
+def numpy_column(column):
+    """A numeric Arrow column (chunked or not) as a float64 numpy array, nulls as NaN, from its buffers."""
+    import numpy as np
+    import pyarrow as pa
+
+    chunks = column.chunks if hasattr(column, "chunks") else [column]
+    out = []
+    for c in chunks:
+        if not pa.types.is_floating(c.type):
+            c = c.cast(pa.float64())
+        v = np.frombuffer(c.buffers()[1], dtype=np.float64)[c.offset: c.offset + len(c)].copy()
+        if c.null_count:
+            valid = np.unpackbits(np.frombuffer(c.buffers()[0], np.uint8), bitorder="little")
+            v[~valid[c.offset: c.offset + len(c)].astype(bool)] = np.nan
+        out.append(v)
+    return np.concatenate(out) if out else np.zeros(0)
 
 
 def fsync_tree(folder: Path) -> None:

@@ -86,3 +86,78 @@ def test_rosbag_errors(tmp_path):
         rosbag.read(BagSource(tmp_path / "bag"), ["ankle"])
     with pytest.raises(InputError, match="bag not found"):
         rosbag.read(BagSource(tmp_path / "nobag"), ["hip"])
+
+
+@pytest.mark.parametrize("pose_type", ["PoseStamped", "Odometry", "TFMessage"])
+@pytest.mark.parametrize("storage", ["mcap", "sqlite3"])
+def test_a_simulated_walk_round_trips_through_every_bag_kind(dyros, tmp_path, pose_type, storage):
+    """poecal's bag writer (rosbags' Writer underneath) and reader: the same logs back, at ROS-epoch stamps."""
+    from poecal import simulate as S
+
+    sim = S.simulate(dyros, S.Gait(duration_s=3.0), S.Noise.preset("paper"), seed=2)
+    rosbag.write(tmp_path / "b", sim.joint_log(), sim.pose_log(), pose_type=pose_type, storage=storage,
+                 stamp_offset_s=1.7e9)
+    frames = ("odom", "camera") if pose_type == "TFMessage" else None
+    walk = rosbag.read(BagSource(tmp_path / "b", pose_frames=frames), dyros.joint_names)
+    np.testing.assert_allclose(walk.joints.time_s - 1.7e9, sim.joint_time_s, atol=1e-6)  # ns stamps at 1.7e9 s
+    np.testing.assert_allclose(walk.joints.q, sim.joint_q, atol=0)
+    np.testing.assert_allclose(walk.poses.T_world_camera, sim.T_world_camera, atol=1e-12)
+    assert walk.report["pose_topic"]["type"].endswith(pose_type) and walk.report["joint_topic"]["used"] == 601
+
+
+def test_more_bad_bags(tmp_path):
+    from rosbags.rosbag2 import Writer
+
+    with Writer(tmp_path / "empty", version=9, storage_plugin=StoragePlugin.MCAP) as w:
+        cj = w.add_connection("/joint_states", "sensor_msgs/msg/JointState", typestore=TS)
+        w.add_connection("/vo/pose", "geometry_msgs/msg/PoseStamped", typestore=TS)
+        for k in range(10):
+            msg = T["sensor_msgs/msg/JointState"](header=header(100 + k * 0.01), name=["hip"],
+                                                  position=np.array([0.1 * k]), velocity=np.array([], float),
+                                                  effort=np.array([], float))
+            w.write(cj, int((100 + k * 0.01) * 1e9), TS.serialize_cdr(msg, "sensor_msgs/msg/JointState"))
+    with pytest.raises(InputError, match="no message on '/vo/pose'"):
+        rosbag.read(BagSource(tmp_path / "empty"), ["hip"])
+    (tmp_path / "junk.mcap").write_bytes(b"\x89MCAP0\r\n not really")
+    with pytest.raises(InputError, match="cannot read the bag"):
+        rosbag.read(BagSource(tmp_path / "junk.mcap"), ["hip"])
+    with pytest.raises(InputError, match="carries transforms; name the camera's with pose_frames"):
+        t_j, *_ = write_bag(tmp_path / "tf_like", StoragePlugin.SQLITE3)  # a PoseStamped bag read as TF below
+        from rosbags.rosbag2 import Writer as W2
+
+        with W2(tmp_path / "tf", version=9, storage_plugin=StoragePlugin.SQLITE3) as w:
+            w.add_connection("/joint_states", "sensor_msgs/msg/JointState", typestore=TS)
+            w.add_connection("/tf", "tf2_msgs/msg/TFMessage", typestore=TS)
+        rosbag.read(BagSource(tmp_path / "tf", pose_topic="/tf"), ["hip"])
+
+
+def test_calibrate_from_a_bag_equals_calibrate_from_its_files(tmp_path):
+    """A 60 s walk at 200 Hz with ROS-epoch stamps, written as CSV/TUM and as a bag: the two calibrations are the
+    same model (held-out error equal to 2 %), and the summary names the topics and counts."""
+    import json
+
+    import pandas as pd
+    from helpers import held_out_errors, run_cli
+
+    from poecal import datasets
+    from poecal.robot import Robot
+
+    out = tmp_path / "sim"
+    r = run_cli("simulate", "--robot", "dyros_jet", "--duration", "60", "--actual", "random", "--seed", "4",
+                "--format", "bag", "--pose-type", "Odometry", "--stamp-start", "1.7e9", "--out", out)
+    assert r.returncode == 0, r.stderr
+    common = ["--urdf", out / "nominal.urdf", "--left-foot", "L_Sole", "--right-foot", "R_Sole", "--camera", "Camera",
+              "--noise-std", "0.115mm,0.058mrad", "--no-report"]
+    r1 = run_cli("calibrate", *common, "--joints", out / "joints.csv", "--poses", out / "camera.tum", "--out",
+                 tmp_path / "files")
+    r2 = run_cli("calibrate", *common, "--bag", out / "bag", "--pose-topic", "/vo/pose", "--out", tmp_path / "bag")
+    assert r1.returncode == 0 and r2.returncode == 0, r1.stderr + r2.stderr
+    robot = Robot.load(datasets.robot_spec("dyros_jet"))
+    errs = [held_out_errors(robot, pd.read_parquet(tmp_path / k / "parameters.parquet").calibrated.to_numpy())
+            .mean() for k in ("files", "bag")]
+    assert abs(errs[1] - errs[0]) <= 0.02 * errs[0], errs
+    src = json.loads((tmp_path / "bag" / "summary.json").read_text())["data"]["source"]
+    assert src["joint_topic"]["messages"] == 12001 and src["pose_topic"]["type"] == "nav_msgs/msg/Odometry"
+    r3 = run_cli("calibrate", *common, "--bag", out / "bag", "--pose-topic", "/odom", "--out", tmp_path / "x")
+    assert r3.returncode == 2 and "no topic '/odom' for the poses; the bag has /joint_states (JointState), " \
+        "/vo/pose (Odometry)" in r3.stderr and "Traceback" not in r3.stderr

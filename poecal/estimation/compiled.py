@@ -33,6 +33,7 @@ import subprocess
 import tempfile
 import warnings
 from pathlib import Path
+from typing import Callable
 
 import casadi as cs
 import numpy as np
@@ -315,28 +316,29 @@ def _build(f: cs.Function, d: Path, so: Path, record: Path) -> bool:
     # the library first, then its record: a reader that finds a record finds the library it describes
     _write_durably(so, data)
     _write_durably(record, json.dumps({"sha256": hashlib.sha256(data).hexdigest(), "function": f.name(),
-                                       "cflags": list(CFLAGS), "compiler": cc}).encode())
+                                       "signature": signature(f), "cflags": list(CFLAGS), "compiler": cc}).encode())
     files.fsync_dir(d)
     return True
 
 
-def _same_signature(a: cs.Function, b: cs.Function) -> bool:
-    if (a.n_in(), a.n_out()) != (b.n_in(), b.n_out()):
-        return False
-    return all(a.sparsity_in(i) == b.sparsity_in(i) for i in range(a.n_in())) and \
-        all(a.sparsity_out(i) == b.sparsity_out(i) for i in range(a.n_out()))
+def signature(f: cs.Function) -> str:
+    """The inputs' and outputs' sparsity patterns: a loaded library must have the signature it was built with."""
+    return repr([[f.sparsity_in(i).serialize() for i in range(f.n_in())],
+                 [f.sparsity_out(i).serialize() for i in range(f.n_out())]])
 
 
-def _load(f: cs.Function, key: str) -> tuple[cs.Function, bool]:
-    """``f`` from the kernel cache (compiled on first use), or ``f`` itself (the virtual machine) when no
+def load_kernel(build: Callable[[], cs.Function], function: str, key: str) -> tuple[cs.Function, bool]:
+    """The function ``build()`` makes (named ``function``) from the kernel cache (compiled on first use; the
+    symbolic function is built only then), or the symbolic function itself (the virtual machine) when no
     compiler works. A cached library is loaded only when it is private to this user and its content matches
     the digest recorded when it was built; a corrupt one is rebuilt."""
     if compiler() is None:
-        return f, False
+        return build(), False
     d, writable = _usable_cache()
-    name = f"{f.name()}_{key}"
+    name = f"{function}_{key}"
     so, record = d / f"{name}.so", d / f"{name}.json"
     if not _verified(so, record):
+        f = build()
         if so.exists() or record.exists():
             _note(f"kernel cache: {so.name} does not match its recorded digest; rebuilding it")
         if not writable:
@@ -348,8 +350,12 @@ def _load(f: cs.Function, key: str) -> tuple[cs.Function, bool]:
         if not _verified(so, record):
             raise SolveError(f"{so}: the kernel just built does not match its digest; the cache folder is being "
                              "changed by another process: set POECAL_CACHE to a private folder")
-    ext = cs.external(f.name(), str(so))
-    if not _same_signature(ext, f):
+    ext = cs.external(function, str(so))
+    try:
+        expected = json.loads(record.read_text()).get("signature")
+    except (ValueError, OSError):
+        expected = None
+    if signature(ext) != expected:
         raise SolveError(f"{so}: the cached kernel does not have the expected inputs and outputs; remove the "
                          f"cache folder {d} and run again")
     return ext, True
@@ -359,15 +365,17 @@ def _load(f: cs.Function, key: str) -> tuple[cs.Function, bool]:
 def kernel(chain: Chain, compile: bool = True) -> tuple[cs.Function, bool]:
     """The hoisted kernel for ``chain``: (function, is_compiled); the virtual machine when ``compile`` is off
     or no compiler works."""
-    f = hoisted_kernel(chain)
-    return _load(f, structure_key(chain, "hoisted")) if compile else (f, False)
+    if not compile:
+        return hoisted_kernel(chain), False
+    return load_kernel(lambda: hoisted_kernel(chain), "poecal_hoisted", structure_key(chain, "hoisted"))
 
 
 @functools.lru_cache(maxsize=128)
 def anchored(chain: Chain, compile: bool = True) -> tuple[cs.Function, bool]:
     """The anchored-frame kernel for ``chain``: (function, is_compiled)."""
-    f = anchored_kernel(chain)
-    return _load(f, structure_key(chain, "anchored")) if compile else (f, False)
+    if not compile:
+        return anchored_kernel(chain), False
+    return load_kernel(lambda: anchored_kernel(chain), "poecal_anchored", structure_key(chain, "anchored"))
 
 
 def factors_at(chain: Chain, p) -> tuple[np.ndarray, np.ndarray]:

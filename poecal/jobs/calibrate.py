@@ -23,7 +23,7 @@ from ..geometry import urdf
 from ..geometry.chain import COMPONENT_UNITS, COMPONENTS, Model
 from ..geometry.robot import Robot, RobotSpec
 from ..outputs import results
-from ..walking import data, pairs
+from ..walking import data, pairs, rosbag
 
 MIN_PAIRS = 12  # below this a 90-parameter fit is not worth attempting
 # pair strategies that do not match the odometry's noise: allowed, with the reason to reconsider
@@ -44,15 +44,25 @@ class Inputs:
     robot: RobotSpec
     joints: Path | None = None
     poses: Path | None = None
+    bag: "rosbag.BagSource | None" = None  # instead of joints and poses: a ROS 2 bag
     pairs: pairs.PairOptions = field(default_factory=pairs.PairOptions)
     time_unit: str = "s"  # of both logs' stamps: s, ms, us, ns
     clock_offset_search_s: float | None = None  # estimate the camera's lag within this distance of the given one
 
+    def __post_init__(self):
+        if (self.bag is None) == (self.joints is None or self.poses is None):
+            raise InputError("give the joint log and the camera poses, or a bag (not both)")
+
     def files(self) -> list[Path]:
-        return [p for p in (self.robot.urdf, self.joints, self.poses) if p is not None]
+        return [p for p in (self.robot.urdf, self.joints, self.poses, self.bag and self.bag.path) if p is not None]
+
+    def describe(self) -> str:
+        return self.bag.path.name if self.bag is not None else f"{self.joints.name}, {self.poses.name}"
 
     def to_json(self) -> dict:
-        return {"robot": self.robot.to_json(), "joints": str(self.joints), "poses": str(self.poses),
+        return {"robot": self.robot.to_json(), "joints": str(self.joints) if self.joints else None,
+                "poses": str(self.poses) if self.poses else None,
+                "bag": {**asdict(self.bag), "path": str(self.bag.path)} if self.bag else None,
                 "pairs": asdict(self.pairs), "time_unit": self.time_unit,
                 "clock_offset_search_s": self.clock_offset_search_s}
 
@@ -77,20 +87,29 @@ class Prepared:
         return self.walking.options
 
 
-def read_logs(inputs: Inputs, robot: Robot) -> tuple[data.JointLog, data.PoseLog]:
-    """The joint log and camera poses of ``inputs``, with the columns ``robot`` needs."""
+def read_logs(inputs: Inputs, robot: Robot) -> tuple[data.JointLog, data.PoseLog, dict]:
+    """The joint log and camera poses of ``inputs`` (files or a bag), with the columns ``robot`` needs, and an
+    account of the source (the bag's topics, counts and what was skipped)."""
     names = list(robot.joint_names) + [j for j in robot.leg_joint_names if j not in robot.joint_names]
     keep = list(inputs.pairs.contacts) if inputs.pairs.contacts else []
+    if inputs.bag is not None:
+        if keep:
+            raise InputError(f"{inputs.bag.path}: {option('contacts')} are read from a joint log, not a bag")
+        walk = rosbag.read(inputs.bag, names, frozen=robot.spec.freeze, angular=robot.angular_joints)
+        return walk.joints, walk.poses, walk.report
     joints = data.read_joints(inputs.joints, names, frozen=robot.spec.freeze, angular=robot.angular_joints,
                               keep=keep, time_unit=inputs.time_unit)
     poses = data.read_poses(inputs.poses, time_unit=inputs.time_unit)
-    return joints, poses
+    return joints, poses, {"joints": str(inputs.joints), "poses": str(inputs.poses)}
 
 
 def prepare_logs(robot: Robot, joints: data.JointLog, poses: data.PoseLog,
-                 options: pairs.PairOptions = pairs.PairOptions(), inputs: Inputs | None = None) -> Prepared:
+                 options: pairs.PairOptions = pairs.PairOptions(), inputs: Inputs | None = None,
+                 source: dict | None = None) -> Prepared:
     """The walking pipeline from memory: logs -> support phases -> pairs -> the solver's observations."""
     wd = pairs.walking_pairs(joints, poses, robot.support, options)
+    if source is not None:
+        wd.summary["source"] = source
     n = len(wd.pairs)
     if n < MIN_PAIRS:
         c = wd.pairs.counts()
@@ -103,8 +122,8 @@ def prepare_logs(robot: Robot, joints: data.JointLog, poses: data.PoseLog,
 def prepare(inputs: Inputs) -> Prepared:
     """Read the URDF and the logs of ``inputs`` and run the walking pipeline."""
     robot = Robot.load(inputs.robot)
-    joints, poses = read_logs(inputs, robot)
-    return prepare_logs(robot, joints, poses, inputs.pairs, inputs)
+    joints, poses, source = read_logs(inputs, robot)
+    return prepare_logs(robot, joints, poses, inputs.pairs, inputs, source)
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -368,7 +387,7 @@ def run(inputs: Inputs, settings: solve.Settings, out: str | os.PathLike,
     t0 = time.perf_counter()
     say = progress or (lambda _msg: None)
     results.check_destination(out, inputs.files())
-    say(f"reading {inputs.robot.urdf.name}, {inputs.joints.name}, {inputs.poses.name}")
+    say(f"reading {inputs.robot.urdf.name}, {inputs.describe()}")
     note = PAIRS_NOTES.get((inputs.pairs.strategy, inputs.pairs.odometry))
     if note:
         say(f"note: {note}")
@@ -381,7 +400,7 @@ def run(inputs: Inputs, settings: solve.Settings, out: str | os.PathLike,
         clock = clock_mod.estimate_clock_offset(prep, settings, inputs.clock_offset_search_s, say)
         say(f"clock offset: camera lags {clock.offset_s * 1e3:.2f} +- {clock.std_s * 1e3:.2f} ms; pairs again there")
         prep = prepare_logs(prep.robot, prep.joints, prep.poses,
-                            replace(inputs.pairs, clock_offset_s=clock.offset_s), inputs)
+                            replace(inputs.pairs, clock_offset_s=clock.offset_s), inputs, prep.walking.summary.get("source"))
     try:
         result = solve.fit(prep.model, prep.observations, settings, progress=say)
     except SolveError as e:  # nothing determined: a misfit far above the noise is the likelier story

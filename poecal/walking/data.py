@@ -158,13 +158,14 @@ def read_columns(path: Path, what: str, wanted: Sequence[str], required: Sequenc
                 raise InputError(f"{path}: column {col!r} line {line} is {raw!r}, not a number; repair or drop that "
                                  "row") from None
         raise InputError(f"{path}: cannot parse the {what} ({msg[:160]}); check the file format") from None
+    import pyarrow as pa
+
     out = {}
     for c in take:
         col = table.column(c)
-        try:
-            out[c] = np.asarray(col.to_numpy(zero_copy_only=False), dtype=float)
-        except (TypeError, ValueError):
-            raise InputError(f"{path}: column {c!r} is not numeric; it must hold numbers") from None
+        if not (pa.types.is_floating(col.type) or pa.types.is_integer(col.type) or pa.types.is_null(col.type)):
+            raise InputError(f"{path}: column {c!r} is {col.type}, not numbers; it must hold numbers")
+        out[c] = files.numpy_column(col.cast(pa.float64()) if pa.types.is_null(col.type) else col)
     return out, names, first_row
 
 

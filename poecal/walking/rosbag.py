@@ -80,6 +80,9 @@ def read(source: BagSource, joint_names: Sequence[str], frozen: Mapping[str, flo
     path = source.path
     if not path.exists():
         raise InputError(f"{path}: bag not found; give the bag folder (with metadata.yaml) or its .mcap/.db3 file")
+    if path.is_dir() and path.suffix == ".bag":
+        raise InputError(f"{path}: a ROS 2 bag folder whose name ends in .bag reads as a ROS 1 bag; rename the "
+                         "folder (or give its .mcap/.db3 file)")
     frozen = dict(frozen or {})
     needed = [j for j in joint_names if j not in frozen]
     joint_rows, pose_rows = [], []

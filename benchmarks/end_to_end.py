@@ -1,0 +1,118 @@
+"""The whole ``poecal calibrate`` process against a plain scipy calibrator (benchmarks/scipy_baseline.py) on the
+same files, as ratios measured in one run; ``poecal --help``; and an hour of walking (time and peak memory).
+
+    python benchmarks/end_to_end.py [--hour]
+
+Each process is timed from start to exit (imports included) as the median of 3 runs after one warm-up run
+(which compiles poecal's kernels into the cache); peak memory is the process's maximum resident set.
+"""
+
+from __future__ import annotations
+
+import os
+import resource
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+HERE = Path(__file__).resolve().parent
+TIMES = 3
+
+
+def timed(cmd: list[str], cwd: Path) -> tuple[float, float]:
+    """(wall seconds, peak RSS MB) of one process."""
+    t = time.perf_counter()
+    p = subprocess.Popen(cmd, cwd=cwd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    _, status, usage = os.wait4(p.pid, 0)
+    wall = time.perf_counter() - t
+    if os.waitstatus_to_exitcode(status) != 0:
+        raise SystemExit(f"failed: {' '.join(cmd)}\n{p.stderr.read().decode()}")
+    return wall, usage.ru_maxrss / 1024
+
+
+def median_of(cmd, cwd, warm=True):
+    if warm:
+        timed(cmd, cwd)
+    runs = [timed(cmd, cwd) for _ in range(TIMES)]
+    return float(np.median([r[0] for r in runs])), float(max(r[1] for r in runs))
+
+
+def held_out_error(robot, params, actual, seed):
+    from poecal import evaluate
+    from poecal import simulate as S
+
+    held = S.simulate(robot, S.Gait(duration_s=15.0), S.Noise(), seed=seed + 500, actual=actual)
+    return float(evaluate.walk_errors(held, params)[0].mean())
+
+
+def baseline_params(robot, origins: dict) -> np.ndarray:
+    """The baseline's fitted origins as poecal's parameter vector (DYROS-JET: one joint per block)."""
+    from poecal import lie
+
+    src = robot.model.source
+    p = robot.model.nominal.copy().reshape(-1, 6)
+    for i, b in enumerate(robot.model.blocks):
+        bs = src.blocks[b]
+        if bs.owner in origins and len(bs.joints) == 1:
+            p[i] = np.asarray(lie.log(bs.prefix @ np.asarray(origins[bs.owner]) @ bs.suffix))
+    return p.reshape(-1)
+
+
+def main():
+    import json
+
+    from poecal import datasets
+    from poecal import simulate as S
+    from poecal.robot import Robot
+
+    hour = "--hour" in sys.argv
+    robot = Robot.load(datasets.robot_spec("dyros_jet"))
+    seed = 5
+    actual = S.random_actual(robot.model, seed)
+    with tempfile.TemporaryDirectory() as d:
+        d = Path(d)
+        sim = S.simulate(robot, S.Gait(duration_s=120.0), S.Noise.preset("paper"), seed=seed, actual=actual)
+        S.write(sim, d / "walk")
+        w = d / "walk"
+        poecal = [sys.executable, "-m", "poecal.cli"]
+        cal = poecal + ["calibrate", "--urdf", str(w / "nominal.urdf"), "--joints", str(w / "joints.csv"), "--poses",
+                        str(w / "camera.tum"), "--left-foot", "L_Sole", "--right-foot", "R_Sole", "--camera", "Camera",
+                        "--noise-std", "0.115mm,0.058mrad", "--no-report", "--out", str(d / "poecal")]
+        base = [sys.executable, str(HERE / "scipy_baseline.py"), str(w / "nominal.urdf"), str(w / "joints.csv"),
+                str(w / "camera.tum"), "L_Sole", "R_Sole", "Camera", str(d / "baseline.json")]
+        t_help, _ = median_of(poecal + ["--help"], d)
+        t_cal, m_cal = median_of(cal, d)
+        t_base, m_base = median_of(base, d)
+        summ = json.loads((d / "poecal" / "summary.json").read_text())
+        import pandas as pd
+
+        p_cal = pd.read_parquet(d / "poecal" / "parameters.parquet").calibrated.to_numpy()
+        p_base = baseline_params(robot, json.loads((d / "baseline.json").read_text())["origins"])
+        pairs = summ["pairs"]["left"] + summ["pairs"]["right"]
+        print(f"DYROS-JET 120 s circle walk, paper noise, random +-5 mm / +-10 mrad deformation: {pairs} pairs")
+        print(f"{'process (median of 3, warm cache)':44s} {'wall [s]':>9s} {'peak RSS [MB]':>14s} {'held-out [mm]':>14s}")
+        print(f"{'scipy least_squares, analytic Jacobian':44s} {t_base:9.2f} {m_base:14.0f} "
+              f"{held_out_error(robot, p_base, actual, seed):14.3f}")
+        print(f"{'poecal calibrate --no-report':44s} {t_cal:9.2f} {m_cal:14.0f} "
+              f"{held_out_error(robot, p_cal, actual, seed):14.3f}")
+        print(f"{'poecal --help':44s} {t_help:9.3f}")
+        print(f"poecal / scipy: {t_cal / t_base:.2f}x the time (solve {summ['solve_time_s']:.2f} s of the job's "
+              f"{summ['wall_time_s']:.2f} s)")
+        if hour:
+            sim = S.simulate(robot, S.Gait(duration_s=3600.0), S.Noise.preset("paper"), seed=seed, actual=actual)
+            S.write(sim, d / "hour")
+            h = d / "hour"
+            cmd = [a.replace(str(w), str(h)) for a in cal[:-1]] + [str(d / "hour_result")]
+            t_h, m_h = median_of(cmd, d, warm=False)
+            s = json.loads((d / "hour_result" / "summary.json").read_text())
+            n = s["pairs"]["left"] + s["pairs"]["right"]
+            print(f"an hour of walking: {n} pairs, {sim.joint_time_s.size} joint samples: {t_h:.1f} s, peak RSS "
+                  f"{m_h:.0f} MB (solve {s['solve_time_s']:.1f} s)")
+
+
+if __name__ == "__main__":
+    main()
