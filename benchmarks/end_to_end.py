@@ -10,7 +10,6 @@ Each process is timed from start to exit (imports included) as the median of 3 r
 from __future__ import annotations
 
 import os
-import resource
 import subprocess
 import sys
 import tempfile

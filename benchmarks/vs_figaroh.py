@@ -20,6 +20,13 @@ independent Gaussian noise per pose (0.2 mm, 0.1 mrad per axis). The actual robo
 Both models are scored on the same held-out quantity, which neither the unknown W nor the first link affects:
 the relative pose of the sole between two held-out random postures, against the actual model.
 
+The second part is the real TIAGo file (``../shared/datasets/tiago_qualisys``: 34 postures, Qualisys, three
+distinct marker points on the wrist): poecal's tracker calibration and FIGAROH's (positions of 3 markers,
+full_params, unknown base and tip frames from its config's guesses, its outlier threshold 0.05 m) on the same
+5-fold split of the postures (``poecal.tracking.Split``, seed 0), both scored on the held-out postures' marker
+points and on the tracker-frame-free pair check (``poecal.tracker.relative_point_errors``), with the nominal
+chain (tracker frame and marker fitted on the same folds) as the baseline.
+
 Run by hand, in an environment with figaroh (it pins Pinocchio; a separate venv keeps it apart)::
 
     python3 -m venv --system-site-packages /tmp/figaroh-env
@@ -40,6 +47,7 @@ import io  # noqa: E402
 import sys  # noqa: E402
 import tempfile  # noqa: E402
 import time  # noqa: E402
+import warnings  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
@@ -47,6 +55,7 @@ import pandas as pd  # noqa: E402
 from scipy.spatial.transform import Rotation  # noqa: E402
 
 from poecal import evaluate, lie, solve, urdf  # noqa: E402
+from poecal import tracker, tracking  # noqa: E402
 
 REPO = Path(__file__).resolve().parent.parent
 DATASET = REPO / "datasets" / "dyros_jet"
@@ -116,11 +125,11 @@ def run_poecal(q, M, nominal, actual, qa_h, qb_h, anchored: bool):
         dg = np.linalg.inv(M[:-1]) @ M[1:]
         obs = solve.Observations({"leg": (q[:-1], q[1:], dg)})
         settings = solve.Settings(sigma_rot_rad=SIGMA_R_RAD * np.sqrt(2), sigma_trans_m=SIGMA_T_M * np.sqrt(2))
-    solve.calibrate(nominal, obs, settings)  # builds (or loads) the compiled kernel
+    solve.fit(nominal, obs, settings)  # builds (or loads) the compiled kernel
     times = []
     for _ in range(3):
         t = time.perf_counter()
-        res = solve.calibrate(nominal, obs, settings)
+        res = solve.fit(nominal, obs, settings)
         times.append(time.perf_counter() - t)
     pos, rot = evaluate.model_errors(chain, qa_h, qb_h, res.params, actual.nominal)
     return min(times), res.identifiability.rank, pos, rot
@@ -172,6 +181,122 @@ def run_figaroh(q, M, nominal, actual, qa_h, qb_h, workdir: Path):
     return dt, dt_solve, len(cfg["param_name"]), bool(result.success), pos, rot
 
 
+TIAGO = REPO.parent / "shared" / "datasets" / "tiago_qualisys"
+TIAGO_CONFIG = """\
+meta:
+  schema_version: "2.0"
+robot:
+  name: tiago
+tasks:
+  calibration:
+    type: kinematic_calibration
+    kinematics:
+      base_frame: universe
+      tool_frame: wrist_ft_tool_link
+    measurements:
+      markers:
+{markers}
+      poses:
+        base_pose: [0.0908, 0.08, 0.0, -1.57, 0, 0]
+        tool_pose: [0.2163, 0.03484, 0.004, 0, -1.57, -1.57]
+    parameters:
+      calibration_level: full_params
+      outlier_threshold: 0.05
+    data:
+      source_file: {data}
+      number_of_samples: {n}
+"""
+
+
+def kinematic_urdf(src: Path, out: Path) -> Path:
+    """The URDF without its visual and collision elements (Pinocchio would load their meshes)."""
+    import xml.etree.ElementTree as ET
+
+    root = ET.parse(src).getroot()
+    for link in root.iter("link"):
+        for tag in ("visual", "collision"):
+            for el in link.findall(tag):
+                link.remove(el)
+    ET.ElementTree(root).write(out)
+    return out
+
+
+def tiago_poecal(setup, label, settings, compliant=()):
+    t = time.perf_counter()
+    cv = tracker.cross_validate(setup, settings, compliant)
+    return (label, time.perf_counter() - t, cv["heldout_mm_calibrated"].ravel(), cv["pairs_mm_calibrated"],
+            cv["heldout_mm_nominal"].ravel(), cv["pairs_mm_nominal"])
+
+
+def tiago_figaroh(setup, workdir: Path):
+    """FIGAROH on the same folds: held-out marker errors per posture, the pair check, the time of the 5 fits."""
+    meas = setup.measurements
+    M = meas.points.shape[1]
+    robot = FigarohRobot(str(kinematic_urdf(TIAGO / "tiago_48_schunk.urdf", workdir / "tiago_kin.urdf")),
+                         package_dirs="")
+    cols = {f"{a}{k + 1}": meas.points[:, k, i] for k in range(M) for i, a in enumerate("xyz")}
+    cols.update({j: meas.q[:, i] for i, j in enumerate(meas.joint_names)})
+    df = pd.DataFrame(cols)
+    held = np.zeros((meas.count, M))
+    pairs, total, n_par = [], 0.0, 0
+    for test in tracking.Split.make(meas.count, 5, 0).folds:
+        train = np.setdiff1d(np.arange(meas.count), test)
+        csv = workdir / "train.csv"
+        df.iloc[train].to_csv(csv, index=False)
+        config = workdir / "tiago.yaml"
+        config.write_text(TIAGO_CONFIG.format(
+            markers="\n".join(["        - measurable_dof: [true, true, true, false, false, false]"] * M), data=csv,
+            n=train.size))
+        t = time.perf_counter()
+        with contextlib.redirect_stdout(io.StringIO()), warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # its default cost function warns that it is the default
+            cal = BaseCalibration(robot, str(config))
+            cfg = cal.calib_config
+            cfg["known_baseframe"], cfg["known_tipframe"] = False, False
+            cal.initialize()
+            result = cal.solve(enable_logging=False)
+        total += time.perf_counter() - t
+        n_par = len(cfg["param_name"])
+        q_full = np.tile(robot.q0, (test.size, 1))
+        q_full[:, cfg["config_idx"]] = meas.q[test]
+        flat = calc_updated_fkm(cal.model, cal.data, result.x, q_full, dict(cfg, NbSample=test.size))
+        pred = flat.reshape(M, 3, test.size).transpose(2, 0, 1)  # marker, component, sample
+        held[test] = np.linalg.norm(pred - meas.points[test], axis=2) * 1e3
+        pairs.append(tracker.relative_point_errors(pred, meas.points[test]))
+    return (f"figaroh lm, {n_par} parameters", total, held.ravel(), np.concatenate(pairs))
+
+
+def tiago_main():
+    csv = TIAGO / "qualysis_base_hand_calibration.csv"
+    if not csv.is_file():
+        print(f"\nthe real TIAGo file is not here ({TIAGO}): that part is skipped")
+        return
+    setup = tracker.load(tracker.TrackerInputs(TIAGO / "tiago_48_schunk.urdf", "base_footprint", "wrist_ft_tool_link",
+                                               csv, compliance="on"))
+    rows = []
+    noise = dict(sigma_trans_m=5e-4, sigma_rot_rad=1e-3)  # calibrate-tracker's default
+    label, dt, held, pairs, held0, pairs0 = tiago_poecal(setup, "poecal gn, huber (default)", solve.Settings(
+        loss="huber", **noise))
+    rows.append(("nominal chain, frames fitted", "-", held0, pairs0))
+    rows.append((label, dt, held, pairs))
+    rows.append(tiago_poecal(setup, "poecal gn, l2", solve.Settings(**noise))[:4])
+    chosen, _ = tracker.choose_compliance(setup, solve.Settings(loss="huber", **noise))
+    rows.append(tiago_poecal(setup, f"poecal + compliance of {', '.join(c.split('_joint')[0] for c in chosen)}",
+                             solve.Settings(loss="huber", **noise), chosen)[:4])
+    if BaseCalibration is not None:
+        with tempfile.TemporaryDirectory() as tmp:
+            rows.append(tiago_figaroh(setup, Path(tmp)))
+    print(f"\nreal TIAGo arm (Qualisys, {setup.measurements.count} postures, points {setup.measurements.point_ids}); "
+          "5-fold cross-validation over postures, the same folds for every row")
+    print(f"{'model':44s} {'time [s]':>9s} {'held-out mean':>14s} {'rms':>7s} {'max':>7s} {'pairs mean':>11s}")
+    for label, dt, held, pairs in rows:
+        dt_s = f"{dt:9.2f}" if isinstance(dt, float) else f"{dt:>9s}"
+        print(f"{label:44s} {dt_s} {held.mean():11.3f} mm {np.sqrt(np.mean(held ** 2)):7.3f} {held.max():7.3f} "
+              f"{pairs.mean():8.3f} mm")
+    print("(time: the 5 folds' fits; the compliance row's selection is on the same folds, so slightly optimistic;"
+          " PROVENANCE.md's scipy fit: 3.84 mm held out, 7.24 mm nominal pair check)")
+
+
 def main():
     rows, notes = [], []
     with tempfile.TemporaryDirectory() as tmp:
@@ -203,6 +328,7 @@ def main():
         print(f"{name:30s} {str(n):>8s} {dt_s} {size:>20s} {pos.mean():19.3f} {pos.max():9.3f} {rot.mean():12.3f}")
     for line in notes:
         print(line)
+    tiago_main()
     return 0
 
 

@@ -27,7 +27,7 @@ MODULES = {
     "lie": "geometry", "batch": "geometry", "chain": "geometry", "urdf": "geometry", "robot": "geometry",
     "data": "walking", "rosbag": "walking", "support": "walking", "sync": "walking", "pairs": "walking",
     "residual": "estimation", "compiled": "estimation", "identify": "estimation", "prior": "estimation",
-    "problem": "estimation",
+    "problem": "estimation", "tracking": "estimation",
     "solve": "estimation", "evaluate": "estimation", "streaming": "estimation",
     "results": "outputs", "report": "outputs", "codegen": "outputs",
     "calibrate": "jobs", "clock": "jobs", "demo": "jobs", "study": "jobs", "simulation": "jobs", "tracker": "jobs",

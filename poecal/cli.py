@@ -24,7 +24,8 @@ FLAGS = {
     "freeze": "--freeze", "time_unit": "--time-unit", "solver": "--solver", "bounds": "--bounds",
     "prior": "--prior", "prior_groups": "--prior-groups", "loss": "--loss", "max_std": "--max-std", "sigma_rot_rad": "--noise-std",
     "sigma_trans_m": "--noise-std", "damping_matrix": "--damping", "accept_misfit": "--accept-misfit",
-    "prefix": "--prefix", "pose_frames": "--pose-frames",
+    "prefix": "--prefix", "pose_frames": "--pose-frames", "tool": "--tool", "base": "--base",
+    "compliance": "--compliance", "folds": "--folds",
 }
 
 _LENGTH = {"mm": 1e-3, "m": 1.0, "cm": 1e-2}
@@ -215,10 +216,79 @@ def directions_lines(summ: dict) -> list[str]:
     else:
         scale = f"{len(std)} scales, per joint (summary.json)"
     how = "chosen by the data (evidence)" if est["kind"] == "evidence" else "fixed"
+    seen, blind = ("the postures", "the tracker (the frames absorb them, or a joint's own motion)") \
+        if summ.get("kind") == "tracker" else ("the walk", "relative poses")
     return [f"determined       {k} of {P} directions by the data (posterior std below half the prior's); the "
-            f"prior holds {weak} the walk sees weakly; {invisible} are invisible to relative poses (names in "
+            f"prior holds {weak} {seen} see weakly; {invisible} are invisible to {blind} (names in "
             "summary.json)",
             f"prior            {how}: {scale}; noise {est['noise_scale']:.3g} x the stated"]
+
+
+def cmd_calibrate_tracker(args) -> int:
+    """Calibrate a fixed-base chain from a tracker's measurements of a marker on its tool."""
+    from pathlib import Path
+
+    from .jobs import tracker
+
+    inputs = tracker.TrackerInputs(Path(args.urdf), args.base, args.tool, Path(args.measurements),
+                                   parse_freeze(args.freeze), compliance=args.compliance,
+                                   gravity=tuple(args.gravity), folds=args.folds)
+    summ = tracker.run(inputs, _settings(args), args.out, progress=_say, report=not args.no_report,
+                       accept_misfit=args.accept_misfit)
+    cv = summ["cross_validation"]
+    print(f"postures         {summ['postures']}, {summ['measured']} measured")
+    for line in directions_lines(summ):
+        print(line)
+    print(f"training error   {summ['rms_err_pos_mm_before']:.4g} -> {summ['rms_err_pos_mm_after']:.4g} mm rms")
+    print(f"{cv['folds']}-fold held out  (nominal chain with its frames fitted on the same folds -> calibrated)")
+    for key, label in (("heldout_pos_mm", "postures [mm]"), ("pairs_pos_mm", "pairs [mm]"),
+                       ("heldout_rot_mrad", "postures [mrad]")):
+        if key in cv:
+            c = cv[key]
+            print(f"  {label:15s} mean {c['nominal_mean']:.3f} -> {c['calibrated_mean']:.3f}, rms "
+                  f"{c['nominal_rms']:.3f} -> {c['calibrated_rms']:.3f}, max {c['nominal_max']:.3f} -> "
+                  f"{c['calibrated_max']:.3f}")
+    worst = ", ".join(f"row {w['row']} {w['heldout_mm']:.2f} mm" for w in summ["worst_postures"][:3])
+    print(f"worst postures   {worst} (held out)")
+    if summ["compliance"]["joints"]:
+        print("compliance       " + ", ".join(f"{j} {v:.3g} rad/(N m)" for j, v in
+                                              summ["compliance"]["values_rad_per_Nm"].items()))
+    print(f"verdict          {summ['verdict']}")
+    print(f"wrote            {args.out}/calibrated.urdf, frames_fitted.parquet and the result tables "
+          f"(the whole job {summ['wall_time_s']:.1f} s)")
+    return 0
+
+
+def cmd_validate(args) -> int:
+    """Predict new data with a result: tracker measurements, or a new walk."""
+    from pathlib import Path
+
+    from .jobs import validate
+
+    walk = None
+    if args.joints or args.poses or args.bag:
+        if args.measurements:
+            raise PoecalError("give --measurements (a tracker result) or a walk (a walking result), not both")
+        joints, poses, bag = walk_source(args)
+        walk = validate.WalkSource(joints, poses, bag, args.time_unit)
+    elif not args.measurements:
+        raise PoecalError("give what to validate on: --measurements M.csv (a tracker result), or --joints J "
+                          "--poses P or --bag B (a walking result)")
+    out = validate.run(args.result, Path(args.measurements) if args.measurements else None, walk, progress=_say)
+    what = f"{out['postures']} postures" if out["kind"] == "tracker" else \
+        f"{out['pairs']['left'] + out['pairs']['right']} pairs of the new walk"
+    print(f"validated        {what}")
+    print(f"{'':17s}{'nominal':>24s}   {'calibrated':>24s}")
+    for key, label in (("err_pos_mm", "position [mm]"), ("err_rot_mrad", "rotation [mrad]"),
+                       ("pairs_pos_mm", "pairs, tracker-free [mm]")):
+        if key in out:
+            a, b = out[key]["nominal"], out[key]["calibrated"]
+            fmt = lambda s: f"{s['mean']:.3f} / {s['rms']:.3f} / {s['max']:.3f}"  # noqa: E731
+            print(f"  {label:24s} {fmt(a):>16s}   {fmt(b):>24s}   (mean / rms / max)")
+    if out.get("note"):
+        print(f"note             {out['note']}")
+    print(f"wrote            {out['table']}")
+    return 0
 
 
 def cmd_demo(args) -> int:
@@ -423,6 +493,44 @@ def build_parser() -> argparse.ArgumentParser:
     k.add_argument("--accept-misfit", action="store_true",
                    help="write the result even when the residuals stay far above the stated noise (with a warning)")
     k.set_defaults(func=cmd_calibrate)
+
+    t = sub.add_parser("calibrate-tracker",
+                       help="calibrate a fixed-base chain (an arm; camera -> hand) from a tracker's postures")
+    t.add_argument("--urdf", required=True)
+    t.add_argument("--base", required=True, help="the chain's base link (the tracker frame is fitted in it)")
+    t.add_argument("--tool", required=True, help="the link that carries the marker (its offset is fitted)")
+    t.add_argument("--measurements", required=True,
+                   help="CSV or Parquet, one row per posture: a column per chain joint and marker points "
+                        "x1,y1,z1[,x2,...] or a pose x,y,z,qx,qy,qz,qw (metres, tracker frame)")
+    t.add_argument("--out", required=True)
+    t.add_argument("--solver", default="gn", choices=options.SOLVERS)
+    t.add_argument("--bounds", default=None, help="box around nominal, e.g. 10mm,20mrad (ipopt)")
+    t.add_argument("--prior", default="auto", help="auto (its scale chosen by the data) or a fixed std, e.g. 5mm,10mrad")
+    t.add_argument("--prior-groups", default=options.Settings().prior_groups, choices=options.PRIOR_GROUPS)
+    t.add_argument("--loss", default="huber", choices=options.LOSSES,
+                   help="huber by default: real postures include a few that disagree with the rest")
+    t.add_argument("--noise-std", default="0.5mm,1mrad",
+                   help="tracker noise std per coordinate (and per rotation component, poses)")
+    t.add_argument("--max-std", type=positive, default=None, help="truncate instead of a prior [mm-equivalent]")
+    t.add_argument("--damping", default="identity", choices=options.DAMPING)
+    t.add_argument("--freeze", nargs="*", metavar="JOINT=VALUE", help="joints held at a value")
+    t.add_argument("--compliance", default="off", choices=["off", "on", "auto"],
+                   help="joint compliance under gravity (URDF inertials): off, on (every loaded joint), or auto "
+                        "(the joints cross-validation keeps; slower)")
+    t.add_argument("--gravity", nargs=3, type=number, default=(0.0, 0.0, -1.0), metavar=("X", "Y", "Z"),
+                   help="gravity's direction in the base link")
+    t.add_argument("--folds", type=int, default=5, help="cross-validation folds over the postures")
+    t.add_argument("--no-report", action="store_true", help="skip report.html and its figures")
+    t.add_argument("--accept-misfit", action="store_true",
+                   help="write the result even when the nominal chain is centimetres off (with a warning)")
+    t.set_defaults(func=cmd_calibrate_tracker)
+
+    v = sub.add_parser("validate", help="predict new data with a result: tracker postures or a new walk")
+    v.add_argument("--result", required=True, help="a folder written by calibrate, calibrate-tracker or demo")
+    v.add_argument("--measurements", default=None, help="tracker result: new postures (the M.csv format)")
+    add_walk_arguments(v)
+    v.add_argument("--time-unit", default="s", choices=list(options.TIME_UNITS), help="walk: unit of the stamps")
+    v.set_defaults(func=cmd_validate)
 
     s = sub.add_parser("simulate", help="simulate a walk and its joint and camera logs")
     s.add_argument("--robot", required=True, help="a shipped robot (dyros_jet) or a folder with robot.json")

@@ -506,3 +506,61 @@ def write(sim: Simulation, out: str | os.PathLike) -> dict:
     }
     files.write_text(out / "meta.json", json.dumps(meta, indent=1))
     return meta
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# a tracker's postures (fixed-base calibration; known truth)
+
+
+@dataclass(frozen=True, eq=False)
+class TrackerSimulation:
+    """Postures of a fixed-base chain and what a tracker measured of a marker on its tool, with the truth."""
+
+    q: np.ndarray  # (N, n) joint readings (what the robot reports)
+    points: np.ndarray | None  # (N, M, 3) measured marker points in the tracker frame
+    poses: np.ndarray | None  # (N, 4, 4) measured marker body poses in the tracker frame
+    actual: np.ndarray  # the chain's actual parameters
+    X: np.ndarray  # tracker frame in the base
+    markers: np.ndarray | None  # (M, 3) in the tool
+    Y: np.ndarray | None  # marker body in the tool
+    outlier_rows: np.ndarray  # postures with a gross error
+
+
+def random_postures(chain: Chain, limits: np.ndarray, n: int, seed: int, margin: float = 0.1) -> np.ndarray:
+    """(n, joints) uniform within the joint limits shrunk by ``margin`` of their range (unbounded: +-pi/2)."""
+    lim = np.where(np.isfinite(limits), limits, [-np.pi / 2, np.pi / 2])
+    lo = lim[:, 0] + margin * (lim[:, 1] - lim[:, 0])
+    hi = lim[:, 1] - margin * (lim[:, 1] - lim[:, 0])
+    return np.random.default_rng(seed).uniform(lo, hi, (n, chain.n_joints))
+
+
+def simulate_tracker(model: Model, q: np.ndarray, actual: np.ndarray, X: np.ndarray, markers: np.ndarray | None = None,
+                     Y: np.ndarray | None = None, sigma_m: float = 0.0, sigma_rad: float = 0.0,
+                     outlier_fraction: float = 0.0, outlier_m: float = 0.02, seed: int = 0,
+                     compliance: dict | None = None, torque: np.ndarray | None = None) -> TrackerSimulation:
+    """Measure ``markers`` (points in the tool) or the body ``Y`` at postures ``q`` through the actual chain
+    (``q + c * tau`` for the compliant joints) and the tracker frame ``X``: Gaussian noise of ``sigma_m`` per
+    coordinate (``sigma_rad`` per rotation component, poses, in the body frame), and on ``outlier_fraction``
+    of the postures a gross error of ``outlier_m`` (a shift of the measured body)."""
+    rng = np.random.default_rng(seed)
+    chain = model.chains["arm"]
+    q_true = np.array(q, float)
+    for j, c in (compliance or {}).items():
+        k = chain.joint_names.index(j)
+        q_true[:, k] += c * torque[:, k]
+    T = np.linalg.inv(X) @ chain.fk(q_true, actual).reshape(-1, 4, 4)
+    N = T.shape[0]
+    bad = rng.permutation(N)[: int(round(outlier_fraction * N))]
+    shift = np.zeros((N, 3))
+    if bad.size:
+        d = rng.normal(size=(bad.size, 3))
+        shift[bad] = outlier_m * d / np.linalg.norm(d, axis=1, keepdims=True)
+    if markers is not None:
+        P = np.einsum("nij,mj->nmi", T[:, :3, :3], markers) + T[:, None, :3, 3]
+        P = P + rng.normal(0.0, sigma_m, P.shape) + shift[:, None, :]
+        return TrackerSimulation(np.asarray(q, float), P, None, actual, X, markers, None, np.sort(bad))
+    M = T @ Y
+    xi = np.c_[rng.normal(0.0, sigma_rad, (N, 3)), rng.normal(0.0, sigma_m, (N, 3))]
+    M = np.array([m @ np.asarray(lie.exp(x)) for m, x in zip(M, xi)])
+    M[:, :3, 3] += shift
+    return TrackerSimulation(np.asarray(q, float), None, M, actual, X, None, Y, np.sort(bad))

@@ -168,4 +168,4 @@ def test_bad_study_files(tmp_path):
 def test_shipped_studies_load():
     root = Path(__file__).resolve().parent.parent / "studies"
     counts = {p.stem: len(study.trials(study.load(p))) for p in sorted(root.glob("*.toml"))}
-    assert counts == {"clock": 27, "identifiability": 12, "noise": 15, "pairs": 15, "solvers": 24}
+    assert counts == {"clock": 27, "estimator": 324, "identifiability": 12, "noise": 15, "pairs": 15, "solvers": 33}

@@ -344,3 +344,30 @@ def test_prismatic_and_continuous_joints_match_yourdfpy(tmp_path):
     assert chain.joint_names == ("leg", "slide", "spin")
     assert chain.is_prismatic().tolist() == [False, True, False]
     assert_chain_matches_yourdfpy(chain, ydf(path), "foot", "tool", random_configs(robot, chain.joint_names, 50))
+
+
+# ------------------------------------------------------------------------------------------------------------
+# rpy of a matrix: exact everywhere, gimbal lock included (an export writes these angles)
+
+
+def test_rpy_from_matrix_matches_scipy_and_round_trips():
+    from scipy.spatial.transform import Rotation
+
+    R = Rotation.random(500, random_state=4).as_matrix()
+    for Rk in R:
+        rpy = urdf.rpy_from_matrix(Rk)
+        np.testing.assert_allclose(urdf.rpy_matrix(rpy), Rk, atol=2e-15)
+        # URDF rpy is scipy's extrinsic xyz
+        np.testing.assert_allclose(rpy, Rotation.from_matrix(Rk).as_euler("xyz"), atol=1e-10)
+
+
+@pytest.mark.parametrize("sign", [1.0, -1.0])
+@pytest.mark.parametrize("offset", [0.0, 1e-15, 4.9e-12, 1e-9, 1e-7, 1e-4])
+def test_rpy_from_matrix_is_exact_at_and_near_gimbal_lock(sign, offset):
+    """The TIAGo's wrist_tool_joint has pitch -1.57079632679 (5e-12 from the lock): yaw and roll computed
+    apart lose ~1e-16/cos(pitch) there; reading the roll from what the yaw leaves keeps the matrix exact."""
+    for roll, yaw in [(0.3, -1.2), (-1.5708, 0.0), (2.9, 3.1), (0.0, 0.0)]:
+        R = urdf.rpy_matrix([roll, sign * (np.pi / 2 - offset), yaw])
+        rpy = urdf.rpy_from_matrix(R)
+        assert np.all(np.isfinite(rpy)) and abs(rpy[1]) <= np.pi / 2
+        np.testing.assert_allclose(urdf.rpy_matrix(rpy), R, atol=1e-15)

@@ -127,10 +127,11 @@ def _posterior_u(Au: np.ndarray, yc: np.ndarray, s2: float, svd=None, t: float =
 
 def posterior(A: np.ndarray, yc: np.ndarray, rho2: float, rows: float, groups: Groups,
               std: np.ndarray | None = None, noise_scale: float | None = None, fit_std: bool = True,
-              fit_noise: bool = True, max_iterations: int = 200, tol: float = 1e-8) -> Posterior:
+              fit_noise: bool = True, max_iterations: int = 200, tol: float = 1e-8,
+              fixed: tuple[int, ...] = ()) -> Posterior:
     """The posterior of ``y = J d + e`` given in square-root form (``A^T A = J^T J``, ``A^T yc = J^T y``,
     ``|y|^2 = |yc|^2 + rho2``, ``rows`` residual degrees of freedom), with the prior std and noise scale
-    maximising the evidence (those not fitted stay as given).
+    maximising the evidence (those not fitted, and the groups in ``fixed``, stay as given).
 
     >>> rng = np.random.default_rng(0)
     >>> J = rng.normal(size=(400, 4)); d = np.array([0.002, -0.001, 0.003, 0.0])
@@ -146,7 +147,7 @@ def posterior(A: np.ndarray, yc: np.ndarray, rho2: float, rows: float, groups: G
     # parameters the data cannot see at all (zero columns: a chain's first link) keep exactly their prior
     col = np.linalg.norm(A, axis=0)
     seen = col > STRUCTURAL_RTOL * max(col.max(initial=0.0), 1e-300)
-    A_all, groups_all = A, groups
+    groups_all = groups
     A = A[:, seen]
     groups = Groups(groups.index[seen], groups.names, groups.factor[seen])
     P = A.shape[1]
@@ -169,7 +170,7 @@ def posterior(A: np.ndarray, yc: np.ndarray, rho2: float, rows: float, groups: G
         gamma = np.bincount(groups.index, gamma_k, minlength=G)
         if fit_std:
             m2 = np.bincount(groups.index, (mean / groups.factor) ** 2, minlength=G)
-            ok = gamma > 1e-3  # a group the data do not inform keeps its std
+            ok = (gamma > 1e-3) & ~np.isin(np.arange(G), fixed)  # a group the data do not inform keeps its std
             std = np.where(ok, np.sqrt(np.clip(m2 / np.maximum(gamma, 1e-300), STD_RANGE[0] ** 2,
                                                STD_RANGE[1] ** 2)), std)
         if fit_noise:

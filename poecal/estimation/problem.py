@@ -198,6 +198,25 @@ class Problem:
         """Chains with observations, in stacking order."""
         return [k for k, v in self.obs.pairs.items() if v[0].shape[0]]
 
+    # what a solver needs of any problem (a tracker's too): its unknowns, its size, its robust weights
+    @property
+    def names(self) -> tuple[str, ...]:
+        return self.model.param_names
+
+    @property
+    def nominal(self) -> np.ndarray:
+        return self.model.nominal
+
+    @property
+    def count(self) -> int:
+        return self.obs.total
+
+    unit = "pairs"
+
+    def robust_weights_by_chain(self) -> dict:
+        robust = self.robust_w or {}
+        return {k: (robust[k].copy() if k in robust else np.ones(v[0].shape[0])) for k, v in self.obs.pairs.items()}
+
     def pair_weights(self, name: str) -> np.ndarray:
         w = self.base_w[name]
         return w * self.robust_w[name] if self.robust_w is not None else w

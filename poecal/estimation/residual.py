@@ -245,3 +245,31 @@ def weights(sigma_rot_rad: float, sigma_trans_m: float) -> np.ndarray:
     array([10000., 10000., 10000.,  5000.,  5000.,  5000.])
     """
     return np.r_[np.full(3, 1 / sigma_rot_rad), np.full(3, 1 / sigma_trans_m)]
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# tracker measurements (a fixed base measured by a motion-capture system, or a head camera watching a hand)
+
+
+def tracker_tool(chain: Chain, q, x_tracker, p):
+    """``X^-1 g(q)``: the tool frame in the tracker's frame, ``X = e^[x_tracker]`` the tracker in the base."""
+    return lie.inverse(lie.exp(x_tracker)) @ chain.fk_sym(q, p)
+
+
+def point_residual(T_tracker_tool, p_meas, m_tool):
+    """``p_meas - T m``: a marker point measured in the tracker's frame against the point ``m_tool`` of the tool
+    frame carried by ``T_tracker_tool`` (:func:`tracker_tool`).
+
+    >>> T = np.eye(4); T[:3, 3] = [1.0, 0.0, 0.0]
+    >>> point_residual(T, np.array([1.0, 0.5, 0.0]), np.array([0.0, 0.5, 0.0]))
+    array([0., 0., 0.])
+    """
+    return p_meas - (T_tracker_tool[0:3, 0:3] @ m_tool + T_tracker_tool[0:3, 3])
+
+
+def tracked_pose_residual(chain: Chain, q, T_meas, x_tracker, y_marker, p):
+    """``log((X^-1 g(q) Y)^-1 T_meas)``: a marker body's pose measured in the tracker's frame, with
+    ``X = e^[x_tracker]`` (tracker in base) and ``Y = e^[y_marker]`` (marker body in tool); in the body frame,
+    so that pose noise ``T e^[e]`` gives r = e."""
+    predicted = tracker_tool(chain, q, x_tracker, p) @ lie.exp(y_marker)
+    return lie.log(lie.inverse(predicted) @ T_meas)

@@ -28,7 +28,7 @@ import numpy as np
 
 from ..errors import InputError, SolveError, option
 from ..geometry.chain import Model, is_rotation
-from ..options import DAMPING, LOSSES, SOLVERS, Settings
+from ..options import LOSSES, SOLVERS, Settings
 from . import identify
 from . import prior as prior_mod
 from .problem import Linearisation, Observations, Problem, Workspace
@@ -81,11 +81,11 @@ def robust_weights(u: np.ndarray, loss: str) -> np.ndarray:
     return np.ones_like(u)
 
 
-def _damping_matrix(model: Model, kind: str, scale: np.ndarray) -> np.ndarray:
+def _damping_matrix(nominal: np.ndarray, kind: str, scale: np.ndarray) -> np.ndarray:
     """Diagonal D in scaled (metre-equivalent) units."""
-    if kind == "identity":
-        return np.ones(model.n_params)
-    lengths = np.linalg.norm(model.nominal.reshape(-1, 6)[:, 3:], axis=1)
+    if kind == "identity" or nominal.size % 6:
+        return np.ones(nominal.size)
+    lengths = np.linalg.norm(nominal.reshape(-1, 6)[:, 3:], axis=1)
     d = 1.0 / np.maximum(np.repeat(lengths, 6), 0.01)  # inversely proportional to link length
     return d / d.mean()
 
@@ -136,8 +136,8 @@ def _gauss_newton(prob: Problem, ws: Workspace, p0, scale, settings, history: _H
     """Truncated-SVD Gauss-Newton / LM: each step in the identified directions of the current Jacobian, so that
     the iterates reach the exact fit of a curved problem while no unidentified direction receives a step
     (``full_space``: every direction, for a problem whose prior rows make it well posed)."""
-    D = _damping_matrix(prob.model, settings.damping_matrix, scale)
-    names = prob.model.param_names
+    D = _damping_matrix(prob.nominal, settings.damping_matrix, scale)
+    names = prob.names
     p = p0.copy()
     lin = prob.linearise(p, ws)
     cost = lin.cost
@@ -260,7 +260,7 @@ def _ipopt(prob: Problem, ws: Workspace, p0, B_s, scale, settings: Settings, his
         return p0.copy(), "converged", 0, None, grad_ref
     B = B_s / scale[:, None]  # parameter-unit directions
     # IPOPT's tolerances are absolute: scale the cost to a per-residual mean (O(1) at a good fit)
-    obj_scale = 1.0 / max(1, 6 * prob.obs.total)
+    obj_scale = 1.0 / max(1, 6 * prob.count)
     lin0 = prob.linearise(p0, ws)
     AB = lin0.A @ B
     Hz = obj_scale * (AB.T @ AB)
@@ -291,7 +291,7 @@ def _ipopt(prob: Problem, ws: Workspace, p0, B_s, scale, settings: Settings, his
     nlp = {"x": z, "f": objective(z)}
     lbg = ubg = None
     if settings.bounds is not None:
-        lb, ub = box(prob.model, settings.bounds)
+        lb, ub = box(prob.names, prob.nominal, settings.bounds)
         nlp["g"] = cs.DM(B) @ z
         lbg, ubg = lb - p0, ub - p0
     lam_f = cs.MX.sym("lam_f")
@@ -321,11 +321,11 @@ def _ipopt(prob: Problem, ws: Workspace, p0, B_s, scale, settings: Settings, his
     return p_final, status, int(stats["iter_count"]), stats["return_status"], grad_ref
 
 
-def box(model: Model, bounds) -> tuple[np.ndarray, np.ndarray]:
+def box(names, nominal, bounds) -> tuple[np.ndarray, np.ndarray]:
     """(lower, upper) of ``|p - nominal| <= (trans_m, rot_rad)``."""
     trans_m, rot_rad = bounds
-    half = np.where(is_rotation(model.param_names), rot_rad, trans_m)
-    return model.nominal - half, model.nominal + half
+    half = np.where(is_rotation(names), rot_rad, trans_m)
+    return nominal - half, nominal + half
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -373,7 +373,7 @@ def _fit(prob: Problem, ws: Workspace, p, ident, settings: Settings, history: _H
                 p = p_new
                 if moved < 1e-10 or status != "converged":
                     break
-                B_k = _row_space(prob.linearise(p, ws), prob.model.param_names, settings, noise)
+                B_k = _row_space(prob.linearise(p, ws), prob.names, settings, noise)
     return p, status, iterations, ipopt_status, prob
 
 
@@ -439,14 +439,41 @@ def _fit_truncated(model: Model, obs: Observations, settings: Settings, say) -> 
     weights = {k: (robust[k].copy() if k in robust else np.ones(v[0].shape[0])) for k, v in obs.pairs.items()}
     return Result(p, status, iterations, history.table(), ident_final, cov, std, sigma_scale, weights,
                   time.perf_counter() - t0, settings.solver, cost0, lin.cost,
-                  box(model, settings.bounds) if settings.bounds else None,
+                  box(model.param_names, model.nominal, settings.bounds) if settings.bounds else None,
                   {"estimator": "truncate", **({"ipopt_status": ipopt_status} if ipopt_status else {})})
 
 
 def _fit_evidence(model: Model, obs: Observations, settings: Settings, say) -> Result:
-    """The MAP estimate under a Gaussian prior on the deviations from nominal, its scale chosen by the data
-    (maximum evidence, :mod:`poecal.prior`) unless ``settings.prior`` fixes it, the noise scale estimated
-    along.
+    """The MAP estimate under a Gaussian prior on the deviations from nominal (see :func:`fit_problem`)."""
+    prob = Problem.build(model, obs, settings.sigma_rot_rad, settings.sigma_trans_m, None, settings.compiled)
+    return fit_problem(prob, settings, say, prior_mod.Groups.make(settings.prior_groups, model.param_names))
+
+
+def _prior_groups(groups, names, settings: Settings, fixed_groups: dict):
+    """(groups, their starting std, the groups kept fixed): the data-chosen groups as given, or with a fixed
+    prior the given translation and rotation std for the chain's parameters; a problem's own fixed groups
+    (frames, markers) keep their std either way."""
+    if settings.prior is None:
+        std = groups.start()
+        for g, v in fixed_groups.items():
+            std[g] = v
+        return groups, std, tuple(fixed_groups)
+    comp = prior_mod.Groups.make("component", names)
+    index, factor = comp.index.copy(), comp.factor.copy()
+    extra = list(fixed_groups)
+    for j, g in enumerate(extra):
+        index[groups.index == g] = 2 + j
+        factor[groups.index == g] = groups.factor[groups.index == g]
+    merged = prior_mod.Groups(index, ("translation", "rotation") + tuple(groups.names[g] for g in extra), factor)
+    std = np.r_[merged.of(*settings.prior)[:2], [fixed_groups[g] for g in extra]]
+    return merged, std, tuple(range(2, 2 + len(extra)))
+
+
+def fit_problem(prob, settings: Settings, say, groups: "prior_mod.Groups", fixed_groups: dict | None = None) -> Result:
+    """The MAP estimate of any problem (walking pairs, a tracker's measurements) under a Gaussian prior on the
+    deviations from nominal, its scale chosen by the data (maximum evidence, :mod:`poecal.prior`) unless
+    ``settings.prior`` fixes it, the noise scale estimated along. ``fixed_groups`` (group index -> std) keeps
+    some groups' std as given (a tracker frame or marker offsets: a prior so wide it is flat).
 
     Each iteration linearises at the current estimate, maximises the evidence of that linear model over the
     prior std and the noise scale, and steps to the posterior mean (a Gauss-Newton step on the MAP objective
@@ -455,18 +482,11 @@ def _fit_evidence(model: Model, obs: Observations, settings: Settings, say) -> R
     stay as chosen.
     """
     t0 = time.perf_counter()
-    names = model.param_names
-    groups = prior_mod.Groups.make(settings.prior_groups, names)
+    names, nom = prob.names, prob.nominal
     fit_std = settings.prior is None
-    if fit_std:
-        std = groups.start()
-    else:  # a fixed prior is exactly the std given, translations and rotations apart
-        groups = prior_mod.Groups.make("component", names)
-        std = groups.of(*settings.prior)
+    groups, std, fixed = _prior_groups(groups, names, settings, fixed_groups or {})
     s = 1.0
-    prob = Problem.build(model, obs, settings.sigma_rot_rad, settings.sigma_trans_m, None, settings.compiled)
     ws = prob.workspace()
-    nom = model.nominal
     p = nom.copy()
     history = _History()
     lin = prob.linearise(p, ws)
@@ -475,7 +495,7 @@ def _fit_evidence(model: Model, obs: Observations, settings: Settings, say) -> R
     robust = settings.loss != "l2"
     scale_m = identify.parameter_scale(names)
     status, it = "max_iterations", 0
-    say(f"{settings.solver}: {obs.total} pairs, {model.n_params} parameters, "
+    say(f"{settings.solver}: {prob.count} {prob.unit}, {len(names)} parameters, "
         f"{'the prior scale chosen by the data' if fit_std else 'a fixed prior'}")
     post = None
     for it in range(1, settings.max_iterations + 1):
@@ -488,7 +508,8 @@ def _fit_evidence(model: Model, obs: Observations, settings: Settings, say) -> R
             lin = prob.linearise(p, ws)
         d = p - nom
         post = prior_mod.posterior(lin.A, lin.A @ d - lin.z, lin.rho2, lin.rows - lin.anchors, groups, std, s,
-                                   fit_std=fit_std, fit_noise=settings.adaptive_noise and not robust)
+                                   fit_std=fit_std, fit_noise=settings.adaptive_noise and not robust,
+                                   fixed=tuple(fixed))
         moved = np.max(np.abs(np.log(post.std) - np.log(std))) if fit_std else 0.0
         moved = max(moved, abs(np.log(post.noise_scale) - np.log(s)))
         std, s = post.std, post.noise_scale
@@ -536,9 +557,9 @@ def _fit_evidence(model: Model, obs: Observations, settings: Settings, say) -> R
         if settings.solver == "lm":
             p, status, extra_it = _gauss_newton(mapped, ws, p, scale, settings, history, 1.0, lm=True, full_space=True)
         else:
-            start = np.clip(p, *box(model, settings.bounds)) if settings.bounds else p
+            start = np.clip(p, *box(names, nom, settings.bounds)) if settings.bounds else p
             # IPOPT's tolerance against the gradient at nominal (at the MAP start it is ~0)
-            g_ref = float(np.abs(mapped.linearise(nom, mapped.workspace()).gradient).max()) / max(1, 6 * obs.total)
+            g_ref = float(np.abs(mapped.linearise(nom, mapped.workspace()).gradient).max()) / max(1, 6 * prob.count)
             p, status, extra_it, ipopt_status, _ = _ipopt(mapped, ws, start, np.diag(scale), scale, settings, history,
                                                           g_ref)
             for _ in range(4):  # re-centre the constant Gauss-Newton Hessian at the solution
@@ -559,11 +580,10 @@ def _fit_evidence(model: Model, obs: Observations, settings: Settings, say) -> R
         median = _noise_scale(prob, ws, p)
         tails = (f"; the residuals are heavy-tailed (their RMS is {s:.3g}x the stated noise, their median "
                  f"{median:.3g}x): outliers? use {option('loss', 'huber')}") if s > 2 * median else ""
-        raise SolveError(f"rank 0: the {obs.total} pairs determine no parameter direction better than the prior; "
+        raise SolveError(f"rank 0: the {prob.count} {prob.unit} determine no parameter direction better than the prior; "
                          f"the motion does not excite the joints or the odometry is too noisy for these pairs "
                          f"(try {option('strategy', 'span')}, a longer walk){tails}")
-    robust_w = prob.robust_w or {}
-    weights = {k: (robust_w[k].copy() if k in robust_w else np.ones(v[0].shape[0])) for k, v in obs.pairs.items()}
+    weights = prob.robust_weights_by_chain()
     cov = post.covariance
     extra = {"estimator": settings.estimator, "prior_std": dict(zip(groups.names, map(float, std))),
              "prior_groups": settings.prior_groups, "log_evidence": post.log_evidence,
@@ -572,4 +592,4 @@ def _fit_evidence(model: Model, obs: Observations, settings: Settings, say) -> R
         extra["ipopt_status"] = ipopt_status
     return Result(p, status, iterations, history.table(), ident, cov, np.sqrt(np.clip(np.diag(cov), 0, None)), s,
                   weights, time.perf_counter() - t0, settings.solver, cost0, lin.cost,
-                  box(model, settings.bounds) if settings.bounds else None, extra, tau)
+                  box(names, nom, settings.bounds) if settings.bounds else None, extra, tau)

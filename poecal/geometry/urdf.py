@@ -68,6 +68,7 @@ class Description:
     links: tuple[str, ...]
     parent_joint: Mapping[str, str] = field(repr=False)  # child link -> joint
     link_set: frozenset = field(default=frozenset(), repr=False)
+    inertials: Mapping[str, tuple[float, np.ndarray]] = field(default_factory=dict, repr=False)  # link -> (kg, com)
 
     def __post_init__(self):
         if not self.link_set:
@@ -132,17 +133,24 @@ def rpy_matrix(rpy) -> np.ndarray:
 
 
 def rpy_from_matrix(R) -> np.ndarray:
-    """The URDF ``rpy`` of a rotation matrix (pitch in [-pi/2, pi/2]); at gimbal lock the roll is 0.
+    """The URDF ``rpy`` of a rotation matrix (pitch in [-pi/2, pi/2]), exact up to rounding at and near gimbal lock.
+
+    Yaw and pitch come from the first column; the roll is then read from what remains,
+    ``Ry(p)^T Rz(y)^T R = Rx(r)``, so that near pitch = +-pi/2 (where yaw and roll are only defined together)
+    an inaccurate yaw is absorbed by the roll and the angles still reproduce ``R``; at gimbal lock exactly the
+    yaw is 0. Branch-free.
 
     >>> np.round(rpy_from_matrix(rpy_matrix([0.1, -0.2, 0.3])), 12)
     array([ 0.1, -0.2,  0.3])
+    >>> np.round(rpy_from_matrix(rpy_matrix([0.4, np.pi / 2, 0.0])), 6)  # gimbal lock: the same rotation
+    array([0.4     , 1.570796, 0.      ])
     """
     R = np.asarray(R, float)
     cp = np.hypot(R[0, 0], R[1, 0])
     p = np.arctan2(-R[2, 0], cp)
-    if cp < 1e-9:  # gimbal lock: only yaw - roll (or yaw + roll) is defined
-        return np.array([0.0, p, np.arctan2(-R[0, 1], R[1, 1])])
-    return np.array([np.arctan2(R[2, 1], R[2, 2]), p, np.arctan2(R[1, 0], R[0, 0])])
+    y = np.arctan2(R[1, 0], R[0, 0])
+    M = rpy_matrix([0.0, p, y]).T @ R  # = Rx(roll)
+    return np.array([np.arctan2(M[2, 1], M[1, 1]), p, y])
 
 
 def origin_matrix(xyz, rpy) -> np.ndarray:
@@ -200,7 +208,7 @@ def with_links(robot: Description, xml: str) -> Description:
         p = Path(d) / robot.path.name
         p.write_text(text, encoding="utf-8")
         new = load(p)
-    return Description(robot.path, new.name, text, new.joints, new.links, new.parent_joint, new.link_set)
+    return Description(robot.path, new.name, text, new.joints, new.links, new.parent_joint, new.link_set, new.inertials)
 
 
 def load(path: str | os.PathLike) -> Description:
@@ -214,11 +222,21 @@ def load(path: str | os.PathLike) -> Description:
     if root.tag != "robot":
         raise InputError(f"{path}: root element is <{root.tag}>, a URDF needs <robot>; check the file")
     links = []
+    inertials: dict[str, tuple[float, np.ndarray]] = {}
     for el in root.iterfind("link"):
         name = el.get("name")
         if not name:
             raise InputError(f"{path}: a <link> has no name attribute; name it")
         links.append(name)
+        inertial = el.find("inertial")
+        if inertial is not None and inertial.find("mass") is not None:
+            where = f"{path}: link {name!r} <inertial>"
+            mass = float(_floats(inertial.find("mass").get("value"), 1, f"{where} <mass value>", (0.0,))[0])
+            o = inertial.find("origin")
+            com = _floats(o.get("xyz") if o is not None else None, 3, f"{where} <origin xyz>", (0, 0, 0))
+            if mass < 0:
+                raise InputError(f"{where}: negative mass {mass}; fix the URDF")
+            inertials[name] = (mass, com)
     link_set = set(links)
     if len(link_set) != len(links):
         dup = sorted(n for n, k in collections.Counter(links).items() if k > 1)
@@ -271,7 +289,8 @@ def load(path: str | os.PathLike) -> Description:
     origins = origin_matrix(np.array([r[4] for r in rows]).reshape(-1, 3), np.array([r[5] for r in rows]).reshape(-1, 3))
     joints = {r[0]: Joint(r[0], r[1], r[2], r[3], origins[k], r[6], r[7], r[8], r[9]) for k, r in enumerate(rows)}
     _check_tree(path, links, parent_joint, joints)
-    return Description(path, root.get("name", path.stem), text, joints, tuple(links), parent_joint, frozenset(link_set))
+    return Description(path, root.get("name", path.stem), text, joints, tuple(links), parent_joint, frozenset(link_set),
+                       inertials)
 
 
 def _check_tree(path: Path, links, parent_joint, joints) -> None:

@@ -333,7 +333,7 @@ def diagnose(prep: Prepared, settings: solve.Settings) -> list[str]:
     cols = [joints.joint_names.index(swap.get(j, j)) for j in joints.joint_names]
     swapped = replace(joints, q=joints.q[:, cols])
     candidates = [
-        (f"the poses' quaternions are w x y z, not x y z w (reorder the columns to qx qy qz qw)",
+        ("the poses' quaternions are w x y z, not x y z w (reorder the columns to qx qy qz qw)",
          scale(p=replace(poses, T_world_camera=wxyz))),
         ("the left and right legs' joint columns are swapped", scale(j=swapped)),
         ("the poses' positions are millimetres (poses are metres)", scale(p=replace(poses, T_world_camera=mm))),

@@ -10,6 +10,7 @@ import numpy as np
 from ..errors import InputError, option
 from ..estimation import solve
 from ..estimation.problem import Observations
+from ..options import DEFAULT_MAX_STD
 from .calibrate import MIN_PAIRS, Prepared
 
 
@@ -49,7 +50,10 @@ def estimate_clock_offset(prep: Prepared, settings: solve.Settings, search_s: fl
     if rows.size < MIN_PAIRS:
         raise InputError(f"{prep.poses.path}: only {rows.size} pairs lie {search_s} s inside the joint log; "
                          "record a longer log or narrow the clock offset search")
-    fit = replace(settings, solver="gn", bounds=None, adaptive_noise=False)
+    # the profile needs one consistent cost per offset, not the prior's scale chosen anew at each: truncated
+    # Gauss-Newton (a few iterations) is enough, and several times cheaper than the evidence loop
+    fit = replace(settings, solver="gn", bounds=None, adaptive_noise=False, prior=None,
+                  max_std=settings.max_std if settings.max_std is not None else DEFAULT_MAX_STD)
     fits: dict[float, solve.Result] = {}
 
     def cost(delta: float) -> float:

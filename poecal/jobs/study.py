@@ -38,7 +38,7 @@ import numpy as np
 from .. import datasets, files, options
 from .. import simulate as sim_mod
 from ..errors import InputError, PoecalError
-from ..estimation import evaluate, residual, solve
+from ..estimation import evaluate, solve
 from ..geometry.robot import Robot
 from ..walking import pairs
 from . import calibrate, clock

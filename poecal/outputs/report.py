@@ -54,6 +54,7 @@ def _load(res: results.ResultFolder) -> dict:
         "directions": res.table("directions") if res.has("directions") else None,
         "evaluation": res.table("evaluation") if res.has("evaluation") else None,
         "clock_offset": res.table("clock_offset") if res.has("clock_offset") else None,
+        "measurements": res.table("measurements") if res.has("measurements") else None,
     }
 
 
@@ -73,9 +74,18 @@ def _cdf(ax, x, **kw):
 
 
 def fig_errors(d, plt):
-    """Error distributions before and after: the training pairs, and held-out / random configurations when
-    the truth is known (simulation, validation)."""
-    panels = [("training pairs (measured)", d["pairs"], "err_pos_mm_nominal", "err_pos_mm_calibrated")]
+    """Error distributions before and after: the training pairs (or postures), and held-out / random
+    configurations when the truth is known (simulation, validation), or held-out postures (cross-validation)."""
+    ms = d["measurements"]
+    if ms is not None:  # a tracker's postures
+        unit = "postures"
+        panels = [("training postures (measured)", ms, "err_pos_mm_nominal", "err_pos_mm_calibrated"),
+                  ("held-out postures (cross-validation)", ms, "heldout_pos_mm_nominal", "heldout_pos_mm_calibrated")]
+        xlabel = "marker position error [mm]"
+    else:
+        unit = "pairs"
+        panels = [("training pairs (measured)", d["pairs"], "err_pos_mm_nominal", "err_pos_mm_calibrated")]
+        xlabel = "relative position error [mm]"
     ev = d["evaluation"]
     if ev is not None:
         for kind in dict.fromkeys(ev.kind):
@@ -91,11 +101,31 @@ def fig_errors(d, plt):
             _cdf(ax, 2 * df["pred_std_pos_mm"], color=COLORS["prior"], ls="--", lw=1.2, label="2 x predicted std")
         ax.set_xscale("log")
         ax.xaxis.set_minor_formatter(plt.NullFormatter())
-        ax.set_xlabel("relative position error [mm]")
-        ax.set_ylabel("share of pairs")
+        ax.set_xlabel(xlabel)
+        ax.set_ylabel(f"share of {unit}")
         ax.set_title(title)
         ax.legend(fontsize=8, loc="lower right")
     fig.suptitle("Errors before and after calibration (cumulative distributions)")
+    fig.tight_layout()
+    return fig
+
+
+def fig_postures(d, plt):
+    """Per posture (file row), the held-out error of the nominal and the calibrated chain, and the robust
+    weight the fit gave it: the postures that disagree with the rest stand out."""
+    ms = d["measurements"]
+    x = np.arange(len(ms))
+    fig, (ax, wax) = plt.subplots(2, 1, figsize=(10, 4.4), sharex=True, gridspec_kw={"height_ratios": [3, 1]})
+    ax.bar(x - 0.2, ms.heldout_pos_mm_nominal, 0.4, color=COLORS["nominal"], label="nominal")
+    ax.bar(x + 0.2, ms.heldout_pos_mm_calibrated, 0.4, color=COLORS["calibrated"], label="calibrated")
+    ax.set_ylabel("held-out error [mm]")
+    ax.set_title("Each posture predicted by a calibration that did not see it (cross-validation)")
+    ax.legend(fontsize=8)
+    wax.plot(x, ms.robust_weight, "o", color="k", ms=3)
+    wax.set_ylim(0, 1.05)
+    wax.set_ylabel("robust weight")
+    wax.set_xticks(x, [str(r) for r in ms.row], fontsize=7, rotation=90)
+    wax.set_xlabel("posture (row of the measurement file)")
     fig.tight_layout()
     return fig
 
@@ -136,7 +166,8 @@ def fig_information(d, plt):
     ax.semilogy(idx[rank:structural], v[rank:structural], "o", color=COLORS["prior"],
                 label=f"seen weakly, {'kept at nominal' if truncate else 'held by the prior'} ({structural - rank})")
     ax.semilogy(idx[structural:], v[structural:], "o", color=COLORS["nominal"],
-                label=f"invisible to relative poses ({s.size - structural})")
+                label=f"invisible to {'the tracker' if summ.get('kind') == 'tracker' else 'relative poses'} "
+                      f"({s.size - structural})")
     if not truncate:
         ax.axhline(np.sqrt(3.0), color="k", ls="--", lw=1)
         ax.text(s.size * 0.55, np.sqrt(3.0) * 1.3, "posterior std = prior std / 2", fontsize=8)
@@ -145,21 +176,25 @@ def fig_information(d, plt):
         ax.axvline(rank + 0.5, color="k", ls="--", lw=1)
         ax.set_ylabel("singular value / largest")
     ax.set_xlabel("direction")
-    ax.set_title("What the walk can tell apart")
+    ax.set_title(f"What the {'postures' if summ.get('kind') == 'tracker' else 'walk'} can tell apart")
     ax.legend(fontsize=8, loc="lower left")
     return fig
 
 
 def fig_convergence(d, plt):
     h = d["history"]
-    fig, axes = plt.subplots(1, 2, figsize=(9, 3.2))
-    for ax, col, label in ((axes[0], "mean_err_pos_mm", "mean relative position error [mm]"),
-                           (axes[1], "mean_err_rot_mrad", "mean relative orientation error [mrad]")):
+    tracker = d["measurements"] is not None
+    what = "" if tracker else "relative "
+    panels = [("mean_err_pos_mm", f"mean {what}position error [mm]")]
+    if not tracker or np.any(h["mean_err_rot_mrad"] > 0):
+        panels.append(("mean_err_rot_mrad", f"mean {what}orientation error [mrad]"))
+    fig, axes = plt.subplots(1, len(panels), figsize=(4.5 * len(panels), 3.2), squeeze=False)
+    for ax, (col, label) in zip(axes[0], panels):
         ax.plot(h.iteration, h[col], "o-", color=COLORS["calibrated"])
         ax.set_xlabel("iteration")
         ax.set_ylabel(label)
         ax.set_ylim(bottom=0)
-    fig.suptitle("Convergence on the training pairs (paper Fig. 5)")
+    fig.suptitle(f"Convergence on the training {'postures' if tracker else 'pairs (paper Fig. 5)'}")
     return fig
 
 
@@ -215,7 +250,12 @@ def _table(df) -> str:
 
 def _rows(summ: dict) -> list[tuple[str, str]]:
     est = summ.get("estimator") or {}
-    rows = [("pairs (left / right)", f"{summ['pairs']['left']} / {summ['pairs']['right']}")]
+    if summ.get("kind") == "tracker":
+        rows = [("postures", f"{summ['postures']}, {summ['measured']} measured"
+                             + (f" (marker points {', '.join(map(str, summ['points']))})" if summ['points'] else ""))]
+        rows += [("note", n) for n in summ.get("notes", [])]
+    else:
+        rows = [("pairs (left / right)", f"{summ['pairs']['left']} / {summ['pairs']['right']}")]
     if est.get("kind") == "truncate":
         rows.append(("estimator", f"truncation: directions whose std exceeds "
                                   f"{est.get('max_std_m_equivalent', 0) * 1e3:g} mm stay at nominal"))
@@ -226,15 +266,23 @@ def _rows(summ: dict) -> list[tuple[str, str]]:
         rows.append(("estimator", f"Gaussian prior on the origins' deviations, {scale} "
                                   f"({'chosen by the data' if est['kind'] == 'evidence' else 'fixed'}); "
                                   f"noise {est['noise_scale']:.3g}x the stated"))
+    rot = [("rms orientation error, training",
+            f"{summ['rms_err_rot_mrad_before']:.4g} -> {summ['rms_err_rot_mrad_after']:.4g} mrad")] \
+        if "rms_err_rot_mrad_after" in summ else []
     rows += [("directions", f"{summ['rank']} determined by the data, {summ['unidentifiable_weak']} seen weakly, "
                             f"{summ['unidentifiable_structural']} invisible (of {summ['parameters']})"),
              ("rms position error, training", f"{summ['rms_err_pos_mm_before']:.4g} -> {summ['rms_err_pos_mm_after']:.4g} mm"),
-             ("rms orientation error, training",
-              f"{summ['rms_err_rot_mrad_before']:.4g} -> {summ['rms_err_rot_mrad_after']:.4g} mrad"),
+             *rot,
              ("solver", f"{summ['solver']}: {summ['solver_status']} after {summ['iterations']} iterations; "
                         f"solve {summ['solve_time_s']:.2f} s, the whole job {summ['wall_time_s']:.2f} s")]
     for k, v in (summ.get("evaluation") or {}).items():
         rows.append((f"mean position error, {k}", f"{v['nominal_mm']:.4g} -> {v['calibrated_mm']:.4g} mm"))
+    for w in summ.get("worst_postures", [])[:3]:
+        rows.append((f"worst posture, row {w['row']}", f"{w['heldout_mm']:.3g} mm held out, {w['train_mm']:.3g} mm "
+                                                       f"in training, robust weight {w['robust_weight']:.2g}"))
+    comp = summ.get("compliance") or {}
+    if comp.get("joints"):
+        rows.append(("compliance", ", ".join(f"{j} {v:.3g} rad/(N m)" for j, v in comp["values_rad_per_Nm"].items())))
     if summ.get("misfit"):
         rows.append(("warning", summ["misfit"]))
     return rows
@@ -248,6 +296,8 @@ MOTIONS = (("Yaw", "turning (the hip yaw joints)"), ("Roll", "side sway and pelv
 def verdict(d) -> str:
     """What the walk determines, what it cannot, and which motions would determine more, in plain words."""
     summ = d["summary"]
+    if summ.get("verdict"):
+        return summ["verdict"] + (" Warning: " + summ["misfit"] if summ.get("misfit") else "")
     dr = d["directions"]
     joints: dict[str, int] = {}
     if dr is not None:
@@ -297,11 +347,24 @@ CAPTIONS = {
                   "terms); its estimate with 2 std, against the prior's 2 std (shaded) and, in simulation, the "
                   "true value. Single parameters are rarely determined alone.",
     "information": "Per direction, how much the data know relative to the prior. Above the line the data "
-                   "determine the direction; below it the prior does; grey ones relative poses cannot see.",
+                   "determine the direction; below it the prior does; grey ones the measurements cannot see at all.",
+    "postures": "Per posture, the error of a calibration fitted on the other folds (green) and of the nominal "
+                "chain with its tracker frame fitted on the same folds (grey); below, the robust weight the full "
+                "fit gave the posture (1: fully trusted).",
     "convergence": "Mean relative position and orientation error of the training pairs per iteration.",
     "support": "Pelvis height difference over the two soles; single support beyond +-eps, double support dropped.",
     "clock_offset": "The calibration's cost (link twists fitted again) at each camera clock lag tried; the "
                     "estimate is its minimum, the band its std.",
+}
+
+
+#: Captions that differ for a tracker's postures.
+TRACKER_CAPTIONS = {
+    "errors": "Marker position errors before (grey: the nominal chain with its tracker frame and marker fitted) "
+              "and after (green) calibration: on the training postures, and on each posture predicted by a "
+              "calibration fitted without it (cross-validation). Only the held-out panel says how the calibrated "
+              "URDF will do.",
+    "convergence": "Mean marker position error of the training postures per iteration.",
 }
 
 
@@ -316,6 +379,8 @@ def render_into(folder: Path, summary: dict) -> list[str]:
         figures.pop("directions")
     if d["frames"] is None:
         figures.pop("support")
+    if d["measurements"] is not None:
+        figures = {"errors": fig_errors, "postures": fig_postures, **{k: v for k, v in figures.items() if k != "errors"}}
     if d["clock_offset"] is not None:
         figures["clock_offset"] = fig_clock_offset
     images = {}
@@ -330,12 +395,14 @@ def render_into(folder: Path, summary: dict) -> list[str]:
     for c in ("nominal", "calibrated", "std") + (("actual",) if "actual" in params.columns else ()):
         params[c] = params[c].astype(float)
 
+    captions = {**CAPTIONS, **(TRACKER_CAPTIONS if summ.get("kind") == "tracker" else {})}
+
     def img(name):
         b64 = base64.b64encode(images[name]).decode("ascii")
         return (f'<figure><img src="data:image/png;base64,{b64}" alt="{html.escape(name)}">'
-                f"<figcaption>{html.escape(CAPTIONS[name])}</figcaption></figure>")
+                f"<figcaption>{html.escape(captions[name])}</figcaption></figure>")
 
-    sections = [("Errors", "errors"), ("What the data determine", "directions"), ("Information", "information"),
+    sections = [("Errors", "errors"), ("Postures", "postures"), ("What the data determine", "directions"), ("Information", "information"),
                 ("Convergence", "convergence"), ("Support detection", "support"), ("Clock offset", "clock_offset")]
     body = "\n".join(f"<h2>{title}</h2>\n{img(name)}" for title, name in sections if name in images)
     directions_html = ""

@@ -363,3 +363,143 @@ def write_tum(path: str | os.PathLike, time_s: np.ndarray, T_world_camera: np.nd
     rows = np.column_stack([np.asarray(time_s, float), T[:, :3, 3], q])
     lines += [" ".join(repr(float(v)) for v in row) for row in rows]
     files.write_text(path, "\n".join(lines) + "\n")
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# tracker measurements (fixed-base calibration: a marker body on the tool, measured in the tracker's frame)
+
+POSE_COLUMNS = ("x", "y", "z", "qx", "qy", "qz", "qw")
+
+
+@dataclass(frozen=True, eq=False)
+class Measurements:
+    """Postures and what a tracker measured at each: marker points (N, M, 3) in the tracker's frame, or the
+    marker body's pose (N, 4, 4); ``notes`` say what was dropped and why (a duplicated point)."""
+
+    path: Path
+    joint_names: tuple[str, ...]
+    q: np.ndarray  # (N, n)
+    points: np.ndarray | None = None  # (N, M, 3)
+    poses: np.ndarray | None = None  # (N, 4, 4)
+    point_ids: tuple[int, ...] = ()  # the file's numbers of the points kept (x1 y1 z1 -> 1)
+    rows: np.ndarray | None = None  # file line of each posture
+    notes: tuple[str, ...] = ()
+
+    @property
+    def count(self) -> int:
+        return int(self.q.shape[0])
+
+    def select(self, rows) -> "Measurements":
+        return Measurements(self.path, self.joint_names, self.q[rows],
+                            None if self.points is None else self.points[rows],
+                            None if self.poses is None else self.poses[rows], self.point_ids,
+                            None if self.rows is None else self.rows[rows], self.notes)
+
+    @property
+    def equations(self) -> int:
+        return self.count * (3 * self.points.shape[1] if self.points is not None else 6)
+
+
+def read_measurements(path: str | os.PathLike, joint_names: Sequence[str],
+                      frozen: Mapping[str, float] | None = None) -> Measurements:
+    """A tracker calibration file: one row per posture, a column per chain joint (URDF names) and either
+    marker points ``x1,y1,z1, x2,y2,z2, ...`` (metres, tracker frame; FIGAROH's layout) or a tracked body's
+    pose ``x,y,z,qx,qy,qz,qw``."""
+    import re
+
+    path = Path(path)
+    frozen = dict(frozen or {})
+    _exists(path, "measurement")
+    probe, names, first_row = read_columns(path, "measurement", [], required=[])
+    point_cols: dict[int, dict[str, str]] = {}
+    for c in names:
+        m = re.fullmatch(r"([xyz])(\d+)", c)
+        if m:
+            point_cols.setdefault(int(m.group(2)), {})[m.group(1)] = c
+    has_pose = [c for c in POSE_COLUMNS if c in names]
+    if point_cols and has_pose:
+        raise InputError(f"{path}: has marker points (x1 y1 z1 ...) and a pose (x y z qx qy qz qw); keep one")
+    if not point_cols and not has_pose:
+        raise InputError(f"{path}: no measurement columns; give marker points x1,y1,z1 (x2,y2,z2, ...) or a pose "
+                         "x,y,z,qx,qy,qz,qw, in metres in the tracker's frame")
+    for k, cols in sorted(point_cols.items()):
+        missing = [f"{a}{k}" for a in "xyz" if a not in cols]
+        if missing:
+            raise InputError(f"{path}: marker {k} has {', '.join(sorted(cols.values()))} but no {', '.join(missing)}; "
+                             "each point needs its x, y and z")
+    if has_pose and len(has_pose) != len(POSE_COLUMNS):
+        raise InputError(f"{path}: the pose needs {' '.join(POSE_COLUMNS)}; missing "
+                         f"{[c for c in POSE_COLUMNS if c not in has_pose]}")
+    measured = [point_cols[k][a] for k in sorted(point_cols) for a in "xyz"] if point_cols else list(POSE_COLUMNS)
+    wanted = list(dict.fromkeys(list(joint_names) + measured))
+    cols, names, first_row = read_columns(path, "measurement", wanted, required=measured)
+    missing = [j for j in joint_names if j not in cols and j not in frozen]
+    if missing:
+        close = difflib.get_close_matches(missing[0], names, n=2, cutoff=0.6)
+        raise InputError(f"{path}: missing joint column(s) {missing[:6]}{f' (close: {close})' if close else ''}; "
+                         f"add them or hold them with {option('freeze', 'JOINT=VALUE')}")
+    n = len(cols[measured[0]]) if measured[0] in cols else 0
+    if n == 0:
+        raise InputError(f"{path}: no postures; one row per posture")
+    rows = np.arange(n) + first_row
+    for c in [j for j in joint_names if j in cols] + measured:
+        bad = np.flatnonzero(~np.isfinite(cols[c]))
+        if bad.size:
+            raise InputError(f"{path}: column {c!r} row {rows[bad[0]]} is {cols[c][bad[0]]} (not a finite number); "
+                             "repair or drop that posture")
+    q = np.column_stack([cols[j] if j in cols else np.full(n, frozen[j]) for j in joint_names]) if joint_names \
+        else np.zeros((n, 0))
+    notes = []
+    if point_cols:
+        ids = sorted(point_cols)
+        P = np.stack([np.column_stack([cols[point_cols[k][a]] for a in "xyz"]) for k in ids], axis=1)  # (N, M, 3)
+        keep = []
+        for i, k in enumerate(ids):
+            dup = next((ids[j] for j in keep if np.max(np.abs(P[:, i] - P[:, j])) < 1e-9), None)
+            if dup is not None:
+                notes.append(f"point {k} repeats point {dup} in every row; it is left out")
+            else:
+                keep.append(i)
+        P = P[:, keep]
+        ids = [ids[i] for i in keep]
+        if P.shape[1] >= 2:
+            spread = np.linalg.svd(P - P.mean(1, keepdims=True), compute_uv=False)  # (N, 3)
+            if P.shape[1] == 2 or np.all(spread[:, 1] < 1e-3 * np.maximum(spread[:, 0], 1e-12)):
+                notes.append(f"points {', '.join(map(str, ids))} are collinear: the marker body's rotation about "
+                             "their line is not measured (its pose is not determined, its points are)")
+        return Measurements(path, tuple(joint_names), q, points=P, point_ids=tuple(ids), rows=rows, notes=tuple(notes))
+    vals = np.column_stack([cols[c] for c in POSE_COLUMNS])
+    pl = poses_from_array(path, np.c_[np.arange(n, dtype=float), vals], rows)
+    return Measurements(path, tuple(joint_names), q, poses=pl.T_world_camera, rows=rows)
+
+
+def write_measurements(path: str | os.PathLike, joint_names: Sequence[str], q: np.ndarray,
+                       points: np.ndarray | None = None, poses: np.ndarray | None = None) -> Path:
+    """Write postures in the layout :func:`read_measurements` reads (CSV or Parquet by suffix): marker points
+    ``x1,y1,z1, ...`` (N, M, 3) or poses (N, 4, 4) as ``x,y,z,qx,qy,qz,qw``, then one column per joint."""
+    from ..geometry import lie
+
+    path = Path(path)
+    q = np.asarray(q, float).reshape(len(q), -1)
+    cols: dict[str, np.ndarray] = {}
+    if points is not None:
+        P = np.asarray(points, float)
+        for k in range(P.shape[1]):
+            for a, axis in enumerate("xyz"):
+                cols[f"{axis}{k + 1}"] = P[:, k, a]
+    else:
+        T = np.asarray(poses, float)
+        quat = np.asarray(lie.quat_from_matrix(T[:, :3, :3])).reshape(-1, 4)  # w x y z
+        for a, c in enumerate("xyz"):
+            cols[c] = T[:, a, 3]
+        for a, c in enumerate(("qw", "qx", "qy", "qz")):
+            cols[c] = quat[:, a]
+        cols = {c: cols[c] for c in POSE_COLUMNS}
+    for k, j in enumerate(joint_names):
+        cols[j] = q[:, k]
+    if _suffix(path) in (".parquet", ".pq"):
+        files.write_table(path, cols)
+    else:
+        lines = [",".join(cols)] + [",".join(repr(float(v)) for v in row) for row in zip(*cols.values())]
+        files.write_text(path, "\n".join(lines) + "\n")
+    return path

@@ -1,0 +1,134 @@
+"""Masses from a URDF's ``<inertial>`` elements: every link's pose in one link's frame (the tree walked both
+ways), the centre of mass, and the gravity torque about each joint.
+
+A planned motion keeps the centre of mass over the support sole (quasi-static balance); a tracker calibration
+may model joint compliance, which needs the torque gravity exerts about each joint. Both are computed at the
+nominal kinematics, numerically (numpy) or symbolically (CasADi, for an optimiser's constraints).
+"""
+
+from __future__ import annotations
+
+from typing import Mapping, Sequence
+
+import casadi as cs
+import numpy as np
+
+from ..errors import InputError
+from . import lie
+
+GRAVITY = 9.80665  # m/s^2
+
+
+def total_mass(robot) -> float:
+    """The sum of the URDF's link masses (kg)."""
+    return float(sum(m for m, _ in robot.inertials.values()))
+
+
+def _children(robot) -> dict[str, list[str]]:
+    out: dict[str, list[str]] = {}
+    for j in robot.joints.values():
+        out.setdefault(j.parent, []).append(j.name)
+    return out
+
+
+def link_poses(robot, base: str, values: Mapping[str, object], symbolic: bool = False) -> dict:
+    """Every link's pose (4x4) in the frame of link ``base``: joints at ``values`` (name -> number, or CasADi
+    SX when ``symbolic``), the others at 0. The tree is walked down (parent -> child) and up (child ->
+    parent), so any link can be the base (a sole, a camera)."""
+    if base not in robot.link_set:
+        raise InputError(f"{robot.path}: no link {base!r}")
+    children = _children(robot)
+
+    def motion(j):
+        q = values.get(j.name, 0.0)
+        if symbolic:
+            return cs.DM.eye(4) if j.type not in ("revolute", "continuous", "prismatic") else lie.exp(cs.DM(j.screw) * q)
+        return j.motion(float(q))
+
+    def origin(j):
+        return cs.DM(j.origin) if symbolic else j.origin
+
+    eye = cs.DM.eye(4) if symbolic else np.eye(4)
+    frames = {base: eye}
+    stack = [base]
+    while stack:
+        link = stack.pop()
+        T = frames[link]
+        for jn in children.get(link, []):
+            j = robot.joints[jn]
+            if j.child not in frames:
+                frames[j.child] = T @ origin(j) @ motion(j)
+                stack.append(j.child)
+        jn = robot.parent_joint.get(link)
+        if jn is not None:
+            j = robot.joints[jn]
+            if j.parent not in frames:
+                M = origin(j) @ motion(j)
+                frames[j.parent] = T @ (lie.inverse(M) if symbolic else np.linalg.inv(M))
+                stack.append(j.parent)
+    return frames
+
+
+def centre_of_mass(robot, base: str, values: Mapping[str, object], symbolic: bool = False):
+    """The whole robot's centre of mass in link ``base``'s frame (3,) (see :func:`link_poses`)."""
+    masses = {k: (m, c) for k, (m, c) in robot.inertials.items() if m > 0}
+    if not masses:
+        raise InputError(f"{robot.path}: the URDF has no <inertial> masses")
+    frames = link_poses(robot, base, values, symbolic)
+    total = sum(m for m, _ in masses.values())
+    acc = cs.DM.zeros(3) if symbolic else np.zeros(3)
+    for link, (m, c) in masses.items():
+        T = frames[link]
+        acc = acc + m * (T[0:3, 0:3] @ (cs.DM(c) if symbolic else c) + T[0:3, 3])
+    return acc / total
+
+
+def subtrees(robot) -> dict[str, list[str]]:
+    """For each link, the links the URDF hangs below it (itself included)."""
+    children = _children(robot)
+    below: dict[str, list[str]] = {}
+
+    def walk(link):
+        if link not in below:
+            below[link] = [link] + [x for jn in children.get(link, []) for x in walk(robot.joints[jn].child)]
+        return below[link]
+
+    for link in robot.links:
+        walk(link)
+    return below
+
+
+def gravity_torques(robot, joint_names: Sequence[str], q: np.ndarray, base: str, gravity=(0.0, 0.0, -1.0),
+                    frozen: Mapping[str, float] | None = None) -> np.ndarray:
+    """(N, n) the torque (N m; prismatic: force, N) gravity exerts about each of ``joint_names`` at each row of
+    ``q``: every link placed in the ``base`` link's frame (:func:`link_poses`; frozen joints at their value), the
+    load on a joint the mass the URDF hangs below it (its child's subtree, whatever a chain's direction), gravity
+    along ``gravity`` in the base frame. It is the generalised gravity force ``d/dq_j`` of ``sum_links m g . c``
+    with gravity fixed in the world."""
+    if not robot.inertials:
+        raise InputError(f"{robot.path}: the URDF has no <inertial> masses; compliance needs them")
+    gdir = np.asarray(gravity, float)
+    if not (gdir.shape == (3,) and np.all(np.isfinite(gdir)) and np.linalg.norm(gdir) > 0):
+        raise InputError(f"gravity {tuple(gravity)} is not a direction; give three numbers, not all 0")
+    force_dir = GRAVITY * gdir / np.linalg.norm(gdir)
+    below = subtrees(robot)
+    masses = {link: (m, c) for link, (m, c) in robot.inertials.items() if m > 0}
+    q = np.atleast_2d(np.asarray(q, float))
+    out = np.zeros((q.shape[0], len(joint_names)))
+    for n in range(q.shape[0]):
+        values = dict(frozen or {})
+        values.update(zip(joint_names, q[n]))
+        frames = link_poses(robot, base, values)
+        for k, jn in enumerate(joint_names):
+            j = robot.joints[jn]
+            F = frames[j.parent] @ j.origin
+            axis, o = F[:3, :3] @ j.axis, F[:3, 3]
+            tau = 0.0
+            for link in below[j.child]:
+                if link in masses:
+                    m, c = masses[link]
+                    f = m * force_dir
+                    p = frames[link][:3, :3] @ c + frames[link][:3, 3]
+                    tau += float(axis @ f) if j.type == "prismatic" else float(axis @ np.cross(p - o, f))
+            out[n, k] = tau
+    return out

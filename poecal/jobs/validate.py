@@ -1,0 +1,166 @@
+"""The ``poecal validate`` job: a result's predictions on data it was not calibrated on.
+
+A tracker result predicts new postures' marker points (or body poses) with its calibrated chain (read from its
+``calibrated.urdf``: what is deployed is what is checked) and the tracker frame and marker body fitted with it;
+the baseline is the nominal chain with the frames fitted to it on the same training data. A walking result
+predicts a new walk's single-support pairs with its calibrated URDF against the nominal one.
+
+Either way the rows go to ``RESULT/validation.parquet`` (recorded in the manifest as derived: the next
+calibration into the folder replaces it) and the summary returned holds the mean, RMS and maximum errors.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from .. import files
+from ..errors import InputError
+from ..estimation import tracking
+from ..geometry import inertia, urdf
+from ..geometry.robot import Robot
+from ..outputs import results
+from ..walking import data, pairs as pairs_mod
+from . import calibrate, tracker
+
+
+@dataclass(frozen=True)
+class WalkSource:
+    """A new walk: its joint log and camera poses, or a bag (``rosbag.BagSource``)."""
+
+    joints: Path | None = None
+    poses: Path | None = None
+    bag: object | None = None
+    time_unit: str = "s"
+
+
+def stats(x) -> dict:
+    """``{"mean", "rms", "max"}`` of the errors ``x``."""
+    x = np.asarray(x, float)
+    return {"mean": float(x.mean()), "rms": float(np.sqrt(np.mean(x**2))), "max": float(x.max())}
+
+
+def _write(res: results.ResultFolder, columns: dict) -> Path:
+    path = res.folder / results.TABLES["validation"]
+    files.write_table(path, columns)
+    results.register_derived(res.folder, [path.name])
+    return path
+
+
+def _same_file(a, b) -> bool:
+    try:
+        return Path(a).resolve() == Path(b).resolve()
+    except (OSError, TypeError):
+        return False
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# tracker results
+
+
+def tracker_models(res: results.ResultFolder):
+    """(nominal model, calibrated model, robot record) of a tracker result, from the folder's two URDFs."""
+    robot = res.summary["robot"]
+    chains = {"arm": (robot["base"], robot["tool"])}
+    freeze = robot.get("freeze") or {}
+    nom_desc = urdf.load(res.folder / results.NOMINAL_URDF)
+    cal_desc = urdf.load(res.folder / results.CALIBRATED_URDF)
+    return urdf.build_model(nom_desc, chains, freeze), urdf.build_model(cal_desc, chains, freeze), robot, nom_desc
+
+
+def validate_tracker(res: results.ResultFolder, measurements: Path, say) -> dict:
+    summ = res.summary
+    nominal, calibrated, robot, nom_desc = tracker_models(res)
+    chain = nominal.chains["arm"]
+    meas = data.read_measurements(measurements, chain.joint_names, robot.get("freeze") or {})
+    kind = "points" if meas.points is not None else "pose"
+    if kind != summ["measured"]:
+        raise InputError(f"{measurements}: measures {'marker points' if kind == 'points' else 'a pose'}, the result "
+                         f"was calibrated on {'marker points' if summ['measured'] == 'points' else 'poses'}; give "
+                         "measurements of the same marker")
+    if kind == "points" and list(meas.point_ids) != list(summ["points"]):
+        raise InputError(f"{measurements}: has marker points {list(meas.point_ids)}, the result was calibrated on "
+                         f"{summ['points']}; give the same markers (x1,y1,z1 ... numbered as in training)")
+    cols = res.columns("frames_fitted")
+    frames_cal = tracker.frames_from_table(cols, "calibrated")
+    frames_nom = tracker.frames_from_table(cols, "nominal")
+    comp = (summ.get("compliance") or {}).get("values_rad_per_Nm") or {}
+    torque = None
+    if comp:
+        torque = inertia.gravity_torques(nom_desc, chain.joint_names, meas.q, robot["base"],
+                                          tuple(robot.get("gravity", (0.0, 0.0, -1.0))), robot.get("freeze") or {})
+    pred_cal = tracking.predict(calibrated, calibrated.nominal, frames_cal, meas.q, comp, torque)
+    pred_nom = tracking.predict(nominal, nominal.nominal, frames_nom, meas.q)
+    e_cal, e_nom = tracker.point_errors(pred_cal, meas), tracker.point_errors(pred_nom, meas)
+    N, M = e_cal.shape
+    columns = {"row": np.repeat(meas.rows.astype(np.int64), M),
+               "point": np.tile(np.array(meas.point_ids if kind == "points" else [0], np.int64), N),
+               "err_pos_mm_nominal": e_nom.reshape(-1), "err_pos_mm_calibrated": e_cal.reshape(-1)}
+    out = {"kind": "tracker", "measurements": str(measurements), "postures": N,
+           "err_pos_mm": {"nominal": stats(e_nom), "calibrated": stats(e_cal)}}
+    if kind == "pose":
+        r_cal, r_nom = tracker.rotation_errors(pred_cal, meas), tracker.rotation_errors(pred_nom, meas)
+        columns.update(err_rot_mrad_nominal=r_nom, err_rot_mrad_calibrated=r_cal)
+        out["err_rot_mrad"] = {"nominal": stats(r_nom), "calibrated": stats(r_cal)}
+    if N >= 2:
+        p_cal = tracker.pair_errors(calibrated, calibrated.nominal, frames_cal, meas, comp, torque)
+        p_nom = tracker.pair_errors(nominal, nominal.nominal, frames_nom, meas)
+        out["pairs_pos_mm"] = {"nominal": stats(p_nom), "calibrated": stats(p_cal)}
+    if _same_file(measurements, (summ.get("inputs") or {}).get("measurements")):
+        out["note"] = "these are the measurements the result was calibrated on: a training check, not a held-out one"
+    out["table"] = str(_write(res, columns))
+    return out
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# walking results
+
+
+def validate_walking(res: results.ResultFolder, walk: WalkSource, say) -> dict:
+    summ = res.summary
+    nominal = Robot.load(res.robot_spec("nominal"))
+    calibrated = Robot.load(res.robot_spec("calibrated"))
+    if nominal.model.param_names != calibrated.model.param_names:
+        raise InputError(f"{res.folder / results.CALIBRATED_URDF}: its chains differ from the nominal URDF's; run "
+                         "the calibration again")
+    # the calibration's pair options, its clock offset (given or estimated) included
+    recorded = dict(summ["pair_options"])
+    if recorded.get("contacts"):
+        recorded["contacts"] = tuple(recorded["contacts"])
+    opts = pairs_mod.PairOptions(**recorded)
+    inputs = calibrate.Inputs(robot=res.robot_spec("nominal"), joints=walk.joints, poses=walk.poses, bag=walk.bag,
+                              pairs=opts, time_unit=walk.time_unit)
+    say(f"reading {inputs.describe()}")
+    joints, poses, source = calibrate.read_logs(inputs, nominal)
+    prep = calibrate.prepare_logs(nominal, joints, poses, opts, inputs, source)
+    t = prep.walking.pairs
+    columns = t.columns()
+    for label, params in (("nominal", nominal.model.nominal), ("calibrated", calibrated.model.nominal)):
+        columns[f"err_pos_mm_{label}"], columns[f"err_rot_mrad_{label}"] = calibrate.pair_errors(prep, params)
+    moved = columns["frame_a"] != columns["frame_b"]
+    out = {"kind": "walking", "source": source, "pairs": prep.walking.summary["pairs"],
+           "err_pos_mm": {k: stats(columns[f"err_pos_mm_{k}"][moved]) for k in ("nominal", "calibrated")},
+           "err_rot_mrad": {k: stats(columns[f"err_rot_mrad_{k}"][moved]) for k in ("nominal", "calibrated")}}
+    trained = (summ.get("inputs") or {})
+    if walk.joints is not None and _same_file(walk.joints, trained.get("joints")):
+        out["note"] = "this is the walk the result was calibrated on: a training check, not a held-out one"
+    out["table"] = str(_write(res, columns))
+    return out
+
+
+def run(result: str | Path, measurements: Path | None = None, walk: WalkSource | None = None,
+        progress: Callable[[str], None] | None = None) -> dict:
+    """Validate the result folder ``result`` on new tracker ``measurements`` or a new ``walk``."""
+    say = progress or (lambda _m: None)
+    res = results.read(result)
+    if res.kind == "tracker":
+        if measurements is None:
+            raise InputError(f"{result}: is a tracker result; validate it with new measurements (M.csv)")
+        return validate_tracker(res, Path(measurements), say)
+    if walk is None:
+        raise InputError(f"{result}: is a walking result; validate it on a new walk (its joint log and camera poses, "
+                         "or a bag)")
+    return validate_walking(res, walk, say)

@@ -1,0 +1,55 @@
+"""The installed wheel works outside the source tree: built from a copy of the sources, installed into a fresh
+virtual environment (its dependencies taken from this interpreter's, so that no download is needed), and run
+from another folder: ``poecal --version``, ``poecal demo`` and ``poecal simulate --robot dyros_jet`` read the
+shipped datasets from the installed package."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+from helpers import REPO
+
+from poecal import __version__
+
+IGNORE = shutil.ignore_patterns(".git", ".venv", "build", "dist", "*.egg-info", "__pycache__", ".pytest_cache",
+                                "poecal-demo", "results", "*.pyc")
+
+
+def run(*args, cwd, **kw):
+    r = subprocess.run([str(a) for a in args], cwd=cwd, capture_output=True, text=True, **kw)
+    assert r.returncode == 0, f"{args}: {r.stderr[-3000:]}"
+    return r
+
+
+def test_wheel_installs_and_runs_outside_the_source_tree(tmp_path):
+    src = tmp_path / "src"
+    shutil.copytree(REPO, src, ignore=IGNORE)
+    dist = tmp_path / "dist"
+    run(sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q", "-w", dist, src, cwd=tmp_path)
+    wheels = list(dist.glob("poecal-*.whl"))
+    assert len(wheels) == 1, wheels
+    venv = tmp_path / "venv"
+    run(sys.executable, "-m", "venv", "--system-site-packages", venv, cwd=tmp_path)
+    py, exe = venv / "bin" / "python", venv / "bin" / "poecal"
+    run(py, "-m", "pip", "install", "--no-deps", "-q", wheels[0], cwd=tmp_path)
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    where = run(py, "-c", "import poecal, poecal.datasets as d; print(poecal.__file__); print(d.root())",
+                cwd=elsewhere).stdout.split()
+    assert all(Path(p).resolve().is_relative_to(venv.resolve()) for p in where), where  # the wheel, not the sources
+    assert run(exe, "--version", cwd=elsewhere).stdout.strip() == f"poecal {__version__}"
+    run(exe, "demo", "--out", "demo", cwd=elsewhere)
+    summ = json.loads((elsewhere / "demo" / "summary.json").read_text())
+    assert summ["rank"] > 0 and (elsewhere / "demo" / "report.html").is_file()
+    run(exe, "simulate", "--robot", "dyros_jet", "--duration", "4", "--out", "sim", cwd=elsewhere)
+    assert (elsewhere / "sim" / "joints.csv").is_file()
+    # the real tracker file ships too
+    run(exe, "calibrate-tracker", "--urdf", Path(where[1]) / "tiago_qualisys" / "tiago_48_schunk.urdf",
+        "--base", "base_footprint", "--tool", "wrist_ft_tool_link", "--measurements",
+        Path(where[1]) / "tiago_qualisys" / "qualysis_base_hand_calibration.csv", "--out", "tiago", "--no-report",
+        cwd=elsewhere)
+    assert json.loads((elsewhere / "tiago" / "summary.json").read_text())["postures"] == 34
