@@ -18,8 +18,11 @@ from pathlib import Path  # noqa: E402
 import numpy as np  # noqa: E402
 import scipy.optimize  # noqa: E402
 
-from poecal import compiled, data, evaluate, pairs, residual, solve  # noqa: E402
+from poecal import compiled, evaluate, residual, solve  # noqa: E402
+from poecal.calibrate import prepare_logs  # noqa: E402
+from poecal.options import DEFAULT_MAX_STD  # noqa: E402
 from poecal import simulate as S  # noqa: E402
+from poecal.robot import Robot, RobotSpec  # noqa: E402
 
 REPO = Path(__file__).resolve().parent.parent
 SIGMA = dict(sigma_rot_rad=1e-4 / np.sqrt(3), sigma_trans_m=2e-4 / np.sqrt(3))
@@ -45,29 +48,29 @@ def random_mm(robot, params, actual):
 
 
 def main():
-    robot = S.Robot.load(S.RobotSpec.from_dir(REPO / "datasets" / "dyros_jet"))
+    robot = Robot.load(RobotSpec.from_dir(REPO / "datasets" / "dyros_jet"))
     sim = S.simulate(robot, S.Gait(), S.Noise.preset("paper"), seed=1)
-    log = data.JointLog(Path("joints"), sim.joint_time_s, robot.joint_names, sim.joint_q)
-    poses = data.PoseLog(Path("camera"), sim.camera_time_s, sim.T_world_camera)
-    wd = pairs.walking_pairs(log, poses, robot.support.chains["left"], robot.support.chains["right"])
-    obs = solve.Observations({f: pairs.arrays(wd.pairs, robot.model.chains[f].joint_names, f)
-                              for f in ("left", "right")})
+    obs = prepare_logs(robot, sim.joint_log(), sim.pose_log()).observations
     model = robot.model
-    print(f"DYROS-JET 15 s circle walk, paper noise: {obs.counts['left']} + {obs.counts['right']} pairs, "
+    counts = {k: v[0].shape[0] for k, v in obs.pairs.items()}
+    print(f"DYROS-JET 15 s circle walk, paper noise: {counts['left']} + {counts['right']} pairs, "
           f"{model.n_params} parameters")
 
     t = time.perf_counter()
-    solve.calibrate(model, obs, solve.Settings(**SIGMA))
+    solve.fit(model, obs, solve.Settings(**SIGMA))
     build_gn = time.perf_counter() - t
     t = time.perf_counter()
-    solve.calibrate(model, obs, solve.Settings(solver="ipopt", **SIGMA))
+    solve.fit(model, obs, solve.Settings(solver="ipopt", **SIGMA))
     build_ipopt = time.perf_counter() - t
 
     rows = []
     for solver in ("gn", "lm", "ipopt"):
-        dt, res = best_of(lambda: solve.calibrate(model, obs, solve.Settings(solver=solver, **SIGMA)))
-        rows.append((solver, dt, res.cost_final, res.iterations, held_out_mm(robot, res.params),
+        dt, res = best_of(lambda: solve.fit(model, obs, solve.Settings(solver=solver, **SIGMA)))
+        rows.append((f"{solver} (default prior)", dt, res.cost_final, res.iterations, held_out_mm(robot, res.params),
                      random_mm(robot, res.params, sim.actual)))
+    dt, res = best_of(lambda: solve.fit(model, obs, solve.Settings(max_std=DEFAULT_MAX_STD, **SIGMA)))
+    rows.append(("gn, truncated at 3 mm", dt, res.cost_final, res.iterations, held_out_mm(robot, res.params),
+                 random_mm(robot, res.params, sim.actual)))
 
     # the same whitened residuals for scipy, Jacobian by finite differences (what many toolboxes do)
     w = residual.weights(SIGMA["sigma_rot_rad"], SIGMA["sigma_trans_m"])

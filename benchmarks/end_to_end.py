@@ -9,7 +9,6 @@ Each process is timed from start to exit (imports included) as the median of 3 r
 
 from __future__ import annotations
 
-import os
 import subprocess
 import sys
 import tempfile
@@ -23,14 +22,21 @@ TIMES = 3
 
 
 def timed(cmd: list[str], cwd: Path) -> tuple[float, float]:
-    """(wall seconds, peak RSS MB) of one process."""
-    t = time.perf_counter()
-    p = subprocess.Popen(cmd, cwd=cwd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-    _, status, usage = os.wait4(p.pid, 0)
-    wall = time.perf_counter() - t
-    if os.waitstatus_to_exitcode(status) != 0:
-        raise SystemExit(f"failed: {' '.join(cmd)}\n{p.stderr.read().decode()}")
-    return wall, usage.ru_maxrss / 1024
+    """(wall seconds, peak RSS MB) of one process.
+
+    The peak is GNU time's (``/usr/bin/time -f %M``): the process is its child, so that the peak is its own. A
+    process forked from this one would report at least this one's resident size (Linux carries a forked image's
+    peak across exec into the child's ``ru_maxrss``)."""
+    import tempfile
+
+    with tempfile.NamedTemporaryFile("r", suffix=".rss") as f:
+        t = time.perf_counter()
+        p = subprocess.run(["/usr/bin/time", "-q", "-f", "%M", "-o", f.name, *cmd], cwd=cwd,
+                           stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+        wall = time.perf_counter() - t
+        if p.returncode != 0:
+            raise SystemExit(f"failed: {' '.join(cmd)}\n{p.stderr.decode()}")
+        return wall, float(f.read().split()[-1]) / 1024
 
 
 def median_of(cmd, cwd, warm=True):
@@ -80,16 +86,16 @@ def main():
         poecal = [sys.executable, "-m", "poecal.cli"]
         cal = poecal + ["calibrate", "--urdf", str(w / "nominal.urdf"), "--joints", str(w / "joints.csv"), "--poses",
                         str(w / "camera.tum"), "--left-foot", "L_Sole", "--right-foot", "R_Sole", "--camera", "Camera",
-                        "--noise-std", "0.115mm,0.058mrad", "--no-report", "--out", str(d / "poecal")]
+                        "--noise-std", "0.115mm,0.058mrad", "--no-report", "--out", str(d / "poecal_out")]
         base = [sys.executable, str(HERE / "scipy_baseline.py"), str(w / "nominal.urdf"), str(w / "joints.csv"),
                 str(w / "camera.tum"), "L_Sole", "R_Sole", "Camera", str(d / "baseline.json")]
         t_help, _ = median_of(poecal + ["--help"], d)
         t_cal, m_cal = median_of(cal, d)
         t_base, m_base = median_of(base, d)
-        summ = json.loads((d / "poecal" / "summary.json").read_text())
+        summ = json.loads((d / "poecal_out" / "summary.json").read_text())
         import pandas as pd
 
-        p_cal = pd.read_parquet(d / "poecal" / "parameters.parquet").calibrated.to_numpy()
+        p_cal = pd.read_parquet(d / "poecal_out" / "parameters.parquet").calibrated.to_numpy()
         p_base = baseline_params(robot, json.loads((d / "baseline.json").read_text())["origins"])
         pairs = summ["pairs"]["left"] + summ["pairs"]["right"]
         print(f"DYROS-JET 120 s circle walk, paper noise, random +-5 mm / +-10 mrad deformation: {pairs} pairs")

@@ -216,10 +216,10 @@ def directions_lines(summ: dict) -> list[str]:
     else:
         scale = f"{len(std)} scales, per joint (summary.json)"
     how = "chosen by the data (evidence)" if est["kind"] == "evidence" else "fixed"
-    seen, blind = ("the postures", "the tracker (the frames absorb them, or a joint's own motion)") \
-        if summ.get("kind") == "tracker" else ("the walk", "relative poses")
+    seen, blind = ("the postures see", "the tracker (the frames absorb them, or a joint's own motion)") \
+        if summ.get("kind") == "tracker" else ("the walk sees", "relative poses")
     return [f"determined       {k} of {P} directions by the data (posterior std below half the prior's); the "
-            f"prior holds {weak} {seen} see weakly; {invisible} are invisible to {blind} (names in "
+            f"prior holds {weak} {seen} weakly; {invisible} are invisible to {blind} (names in "
             "summary.json)",
             f"prior            {how}: {scale}; noise {est['noise_scale']:.3g} x the stated"]
 

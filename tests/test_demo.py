@@ -98,4 +98,6 @@ def test_the_demo_command_it_names_gives_the_same_calibration(demo_dir, tmp_path
                                                                             s["solver_status"])
     a = pd.read_parquet(demo_dir / "parameters.parquet").calibrated.to_numpy()
     b = pd.read_parquet(tmp_path / "again" / "parameters.parquet").calibrated.to_numpy()
-    np.testing.assert_allclose(b, a, atol=1e-12)
+    # the demo calibrates from memory, the command from the files it wrote: the camera.tum quaternions make the
+    # poses orthonormal again (they differ by ~5e-15), which the estimator's stopping rule turns into ~1e-9
+    np.testing.assert_allclose(b, a, atol=1e-8)

@@ -1,5 +1,6 @@
 """The installed wheel works outside the source tree: built from a copy of the sources, installed into a fresh
-virtual environment (its dependencies taken from this interpreter's, so that no download is needed), and run
+virtual environment (its dependencies seen through a ``.pth`` file naming this interpreter's site-packages, so
+that no download is needed; the new environment's own site-packages, with the wheel, comes first), and run
 from another folder: ``poecal --version``, ``poecal demo`` and ``poecal simulate --robot dyros_jet`` read the
 shipped datasets from the installed package."""
 
@@ -9,6 +10,7 @@ import json
 import shutil
 import subprocess
 import sys
+import sysconfig
 from pathlib import Path
 
 from helpers import REPO
@@ -33,8 +35,11 @@ def test_wheel_installs_and_runs_outside_the_source_tree(tmp_path):
     wheels = list(dist.glob("poecal-*.whl"))
     assert len(wheels) == 1, wheels
     venv = tmp_path / "venv"
-    run(sys.executable, "-m", "venv", "--system-site-packages", venv, cwd=tmp_path)
+    run(sys.executable, "-m", "venv", venv, cwd=tmp_path)
     py, exe = venv / "bin" / "python", venv / "bin" / "poecal"
+    site = Path(run(py, "-c", "import sysconfig; print(sysconfig.get_paths()['purelib'])", cwd=tmp_path).stdout.strip())
+    here = dict.fromkeys(sysconfig.get_paths()[k] for k in ("purelib", "platlib"))
+    (site / "_poecal_test_dependencies.pth").write_text("\n".join(here) + "\n")
     run(py, "-m", "pip", "install", "--no-deps", "-q", wheels[0], cwd=tmp_path)
     elsewhere = tmp_path / "elsewhere"
     elsewhere.mkdir()

@@ -375,6 +375,14 @@ def group_sum(X: np.ndarray, Y: np.ndarray, index: np.ndarray, G: int) -> np.nda
     return out
 
 
+#: Rows folded per QR: a block that stays in cache (LAPACK's QR of one tall 6N-row block is ~4x slower).
+FOLD_ROWS = 512
+
+
 def _fold(R: np.ndarray, J: np.ndarray, r: np.ndarray) -> np.ndarray:
-    """The triangular factor of ``[R; [J r]]``: information of more rows added to a square-root form."""
-    return np.linalg.qr(np.vstack([R, np.c_[J, r]]), mode="r")
+    """The triangular factor of ``[R; [J r]]``: information of more rows added to a square-root form, in blocks
+    of :data:`FOLD_ROWS` rows."""
+    M = np.c_[J, r]
+    for i in range(0, M.shape[0], FOLD_ROWS):
+        R = np.linalg.qr(np.vstack([R, M[i:i + FOLD_ROWS]]), mode="r")
+    return R

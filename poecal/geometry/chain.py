@@ -26,7 +26,7 @@ from typing import Mapping, Sequence
 import casadi as cs
 import numpy as np
 
-from . import batch, lie
+from . import lie
 
 COMPONENTS = ("wx", "wy", "wz", "vx", "vy", "vz")
 COMPONENT_UNITS = ("rad", "rad", "rad", "m", "m", "m")
@@ -205,15 +205,33 @@ class Chain:
         return self.nominal if params is None else self.pack(params)
 
     def fk(self, q, params=None) -> np.ndarray:
-        """Tool pose(s): q of shape (n,) gives (4, 4); (N, n) gives (N, 4, 4) in one mapped call."""
-        return _eval_mapped(self.fk_function, [_as_q(q, self.n_joints)], self._params(params))
+        """Tool pose(s): q of shape (n,) gives (4, 4); (N, n) gives (N, 4, 4), by batched numpy products (the
+        link factors once, every joint's motion in closed form); equal to :meth:`fk_sym` to rounding."""
+        qq = _as_q(q, self.n_joints)
+        links = self.link_factors(params)
+        Q = np.atleast_2d(qq)
+        T = np.broadcast_to(links[0], (Q.shape[0], 4, 4))
+        for i in range(self.n_joints):
+            T = T @ screw_motion(self.screws[i], Q[:, i]) @ links[i + 1]
+        return T[0].copy() if qq.ndim == 1 else np.ascontiguousarray(T)
+
+    def link_factors(self, params=None) -> list[np.ndarray]:
+        """The link transforms ``L_0 .. L_n`` (4x4 each) of a parameter vector."""
+        p = self._params(params).reshape(-1, 6)
+        out = []
+        for link in self.links:
+            T = np.eye(4)
+            for b, s in link:
+                T = T @ np.asarray(lie.exp(s * p[b]))
+            out.append(T)
+        return out
 
     def relative_pose(self, q_a, q_b, params=None) -> np.ndarray:
         """``g(q_a)^-1 g(q_b)``; batched like :meth:`fk`."""
         qa, qb = _as_q(q_a, self.n_joints), _as_q(q_b, self.n_joints)
         if qa.shape != qb.shape:
             raise ValueError(f"q_a and q_b differ in shape: {qa.shape} vs {qb.shape}")
-        return _eval_mapped(self.relative_pose_function, [qa, qb], self._params(params))
+        return rigid_inverse(self.fk(qa, params)) @ self.fk(qb, params)
 
     def with_nominal(self, params) -> "Chain":
         """The same chain with another nominal parameter vector."""
@@ -272,10 +290,45 @@ def _as_q(q, n: int) -> np.ndarray:
     raise ValueError(f"joint vector(s) must have {n} entries (shape (n,) or (N, n)), got shape {arr.shape}")
 
 
-def _eval_mapped(f: cs.Function, qs: list[np.ndarray], p: np.ndarray) -> np.ndarray:
-    """Evaluate ``f(q..., p) -> 4x4`` for one q or a batch (N, n) of them, p broadcast."""
-    if qs[0].ndim == 1:
-        return np.asarray(f(*[q.reshape(-1, 1) for q in qs], p))
-    n = qs[0].shape[0]
-    out = np.asarray(batch.mapped(f, n)(*[q.T for q in qs], p))  # 4 x 4N
-    return out.reshape(4, n, 4).transpose(1, 0, 2).copy()
+def rigid_inverse(T: np.ndarray) -> np.ndarray:
+    """The inverse of rigid transforms (..., 4, 4): ``[R^T, -R^T p]``.
+
+    >>> T = np.eye(4); T[:3, 3] = [1.0, 2.0, 3.0]
+    >>> rigid_inverse(T)[:3, 3]
+    array([-1., -2., -3.])
+    """
+    T = np.asarray(T, float)
+    out = np.zeros_like(T)
+    Rt = np.swapaxes(T[..., :3, :3], -1, -2)
+    out[..., :3, :3] = Rt
+    out[..., :3, 3] = -(Rt @ T[..., :3, 3:4])[..., 0]
+    out[..., 3, 3] = 1.0
+    return out
+
+
+def screw_motion(screw: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """``e^[S q]`` (N, 4, 4) for a joint screw ``S = (omega, v)`` with unit or zero ``omega`` and the values
+    ``q`` (N,): Rodrigues' rotation and ``(I q + (1 - cos q) W + (q - sin q) W^2) v`` (Modern Robotics 3.88).
+
+    >>> np.round(screw_motion(np.array([0, 0, 1.0, 0, 0, 0]), np.array([np.pi / 2]))[0, :2, :2], 12) + 0.0
+    array([[ 0., -1.],
+           [ 1.,  0.]])
+    """
+    q = np.asarray(q, float).reshape(-1)
+    w, v = np.asarray(screw[:3], float), np.asarray(screw[3:], float)
+    n = q.size
+    out = np.zeros((n, 4, 4))
+    out[:, 3, 3] = 1.0
+    if not np.any(w):  # prismatic: a translation
+        out[:, :3, :3] = np.eye(3)
+        out[:, :3, 3] = q[:, None] * v
+        return out
+    theta = float(np.linalg.norm(w))
+    if abs(theta - 1.0) > 1e-12:  # a screw with a scaled axis: scale the values instead
+        w, v, q = w / theta, v / theta, q * theta
+    W = np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
+    W2 = W @ W
+    s, c = np.sin(q)[:, None, None], np.cos(q)[:, None, None]
+    out[:, :3, :3] = np.eye(3) + s * W + (1 - c) * W2
+    out[:, :3, 3] = q[:, None] * v + (1 - c[:, :, 0]) * (W @ v) + (q - np.sin(q))[:, None] * (W2 @ v)
+    return out
