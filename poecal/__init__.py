@@ -32,7 +32,7 @@ MODULES = {
     "results": "outputs", "report": "outputs", "codegen": "outputs",
     "calibrate": "jobs", "clock": "jobs", "demo": "jobs", "study": "jobs", "simulation": "jobs", "tracker": "jobs",
     "validate": "jobs", "plan": "jobs", "monitor": "jobs",
-    "simulate": None, "datasets": None, "errors": None, "files": None, "options": None,
+    "simulate": None, "datasets": None, "errors": None, "files": None, "options": None, "linalg": None,
 }
 
 

@@ -58,3 +58,27 @@ def test_clock_offset_that_the_walk_does_not_determine_is_an_error(walk_files, m
     monkeypatch.setattr(clock.solve, "fit", flat_near_zero)
     with pytest.raises(InputError, match="does not determine the camera's lag"):
         clock.estimate_clock_offset(prep, solve.Settings(), search_s=0.05)
+
+
+def test_an_ignored_lag_is_named_and_a_right_clock_is_not(dyros, tmp_path, walk_files):
+    """An ignored 20 ms lag leaves residuals that look like noise while the calibration gets worse than nominal
+    (studies/clock.toml); every calibration checks the clock at +-10 ms and warns, naming --clock-offset auto.
+    The fixture's walk has no lag: no warning."""
+    from helpers import run_cli
+
+    sim = S.simulate(dyros, S.Gait(), replace(S.Noise.preset("paper"), clock_offset_s=0.020), seed=4)
+    S.write(sim, tmp_path / "lag")
+    args = ["--left-foot", "L_Sole", "--right-foot", "R_Sole", "--camera", "Camera", "--no-report"]
+    r = run_cli("calibrate", "--urdf", tmp_path / "lag" / "nominal.urdf", "--joints", tmp_path / "lag" / "joints.csv",
+                "--poses", tmp_path / "lag" / "camera.tum", "--out", tmp_path / "a", *args)
+    assert r.returncode == 0, r.stderr
+    warning = [ln for ln in r.stderr.splitlines() if ln.startswith("poecal: warning:")]
+    assert len(warning) == 1 and "--clock-offset auto" in warning[0], r.stderr
+    lag_ms = float(warning[0].split("lag of about")[1].split("ms")[0])
+    assert 15 <= lag_ms <= 25
+    import json
+
+    assert "clock lag" in json.loads((tmp_path / "a" / "summary.json").read_text())["clock_hint"]
+    r = run_cli("calibrate", "--urdf", walk_files / "nominal.urdf", "--joints", walk_files / "joints.csv",
+                "--poses", walk_files / "camera.tum", "--out", tmp_path / "b", *args)
+    assert r.returncode == 0 and "warning" not in r.stderr, r.stderr

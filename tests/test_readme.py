@@ -32,3 +32,13 @@ def test_readme_python_example_runs(tmp_path, capsys):
     qa, qb = (evaluate.random_configurations(lim, 100, s) for s in (1, 2))
     err = evaluate.model_errors(exported, qa, qb, exported.nominal, actual.nominal)[0]
     assert err.max() < 1e-6 and np.isfinite(err).all()
+
+
+def test_ci_runs_exactly_the_readme_test_command():
+    text = (REPO / "README.md").read_text()
+    blocks = re.findall(r"```\n(python3 -m venv .venv && .*?)\n```", text)
+    assert len(blocks) == 2, blocks  # the demo command and the test command
+    demo, tests = blocks
+    assert demo.endswith("poecal demo") and tests.endswith("python -m pytest")
+    ci = [ln for ln in (REPO / ".ci" / "run").read_text().splitlines() if ln and not ln.startswith(("#", "set ", "cd "))]
+    assert ci == [tests]

@@ -337,3 +337,18 @@ def test_another_humanoid_with_waist_and_neck_joints(jvrc):
     assert cal < 0.5 * nom
     assert (evaluate.random_configuration_errors(robot, res.params, actual).mean()
             < evaluate.random_configuration_errors(robot, robot.model.nominal, actual).mean())
+
+
+def test_svd_falls_back_where_lapack_gesdd_does_not_converge():
+    """A real square-root information matrix (DYROS-JET turning with pelvis tilt, seed 1001 of the
+    identifiability study) on which numpy's gesdd stops with "SVD did not converge"; poecal.linalg.svd falls
+    back and reproduces M to rounding."""
+    from pathlib import Path
+
+    from poecal import linalg
+
+    M = np.load(Path(__file__).parent / "golden" / "gesdd_nonconvergent.npy")
+    U, s, Vt = linalg.svd(M)
+    np.testing.assert_allclose((U * s) @ Vt, M, atol=1e-10 * np.abs(M).max())
+    assert np.all(np.diff(s) <= 0) and np.allclose(U.T @ U, np.eye(U.shape[1]), atol=1e-12)
+    np.testing.assert_allclose(linalg.svd(M, compute_uv=False), s, rtol=0, atol=1e-12 * s[0])

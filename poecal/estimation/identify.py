@@ -16,6 +16,7 @@ from typing import Sequence
 
 import numpy as np
 
+from .. import linalg
 from ..geometry.chain import is_rotation
 from ..options import DEFAULT_MAX_STD
 
@@ -69,7 +70,7 @@ def analyse(J_whitened: np.ndarray, names: Sequence[str], max_std: float = DEFAU
     # U is never needed: for tall J, the SVD of its R factor has the same singular values and V (backward
     # stable, and twice as fast); V is complete whenever there are at least P rows
     tall = Js.shape[0] > 2 * P
-    _, s, Vt = np.linalg.svd(np.linalg.qr(Js, mode="r") if tall else Js, full_matrices=Js.shape[0] < P)
+    _, s, Vt = linalg.svd(np.linalg.qr(Js, mode="r") if tall else Js, full_matrices=Js.shape[0] < P)
     s_full = np.zeros(P)
     s_full[: s.size] = s
     structural = int((s_full > STRUCTURAL_RTOL * s_full[0]).sum()) if s_full[0] > 0 else 0
@@ -185,7 +186,7 @@ def classify(A: np.ndarray, names: Sequence[str], prior_std: np.ndarray, noise_s
     scale = parameter_scale(names, length_m)
     tau = np.asarray(prior_std, float)
     Au = A * tau[None, :]
-    _, s, Vt = np.linalg.svd(Au, full_matrices=Au.shape[0] < P)
+    _, s, Vt = linalg.svd(Au, full_matrices=Au.shape[0] < P)
     V = Vt.T
     s_full = np.zeros(P)
     s_full[: s.size] = s

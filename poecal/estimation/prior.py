@@ -16,11 +16,13 @@ that Gauss-Newton then reaches on the nonlinear problem, and the posterior covar
 ``(J^T J / s^2 + S^-1)^-1`` gives every parameter and every prediction an honest std, the prior's own in
 the directions the data cannot see.
 
-Why the evidence and not leave-phases-out cross-validation: on DYROS-JET (15 s circle, paper noise, random
-+-5 mm / +-10 mrad deformations, 3 seeds) both choose scales whose held-out error is within 2 % of the best
-of a sweep of fixed scales, but the evidence needs one fit where k-fold cross-validation needs k + 1 per
-candidate scale, it uses every phase for the estimate, and it gives the noise scale in the same step
-(``studies/estimator.toml`` measures the comparison; the README quotes it).
+Why the evidence and not leave-phases-out cross-validation (``python studies/prior_choice.py``: DYROS-JET,
+15 s circle, paper noise, random +-5 mm / +-10 mrad deformations, 3 seeds, 5 folds of whole support phases over
+six fixed scales): the held-out error of the evidence's choice is 1.01-1.09x the best scale of the sweep
+(chosen with the truth), cross-validation's 1.06-1.34x (it picked 1 mm once, where the best was 3 mm);
+the evidence needs one fit (0.05 s) where cross-validation needed 36 (1.7 s), uses every phase for the
+estimate, and gives the noise scale in the same step. ``studies/estimator.toml`` compares it with fixed scales
+and truncation on three robots.
 """
 
 from __future__ import annotations
@@ -29,6 +31,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .. import linalg
 from ..geometry.chain import is_rotation
 from .identify import STRUCTURAL_RTOL
 
@@ -113,7 +116,7 @@ class Posterior:
 def _posterior_u(Au: np.ndarray, yc: np.ndarray, s2: float, svd=None, t: float = 1.0):
     """SVD-based posterior in u = d / tau coordinates: (U, sigma, V, c, mean_u, diag of cov_u). With one
     prior group the SVD of ``A diag(factor)`` is computed once: ``A diag(tau) = t A diag(factor)``."""
-    U, sig, Vt = np.linalg.svd(Au, full_matrices=False) if svd is None else svd
+    U, sig, Vt = linalg.svd(Au, full_matrices=False) if svd is None else svd
     # directions relative poses cannot see are exactly uninformative, not informative at the rounding level
     sig = np.where(sig > STRUCTURAL_RTOL * sig.max(initial=0.0), sig * t, 0.0)
     c = U.T @ yc
@@ -153,7 +156,7 @@ def posterior(A: np.ndarray, yc: np.ndarray, rho2: float, rows: float, groups: G
     P = A.shape[1]
     log_std, log_s = np.log(std), np.log(s)
     # one group: the SVD of A diag(factor) serves every scale (the singular values scale with it)
-    base = np.linalg.svd(A * groups.factor[None, :], full_matrices=False) if G == 1 else None
+    base = linalg.svd(A * groups.factor[None, :], full_matrices=False) if G == 1 else None
 
     def solve_u(tau, s2):
         if base is not None:

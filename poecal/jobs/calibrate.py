@@ -414,6 +414,11 @@ def run(inputs: Inputs, settings: solve.Settings, out: str | os.PathLike,
     misfit = check_misfit(prep, result, settings, accept_misfit)
     if misfit:
         warnings.warn(misfit, PoecalWarning, stacklevel=2)
+    hint = None
+    if clock is None:  # a lag the user did not give and did not ask to estimate: is the clock plausible?
+        hint = clock_mod.lag_hint(prep, settings)
+        if hint:
+            warnings.warn(hint, PoecalWarning, stacklevel=2)
     say("writing the result")
     return write_results(out, prep, result, settings, t0, clock=clock, report=report,
-                         extra_summary={"misfit": misfit})
+                         extra_summary={"misfit": misfit, "clock_hint": hint})

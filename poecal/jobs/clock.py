@@ -7,7 +7,7 @@ from typing import Callable
 
 import numpy as np
 
-from ..errors import InputError, option
+from ..errors import InputError, PoecalError, option
 from ..estimation import solve
 from ..estimation.problem import Observations
 from ..options import DEFAULT_MAX_STD
@@ -85,3 +85,39 @@ def estimate_clock_offset(prep: Prepared, settings: solve.Settings, search_s: fl
     profile = {"offset_s": np.array([k for k, _ in tried]) + base, "cost": np.array([c for _, c in tried])}
     return ClockOffset(base + d, std, profile)
 
+
+
+#: At most this many pairs (evenly spaced) for the lag check of every calibration: it must stay cheap.
+HINT_PAIRS = 2000
+
+
+def lag_hint(prep: Prepared, settings: solve.Settings, step_s: float = 0.01) -> str | None:
+    """A warning when the walk says the camera clock is off: the calibrated cost at the given offset and
+    +-``step_s`` around it (truncated Gauss-Newton on at most :data:`HINT_PAIRS` pairs), a parabola through
+    the three, and its minimum if it lies more than 5 ms and 3 std away. An ignored lag of 20 ms makes a
+    calibration worse than nominal while its residuals still look like noise; this is what catches it."""
+    base = prep.options.clock_offset_s
+    t = prep.joints.time_s
+    pt = prep.walking.pairs
+    rows = np.flatnonzero((pt.t_a_s + base - step_s >= t[0]) & (pt.t_b_s + base + step_s <= t[-1]))
+    if rows.size < MIN_PAIRS:
+        return None
+    rows = rows[np.linspace(0, rows.size - 1, min(rows.size, HINT_PAIRS)).astype(int)]
+    fit = replace(settings, solver="gn", bounds=None, adaptive_noise=False, prior=None, loss="l2",
+                  max_std=settings.max_std if settings.max_std is not None else DEFAULT_MAX_STD)
+    try:
+        res = {d: solve.fit(prep.model, resynchronised(prep, base + d, rows), fit) for d in (-step_s, 0.0, step_s)}
+    except PoecalError:
+        return None
+    c_minus, c0, c_plus = (res[d].cost_final for d in (-step_s, 0.0, step_s))
+    curvature = (c_plus + c_minus - 2 * c0) / step_s**2
+    if not curvature > 0:
+        return None
+    d_best = -(c_plus - c_minus) / (2 * step_s * curvature)
+    dof = max(6 * rows.size - res[0.0].identifiability.rank - 1, 1)
+    std = float(np.sqrt(2 * c0 / dof)) / float(np.sqrt(curvature))
+    if abs(d_best) <= max(0.005, 3 * std):
+        return None
+    return (f"the walk fits better with a camera clock lag of about {(base + d_best) * 1e3:+.0f} ms (+- "
+            f"{std * 1e3:.1f} ms) than with the {base * 1e3:+.0f} ms given: an ignored lag bends the calibration; give "
+            f"{option('clock_offset_s', 'auto')} to estimate it")
