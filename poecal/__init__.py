@@ -25,7 +25,9 @@ __version__ = "0.2.0"
 #: Public module name -> the subpackage that holds it.
 MODULES = {
     "lie": "geometry", "batch": "geometry", "chain": "geometry", "urdf": "geometry", "robot": "geometry",
+    "inertia": "geometry",
     "data": "walking", "rosbag": "walking", "support": "walking", "sync": "walking", "pairs": "walking",
+    "motion": "walking", "design": "estimation",
     "residual": "estimation", "compiled": "estimation", "identify": "estimation", "prior": "estimation",
     "problem": "estimation", "tracking": "estimation",
     "solve": "estimation", "evaluate": "estimation", "streaming": "estimation",

@@ -70,6 +70,24 @@ def parse_freeze(items) -> dict[str, float]:
     return out
 
 
+def parse_change(at_s, items) -> tuple[float, dict[str, float]] | None:
+    """``--change-at T --change JOINT.vx=0.003 ...`` as ``(T, {name: amount})``."""
+    if not items and at_s is None:
+        return None
+    if not items or at_s is None:
+        raise PoecalError("give both --change-at SECONDS and --change JOINT.COMPONENT=AMOUNT ...")
+    out = {}
+    for item in items:
+        name, sep, value = item.partition("=")
+        if not sep or "." not in name:
+            raise PoecalError(f"--change {item!r}: write JOINT.COMPONENT=AMOUNT, e.g. L_KneePitch.vx=0.003 (m, rad)")
+        try:
+            out[name.strip()] = number(value)
+        except argparse.ArgumentTypeError as e:
+            raise PoecalError(f"--change {item!r}: {e}; write e.g. L_KneePitch.vx=0.003 (m, rad)") from None
+    return float(at_s), out
+
+
 def parse_clock_offset(text: str) -> tuple[float, bool]:
     """'0.03' -> (0.03, False): a known lag; 'auto' -> (0.0, True): estimate it."""
     if text.strip().lower() == "auto":
@@ -295,11 +313,19 @@ def cmd_demo(args) -> int:
     """The paper's experiment end to end on the shipped DYROS-JET model."""
     from .jobs import demo
 
-    summ = demo.run(args.out, duration_s=args.duration, seed=args.seed, solver=args.solver, progress=_say)
+    summ = demo.run(args.out, duration_s=args.duration, seed=args.seed, solver=args.solver, progress=_say,
+                    plan=args.plan)
     print_summary(summ, args.out)
-    print(f"{'relative position error':26s} {'nominal':>10s} {'calibrated':>11s}")
-    for k, v in summ["evaluation"].items():
-        print(f"  {k:24s} {v['nominal_mm']:8.3f} mm {v['calibrated_mm']:8.3f} mm")
+    if args.plan:
+        print(f"{'relative position error':26s} {'nominal':>10s} {'from the walk':>14s} {'from the plan':>14s}")
+        for k, v in summ["evaluation"].items():
+            plan_mm = f"{v['calibrated_from_plan_mm']:8.3f} mm" if "calibrated_from_plan_mm" in v else ""
+            print(f"  {k:24s} {v['nominal_mm']:8.3f} mm {v['calibrated_mm']:11.3f} mm {plan_mm:>14s}")
+        print(f"plan             {args.out}/plan/ (motion.csv, plan.json, plan.png)")
+    else:
+        print(f"{'relative position error':26s} {'nominal':>10s} {'calibrated':>11s}")
+        for k, v in summ["evaluation"].items():
+            print(f"  {k:24s} {v['nominal_mm']:8.3f} mm {v['calibrated_mm']:8.3f} mm")
     print(f"report           {args.out}/report.html (total {summ['wall_time_s']:.1f} s)")
     return 0
 
@@ -372,18 +398,69 @@ def cmd_simulate(args) -> int:
     noise = replace(sim_mod.Noise.preset(args.noise), outlier_fraction=args.outliers,
                     encoder_std_rad=args.encoder_noise, encoder_resolution_rad=args.encoder_resolution,
                     clock_offset_s=args.clock_offset)
-    print(f"simulating {gait.pattern} walk, {gait.duration_s:g} s, noise {args.noise}, seed {args.seed} ...",
-          file=sys.stderr)
+    what = f"the motion {args.motion}" if args.motion else f"{gait.pattern} walk, {gait.duration_s:g} s"
+    print(f"simulating {what}, noise {args.noise}, seed {args.seed} ...", file=sys.stderr)
     bag = None
     if args.format == "bag":
         bag = simulation.BagFormat(args.bag_storage, args.pose_type, args.stamp_start)
     done = simulation.run(args.robot, gait, noise, args.seed, args.actual, args.out,
-                          PairOptions(epsilon_m=args.epsilon, clock_offset_s=args.clock_offset), bag=bag)
+                          PairOptions(epsilon_m=args.epsilon, clock_offset_s=args.clock_offset), bag=bag,
+                          motion=args.motion, change=parse_change(args.change_at, args.change))
     sim = done.simulation
-    print(f"wrote {args.out}: {sim.joint_time_s.size} joint samples at {gait.joint_rate_hz:g} Hz, "
-          f"{sim.camera_time_s.size} camera frames at {gait.camera_rate_hz:g} Hz")
+    print(f"wrote {args.out}: {sim.joint_time_s.size} joint samples at {sim.joint_rate_hz:g} Hz, "
+          f"{sim.camera_time_s.size} camera frames at {sim.camera_rate_hz:g} Hz")
     print(f"single-support pairs (eps = {args.epsilon} m): left {done.pairs['left']}, right {done.pairs['right']}")
     print("joint range [rad]: " + ", ".join(f"{k} {v:.3f}" for k, v in sim.joint_ranges().items()))
+    return 0
+
+
+def cmd_monitor(args) -> int:
+    """Replay a walk against a calibrated result: change detection and re-estimation per support phase."""
+    from .jobs import monitor, validate
+
+    joints, poses, bag = walk_source(args)
+    opts = monitor.MonitorOptions(false_alarm=args.false_alarm, windows=tuple(args.windows))
+    summ = monitor.run(args.result, validate.WalkSource(joints, poses, bag, args.time_unit), args.out, opts,
+                       progress=_say)
+    print(f"phases           {summ['phases']} single-support phases, {summ['per_phase_ms']:.1f} ms each")
+    if summ["alarms"]:
+        for a in summ["alarms"]:
+            print(f"alarm            t = {a['t_s']:.1f} s: {', '.join(a['joints']) or 'no single joint named'}")
+        print(f"wrote            {args.out}/recalibrated.urdf (re-estimated after the last alarm), monitor.parquet")
+    else:
+        print(f"no change        the walk agrees with the result; {args.out}/recalibrated.urdf is its model")
+    return 0
+
+
+def plan_options_defaults():
+    from .jobs.plan import PlanOptions
+
+    return PlanOptions()
+
+
+def cmd_plan(args) -> int:
+    """Design a calibration motion and write the plan folder."""
+    from pathlib import Path
+
+    from .geometry.robot import RobotSpec
+    from .jobs import plan
+    from .walking.motion import Feet
+
+    spec = RobotSpec(Path(args.urdf), args.left_foot, args.right_foot, args.camera, args.pelvis,
+                     parse_freeze(args.freeze))
+    opts = plan.PlanOptions(duration_s=args.duration, seed=args.seed, velocity_rad_s=args.velocity,
+                            acceleration_rad_s2=args.acceleration, limit_margin_rad=args.limit_margin,
+                            feet=Feet(args.sole[0], args.sole[1], args.balance_margin),
+                            camera_rate_hz=args.camera_rate, rate_hz=args.rate, epsilon_m=args.epsilon)
+    summ = plan.run(spec, opts, args.out, progress=_say)
+    pred = summ["predicted"]
+    print(f"wrote {args.out}: motion.csv ({summ['duration_s']:.1f} s at {summ['rate_hz']:g} Hz), plan.json, plan.png")
+    print("predicted random-configuration error (RMS): nominal {:.2f} mm, a walk of the same duration {:.2f} mm "
+          "({} directions determined), the plan {:.2f} mm ({} directions)".format(
+              pred["nominal"]["random_rms_mm"], pred["walk"]["random_rms_mm"], pred["walk"]["determined"],
+              pred["plan"]["random_rms_mm"], pred["plan"]["determined"]))
+    print(f"simulate it: poecal simulate --robot {args.out} --motion {Path(args.out) / 'motion.csv'} --actual random "
+          "--out SIM")
     return 0
 
 
@@ -416,6 +493,8 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--duration", type=positive, default=15.0, help="walk duration [s]")
     d.add_argument("--seed", type=int, default=1)
     d.add_argument("--solver", default="gn", choices=options.SOLVERS)
+    d.add_argument("--plan", action="store_true",
+                   help="also plan a calibration motion of the same duration and calibrate from it (side by side)")
     d.set_defaults(func=cmd_demo)
 
     r = sub.add_parser("report", help="(re)generate report.html and the PNG figures of a result folder")
@@ -558,8 +637,51 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--pose-type", default="PoseStamped", choices=["PoseStamped", "Odometry", "TFMessage"])
     s.add_argument("--stamp-start", type=number, default=0.0,
                    help="bag: stamps start here [s] (ROS time, e.g. 1.7e9; the CSV/TUM keep 0)")
+    s.add_argument("--change-at", type=non_negative, default=None, help="the robot changes at this time [s]")
+    s.add_argument("--change", nargs="+", default=None, metavar="JOINT.COMPONENT=AMOUNT",
+                   help="with --change-at: joint-origin changes, e.g. L_KneePitch.vx=0.003 (m) R_HipRoll.wx=0.005 (rad)")
+    s.add_argument("--motion", default=None,
+                   help="execute a planned motion (motion.csv of poecal plan; --robot its folder) instead of walking")
     s.add_argument("--out", required=True)
     s.set_defaults(func=cmd_simulate)
+
+    mo = sub.add_parser("monitor", help="replay a walk against a result: change detection, re-estimation")
+    mo.add_argument("--result", required=True, help="folder written by poecal calibrate or poecal demo")
+    add_walk_arguments(mo)
+    mo.add_argument("--time-unit", default="s", choices=list(options.TIME_UNITS), help="unit of the stamps")
+    mo.add_argument("--false-alarm", type=positive, default=1e-4, help="false-alarm probability per support phase")
+    mo.add_argument("--windows", type=int, nargs="+", default=[5, 20, 80],
+                    help="phases in each test window (short: large changes fast; long: small changes)")
+    mo.add_argument("--out", required=True)
+    mo.set_defaults(func=cmd_monitor)
+
+    pl = sub.add_parser("plan", help="design a calibration motion the robot executes on its own feet")
+    pl.add_argument("--urdf", required=True)
+    pl.add_argument("--left-foot", required=True, help="left sole link")
+    pl.add_argument("--right-foot", required=True, help="right sole link")
+    pl.add_argument("--camera", required=True, help="camera link whose poses the odometry gives")
+    pl.add_argument("--pelvis", default=None, help="pelvis link (default: where the legs meet)")
+    pl.add_argument("--freeze", nargs="*", metavar="JOINT=VALUE", help="hold joints at a value (e.g. arms, head)")
+    pl.add_argument("--out", required=True, help="plan folder: motion.csv, plan.json, plan.png, robot.json")
+    pl.add_argument("--duration", type=positive, default=60.0, help="seconds")
+    pl.add_argument("--seed", type=int, default=0)
+    plan_defaults = plan_options_defaults()
+    pl.add_argument("--velocity", type=positive, default=plan_defaults.velocity_rad_s, help="joint speed bound [rad/s]")
+    pl.add_argument("--acceleration", type=positive, default=plan_defaults.acceleration_rad_s2,
+                    help="joint acceleration bound [rad/s^2]")
+    pl.add_argument("--limit-margin", type=non_negative, default=plan_defaults.limit_margin_rad,
+                    help="distance kept from the joint limits [rad]")
+    pl.add_argument("--sole", type=positive, nargs=2, metavar=("LENGTH", "WIDTH"),
+                    default=(plan_defaults.feet.length_m, plan_defaults.feet.width_m),
+                    help="the sole's rectangle about the foot link's origin [m]")
+    pl.add_argument("--balance-margin", type=non_negative, default=plan_defaults.feet.com_margin_m,
+                    help="centre of mass and ZMP kept inside the support polygon by [m]")
+    pl.add_argument("--camera-rate", type=positive, default=plan_defaults.camera_rate_hz,
+                    help="the odometry's rate the design assumes [Hz]")
+    pl.add_argument("--rate", type=positive, default=plan_defaults.rate_hz, help="motion.csv rate [Hz] (>= 100)")
+    pl.add_argument("--epsilon", type=positive, default=options.DEFAULT_EPSILON_M,
+                    help="support threshold the motion keeps (paper eq. 1) [m]")
+    pl.set_defaults(func=cmd_plan)
     return p
 
 

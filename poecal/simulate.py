@@ -307,7 +307,7 @@ def increment_noise(noise: Noise, n: int, rng: np.random.Generator) -> np.ndarra
 @dataclass(frozen=True, eq=False)
 class Simulation:
     robot: Robot
-    gait: Gait
+    gait: Gait | None  # None: a planned motion (simulate_motion)
     noise: Noise
     seed: int
     actual: np.ndarray  # actual parameter vector (robot.model's layout)
@@ -321,6 +321,19 @@ class Simulation:
     stance: np.ndarray  # (M,) the gait's stance label at each frame
     increment_xi: np.ndarray  # (M - 1, 6) injected increment noise, frame k -> k + 1
     pose_xi: np.ndarray  # (M, 6) injected per-pose noise
+    change: tuple[float, np.ndarray] | None = None  # (t_s, actual parameters from then on)
+
+    @property
+    def joint_rate_hz(self) -> float:
+        if self.gait is not None:
+            return self.gait.joint_rate_hz
+        return float(1.0 / np.median(np.diff(self.joint_time_s)))
+
+    @property
+    def camera_rate_hz(self) -> float:
+        if self.gait is not None:
+            return self.gait.camera_rate_hz
+        return float(1.0 / np.median(np.diff(self.camera_time_s)))
 
     def joint_ranges(self) -> dict[str, float]:
         return {j: float(np.ptp(self.truth_q[:, i])) for i, j in enumerate(self.robot.joint_names)}
@@ -335,8 +348,10 @@ class Simulation:
 
 
 def simulate(robot: Robot, gait: Gait = Gait(), noise: Noise = Noise(), seed: int = 1,
-             actual: np.ndarray | None = None) -> Simulation:
-    """Walk the robot and measure it: the joint log (nominal IK) and the camera trajectory (actual model)."""
+             actual: np.ndarray | None = None, change: tuple[float, np.ndarray] | None = None) -> Simulation:
+    """Walk the robot and measure it: the joint log (nominal IK) and the camera trajectory (actual model;
+    with ``change = (t_s, actual_after)`` the robot's kinematics become ``actual_after`` from ``t_s`` on, as
+    after a knock: the support sole stays where it is, the body above it deforms)."""
     rng = np.random.default_rng(seed)
     actual = robot.actual_parameters() if actual is None else np.asarray(actual, float)
     legs = robot.legs
@@ -376,20 +391,41 @@ def simulate(robot: Robot, gait: Gait = Gait(), noise: Noise = Noise(), seed: in
     stance = stance_all[nj:]
     step_cam, within_cam = step[nj:], within[nj:]
 
-    # measurements from the actual robot: reference sole fixed in the world, switched when a foot lands
-    model = robot.model
-    act_l, act_r = model.chains["left"], model.chains["right"]
-    ql = q_cam[:, [names.index(j) for j in act_l.joint_names]]
-    qr = q_cam[:, [names.index(j) for j in act_r.joint_names]]
-    g_l, g_r = act_l.fk(ql, actual), act_r.fk(qr, actual)  # sole -> camera
     # reference: the stance foot during single support; in double support the foot that landed last
     ref = np.where(stance == "left", "left", np.where(stance == "right", "right", ""))
     last_landed = np.where(step_cam % 2 == 1, "right", "left")  # step k lands the right foot when k odd
     ref = np.where(ref == "", np.where(within_cam >= gait.single_support_s, last_landed, "both"), ref)
     ref = np.where(ref == "both", "left", ref)  # initial double support: the left sole is the world frame
+    after = None
+    if change is not None:
+        after = (int(np.searchsorted(t_cam, change[0])), np.asarray(change[1], float))
+    m = measure(robot, actual, q_cam, ref, noise, rng, after)
+    q_log = encoders(q_joint, noise, rng)
+    return Simulation(robot, gait, noise, seed, actual, t_joint, q_log, t_cam - noise.clock_offset_s, m[0],
+                      q_cam, m[1], ref, stance, m[2], m[3], change)
+
+
+def measure(robot: Robot, actual: np.ndarray, q_cam: np.ndarray, reference_foot: np.ndarray, noise: Noise,
+            rng: np.random.Generator, after: tuple[int, np.ndarray] | None = None
+            ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The camera's measured and true world poses at joint values ``q_cam`` (M, n) of the actual model, the
+    sole ``reference_foot[k]`` fixed in the world (its world pose following from the actual kinematics when
+    it changes), and the injected increment and per-pose noise: ``(T_meas, T_true, xi_inc, xi_pose)``. With
+    ``after = (k, actual_after)`` the frames from ``k`` on see the model ``actual_after``."""
+    model = robot.model
+    names = robot.joint_names
+    act_l, act_r = model.chains["left"], model.chains["right"]
+    ql = q_cam[:, [names.index(j) for j in act_l.joint_names]]
+    qr = q_cam[:, [names.index(j) for j in act_r.joint_names]]
+    g_l, g_r = act_l.fk(ql, actual), act_r.fk(qr, actual)  # sole -> camera
+    if after is not None:
+        k0, changed = after
+        g_l[k0:], g_r[k0:] = act_l.fk(ql[k0:], changed), act_r.fk(qr[k0:], changed)
+    ref = reference_foot
+    M = q_cam.shape[0]
     W = np.eye(4)
-    T_true = np.zeros((t_cam.size, 4, 4))
-    for k in range(t_cam.size):  # a short sequential scan: the world pose of each new reference sole
+    T_true = np.zeros((M, 4, 4))
+    for k in range(M):  # a short sequential scan: the world pose of each new reference sole
         if k > 0 and ref[k] != ref[k - 1]:
             # at the switch, same configuration: W_new = W_old g_old g_new^-1 (camera pose continuous)
             g_old = g_l[k] if ref[k - 1] == "left" else g_r[k]
@@ -398,24 +434,55 @@ def simulate(robot: Robot, gait: Gait = Gait(), noise: Noise = Noise(), seed: in
         T_true[k] = W @ (g_l[k] if ref[k] == "left" else g_r[k])
 
     # camera noise: increments, outliers, then independent per-pose noise
-    xi_inc = increment_noise(noise, t_cam.size - 1, rng)
+    xi_inc = increment_noise(noise, M - 1, rng)
     T_meas = T_true.copy()
     if np.any(xi_inc):
         inc = np.linalg.inv(T_true[:-1]) @ T_true[1:] @ np.asarray(lie.exp(xi_inc))
-        for k in range(1, t_cam.size):
+        for k in range(1, M):
             T_meas[k] = T_meas[k - 1] @ inc[k - 1]
-    xi_pose = np.zeros((t_cam.size, 6))
+    xi_pose = np.zeros((M, 6))
     if noise.pose_rot_std or noise.pose_trans_std:
-        xi_pose[:, :3] = rng.normal(0, noise.pose_rot_std, (t_cam.size, 3))
-        xi_pose[:, 3:] = rng.normal(0, noise.pose_trans_std, (t_cam.size, 3))
+        xi_pose[:, :3] = rng.normal(0, noise.pose_rot_std, (M, 3))
+        xi_pose[:, 3:] = rng.normal(0, noise.pose_trans_std, (M, 3))
         T_meas = T_meas @ np.asarray(lie.exp(xi_pose))
-    # encoders
-    q_log = q_joint.copy()
+    return T_meas, T_true, xi_inc, xi_pose
+
+
+def encoders(q: np.ndarray, noise: Noise, rng: np.random.Generator) -> np.ndarray:
+    """The logged joint values: ``q`` with the encoders' noise and quantisation."""
+    q_log = q.copy()
     if noise.encoder_std_rad:
         q_log = q_log + rng.normal(0, noise.encoder_std_rad, q_log.shape)
     if noise.encoder_resolution_rad:
         q_log = np.round(q_log / noise.encoder_resolution_rad) * noise.encoder_resolution_rad
-    return Simulation(robot, gait, noise, seed, actual, t_joint, q_log, t_cam - noise.clock_offset_s, T_meas,
+    return q_log
+
+
+def simulate_motion(robot: Robot, motion, noise: Noise = Noise(), seed: int = 1, actual: np.ndarray | None = None,
+                    camera_rate_hz: float = 30.0) -> Simulation:
+    """Execute a planned motion (:class:`poecal.motion.Motion`) on the actual robot and measure it: the joint
+    log is the motion at its own samples (with encoder noise), the camera runs at ``camera_rate_hz`` on the
+    motion linearly interpolated between samples (what a joint controller tracking it does); the sole the
+    motion names as support is fixed in the world, and through double support the last single-support sole
+    stays the reference (the left one before any)."""
+    rng = np.random.default_rng(seed)
+    actual = robot.actual_parameters() if actual is None else np.asarray(actual, float)
+    q_motion = motion.select(robot.joint_names)
+    t_joint = np.asarray(motion.time_s, float)
+    t_cam = np.arange(t_joint[0], t_joint[-1] + 1e-12, 1.0 / camera_rate_hz)
+    q_cam = np.column_stack([np.interp(t_cam, t_joint, q_motion[:, j]) for j in range(q_motion.shape[1])])
+    k = np.clip(np.searchsorted(t_joint, t_cam, side="right") - 1, 0, t_joint.size - 1)
+    stance = np.asarray(motion.support)[k]
+    ref = stance.copy()
+    last = "left"
+    for i, s in enumerate(stance):  # double support keeps the last single-support sole
+        if s == "double":
+            ref[i] = last
+        else:
+            last = s
+    T_meas, T_true, xi_inc, xi_pose = measure(robot, actual, q_cam, ref, noise, rng)
+    q_log = encoders(q_motion, noise, rng)
+    return Simulation(robot, None, noise, seed, actual, t_joint, q_log, t_cam - noise.clock_offset_s, T_meas,
                       q_cam, T_true, ref, stance, xi_inc, xi_pose)
 
 
@@ -480,19 +547,25 @@ def write(sim: Simulation, out: str | os.PathLike) -> dict:
     robot = sim.robot
     names = robot.joint_names
     write_joint_csv(out / "joints.csv", sim.joint_time_s, names, sim.joint_q)
+    what = f"{sim.gait.pattern} walk" if sim.gait is not None else "planned motion"
     data.write_tum(out / "camera.tum", sim.camera_time_s, sim.T_world_camera,
-                   header=f"poecal simulate: {sim.gait.pattern} walk, seed {sim.seed}, pose of link "
+                   header=f"poecal simulate: {what}, seed {sim.seed}, pose of link "
                           f"{robot.spec.camera} in the odometry world frame")
     files.write_text(out / "nominal.urdf", robot.description.text)
     files.write_text(out / "actual.urdf", urdf.export_text(robot.model, sim.actual))
-    files.write_table(out / "true_parameters.parquet", true_parameter_table(robot.model, sim.actual))
+    table = true_parameter_table(robot.model, sim.actual)
+    if sim.change is not None:
+        files.write_text(out / "changed.urdf", urdf.export_text(robot.model, sim.change[1]))
+        table["changed"] = np.asarray(sim.change[1], float)
+    files.write_table(out / "true_parameters.parquet", table)
     meta = {
         "robot": {**robot.spec.to_json(), "urdf": "nominal.urdf", "actual_parameters": None},
-        "gait": asdict(sim.gait),
+        "gait": asdict(sim.gait) if sim.gait is not None else None,
         "noise": asdict(sim.noise),
         "seed": sim.seed,
-        "joint_rate_hz": sim.gait.joint_rate_hz,
-        "camera_rate_hz": sim.gait.camera_rate_hz,
+        "change_at_s": sim.change[0] if sim.change is not None else None,
+        "joint_rate_hz": sim.joint_rate_hz,
+        "camera_rate_hz": sim.camera_rate_hz,
         "joint_range_rad": sim.joint_ranges(),
         "truth": {
             "camera_time_s": sim.camera_time_s.tolist(),

@@ -8,6 +8,7 @@ nominal kinematics, numerically (numpy) or symbolically (CasADi, for an optimise
 
 from __future__ import annotations
 
+import functools
 from typing import Mapping, Sequence
 
 import casadi as cs
@@ -81,6 +82,61 @@ def centre_of_mass(robot, base: str, values: Mapping[str, object], symbolic: boo
         T = frames[link]
         acc = acc + m * (T[0:3, 0:3] @ (cs.DM(c) if symbolic else c) + T[0:3, 3])
     return acc / total
+
+
+def rigid_bodies(robot, base: str, moving: Sequence[str], values: Mapping[str, float]) -> dict[str, tuple]:
+    """The masses lumped per rigid body, a body being the links joined by fixed joints or by joints not in
+    ``moving`` (held at ``values``, else 0): ``{the body's first link from base: (kg, centre of mass in that
+    link's frame)}``. A centre of mass over a few bodies is much cheaper to differentiate than over every link.
+    """
+    moving = set(moving)
+    children = _children(robot)
+    rep = {base: (base, np.eye(4))}  # link -> (its body's first link, pose in that link's frame)
+    stack = [base]
+    while stack:
+        link = stack.pop()
+        r, T = rep[link]
+        steps = [(robot.joints[jn], robot.joints[jn].child, False) for jn in children.get(link, [])]
+        jn = robot.parent_joint.get(link)
+        if jn is not None:
+            steps.append((robot.joints[jn], robot.joints[jn].parent, True))
+        for j, other, up in steps:
+            if other in rep:
+                continue
+            rigid = j.type not in ("revolute", "continuous", "prismatic") or j.name not in moving
+            if rigid:
+                M = j.origin @ j.motion(float(values.get(j.name, 0.0)))
+                rep[other] = (r, T @ (np.linalg.inv(M) if up else M))
+            else:
+                rep[other] = (other, np.eye(4))
+            stack.append(other)
+    bodies: dict[str, list] = {}
+    for link, (m, c) in robot.inertials.items():
+        if m > 0 and link in rep:
+            r, T = rep[link]
+            acc = bodies.setdefault(r, [0.0, np.zeros(3)])
+            acc[0] += m
+            acc[1] = acc[1] + m * (T[:3, :3] @ c + T[:3, 3])
+    return {r: (float(m), mc / m) for r, (m, mc) in bodies.items()}
+
+
+@functools.lru_cache(maxsize=32)
+def centre_of_mass_function(robot, base: str, joint_names: tuple[str, ...],
+                            frozen: tuple[tuple[str, float], ...] = ()) -> cs.Function:
+    """``q -> c``: the centre of mass (3,) in link ``base``'s frame as a CasADi function of the joints
+    ``joint_names`` (the others held at ``frozen``, else 0), built once per robot (by identity) and joints."""
+    if not any(m > 0 for m, _ in robot.inertials.values()):
+        raise InputError(f"{robot.path}: the URDF has no <inertial> masses")
+    q = cs.SX.sym("q", len(joint_names))
+    values = {**dict(frozen), **{j: q[k] for k, j in enumerate(joint_names)}}
+    bodies = rigid_bodies(robot, base, joint_names, dict(frozen))
+    frames = link_poses(robot, base, values, symbolic=True)
+    total = sum(m for m, _ in bodies.values())
+    c = cs.DM.zeros(3)
+    for link, (m, com) in bodies.items():
+        T = frames[link]
+        c = c + m * (T[0:3, 0:3] @ cs.DM(com) + T[0:3, 3])
+    return cs.Function("centre_of_mass", [q], [c / total], ["q"], ["c"])
 
 
 def subtrees(robot) -> dict[str, list[str]]:

@@ -21,13 +21,17 @@ from ..estimation import evaluate, solve
 from ..geometry.robot import Robot
 from ..outputs import results
 from . import calibrate
+from . import plan as plan_mod
 
 #: The paper's uniform increment noise (+-0.1 mrad, +-0.2 mm) has these standard deviations.
 PAPER_STD = (2e-4 / np.sqrt(3), 1e-4 / np.sqrt(3))
 
 
 def run(out: str | os.PathLike = "poecal-demo", duration_s: float = 15.0, seed: int = 1, solver: str = "gn",
-        progress: Callable[[str], None] | None = None) -> dict:
+        progress: Callable[[str], None] | None = None, plan: bool = False) -> dict:
+    """The demo into ``out``; with ``plan``, also a ``poecal plan`` motion of the same duration, executed by the
+    same actual robot with the same noise and calibrated the same way (``plan/`` in the result folder, its
+    errors beside the walk's in the summary's ``evaluation``)."""
     t0 = time.perf_counter()
     say = progress or (lambda _m: None)
     results.check_destination(out)
@@ -54,17 +58,42 @@ def run(out: str | os.PathLike = "poecal-demo", duration_s: float = 15.0, seed: 
         "held-out walk": {"nominal_mm": float(h_nom.mean()), "calibrated_mm": float(h_cal.mean())},
         "random configurations": {"nominal_mm": float(r_nom.mean()), "calibrated_mm": float(r_cal.mean())},
     }
+    planned = None
+    if plan:
+        planned = _from_plan(robot, duration_s, seed, settings, sim.actual, held, say)
+        ptable = planned["table"]
+        for kind in ("held-out walk", "random configurations"):
+            evaluation[kind]["calibrated_from_plan_mm"] = float(
+                ptable["err_pos_mm_calibrated"][ptable["kind"] == kind].mean())
 
     def inputs(stage: Path) -> list[str]:
         sim_mod.write(sim, stage / "inputs")
-        return ["inputs"]
+        if planned is None:
+            return ["inputs"]
+        plan_mod.write_files(stage / "plan", robot, planned["plan"], planned["summary"])
+        return ["inputs", "plan"]
 
     say("writing the result and the report")
     return calibrate.write_results(out, prep, result, settings, t0, actual=sim.actual,
                                    extra_summary={"evaluation": evaluation,
-                                                  "demo": {"seed": seed, "duration_s": duration_s,
+                                                  "demo": {"seed": seed, "duration_s": duration_s, "plan": plan,
                                                            "same_as": same_command(duration_s, seed, solver)}},
                                    extra_files=inputs, evaluation=table)
+
+
+def _from_plan(robot: Robot, duration_s: float, seed: int, settings: solve.Settings, actual, held, say) -> dict:
+    """Plan a motion of ``duration_s``, execute it on the actual robot with the paper's noise, calibrate."""
+    options = plan_mod.PlanOptions(duration_s=duration_s, seed=seed)
+    say(f"planning a {duration_s:g} s calibration motion (poecal plan)")
+    planned = plan_mod.plan(robot, options, say)
+    summary = plan_mod.describe(robot, planned, options)
+    say("executing the plan on the actual robot (paper noise) and calibrating from it")
+    psim = sim_mod.simulate_motion(robot, planned.motion, sim_mod.Noise.preset("paper"), seed=seed, actual=actual)
+    prep = calibrate.prepare_logs(robot, psim.joint_log(), psim.pose_log())
+    result = solve.fit(prep.model, prep.observations, settings)
+    calibrate.check_result(result)
+    table = evaluate.truth_table(robot, result.params, result.covariance, held, actual, n_random=500)
+    return {"plan": planned, "summary": summary, "table": table}
 
 
 def same_command(duration_s: float, seed: int, solver: str) -> str:

@@ -8,8 +8,10 @@ from dataclasses import dataclass
 
 from .. import datasets
 from .. import simulate as sim_mod
+from ..errors import InputError
 from ..geometry.robot import Robot
 from ..outputs import results
+from ..walking import motion as motion_mod
 from ..walking import pairs, rosbag
 
 
@@ -28,16 +30,42 @@ class SimulationSummary:
     pairs: dict  # left / right single-support pairs at the given support threshold
 
 
+def changed_parameters(robot: Robot, params, amounts: dict[str, float]):
+    """``params`` with ``amounts`` added ({``JOINT.vx``: m or rad}); an unknown name is a one-line error."""
+    import numpy as np
+
+    out = np.array(params, float)
+    names = robot.model.param_names
+    for name, amount in amounts.items():
+        if name not in names:
+            blocks = sorted({n.rsplit(".", 1)[0] for n in names})
+            raise InputError(f"--change {name}: no such parameter; use JOINT.COMPONENT with a joint of the chains "
+                             f"({', '.join(blocks[:6])}, ...) and a component vx vy vz wx wy wz")
+        out[names.index(name)] += amount
+    return out
+
+
 def run(robot_name: str | os.PathLike, gait: sim_mod.Gait, noise: sim_mod.Noise, seed: int, actual: str,
         out: str | os.PathLike, options: pairs.PairOptions = pairs.PairOptions(),
-        bag: BagFormat | None = None) -> SimulationSummary:
+        bag: BagFormat | None = None, motion: str | os.PathLike | None = None,
+        change: tuple[float, dict[str, float]] | None = None) -> SimulationSummary:
     """Simulate ``robot_name`` (a shipped robot or a folder with robot.json) and write the logs into ``out``
     (replaced as a whole), and a ROS 2 bag of them with ``bag``. ``actual``: ``table`` (the robot's
-    actual_parameters) or ``random``."""
-    results.check_destination(out)
+    actual_parameters) or ``random``. With ``motion`` (a ``motion.csv`` of ``poecal plan``) the robot executes
+    that motion instead of walking the ``gait`` (of which only the camera rate is used). With ``change = (t_s,
+    {parameter: amount})`` the robot's joint origins change by those amounts (m, rad; names as
+    ``JOINT.vx``) at ``t_s``, as after a knock (``changed.urdf``, the ``changed`` column of the truth)."""
+    results.check_destination(out, [motion] if motion is not None else [])
     robot = Robot.load(datasets.robot_spec(robot_name))
     params = robot.actual_parameters() if actual == "table" else sim_mod.random_actual(robot.model, seed)
-    sim = sim_mod.simulate(robot, gait, noise, seed, params)
+    if motion is not None:
+        planned = motion_mod.read_motion(motion, robot.joint_names)
+        sim = sim_mod.simulate_motion(robot, planned, noise, seed, params, camera_rate_hz=gait.camera_rate_hz)
+    else:
+        after = None
+        if change:
+            after = (change[0], changed_parameters(robot, params, change[1]))
+        sim = sim_mod.simulate(robot, gait, noise, seed, params, change=after)
     wd = pairs.walking_pairs(sim.joint_log(), sim.pose_log(), robot.support, options)
     with results.writing(out, "simulation") as w:
         sim_mod.write(sim, w.folder)

@@ -276,7 +276,9 @@ def _rows(summ: dict) -> list[tuple[str, str]]:
              ("solver", f"{summ['solver']}: {summ['solver_status']} after {summ['iterations']} iterations; "
                         f"solve {summ['solve_time_s']:.2f} s, the whole job {summ['wall_time_s']:.2f} s")]
     for k, v in (summ.get("evaluation") or {}).items():
-        rows.append((f"mean position error, {k}", f"{v['nominal_mm']:.4g} -> {v['calibrated_mm']:.4g} mm"))
+        rows.append((f"mean position error, {k}", f"{v['nominal_mm']:.4g} -> {v['calibrated_mm']:.4g} mm"
+                     + (f" (calibrated from a poecal plan of the same duration: {v['calibrated_from_plan_mm']:.4g} mm)"
+                        if "calibrated_from_plan_mm" in v else "")))
     for w in summ.get("worst_postures", [])[:3]:
         rows.append((f"worst posture, row {w['row']}", f"{w['heldout_mm']:.3g} mm held out, {w['train_mm']:.3g} mm "
                                                        f"in training, robust weight {w['robust_weight']:.2g}"))
@@ -328,6 +330,77 @@ def verdict(d) -> str:
     if summ.get("misfit"):
         text += " Warning: " + summ["misfit"]
     return text
+
+
+def plan_figure(folder: str | os.PathLike, motion, summary: dict, chains: dict[str, list[str]]) -> list[str]:
+    """``plan.png`` of a plan folder: the joint trajectories of each foot's chain over the support (single
+    support shaded in the foot's colour), and the predicted random-configuration error after each excitation
+    phase against the nominal model and a plain walk of the same duration. Returns the names written."""
+    plt = pyplot()
+    fig, axes = plt.subplots(3, 1, figsize=(10, 8.4), sharex=True, gridspec_kw={"height_ratios": [2, 2, 1.6]})
+    t = np.asarray(motion.time_s)
+    support = np.asarray(motion.support)
+    for ax, side in zip(axes[:2], ("left", "right")):
+        for foot in ("left", "right"):
+            on = np.r_[False, support == foot, False].astype(int)
+            starts, ends = np.flatnonzero(np.diff(on) == 1), np.flatnonzero(np.diff(on) == -1) - 1
+            for a, b in zip(starts, ends):
+                ax.axvspan(t[a], t[b], color=COLORS[foot], alpha=0.08, lw=0)
+        cmap = plt.get_cmap("tab20")
+        for k, j in enumerate(chains[side]):
+            ax.plot(t, motion.column(j), lw=1, color=cmap(k % 20), label=j)
+        ax.set_ylabel("[rad]")
+        ax.set_title(f"Joints of the {side} sole -> camera chain (shaded: left / right single support)")
+        leg = ax.legend(fontsize=6, ncol=6, loc="upper right")
+        plain(leg.get_texts())
+    ax = axes[2]
+    hist = summary["history"]
+    pred = summary["predicted"]
+    ax.step(hist["time_s"], hist["random_rms_mm"], where="post", color=COLORS["calibrated"],
+            label="plan, after each phase (design)")
+    ax.axhline(pred["nominal"]["random_rms_mm"], color=COLORS["nominal"], ls="--", lw=1, label="nominal model")
+    ax.axhline(pred["walk"]["random_rms_mm"], color=COLORS["prior"], ls=":", lw=1.5,
+               label=f"a {motion.duration_s:.0f} s walk, calibrated")
+    ax.axhline(pred["plan"]["random_rms_mm"], color=COLORS["calibrated"], ls=":", lw=1.5,
+               label="the plan, calibrated (its detected pairs)")
+    ax.set_yscale("log")
+    from matplotlib.ticker import LogLocator, ScalarFormatter
+
+    ax.yaxis.set_major_locator(LogLocator(subs=(1.0, 2.0, 5.0)))
+    ax.yaxis.set_major_formatter(ScalarFormatter())
+    ax.yaxis.set_minor_formatter(plt.NullFormatter())
+    ax.set_xlabel("time [s]")
+    ax.set_ylabel("RMS error [mm]")
+    ax.set_title("Predicted random-configuration position error")
+    ax.legend(fontsize=7, loc="upper right")
+    save_png(fig, Path(folder) / "plan.png")
+    plt.close(fig)
+    return ["plan.png"]
+
+
+def monitor_figure(folder: str | os.PathLike, columns: dict, alarms: list[dict]) -> list[str]:
+    """``monitor.png``: the test statistic of each single-support phase over its threshold (1: the alarm
+    level), alarms marked with the joints they named. Returns the names written."""
+    plt = pyplot()
+    fig, ax = plt.subplots(figsize=(10, 3.6))
+    t = np.asarray(columns["t_start_s"], float)
+    ratio = np.asarray(columns["statistic"], float) / np.asarray(columns["threshold"], float)
+    for foot in ("left", "right"):
+        m = np.asarray(columns["foot"]) == foot
+        ax.plot(t[m], ratio[m], ".", ms=3, color=COLORS[foot], label=f"{foot} support phases")
+    ax.axhline(1.0, color="k", lw=1, ls="--", label="alarm threshold")
+    for a in alarms:
+        ax.axvline(a["t_s"], color=COLORS["actual"], lw=1.5)
+        txt = ax.text(a["t_s"], ax.get_ylim()[1] * 0.95, " " + (", ".join(a["joints"]) or "alarm"), fontsize=7,
+                      va="top", color=COLORS["actual"])
+        plain([txt])
+    ax.set_xlabel("time [s]")
+    ax.set_ylabel("statistic / threshold")
+    ax.set_title("Kinematic consistency per single-support phase (score test against the current model)")
+    ax.legend(fontsize=7, loc="upper left")
+    save_png(fig, Path(folder) / "monitor.png")
+    plt.close(fig)
+    return ["monitor.png"]
 
 
 def render(folder: str | os.PathLike) -> Path:

@@ -1,0 +1,126 @@
+"""Experiment design: what a motion will tell about the joint origins, before the robot runs it.
+
+For consecutive camera frames ``(q_a, q_b)`` of one support phase, the relative-pose residual's Jacobian at
+the nominal model, whitened by the odometry's noise, gives the pair's Fisher information ``J^T W J``; a motion's
+information ``F`` is their sum. With the calibration's Gaussian prior ``N(0, D)`` on the deviations, the
+posterior covariance is ``C = (F + D^-1)^-1`` and
+
+- the predicted RMS position error of the calibrated model on random pairs of leg configurations within the
+  joint limits (far from any motion) is ``sqrt(tr(S C))``, with ``S`` the mean of ``G^T G`` over such pairs
+  (``G``: the position rows of the relative pose's Jacobian), and on the pairs of a walk the same with that
+  walk's ``S``: the A-optimal criteria a planner minimises;
+- a direction is determined when its posterior std is below half the prior's: an eigenvalue of
+  ``D^1/2 F D^1/2`` above 3 (the same rule as :func:`poecal.identify.classify`).
+
+>>> import numpy as np
+>>> F, D = np.diag([12.0, 1.0]), np.diag([1.0, 1.0])
+>>> determined(F, np.diag(D))
+1
+>>> round(predicted_error(np.eye(2), F, np.diag(D)), 4)  # sqrt(1/13 + 1/2)
+0.7596
+"""
+
+from __future__ import annotations
+
+import functools
+
+import casadi as cs
+import numpy as np
+
+from ..geometry import batch
+from ..geometry.chain import Chain, Model, is_rotation
+from . import residual
+
+#: Pairs per mapped evaluation: a map is built once per size.
+CHUNK = 1024
+
+
+@functools.lru_cache(maxsize=16)
+def pair_information_function(chain: Chain, w: tuple[float, ...]) -> cs.Function:
+    """``(q_a, q_b) -> J^T W J`` (P x P) at the chain's nominal parameters, ``W = diag(w)^2`` (``w`` the
+    whitening per residual component, 1/std); symbolic in the joint values, so that a planner can
+    differentiate it. Built once per chain (by identity) and noise."""
+    n, P = chain.n_joints, chain.n_params
+    qa, qb = cs.SX.sym("q_a", n), cs.SX.sym("q_b", n)
+    p = cs.SX.sym("p", P)
+    p0 = cs.DM(chain.nominal)
+    dg_nominal = chain.relative_pose_sym(qa, qb, p0)  # what the robot would measure if it were nominal
+    r = residual.relative_residual(chain, qa, qb, dg_nominal, p)
+    J = cs.substitute(cs.jacobian(r, p), p, p0)
+    Jw = cs.diag(cs.DM(np.asarray(w, float))) @ J
+    return cs.Function(f"info_{chain.name}", [qa, qb], [Jw.T @ Jw], ["q_a", "q_b"], ["F"])
+
+
+def information(chain: Chain, q_a: np.ndarray, q_b: np.ndarray, w) -> np.ndarray:
+    """The Fisher information (P x P) of the pairs ``(q_a[k], q_b[k])`` of one chain."""
+    f = pair_information_function(chain, tuple(float(x) for x in w))
+    P = chain.n_params
+    F = np.zeros((P, P))
+    for i in range(0, q_a.shape[0], CHUNK):
+        a, b = q_a[i:i + CHUNK], q_b[i:i + CHUNK]
+        m = a.shape[0]
+        F += np.asarray(batch.mapped(f, m)(a.T, b.T)).reshape(P, m, P).sum(axis=1)
+    return F
+
+
+def symbolic_information(chain: Chain, Q, w):
+    """The information of the consecutive rows of ``Q`` (an (N + 1) x n CasADi matrix of joint values)."""
+    f = pair_information_function(chain, tuple(float(x) for x in w))
+    N = Q.shape[0] - 1
+    summed = f.map(f"sum_{chain.name}_{N}", "serial", N, [], [0])
+    return summed(Q[:-1, :].T, Q[1:, :].T)
+
+
+@functools.lru_cache(maxsize=16)
+def _position_jacobian_function(chain: Chain) -> cs.Function:
+    qa, qb = cs.SX.sym("q_a", chain.n_joints), cs.SX.sym("q_b", chain.n_joints)
+    p = cs.SX.sym("p", chain.n_params)
+    dg = chain.relative_pose_sym(qa, qb, p)
+    return cs.Function(f"Gpos_{chain.name}", [qa, qb, p], [cs.jacobian(dg[0:3, 3], p)])
+
+
+def sensitivity(model: Model, pairs: dict[str, tuple[np.ndarray, np.ndarray]]) -> np.ndarray:
+    """``S`` (P x P): the mean of ``G^T G`` over the pairs ``{chain: (q_a (N, n), q_b (N, n))}``, ``G`` the
+    position rows of the relative pose's Jacobian at nominal; ``sqrt(tr(S C))`` is the RMS position error of a
+    model whose deviations have covariance ``C`` on such pairs."""
+    P = model.n_params
+    S = np.zeros((P, P))
+    count = 0
+    for name, (qa, qb) in pairs.items():
+        n = qa.shape[0]
+        G = np.asarray(batch.mapped(_position_jacobian_function(model.chains[name]), n)(qa.T, qb.T, model.nominal))
+        G = G.reshape(3, n, P).transpose(1, 0, 2)  # (n, 3, P)
+        S += np.einsum("nki,nkj->ij", G, G)
+        count += n
+    return S / count
+
+
+def random_sensitivity(model: Model, limits: dict[str, np.ndarray], n: int = 200, seed: int = 0) -> np.ndarray:
+    """:func:`sensitivity` over ``n`` random pairs of configurations of each chain within its joint ``limits``
+    (name -> (n_joints, 2); unbounded joints +-pi): ``sqrt(tr(S D))`` is the nominal model's RMS error under
+    the prior ``D`` far from any motion."""
+    rng = np.random.default_rng(seed)
+    pairs = {}
+    for name, chain in model.chains.items():
+        lim = np.where(np.isfinite(limits[name]), limits[name], [-np.pi, np.pi])
+        pairs[name] = (rng.uniform(lim[:, 0], lim[:, 1], (n, chain.n_joints)),
+                       rng.uniform(lim[:, 0], lim[:, 1], (n, chain.n_joints)))
+    return sensitivity(model, pairs)
+
+
+def prior_variance(names, trans_std_m: float, rot_std_rad: float) -> np.ndarray:
+    """(P,) the prior's variances: ``trans_std_m`` for translations, ``rot_std_rad`` for rotations."""
+    return np.where(is_rotation(names), rot_std_rad, trans_std_m) ** 2
+
+
+def predicted_error(S: np.ndarray, F: np.ndarray, prior_var: np.ndarray) -> float:
+    """``sqrt(tr(S (F + D^-1)^-1))``: the predicted RMS random-configuration error (m)."""
+    C = np.linalg.inv(F + np.diag(1.0 / prior_var))
+    return float(np.sqrt(max(np.trace(S @ C), 0.0)))
+
+
+def determined(F: np.ndarray, prior_var: np.ndarray) -> int:
+    """How many directions the information ``F`` determines (posterior std below half the prior's)."""
+    d = np.sqrt(prior_var)
+    lam = np.linalg.eigvalsh(d[:, None] * F * d[None, :])
+    return int(np.sum(lam > 3.0))

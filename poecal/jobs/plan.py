@@ -1,0 +1,673 @@
+"""The ``poecal plan`` job: a motion the robot executes on its own feet so that its head camera's odometry
+determines what walking cannot.
+
+What moves the information is the support leg's configuration relative to the camera: during single support
+the sole is still, and every joint of the chain sole -> pelvis -> camera can sweep its range. The plan is a
+sequence of phases on two fixed footprints:
+
+- double support, **transfer**: the pelvis moves (minimum jerk) from above one sole to above the other, both
+  legs by inverse kinematics, both soles flat;
+- single support, **lift** / **lower**: the swing sole rises vertically by ``lift_m`` and comes back down;
+- single support, **excite**: from the lifted posture and back, ``q(t) = q_lift + sum_k phi_k(t/T) c_k`` over the
+  support leg, the swing leg and any upper-body joint of the chains, with ``phi_k(s) = 64 s^3 (1 - s)^3
+  cos(k pi s)`` (C2: the motion is at rest at both ends). The coefficients ``c`` of each excite phase are chosen
+  by IPOPT (CasADi) to minimise the A-optimal criterion of :mod:`poecal.design`, the predicted RMS position
+  error on random leg configurations after all the phases so far (sequential design: each phase adds what the
+  previous ones left undetermined), under the constraints of :func:`poecal.motion.check` at dense samples:
+  joint limits with a margin, joint speeds and accelerations, the zero-moment point of the point-mass model
+  over the support sole (so that the motion's own accelerations do not tip the robot), the swing sole above the ground with a clearance,
+  the pelvis height difference of paper eq. 1 above its threshold (so that ``poecal calibrate`` detects the
+  support without contact signals), the swing foot beside the support foot, and the centre of mass over the
+  support sole with a margin (quasi-static balance; the pelvis where the URDF has no inertials).
+
+``plan.json`` says what the plan is predicted to determine against a plain walk of the same duration (both run
+through the calibration's own pipeline: support detection, pairs), with the criterion used.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+from typing import Callable
+
+import casadi as cs
+import numpy as np
+
+from .. import files
+from .. import simulate as sim_mod
+from ..errors import InputError, SolveError
+from ..estimation import design, evaluate, identify
+from ..geometry import inertia, lie
+from ..geometry.robot import Robot, RobotSpec
+from ..options import DEFAULT_EPSILON_M
+from ..outputs import results
+from ..walking import motion as motion_mod
+from ..walking.motion import Feet, Motion
+from .calibrate import prepare_logs
+
+MOTION = "motion.csv"
+PLAN_JSON = "plan.json"
+
+#: The paper's increment noise (uniform +-0.1 mrad, +-0.2 mm) as per-component std: the design's noise.
+PAPER_NOISE = (1e-4 / np.sqrt(3), 2e-4 / np.sqrt(3))
+#: The design prior: uniform +-5 mm / +-10 mrad deviations, as std.
+DESIGN_PRIOR = (5e-3 / np.sqrt(3), 1e-2 / np.sqrt(3))
+#: The excite constraints hold at samples; their margins are widened by this factor so that they also hold
+#: between samples (the checks measure the written motion at its own rate against the options' margins).
+SAMPLED_MARGIN = 1.25
+#: The shortest excitation phase a plan schedules (s).
+MIN_EXCITE_S = 2.0
+
+
+@dataclass(frozen=True)
+class PlanOptions:
+    duration_s: float = 60.0
+    rate_hz: float = 100.0  # motion.csv
+    camera_rate_hz: float = 30.0  # the odometry the design assumes
+    design_rate_hz: float = 10.0  # the pairs of the optimiser's objective (the design adds the camera's own)
+    excite_s: float = 6.0  # about; the phases fill the duration
+    transfer_s: float = 1.2
+    lift_s: float = 0.6
+    lift_m: float | None = None  # default: the support threshold + 3 cm
+    velocity_rad_s: float = 1.0
+    acceleration_rad_s2: float = 4.0
+    limit_margin_rad: float = 0.05
+    clearance_m: float = 0.02
+    epsilon_m: float = DEFAULT_EPSILON_M  # the support detection the motion must satisfy (paper eq. 1)
+    feet: Feet = field(default_factory=Feet)
+    crouch: float = 0.92  # pelvis height over the soles, as a share of the straight-leg height
+    bases: int = 5
+    samples_per_s: float = 12.0  # constraint samples (the margins widened by SAMPLED_MARGIN cover between them)
+    noise: tuple[float, float] = PAPER_NOISE  # rad, m per residual component
+    prior: tuple[float, float] = DESIGN_PRIOR  # m, rad
+    max_iterations: int = 150
+    walk_weight: float = 1.0  # the criterion: random configurations, plus this much of walking (both vs nominal)
+    seed: int = 0
+
+    def __post_init__(self):
+        for name in ("duration_s", "rate_hz", "camera_rate_hz", "design_rate_hz", "excite_s", "transfer_s", "lift_s",
+                     "velocity_rad_s", "acceleration_rad_s2"):
+            v = getattr(self, name)
+            if not (np.isfinite(v) and v > 0):
+                raise InputError(f"plan option {name} is {v!r}; give a positive number")
+        if self.rate_hz < 100:
+            raise InputError(f"plan option rate_hz is {self.rate_hz:g}; a motion is written at 100 Hz or more")
+
+    @property
+    def lift(self) -> float:
+        return self.lift_m if self.lift_m is not None else self.epsilon_m + 0.03
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# basis functions of an excite phase
+
+
+def basis(s: np.ndarray, k_max: int, derivative: int = 0) -> np.ndarray:
+    """(len(s), k_max) ``phi_k(s) = w(s) cos(k pi s)``, ``w = 64 s^3 (1 - s)^3``, or its first / second
+    derivative in s: zero with two derivatives at s = 0 and 1.
+
+    >>> float(basis(np.array([0.5]), 1)[0, 0])
+    1.0
+    >>> float(np.abs(basis(np.array([0.0, 1.0]), 3, derivative=2)).max())
+    0.0
+    """
+    s = np.asarray(s, float)[:, None]
+    k = np.arange(k_max)[None, :] * np.pi
+    w = 64 * s**3 * (1 - s) ** 3
+    c, sn = np.cos(k * s), np.sin(k * s)
+    if derivative == 0:
+        return w * c
+    w1 = 192 * s**2 * (1 - s) ** 2 * (1 - 2 * s)
+    if derivative == 1:
+        return w1 * c - w * k * sn
+    w2 = 384 * s * (1 - s) * ((1 - 2 * s) ** 2 - s * (1 - s))
+    return w2 * c - 2 * w1 * k * sn - w * k**2 * c
+
+
+def minimum_jerk(x: np.ndarray) -> np.ndarray:
+    x = np.clip(x, 0.0, 1.0)
+    return x**3 * (10 - 15 * x + 6 * x**2)
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# postures on two footprints
+
+
+@dataclass(frozen=True, eq=False)
+class Stance:
+    """The postures of one support side: weight over its sole with both feet down (``down``) and with the
+    swing sole lifted (``up``), as full joint vectors in ``Robot.joint_names`` order."""
+
+    side: str
+    down: np.ndarray
+    up: np.ndarray
+    T_world_pelvis: np.ndarray
+
+
+def _footprints(robot: Robot) -> tuple[dict, float, float]:
+    legs = robot.legs.chains
+    T0 = {s: legs[s].fk(np.zeros(legs[s].n_joints)) for s in ("left", "right")}
+    height = float(-(T0["left"][2, 3] + T0["right"][2, 3]) / 2)
+    spacing = float(T0["left"][1, 3] - T0["right"][1, 3])
+    if not spacing > 0:
+        raise InputError(f"{robot.spec.urdf}: the left sole is not left of the right one at the zero posture; check "
+                         "the foot links")
+    out = {}
+    for s, sign in (("left", 1.0), ("right", -1.0)):
+        T = np.eye(4)
+        T[1, 3] = sign * spacing / 2
+        out[s] = T
+    return out, height, spacing
+
+
+def _full(robot: Robot, parts: dict[str, np.ndarray]) -> np.ndarray:
+    """A joint vector in ``robot.joint_names`` order from {chain side: its joint values} (legs chains)."""
+    names = robot.joint_names
+    q = np.zeros(len(names))
+    for side, values in parts.items():
+        for j, v in zip(robot.legs.chains[side].joint_names, values):
+            q[names.index(j)] = v
+    return q
+
+
+def _ik_legs(robot: Robot, T_world_pelvis: np.ndarray, soles: dict[str, np.ndarray], q0: dict) -> dict:
+    """Both legs' joints (N, 6 each) for pelvis poses (N, 4, 4) and sole poses {side: (N, 4, 4)}."""
+    out = {}
+    inv_p = np.linalg.inv(T_world_pelvis)
+    for side, T_sole in soles.items():
+        chain = robot.legs.chains[side]
+        lim = robot.limits(chain.joint_names)
+        lim = np.where(np.isfinite(lim), lim, [-np.inf, np.inf])
+        out[side] = sim_mod.solve_ik(chain, inv_p @ T_sole, q0[side], lim, iterations=60)
+    return out
+
+
+def _com_world(robot: Robot, q: np.ndarray, base_side: str, T_world_base: np.ndarray) -> np.ndarray:
+    m = Motion(np.zeros(1), robot.joint_names, q[None], np.array(["double"]))
+    base = robot.spec.left_foot if base_side == "left" else robot.spec.right_foot
+    c = motion_mod.centre_of_mass(robot, m, base)[0]
+    return T_world_base[:3, :3] @ c + T_world_base[:3, 3]
+
+
+def stance_postures(robot: Robot, options: PlanOptions) -> tuple[dict[str, Stance], np.ndarray, dict]:
+    """The two stances and the neutral standing posture (weight between the feet), and the footprints."""
+    feet, leg_height, _ = _footprints(robot)
+    h = options.crouch * leg_height
+    legs = robot.legs.chains
+    mid = {s: np.where(np.isfinite(robot.limits(legs[s].joint_names)).all(1),
+                       robot.limits(legs[s].joint_names).mean(1), 0.0) for s in ("left", "right")}
+    T_p = np.eye(4)
+    T_p[2, 3] = h
+    q_n = _ik_legs(robot, T_p[None], {s: feet[s][None] for s in feet}, mid)
+    neutral = _full(robot, {s: q_n[s][0] for s in q_n})
+    stances = {}
+    for side, other in (("left", "right"), ("right", "left")):
+        T_p = np.eye(4)
+        T_p[:3, 3] = [0.0, feet[side][1, 3], h]
+        lifted = feet[other].copy()
+        lifted[2, 3] = options.lift
+        q0 = {s: q_n[s][0] for s in q_n}
+        for _ in range(8):  # the pelvis moved until the centre of mass is over the support sole
+            qu = _ik_legs(robot, T_p[None], {side: feet[side][None], other: lifted[None]}, q0)
+            up = _full(robot, {s: qu[s][0] for s in qu})
+            com = _com_world(robot, up, side, feet[side])
+            err = com[:2] - feet[side][:2, 3]
+            if np.abs(err).max() < 1e-5:
+                break
+            T_p[:2, 3] -= err
+            q0 = {s: qu[s][0] for s in qu}
+        qd = _ik_legs(robot, T_p[None], {side: feet[side][None], other: feet[other][None]}, q0)
+        down = _full(robot, {s: qd[s][0] for s in qd})
+        stances[side] = Stance(side, down, up, T_p.copy())
+    return stances, neutral, feet
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# the phases
+
+
+def _times(duration_s: float, rate_hz: float) -> np.ndarray:
+    n = max(2, int(round(duration_s * rate_hz)))
+    return np.arange(n) / rate_hz
+
+
+def transfer(robot: Robot, feet: dict, q_from: np.ndarray, q_to: np.ndarray, T_from: np.ndarray,
+             T_to: np.ndarray, duration_s: float, rate_hz: float) -> np.ndarray:
+    """Double support: the pelvis from ``T_from`` to ``T_to`` (minimum jerk), both soles on their footprints."""
+    t = _times(duration_s, rate_hz)
+    a = minimum_jerk(t / duration_s)
+    T_p = np.tile(T_from, (t.size, 1, 1))
+    xi = np.asarray(lie.log(np.linalg.inv(T_from) @ T_to)).reshape(6)
+    T_p = T_p @ np.asarray([np.asarray(lie.exp(ak * xi)) for ak in a])
+    names = robot.joint_names
+    q0 = {s: np.array([q_from[names.index(j)] for j in robot.legs.chains[s].joint_names]) for s in feet}
+    qs = _ik_legs(robot, T_p, {s: np.tile(feet[s], (t.size, 1, 1)) for s in feet}, q0)
+    q = np.tile(q_from, (t.size, 1))
+    for s in feet:
+        for k, j in enumerate(robot.legs.chains[s].joint_names):
+            q[:, names.index(j)] = qs[s][:, k]
+    return q
+
+
+def lift(robot: Robot, feet: dict, stance: Stance, options: PlanOptions, down: bool = False) -> np.ndarray:
+    """Single support: the swing sole straight up by ``lift_m`` (or down), the support leg still."""
+    t = _times(options.lift_s, options.rate_hz)
+    a = minimum_jerk(t / options.lift_s)
+    if down:
+        a = 1 - a
+    other = "right" if stance.side == "left" else "left"
+    T_sole = np.tile(feet[other], (t.size, 1, 1))
+    T_sole[:, 2, 3] += a * options.lift
+    names = robot.joint_names
+    chain = robot.legs.chains[other]
+    q0 = {other: np.array([stance.down[names.index(j)] for j in chain.joint_names])}
+    qs = _ik_legs(robot, np.tile(stance.T_world_pelvis, (t.size, 1, 1)), {other: T_sole}, q0)
+    q = np.tile(stance.down, (t.size, 1))
+    for k, j in enumerate(chain.joint_names):
+        q[:, names.index(j)] = qs[other][:, k]
+    return q
+
+
+def speed(q: np.ndarray, rate_hz: float) -> tuple[float, float]:
+    """The largest joint speed and acceleration of a trajectory sampled at ``rate_hz`` (finite differences)."""
+    v = np.diff(q, axis=0) * rate_hz
+    a = np.diff(v, axis=0) * rate_hz
+    return float(np.abs(v).max(initial=0.0)), float(np.abs(a).max(initial=0.0))
+
+
+def slowed(robot: Robot, segment: Callable[[float], np.ndarray], duration_s: float, support: str,
+           options: PlanOptions) -> float:
+    """The shortest duration from ``duration_s`` up at which the minimum-jerk ``segment(T)`` (its joint
+    trajectory over T seconds, on ``support``) keeps the speed and acceleration bounds and its zero-moment point
+    inside the support polygon by the balance margin (speed scales with 1/T, acceleration and the ZMP's offset
+    from the centre of mass with 1/T^2)."""
+    T = duration_s
+    for _ in range(20):
+        q = segment(T)
+        m = Motion(np.arange(q.shape[0]) / options.rate_hz, robot.joint_names, q, np.full(q.shape[0], support))
+        c = motion_mod.check(robot, m, options.feet)
+        factor = max(1.0, c["velocity_max"] / options.velocity_rad_s,
+                     np.sqrt(c["acceleration_max"] / options.acceleration_rad_s2))
+        if c["zmp_margin_min_m"] < options.feet.com_margin_m:
+            factor = max(factor, 1.1)
+        if factor == 1.0:
+            return T
+        T = float(np.ceil(T * factor * 1.02 * 10) / 10)
+    raise SolveError(f"no duration keeps the {support} support's transfer within the balance margin "
+                     f"({options.feet.com_margin_m} m): check the sole size (--sole) and the feet links")
+
+
+@dataclass
+class Design:
+    """What the sequential design accumulates: the information so far and the criterion's pieces."""
+
+    S: np.ndarray  # random-configuration sensitivity
+    prior_var: np.ndarray
+    w: np.ndarray  # whitening per residual component
+    F: np.ndarray  # information so far
+    S_walk: np.ndarray | None = None  # a walk's sensitivity
+    walk_weight: float = 0.0
+
+    def error_m(self) -> float:
+        return design.predicted_error(self.S, self.F, self.prior_var)
+
+    def walk_error_m(self) -> float:
+        return design.predicted_error(self.S_walk, self.F, self.prior_var) if self.S_walk is not None else np.nan
+
+    def weighting(self) -> np.ndarray:
+        """The criterion's matrix ``A``: ``tr(A C)`` is the squared random-configuration error relative to the
+        nominal model's, plus ``walk_weight`` times the same on walking."""
+        zero = np.zeros_like(self.F)
+        A = self.S / design.predicted_error(self.S, zero, self.prior_var) ** 2
+        if self.S_walk is not None and self.walk_weight > 0:
+            A = A + self.walk_weight * self.S_walk / design.predicted_error(self.S_walk, zero, self.prior_var) ** 2
+        return A
+
+    def add(self, robot: Robot, q: np.ndarray, side: str, rate_hz: float, camera_rate_hz: float) -> None:
+        """The information of a single-support segment, sampled at the camera's rate."""
+        chain = robot.model.chains[side]
+        step = max(1, int(round(rate_hz / camera_rate_hz)))
+        qc = q[::step][:, [robot.joint_names.index(j) for j in chain.joint_names]]
+        if qc.shape[0] >= 2:
+            self.F = self.F + design.information(chain, qc[:-1], qc[1:], self.w)
+
+
+def walk_sensitivity(robot: Robot, seed: int = 0, n: int = 300) -> np.ndarray:
+    """The sensitivity (:func:`poecal.design.sensitivity`) of a nominal 15 s circle walk's frame pairs within
+    its single-support phases (``n`` per foot): what the held-out walk error measures."""
+    sim = sim_mod.simulate(robot, sim_mod.Gait(), sim_mod.Noise(), seed=seed + 1, actual=robot.model.nominal)
+    rng = np.random.default_rng(seed)
+    pairs = {}
+    for foot, chain in robot.model.chains.items():
+        idx = evaluate.within_phase_pairs(sim.stance, sim.camera_time_s, foot)
+        idx = idx[rng.choice(len(idx), min(n, len(idx)), replace=False)]
+        q = sim.truth_q[:, [robot.joint_names.index(j) for j in chain.joint_names]]
+        pairs[foot] = (q[idx[:, 0]], q[idx[:, 1]])
+    return design.sensitivity(robot.model, pairs)
+
+
+def _constraint_functions(robot: Robot, side: str, options: PlanOptions):
+    """Symbolic constraints of a posture in single support on ``side``: (g(q), lower, upper) over the full
+    joint vector ``q`` (``Robot.joint_names`` order)."""
+    names = robot.joint_names
+    other = "right" if side == "left" else "left"
+    q = cs.SX.sym("q", len(names))
+    sup = robot.support.chains
+
+    def part(chain):
+        return cs.vertcat(*[q[names.index(j)] for j in chain.joint_names])
+
+    T_s = sup[side].fk_sym(part(sup[side]), cs.DM(sup[side].nominal))  # support sole -> pelvis
+    T_o = sup[other].fk_sym(part(sup[other]), cs.DM(sup[other].nominal))  # swing sole -> pelvis
+    T_so = T_s @ lie.inverse(T_o)  # swing sole in the support sole's frame
+    g, lo, hi = [], [], []
+    # eq. 1: the support detected with a 2 cm margin
+    g.append(T_s[2, 3] - T_o[2, 3])
+    lo.append(options.epsilon_m + 0.02)
+    hi.append(np.inf)
+    for c in options.feet.corners():  # the swing sole's corners above the ground
+        g.append((T_so @ cs.DM(np.r_[c, 1.0]))[2])
+        lo.append(options.clearance_m)
+        hi.append(np.inf)
+    _, _, spacing = _footprints(robot)
+    sign = -1.0 if side == "left" else 1.0  # the swing foot stays on its own side
+    g.append(sign * T_so[1, 3])
+    lo.append(0.6 * spacing)
+    hi.append(np.inf)
+    # the centre of mass over the support sole
+    desc = robot.description
+    base = robot.spec.left_foot if side == "left" else robot.spec.right_foot
+    if motion_mod.has_inertials(desc):
+        com = inertia.centre_of_mass_function(desc, base, tuple(names), tuple(sorted(robot.spec.freeze.items())))(q)
+    else:
+        com = T_s[0:3, 3]
+    f = options.feet
+    m = SAMPLED_MARGIN * f.com_margin_m
+    g += [com[0], com[1]]
+    lo += [-f.length_m / 2 + m, -f.width_m / 2 + m]
+    hi += [f.length_m / 2 - m, f.width_m / 2 - m]
+    static = cs.Function(f"plan_constraints_{side}", [q], [cs.vertcat(*g)])
+    # the zero-moment point of the point-mass model, z = c_xy - c_z c''_xy / (g + c''_z), over the sole:
+    # c'' = J_c q'' + (dJ_c/dt) q', as directional derivatives (forward mode: a few evaluations of c, not n)
+    qd, qdd = cs.SX.sym("qd", len(names)), cs.SX.sym("qdd", len(names))
+    c_vel = cs.jtimes(com, q, qd)
+    c_acc = cs.jtimes(com, q, qdd) + cs.jtimes(c_vel, q, qd)
+    zmp = com[0:2] - com[2] * c_acc[0:2] / (motion_mod.GRAVITY_M_S2 + c_acc[2])
+    dynamic = cs.Function(f"plan_zmp_{side}", [q, qd, qdd], [zmp])
+    return (static, np.array(lo), np.array(hi), dynamic,
+            np.array([-f.length_m / 2 + m, -f.width_m / 2 + m]), np.array([f.length_m / 2 - m, f.width_m / 2 - m]))
+
+
+def excite(robot: Robot, stance: Stance, dsg: Design, options: PlanOptions, rng: np.random.Generator,
+           constraints) -> tuple[np.ndarray, dict]:
+    """The excite phase from ``stance.up`` and back: its joint trajectory at ``rate_hz`` and IPOPT's report."""
+    names = robot.joint_names
+    side = stance.side
+    other = "right" if side == "left" else "left"
+    var = [j for j in dict.fromkeys(list(robot.model.chains[side].joint_names) +
+                                     list(robot.legs.chains[other].joint_names))]
+    iv = [names.index(j) for j in var]
+    K, nv, T = options.bases, len(var), options.excite_s
+    C = cs.MX.sym("C", K, nv)
+    # objective: the information of the camera-rate pairs of this phase added to what came before
+    # the objective's pairs at the design rate: for increment noise a pair's information grows with the square
+    # of its step, so the camera-rate information is that of the design-rate pairs times design/camera rate
+    rate = min(options.design_rate_hz, options.camera_rate_hz)
+    n_cam = max(2, int(round(T * rate)))
+    s_cam = np.linspace(0.0, 1.0, n_cam + 1)
+    base = np.tile(stance.up, (n_cam + 1, 1))
+    Q = cs.MX(cs.DM(base))
+    Qv = cs.DM(base[:, iv]) + cs.DM(basis(s_cam, K)) @ C
+    for k, col in enumerate(iv):
+        Q[:, col] = Qv[:, k]
+    chain = robot.model.chains[side]
+    ic = [names.index(j) for j in chain.joint_names]
+    F_phase = design.symbolic_information(chain, Q[:, ic], dsg.w) * (rate / options.camera_rate_hz)
+    X = cs.DM(dsg.F + np.diag(1.0 / dsg.prior_var)) + F_phase
+    A = dsg.weighting()
+    now = float(np.trace(A @ np.linalg.inv(dsg.F + np.diag(1.0 / dsg.prior_var))))
+    objective = cs.trace(cs.mtimes(cs.DM(A / now), cs.inv(X)))  # 1 at the start of the phase
+    # constraints at dense samples
+    M = max(8, int(round(T * options.samples_per_s)))
+    s = (np.arange(M) + 0.5) / M
+    Phi, dPhi, ddPhi = basis(s, K), basis(s, K, 1) / T, basis(s, K, 2) / T**2
+    lim = robot.limits(var)
+    margin = SAMPLED_MARGIN * options.limit_margin_rad
+    lo_q = np.where(np.isfinite(lim[:, 0]), lim[:, 0] + margin, -1e3)
+    hi_q = np.where(np.isfinite(lim[:, 1]), lim[:, 1] - margin, 1e3)
+    base_v = stance.up[iv]
+    g, lbg, ubg = [], [], []
+    Qs = cs.DM(np.tile(base_v, (M, 1))) + cs.DM(Phi) @ C
+    g.append(cs.vec(Qs))
+    lbg.append(np.repeat(lo_q, M))
+    ubg.append(np.repeat(hi_q, M))
+    for D, bound in ((dPhi, options.velocity_rad_s / SAMPLED_MARGIN),
+                     (ddPhi, options.acceleration_rad_s2 / SAMPLED_MARGIN)):
+        g.append(cs.vec(cs.DM(D) @ C))
+        lbg.append(np.full(M * nv, -bound))
+        ubg.append(np.full(M * nv, bound))
+    f_con, lo_c, hi_c, f_zmp, lo_z, hi_z = constraints
+    full, full_d, full_dd = (cs.MX(cs.DM(np.tile(x, (M, 1)))) for x in (stance.up, 0 * stance.up, 0 * stance.up))
+    Qd, Qdd = cs.DM(dPhi) @ C, cs.DM(ddPhi) @ C
+    for k, col in enumerate(iv):
+        full[:, col], full_d[:, col], full_dd[:, col] = Qs[:, k], Qd[:, k], Qdd[:, k]
+    g.append(cs.vec(f_con.map(M)(full.T)))
+    lbg.append(np.tile(lo_c, M))
+    ubg.append(np.tile(hi_c, M))
+    g.append(cs.vec(f_zmp.map(M)(full.T, full_d.T, full_dd.T)))
+    lbg.append(np.tile(lo_z, M))
+    ubg.append(np.tile(hi_z, M))
+    x = cs.vec(C)
+    solver = cs.nlpsol("plan_excite", "ipopt", {"x": x, "f": objective, "g": cs.vertcat(*g)},
+                       {"ipopt.hessian_approximation": "limited-memory", "ipopt.print_level": 0, "print_time": 0,
+                        "ipopt.max_iter": options.max_iterations, "ipopt.tol": 1e-6,
+                        "ipopt.acceptable_tol": 1e-4, "ipopt.sb": "yes"})
+    best = None
+    for attempt in range(3):  # a seeded start away from the static posture (where the gradient vanishes)
+        x0 = rng.normal(0.0, 0.05 / (attempt + 1), K * nv)
+        sol = solver(x0=x0, lbg=np.concatenate(lbg), ubg=np.concatenate(ubg))
+        stats = solver.stats()
+        gval = np.asarray(sol["g"]).ravel()
+        viol = float(np.max(np.r_[np.concatenate(lbg) - gval, gval - np.concatenate(ubg), 0.0]))
+        if viol < 1e-6 and (best is None or float(sol["f"]) < best[1]):
+            best = (np.asarray(sol["x"]).ravel(), float(sol["f"]), stats["return_status"], int(stats["iter_count"]))
+        if best is not None and stats["success"]:
+            break
+    if best is None:
+        raise SolveError(f"no feasible excitation for the {side} support: the constraints (joint limits with "
+                         f"{options.limit_margin_rad} rad margin, centre of mass over the sole, swing clearance, "
+                         "speed limits) leave no motion; relax them (a larger sole, a smaller margin)")
+    coef = best[0].reshape(nv, K).T  # vec is column-major
+    t = _times(T, options.rate_hz)
+    q = np.tile(stance.up, (t.size, 1))
+    q[:, iv] = base_v + basis(t / T, K) @ coef
+    return q, {"side": side, "ipopt": best[2], "iterations": best[3]}
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# the plan
+
+
+@dataclass(frozen=True, eq=False)
+class Plan:
+    motion: Motion
+    summary: dict
+    history: dict  # time_s, predicted random-configuration error (mm) after each phase
+
+
+def plan(robot: Robot, options: PlanOptions = PlanOptions(), progress: Callable[[str], None] | None = None) -> Plan:
+    """The motion of the module docstring for ``robot``, its checks and what it is predicted to determine."""
+    say = progress or (lambda _m: None)
+    t0 = time.perf_counter()
+    rng = np.random.default_rng(options.seed)
+    stances, neutral, feet = stance_postures(robot, options)
+    limits = {k: robot.limits(c.joint_names) for k, c in robot.model.chains.items()}
+    S = design.random_sensitivity(robot.model, limits, n=200, seed=options.seed)
+    prior_var = design.prior_variance(robot.model.param_names, options.prior[0], options.prior[1])
+    w = 1.0 / np.r_[np.full(3, options.noise[0]), np.full(3, options.noise[1])]
+    dsg = Design(S, prior_var, w, np.zeros((robot.model.n_params,) * 2), walk_sensitivity(robot, options.seed),
+                 options.walk_weight)
+    cons = {s: _constraint_functions(robot, s, options) for s in ("left", "right")}
+    segments: list[tuple[np.ndarray, str, str]] = []  # (q, support label, kind)
+    T_neutral = np.eye(4)
+    T_neutral[2, 3] = options.crouch * _footprints(robot)[1]
+    # the transfers and lifts slowed where the speed bounds need it, so that the schedule is known up front
+    lift_s, transfer_s = options.lift_s, options.transfer_s
+    for side, other in (("left", "right"), ("right", "left")):
+        st, so = stances[side], stances[other]
+        lift_s = slowed(robot, lambda T: lift(robot, feet, st, replace(options, lift_s=T)), lift_s, side, options)
+        transfer_s = slowed(robot, lambda T: transfer(robot, feet, so.down, st.down, so.T_world_pelvis,
+                                                      st.T_world_pelvis, T, options.rate_hz),
+                            transfer_s, "double", options)
+        transfer_s = 2 * slowed(robot, lambda T: transfer(robot, feet, neutral, st.down, T_neutral, st.T_world_pelvis,
+                                                          T, options.rate_hz), transfer_s / 2, "double", options)
+    options = replace(options, lift_s=lift_s, transfer_s=transfer_s)
+    say(f"transfers of {transfer_s:.1f} s, lifts of {lift_s:.1f} s (the speed and balance bounds)")
+    cycle = options.transfer_s + 2 * options.lift_s + options.excite_s
+    # phases of about excite_s, at least one per foot, filling the duration (a phase costs one transfer)
+    overhead = options.transfer_s + 2 * options.lift_s
+    n_phases = max(2, int(round(options.duration_s / cycle)))
+    excite_s = options.duration_s / n_phases - overhead
+    if excite_s < MIN_EXCITE_S:
+        raise InputError(f"a plan of {options.duration_s:g} s cannot hold an excitation phase of "
+                         f"{MIN_EXCITE_S:g} s on each foot: the transfers ({options.transfer_s:.1f} s) and lifts "
+                         f"({options.lift_s:.1f} s) the speed and balance bounds need take "
+                         f"{2 * overhead:.1f} s; give --duration {2 * (overhead + MIN_EXCITE_S):.0f} or more")
+    opts = replace(options, excite_s=excite_s)
+    say(f"{n_phases} excitation phases of {opts.excite_s:.1f} s, alternating the support foot; nominal model: "
+        f"predicted random-configuration error {dsg.error_m() * 1e3:.1f} mm (RMS)")
+    q_prev, T_prev = neutral, T_neutral
+    history = {"time_s": [0.0], "random_rms_mm": [dsg.error_m() * 1e3], "walk_rms_mm": [dsg.walk_error_m() * 1e3]}
+    t_now, reports = 0.0, []
+    half = opts.transfer_s / 2
+    for k in range(n_phases):
+        side = ("left", "right")[k % 2]
+        st = stances[side]
+        dt = half if k == 0 else opts.transfer_s
+        segments.append((transfer(robot, feet, q_prev, st.down, T_prev, st.T_world_pelvis, dt, opts.rate_hz),
+                         "double", "transfer"))
+        up = lift(robot, feet, st, opts)
+        segments.append((up, side, "lift"))
+        dsg.add(robot, up, side, opts.rate_hz, opts.camera_rate_hz)
+        q_ex, rep = excite(robot, st, dsg, opts, rng, cons[side])
+        segments.append((q_ex, side, "excite"))
+        dsg.add(robot, q_ex, side, opts.rate_hz, opts.camera_rate_hz)
+        down = lift(robot, feet, st, opts, down=True)
+        segments.append((down, side, "lower"))
+        dsg.add(robot, down, side, opts.rate_hz, opts.camera_rate_hz)
+        t_now += dt + 2 * opts.lift_s + opts.excite_s
+        history["time_s"].append(t_now)
+        history["random_rms_mm"].append(dsg.error_m() * 1e3)
+        history["walk_rms_mm"].append(dsg.walk_error_m() * 1e3)
+        reports.append(rep)
+        say(f"phase {k + 1}/{n_phases} ({side} support): predicted random-configuration error "
+            f"{dsg.error_m() * 1e3:.2f} mm; {rep['ipopt']} after {rep['iterations']} iterations")
+        q_prev, T_prev = st.down, st.T_world_pelvis
+    segments.append((transfer(robot, feet, q_prev, neutral, T_prev, T_neutral, half, opts.rate_hz), "double",
+                     "transfer"))
+    q = np.vstack([s[0] for s in segments])
+    support = np.concatenate([np.full(s[0].shape[0], s[1]) for s in segments])
+    motion = Motion(np.arange(q.shape[0]) / opts.rate_hz, robot.joint_names, q, support)
+    checks = motion_mod.check(robot, motion, opts.feet)
+    summary = {
+        "kind": "plan", "robot": {**robot.spec.to_json(), "urdf": results.NOMINAL_URDF,
+                                  "source_urdf": str(robot.spec.urdf)},
+        "duration_s": motion.duration_s, "rate_hz": opts.rate_hz, "phases": reports,
+        "criterion": (f"A-optimal: tr(A (F + D^-1)^-1), A = S_random / e_random^2 + {opts.walk_weight:g} S_walk / "
+                      "e_walk^2: the squared predicted RMS position error of the calibrated model on random pairs "
+                      "of leg configurations within the joint limits, relative to the nominal model's e_random, "
+                      "plus the same on the frame pairs of a walk; F the Fisher information of the consecutive "
+                      "camera frames in single support, D the prior (sequential design, one excitation phase at "
+                      "a time)"),
+        "design": {"noise_std": {"rot_rad": opts.noise[0], "trans_m": opts.noise[1]},
+                   "prior_std": {"trans_m": opts.prior[0], "rot_rad": opts.prior[1]},
+                   "camera_rate_hz": opts.camera_rate_hz},
+        "checks": checks, "options": _options_json(opts), "plan_time_s": time.perf_counter() - t0,
+    }
+    return Plan(motion, summary, history)
+
+
+def _options_json(options: PlanOptions) -> dict:
+    d = asdict(options)
+    d["feet"] = asdict(options.feet)
+    return d
+
+
+def predicted(robot: Robot, motion: Motion, options: PlanOptions) -> dict:
+    """What calibrating from the motion, and from a plain walk of the same duration, is predicted to give: both
+    simulated on the nominal robot without noise and run through the calibration's pipeline (support detection,
+    consecutive pairs); from their information and the design prior, the predicted RMS position error (the
+    error's std; m -> mm) on random configurations and on a walk's frame pairs, the directions determined
+    (posterior std below half the prior's, as :func:`poecal.identify.classify` counts them), the parameters
+    leading them and the directions left weak; and the nominal model's errors."""
+    limits = {k: robot.limits(c.joint_names) for k, c in robot.model.chains.items()}
+    S = design.random_sensitivity(robot.model, limits, n=200, seed=options.seed + 1)
+    S_walk = walk_sensitivity(robot, options.seed + 1)
+    names = robot.model.param_names
+    prior_var = design.prior_variance(names, options.prior[0], options.prior[1])
+    w = 1.0 / np.r_[np.full(3, options.noise[0]), np.full(3, options.noise[1])]
+    zero = np.zeros_like(S)
+    out = {"nominal": {"random_rms_mm": design.predicted_error(S, zero, prior_var) * 1e3,
+                       "walk_rms_mm": design.predicted_error(S_walk, zero, prior_var) * 1e3, "determined": 0}}
+    gait = sim_mod.Gait(duration_s=motion.duration_s, camera_rate_hz=options.camera_rate_hz)
+    for name, sim in (("plan", sim_mod.simulate_motion(robot, motion, sim_mod.Noise(), actual=robot.model.nominal,
+                                                       camera_rate_hz=options.camera_rate_hz)),
+                      ("walk", sim_mod.simulate(robot, gait, sim_mod.Noise(), seed=1, actual=robot.model.nominal))):
+        prep = prepare_logs(robot, sim.joint_log(), sim.pose_log())
+        F = np.zeros_like(S)
+        for side, (qa, qb, _) in prep.observations.pairs.items():
+            F += design.information(robot.model.chains[side], qa, qb, w)
+        lam, V = np.linalg.eigh(F)
+        lam = np.where(lam > 1e-14 * lam.max(), lam, 0.0)  # rounding, not information (as the solver's own SVD)
+        root = (V * np.sqrt(lam)) @ V.T  # root.T @ root = F
+        ident = identify.classify(root, names, np.sqrt(prior_var), 1.0)
+        out[name] = {"random_rms_mm": design.predicted_error(S, F, prior_var) * 1e3,
+                     "walk_rms_mm": design.predicted_error(S_walk, F, prior_var) * 1e3,
+                     "determined": ident.rank, "visible": ident.structural_rank,
+                     "leading_parameters": list(ident.base_parameters),
+                     "weak": ident.structural_rank - ident.rank,
+                     "weak_directions": [d["label"] for d in ident.null_directions if d["kind"] == "weak"][:10],
+                     "pairs": {k: int(v[0].shape[0]) for k, v in prep.observations.pairs.items()}}
+    return out
+
+
+def describe(robot: Robot, p: Plan, options: PlanOptions) -> dict:
+    """``plan.json``: the plan's summary with its predicted gain (:func:`predicted`) and design history."""
+    return {**p.summary, "predicted": predicted(robot, p.motion, options), "history": p.history}
+
+
+def write_files(folder: Path, robot: Robot, p: Plan, summ: dict) -> list[str]:
+    """Write a plan folder's files into ``folder``: ``motion.csv``, ``plan.json``, ``plan.png``, ``robot.json``
+    and ``nominal.urdf`` (so that ``poecal simulate --robot DIR --motion DIR/motion.csv`` runs it); returns
+    their names."""
+    from ..outputs import report as report_mod
+
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    motion_mod.write_motion(folder / MOTION, p.motion)
+    files.write_text(folder / results.NOMINAL_URDF, robot.description.text)
+    spec = {**robot.spec.to_json(), "urdf": results.NOMINAL_URDF, "actual_parameters": None}
+    files.write_text(folder / "robot.json", json.dumps(spec, indent=1))
+    files.write_text(folder / PLAN_JSON, json.dumps(summ, indent=1, default=results.json_default))
+    chains = {k: list(c.joint_names) for k, c in robot.model.chains.items()}
+    figures = report_mod.plan_figure(folder, p.motion, summ, chains)
+    return [MOTION, results.NOMINAL_URDF, "robot.json", PLAN_JSON, *figures]
+
+
+def run(spec: RobotSpec, options: PlanOptions, out, progress: Callable[[str], None] | None = None) -> dict:
+    """Plan, check, predict and write the plan folder ``out`` (all or nothing; see :func:`write_files`)."""
+    say = progress or (lambda _m: None)
+    results.check_destination(out, [spec.urdf])
+    robot = Robot.load(spec)
+    say(f"planning {options.duration_s:g} s for {robot.description.name}: {len(robot.joint_names)} joints on the "
+        "chains" + ("" if motion_mod.has_inertials(robot.description) else
+                    "; the URDF has no inertials: the pelvis stands in for the centre of mass"))
+    p = plan(robot, options, say)
+    say("predicting the calibration from the plan and from a walk of the same duration")
+    summ = describe(robot, p, options)
+    with results.writing(out, "plan", [spec.urdf]) as w:
+        for name in write_files(w.folder, robot, p, summ):
+            w.path(name)
+    return summ

@@ -1,0 +1,277 @@
+"""poecal plan: the motion's constraints checked on the written motion.csv (and against yourdfpy's kinematics
+and inertials), the design's pieces against finite differences, and the plan executed in simulation and
+calibrated end to end, better than a walk of the same duration."""
+
+from __future__ import annotations
+
+import json
+import warnings
+
+import numpy as np
+import pandas as pd
+import pytest
+from helpers import DYROS_DIR, one_line_error, run_cli
+
+from poecal import datasets, evaluate
+from poecal import simulate as S
+from poecal.estimation import design, residual
+from poecal.geometry import inertia
+from poecal.jobs import plan as P
+from poecal.robot import Robot, RobotSpec
+from poecal.walking import motion as M
+
+# the plan fixtures are computed once: the tests that use them run on one worker
+same_worker = pytest.mark.xdist_group("plan")
+
+yourdfpy = pytest.importorskip("yourdfpy")  # in the test extra; always installed by .ci/run
+DURATION_S = 15.0
+
+
+def ydf(path):
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return yourdfpy.URDF.load(str(path), load_meshes=False, build_collision_scene_graph=False,
+                                  load_collision_meshes=False)
+
+
+@pytest.fixture(scope="module")
+def dyros_plan(tmp_path_factory):
+    """A 15 s DYROS-JET plan written by ``poecal plan`` (the URDF has no inertials)."""
+    out = tmp_path_factory.mktemp("plan") / "plan"
+    r = run_cli("plan", "--urdf", DYROS_DIR / "nominal.urdf", "--left-foot", "L_Sole", "--right-foot", "R_Sole",
+                "--camera", "Camera", "--pelvis", "base_link", "--duration", DURATION_S, "--seed", 0, "--out", out)
+    assert r.returncode == 0, r.stderr
+    assert "no inertials: the pelvis stands in for the centre of mass" in r.stderr
+    return out, r
+
+
+@pytest.fixture(scope="module")
+def talos_plan():
+    """A 15 s TALOS plan (inertials from the URDF; torso and head frozen) from the library."""
+    robot = Robot.load(datasets.robot_spec("talos"))
+    opts = P.PlanOptions(duration_s=DURATION_S)
+    return robot, P.plan(robot, opts), opts
+
+
+def assert_keeps_the_contract(robot, motion, opts, checks):
+    """Every constraint of the plan's contract, on the nominal kinematics of the written motion."""
+    assert motion.rate_hz >= 100 - 1e-9 and np.all(np.diff(motion.time_s) > 0)
+    assert set(motion.support) <= {"left", "right", "double"}
+    assert {"left", "right", "double"} <= set(motion.support)
+    assert checks["limit_margin_min"] >= opts.limit_margin_rad - 1e-9
+    assert checks["velocity_max"] <= opts.velocity_rad_s + 1e-9
+    assert checks["acceleration_max"] <= opts.acceleration_rad_s2 + 1e-9
+    assert checks["swing_clearance_min_m"] >= -1e-9  # the swing sole never below the support sole's plane
+    assert checks["double_support_offplane_max"] <= 1e-9
+    assert checks["com_margin_min_m"] >= opts.feet.com_margin_m - 1e-9
+    assert checks["zmp_margin_min_m"] >= opts.feet.com_margin_m - 1e-9
+    # C2: no jump in acceleration (a jerk this small at 100 Hz is a continuous acceleration)
+    h = np.diff(motion.time_s)[0]
+    jerk = np.diff(motion.q, 3, axis=0) / h**3
+    assert np.abs(jerk).max() < 100.0
+
+
+@same_worker
+def test_dyros_plan_keeps_every_constraint_on_the_written_motion(dyros_plan):
+    out, _ = dyros_plan
+    robot = Robot.load(RobotSpec.from_dir(out))
+    header = (out / "motion.csv").read_text().splitlines()[0].split(",")
+    assert header == ["time", *robot.joint_names, "support"]
+    motion = M.read_motion(out / "motion.csv", robot.joint_names)
+    summary = json.loads((out / "plan.json").read_text())
+    opts = P.PlanOptions()
+    checks = M.check(robot, motion, opts.feet)
+    assert checks == pytest.approx(summary["checks"], abs=1e-12)
+    assert_keeps_the_contract(robot, motion, opts, checks)
+    assert abs(motion.duration_s - DURATION_S) < 0.05
+    # the same facts from yourdfpy's kinematics of the URDF
+    ref = ydf(out / "nominal.urdf")
+    rng = np.random.default_rng(0)
+    corners = np.c_[opts.feet.corners(), np.ones(4)]
+    for k in rng.choice(len(motion.time_s), 150, replace=False):
+        ref.update_cfg(dict(zip(motion.joint_names, motion.q[k])))
+        s = motion.support[k]
+        if s == "double":
+            T = ref.get_transform("R_Sole", "L_Sole")
+            assert abs(T[2, 3]) < 1e-9 and np.abs(T[2, :2]).max() < 1e-9  # flat on one plane
+        else:
+            sole, swing = ("L_Sole", "R_Sole") if s == "left" else ("R_Sole", "L_Sole")
+            T = ref.get_transform(swing, sole)
+            assert (T @ corners.T)[2].min() >= -1e-9
+            pelvis = ref.get_transform("base_link", sole)[:2, 3]  # the centre of mass of a URDF without inertials
+            half = np.array([opts.feet.length_m, opts.feet.width_m]) / 2 - opts.feet.com_margin_m
+            assert np.all(np.abs(pelvis) <= half + 1e-9)
+
+
+@same_worker
+def test_dyros_plan_predicts_more_than_a_walk_and_draws_it(dyros_plan):
+    out, r = dyros_plan
+    summary = json.loads((out / "plan.json").read_text())
+    pred = summary["predicted"]
+    assert pred["plan"]["random_rms_mm"] < 0.4 * pred["walk"]["random_rms_mm"] < 0.4 * pred["nominal"]["random_rms_mm"]
+    assert pred["plan"]["determined"] > 2 * pred["walk"]["determined"]
+    assert "A-optimal" in summary["criterion"]
+    hist = summary["history"]["random_rms_mm"]
+    assert all(b <= a + 1e-9 for a, b in zip(hist, hist[1:]))  # each phase adds information
+    assert (out / "plan.png").stat().st_size > 20_000
+    assert "the plan" in r.stdout and "simulate it: poecal simulate" in r.stdout
+
+
+@same_worker
+def test_simulated_plan_calibrates_random_configurations_far_better_than_a_walk(dyros_plan, tmp_path):
+    """The plan executed by a perturbed robot (paper noise) and calibrated by the default ``poecal calibrate``
+    against a walk of the same duration: random configurations and the held-out walk."""
+    out, _ = dyros_plan
+    robot = Robot.load(RobotSpec.from_dir(out))
+    summary = json.loads((out / "plan.json").read_text())
+    errors = {}
+    for name, extra in (("plan", ["--motion", out / "motion.csv"]), ("walk", ["--duration", DURATION_S])):
+        sim = tmp_path / f"sim-{name}"
+        r = run_cli("simulate", "--robot", out, *extra, "--actual", "random", "--seed", 2, "--noise", "paper",
+                    "--out", sim)
+        assert r.returncode == 0, r.stderr
+        if name == "plan":  # the detected pairs are the ones plan.json predicted from (encoders are exact)
+            p = summary["predicted"]["plan"]["pairs"]
+            assert f"left {p['left']}, right {p['right']}" in r.stdout
+        res = tmp_path / f"cal-{name}"
+        r = run_cli("calibrate", "--urdf", out / "nominal.urdf", "--joints", sim / "joints.csv", "--poses",
+                    sim / "camera.tum", "--left-foot", "L_Sole", "--right-foot", "R_Sole", "--camera", "Camera",
+                    "--pelvis", "base_link", "--noise-std", "0.11547mm,0.057735mrad", "--no-report", "--out", res)
+        assert r.returncode == 0, r.stderr
+        params = pd.read_parquet(res / "parameters.parquet").set_index("name").loc[list(robot.model.param_names)]
+        actual = pd.read_parquet(sim / "true_parameters.parquet")["actual"].to_numpy()
+        random = evaluate.random_configuration_errors(robot, params["calibrated"].to_numpy(), actual, n=300)
+        held = evaluate.walk_errors(S.simulate(robot, S.Gait(), S.Noise(), seed=11, actual=actual),
+                                    params["calibrated"].to_numpy())[0]
+        nominal = evaluate.random_configuration_errors(robot, robot.model.nominal, actual, n=300)
+        errors[name] = (random.mean(), held.mean(), nominal.mean())
+    (plan_random, plan_held, nominal), (walk_random, walk_held, _) = errors["plan"], errors["walk"]
+    # measured with this seed: random configurations nominal 21.7 mm, walk 13.6 mm, plan 2.6 mm (0.12 x nominal);
+    # held-out walk 0.177 mm from the walk, 0.124 mm from the plan (seeds 1-5: plan 0.12-0.30 x nominal)
+    assert plan_random < 0.25 * nominal and plan_random < 0.35 * walk_random
+    assert plan_held < 1.2 * walk_held
+
+
+@same_worker
+def test_talos_plan_balances_its_centre_of_mass_from_the_urdf_inertials(talos_plan):
+    robot, p, opts = talos_plan
+    checks = M.check(robot, p.motion, opts.feet)
+    assert checks == pytest.approx(p.summary["checks"], abs=1e-12)
+    assert_keeps_the_contract(robot, p.motion, opts, checks)
+    # the centre of mass in the support sole's frame from yourdfpy's transforms and inertials
+    ref = ydf(robot.spec.urdf)
+    rng = np.random.default_rng(1)
+    single = np.flatnonzero(p.motion.support != "double")
+    com = {s: M.centre_of_mass(robot, p.motion, getattr(robot.spec, f"{s}_foot")) for s in ("left", "right")}
+    for k in rng.choice(single, 12, replace=False):
+        cfg = {**robot.spec.freeze, **dict(zip(p.motion.joint_names, p.motion.q[k]))}
+        ref.update_cfg(cfg)
+        side = p.motion.support[k]
+        sole = getattr(robot.spec, f"{side}_foot")
+        acc, total = np.zeros(3), 0.0
+        for name, link in ref.link_map.items():
+            if link.inertial is None or link.inertial.mass <= 0:
+                continue
+            origin = link.inertial.origin if link.inertial.origin is not None else np.eye(4)
+            acc += link.inertial.mass * (ref.get_transform(name, sole) @ origin)[:3, 3]
+            total += link.inertial.mass
+        np.testing.assert_allclose(com[side][k], acc / total, atol=1e-9)
+        half = np.array([opts.feet.length_m, opts.feet.width_m]) / 2 - opts.feet.com_margin_m
+        assert np.all(np.abs(acc[:2] / total) <= half + 1e-9)
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# the pieces
+
+
+def test_basis_derivatives_match_finite_differences_and_vanish_at_the_ends():
+    s = np.linspace(0.01, 0.99, 50)
+    h = 1e-6
+    for d in (1, 2):
+        fd = (P.basis(s + h, 6, d - 1) - P.basis(s - h, 6, d - 1)) / (2 * h)
+        np.testing.assert_allclose(P.basis(s, 6, d), fd, atol=1e-5 * max(1.0, np.abs(fd).max()))
+    for d in (0, 1, 2):
+        assert np.abs(P.basis(np.array([0.0, 1.0]), 6, d)).max() == 0.0
+
+
+def test_lumped_centre_of_mass_matches_every_link_summed():
+    robot = Robot.load(datasets.robot_spec("talos"))
+    names = robot.joint_names
+    f = inertia.centre_of_mass_function(robot.description, robot.spec.right_foot, names,
+                                        tuple(sorted(robot.spec.freeze.items())))
+    rng = np.random.default_rng(2)
+    for _ in range(5):
+        q = rng.uniform(-0.6, 0.6, len(names))
+        every_link = inertia.centre_of_mass(robot.description, robot.spec.right_foot,
+                                            {**robot.spec.freeze, **dict(zip(names, q))})
+        np.testing.assert_allclose(np.asarray(f(q)).ravel(), every_link, atol=1e-13)
+    bodies = inertia.rigid_bodies(robot.description, robot.spec.right_foot, names, robot.spec.freeze)
+    assert len(bodies) == len(names) + 1  # one body per moving joint, and the foot's
+    assert sum(m for m, _ in bodies.values()) == pytest.approx(inertia.total_mass(robot.description))
+
+
+def test_pair_information_matches_a_finite_difference_jacobian_of_the_residual(dyros):
+    chain = dyros.model.chains["left"]
+    rng = np.random.default_rng(3)
+    lim = dyros.limits(chain.joint_names)
+    qa = rng.uniform(lim[:, 0], lim[:, 1], (4, chain.n_joints))
+    qb = qa + rng.normal(0, 0.05, qa.shape)
+    w = np.r_[np.full(3, 1 / 5.8e-5), np.full(3, 1 / 1.15e-4)]
+    F = design.information(chain, qa, qb, w)
+    import casadi as cs
+
+    p = cs.SX.sym("p", chain.n_params)
+    a, b = cs.SX.sym("a", chain.n_joints), cs.SX.sym("b", chain.n_joints)
+    dg = cs.SX.sym("dg", 4, 4)
+    r = cs.Function("r", [a, b, dg, p], [residual.relative_residual(chain, a, b, dg, p)])
+    ref = np.zeros_like(F)
+    h = 1e-6
+    for k in range(qa.shape[0]):
+        dg_n = chain.relative_pose(qa[k], qb[k])
+        J = np.column_stack([
+            (np.asarray(r(qa[k], qb[k], dg_n, chain.nominal + h * e)).ravel()
+             - np.asarray(r(qa[k], qb[k], dg_n, chain.nominal - h * e)).ravel()) / (2 * h)
+            for e in np.eye(chain.n_params)])
+        ref += (w[:, None] * J).T @ (w[:, None] * J)
+    np.testing.assert_allclose(F, ref, rtol=1e-5, atol=1e-6 * np.abs(ref).max())
+
+
+def test_zero_moment_point_of_a_constant_acceleration():
+    t = np.arange(200) / 100.0
+    a, h = 0.5, 0.8
+    com = np.c_[0.5 * a * t**2, np.zeros_like(t), np.full_like(t, h)]
+    zmp = M.zero_moment_point(com, 100.0)
+    np.testing.assert_allclose(zmp[5:-5, 0], com[5:-5, 0] - h * a / M.GRAVITY_M_S2, atol=1e-9)
+
+
+@same_worker
+def test_a_bad_plan_or_motion_is_named_in_one_line(tmp_path, dyros_plan):
+    out, _ = dyros_plan
+    r = run_cli("plan", "--urdf", DYROS_DIR / "nominal.urdf", "--left-foot", "L_Sole", "--right-foot", "R_Sole",
+                "--camera", "Camera", "--duration", 5, "--out", tmp_path / "p")
+    assert one_line_error(r) and "--duration" in r.stderr and not (tmp_path / "p").exists()
+    text = (out / "motion.csv").read_text().splitlines()
+    for name, lines, says in (
+            ("label", [text[0], text[1], text[2].rsplit(",", 1)[0] + ",walking"], "support 'walking'"),
+            ("time", [text[0], text[2], text[1]], "does not increase"),
+            ("column", [text[0].replace("L_KneePitch", "knee"), *text[1:5]], "L_KneePitch")):
+        bad = tmp_path / f"{name}.csv"
+        bad.write_text("\n".join(lines) + "\n")
+        r = run_cli("simulate", "--robot", out, "--motion", bad, "--actual", "random", "--out", tmp_path / name)
+        assert one_line_error(r) and says in r.stderr and str(bad) in r.stderr, r.stderr
+
+
+def test_demo_shows_nominal_walk_and_plan_side_by_side(tmp_path):
+    out = tmp_path / "demo"
+    r = run_cli("demo", "--plan", "--out", out)
+    assert r.returncode == 0, r.stderr
+    line = next(ln for ln in r.stdout.splitlines() if ln.strip().startswith("random configurations"))
+    nominal, walk, planned = (float(x) for x in line.split()[2::2])
+    # measured: 62.65 mm nominal (the paper's Table I deformation), 40.68 from the walk, 5.19 from the plan
+    assert planned < 0.2 * walk < 0.2 * nominal
+    from poecal.outputs import results
+
+    res = results.read(out)  # the plan's files are part of the verified result folder
+    assert (res.folder / "plan" / "motion.csv").is_file() and (res.folder / "plan" / "plan.png").is_file()
+    assert res.summary["evaluation"]["random configurations"]["calibrated_from_plan_mm"] == pytest.approx(planned,
+                                                                                                          abs=1e-3)
