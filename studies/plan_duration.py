@@ -87,6 +87,7 @@ def figure(df: pd.DataFrame, path: Path) -> None:
         ax.set_xscale("log")
         ax.set_yscale("log")
         ax.set_xticks(sorted(set(d.duration_s)), [f"{x:g}" for x in sorted(set(d.duration_s))])
+        ax.xaxis.set_minor_formatter(plt.NullFormatter())
         ax.set_xlabel("duration [s]")
         ax.set_ylabel("mean position error, random configurations [mm]")
         ax.set_title(name)

@@ -14,6 +14,7 @@ from helpers import DYROS_DIR, one_line_error, run_cli
 
 from poecal import datasets, evaluate
 from poecal import simulate as S
+from poecal.errors import InputError
 from poecal.estimation import design, residual
 from poecal.geometry import inertia
 from poecal.jobs import plan as P
@@ -45,10 +46,19 @@ def dyros_plan(tmp_path_factory):
     return out, r
 
 
+def talos() -> Robot:
+    """TALOS with torso and head frozen (example-robot-data's URDF, with inertials)."""
+    try:
+        return Robot.load(datasets.robot_spec("talos"))
+    except InputError:
+        pytest.skip("example-robot-data is not installed (.ci/run installs it: pip install --no-deps "
+                    "example-robot-data)")
+
+
 @pytest.fixture(scope="module")
 def talos_plan():
     """A 15 s TALOS plan (inertials from the URDF; torso and head frozen) from the library."""
-    robot = Robot.load(datasets.robot_spec("talos"))
+    robot = talos()
     opts = P.PlanOptions(duration_s=DURATION_S)
     return robot, P.plan(robot, opts), opts
 
@@ -195,7 +205,7 @@ def test_basis_derivatives_match_finite_differences_and_vanish_at_the_ends():
 
 
 def test_lumped_centre_of_mass_matches_every_link_summed():
-    robot = Robot.load(datasets.robot_spec("talos"))
+    robot = talos()
     names = robot.joint_names
     f = inertia.centre_of_mass_function(robot.description, robot.spec.right_foot, names,
                                         tuple(sorted(robot.spec.freeze.items())))
