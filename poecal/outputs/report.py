@@ -369,13 +369,8 @@ def plan_figure(folder: str | os.PathLike, motion, summary: dict, chains: dict[s
     ax.yaxis.set_major_locator(LogLocator(subs=(1.0, 2.0, 5.0)))
     ax.yaxis.set_major_formatter(ScalarFormatter())
     ax.yaxis.set_minor_formatter(plt.NullFormatter())
-    ax.set_xlabel("time [s]")
-    ax.set_ylabel("RMS error [mm]")
-    ax.set_title("Predicted random-configuration position error")
-    ax.legend(fontsize=7, loc="upper right")
-    save_png(fig, Path(folder) / "plan.png")
-    plt.close(fig)
-    return ["plan.png"]
+    labelled(ax, "time [s]", "RMS error [mm]", "Predicted random-configuration position error", "upper right")
+    return saved(plt, fig, folder, "plan.png")
 
 
 def monitor_figure(folder: str | os.PathLike, columns: dict, alarms: list[dict]) -> list[str]:
@@ -394,13 +389,23 @@ def monitor_figure(folder: str | os.PathLike, columns: dict, alarms: list[dict])
         txt = ax.text(a["t_s"], ax.get_ylim()[1] * 0.95, " " + (", ".join(a["joints"]) or "alarm"), fontsize=7,
                       va="top", color=COLORS["actual"])
         plain([txt])
-    ax.set_xlabel("time [s]")
-    ax.set_ylabel("statistic / threshold")
-    ax.set_title("Kinematic consistency per single-support phase (score test against the current model)")
-    ax.legend(fontsize=7, loc="upper left")
-    save_png(fig, Path(folder) / "monitor.png")
+    labelled(ax, "time [s]", "statistic / threshold",
+             "Kinematic consistency per single-support phase (score test against the current model)", "upper left")
+    return saved(plt, fig, folder, "monitor.png")
+
+
+def labelled(ax, xlabel: str, ylabel: str, title: str, legend_loc: str) -> None:
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    ax.set_title(title)
+    ax.legend(fontsize=7, loc=legend_loc)
+
+
+def saved(plt, fig, folder, name: str) -> list[str]:
+    """Write ``fig`` as ``folder/name`` and close it; the names written."""
+    save_png(fig, Path(folder) / name)
     plt.close(fig)
-    return ["monitor.png"]
+    return [name]
 
 
 def render(folder: str | os.PathLike) -> Path:
