@@ -6,6 +6,8 @@ not, the delay in single-support phases and seconds, whether the changed joint i
 alarms before the change.
 
     python studies/monitor_detection.py [--seeds 5] [--out results/monitor_detection]
+    python studies/monitor_detection.py --robot talos --changes leg_right_5_joint.wz:0.01,0.02 --seeds 3
+    python studies/monitor_detection.py --hour dyros_jet:1 dyros_jet:2 talos:1   # false alarms in an hour
 """
 
 from __future__ import annotations
@@ -69,17 +71,57 @@ def trial(robot: Robot, seed: int, name: str, amount: float) -> dict:
             "per_phase_ms": (time.perf_counter() - t0) / len(rows) * 1e3}
 
 
+def unchanged_hour(name: str, seed: int) -> dict:
+    """An hour of walking of an unchanged robot replayed against its calibration: the false alarms."""
+    robot = Robot.load(datasets.robot_spec(name))
+    actual = S.random_actual(robot.model, seed)
+    train = S.simulate(robot, S.Gait(duration_s=60), S.Noise.preset("paper"), seed=seed, actual=actual)
+    prep = calibrate.prepare_logs(robot, train.joint_log(), train.pose_log())
+    res = solve.fit(prep.model, prep.observations, solve.Settings(**SIGMA))
+    walk = S.simulate(robot, S.Gait(duration_s=3600), S.Noise.preset("paper"), seed=seed + 777, actual=actual)
+    table = calibrate.prepare_logs(robot, walk.joint_log(), walk.pose_log()).walking.pairs
+    component = Groups.make("component", robot.model.param_names)
+    mon = streaming.Monitor(robot.model, res.params, res.covariance,
+                            weights(SIGMA["sigma_rot_rad"], SIGMA["sigma_trans_m"]) / res.sigma_scale,
+                            component.expand(component.of(*START_STD)))
+    state = streaming.MonitorState.start(mon)
+    alarms, ratios = 0, []
+    t0 = time.perf_counter()
+    for idx in monitor.phases(table):
+        sel = table.select(idx)
+        foot = str(sel.foot[0])
+        qa, qb, dg = sel.arrays(robot.model.chains[foot].joint_names)
+        rep = streaming.update(mon, state, {foot: qa}, {foot: qb}, {foot: dg})
+        alarms += int(rep.alarm)
+        ratios.append(rep.statistic / max(rep.dof, 1))
+    return {"robot": name, "seed": seed, "phases": state.phases, "alarms": alarms,
+            "statistic_over_dof": float(np.mean(ratios)),
+            "per_phase_ms": (time.perf_counter() - t0) / state.phases * 1e3}
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--seeds", type=int, default=5)
+    ap.add_argument("--hour", nargs="+", metavar="ROBOT:SEED", default=None,
+                    help="instead: an hour of walking of each unchanged robot, e.g. dyros_jet:1 talos:1")
+    ap.add_argument("--robot", default="dyros_jet")
+    ap.add_argument("--changes", nargs="+", metavar="PARAMETER:AMOUNT,...", default=None,
+                    help="instead of the DYROS-JET set, e.g. leg_right_5_joint.wz:0.01,0.02 (m, rad)")
     ap.add_argument("--out", default="results/monitor_detection")
     args = ap.parse_args(argv)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    robot = Robot.load(datasets.robot_spec("dyros_jet"))
+    if args.hour:
+        for item in args.hour:
+            name, _, seed = item.partition(":")
+            print(unchanged_hour(name, int(seed or 1)), flush=True)
+        return 0
+    robot = Robot.load(datasets.robot_spec(args.robot))
+    changes = CHANGES if not args.changes else [
+        (item.partition(":")[0], float(v)) for item in args.changes for v in item.partition(":")[2].split(",")]
     rows = []
     t0 = time.perf_counter()
-    for name, amount in CHANGES:
+    for name, amount in changes:
         for seed in range(1, args.seeds + 1):
             rows.append(trial(robot, seed, name, amount))
             r = rows[-1]
