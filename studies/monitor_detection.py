@@ -34,21 +34,26 @@ CHANGES = [("R_AnklePitch.wz", v) for v in (0.002, 0.005, 0.01, 0.02)] + \
 CHANGE_AT_S = 40.0
 
 
-def trial(robot: Robot, seed: int, name: str, amount: float) -> dict:
+def calibrated_monitor(robot: Robot, seed: int) -> tuple[np.ndarray, streaming.Monitor]:
+    """The robot deformed at random (``seed``), calibrated from a 60 s walk, and its monitor (default settings,
+    the calibration's posterior covariance)."""
     actual = S.random_actual(robot.model, seed)
     train = S.simulate(robot, S.Gait(duration_s=60), S.Noise.preset("paper"), seed=seed, actual=actual)
     prep = calibrate.prepare_logs(robot, train.joint_log(), train.pose_log())
     res = solve.fit(prep.model, prep.observations, solve.Settings(**SIGMA))
+    component = Groups.make("component", robot.model.param_names)
+    return actual, streaming.Monitor(robot.model, res.params, res.covariance,
+                                     weights(SIGMA["sigma_rot_rad"], SIGMA["sigma_trans_m"]) / res.sigma_scale,
+                                     component.expand(component.of(*START_STD)))
+
+
+def trial(robot: Robot, seed: int, name: str, amount: float) -> dict:
+    actual, mon = calibrated_monitor(robot, seed)
     changed = simulation.changed_parameters(robot, actual, {name: amount})
     walk = S.simulate(robot, S.Gait(duration_s=120), S.Noise.preset("paper"), seed=seed + 1000, actual=actual,
                       change=(CHANGE_AT_S, changed))
-    wp = calibrate.prepare_logs(robot, walk.joint_log(), walk.pose_log())
-    component = Groups.make("component", robot.model.param_names)
-    mon = streaming.Monitor(robot.model, res.params, res.covariance,
-                            weights(SIGMA["sigma_rot_rad"], SIGMA["sigma_trans_m"]) / res.sigma_scale,
-                            component.expand(component.of(*START_STD)))
     state = streaming.MonitorState.start(mon)
-    table = wp.walking.pairs
+    table = calibrate.prepare_logs(robot, walk.joint_log(), walk.pose_log()).walking.pairs
     false_alarms, delay, named, t_alarm = 0, None, False, np.nan
     after = 0
     t0 = time.perf_counter()
@@ -74,16 +79,9 @@ def trial(robot: Robot, seed: int, name: str, amount: float) -> dict:
 def unchanged_hour(name: str, seed: int) -> dict:
     """An hour of walking of an unchanged robot replayed against its calibration: the false alarms."""
     robot = Robot.load(datasets.robot_spec(name))
-    actual = S.random_actual(robot.model, seed)
-    train = S.simulate(robot, S.Gait(duration_s=60), S.Noise.preset("paper"), seed=seed, actual=actual)
-    prep = calibrate.prepare_logs(robot, train.joint_log(), train.pose_log())
-    res = solve.fit(prep.model, prep.observations, solve.Settings(**SIGMA))
+    actual, mon = calibrated_monitor(robot, seed)
     walk = S.simulate(robot, S.Gait(duration_s=3600), S.Noise.preset("paper"), seed=seed + 777, actual=actual)
     table = calibrate.prepare_logs(robot, walk.joint_log(), walk.pose_log()).walking.pairs
-    component = Groups.make("component", robot.model.param_names)
-    mon = streaming.Monitor(robot.model, res.params, res.covariance,
-                            weights(SIGMA["sigma_rot_rad"], SIGMA["sigma_trans_m"]) / res.sigma_scale,
-                            component.expand(component.of(*START_STD)))
     state = streaming.MonitorState.start(mon)
     alarms, ratios = 0, []
     t0 = time.perf_counter()

@@ -142,11 +142,10 @@ def chi2_threshold(dof: int, false_alarm: float) -> float:
     return float(chi2.isf(false_alarm, dof)) if dof > 0 else np.inf
 
 
-def phase_terms(monitor: Monitor, q_a: dict, q_b: dict, dg: dict, p: np.ndarray) -> tuple[np.ndarray, np.ndarray,
-                                                                                          float]:
-    """``(g = -J^T r, F = J^T J, |r|^2)`` of one phase's pairs ``{chain: arrays}``, whitened, at ``p``."""
+def phase_terms(monitor: Monitor, q_a: dict, q_b: dict, dg: dict, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(g = -J^T r, F = J^T J)`` of one phase's pairs ``{chain: arrays}``, whitened, at ``p``."""
     P = monitor.n_params
-    g, F, rr = np.zeros(P), np.zeros((P, P)), 0.0
+    g, F = np.zeros(P), np.zeros((P, P))
     for name, qa in q_a.items():
         if qa.shape[0] == 0:
             continue
@@ -155,8 +154,7 @@ def phase_terms(monitor: Monitor, q_a: dict, q_b: dict, dg: dict, p: np.ndarray)
         Jw = (J * monitor.w[None, :, None]).reshape(-1, P)
         g -= Jw.T @ rw.ravel()
         F += Jw.T @ Jw
-        rr += float(rw.ravel() @ rw.ravel())
-    return g, F, rr
+    return g, F
 
 
 def score_test(monitor: Monitor, g: np.ndarray, F: np.ndarray, C: np.ndarray) -> tuple[float, int, np.ndarray]:
@@ -206,7 +204,7 @@ def update(monitor: Monitor, state: MonitorState, q_a: dict, q_b: dict, dg: dict
     relative poses): test it with the last phases of each window, and on an alarm or while re-estimating update
     the model. ``state`` is updated in place (its arrays keep their size). The report is the window whose
     statistic is largest relative to its threshold."""
-    g, F, _ = phase_terms(monitor, q_a, q_b, dg, state.p)
+    g, F = phase_terms(monitor, q_a, q_b, dg, state.p)
     state.push(monitor.windows, g, F)
     C = monitor.covariance if not state.recalibrating else np.linalg.inv(
         state.H + np.diag(1.0 / monitor.prior_std**2))

@@ -26,7 +26,7 @@ from ..geometry import urdf
 from ..geometry.robot import Robot
 from ..outputs import results
 from ..walking import pairs as pairs_mod
-from . import calibrate
+from . import validate
 from .validate import WalkSource
 
 TABLE = "monitor.parquet"
@@ -110,15 +110,7 @@ def run(result: str | Path, walk: WalkSource, out: str | Path, options: MonitorO
     inputs_paths = [p for p in (walk.joints, walk.poses) if p is not None]
     results.check_destination(out, inputs_paths + [res.folder])
     robot = Robot.load(res.robot_spec("calibrated"))
-    recorded = dict(res.summary["pair_options"])
-    if recorded.get("contacts"):
-        recorded["contacts"] = tuple(recorded["contacts"])
-    opts = pairs_mod.PairOptions(**recorded)
-    inputs = calibrate.Inputs(robot=res.robot_spec("calibrated"), joints=walk.joints, poses=walk.poses,
-                              bag=walk.bag, pairs=opts, time_unit=walk.time_unit)
-    say(f"reading {inputs.describe()}")
-    joints, poses, source = calibrate.read_logs(inputs, robot)
-    prep = calibrate.prepare_logs(robot, joints, poses, opts, inputs, source)
+    prep, source = validate.read_walk(res, walk, robot, "calibrated", say)
     mon = monitor_of(res, robot, options)
     state = streaming.MonitorState.start(mon)
     table = prep.walking.pairs

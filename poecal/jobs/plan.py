@@ -38,7 +38,7 @@ import numpy as np
 from .. import files
 from .. import simulate as sim_mod
 from ..errors import InputError, SolveError
-from ..estimation import design, evaluate, identify
+from ..estimation import design, evaluate, identify, residual
 from ..geometry import inertia, lie
 from ..geometry.robot import Robot, RobotSpec
 from ..options import DEFAULT_EPSILON_M
@@ -506,7 +506,7 @@ def plan(robot: Robot, options: PlanOptions = PlanOptions(), progress: Callable[
     limits = {k: robot.limits(c.joint_names) for k, c in robot.model.chains.items()}
     S = design.random_sensitivity(robot.model, limits, n=200, seed=options.seed)
     prior_var = design.prior_variance(robot.model.param_names, options.prior[0], options.prior[1])
-    w = 1.0 / np.r_[np.full(3, options.noise[0]), np.full(3, options.noise[1])]
+    w = residual.weights(*options.noise)
     dsg = Design(S, prior_var, w, np.zeros((robot.model.n_params,) * 2), walk_sensitivity(robot, options.seed),
                  options.walk_weight)
     cons = {s: _constraint_functions(robot, s, options) for s in ("left", "right")}
@@ -607,7 +607,7 @@ def predicted(robot: Robot, motion: Motion, options: PlanOptions) -> dict:
     S_walk = walk_sensitivity(robot, options.seed + 1)
     names = robot.model.param_names
     prior_var = design.prior_variance(names, options.prior[0], options.prior[1])
-    w = 1.0 / np.r_[np.full(3, options.noise[0]), np.full(3, options.noise[1])]
+    w = residual.weights(*options.noise)
     zero = np.zeros_like(S)
     out = {"nominal": {"random_rms_mm": design.predicted_error(S, zero, prior_var) * 1e3,
                        "walk_rms_mm": design.predicted_error(S_walk, zero, prior_var) * 1e3, "determined": 0}}

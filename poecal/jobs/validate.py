@@ -119,6 +119,25 @@ def validate_tracker(res: results.ResultFolder, measurements: Path, say) -> dict
 # walking results
 
 
+def recorded_pair_options(res: results.ResultFolder) -> pairs_mod.PairOptions:
+    """The calibration's pair options, its clock offset (given or estimated) included."""
+    recorded = dict(res.summary["pair_options"])
+    if recorded.get("contacts"):
+        recorded["contacts"] = tuple(recorded["contacts"])
+    return pairs_mod.PairOptions(**recorded)
+
+
+def read_walk(res: results.ResultFolder, walk: WalkSource, robot: Robot, which: str, say):
+    """A new walk through the walking pipeline with the result's pair options, on the result's ``which``
+    (``nominal`` or ``calibrated``) URDF: ``(prepared, source)``."""
+    opts = recorded_pair_options(res)
+    inputs = calibrate.Inputs(robot=res.robot_spec(which), joints=walk.joints, poses=walk.poses, bag=walk.bag,
+                              pairs=opts, time_unit=walk.time_unit)
+    say(f"reading {inputs.describe()}")
+    joints, poses, source = calibrate.read_logs(inputs, robot)
+    return calibrate.prepare_logs(robot, joints, poses, opts, inputs, source), source
+
+
 def validate_walking(res: results.ResultFolder, walk: WalkSource, say) -> dict:
     summ = res.summary
     nominal = Robot.load(res.robot_spec("nominal"))
@@ -126,16 +145,7 @@ def validate_walking(res: results.ResultFolder, walk: WalkSource, say) -> dict:
     if nominal.model.param_names != calibrated.model.param_names:
         raise InputError(f"{res.folder / results.CALIBRATED_URDF}: its chains differ from the nominal URDF's; run "
                          "the calibration again")
-    # the calibration's pair options, its clock offset (given or estimated) included
-    recorded = dict(summ["pair_options"])
-    if recorded.get("contacts"):
-        recorded["contacts"] = tuple(recorded["contacts"])
-    opts = pairs_mod.PairOptions(**recorded)
-    inputs = calibrate.Inputs(robot=res.robot_spec("nominal"), joints=walk.joints, poses=walk.poses, bag=walk.bag,
-                              pairs=opts, time_unit=walk.time_unit)
-    say(f"reading {inputs.describe()}")
-    joints, poses, source = calibrate.read_logs(inputs, nominal)
-    prep = calibrate.prepare_logs(nominal, joints, poses, opts, inputs, source)
+    prep, source = read_walk(res, walk, nominal, "nominal", say)
     t = prep.walking.pairs
     columns = t.columns()
     for label, params in (("nominal", nominal.model.nominal), ("calibrated", calibrated.model.nominal)):
