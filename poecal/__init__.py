@@ -33,7 +33,7 @@ MODULES = {
     "solve": "estimation", "evaluate": "estimation", "streaming": "estimation",
     "results": "outputs", "report": "outputs", "codegen": "outputs",
     "calibrate": "jobs", "clock": "jobs", "demo": "jobs", "study": "jobs", "simulation": "jobs", "tracker": "jobs",
-    "validate": "jobs", "plan": "jobs", "monitor": "jobs",
+    "validate": "jobs", "plan": "jobs", "monitor": "jobs", "deploy": "jobs",
     "simulate": None, "datasets": None, "errors": None, "files": None, "options": None, "linalg": None,
 }
 

@@ -358,11 +358,15 @@ def cmd_study_summarize(args) -> int:
 
 
 def cmd_codegen(args) -> int:
-    from .outputs import codegen
+    from .jobs import deploy, monitor
 
-    written = codegen.generate_for_result(args.result, args.out, prefix=args.prefix)
+    opts = monitor.MonitorOptions(false_alarm=args.false_alarm, windows=tuple(args.windows))
+    written = deploy.generate_for_result(args.result, args.out, prefix=args.prefix, monitor=opts,
+                                          progress=_say)
     print(f"wrote {len(written)} files to {args.out}: " + ", ".join(p.name for p in written))
     print(f"build: make -C {args.out} && {args.out}/example")
+    if any(p.name == "monitor_replay.c" for p in written):
+        print(f"monitor: {args.out}/<prefix>_monitor.h (init/update/solve); replay a walk: {args.out}/monitor_replay")
     return 0
 
 
@@ -515,10 +519,15 @@ def build_parser() -> argparse.ArgumentParser:
     ss.add_argument("--no-plots", action="store_true")
     ss.set_defaults(func=cmd_study_summarize)
 
-    g = sub.add_parser("codegen", help="generate C code of a calibration result (forward kinematics, residual)")
+    g = sub.add_parser("codegen", help="generate C code of a calibration result (forward kinematics, residual, "
+                                       "and for a walking calibration the on-board monitor)")
     g.add_argument("--result", required=True, help="folder written by poecal calibrate or poecal demo")
     g.add_argument("--out", required=True, help="folder for the C sources")
     g.add_argument("--prefix", default="poecal", help="prefix of the C symbols (sanitised)")
+    g.add_argument("--false-alarm", type=positive, default=1e-4,
+                   help="the monitor's false-alarm probability per support phase (as poecal monitor)")
+    g.add_argument("--windows", type=int, nargs="+", default=[5, 20, 80],
+                   help="the monitor's test windows in phases (as poecal monitor)")
     g.set_defaults(func=cmd_codegen)
 
     defaults = options.PairOptions()

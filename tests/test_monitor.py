@@ -5,15 +5,18 @@ named, and the re-estimated URDF predicts the changed robot better than the cali
 from __future__ import annotations
 
 import json
+import shutil
+import subprocess
 
 import numpy as np
 import pandas as pd
 import pytest
 from helpers import one_line_error, run_cli
 
-from poecal import datasets, evaluate
+from poecal import datasets, evaluate, results, streaming
 from poecal import simulate as S
-from poecal.jobs import simulation
+from poecal.jobs import monitor as monitor_job
+from poecal.jobs import simulation, validate
 from poecal.robot import Robot, RobotSpec
 
 same_worker = pytest.mark.xdist_group("monitor")
@@ -63,13 +66,21 @@ def test_no_change_no_alarm_and_a_chi_square_statistic(calibrated):
     assert "no change" in r.stdout
 
 
-@same_worker
-def test_a_knock_is_detected_named_and_re_estimated(calibrated):
+@pytest.fixture(scope="module")
+def knock(calibrated):
+    """A 120 s walk of the calibrated robot knocked at 40 s (``CHANGE``): its files and the changed model."""
     root, robot, actual = calibrated
     changed = simulation.changed_parameters(robot, actual, CHANGE)
     sim = S.simulate(robot, S.Gait(duration_s=120), S.Noise.preset("paper"), seed=52, actual=actual,
                      change=(CHANGE_AT_S, changed))
     joints, poses = write_walk(sim, root / "knock")
+    return joints, poses, changed
+
+
+@same_worker
+def test_a_knock_is_detected_named_and_re_estimated(calibrated, knock):
+    root, robot, actual = calibrated
+    joints, poses, changed = knock
     assert (root / "knock" / "changed.urdf").is_file()
     truth = pd.read_parquet(root / "knock" / "true_parameters.parquet")
     np.testing.assert_allclose(truth["changed"] - truth["actual"],
@@ -89,6 +100,21 @@ def test_a_knock_is_detected_named_and_re_estimated(calibrated):
     err_before = held_errors(robot, held, root / "cal" / "calibrated.urdf")
     # measured: 0.101 mm re-estimated against 0.649 mm before
     assert err_recal < 0.3 * err_before, (err_recal, err_before)
+    # and against a batch calibration (poecal calibrate from the nominal URDF) on the walk after the knock
+    post = root / "post-knock"
+    post.mkdir()
+    log = pd.read_csv(joints)
+    log[log.time >= CHANGE_AT_S].to_csv(post / "joints.csv", index=False)
+    lines = poses.read_text().splitlines()
+    (post / "camera.tum").write_text("\n".join(x for x in lines if x.startswith("#")
+                                               or float(x.split()[0]) >= CHANGE_AT_S) + "\n")
+    r = run_cli("calibrate", "--urdf", root / "train" / "nominal.urdf", "--joints", post / "joints.csv",
+                "--poses", post / "camera.tum", "--left-foot", "L_Sole", "--right-foot", "R_Sole", "--camera",
+                "Camera", "--pelvis", "base_link", "--noise-std", NOISE_STD, "--no-report", "--out", post / "cal")
+    assert r.returncode == 0, r.stderr
+    err_batch = held_errors(robot, held, post / "cal" / "calibrated.urdf")
+    # measured: 0.101 mm re-estimated against 0.098 mm from the batch calibration (1.04x)
+    assert err_recal < 1.2 * err_batch, (err_recal, err_batch)
 
 
 def held_errors(robot, sim, urdf_path) -> float:
@@ -114,3 +140,63 @@ def test_change_and_monitor_errors_are_one_line(tmp_path):
     r = run_cli("monitor", "--result", tmp_path / "nothing", "--joints", "j.csv", "--poses", "p.tum",
                 "--out", tmp_path / "m")
     assert one_line_error(r) and "not a poecal result folder" in r.stderr
+
+
+CC = shutil.which("cc") or shutil.which("gcc")
+
+
+@same_worker
+@pytest.mark.skipif(CC is None, reason="no C compiler")  # the python machine ships gcc
+def test_the_generated_c_monitor_matches_python(calibrated, knock):
+    """``poecal codegen`` of the result, compiled, replays the knocked walk pair by pair: the same statistics,
+    thresholds, alarms, named joints and re-estimated models as the Python monitor (an empty phase first: the
+    test of a window without information)."""
+    root, _, _ = calibrated
+    joints, poses, _ = knock
+    r = run_cli("codegen", "--result", root / "cal", "--out", root / "c")
+    assert r.returncode == 0 and "monitor_replay" in r.stdout, r.stderr
+    src = root / "c"
+    objs = []
+    for name, opt in (("poecal_model.c", "-O0"), ("poecal_robot.c", "-O1"), ("poecal_monitor.c", "-O1")):
+        objs.append(root / name.replace(".c", ".o"))  # outside the generated folder: it holds what poecal wrote
+        subprocess.run([CC, opt, "-std=c99", "-Wall", "-Werror", "-c", src / name, "-o", objs[-1]], check=True)
+    replay = root / "monitor_replay"
+    subprocess.run([CC, "-O1", "-std=c99", "-Wall", "-Werror", "-I", src, "-o", replay, src / "monitor_replay.c",
+                    *objs, "-lm"], check=True)
+
+    res = results.read(root / "cal")
+    robot = Robot.load(res.robot_spec("calibrated"))
+    prep, _ = validate.read_walk(res, validate.WalkSource(joints, poses, None, "s"), robot, "calibrated",
+                                 lambda _m: None)
+    mon = monitor_job.monitor_of(res, robot, monitor_job.MonitorOptions())
+    state = streaming.MonitorState.start(mon)
+    empty = {"left": np.zeros((0, 6))}
+    expected = [(streaming.update(mon, state, empty, empty, {"left": np.zeros((0, 4, 4))}), state.p.copy())]
+    lines = ["end", "params"]
+    for _, foot, qa, qb, dg in monitor_job.walk_phases(prep.walking.pairs, robot):
+        lines += [foot + " " + " ".join(repr(float(x)) for x in np.concatenate([a, b, d.ravel()]))
+                  for a, b, d in zip(qa, qb, dg)]
+        lines += ["end", "params"]
+        expected.append((streaming.update(mon, state, {foot: qa}, {foot: qb}, {foot: dg}), state.p.copy()))
+    out = subprocess.run([replay], input="\n".join(lines) + "\n", capture_output=True, text=True, check=True)
+    got = out.stdout.splitlines()
+    assert len(got) == 2 * len(expected)
+    worst_stat = worst_p = 0.0
+    for k, (rep, p) in enumerate(expected):
+        fields = got[2 * k].split()
+        assert int(fields[0]) == k + 1
+        stat, threshold = float(fields[1]), float(fields[2])
+        assert (int(fields[3]), int(fields[4]), bool(int(fields[5]))) == (rep.dof, rep.window, rep.alarm), k
+        assert threshold == pytest.approx(rep.threshold, rel=1e-12), k
+        assert tuple(f.split("=")[0] for f in fields[6:]) == rep.changed_joints, k
+        worst_stat = max(worst_stat, abs(stat - rep.statistic) / max(rep.statistic, 1.0))
+        worst_p = max(worst_p, float(np.abs(np.array(got[2 * k + 1].split(), float) - p).max()))
+    assert expected[0][0].dof == 0 and np.isinf(expected[0][0].threshold)
+    alarms = [k for k, (rep, _) in enumerate(expected) if rep.alarm]
+    assert alarms and len(expected) - alarms[0] > 50  # the re-estimation ran for many phases
+    assert np.abs(expected[-1][1] - mon.p_ref).max() > 1e-3  # and moved the model
+    # measured: statistic 1.3e-12 relative, parameters 1e-13
+    assert worst_stat < 1e-9 and worst_p < 1e-9, (worst_stat, worst_p)
+    # a non-finite pair is refused, not folded into the state
+    bad = subprocess.run([replay], input="left " + " ".join(["nan"] * 28) + "\n", capture_output=True, text=True)
+    assert bad.returncode == 1 and "update failed" in bad.stderr

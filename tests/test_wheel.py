@@ -50,6 +50,9 @@ def test_wheel_installs_and_runs_outside_the_source_tree(tmp_path):
     run(exe, "demo", "--out", "demo", cwd=elsewhere)
     summ = json.loads((elsewhere / "demo" / "summary.json").read_text())
     assert summ["rank"] > 0 and (elsewhere / "demo" / "report.html").is_file()
+    # the monitor's C templates ship as package data
+    run(exe, "codegen", "--result", "demo", "--out", "c", cwd=elsewhere)
+    assert "int poecal_monitor_solve(" in (elsewhere / "c" / "poecal_monitor.h").read_text()
     run(exe, "simulate", "--robot", "dyros_jet", "--duration", "4", "--out", "sim", cwd=elsewhere)
     assert (elsewhere / "sim" / "joints.csv").is_file()
     # the real tracker file ships too

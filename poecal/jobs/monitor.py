@@ -99,6 +99,16 @@ def phases(table: pairs_mod.PairTable) -> list[np.ndarray]:
     return sorted((np.array(v) for v in keys.values()), key=lambda rows: table.t_a_s[rows].min())
 
 
+def walk_phases(table: pairs_mod.PairTable, robot: Robot):
+    """``(rows, foot, q_a, q_b, dg)`` of each single-support phase of a pair table, in time order: what the
+    monitor consumes (the C monitor the same, pair by pair)."""
+    for idx in phases(table):
+        sel = table.select(idx)
+        foot = str(sel.foot[0])
+        qa, qb, dg = sel.arrays(robot.model.chains[foot].joint_names)
+        yield sel, foot, qa, qb, dg
+
+
 def run(result: str | Path, walk: WalkSource, out: str | Path, options: MonitorOptions = MonitorOptions(),
         progress: Callable[[str], None] | None = None) -> dict:
     say = progress or (lambda _m: None)
@@ -121,10 +131,7 @@ def run(result: str | Path, walk: WalkSource, out: str | Path, options: MonitorO
         f"{', '.join(map(str, options.windows))} phases)")
     t_mon = time.perf_counter()
     alarms = []
-    for idx in rows_of:
-        sel = table.select(idx)
-        foot = str(sel.foot[0])
-        qa, qb, dg = sel.arrays(robot.model.chains[foot].joint_names)
+    for sel, foot, qa, qb, dg in walk_phases(table, robot):
         rep = streaming.update(mon, state, {foot: qa}, {foot: qb}, {foot: dg})
         for k, v in (("t_start_s", float(sel.t_a_s.min())), ("t_end_s", float(sel.t_b_s.max())), ("foot", foot),
                      ("pairs", len(sel)), ("statistic", rep.statistic), ("threshold", rep.threshold),

@@ -1,9 +1,12 @@
 """Generated C for deployment: the calibrated forward kinematics, the per-pair residual with its Jacobian and the
-anchored-frame residual (per-pose odometry) with its Jacobians.
+anchored-frame residual (per-pose odometry) with its Jacobians; for a walking calibration also the on-board
+monitor (``<prefix>_monitor_init/update/solve``: the streaming estimator of :mod:`poecal.estimation.streaming`
+with fixed memory, no allocation).
 
 CasADi's code generator writes the numerical kernels (``<prefix>_model.c/.h``); poecal adds a documented
 header with plain C signatures (``<prefix>_robot.h``), their implementation, a Makefile and an example
-program. Nothing from the URDF becomes a C identifier: function names come from the chain names
+program. The monitor is plain C written once (``monitor.c.in``, ``monitor.h.in`` next to this module) with the
+calibration's constants and sizes filled in, and a replay program (``monitor_replay``). Nothing from the URDF becomes a C identifier: function names come from the chain names
 (``left``, ``right``) and the sanitised ``prefix``; joint and parameter names appear only as escaped string
 literals.
 """
@@ -16,11 +19,12 @@ import re
 from pathlib import Path
 
 import casadi as cs
+import numpy as np
 
 from .. import files
-from ..estimation import residual
+from ..estimation import residual, streaming
+from ..estimation.identify import parameter_scale
 from ..geometry.chain import Chain, Model
-from ..geometry.robot import Robot
 from . import results
 
 C_KEYWORDS = {
@@ -98,14 +102,13 @@ def _anchored_function(chain: Chain, name: str) -> cs.Function:
                        ["q", "T", "A", "p"], ["r", "J_A", "J"])
 
 
-def load_result(result_dir: str | os.PathLike) -> Model:
-    """The calibrated model of a result folder (its calibrated.urdf and the robot setup of its run)."""
-    return Robot.load(results.read(result_dir).robot_spec("calibrated")).model
-
-
-def generate(model: Model, out: str | os.PathLike, prefix: str = "poecal") -> list[Path]:
+def generate(model: Model, out: str | os.PathLike, prefix: str = "poecal",
+             monitor: streaming.Monitor | None = None) -> list[Path]:
     """Write the C sources for ``model`` (its nominal = the calibrated parameters) into the folder ``out``,
-    replaced as a whole (all-or-nothing, like a result folder)."""
+    replaced as a whole (all-or-nothing, like a result folder); with ``monitor`` (of the same model) also the
+    on-board monitor."""
+    if monitor is not None and monitor.model.param_names != model.param_names:
+        raise ValueError("the monitor's model is not the model generated")
     pre = c_identifier(prefix)
     funcs = []
     for cname, chain in model.chains.items():
@@ -118,25 +121,91 @@ def generate(model: Model, out: str | os.PathLike, prefix: str = "poecal") -> li
     for *_, f in funcs:
         cg.add(f)
     header, source = _wrapper(model, funcs, pre)
-    names = [model_c, f"{pre}_model.h", f"{pre}_robot.h", f"{pre}_robot.c", "example.c", "Makefile"]
+    texts = [(f"{pre}_robot.h", header), (f"{pre}_robot.c", source), ("example.c", _example(model, funcs, pre))]
+    if monitor is not None:
+        texts += list(_monitor_sources(monitor, funcs, pre).items())
+    texts.append(("Makefile", _makefile(pre, monitor is not None)))
+    names = [model_c, f"{pre}_model.h"] + [name for name, _ in texts]
     with results.writing(out, "c") as w:
         cg.generate(str(w.folder) + os.sep)
-        for name, text in ((f"{pre}_robot.h", header), (f"{pre}_robot.c", source),
-                           ("example.c", _example(model, funcs, pre)), ("Makefile", _makefile(pre))):
+        for name, text in texts:
             files.write_text(w.folder / name, text)
         for name in names:
             w.path(name)
     return [Path(out) / n for n in names]
 
 
-def generate_for_result(result_dir: str | os.PathLike, out: str | os.PathLike, prefix: str = "poecal") -> list[Path]:
-    """:func:`generate` for the calibrated model of a result folder; C code written inside the result folder
-    is recorded there (and replaced with it by the next run)."""
-    written = generate(load_result(result_dir), out, prefix)
-    res, dest = Path(result_dir).resolve(), Path(out).resolve()
-    if res in dest.parents:
-        results.register_derived(res, [str(dest.relative_to(res))])
-    return written
+def _c_array(values, per_line: int = 6) -> str:
+    vals = [repr(float(v)) for v in np.ravel(values)]
+    return ",\n    ".join(", ".join(vals[i:i + per_line]) for i in range(0, len(vals), per_line))
+
+
+def monitor_blocks(names) -> tuple[list[str], np.ndarray]:
+    """The joint-origin blocks of parameter names (``JOINT.component``) in order of appearance, and the block
+    of each parameter (the blocks that the monitor names on an alarm)."""
+    blocks: list[str] = []
+    of = []
+    for n in names:
+        b = n.rsplit(".", 1)[0]
+        if b not in blocks:
+            blocks.append(b)
+        of.append(blocks.index(b))
+    return blocks, np.array(of)
+
+
+def _monitor_sources(monitor: streaming.Monitor, funcs, pre: str) -> dict[str, str]:
+    """``<pre>_monitor.h``, ``<pre>_monitor.c`` and ``monitor_replay.c`` for a :class:`streaming.Monitor`."""
+    model = monitor.model
+    P, up = model.n_params, pre.upper()
+    blocks, block_of = monitor_blocks(model.param_names)
+    alpha = monitor.false_alarm / len(monitor.windows)
+    thresholds = [streaming.chi2_threshold(d, alpha) for d in range(P + 1)]
+    chains = [(cid, chain) for kind, cid, chain, _ in funcs if kind == "residual"]
+    state_mb = 8 * (monitor.ring * (P * P + P) + len(monitor.windows) * (P * P + P) + 10 * P * P) / 1e6
+    fill = {"@pre@": pre, "@PRE@": up, "@N_WINDOWS@": str(len(monitor.windows)), "@RING@": str(monitor.ring),
+            "@N_BLOCKS@": str(len(blocks)), "@STATE_MB@": f"{state_mb:.0f}",
+            "@WINDOWS_TEXT@": "/".join(str(n) for n in monitor.windows),
+            "@CHAIN_DEFINES@": "\n".join(f"#define {up}_MONITOR_CHAIN_{cid.upper()} {i}"
+                                         for i, (cid, _) in enumerate(chains))}
+    dispatch = "\n".join(f"    case {i}: return {pre}_residual_{cid}(q_a, q_b, dg, p, r, J);"
+                         for i, (cid, _) in enumerate(chains))
+    constants = "\n".join([
+        f"static const double p_ref[N] = {{\n    {_c_array(monitor.p_ref)}\n}};",
+        f"static const double covariance[N * N] = {{\n    {_c_array(monitor.covariance)}\n}};",
+        f"static const double prior_std[N] = {{\n    {_c_array(monitor.prior_std)}\n}};",
+        f"static const double w[6] = {{{_c_array(monitor.w)}}};",
+        f"static const double scale[N] = {{\n    {_c_array(parameter_scale(model.param_names))}\n}};",
+        f"static const int block_of[N] = {{{', '.join(str(int(b)) for b in block_of)}}};",
+        f"static const int windows[NW] = {{{', '.join(str(int(n)) for n in monitor.windows)}}};",
+        f"const int {pre}_monitor_windows[NW] = {{{', '.join(str(int(n)) for n in monitor.windows)}}};",
+        f"const double {pre}_monitor_false_alarm = {float(monitor.false_alarm)!r};",
+        "/* the 1 - false_alarm / NW quantile of chi-square with 0..N degrees of freedom */",
+        "static const double chi2_threshold[N + 1] = {\n    INFINITY, "
+        + _c_array(thresholds[1:]) + "\n};",
+        f"static const double min_information = {float(monitor.min_information)!r};",
+        f"static const double forgetting = {float(monitor.forgetting)!r};",
+        f"static const double name_sigma = {float(streaming.NAME_SIGMA)!r};",
+        f"static const int min_phases_between_alarms = {int(monitor.min_phases_between_alarms)};",
+        f"const char* const {pre}_monitor_block_names[NB] = {{\n    "
+        + ",\n    ".join(c_string(b) for b in blocks) + "\n};",
+        "",
+        "static int residual_of_chain(int chain, const double* q_a, const double* q_b, const double dg[16],",
+        "                             const double p[N], double r[6], double J[6 * N]) {",
+        "    switch (chain) {", dispatch, "    default: return 2;", "    }", "}"])
+    fill["@CONSTANTS@"] = constants
+    fill["@MAX_JOINTS@"] = str(max(chain.n_joints for _, chain in chains))
+    fill["@CHAINS_TEXT@"] = ", ".join(cid for cid, _ in chains)
+    fill["@CHAIN_PARSE@"] = "\n".join(
+        f'        if (strcmp(word, "{cid}") == 0) {{ chain = {i}; n = {up}_{cid.upper()}_N_JOINTS; }}'
+        for i, (cid, _) in enumerate(chains))
+    out = {}
+    for name, template in ((f"{pre}_monitor.h", "monitor.h.in"), (f"{pre}_monitor.c", "monitor.c.in"),
+                           ("monitor_replay.c", "monitor_replay.c.in")):
+        text = (Path(__file__).with_name(template)).read_text()
+        for key, value in fill.items():
+            text = text.replace(key, value)
+        out[name] = text
+    return out
 
 
 def _wrapper(model: Model, funcs, pre: str) -> tuple[str, str]:
@@ -250,11 +319,16 @@ def _example(model: Model, funcs, pre: str) -> str:
     return "\n".join(lines)
 
 
-def _makefile(pre: str) -> str:
-    return (f"# Build the generated kinematics: make; run: ./example\n"
+def _makefile(pre: str, with_monitor: bool = False) -> str:
+    objs = f"{pre}_robot.o {pre}_model.o" + (f" {pre}_monitor.o" if with_monitor else "")
+    programs = "example" + (" monitor_replay" if with_monitor else "")
+    text = (f"# Build the generated kinematics: make; run: ./example\n"
             f"CC ?= cc\nCFLAGS ?= -O2 -std=c99\n\n"
-            f"all: lib{pre}_robot.a example\n\n"
-            f"lib{pre}_robot.a: {pre}_robot.o {pre}_model.o\n\tar rcs $@ $^\n\n"
+            f"all: lib{pre}_robot.a {programs}\n\n"
+            f"lib{pre}_robot.a: {objs}\n\tar rcs $@ $^\n\n"
             f"%.o: %.c\n\t$(CC) $(CFLAGS) -c $< -o $@\n\n"
-            f"example: example.c lib{pre}_robot.a\n\t$(CC) $(CFLAGS) -o $@ example.c lib{pre}_robot.a -lm\n\n"
-            f"clean:\n\trm -f *.o lib{pre}_robot.a example\n\n.PHONY: all clean\n")
+            f"example: example.c lib{pre}_robot.a\n\t$(CC) $(CFLAGS) -o $@ example.c lib{pre}_robot.a -lm\n\n")
+    if with_monitor:
+        text += (f"monitor_replay: monitor_replay.c lib{pre}_robot.a\n"
+                 f"\t$(CC) $(CFLAGS) -o $@ monitor_replay.c lib{pre}_robot.a -lm\n\n")
+    return text + f"clean:\n\trm -f *.o lib{pre}_robot.a {programs}\n\n.PHONY: all clean\n"

@@ -1,0 +1,39 @@
+"""The ``poecal codegen`` job: the C sources to deploy a calibration result on the robot.
+
+The calibrated kinematics and residuals always; for a walking calibration (a result with its pairs) also the
+on-board monitor, whose constants (the calibrated parameters, their covariance, the noise) are those
+``poecal monitor`` uses (:func:`poecal.jobs.monitor.monitor_of`), so the C and the Python monitor agree.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Callable
+
+from ..errors import InputError
+from ..geometry.robot import Robot
+from ..outputs import codegen, results
+from .monitor import MonitorOptions, monitor_of
+
+
+def generate_for_result(result_dir: str | os.PathLike, out: str | os.PathLike, prefix: str = "poecal",
+                        monitor: MonitorOptions | None = MonitorOptions(),
+                        progress: Callable[[str], None] | None = None) -> list[Path]:
+    """:func:`poecal.codegen.generate` for the calibrated model of a result folder (its calibrated.urdf and the
+    robot setup of its run), with the monitor of ``monitor`` options when the result is a walking calibration
+    (``None``: no monitor). C code written inside the result folder is recorded there (and replaced with it
+    by the next run)."""
+    res = results.read(result_dir)
+    robot = Robot.load(res.robot_spec("calibrated"))
+    mon = None
+    if monitor is not None and res.has("pairs"):
+        try:
+            mon = monitor_of(res, robot, monitor)
+        except InputError as e:  # e.g. a result without its noise settings: the kinematics still deploy
+            (progress or (lambda _m: None))(f"no monitor: {e}")
+    written = codegen.generate(robot.model, out, prefix, monitor=mon)
+    folder, dest = res.folder.resolve(), Path(out).resolve()
+    if folder in dest.parents:
+        results.register_derived(folder, [str(dest.relative_to(folder))])
+    return written
