@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from poecal import codegen, lie, residual, urdf
+from poecal import codegen, lie, residual, streaming, urdf
 
 REPO = Path(__file__).resolve().parent.parent
 DYROS = REPO / "datasets" / "dyros_jet"
@@ -191,16 +191,19 @@ def test_hostile_names_compile_and_stay_strings(tmp_path):
     model = dyros_model(tmp_path / "evil.urdf")
     assert f"{evil}.wx" in model.param_names
     out = tmp_path / "c"
-    codegen.generate(model, out, prefix='robot"; evil')
+    P = model.n_params
+    mon = streaming.Monitor(model, model.nominal.copy(), np.eye(P) * 1e-8, np.full(6, 1e4), np.full(P, 0.005))
+    codegen.generate(model, out, prefix='robot"; evil', monitor=mon)
     assert not (out / "poecal_model.c").exists() and (out / "robot_evil_robot.h").exists()
     import re
 
-    for name in ("robot_evil_robot.c", "robot_evil_robot.h", "example.c"):
+    for name in ("robot_evil_robot.c", "robot_evil_robot.h", "example.c", "robot_evil_monitor.c",
+                 "robot_evil_monitor.h", "monitor_replay.c"):
         code = re.sub(r'"(\\.|[^"\\])*"', '""', (out / name).read_text())  # drop string literals
         code = re.sub(r"/\*.*?\*/", "", code, flags=re.S)  # and comments
         assert "system" not in code and "rm -rf" not in code
     objs = []
-    for name in ("robot_evil_model.c", "robot_evil_robot.c"):
+    for name in ("robot_evil_model.c", "robot_evil_robot.c", "robot_evil_monitor.c"):
         subprocess.run([CC, "-O0", "-std=c99", "-Wall", "-Werror=implicit-function-declaration", "-c",
                         str(out / name), "-o", str(out / (name + ".o"))], check=True, capture_output=True)
         objs.append(str(out / (name + ".o")))
@@ -211,6 +214,13 @@ def test_hostile_names_compile_and_stay_strings(tmp_path):
     subprocess.run([CC, "-O0", "-std=c99", "-o", str(out / "names"), str(prog), *objs, "-lm"], check=True)
     names = subprocess.run([str(out / "names")], capture_output=True, text=True, check=True).stdout.splitlines()
     assert names == list(model.param_names)
+    # the monitor names joints by the same escaped literals
+    prog.write_text('#include <stdio.h>\n#include "robot_evil_monitor.h"\nint main(void) {\n'
+                    '  for (int i = 0; i < ROBOT_EVIL_MONITOR_N_BLOCKS; ++i) printf("%s\\n", robot_evil_monitor_block_names[i]);\n'
+                    '  return 0;\n}\n')
+    subprocess.run([CC, "-O0", "-std=c99", "-o", str(out / "names"), str(prog), *objs, "-lm"], check=True)
+    blocks = subprocess.run([str(out / "names")], capture_output=True, text=True, check=True).stdout.splitlines()
+    assert blocks == codegen.monitor_blocks(model.param_names)[0] and evil in blocks
 
 
 def test_codegen_command(tmp_path):

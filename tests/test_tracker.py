@@ -155,6 +155,11 @@ def test_job_names_the_outlier_rows_and_writes_a_tracker_result(tmp_path):
     assert "better than the nominal" in summ["verdict"]
     frames = pd.read_parquet(tmp_path / "out" / "frames_fitted.parquet")
     assert set(frames.fit) == {"calibrated", "nominal"} and (frames.frame == "marker_3").sum() == 2
+    # a tracker result deploys its kinematics; the monitor is for walking results (no pairs here)
+    from poecal.jobs import deploy
+
+    written = {p.name for p in deploy.generate_for_result(tmp_path / "out", tmp_path / "c")}
+    assert "poecal_robot.h" in written and not any("monitor" in n for n in written)
 
 
 def test_compliance_under_gravity_is_recovered(tmp_path):

@@ -1,6 +1,7 @@
 """The ``poecal codegen`` job: the C sources to deploy a calibration result on the robot.
 
-The calibrated kinematics and residuals always; for a walking calibration (a result with its pairs) also the
+The calibrated kinematics and residuals always (of the two sole -> camera chains, or of a tracker result's
+base -> tool chain); for a walking calibration (a result with its pairs) also the
 on-board monitor, whose constants (the calibrated parameters, their covariance, the noise) are those
 ``poecal monitor`` uses (:func:`poecal.jobs.monitor.monitor_of`), so the C and the Python monitor agree.
 """
@@ -15,6 +16,7 @@ from ..errors import InputError
 from ..geometry.robot import Robot
 from ..outputs import codegen, results
 from .monitor import MonitorOptions, monitor_of
+from .validate import tracker_models
 
 
 def generate_for_result(result_dir: str | os.PathLike, out: str | os.PathLike, prefix: str = "poecal",
@@ -25,6 +27,10 @@ def generate_for_result(result_dir: str | os.PathLike, out: str | os.PathLike, p
     (``None``: no monitor). C code written inside the result folder is recorded there (and replaced with it
     by the next run)."""
     res = results.read(result_dir)
+    if res.kind == "tracker":  # an arm's chain base -> tool, calibrated against a tracker: no walk to monitor
+        written = codegen.generate(tracker_models(res)[1], out, prefix)
+        _register(res, out)
+        return written
     robot = Robot.load(res.robot_spec("calibrated"))
     mon = None
     if monitor is not None and res.has("pairs"):
@@ -33,7 +39,11 @@ def generate_for_result(result_dir: str | os.PathLike, out: str | os.PathLike, p
         except InputError as e:  # e.g. a result without its noise settings: the kinematics still deploy
             (progress or (lambda _m: None))(f"no monitor: {e}")
     written = codegen.generate(robot.model, out, prefix, monitor=mon)
+    _register(res, out)
+    return written
+
+
+def _register(res: results.ResultFolder, out: str | os.PathLike) -> None:
     folder, dest = res.folder.resolve(), Path(out).resolve()
     if folder in dest.parents:
         results.register_derived(folder, [str(dest.relative_to(folder))])
-    return written
