@@ -220,7 +220,7 @@ def test_hostile_names_compile_and_stay_strings(tmp_path):
                     '  return 0;\n}\n')
     subprocess.run([CC, "-O0", "-std=c99", "-o", str(out / "names"), str(prog), *objs, "-lm"], check=True)
     blocks = subprocess.run([str(out / "names")], capture_output=True, text=True, check=True).stdout.splitlines()
-    assert blocks == codegen.monitor_blocks(model.param_names)[0] and evil in blocks
+    assert blocks == streaming.joint_blocks(model.param_names)[0] and evil in blocks
 
 
 def test_codegen_command(tmp_path):

@@ -175,6 +175,23 @@ def score_test(monitor: Monitor, g: np.ndarray, F: np.ndarray, C: np.ndarray) ->
     return stat, int(keep.sum()), delta
 
 
+def joint_blocks(names) -> tuple[list[str], np.ndarray]:
+    """The joint-origin blocks of parameter names (``JOINT.component``) in order of appearance, and the block
+    index of each parameter: what an alarm names.
+
+    >>> joint_blocks(["a.wx", "a.vz", "b.wz"])
+    (['a', 'b'], array([0, 0, 1]))
+    """
+    blocks: list[str] = []
+    of = []
+    for n in names:
+        b = n.rsplit(".", 1)[0]
+        if b not in blocks:
+            blocks.append(b)
+        of.append(blocks.index(b))
+    return blocks, np.array(of, dtype=int)
+
+
 def _named_changes(monitor: Monitor, F: np.ndarray, delta: np.ndarray) -> tuple[tuple[str, ...], dict]:
     """The joints whose origin's estimated change is significant (``NAME_SIGMA``), largest first."""
     from .identify import parameter_scale
@@ -188,9 +205,8 @@ def _named_changes(monitor: Monitor, F: np.ndarray, delta: np.ndarray) -> tuple[
     cov = (T[:, None] * (V[:, keep] / lam[keep]) @ V[:, keep].T) * T[None, :]
     std = np.sqrt(np.clip(np.diag(cov), 1e-300, None))
     scale = parameter_scale(names)
-    blocks: dict[str, list[int]] = {}
-    for k, n in enumerate(names):
-        blocks.setdefault(n.rsplit(".", 1)[0], []).append(k)
+    order, block_of = joint_blocks(names)
+    blocks = {b: np.flatnonzero(block_of == i) for i, b in enumerate(order)}
     size, z = {}, {}
     for b, idx in blocks.items():
         size[b] = float(np.linalg.norm(delta[idx] * scale[idx]) * 1e3)

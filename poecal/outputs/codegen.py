@@ -6,9 +6,9 @@ with fixed memory, no allocation).
 CasADi's code generator writes the numerical kernels (``<prefix>_model.c/.h``); poecal adds a documented
 header with plain C signatures (``<prefix>_robot.h``), their implementation, a Makefile and an example
 program. The monitor is plain C written once (``monitor.c.in``, ``monitor.h.in`` next to this module) with the
-calibration's constants and sizes filled in, and a replay program (``monitor_replay``). Nothing from the URDF becomes a C identifier: function names come from the chain names
-(``left``, ``right``) and the sanitised ``prefix``; joint and parameter names appear only as escaped string
-literals.
+calibration's constants and sizes filled in, and a replay program (``monitor_replay``). Nothing from the URDF
+becomes a C identifier: function names come from the chain names (``left``, ``right``) and the sanitised
+``prefix``; joint and parameter names appear only as escaped string literals.
 """
 
 from __future__ import annotations
@@ -140,24 +140,11 @@ def _c_array(values, per_line: int = 6) -> str:
     return ",\n    ".join(", ".join(vals[i:i + per_line]) for i in range(0, len(vals), per_line))
 
 
-def monitor_blocks(names) -> tuple[list[str], np.ndarray]:
-    """The joint-origin blocks of parameter names (``JOINT.component``) in order of appearance, and the block
-    of each parameter (the blocks that the monitor names on an alarm)."""
-    blocks: list[str] = []
-    of = []
-    for n in names:
-        b = n.rsplit(".", 1)[0]
-        if b not in blocks:
-            blocks.append(b)
-        of.append(blocks.index(b))
-    return blocks, np.array(of)
-
-
 def _monitor_sources(monitor: streaming.Monitor, funcs, pre: str) -> dict[str, str]:
     """``<pre>_monitor.h``, ``<pre>_monitor.c`` and ``monitor_replay.c`` for a :class:`streaming.Monitor`."""
     model = monitor.model
     P, up = model.n_params, pre.upper()
-    blocks, block_of = monitor_blocks(model.param_names)
+    blocks, block_of = streaming.joint_blocks(model.param_names)
     alpha = monitor.false_alarm / len(monitor.windows)
     thresholds = [streaming.chi2_threshold(d, alpha) for d in range(P + 1)]
     chains = [(cid, chain) for kind, cid, chain, _ in funcs if kind == "residual"]
