@@ -13,7 +13,10 @@ import pandas as pd
 import pytest
 from helpers import one_line_error, run_cli
 
-from poecal import datasets, evaluate, results, streaming
+from poecal import codegen, datasets, evaluate, results, streaming
+from poecal.calibrate import prepare_logs
+from poecal.estimation.prior import START_STD, Groups
+from poecal.estimation.residual import weights
 from poecal import simulate as S
 from poecal.jobs import monitor as monitor_job
 from poecal.jobs import simulation, validate
@@ -155,25 +158,36 @@ def test_the_generated_c_monitor_matches_python(calibrated, knock):
     joints, poses, _ = knock
     r = run_cli("codegen", "--result", root / "cal", "--out", root / "c")
     assert r.returncode == 0 and "monitor_replay" in r.stdout, r.stderr
-    src = root / "c"
-    objs = []
-    for name, opt in (("poecal_model.c", "-O0"), ("poecal_robot.c", "-O1"), ("poecal_monitor.c", "-O1")):
-        objs.append(root / name.replace(".c", ".o"))  # outside the generated folder: it holds what poecal wrote
-        subprocess.run([CC, opt, "-std=c99", "-Wall", "-Werror", "-c", src / name, "-o", objs[-1]], check=True)
-    replay = root / "monitor_replay"
-    subprocess.run([CC, "-O1", "-std=c99", "-Wall", "-Werror", "-I", src, "-o", replay, src / "monitor_replay.c",
-                    *objs, "-lm"], check=True)
+    replay = build_replay(root / "c", root)
 
     res = results.read(root / "cal")
     robot = Robot.load(res.robot_spec("calibrated"))
     prep, _ = validate.read_walk(res, validate.WalkSource(joints, poses, None, "s"), robot, "calibrated",
                                  lambda _m: None)
     mon = monitor_job.monitor_of(res, robot, monitor_job.MonitorOptions())
+    expected, worst_stat, worst_p = replay_in_c_and_python(replay, mon, robot, prep.walking.pairs)
+    assert expected[0][0].dof == 0 and np.isinf(expected[0][0].threshold)
+    alarms = [k for k, (rep, _) in enumerate(expected) if rep.alarm]
+    assert alarms and len(expected) - alarms[0] > 50  # the re-estimation ran for many phases
+    assert np.abs(expected[-1][1] - mon.p_ref).max() > 1e-3  # and moved the model
+    # measured: statistic 1.3e-12 relative, parameters 1e-13
+    assert worst_stat < 1e-9 and worst_p < 1e-9, (worst_stat, worst_p)
+    # a non-finite pair is refused, not folded into the state
+    bad = subprocess.run([replay], input="left " + " ".join(["nan"] * 28) + "\n", capture_output=True, text=True)
+    assert bad.returncode == 1 and "update failed" in bad.stderr
+
+
+def replay_in_c_and_python(replay, mon, robot, table):
+    """A walk through the compiled ``monitor_replay`` and through :func:`streaming.update` (an empty phase
+    first): ``(Python reports and models per phase, worst relative statistic difference, worst parameter
+    difference)``, after checking that both agree on every phase's dof, window, alarm and named joints."""
     state = streaming.MonitorState.start(mon)
-    empty = {"left": np.zeros((0, 6))}
-    expected = [(streaming.update(mon, state, empty, empty, {"left": np.zeros((0, 4, 4))}), state.p.copy())]
+    first = next(iter(robot.model.chains))
+    n = robot.model.chains[first].n_joints
+    empty = {first: np.zeros((0, n))}
+    expected = [(streaming.update(mon, state, empty, empty, {first: np.zeros((0, 4, 4))}), state.p.copy())]
     lines = ["end", "params"]
-    for _, foot, qa, qb, dg in monitor_job.walk_phases(prep.walking.pairs, robot):
+    for _, foot, qa, qb, dg in monitor_job.walk_phases(table, robot):
         lines += [foot + " " + " ".join(repr(float(x)) for x in np.concatenate([a, b, d.ravel()]))
                   for a, b, d in zip(qa, qb, dg)]
         lines += ["end", "params"]
@@ -191,12 +205,39 @@ def test_the_generated_c_monitor_matches_python(calibrated, knock):
         assert tuple(f.split("=")[0] for f in fields[6:]) == rep.changed_joints, k
         worst_stat = max(worst_stat, abs(stat - rep.statistic) / max(rep.statistic, 1.0))
         worst_p = max(worst_p, float(np.abs(np.array(got[2 * k + 1].split(), float) - p).max()))
-    assert expected[0][0].dof == 0 and np.isinf(expected[0][0].threshold)
+    return expected, worst_stat, worst_p
+
+
+def build_replay(src, build):
+    """Compile a generated folder's monitor and ``monitor_replay`` into ``build`` (outside the generated folder:
+    it holds only what poecal wrote)."""
+    pre = next(src.glob("*_monitor.c")).name[: -len("_monitor.c")]
+    objs = []
+    for name, opt in ((f"{pre}_model.c", "-O0"), (f"{pre}_robot.c", "-O1"), (f"{pre}_monitor.c", "-O1")):
+        objs.append(build / name.replace(".c", ".o"))
+        subprocess.run([CC, opt, "-std=c99", "-Wall", "-Werror", "-c", src / name, "-o", objs[-1]], check=True)
+    replay = build / "monitor_replay"
+    subprocess.run([CC, "-O1", "-std=c99", "-Wall", "-Werror", "-I", src, "-o", replay, src / "monitor_replay.c",
+                    *objs, "-lm"], check=True)
+    return replay
+
+
+@pytest.mark.skipif(CC is None, reason="no C compiler")
+def test_the_generated_c_monitor_matches_python_on_talos(tmp_path):
+    """Another robot (TALOS, 7 joints per chain): the generated monitor of a knocked walk against its nominal
+    model agrees with the Python monitor phase by phase, through the alarm and the re-estimation."""
+    robot = Robot.load(datasets.robot_spec("talos"))
+    P = robot.model.n_params
+    component = Groups.make("component", robot.model.param_names)
+    mon = streaming.Monitor(robot.model, robot.model.nominal.copy(), np.eye(P) * 1e-10,
+                            weights(1e-4 / np.sqrt(3), 2e-4 / np.sqrt(3)), component.expand(component.of(*START_STD)))
+    changed = simulation.changed_parameters(robot, robot.model.nominal, {"leg_right_5_joint.wz": 0.02})
+    sim = S.simulate(robot, S.Gait(duration_s=30), S.Noise.preset("paper"), seed=7, actual=robot.model.nominal,
+                     change=(12.0, changed))
+    codegen.generate(robot.model, tmp_path / "c", monitor=mon)
+    replay = build_replay(tmp_path / "c", tmp_path)
+    table = prepare_logs(robot, sim.joint_log(), sim.pose_log()).walking.pairs
+    expected, worst_stat, worst_p = replay_in_c_and_python(replay, mon, robot, table)
     alarms = [k for k, (rep, _) in enumerate(expected) if rep.alarm]
-    assert alarms and len(expected) - alarms[0] > 50  # the re-estimation ran for many phases
-    assert np.abs(expected[-1][1] - mon.p_ref).max() > 1e-3  # and moved the model
-    # measured: statistic 1.3e-12 relative, parameters 1e-13
+    assert alarms and alarms[0] < len(expected) - 10 and expected[alarms[0]][0].changed_joints
     assert worst_stat < 1e-9 and worst_p < 1e-9, (worst_stat, worst_p)
-    # a non-finite pair is refused, not folded into the state
-    bad = subprocess.run([replay], input="left " + " ".join(["nan"] * 28) + "\n", capture_output=True, text=True)
-    assert bad.returncode == 1 and "update failed" in bad.stderr
