@@ -208,17 +208,31 @@ def replay_in_c_and_python(replay, mon, robot, table):
     return expected, worst_stat, worst_p
 
 
+SANITIZE = ["-fsanitize=address,undefined", "-fno-sanitize-recover=all"]
+
+
+def sanitizers(build) -> list[str]:
+    """The address and undefined-behaviour sanitizers' flags when this compiler has them (gcc on the python
+    machine does): the monitor then runs with every out-of-bounds access and undefined operation an error."""
+    probe = build / "probe.c"
+    probe.write_text("int main(void) { return 0; }\n")
+    ok = subprocess.run([CC, *SANITIZE, str(probe), "-o", str(build / "probe")], capture_output=True).returncode == 0
+    return SANITIZE if ok and subprocess.run([str(build / "probe")]).returncode == 0 else []
+
+
 def build_replay(src, build):
     """Compile a generated folder's monitor and ``monitor_replay`` into ``build`` (outside the generated folder:
-    it holds only what poecal wrote)."""
+    it holds only what poecal wrote); the monitor and the replay under the sanitizers when available."""
     pre = next(src.glob("*_monitor.c")).name[: -len("_monitor.c")]
+    checked = sanitizers(build)
     objs = []
-    for name, opt in ((f"{pre}_model.c", "-O0"), (f"{pre}_robot.c", "-O1"), (f"{pre}_monitor.c", "-O1")):
+    for name, flags in ((f"{pre}_model.c", ["-O0"]), (f"{pre}_robot.c", ["-O1"]),
+                        (f"{pre}_monitor.c", ["-O1", *checked])):
         objs.append(build / name.replace(".c", ".o"))
-        subprocess.run([CC, opt, "-std=c99", "-Wall", "-Werror", "-c", src / name, "-o", objs[-1]], check=True)
+        subprocess.run([CC, *flags, "-std=c99", "-Wall", "-Werror", "-c", src / name, "-o", objs[-1]], check=True)
     replay = build / "monitor_replay"
-    subprocess.run([CC, "-O1", "-std=c99", "-Wall", "-Werror", "-I", src, "-o", replay, src / "monitor_replay.c",
-                    *objs, "-lm"], check=True)
+    subprocess.run([CC, "-O1", *checked, "-std=c99", "-Wall", "-Werror", "-I", src, "-o", replay,
+                    src / "monitor_replay.c", *objs, "-lm"], check=True)
     return replay
 
 
