@@ -188,6 +188,17 @@ def walk_source(args):
     return Path(args.joints), Path(args.poses), None
 
 
+def add_monitor_arguments(parser, whose: str = "") -> None:
+    """``--false-alarm`` and ``--windows`` of the monitor (``poecal monitor`` and its generated C)."""
+    from .jobs.monitor import MonitorOptions
+
+    defaults = MonitorOptions()
+    parser.add_argument("--false-alarm", type=positive, default=defaults.false_alarm,
+                        help=f"false-alarm probability per support phase{whose}")
+    parser.add_argument("--windows", type=int, nargs="+", default=list(defaults.windows),
+                        help=f"phases in each test window{whose} (short: large changes fast; long: small changes)")
+
+
 def add_walk_arguments(parser) -> None:
     """The options that name a walk's logs: files, or a ROS 2 bag with its topics."""
     parser.add_argument("--joints", default=None, help="joint log: CSV or Parquet, 'time' + one column per joint")
@@ -524,10 +535,7 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--result", required=True, help="folder written by poecal calibrate or poecal demo")
     g.add_argument("--out", required=True, help="folder for the C sources")
     g.add_argument("--prefix", default="poecal", help="prefix of the C symbols (sanitised)")
-    g.add_argument("--false-alarm", type=positive, default=1e-4,
-                   help="the monitor's false-alarm probability per support phase (as poecal monitor)")
-    g.add_argument("--windows", type=int, nargs="+", default=[5, 20, 80],
-                   help="the monitor's test windows in phases (as poecal monitor)")
+    add_monitor_arguments(g, " of the generated monitor (as poecal monitor)")
     g.set_defaults(func=cmd_codegen)
 
     defaults = options.PairOptions()
@@ -658,9 +666,7 @@ def build_parser() -> argparse.ArgumentParser:
     mo.add_argument("--result", required=True, help="folder written by poecal calibrate or poecal demo")
     add_walk_arguments(mo)
     mo.add_argument("--time-unit", default="s", choices=list(options.TIME_UNITS), help="unit of the stamps")
-    mo.add_argument("--false-alarm", type=positive, default=1e-4, help="false-alarm probability per support phase")
-    mo.add_argument("--windows", type=int, nargs="+", default=[5, 20, 80],
-                    help="phases in each test window (short: large changes fast; long: small changes)")
+    add_monitor_arguments(mo)
     mo.add_argument("--out", required=True)
     mo.set_defaults(func=cmd_monitor)
 

@@ -29,14 +29,17 @@ from __future__ import annotations
 import argparse
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
+from scipy.stats import norm
 
-from poecal import datasets
+from poecal import datasets, evaluate
 from poecal import simulate as S
 from poecal.estimation import solve, streaming
+from poecal.estimation.identify import is_rotation
 from poecal.estimation.prior import START_STD, Groups
 from poecal.estimation.residual import weights
 from poecal.jobs import calibrate, monitor, simulation
@@ -97,10 +100,6 @@ def replay(mon: streaming.Monitor, robot: Robot, table, change_at_s: float):
 
 def versus_batch(name: str, seed: int, parameter: str, amount: float, change_at_s: float = 60.0) -> dict:
     """The monitor's re-estimated model 60 s after a change against a batch calibration on those 60 s."""
-    from dataclasses import replace
-
-    from poecal import evaluate
-
     robot = Robot.load(datasets.robot_spec(name))
     actual, mon = calibrated_monitor(robot, seed)
     changed = simulation.changed_parameters(robot, actual, {parameter: amount})
@@ -129,10 +128,6 @@ def detection_bound(name: str, seed: int = 1, window: int = 5, translation_m: fl
                     rotation_rad: float = 0.005, false_alarms_per_hour: float = 1.0) -> pd.DataFrame:
     """Per parameter: the oracle's detection probability of a single change in windows of ``window`` phases of
     a 120 s walk (module docstring), its median, best and the share of windows >= 95 %."""
-    from scipy.stats import norm
-
-    from poecal.estimation.identify import is_rotation
-
     robot = Robot.load(datasets.robot_spec(name))
     actual, mon = calibrated_monitor(robot, seed)
     walk = S.simulate(robot, S.Gait(duration_s=120), S.Noise.preset("paper"), seed=seed + 4000, actual=actual)
@@ -162,10 +157,7 @@ def unchanged_hour(name: str, seed: int) -> dict:
     state = streaming.MonitorState.start(mon)
     alarms, ratios = 0, []
     t0 = time.perf_counter()
-    for idx in monitor.phases(table):
-        sel = table.select(idx)
-        foot = str(sel.foot[0])
-        qa, qb, dg = sel.arrays(robot.model.chains[foot].joint_names)
+    for _, foot, qa, qb, dg in monitor.walk_phases(table, robot):
         rep = streaming.update(mon, state, {foot: qa}, {foot: qb}, {foot: dg})
         alarms += int(rep.alarm)
         ratios.append(rep.statistic / max(rep.dof, 1))
@@ -243,8 +235,7 @@ def main(argv=None) -> int:
     table = df.groupby(["parameter", "amount"]).agg(
         detected=("detected", "mean"), delay_phases=("delay_phases", "median"), delay_s=("delay_s", "median"),
         named_first=("named_first", "mean"), false_alarms=("false_alarms_before", "sum"))
-    with pd.option_context("display.width", 160, "display.precision", 3):
-        print(table.reset_index().to_string(index=False))
+    print(table.reset_index().to_string(index=False))
     print(f"wrote {out}/monitor_detection.parquet in {time.perf_counter() - t0:.0f} s")
     return 0
 

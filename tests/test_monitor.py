@@ -175,6 +175,8 @@ def test_the_generated_c_monitor_matches_python(calibrated, knock):
     # a non-finite pair is refused, not folded into the state
     bad = subprocess.run([replay], input="left " + " ".join(["nan"] * 28) + "\n", capture_output=True, text=True)
     assert bad.returncode == 1 and "update failed" in bad.stderr
+    short = subprocess.run([replay], input="left 0 0 0\n", capture_output=True, text=True)
+    assert short.returncode == 1 and "expected 6 numbers for q_a, got 3" in short.stderr, short.stderr
 
 
 def replay_in_c_and_python(replay, mon, robot, table):

@@ -126,12 +126,12 @@ def run(result: str | Path, walk: WalkSource, out: str | Path, options: MonitorO
     table = prep.walking.pairs
     rows = {k: [] for k in ("t_start_s", "t_end_s", "foot", "pairs", "statistic", "threshold", "dof", "window",
                             "alarm", "changed_joints", "change_mm")}
-    rows_of = phases(table)
-    say(f"replaying {len(rows_of)} single-support phases (false alarm {options.false_alarm:g} per phase, windows "
+    walked = list(walk_phases(table, robot))
+    say(f"replaying {len(walked)} single-support phases (false alarm {options.false_alarm:g} per phase, windows "
         f"{', '.join(map(str, options.windows))} phases)")
     t_mon = time.perf_counter()
     alarms = []
-    for sel, foot, qa, qb, dg in walk_phases(table, robot):
+    for sel, foot, qa, qb, dg in walked:
         rep = streaming.update(mon, state, {foot: qa}, {foot: qb}, {foot: dg})
         for k, v in (("t_start_s", float(sel.t_a_s.min())), ("t_end_s", float(sel.t_b_s.max())), ("foot", foot),
                      ("pairs", len(sel)), ("statistic", rep.statistic), ("threshold", rep.threshold),
@@ -144,9 +144,9 @@ def run(result: str | Path, walk: WalkSource, out: str | Path, options: MonitorO
                            "statistic": rep.statistic, "threshold": rep.threshold, "window": rep.window})
             say(f"alarm at t = {rows['t_start_s'][-1]:.1f} s: statistic {rep.statistic:.1f} > {rep.threshold:.1f} "
                 f"({rep.dof} directions, {rep.window} phases); changed: {', '.join(rep.changed_joints) or 'no single joint'}")
-    per_phase_ms = (time.perf_counter() - t_mon) / max(len(rows_of), 1) * 1e3
+    per_phase_ms = (time.perf_counter() - t_mon) / max(len(walked), 1) * 1e3
     columns = {k: np.array(v) for k, v in rows.items()}
-    summary = {"kind": "monitor", "result": str(res.folder), "source": source, "phases": len(rows_of),
+    summary = {"kind": "monitor", "result": str(res.folder), "source": source, "phases": len(walked),
                "alarms": alarms, "options": asdict(options), "recalibrated": bool(alarms),
                "per_phase_ms": per_phase_ms, "wall_time_s": time.perf_counter() - t0}
     from ..outputs import report
