@@ -466,7 +466,8 @@ def cmd_plan(args) -> int:
     opts = plan.PlanOptions(duration_s=args.duration, seed=args.seed, velocity_rad_s=args.velocity,
                             acceleration_rad_s2=args.acceleration, limit_margin_rad=args.limit_margin,
                             feet=Feet(args.sole[0], args.sole[1], args.balance_margin),
-                            camera_rate_hz=args.camera_rate, rate_hz=args.rate, epsilon_m=args.epsilon)
+                            camera_rate_hz=args.camera_rate, rate_hz=args.rate, epsilon_m=args.epsilon,
+                            stance_s=args.stance)
     summ = plan.run(spec, opts, args.out, progress=_say)
     pred = summ["predicted"]
     print(f"wrote {args.out}: motion.csv ({summ['duration_s']:.1f} s at {summ['rate_hz']:g} Hz), plan.json, plan.png")
@@ -680,6 +681,9 @@ def build_parser() -> argparse.ArgumentParser:
     pl.add_argument("--out", required=True, help="plan folder: motion.csv, plan.json, plan.png, robot.json")
     pl.add_argument("--duration", type=positive, default=60.0, help="seconds")
     pl.add_argument("--seed", type=int, default=0)
+    pl.add_argument("--stance", type=positive, default=plan_defaults.stance_s,
+                    help="about how long the robot stands on one foot [s] (each change of foot costs a transfer and "
+                         "two lifts the calibration cannot use)")
     plan_defaults = plan_options_defaults()
     pl.add_argument("--velocity", type=positive, default=plan_defaults.velocity_rad_s, help="joint speed bound [rad/s]")
     pl.add_argument("--acceleration", type=positive, default=plan_defaults.acceleration_rad_s2,

@@ -285,3 +285,49 @@ def test_demo_shows_nominal_walk_and_plan_side_by_side(tmp_path):
     assert (res.folder / "plan" / "motion.csv").is_file() and (res.folder / "plan" / "plan.png").is_file()
     assert res.summary["evaluation"]["random configurations"]["calibrated_from_plan_mm"] == pytest.approx(planned,
                                                                                                           abs=1e-3)
+
+
+@pytest.mark.parametrize("name", ["dyros_jet", "talos"])
+def test_a_phase_travels_to_a_far_feasible_posture_and_keeps_every_constraint(name, dyros):
+    """The excitation phases of a long stance travel between postures drawn from the whole feasible set: the
+    drawn postures keep the static constraints (measured by :func:`poecal.motion.check`, not the planner's
+    symbolic constraints), the chosen destination lowers the criterion more than staying, and the phase IPOPT
+    shapes around the move keeps every bound of the contract."""
+    robot = dyros if name == "dyros_jet" else talos()
+    opts = P.PlanOptions(excite_s=3.0, candidates=15, pool=200)
+    stances, _, _ = P.stance_postures(robot, opts)
+    st = stances["right"]
+    cons = P._constraint_functions(robot, "right", opts)
+    rng = np.random.default_rng(4)
+    pool = P.posture_pool(robot, st, opts, cons, rng, opts.pool)
+    assert pool.shape[0] == opts.pool
+    postures = M.Motion(np.arange(len(pool)) * 10.0, robot.joint_names, pool, np.full(len(pool), "right"))
+    c = M.check(robot, postures, opts.feet)
+    assert c["limit_margin_min"] >= opts.limit_margin_rad
+    assert c["com_margin_min_m"] >= opts.feet.com_margin_m
+    assert c["swing_clearance_min_m"] >= opts.clearance_m
+    assert c["pelvis_height_diff_min_m"] >= opts.epsilon_m
+    # far apart: each support-chain joint spread over twice the range a whole walk uses (measured: 2.5-4x on
+    # DYROS-JET's ankle roll and knee, up to 13x on its hips)
+    ic = [robot.joint_names.index(j) for j in robot.model.chains["right"].joint_names]
+    walk = S.simulate(robot, S.Gait(), S.Noise(), seed=1, actual=robot.model.nominal).truth_q[:, ic]
+    assert np.all(np.ptp(pool[:, ic], axis=0) > 2 * np.ptp(walk, axis=0))
+    dsg = P.Design(design.random_sensitivity(robot.model, {k: robot.limits(ch.joint_names) for k, ch in
+                                                            robot.model.chains.items()}, n=100),
+                   design.prior_variance(robot.model.param_names, *opts.prior), residual.weights(*opts.noise),
+                   np.zeros((robot.model.n_params,) * 2))
+    target = P.next_posture(robot, st, dsg, opts, rng, cons, st.up, pool)
+    assert not np.array_equal(target, st.up) and any(np.array_equal(target, p) for p in pool)
+    q, _ = P.excite(robot, st, dsg, opts, rng, cons, st.up, target)
+    q = np.vstack([q, target])
+    phase = M.Motion(np.arange(len(q)) / opts.rate_hz, robot.joint_names, q, np.full(len(q), "right"))
+    c = M.check(robot, phase, opts.feet)
+    assert c["limit_margin_min"] >= opts.limit_margin_rad - 1e-9
+    assert c["velocity_max"] <= opts.velocity_rad_s and c["acceleration_max"] <= opts.acceleration_rad_s2
+    assert c["com_margin_min_m"] >= opts.feet.com_margin_m and c["zmp_margin_min_m"] >= opts.feet.com_margin_m
+    assert c["swing_clearance_min_m"] > 0.0  # (the clearance is kept at the optimiser's samples)
+    np.testing.assert_allclose(q[0], st.up, atol=1e-12)
+    assert np.abs(np.diff(q[-3:], axis=0)).max() * opts.rate_hz < 0.01  # at rest at the destination (rad/s)
+    before = design.predicted_error(dsg.S, dsg.F, dsg.prior_var)
+    dsg.add(robot, q, "right", opts.rate_hz, opts.camera_rate_hz)
+    assert dsg.error_m() < 0.9 * before

@@ -2,23 +2,28 @@
 determines what walking cannot.
 
 What moves the information is the support leg's configuration relative to the camera: during single support
-the sole is still, and every joint of the chain sole -> pelvis -> camera can sweep its range. The plan is a
-sequence of phases on two fixed footprints:
+the sole is still, and every joint of the chain sole -> pelvis -> camera can sweep its range. The plan stands on
+two fixed footprints, a few long stances alternating the support foot (a stance change costs a transfer and
+two lifts, time the support chains cannot see):
 
 - double support, **transfer**: the pelvis moves (minimum jerk) from above one sole to above the other, both
   legs by inverse kinematics, both soles flat;
 - single support, **lift** / **lower**: the swing sole rises vertically by ``lift_m`` and comes back down;
-- single support, **excite**: from the lifted posture and back, ``q(t) = q_lift + sum_k phi_k(t/T) c_k`` over the
-  support leg, the swing leg and any upper-body joint of the chains, with ``phi_k(s) = 64 s^3 (1 - s)^3
-  cos(k pi s)`` (C2: the motion is at rest at both ends). The coefficients ``c`` of each excite phase are chosen
-  by IPOPT (CasADi) to minimise the A-optimal criterion of :mod:`poecal.design`, the predicted RMS position
-  error on random leg configurations after all the phases so far (sequential design: each phase adds what the
-  previous ones left undetermined), under the constraints of :func:`poecal.motion.check` at dense samples:
-  joint limits with a margin, joint speeds and accelerations, the zero-moment point of the point-mass model
-  over the support sole (so that the motion's own accelerations do not tip the robot), the swing sole above the ground with a clearance,
-  the pelvis height difference of paper eq. 1 above its threshold (so that ``poecal calibrate`` detects the
-  support without contact signals), the swing foot beside the support foot, and the centre of mass over the
-  support sole with a margin (quasi-static balance; the pelvis where the URDF has no inertials).
+- single support, **excite**: a chain of phases from the lifted posture through postures drawn from the whole
+  feasible set and back, each ``q(t) = m(t) + sum_k phi_k(t/T) c_k`` with ``m`` the minimum-jerk move from the
+  phase's start to its destination and ``phi_k(s) = 64 s^3 (1 - s)^3 cos(k pi s)`` (C2: at rest at both ends)
+  over the support leg, the swing leg and any upper-body joint of the chains. A phase's destination is the one
+  of ``candidates`` random feasible postures (:func:`posture_pool`) whose move alone lowers the criterion most
+  (:func:`next_posture`): what a walk's neighbourhood cannot show, postures far apart can. Its coefficients
+  ``c`` are chosen by IPOPT (CasADi) to minimise the A-optimal criterion of :mod:`poecal.design`, the
+  predicted RMS position error on random leg configurations after all the phases so far (sequential design:
+  each phase adds what the previous ones left undetermined), under the constraints of
+  :func:`poecal.motion.check` at dense samples: joint limits with a margin, joint speeds and accelerations,
+  the zero-moment point of the point-mass model over the support sole (so that the motion's own
+  accelerations do not tip the robot), the swing sole above the ground with a clearance, the pelvis height
+  difference of paper eq. 1 above its threshold (so that ``poecal calibrate`` detects the support without
+  contact signals), the swing foot beside the support foot, and the centre of mass over the support sole with
+  a margin (quasi-static balance; the pelvis where the URDF has no inertials).
 
 ``plan.json`` says what the plan is predicted to determine against a plain walk of the same duration (both run
 through the calibration's own pipeline: support detection, pairs), with the criterion used.
@@ -67,7 +72,8 @@ class PlanOptions:
     rate_hz: float = 100.0  # motion.csv
     camera_rate_hz: float = 30.0  # the odometry the design assumes
     design_rate_hz: float = 10.0  # the pairs of the optimiser's objective (the design adds the camera's own)
-    excite_s: float = 6.0  # about; the phases fill the duration
+    excite_s: float = 6.0  # about; the phases fill each stance
+    stance_s: float = 30.0  # about: how long the robot stands on one foot (with its transfer and lifts)
     transfer_s: float = 1.2
     lift_s: float = 0.6
     lift_m: float | None = None  # default: the support threshold + 3 cm
@@ -83,12 +89,14 @@ class PlanOptions:
     noise: tuple[float, float] = PAPER_NOISE  # rad, m per residual component
     prior: tuple[float, float] = DESIGN_PRIOR  # m, rad
     max_iterations: int = 150
+    candidates: int = 40  # postures tried for each excitation phase's destination
+    pool: int = 1000  # feasible postures drawn per foot
     walk_weight: float = 1.0  # the criterion: random configurations, plus this much of walking (both vs nominal)
     seed: int = 0
 
     def __post_init__(self):
-        for name in ("duration_s", "rate_hz", "camera_rate_hz", "design_rate_hz", "excite_s", "transfer_s", "lift_s",
-                     "velocity_rad_s", "acceleration_rad_s2"):
+        for name in ("duration_s", "rate_hz", "camera_rate_hz", "design_rate_hz", "excite_s", "stance_s", "transfer_s",
+                     "lift_s", "velocity_rad_s", "acceleration_rad_s2"):
             v = getattr(self, name)
             if not (np.isfinite(v) and v > 0):
                 raise InputError(f"plan option {name} is {v!r}; give a positive number")
@@ -401,8 +409,11 @@ def _constraint_functions(robot: Robot, side: str, options: PlanOptions):
 
 
 def excite(robot: Robot, stance: Stance, dsg: Design, options: PlanOptions, rng: np.random.Generator,
-           constraints) -> tuple[np.ndarray, dict]:
-    """The excite phase from ``stance.up`` and back: its joint trajectory at ``rate_hz`` and IPOPT's report."""
+           constraints, q_from: np.ndarray | None = None, q_to: np.ndarray | None = None) -> tuple[np.ndarray, dict]:
+    """The excite phase from ``q_from`` to ``q_to`` (both at rest; default ``stance.up``): the minimum-jerk move
+    between them plus the Fourier terms IPOPT chooses; its joint trajectory at ``rate_hz`` and IPOPT's report."""
+    q_from = stance.up if q_from is None else q_from
+    q_to = stance.up if q_to is None else q_to
     names = robot.joint_names
     side = stance.side
     other = "right" if side == "left" else "left"
@@ -417,7 +428,7 @@ def excite(robot: Robot, stance: Stance, dsg: Design, options: PlanOptions, rng:
     rate = min(options.design_rate_hz, options.camera_rate_hz)
     n_cam = max(2, int(round(T * rate)))
     s_cam = np.linspace(0.0, 1.0, n_cam + 1)
-    base = np.tile(stance.up, (n_cam + 1, 1))
+    base = minimum_jerk_move(q_from, q_to, T, s_cam * T)[0]
     Q = cs.MX(cs.DM(base))
     Qv = cs.DM(base[:, iv]) + cs.DM(basis(s_cam, K)) @ C
     for k, col in enumerate(iv):
@@ -437,20 +448,20 @@ def excite(robot: Robot, stance: Stance, dsg: Design, options: PlanOptions, rng:
     margin = SAMPLED_MARGIN * options.limit_margin_rad
     lo_q = np.where(np.isfinite(lim[:, 0]), lim[:, 0] + margin, -1e3)
     hi_q = np.where(np.isfinite(lim[:, 1]), lim[:, 1] - margin, 1e3)
-    base_v = stance.up[iv]
+    path, path_d, path_dd = minimum_jerk_move(q_from, q_to, T, s * T)
     g, lbg, ubg = [], [], []
-    Qs = cs.DM(np.tile(base_v, (M, 1))) + cs.DM(Phi) @ C
+    Qs = cs.DM(path[:, iv]) + cs.DM(Phi) @ C
     g.append(cs.vec(Qs))
     lbg.append(np.repeat(lo_q, M))
     ubg.append(np.repeat(hi_q, M))
-    for D, bound in ((dPhi, options.velocity_rad_s / SAMPLED_MARGIN),
-                     (ddPhi, options.acceleration_rad_s2 / SAMPLED_MARGIN)):
-        g.append(cs.vec(cs.DM(D) @ C))
+    for D, P0, bound in ((dPhi, path_d, options.velocity_rad_s / SAMPLED_MARGIN),
+                         (ddPhi, path_dd, options.acceleration_rad_s2 / SAMPLED_MARGIN)):
+        g.append(cs.vec(cs.DM(P0[:, iv]) + cs.DM(D) @ C))
         lbg.append(np.full(M * nv, -bound))
         ubg.append(np.full(M * nv, bound))
     f_con, lo_c, hi_c, f_zmp, lo_z, hi_z = constraints
-    full, full_d, full_dd = (cs.MX(cs.DM(np.tile(x, (M, 1)))) for x in (stance.up, 0 * stance.up, 0 * stance.up))
-    Qd, Qdd = cs.DM(dPhi) @ C, cs.DM(ddPhi) @ C
+    full, full_d, full_dd = (cs.MX(cs.DM(x)) for x in (path, path_d, path_dd))
+    Qd, Qdd = cs.DM(path_d[:, iv]) + cs.DM(dPhi) @ C, cs.DM(path_dd[:, iv]) + cs.DM(ddPhi) @ C
     for k, col in enumerate(iv):
         full[:, col], full_d[:, col], full_dd[:, col] = Qs[:, k], Qd[:, k], Qdd[:, k]
     g.append(cs.vec(f_con.map(M)(full.T)))
@@ -465,8 +476,11 @@ def excite(robot: Robot, stance: Stance, dsg: Design, options: PlanOptions, rng:
                         "ipopt.max_iter": options.max_iterations, "ipopt.tol": 1e-6,
                         "ipopt.acceptable_tol": 1e-4, "ipopt.sb": "yes"})
     best = None
-    for attempt in range(3):  # a seeded start away from the static posture (where the gradient vanishes)
-        x0 = rng.normal(0.0, 0.05 / (attempt + 1), K * nv)
+    for attempt in range(3):
+        # a seeded start away from the static posture (where the gradient vanishes); a moving base path starts
+        # from its own (checked) path first
+        moving = not np.array_equal(q_from, q_to)
+        x0 = np.zeros(K * nv) if attempt == 0 and moving else rng.normal(0.0, 0.05 / (attempt + 1), K * nv)
         sol = solver(x0=x0, lbg=np.concatenate(lbg), ubg=np.concatenate(ubg))
         stats = solver.stats()
         gval = np.asarray(sol["g"]).ravel()
@@ -481,9 +495,115 @@ def excite(robot: Robot, stance: Stance, dsg: Design, options: PlanOptions, rng:
                          "speed limits) leave no motion; relax them (a larger sole, a smaller margin)")
     coef = best[0].reshape(nv, K).T  # vec is column-major
     t = _times(T, options.rate_hz)
-    q = np.tile(stance.up, (t.size, 1))
-    q[:, iv] = base_v + basis(t / T, K) @ coef
+    q = minimum_jerk_move(q_from, q_to, T, t)[0]
+    q[:, iv] += basis(t / T, K) @ coef
     return q, {"side": side, "ipopt": best[2], "iterations": best[3]}
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# the tour: rest-to-rest moves between postures drawn from the whole feasible set
+
+#: The peak speed and acceleration of a minimum-jerk move, per unit step and duration: 15/8 and 10/sqrt(3).
+MIN_JERK_PEAKS = (1.875, 10 / np.sqrt(3))
+
+
+def move_duration(step: np.ndarray, options: PlanOptions) -> float:
+    """The shortest duration (s) of a minimum-jerk move by ``step`` (per joint) within the speed and
+    acceleration bounds.
+
+    >>> round(move_duration(np.array([0.5, -0.2]), PlanOptions()), 4)  # the speed bound: 1.875 * 0.5 / 1.0
+    0.9375
+    """
+    d = float(np.abs(step).max(initial=0.0))
+    v, a = MIN_JERK_PEAKS
+    return float(max(v * d / options.velocity_rad_s, np.sqrt(a * d / options.acceleration_rad_s2)))
+
+
+def minimum_jerk_move(q_from: np.ndarray, q_to: np.ndarray, duration_s: float, t: np.ndarray):
+    """Joint values, speeds and accelerations at times ``t`` of the minimum-jerk move from ``q_from`` to
+    ``q_to`` in ``duration_s`` (at rest at both ends).
+
+    >>> q, qd, qdd = minimum_jerk_move(np.zeros(1), np.ones(1), 2.0, np.array([0.0, 1.0, 2.0]))
+    >>> q.ravel().tolist(), qd.ravel().tolist(), np.abs(qdd).ravel().tolist()  # half way at full speed
+    ([0.0, 0.5, 1.0], [0.0, 0.9375, 0.0], [0.0, 0.0, 0.0])
+    """
+    x = np.clip(t / duration_s, 0.0, 1.0)[:, None]
+    d = (q_to - q_from)[None, :]
+    q = q_from + d * x**3 * (10 - 15 * x + 6 * x**2)
+    qd = d * 30 * x**2 * (1 - x) ** 2 / duration_s
+    qdd = d * 60 * x * (1 - x) * (1 - 2 * x) / duration_s**2
+    return q, qd, qdd
+
+
+def posture_pool(robot: Robot, stance: Stance, options: PlanOptions, constraints, rng: np.random.Generator,
+                 n: int) -> np.ndarray:
+    """Up to ``n`` postures (full joint vectors) of single support on ``stance.side`` that keep every static
+    constraint of :func:`_constraint_functions` (joint limits with the widened margin, the centre of mass over
+    the sole, the swing sole above the ground and beside, paper eq. 1): the support chain's joints drawn
+    uniformly within their limits, the swing leg's half the time at the lifted posture and half the time
+    uniformly too (so that it can balance the robot)."""
+    names = robot.joint_names
+    side = stance.side
+    other = "right" if side == "left" else "left"
+    chain_j = [names.index(j) for j in robot.model.chains[side].joint_names]
+    swing_j = [names.index(j) for j in robot.legs.chains[other].joint_names if j in names]
+    lim = robot.limits(names)
+    margin = SAMPLED_MARGIN * options.limit_margin_rad
+    lo = np.where(np.isfinite(lim[:, 0]), lim[:, 0] + margin, -np.pi)
+    hi = np.where(np.isfinite(lim[:, 1]), lim[:, 1] - margin, np.pi)
+    f_con, lo_c, hi_c = constraints[:3]
+    batch_n, found, drawn = 100_000, [], 0
+    while sum(len(x) for x in found) < n and drawn < 40 * batch_n:
+        Q = np.tile(stance.up, (batch_n, 1))
+        Q[:, chain_j] = rng.uniform(lo[chain_j], hi[chain_j], (batch_n, len(chain_j)))
+        free = rng.random(batch_n) < 0.5
+        Q[np.ix_(free, swing_j)] = rng.uniform(lo[swing_j], hi[swing_j], (int(free.sum()), len(swing_j)))
+        G = np.asarray(f_con.map(batch_n)(Q.T)).T
+        found.append(Q[np.all((G >= lo_c) & (G <= hi_c), axis=1)])
+        drawn += batch_n
+    return np.vstack(found)[:n]
+
+
+def feasible_move(q_from: np.ndarray, q_to: np.ndarray, duration_s: float, options: PlanOptions,
+                  constraints) -> np.ndarray | None:
+    """The minimum-jerk move's samples at ``rate_hz`` (without its end point) if every one keeps the static
+    constraints and the zero-moment point over the sole, else None."""
+    f_con, lo_c, hi_c, f_zmp, lo_z, hi_z = constraints
+    t = np.arange(int(round(duration_s * options.rate_hz))) / options.rate_hz
+    q, qd, qdd = minimum_jerk_move(q_from, q_to, duration_s, t)
+    G = np.asarray(f_con.map(t.size)(q.T)).T
+    if not np.all((G >= lo_c) & (G <= hi_c)):
+        return None
+    Z = np.asarray(f_zmp.map(t.size)(q.T, qd.T, qdd.T)).T
+    return q if np.all((Z >= lo_z) & (Z <= hi_z)) else None
+
+
+def next_posture(robot: Robot, stance: Stance, dsg: Design, options: PlanOptions, rng: np.random.Generator,
+                 constraints, here: np.ndarray, pool: np.ndarray) -> np.ndarray:
+    """Where the next excitation phase on ``stance.side`` travels from ``here``: of ``candidates`` random
+    postures of ``pool``, the one whose minimum-jerk move in ``excite_s`` (at most 70 % of the speed bounds:
+    the excitation needs the rest) keeps every constraint at every sample, leaves a feasible way back to
+    ``stance.up``, and lowers the design criterion (:class:`Design`) most by itself; ``stance.up`` if none does."""
+    names = robot.joint_names
+    chain = robot.model.chains[stance.side]
+    ic = [names.index(j) for j in chain.joint_names]
+    step = max(1, int(round(options.rate_hz / options.camera_rate_hz)))
+    A = dsg.weighting()
+    X = dsg.F + np.diag(1.0 / dsg.prior_var)
+    T = options.excite_s
+    best = (np.inf, stance.up)
+    for k in rng.choice(pool.shape[0], min(options.candidates, pool.shape[0]), replace=False):
+        target = pool[k]
+        if move_duration(target - here, options) > 0.7 * T or move_duration(stance.up - target, options) > 0.7 * T:
+            continue
+        move = feasible_move(here, target, T, options, constraints)
+        if move is None or feasible_move(target, stance.up, T, options, constraints) is None:
+            continue
+        qc = np.vstack([move, target])[::step][:, ic]
+        f = float(np.trace(A @ np.linalg.inv(X + design.information(chain, qc[:-1], qc[1:], dsg.w))))
+        if f < best[0]:
+            best = (f, target)
+    return best[1]
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -525,24 +645,36 @@ def plan(robot: Robot, options: PlanOptions = PlanOptions(), progress: Callable[
                                                           T, options.rate_hz), transfer_s / 2, "double", options)
     options = replace(options, lift_s=lift_s, transfer_s=transfer_s)
     say(f"transfers of {transfer_s:.1f} s, lifts of {lift_s:.1f} s (the speed and balance bounds)")
-    cycle = options.transfer_s + 2 * options.lift_s + options.excite_s
-    # phases of about excite_s, at least one per foot, filling the duration (a phase costs one transfer)
+    # stances of about stance_s, at least one per foot, filling the duration (a stance costs one transfer and two
+    # lifts, which the support chains cannot see: few stances, each holding several excitation phases)
     overhead = options.transfer_s + 2 * options.lift_s
-    n_phases = max(2, int(round(options.duration_s / cycle)))
-    excite_s = options.duration_s / n_phases - overhead
+    n_stances = max(2, int(round(options.duration_s / options.stance_s)))
+    per_stance = options.duration_s / n_stances - overhead
+    n_excite = max(1, int(round(per_stance / options.excite_s)))
+    excite_s = per_stance / n_excite
     if excite_s < MIN_EXCITE_S:
         raise InputError(f"a plan of {options.duration_s:g} s cannot hold an excitation phase of "
                          f"{MIN_EXCITE_S:g} s on each foot: the transfers ({options.transfer_s:.1f} s) and lifts "
                          f"({options.lift_s:.1f} s) the speed and balance bounds need take "
                          f"{2 * overhead:.1f} s; give --duration {2 * (overhead + MIN_EXCITE_S):.0f} or more")
     opts = replace(options, excite_s=excite_s)
-    say(f"{n_phases} excitation phases of {opts.excite_s:.1f} s, alternating the support foot; nominal model: "
-        f"predicted random-configuration error {dsg.error_m() * 1e3:.1f} mm (RMS)")
+    say(f"{n_stances} stances alternating the support foot, each {n_excite} excitation phase(s) of "
+        f"{opts.excite_s:.1f} s; nominal model: predicted random-configuration error {dsg.error_m() * 1e3:.1f} mm "
+        "(RMS)")
     q_prev, T_prev = neutral, T_neutral
     history = {"time_s": [0.0], "random_rms_mm": [dsg.error_m() * 1e3], "walk_rms_mm": [dsg.walk_error_m() * 1e3]}
     t_now, reports = 0.0, []
     half = opts.transfer_s / 2
-    for k in range(n_phases):
+
+    def record(dt_s: float) -> None:
+        nonlocal t_now
+        t_now += dt_s
+        history["time_s"].append(t_now)
+        history["random_rms_mm"].append(dsg.error_m() * 1e3)
+        history["walk_rms_mm"].append(dsg.walk_error_m() * 1e3)
+
+    pools: dict[str, np.ndarray] = {}
+    for k in range(n_stances):
         side = ("left", "right")[k % 2]
         st = stances[side]
         dt = half if k == 0 else opts.transfer_s
@@ -551,19 +683,26 @@ def plan(robot: Robot, options: PlanOptions = PlanOptions(), progress: Callable[
         up = lift(robot, feet, st, opts)
         segments.append((up, side, "lift"))
         dsg.add(robot, up, side, opts.rate_hz, opts.camera_rate_hz)
-        q_ex, rep = excite(robot, st, dsg, opts, rng, cons[side])
-        segments.append((q_ex, side, "excite"))
-        dsg.add(robot, q_ex, side, opts.rate_hz, opts.camera_rate_hz)
-        down = lift(robot, feet, st, opts, down=True)
-        segments.append((down, side, "lower"))
-        dsg.add(robot, down, side, opts.rate_hz, opts.camera_rate_hz)
-        t_now += dt + 2 * opts.lift_s + opts.excite_s
-        history["time_s"].append(t_now)
-        history["random_rms_mm"].append(dsg.error_m() * 1e3)
-        history["walk_rms_mm"].append(dsg.walk_error_m() * 1e3)
-        reports.append(rep)
-        say(f"phase {k + 1}/{n_phases} ({side} support): predicted random-configuration error "
-            f"{dsg.error_m() * 1e3:.2f} mm; {rep['ipopt']} after {rep['iterations']} iterations")
+        here = st.up
+        for e in range(n_excite):
+            target = st.up
+            if e < n_excite - 1:
+                if side not in pools:
+                    pools[side] = posture_pool(robot, st, opts, cons[side], rng, opts.pool)
+                target = next_posture(robot, st, dsg, opts, rng, cons[side], here, pools[side])
+            q_ex, rep = excite(robot, st, dsg, opts, rng, cons[side], here, target)
+            here = target
+            segments.append((q_ex, side, "excite"))
+            dsg.add(robot, q_ex, side, opts.rate_hz, opts.camera_rate_hz)
+            if e == n_excite - 1:
+                down = lift(robot, feet, st, opts, down=True)
+                segments.append((down, side, "lower"))
+                dsg.add(robot, down, side, opts.rate_hz, opts.camera_rate_hz)
+            record((dt + opts.lift_s if e == 0 else 0.0) + opts.excite_s + (opts.lift_s if e == n_excite - 1 else 0.0))
+            reports.append(rep)
+            say(f"stance {k + 1}/{n_stances} ({side} support), phase {e + 1}/{n_excite}: predicted "
+                f"random-configuration error {dsg.error_m() * 1e3:.2f} mm; {rep['ipopt']} after "
+                f"{rep['iterations']} iterations")
         q_prev, T_prev = st.down, st.T_world_pelvis
     segments.append((transfer(robot, feet, q_prev, neutral, T_prev, T_neutral, half, opts.rate_hz), "double",
                      "transfer"))
