@@ -681,10 +681,10 @@ def build_parser() -> argparse.ArgumentParser:
     pl.add_argument("--out", required=True, help="plan folder: motion.csv, plan.json, plan.png, robot.json")
     pl.add_argument("--duration", type=positive, default=60.0, help="seconds")
     pl.add_argument("--seed", type=int, default=0)
+    plan_defaults = plan_options_defaults()
     pl.add_argument("--stance", type=positive, default=plan_defaults.stance_s,
                     help="about how long the robot stands on one foot [s] (each change of foot costs a transfer and "
                          "two lifts the calibration cannot use)")
-    plan_defaults = plan_options_defaults()
     pl.add_argument("--velocity", type=positive, default=plan_defaults.velocity_rad_s, help="joint speed bound [rad/s]")
     pl.add_argument("--acceleration", type=positive, default=plan_defaults.acceleration_rad_s2,
                     help="joint acceleration bound [rad/s^2]")
