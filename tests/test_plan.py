@@ -297,7 +297,7 @@ def test_a_phase_travels_to_a_far_feasible_posture_and_keeps_every_constraint(na
     opts = P.PlanOptions(excite_s=3.0, candidates=15, pool=200)
     stances, _, _ = P.stance_postures(robot, opts)
     st = stances["right"]
-    cons = P._constraint_functions(robot, "right", opts)
+    cons = P.constraint_functions(robot, "right", opts)
     rng = np.random.default_rng(4)
     pool = P.posture_pool(robot, st, opts, cons, rng, opts.pool)
     assert pool.shape[0] == opts.pool

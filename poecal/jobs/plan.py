@@ -356,7 +356,7 @@ def walk_sensitivity(robot: Robot, seed: int = 0, n: int = 300) -> np.ndarray:
     return design.sensitivity(robot.model, pairs)
 
 
-def _constraint_functions(robot: Robot, side: str, options: PlanOptions):
+def constraint_functions(robot: Robot, side: str, options: PlanOptions):
     """Symbolic constraints of a posture in single support on ``side``: (g(q), lower, upper) over the full
     joint vector ``q`` (``Robot.joint_names`` order)."""
     names = robot.joint_names
@@ -538,7 +538,7 @@ def minimum_jerk_move(q_from: np.ndarray, q_to: np.ndarray, duration_s: float, t
 def posture_pool(robot: Robot, stance: Stance, options: PlanOptions, constraints, rng: np.random.Generator,
                  n: int) -> np.ndarray:
     """Up to ``n`` postures (full joint vectors) of single support on ``stance.side`` that keep every static
-    constraint of :func:`_constraint_functions` (joint limits with the widened margin, the centre of mass over
+    constraint of :func:`constraint_functions` (joint limits with the widened margin, the centre of mass over
     the sole, the swing sole above the ground and beside, paper eq. 1): the support chain's joints drawn
     uniformly within their limits, the swing leg's half the time at the lifted posture and half the time
     uniformly too (so that it can balance the robot)."""
@@ -629,7 +629,7 @@ def plan(robot: Robot, options: PlanOptions = PlanOptions(), progress: Callable[
     w = residual.weights(*options.noise)
     dsg = Design(S, prior_var, w, np.zeros((robot.model.n_params,) * 2), walk_sensitivity(robot, options.seed),
                  options.walk_weight)
-    cons = {s: _constraint_functions(robot, s, options) for s in ("left", "right")}
+    cons = {s: constraint_functions(robot, s, options) for s in ("left", "right")}
     segments: list[tuple[np.ndarray, str, str]] = []  # (q, support label, kind)
     T_neutral = np.eye(4)
     T_neutral[2, 3] = options.crouch * _footprints(robot)[1]
