@@ -14,7 +14,7 @@ from helpers import DYROS_DIR, one_line_error, run_cli
 
 from poecal import datasets, evaluate
 from poecal import simulate as S
-from poecal.errors import InputError
+from poecal.errors import InputError, SolveError
 from poecal.estimation import design, residual
 from poecal.geometry import inertia
 from poecal.jobs import plan as P
@@ -331,3 +331,34 @@ def test_a_phase_travels_to_a_far_feasible_posture_and_keeps_every_constraint(na
     before = design.predicted_error(dsg.S, dsg.F, dsg.prior_var)
     dsg.add(robot, q, "right", opts.rate_hz, opts.camera_rate_hz)
     assert dsg.error_m() < 0.9 * before
+
+
+def test_a_travelling_phase_ipopt_cannot_solve_falls_back_to_the_move_alone(dyros, monkeypatch):
+    """IPOPT can end infeasible even from a feasible start: the phase is then the checked move by itself."""
+    opts = P.PlanOptions(excite_s=3.0, candidates=10, pool=100)
+    st = P.stance_postures(dyros, opts)[0]["left"]
+    cons = P.constraint_functions(dyros, "left", opts)
+    rng = np.random.default_rng(5)
+    dsg = P.Design(design.random_sensitivity(dyros.model, {k: dyros.limits(c.joint_names) for k, c in
+                                                            dyros.model.chains.items()}, n=50),
+                   design.prior_variance(dyros.model.param_names, *opts.prior), residual.weights(*opts.noise),
+                   np.zeros((dyros.model.n_params,) * 2))
+    target = P.next_posture(dyros, st, dsg, opts, rng, cons, st.up, P.posture_pool(dyros, st, opts, cons, rng, 100))
+
+    class Failing:  # an IPOPT that ends far outside the bounds
+        def __init__(self, *args, **kwargs):
+            pass
+
+        def __call__(self, x0, lbg, ubg):
+            return {"x": x0 + 10.0, "f": 0.0, "g": np.asarray(ubg) + 1.0}
+
+        def stats(self):
+            return {"success": False, "return_status": "Infeasible_Problem_Detected", "iter_count": 3}
+
+    monkeypatch.setattr(P.cs, "nlpsol", Failing)
+    q, rep = P.excite(dyros, st, dsg, opts, rng, cons, st.up, target)
+    assert rep["ipopt"].startswith("the move alone")
+    t = np.arange(q.shape[0]) / opts.rate_hz
+    np.testing.assert_allclose(q, P.minimum_jerk_move(st.up, target, opts.excite_s, t)[0], atol=1e-12)
+    with pytest.raises(SolveError, match="no feasible excitation"):  # a phase at rest has no move to fall back to
+        P.excite(dyros, st, dsg, opts, rng, cons, st.up, st.up)

@@ -489,6 +489,12 @@ def excite(robot: Robot, stance: Stance, dsg: Design, options: PlanOptions, rng:
             best = (np.asarray(sol["x"]).ravel(), float(sol["f"]), stats["return_status"], int(stats["iter_count"]))
         if best is not None and stats["success"]:
             break
+    if best is None and moving:
+        # IPOPT can leave even a feasible start; the move alone (no Fourier terms) is a phase that keeps the bounds
+        nlp_g = cs.Function("plan_excite_g", [x], [cs.vertcat(*g)])
+        gval = np.asarray(nlp_g(np.zeros(K * nv))).ravel()
+        if np.all(gval >= np.concatenate(lbg) - 1e-9) and np.all(gval <= np.concatenate(ubg) + 1e-9):
+            best = (np.zeros(K * nv), 1.0, "the move alone (IPOPT found no feasible excitation)", 0)
     if best is None:
         raise SolveError(f"no feasible excitation for the {side} support: the constraints (joint limits with "
                          f"{options.limit_margin_rad} rad margin, centre of mass over the sole, swing clearance, "
