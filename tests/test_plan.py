@@ -308,7 +308,7 @@ def test_a_phase_travels_to_a_far_feasible_posture_and_keeps_every_constraint(na
     assert c["swing_clearance_min_m"] >= opts.clearance_m
     assert c["pelvis_height_diff_min_m"] >= opts.epsilon_m
     # far apart: each support-chain joint spread over twice the range a whole walk uses (measured: 2.5-4x on
-    # DYROS-JET's ankle roll and knee, up to 13x on its hips)
+    # DYROS-JET's ankle roll and knee, 10x on its hip roll)
     ic = [robot.joint_names.index(j) for j in robot.model.chains["right"].joint_names]
     walk = S.simulate(robot, S.Gait(), S.Noise(), seed=1, actual=robot.model.nominal).truth_q[:, ic]
     assert np.all(np.ptp(pool[:, ic], axis=0) > 2 * np.ptp(walk, axis=0))
