@@ -350,7 +350,8 @@ def test_a_travelling_phase_ipopt_cannot_solve_falls_back_to_the_move_alone(dyro
             pass
 
         def __call__(self, x0, lbg, ubg):
-            return {"x": x0 + 10.0, "f": 0.0, "g": np.asarray(ubg) + 1.0}
+            ubg, lbg = np.asarray(ubg), np.asarray(lbg)
+            return {"x": x0 + 10.0, "f": 0.0, "g": np.where(np.isfinite(ubg), ubg + 1.0, lbg - 1.0)}
 
         def stats(self):
             return {"success": False, "return_status": "Infeasible_Problem_Detected", "iter_count": 3}
