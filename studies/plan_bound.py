@@ -23,7 +23,6 @@ import itertools
 import sys
 import time
 
-import casadi as cs
 import numpy as np
 
 from poecal import datasets
@@ -45,10 +44,7 @@ def candidates(robot: Robot, options: P.PlanOptions, postures: int, seed: int) -
         chain = robot.model.chains[side]
         ic = [names.index(j) for j in chain.joint_names]
         n = chain.n_joints
-        qa, qb, p = cs.SX.sym("q_a", n), cs.SX.sym("q_b", n), cs.SX.sym("p", chain.n_params)
-        p0 = cs.DM(chain.nominal)
-        r = residual.relative_residual(chain, qa, qb, chain.relative_pose_sym(qa, qb, p0), p)
-        J = cs.Function("J", [qa, qb], [cs.diag(cs.DM(w)) @ cs.substitute(cs.jacobian(r, p), p, p0)])
+        J = design.pair_jacobian_function(chain, tuple(float(x) for x in w))
         corners = np.array([s for s in itertools.product((-1.0, 1.0), repeat=n) if s[0] > 0])
         a = np.repeat(pool[:, ic], len(corners), axis=0)
         b = a + np.tile(corners, (pool.shape[0], 1)) * options.velocity_rad_s / options.camera_rate_hz

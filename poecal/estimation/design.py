@@ -36,10 +36,10 @@ CHUNK = 1024
 
 
 @functools.lru_cache(maxsize=16)
-def pair_information_function(chain: Chain, w: tuple[float, ...]) -> cs.Function:
-    """``(q_a, q_b) -> J^T W J`` (P x P) at the chain's nominal parameters, ``W = diag(w)^2`` (``w`` the
-    whitening per residual component, 1/std); symbolic in the joint values, so that a planner can
-    differentiate it. Built once per chain (by identity) and noise."""
+def pair_jacobian_function(chain: Chain, w: tuple[float, ...]) -> cs.Function:
+    """``(q_a, q_b) -> diag(w) J`` (6 x P): the whitened Jacobian of the pair's relative-pose residual at the
+    chain's nominal parameters (``w`` the whitening per residual component, 1/std); symbolic in the joint
+    values. Built once per chain (by identity) and noise."""
     n, P = chain.n_joints, chain.n_params
     qa, qb = cs.SX.sym("q_a", n), cs.SX.sym("q_b", n)
     p = cs.SX.sym("p", P)
@@ -47,7 +47,16 @@ def pair_information_function(chain: Chain, w: tuple[float, ...]) -> cs.Function
     dg_nominal = chain.relative_pose_sym(qa, qb, p0)  # what the robot would measure if it were nominal
     r = residual.relative_residual(chain, qa, qb, dg_nominal, p)
     J = cs.substitute(cs.jacobian(r, p), p, p0)
-    Jw = cs.diag(cs.DM(np.asarray(w, float))) @ J
+    return cs.Function(f"whitened_jacobian_{chain.name}", [qa, qb], [cs.diag(cs.DM(np.asarray(w, float))) @ J],
+                       ["q_a", "q_b"], ["J"])
+
+
+@functools.lru_cache(maxsize=16)
+def pair_information_function(chain: Chain, w: tuple[float, ...]) -> cs.Function:
+    """``(q_a, q_b) -> J^T W J`` (P x P), ``W = diag(w)^2``, from :func:`pair_jacobian_function`; symbolic in the
+    joint values, so that a planner can differentiate it."""
+    qa, qb = cs.SX.sym("q_a", chain.n_joints), cs.SX.sym("q_b", chain.n_joints)
+    Jw = pair_jacobian_function(chain, w)(qa, qb)
     return cs.Function(f"info_{chain.name}", [qa, qb], [Jw.T @ Jw], ["q_a", "q_b"], ["F"])
 
 

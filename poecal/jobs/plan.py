@@ -559,12 +559,13 @@ def posture_pool(robot: Robot, stance: Stance, options: PlanOptions, constraints
     hi = np.where(np.isfinite(lim[:, 1]), lim[:, 1] - margin, np.pi)
     f_con, lo_c, hi_c = constraints[:3]
     batch_n, found, drawn = 100_000, [], 0
+    f_batch = f_con.map(batch_n)  # built once: the same size every draw
     while sum(len(x) for x in found) < n and drawn < 40 * batch_n:
         Q = np.tile(stance.up, (batch_n, 1))
         Q[:, chain_j] = rng.uniform(lo[chain_j], hi[chain_j], (batch_n, len(chain_j)))
         free = rng.random(batch_n) < 0.5
         Q[np.ix_(free, swing_j)] = rng.uniform(lo[swing_j], hi[swing_j], (int(free.sum()), len(swing_j)))
-        G = np.asarray(f_con.map(batch_n)(Q.T)).T
+        G = np.asarray(f_batch(Q.T)).T
         found.append(Q[np.all((G >= lo_c) & (G <= hi_c), axis=1)])
         drawn += batch_n
     return np.vstack(found)[:n]
