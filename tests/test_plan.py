@@ -70,6 +70,7 @@ def assert_keeps_the_contract(robot, motion, opts, checks):
     assert {"left", "right", "double"} <= set(motion.support)
     assert checks["limit_margin_min"] >= opts.limit_margin_rad - 1e-9
     assert checks["velocity_max"] <= opts.velocity_rad_s + 1e-9
+    assert checks["velocity_urdf_share_max"] <= 1.0 + 1e-9
     assert checks["acceleration_max"] <= opts.acceleration_rad_s2 + 1e-9
     assert checks["swing_clearance_min_m"] >= -1e-9  # the swing sole never below the support sole's plane
     assert checks["double_support_offplane_max"] <= 1e-9
@@ -363,3 +364,42 @@ def test_a_travelling_phase_ipopt_cannot_solve_falls_back_to_the_move_alone(dyro
     np.testing.assert_allclose(q, P.minimum_jerk_move(st.up, target, opts.excite_s, t)[0], atol=1e-12)
     with pytest.raises(SolveError, match="no feasible excitation"):  # a phase at rest has no move to fall back to
         P.excite(dyros, st, dsg, opts, rng, cons, st.up, st.up)
+
+
+def test_a_phase_never_asks_a_joint_for_more_speed_than_its_urdf_declares(tmp_path):
+    """A URDF ``<limit velocity>`` below the plan's speed bound (0.3 rad/s on the support knee and hip pitch)
+    bounds those joints, in the move to a far posture and in the excitation around it."""
+    import re
+    import shutil
+
+    folder = tmp_path / "slow"
+    shutil.copytree(DYROS_DIR, folder)
+    text = (folder / "nominal.urdf").read_text()
+    slow = ("L_KneePitch", "L_HipPitch")
+    for j in slow:
+        text = re.sub(rf'(<joint name="{j}".*?velocity=")[^"]*(")', r"\g<1>0.3\g<2>", text, count=1, flags=re.S)
+    (folder / "nominal.urdf").write_text(text)
+    robot = Robot.load(RobotSpec.from_dir(folder))
+    reference = ydf(folder / "nominal.urdf")  # the URDF's limits read by yourdfpy
+    names = robot.joint_names
+    np.testing.assert_array_equal(robot.velocity_limits(), [reference.joint_map[j].limit.velocity for j in names])
+    assert [j for j in names if robot.velocity_limits([j])[0] == 0.3] == list(slow)
+    opts = P.PlanOptions(excite_s=4.0, candidates=10, pool=100)
+    np.testing.assert_array_equal(P.speed_bounds(robot, names, opts), [0.3 if j in slow else 1.0 for j in names])
+    st = P.stance_postures(robot, opts)[0]["left"]
+    cons = P.constraint_functions(robot, "left", opts)
+    rng = np.random.default_rng(2)
+    dsg = P.Design(design.random_sensitivity(robot.model, {k: robot.limits(c.joint_names) for k, c in
+                                                            robot.model.chains.items()}, n=50),
+                   design.prior_variance(robot.model.param_names, *opts.prior), residual.weights(*opts.noise),
+                   np.zeros((robot.model.n_params,) * 2))
+    target = P.next_posture(robot, st, dsg, opts, rng, cons, st.up, P.posture_pool(robot, st, opts, cons, rng, 100))
+    q, _ = P.excite(robot, st, dsg, opts, rng, cons, st.up, target)
+    q = np.vstack([q, target])
+    phase = M.Motion(np.arange(len(q)) / opts.rate_hz, names, q, np.full(len(q), "left"))
+    speed = np.abs(np.diff(q, axis=0)).max(axis=0) * opts.rate_hz
+    c = M.check(robot, phase, opts.feet)
+    assert c["velocity_urdf_share_max"] <= 1.0 and c["velocity_max"] <= opts.velocity_rad_s
+    for j in slow:
+        assert 0.1 < speed[names.index(j)] <= 0.3  # moving, within the URDF's limit
+    assert speed.max() > 0.5  # the other joints keep the plan's own bound

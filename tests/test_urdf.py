@@ -371,3 +371,27 @@ def test_rpy_from_matrix_is_exact_at_and_near_gimbal_lock(sign, offset):
         rpy = urdf.rpy_from_matrix(R)
         assert np.all(np.isfinite(rpy)) and abs(rpy[1]) <= np.pi / 2
         np.testing.assert_allclose(urdf.rpy_matrix(rpy), R, atol=1e-15)
+
+
+def test_velocity_limits_match_yourdfpy_on_real_urdfs(tmp_path):
+    """``<limit velocity>`` as yourdfpy reads it on JVRC-1 and TALOS; absent or 0 (some exporters' "unset"):
+    NaN, no limit."""
+    paths = [JVRC]
+    try:
+        paths.append(datasets.robot_spec("talos").urdf)
+    except InputError:
+        pass  # example-robot-data is optional here; .ci/run installs it
+    for path in paths:
+        desc, reference = urdf.load(path), ydf(path)
+        names = [n for n, j in desc.joints.items() if j.type in urdf.MOVING]
+        expected = [reference.joint_map[n].limit.velocity if reference.joint_map[n].limit is not None else np.nan
+                    for n in names]
+        got = urdf.joint_velocity_limits(desc, names)
+        np.testing.assert_array_equal(got, np.where(np.asarray(expected, float) > 0, expected, np.nan))
+        assert np.isfinite(got).sum() >= 12  # both legs at least
+    text = ('<robot name="r"><link name="a"/><link name="b"/><link name="c"/>'
+            '<joint name="j0" type="revolute"><parent link="a"/><child link="b"/><limit lower="-1" upper="1" '
+            'velocity="0"/></joint><joint name="j1" type="revolute"><parent link="b"/><child link="c"/>'
+            '<limit lower="-1" upper="1"/></joint></robot>')
+    (tmp_path / "r.urdf").write_text(text)
+    assert np.isnan(urdf.joint_velocity_limits(urdf.load(tmp_path / "r.urdf"), ["j0", "j1"])).all()

@@ -211,6 +211,10 @@ class Robot:
         """(n, 2) joint limits of ``names`` (default: :attr:`joint_names`), NaN where the URDF gives none."""
         return urdf.joint_limits(self.description, self.joint_names if names is None else names)
 
+    def velocity_limits(self, names=None) -> np.ndarray:
+        """(n,) URDF speed limits of ``names`` (default: :attr:`joint_names`), NaN where the URDF gives none."""
+        return urdf.joint_velocity_limits(self.description, self.joint_names if names is None else names)
+
     def actual_parameters(self) -> np.ndarray:
         """The actual parameter vector from ``spec.actual_parameters`` (a table with ``name`` and ``actual``)."""
         if self.spec.actual_parameters is None:

@@ -46,6 +46,7 @@ class Joint:
     lower: float
     upper: float
     mimic: bool
+    velocity: float = math.nan  # <limit velocity> (rad/s, m/s prismatic); NaN where the URDF gives none
 
     @property
     def screw(self) -> np.ndarray:
@@ -275,19 +276,23 @@ def load(path: str | os.PathLike) -> Description:
                 raise InputError(f"{where}: <axis xyz> is zero; give the joint axis")
             axis = axis / norm
         lim = el.find("limit")
-        lower = upper = math.nan
+        lower = upper = velocity = math.nan
         if lim is not None:
             lower = float(_floats(lim.get("lower"), 1, f"{where} <limit lower>", (math.nan,))[0])
             upper = float(_floats(lim.get("upper"), 1, f"{where} <limit upper>", (math.nan,))[0])
+            velocity = float(_floats(lim.get("velocity"), 1, f"{where} <limit velocity>", (math.nan,))[0])
+            if not velocity > 0:  # 0 or negative: no usable limit (some exporters write 0 for "unset")
+                velocity = math.nan
         if jtype == "continuous":
             lower, upper = -math.pi, math.pi
-        rows.append((name, jtype, parent, child, xyz, rpy, axis, lower, upper, el.find("mimic") is not None))
+        rows.append((name, jtype, parent, child, xyz, rpy, axis, lower, upper, el.find("mimic") is not None,
+                     velocity))
         parent_joint[child] = name
     roots = [link for link in links if link not in parent_joint]
     if len(roots) != 1:
         raise InputError(f"{path}: the URDF must have exactly one root link, found {roots[:5]}; connect the tree")
     origins = origin_matrix(np.array([r[4] for r in rows]).reshape(-1, 3), np.array([r[5] for r in rows]).reshape(-1, 3))
-    joints = {r[0]: Joint(r[0], r[1], r[2], r[3], origins[k], r[6], r[7], r[8], r[9]) for k, r in enumerate(rows)}
+    joints = {r[0]: Joint(r[0], r[1], r[2], r[3], origins[k], r[6], r[7], r[8], r[9], r[10]) for k, r in enumerate(rows)}
     _check_tree(path, links, parent_joint, joints)
     return Description(path, root.get("name", path.stem), text, joints, tuple(links), parent_joint, frozenset(link_set),
                        inertials)
@@ -458,6 +463,11 @@ def build_chain(robot: Description, start: str, end: str, freeze: Mapping[str, f
 def joint_limits(robot: Description, names: Sequence[str]) -> np.ndarray:
     """(n, 2) lower/upper limits in URDF convention (NaN where the URDF gives none)."""
     return np.array([[robot.joints[n].lower, robot.joints[n].upper] for n in names])
+
+
+def joint_velocity_limits(robot: Description, names: Sequence[str]) -> np.ndarray:
+    """(n,) ``<limit velocity>`` of the joints (rad/s, m/s prismatic), NaN where the URDF gives none."""
+    return np.array([robot.joints[n].velocity for n in names], float)
 
 
 # ----------------------------------------------------------------------------------------------------------------

@@ -278,6 +278,13 @@ def lift(robot: Robot, feet: dict, stance: Stance, options: PlanOptions, down: b
     return q
 
 
+def speed_bounds(robot: Robot, names, options: PlanOptions) -> np.ndarray:
+    """Per joint of ``names``: the plan's speed bound ``velocity_rad_s``, or the URDF's ``<limit velocity>``
+    where that is lower (a plan never asks a joint for more than its URDF declares)."""
+    v = robot.velocity_limits(names)
+    return np.where(np.isfinite(v), np.minimum(v, options.velocity_rad_s), options.velocity_rad_s)
+
+
 def speed(q: np.ndarray, rate_hz: float) -> tuple[float, float]:
     """The largest joint speed and acceleration of a trajectory sampled at ``rate_hz`` (finite differences)."""
     v = np.diff(q, axis=0) * rate_hz
@@ -296,8 +303,9 @@ def slowed(robot: Robot, segment: Callable[[float], np.ndarray], duration_s: flo
         q = segment(T)
         m = Motion(np.arange(q.shape[0]) / options.rate_hz, robot.joint_names, q, np.full(q.shape[0], support))
         c = motion_mod.check(robot, m, options.feet)
-        factor = max(1.0, c["velocity_max"] / options.velocity_rad_s,
-                     np.sqrt(c["acceleration_max"] / options.acceleration_rad_s2))
+        v_share = np.abs(np.diff(q, axis=0)).max(axis=0) * options.rate_hz / speed_bounds(robot, robot.joint_names,
+                                                                                           options)
+        factor = max(1.0, float(v_share.max()), np.sqrt(c["acceleration_max"] / options.acceleration_rad_s2))
         if c["zmp_margin_min_m"] < options.feet.com_margin_m:
             factor = max(factor, 1.1)
         if factor == 1.0:
@@ -454,11 +462,11 @@ def excite(robot: Robot, stance: Stance, dsg: Design, options: PlanOptions, rng:
     g.append(cs.vec(Qs))
     lbg.append(np.repeat(lo_q, M))
     ubg.append(np.repeat(hi_q, M))
-    for D, P0, bound in ((dPhi, path_d, options.velocity_rad_s / SAMPLED_MARGIN),
-                         (ddPhi, path_dd, options.acceleration_rad_s2 / SAMPLED_MARGIN)):
+    for D, P0, bound in ((dPhi, path_d, speed_bounds(robot, var, options) / SAMPLED_MARGIN),
+                         (ddPhi, path_dd, np.full(nv, options.acceleration_rad_s2 / SAMPLED_MARGIN))):
         g.append(cs.vec(cs.DM(P0[:, iv]) + cs.DM(D) @ C))
-        lbg.append(np.full(M * nv, -bound))
-        ubg.append(np.full(M * nv, bound))
+        lbg.append(np.repeat(-bound, M))  # vec is column-major: joint by joint
+        ubg.append(np.repeat(bound, M))
     f_con, lo_c, hi_c, f_zmp, lo_z, hi_z = constraints
     full, full_d, full_dd = (cs.MX(cs.DM(x)) for x in (path, path_d, path_dd))
     Qd, Qdd = cs.DM(path_d[:, iv]) + cs.DM(dPhi) @ C, cs.DM(path_dd[:, iv]) + cs.DM(ddPhi) @ C
@@ -513,16 +521,20 @@ def excite(robot: Robot, stance: Stance, dsg: Design, options: PlanOptions, rng:
 MIN_JERK_PEAKS = (1.875, 10 / np.sqrt(3))
 
 
-def move_duration(step: np.ndarray, options: PlanOptions) -> float:
-    """The shortest duration (s) of a minimum-jerk move by ``step`` (per joint) within the speed and
-    acceleration bounds.
+def move_duration(step: np.ndarray, options: PlanOptions, speed_bound: np.ndarray | None = None) -> float:
+    """The shortest duration (s) of a minimum-jerk move by ``step`` (per joint) within the acceleration bound
+    and the speed bounds (per joint, :func:`speed_bounds`; default ``velocity_rad_s`` for all).
 
     >>> round(move_duration(np.array([0.5, -0.2]), PlanOptions()), 4)  # the speed bound: 1.875 * 0.5 / 1.0
     0.9375
+    >>> round(move_duration(np.array([0.5, -0.2]), PlanOptions(), np.array([1.0, 0.1])), 4)  # 1.875 * 0.2 / 0.1
+    3.75
     """
-    d = float(np.abs(step).max(initial=0.0))
+    d = np.abs(step)
+    bound = np.full(d.shape, options.velocity_rad_s) if speed_bound is None else speed_bound
     v, a = MIN_JERK_PEAKS
-    return float(max(v * d / options.velocity_rad_s, np.sqrt(a * d / options.acceleration_rad_s2)))
+    return float(max(np.max(v * d / bound, initial=0.0),
+                     np.sqrt(a * d.max(initial=0.0) / options.acceleration_rad_s2)))
 
 
 def minimum_jerk_move(q_from: np.ndarray, q_to: np.ndarray, duration_s: float, t: np.ndarray):
@@ -598,10 +610,12 @@ def next_posture(robot: Robot, stance: Stance, dsg: Design, options: PlanOptions
     A = dsg.weighting()
     X = dsg.F + np.diag(1.0 / dsg.prior_var)
     T = options.excite_s
+    bounds = speed_bounds(robot, names, options)
     best = (np.inf, stance.up)
     for k in rng.choice(pool.shape[0], min(options.candidates, pool.shape[0]), replace=False):
         target = pool[k]
-        if move_duration(target - here, options) > 0.7 * T or move_duration(stance.up - target, options) > 0.7 * T:
+        if (move_duration(target - here, options, bounds) > 0.7 * T
+                or move_duration(stance.up - target, options, bounds) > 0.7 * T):
             continue
         move = feasible_move(here, target, T, options, constraints)
         if move is None or feasible_move(target, stance.up, T, options, constraints) is None:

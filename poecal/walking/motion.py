@@ -187,6 +187,8 @@ def check(robot, motion: Motion, feet: Feet = Feet()) -> dict:
     - ``limit_margin_min``: the smallest distance of a joint value to its limits (rad or m; negative: outside);
     - ``velocity_max``, ``acceleration_max``: the largest joint speed (rad/s) and acceleration (rad/s^2), by
       central differences at the motion's own rate;
+    - ``velocity_urdf_share_max``: the largest joint speed as a share of its URDF ``<limit velocity>`` (0 where
+      the URDF gives none; above 1: faster than the URDF allows);
     - ``swing_clearance_min_m``: in single support, the lowest corner of the swing sole above the support sole's
       ground plane;
     - ``double_support_offplane_max``: in double support, the largest height (m), roll or pitch (rad) of one sole
@@ -241,7 +243,10 @@ def check(robot, motion: Motion, feet: Feet = Feet()) -> dict:
             hull = convex_hull(np.vstack([feet.corners()[:, :2], (T_lr[k] @ corners.T).T[:, :2]]))
             com_margin = min(com_margin, float(signed_distance_inside(c[k:k + 1, :2], hull)[0]))
             zmp_margin = min(zmp_margin, float(signed_distance_inside(zp[k:k + 1], hull)[0]))
+    v_urdf = robot.velocity_limits(names)
+    share = np.abs(v).max(axis=0, initial=0.0) / np.where(np.isfinite(v_urdf), v_urdf, np.inf)
     return {"limit_margin_min": margin, "velocity_max": float(np.abs(v).max()),
+            "velocity_urdf_share_max": float(share.max(initial=0.0)),
             "acceleration_max": float(np.abs(a).max()) if a.size else 0.0,
             "swing_clearance_min_m": clearance, "double_support_offplane_max": offplane,
             "com_margin_min_m": com_margin, "zmp_margin_min_m": zmp_margin,
