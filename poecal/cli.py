@@ -57,6 +57,16 @@ def non_negative(text: str) -> float:
     return v
 
 
+def count(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
+    if v < 0:
+        raise argparse.ArgumentTypeError(f"{text!r} must not be negative")
+    return v
+
+
 def parse_freeze(items) -> dict[str, float]:
     out = {}
     for item in items or []:
@@ -467,7 +477,7 @@ def cmd_plan(args) -> int:
                             acceleration_rad_s2=args.acceleration, limit_margin_rad=args.limit_margin,
                             feet=Feet(args.sole[0], args.sole[1], args.balance_margin),
                             camera_rate_hz=args.camera_rate, rate_hz=args.rate, epsilon_m=args.epsilon,
-                            stance_s=args.stance)
+                            stance_s=args.stance, refine_passes=args.refine)
     summ = plan.run(spec, opts, args.out, progress=_say)
     pred = summ["predicted"]
     print(f"wrote {args.out}: motion.csv ({summ['duration_s']:.1f} s at {summ['rate_hz']:g} Hz), plan.json, plan.png")
@@ -685,7 +695,11 @@ def build_parser() -> argparse.ArgumentParser:
     pl.add_argument("--stance", type=positive, default=plan_defaults.stance_s,
                     help="about how long the robot stands on one foot [s] (each change of foot costs a transfer and "
                          "two lifts the calibration cannot use)")
-    pl.add_argument("--velocity", type=positive, default=plan_defaults.velocity_rad_s, help="joint speed bound [rad/s]")
+    pl.add_argument("--refine", type=count, default=plan_defaults.refine_passes,
+                    help="passes re-optimising each phase knowing all the others, after the sequential design "
+                         "(0: none, faster)")
+    pl.add_argument("--velocity", type=positive, default=plan_defaults.velocity_rad_s,
+                    help="joint speed bound [rad/s]; a joint's URDF <limit velocity> where lower")
     pl.add_argument("--acceleration", type=positive, default=plan_defaults.acceleration_rad_s2,
                     help="joint acceleration bound [rad/s^2]")
     pl.add_argument("--limit-margin", type=non_negative, default=plan_defaults.limit_margin_rad,

@@ -5,6 +5,7 @@ calibrated end to end, better than a walk of the same duration."""
 from __future__ import annotations
 
 import json
+import re
 import warnings
 
 import numpy as np
@@ -61,6 +62,14 @@ def talos_plan():
     robot = talos()
     opts = P.PlanOptions(duration_s=DURATION_S)
     return robot, P.plan(robot, opts), opts
+
+
+def empty_design(robot, opts, n: int) -> P.Design:
+    """The planner's design before any motion: no information, the random sensitivity of ``n`` pairs."""
+    limits = {k: robot.limits(c.joint_names) for k, c in robot.model.chains.items()}
+    return P.Design(design.random_sensitivity(robot.model, limits, n=n, seed=0),
+                    design.prior_variance(robot.model.param_names, *opts.prior), residual.weights(*opts.noise),
+                    np.zeros((robot.model.n_params,) * 2))
 
 
 def assert_keeps_the_contract(robot, motion, opts, checks):
@@ -124,6 +133,21 @@ def test_dyros_plan_predicts_more_than_a_walk_and_draws_it(dyros_plan):
     assert "A-optimal" in summary["criterion"]
     hist = summary["history"]["random_rms_mm"]
     assert all(b <= a + 1e-9 for a, b in zip(hist, hist[1:]))  # each phase adds information
+    # the refinement pass re-optimised the first phase knowing the second and kept the better plan; the
+    # history's end is the criterion of the written motion itself, recomputed from motion.csv
+    sequential = float(re.search(r"stance 2/2 .*?error ([0-9.]+) mm", r.stderr).group(1))
+    refined = float(re.search(r"refinement 1/1, phase 1/1 .*?error ([0-9.]+) mm", r.stderr).group(1))
+    assert refined <= sequential
+    robot = Robot.load(RobotSpec.from_dir(out))
+    motion = M.read_motion(out / "motion.csv", robot.joint_names)
+    opts = P.PlanOptions(duration_s=DURATION_S)
+    dsg = empty_design(robot, opts, n=200)
+    for side in ("left", "right"):  # each single-support segment of the motion, at the camera's rate
+        rows = np.flatnonzero(motion.support == side)
+        for seg in np.split(rows, np.flatnonzero(np.diff(rows) > 1) + 1):
+            dsg.add(robot, motion.q[seg], side, motion.rate_hz, opts.camera_rate_hz)
+    # (the planner adds each segment's own pairs; the blocks here also pair across segments: ~1 % apart)
+    assert dsg.error_m() * 1e3 == pytest.approx(hist[-1], rel=0.02) and hist[-1] == pytest.approx(refined, abs=0.01)
     assert (out / "plan.png").stat().st_size > 20_000
     assert "the plan" in r.stdout and "simulate it: poecal simulate" in r.stdout
 
@@ -313,10 +337,7 @@ def test_a_phase_travels_to_a_far_feasible_posture_and_keeps_every_constraint(na
     ic = [robot.joint_names.index(j) for j in robot.model.chains["right"].joint_names]
     walk = S.simulate(robot, S.Gait(), S.Noise(), seed=1, actual=robot.model.nominal).truth_q[:, ic]
     assert np.all(np.ptp(pool[:, ic], axis=0) > 2 * np.ptp(walk, axis=0))
-    dsg = P.Design(design.random_sensitivity(robot.model, {k: robot.limits(ch.joint_names) for k, ch in
-                                                            robot.model.chains.items()}, n=100),
-                   design.prior_variance(robot.model.param_names, *opts.prior), residual.weights(*opts.noise),
-                   np.zeros((robot.model.n_params,) * 2))
+    dsg = empty_design(robot, opts, n=100)
     target = P.next_posture(robot, st, dsg, opts, rng, cons, st.up, pool)
     assert not np.array_equal(target, st.up) and any(np.array_equal(target, p) for p in pool)
     q, _ = P.excite(robot, st, dsg, opts, rng, cons, st.up, target)
@@ -340,10 +361,7 @@ def test_a_travelling_phase_ipopt_cannot_solve_falls_back_to_the_move_alone(dyro
     st = P.stance_postures(dyros, opts)[0]["left"]
     cons = P.constraint_functions(dyros, "left", opts)
     rng = np.random.default_rng(5)
-    dsg = P.Design(design.random_sensitivity(dyros.model, {k: dyros.limits(c.joint_names) for k, c in
-                                                            dyros.model.chains.items()}, n=50),
-                   design.prior_variance(dyros.model.param_names, *opts.prior), residual.weights(*opts.noise),
-                   np.zeros((dyros.model.n_params,) * 2))
+    dsg = empty_design(dyros, opts, n=50)
     target = P.next_posture(dyros, st, dsg, opts, rng, cons, st.up, P.posture_pool(dyros, st, opts, cons, rng, 100))
 
     class Failing:  # an IPOPT that ends far outside the bounds
@@ -369,7 +387,6 @@ def test_a_travelling_phase_ipopt_cannot_solve_falls_back_to_the_move_alone(dyro
 def test_a_phase_never_asks_a_joint_for_more_speed_than_its_urdf_declares(tmp_path):
     """A URDF ``<limit velocity>`` below the plan's speed bound (0.3 rad/s on the support knee and hip pitch)
     bounds those joints, in the move to a far posture and in the excitation around it."""
-    import re
     import shutil
 
     folder = tmp_path / "slow"
@@ -389,10 +406,7 @@ def test_a_phase_never_asks_a_joint_for_more_speed_than_its_urdf_declares(tmp_pa
     st = P.stance_postures(robot, opts)[0]["left"]
     cons = P.constraint_functions(robot, "left", opts)
     rng = np.random.default_rng(2)
-    dsg = P.Design(design.random_sensitivity(robot.model, {k: robot.limits(c.joint_names) for k, c in
-                                                            robot.model.chains.items()}, n=50),
-                   design.prior_variance(robot.model.param_names, *opts.prior), residual.weights(*opts.noise),
-                   np.zeros((robot.model.n_params,) * 2))
+    dsg = empty_design(robot, opts, n=50)
     target = P.next_posture(robot, st, dsg, opts, rng, cons, st.up, P.posture_pool(robot, st, opts, cons, rng, 100))
     q, _ = P.excite(robot, st, dsg, opts, rng, cons, st.up, target)
     q = np.vstack([q, target])
@@ -403,3 +417,35 @@ def test_a_phase_never_asks_a_joint_for_more_speed_than_its_urdf_declares(tmp_pa
     for j in slow:
         assert 0.1 < speed[names.index(j)] <= 0.3  # moving, within the URDF's limit
     assert speed.max() > 0.5  # the other joints keep the plan's own bound
+
+
+def test_a_phase_on_one_foot_is_judged_by_what_that_chain_can_lower(dyros):
+    """The left support chain sees the left leg and the camera mount, never the right leg (nor the first link,
+    invisible to relative poses); so a left phase's design ignores how well the right leg is known already: the
+    same phase whether the right leg is unknown or known (only the shared camera mount couples them)."""
+    chain = dyros.model.chains["left"]
+    names = np.array(dyros.model.param_names)
+    seen = P.seen_by(chain, dyros.limits(chain.joint_names))
+    assert {n.split(".")[0] for n in names[seen]} == {"camera_mount", *chain.joint_names}
+    # every parameter of the camera mount and of the links after the ankle pitch; of the ankle roll's, not the
+    # two a rotation about or a translation along its own axis (x) would change: the first link's
+    unseen = [n for n in names if n.startswith("L_") and n not in names[seen]]
+    assert unseen == [f"L_Sole_joint.{c}" for c in ("wx", "wy", "wz", "vx", "vy", "vz")] + ["L_AnkleRoll.wx",
+                                                                                             "L_AnkleRoll.vx"]
+    assert seen.sum() == 6 + 5 * 6 + 4 and not any(n.startswith("R_") for n in names[seen])
+    opts = P.PlanOptions(excite_s=3.0)
+    st = P.stance_postures(dyros, opts)[0]["left"]
+    cons = P.constraint_functions(dyros, "left", opts)
+    S = design.random_sensitivity(dyros.model, {k: dyros.limits(c.joint_names) for k, c in
+                                                 dyros.model.chains.items()}, n=50)
+    pv = design.prior_variance(dyros.model.param_names, *opts.prior)
+    F_right = np.zeros((len(names),) * 2)
+    right = np.array([n.startswith("R_") for n in names])
+    F_right[right, right] = 1e6 / pv[right]  # the right leg known to a thousandth of its prior std
+    phases = []
+    for F in (np.zeros_like(F_right), F_right):
+        dsg = P.Design(S, pv, residual.weights(*opts.noise), F)
+        q, _ = P.excite(dyros, st, dsg, opts, np.random.default_rng(0), cons)
+        phases.append(q)
+    np.testing.assert_allclose(phases[0], phases[1], atol=0.02)  # rad: the same motion
+    assert np.ptp(phases[0], axis=0).max() > 0.2  # (and a motion)

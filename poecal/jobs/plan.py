@@ -17,7 +17,9 @@ two lifts, time the support chains cannot see):
   (:func:`next_posture`): what a walk's neighbourhood cannot show, postures far apart can. Its coefficients
   ``c`` are chosen by IPOPT (CasADi) to minimise the A-optimal criterion of :mod:`poecal.design`, the
   predicted RMS position error on random leg configurations after all the phases so far (sequential design:
-  each phase adds what the previous ones left undetermined), under the constraints of
+  each phase adds what the previous ones left undetermined; a phase is judged by the part of the criterion its
+  own support chain can lower, not by the other leg's), then re-optimised knowing all the other phases
+  (``refine_passes``), under the constraints of
   :func:`poecal.motion.check` at dense samples: joint limits with a margin, joint speeds and accelerations,
   the zero-moment point of the point-mass model over the support sole (so that the motion's own
   accelerations do not tip the robot), the swing sole above the ground with a clearance, the pelvis height
@@ -89,6 +91,7 @@ class PlanOptions:
     noise: tuple[float, float] = PAPER_NOISE  # rad, m per residual component
     prior: tuple[float, float] = DESIGN_PRIOR  # m, rad
     max_iterations: int = 150
+    refine_passes: int = 1  # after the sequential design: passes re-optimising each phase knowing all the others
     candidates: int = 40  # postures tried for each excitation phase's destination
     pool: int = 1000  # feasible postures drawn per foot
     walk_weight: float = 1.0  # the criterion: random configurations, plus this much of walking (both vs nominal)
@@ -100,6 +103,8 @@ class PlanOptions:
             v = getattr(self, name)
             if not (np.isfinite(v) and v > 0):
                 raise InputError(f"plan option {name} is {v!r}; give a positive number")
+        if not (isinstance(self.refine_passes, int) and self.refine_passes >= 0):
+            raise InputError(f"plan option refine_passes is {self.refine_passes!r}; give 0 or more passes")
         if self.rate_hz < 100:
             raise InputError(f"plan option rate_hz is {self.rate_hz:g}; a motion is written at 100 Hz or more")
 
@@ -332,6 +337,10 @@ class Design:
     def walk_error_m(self) -> float:
         return design.predicted_error(self.S_walk, self.F, self.prior_var) if self.S_walk is not None else np.nan
 
+    def criterion(self) -> float:
+        """``tr(A (F + D^-1)^-1)`` (:meth:`weighting`): what the design minimises."""
+        return float(np.trace(self.weighting() @ np.linalg.inv(self.F + np.diag(1.0 / self.prior_var))))
+
     def weighting(self) -> np.ndarray:
         """The criterion's matrix ``A``: ``tr(A C)`` is the squared random-configuration error relative to the
         nominal model's, plus ``walk_weight`` times the same on walking."""
@@ -416,10 +425,22 @@ def constraint_functions(robot: Robot, side: str, options: PlanOptions):
             np.array([-f.length_m / 2 + m, -f.width_m / 2 + m]), np.array([f.length_m / 2 - m, f.width_m / 2 - m]))
 
 
+def seen_by(chain, limits: np.ndarray, n: int = 40, seed: int = 0) -> np.ndarray:
+    """(P,) True for the parameters the relative poses of ``chain`` depend on (in ``n`` random pairs of
+    configurations within ``limits``, unbounded joints +-pi)."""
+    rng = np.random.default_rng(seed)
+    lim = np.where(np.isfinite(limits), limits, [-np.pi, np.pi])
+    qa, qb = (rng.uniform(lim[:, 0], lim[:, 1], (n, chain.n_joints)) for _ in range(2))
+    d = np.diag(design.information(chain, qa, qb, np.ones(6)))
+    return d > 1e-12 * d.max()  # (the first link's parameters cancel to rounding)
+
+
 def excite(robot: Robot, stance: Stance, dsg: Design, options: PlanOptions, rng: np.random.Generator,
-           constraints, q_from: np.ndarray | None = None, q_to: np.ndarray | None = None) -> tuple[np.ndarray, dict]:
+           constraints, q_from: np.ndarray | None = None, q_to: np.ndarray | None = None,
+           start: np.ndarray | None = None) -> tuple[np.ndarray, dict]:
     """The excite phase from ``q_from`` to ``q_to`` (both at rest; default ``stance.up``): the minimum-jerk move
-    between them plus the Fourier terms IPOPT chooses; its joint trajectory at ``rate_hz`` and IPOPT's report."""
+    between them plus the Fourier terms IPOPT chooses (from ``start``, an earlier phase's ``coefficients``, if
+    given); its joint trajectory at ``rate_hz`` and IPOPT's report, with the ``coefficients`` (an array)."""
     q_from = stance.up if q_from is None else q_from
     q_to = stance.up if q_to is None else q_to
     names = robot.joint_names
@@ -446,8 +467,14 @@ def excite(robot: Robot, stance: Stance, dsg: Design, options: PlanOptions, rng:
     F_phase = design.symbolic_information(chain, Q[:, ic], dsg.w) * (rate / options.camera_rate_hz)
     X = cs.DM(dsg.F + np.diag(1.0 / dsg.prior_var)) + F_phase
     A = dsg.weighting()
-    now = float(np.trace(A @ np.linalg.inv(dsg.F + np.diag(1.0 / dsg.prior_var))))
-    objective = cs.trace(cs.mtimes(cs.DM(A / now), cs.inv(X)))  # 1 at the start of the phase
+    X0 = dsg.F + np.diag(1.0 / dsg.prior_var)
+    now = float(np.trace(A @ np.linalg.inv(X0)))
+    # what no motion of this chain can lower (the other leg's parameters): the criterion with every parameter
+    # the chain sees known; the objective runs from 1 (now) to 0 (that floor), so that a phase on one foot is
+    # not judged by the other leg's error, which would leave IPOPT a nearly flat objective
+    floor = float(np.trace(A @ np.linalg.inv(X0 + np.diag(1e8 * seen_by(chain, robot.limits(chain.joint_names))
+                                                          / dsg.prior_var))))
+    objective = (cs.trace(cs.mtimes(cs.DM(A), cs.inv(X))) - floor) / (now - floor)
     # constraints at dense samples
     M = max(8, int(round(T * options.samples_per_s)))
     s = (np.arange(M) + 0.5) / M
@@ -488,7 +515,10 @@ def excite(robot: Robot, stance: Stance, dsg: Design, options: PlanOptions, rng:
         # a seeded start away from the static posture (where the gradient vanishes); a moving base path starts
         # from its own (checked) path first
         moving = not np.array_equal(q_from, q_to)
-        x0 = np.zeros(K * nv) if attempt == 0 and moving else rng.normal(0.0, 0.05 / (attempt + 1), K * nv)
+        if attempt == 0 and start is not None:
+            x0 = np.asarray(start, float)
+        else:
+            x0 = np.zeros(K * nv) if attempt == 0 and moving else rng.normal(0.0, 0.05 / (attempt + 1), K * nv)
         sol = solver(x0=x0, lbg=np.concatenate(lbg), ubg=np.concatenate(ubg))
         stats = solver.stats()
         gval = np.asarray(sol["g"]).ravel()
@@ -511,7 +541,7 @@ def excite(robot: Robot, stance: Stance, dsg: Design, options: PlanOptions, rng:
     t = _times(T, options.rate_hz)
     q = minimum_jerk_move(q_from, q_to, T, t)[0]
     q[:, iv] += basis(t / T, K) @ coef
-    return q, {"side": side, "ipopt": best[2], "iterations": best[3]}
+    return q, {"side": side, "ipopt": best[2], "iterations": best[3], "coefficients": best[0]}
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -683,17 +713,10 @@ def plan(robot: Robot, options: PlanOptions = PlanOptions(), progress: Callable[
         f"{opts.excite_s:.1f} s; nominal model: predicted random-configuration error {dsg.error_m() * 1e3:.1f} mm "
         "(RMS)")
     q_prev, T_prev = neutral, T_neutral
-    history = {"time_s": [0.0], "random_rms_mm": [dsg.error_m() * 1e3], "walk_rms_mm": [dsg.walk_error_m() * 1e3]}
     t_now, reports = 0.0, []
     half = opts.transfer_s / 2
-
-    def record(dt_s: float) -> None:
-        nonlocal t_now
-        t_now += dt_s
-        history["time_s"].append(t_now)
-        history["random_rms_mm"].append(dsg.error_m() * 1e3)
-        history["walk_rms_mm"].append(dsg.walk_error_m() * 1e3)
-
+    # what each point of the history adds (so that the refinement can replace a phase's share) and the phases
+    times, increments, phases = [0.0], [np.zeros_like(dsg.F)], []
     pools: dict[str, np.ndarray] = {}
     for k in range(n_stances):
         side = ("left", "right")[k % 2]
@@ -701,6 +724,7 @@ def plan(robot: Robot, options: PlanOptions = PlanOptions(), progress: Callable[
         dt = half if k == 0 else opts.transfer_s
         segments.append((transfer(robot, feet, q_prev, st.down, T_prev, st.T_world_pelvis, dt, opts.rate_hz),
                          "double", "transfer"))
+        F_start = dsg.F.copy()
         up = lift(robot, feet, st, opts)
         segments.append((up, side, "lift"))
         dsg.add(robot, up, side, opts.rate_hz, opts.camera_rate_hz)
@@ -711,20 +735,55 @@ def plan(robot: Robot, options: PlanOptions = PlanOptions(), progress: Callable[
                 if side not in pools:
                     pools[side] = posture_pool(robot, st, opts, cons[side], rng, opts.pool)
                 target = next_posture(robot, st, dsg, opts, rng, cons[side], here, pools[side])
+            F_before = dsg.F.copy()
             q_ex, rep = excite(robot, st, dsg, opts, rng, cons[side], here, target)
-            here = target
             segments.append((q_ex, side, "excite"))
             dsg.add(robot, q_ex, side, opts.rate_hz, opts.camera_rate_hz)
+            phases.append({"segment": len(segments) - 1, "stance": st, "q_from": here, "q_to": target,
+                           "coefficients": rep.pop("coefficients"), "F": dsg.F - F_before, "record": len(times),
+                           "report": rep})
+            here = target
             if e == n_excite - 1:
                 down = lift(robot, feet, st, opts, down=True)
                 segments.append((down, side, "lower"))
                 dsg.add(robot, down, side, opts.rate_hz, opts.camera_rate_hz)
-            record((dt + opts.lift_s if e == 0 else 0.0) + opts.excite_s + (opts.lift_s if e == n_excite - 1 else 0.0))
+            t_now += (dt + opts.lift_s if e == 0 else 0.0) + opts.excite_s + (opts.lift_s if e == n_excite - 1 else 0.0)
+            times.append(t_now)
+            increments.append(dsg.F - F_start)
+            F_start = dsg.F.copy()
             reports.append(rep)
             say(f"stance {k + 1}/{n_stances} ({side} support), phase {e + 1}/{n_excite}: predicted "
                 f"random-configuration error {dsg.error_m() * 1e3:.2f} mm; {rep['ipopt']} after "
                 f"{rep['iterations']} iterations")
         q_prev, T_prev = st.down, st.T_world_pelvis
+    # the sequential design chose each phase knowing only the phases before it: each pass re-optimises every
+    # phase but the last knowing all the others (same ends, so the motion stays C2), from its own coefficients,
+    # and keeps the new one only where the whole plan's criterion drops
+    for r in range(opts.refine_passes):
+        for i, ph in enumerate(phases[:-1]):
+            side = ph["stance"].side
+            rest = dsg.F - ph["F"]
+            trial = replace(dsg, F=rest.copy())
+            q_ex, rep = excite(robot, ph["stance"], trial, opts, rng, cons[side], ph["q_from"], ph["q_to"],
+                               start=ph["coefficients"])
+            x = rep.pop("coefficients")
+            trial.add(robot, q_ex, side, opts.rate_hz, opts.camera_rate_hz)
+            kept = trial.criterion() < dsg.criterion()
+            if kept:
+                increments[ph["record"]] = increments[ph["record"]] + (trial.F - rest) - ph["F"]
+                segments[ph["segment"]] = (q_ex, side, "excite")
+                ph.update(coefficients=x, F=trial.F - rest, report={**rep, "refined": r + 1})
+                dsg.F = trial.F
+            say(f"refinement {r + 1}/{opts.refine_passes}, phase {i + 1}/{len(phases) - 1} ({side} support): "
+                f"predicted random-configuration error {dsg.error_m() * 1e3:.2f} mm"
+                + ("" if kept else " (the earlier phase kept)"))
+    reports = [ph["report"] for ph in phases]
+    history = {"time_s": times, "random_rms_mm": [], "walk_rms_mm": []}
+    probe = replace(dsg, F=np.zeros_like(dsg.F))
+    for inc in increments:
+        probe.F = probe.F + inc
+        history["random_rms_mm"].append(probe.error_m() * 1e3)
+        history["walk_rms_mm"].append(probe.walk_error_m() * 1e3)
     segments.append((transfer(robot, feet, q_prev, neutral, T_prev, T_neutral, half, opts.rate_hz), "double",
                      "transfer"))
     q = np.vstack([s[0] for s in segments])
