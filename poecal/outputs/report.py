@@ -357,7 +357,7 @@ def plan_figure(folder: str | os.PathLike, motion, summary: dict, chains: dict[s
     hist = summary["history"]
     pred = summary["predicted"]
     ax.step(hist["time_s"], hist["random_rms_mm"], where="post", color=COLORS["calibrated"],
-            label="plan, after each phase (design)")
+            label="plan, after each phase (design, as refined)")
     ax.axhline(pred["nominal"]["random_rms_mm"], color=COLORS["nominal"], ls="--", lw=1, label="nominal model")
     ax.axhline(pred["walk"]["random_rms_mm"], color=COLORS["prior"], ls=":", lw=1.5,
                label=f"a {motion.duration_s:.0f} s walk, calibrated")
