@@ -46,7 +46,7 @@ from .. import files
 from .. import simulate as sim_mod
 from ..errors import InputError, SolveError
 from ..estimation import design, evaluate, identify, residual
-from ..geometry import inertia, lie
+from ..geometry import batch, inertia, lie
 from ..geometry.robot import Robot, RobotSpec
 from ..options import DEFAULT_EPSILON_M
 from ..outputs import results
@@ -620,10 +620,10 @@ def feasible_move(q_from: np.ndarray, q_to: np.ndarray, duration_s: float, optio
     f_con, lo_c, hi_c, f_zmp, lo_z, hi_z = constraints
     t = np.arange(int(round(duration_s * options.rate_hz))) / options.rate_hz
     q, qd, qdd = minimum_jerk_move(q_from, q_to, duration_s, t)
-    G = np.asarray(f_con.map(t.size)(q.T)).T
+    G = np.asarray(batch.mapped(f_con, t.size)(q.T)).T  # every move of a phase has the same size: built once
     if not np.all((G >= lo_c) & (G <= hi_c)):
         return None
-    Z = np.asarray(f_zmp.map(t.size)(q.T, qd.T, qdd.T)).T
+    Z = np.asarray(batch.mapped(f_zmp, t.size)(q.T, qd.T, qdd.T)).T
     return q if np.all((Z >= lo_z) & (Z <= hi_z)) else None
 
 
