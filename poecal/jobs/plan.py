@@ -474,7 +474,7 @@ def excite(robot: Robot, stance: Stance, dsg: Design, options: PlanOptions, rng:
     # not judged by the other leg's error, which would leave IPOPT a nearly flat objective
     floor = float(np.trace(A @ np.linalg.inv(X0 + np.diag(1e8 * seen_by(chain, robot.limits(chain.joint_names))
                                                           / dsg.prior_var))))
-    objective = (cs.trace(cs.mtimes(cs.DM(A), cs.inv(X))) - floor) / (now - floor)
+    objective = (cs.trace(cs.mtimes(cs.DM(A), cs.inv(X))) - floor) / max(now - floor, 1e-12 * now)
     # constraints at dense samples
     M = max(8, int(round(T * options.samples_per_s)))
     s = (np.arange(M) + 0.5) / M
