@@ -468,7 +468,7 @@ def excite(robot: Robot, stance: Stance, dsg: Design, options: PlanOptions, rng:
     X = cs.DM(dsg.F + np.diag(1.0 / dsg.prior_var)) + F_phase
     A = dsg.weighting()
     X0 = dsg.F + np.diag(1.0 / dsg.prior_var)
-    now = float(np.trace(A @ np.linalg.inv(X0)))
+    now = dsg.criterion()
     # what no motion of this chain can lower (the other leg's parameters): the criterion with every parameter
     # the chain sees known; the objective runs from 1 (now) to 0 (that floor), so that a phase on one foot is
     # not judged by the other leg's error, which would leave IPOPT a nearly flat objective
@@ -713,7 +713,7 @@ def plan(robot: Robot, options: PlanOptions = PlanOptions(), progress: Callable[
         f"{opts.excite_s:.1f} s; nominal model: predicted random-configuration error {dsg.error_m() * 1e3:.1f} mm "
         "(RMS)")
     q_prev, T_prev = neutral, T_neutral
-    t_now, reports = 0.0, []
+    t_now = 0.0
     half = opts.transfer_s / 2
     # what each point of the history adds (so that the refinement can replace a phase's share) and the phases
     times, increments, phases = [0.0], [np.zeros_like(dsg.F)], []
@@ -751,7 +751,6 @@ def plan(robot: Robot, options: PlanOptions = PlanOptions(), progress: Callable[
             times.append(t_now)
             increments.append(dsg.F - F_start)
             F_start = dsg.F.copy()
-            reports.append(rep)
             say(f"stance {k + 1}/{n_stances} ({side} support), phase {e + 1}/{n_excite}: predicted "
                 f"random-configuration error {dsg.error_m() * 1e3:.2f} mm; {rep['ipopt']} after "
                 f"{rep['iterations']} iterations")
