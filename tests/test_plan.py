@@ -403,6 +403,12 @@ def test_a_phase_never_asks_a_joint_for_more_speed_than_its_urdf_declares(tmp_pa
     assert [j for j in names if robot.velocity_limits([j])[0] == 0.3] == list(slow)
     opts = P.PlanOptions(excite_s=4.0, candidates=10, pool=100)
     np.testing.assert_array_equal(P.speed_bounds(robot, names, opts), [0.3 if j in slow else 1.0 for j in names])
+    said = []  # the capped joints are named up front (here in a plan too short to go on)
+    with pytest.raises(InputError, match="cannot hold an excitation phase"):
+        P.plan(robot, P.PlanOptions(duration_s=1.0), said.append)
+    assert any(m.endswith("below --velocity 1: L_KneePitch 0.3, L_HipPitch 0.3") for m in said), said
+    with pytest.raises(InputError, match="refine_passes is True; give 0 or more passes"):
+        P.PlanOptions(refine_passes=True)
     st = P.stance_postures(robot, opts)[0]["left"]
     cons = P.constraint_functions(robot, "left", opts)
     rng = np.random.default_rng(2)

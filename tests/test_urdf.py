@@ -395,3 +395,6 @@ def test_velocity_limits_match_yourdfpy_on_real_urdfs(tmp_path):
             '<limit lower="-1" upper="1"/></joint></robot>')
     (tmp_path / "r.urdf").write_text(text)
     assert np.isnan(urdf.joint_velocity_limits(urdf.load(tmp_path / "r.urdf"), ["j0", "j1"])).all()
+    (tmp_path / "r.urdf").write_text(text.replace('velocity="0"', 'velocity="-2"'))
+    with pytest.raises(InputError, match=r"j0.* <limit velocity>: -2 is negative; give the joint's speed limit"):
+        urdf.load(tmp_path / "r.urdf")

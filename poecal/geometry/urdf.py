@@ -281,7 +281,10 @@ def load(path: str | os.PathLike) -> Description:
             lower = float(_floats(lim.get("lower"), 1, f"{where} <limit lower>", (math.nan,))[0])
             upper = float(_floats(lim.get("upper"), 1, f"{where} <limit upper>", (math.nan,))[0])
             velocity = float(_floats(lim.get("velocity"), 1, f"{where} <limit velocity>", (math.nan,))[0])
-            if not velocity > 0:  # 0 or negative: no usable limit (some exporters write 0 for "unset")
+            if velocity < 0:
+                raise InputError(f"{where} <limit velocity>: {velocity:g} is negative; give the joint's speed limit "
+                                 "(rad/s, m/s prismatic), or 0 or nothing for none")
+            if velocity == 0:  # many exporters write 0 for "unset"
                 velocity = math.nan
         if jtype == "continuous":
             lower, upper = -math.pi, math.pi

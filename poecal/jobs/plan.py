@@ -103,7 +103,8 @@ class PlanOptions:
             v = getattr(self, name)
             if not (np.isfinite(v) and v > 0):
                 raise InputError(f"plan option {name} is {v!r}; give a positive number")
-        if not (isinstance(self.refine_passes, int) and self.refine_passes >= 0):
+        if isinstance(self.refine_passes, bool) or not (isinstance(self.refine_passes, int)
+                                                          and self.refine_passes >= 0):
             raise InputError(f"plan option refine_passes is {self.refine_passes!r}; give 0 or more passes")
         if self.rate_hz < 100:
             raise InputError(f"plan option rate_hz is {self.rate_hz:g}; a motion is written at 100 Hz or more")
@@ -695,6 +696,10 @@ def plan(robot: Robot, options: PlanOptions = PlanOptions(), progress: Callable[
         transfer_s = 2 * slowed(robot, lambda T: transfer(robot, feet, neutral, st.down, T_neutral, st.T_world_pelvis,
                                                           T, options.rate_hz), transfer_s / 2, "double", options)
     options = replace(options, lift_s=lift_s, transfer_s=transfer_s)
+    capped = {j: v for j, v in zip(robot.joint_names, robot.velocity_limits()) if v < options.velocity_rad_s}
+    if capped:  # a plausible URDF in the wrong unit shows here, before the plan is slow for no visible reason
+        say("speed bounds from the URDF's <limit velocity>, below --velocity "
+            f"{options.velocity_rad_s:g}: " + ", ".join(f"{j} {v:g}" for j, v in capped.items()))
     say(f"transfers of {transfer_s:.1f} s, lifts of {lift_s:.1f} s (the speed and balance bounds)")
     # stances of about stance_s, at least one per foot, filling the duration (a stance costs one transfer and two
     # lifts, which the support chains cannot see: few stances, each holding several excitation phases)
