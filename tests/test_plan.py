@@ -103,9 +103,6 @@ def test_dyros_plan_keeps_every_constraint_on_the_written_motion(dyros_plan):
     checks = M.check(robot, motion, opts.feet)
     assert checks == pytest.approx(summary["checks"], abs=1e-12)
     assert_keeps_the_contract(robot, motion, opts, checks)
-    # and uses the speed it may: the linear constraints are sampled densely, not widened by a quarter (which
-    # capped every joint at 0.8 rad/s of the 1 rad/s bound, a third of the information of speed-bound joints)
-    assert checks["velocity_max"] >= 0.97 * opts.velocity_rad_s
     assert abs(motion.duration_s - DURATION_S) < 0.05
     # the same facts from yourdfpy's kinematics of the URDF
     ref = ydf(out / "nominal.urdf")

@@ -61,17 +61,9 @@ PLAN_JSON = "plan.json"
 PAPER_NOISE = (1e-4 / np.sqrt(3), 2e-4 / np.sqrt(3))
 #: The design prior: uniform +-5 mm / +-10 mrad deviations, as std.
 DESIGN_PRIOR = (5e-3 / np.sqrt(3), 1e-2 / np.sqrt(3))
-#: The excite constraints hold at samples; the nonlinear ones' margins (balance, clearance) are widened by this
-#: factor so that they also hold between samples (the checks measure the written motion at its own rate against
-#: the options' margins).
+#: The excite constraints hold at samples; their margins are widened by this factor so that they also hold
+#: between samples (the checks measure the written motion at its own rate against the options' margins).
 SAMPLED_MARGIN = 1.25
-#: The linear ones (joint values, speeds, accelerations: a constant Jacobian, cheap to sample densely) hold at
-#: ``LINEAR_SAMPLES`` times the constraint rate with this widening: between samples h = 1/(12 x 4) s apart a
-#: joint's speed can exceed its sampled peak by jerk x h^2 / 8 (0.03 % of the bound measured on a 30 s DYROS-JET
-#: plan), while a 25 % widening there cost the design a fifth of the speed it may use (and, the information of a
-#: pair growing with the square of its step, a third of the information of the speed-bound joints).
-LINEAR_MARGIN = 1.01
-LINEAR_SAMPLES = 4
 #: The shortest excitation phase a plan schedules (s).
 MIN_EXCITE_S = 2.0
 
@@ -95,8 +87,7 @@ class PlanOptions:
     feet: Feet = field(default_factory=Feet)
     crouch: float = 0.92  # pelvis height over the soles, as a share of the straight-leg height
     bases: int = 5
-    samples_per_s: float = 12.0  # balance and clearance samples (SAMPLED_MARGIN covers between them); the joint
-    # values, speeds and accelerations at LINEAR_SAMPLES times this rate
+    samples_per_s: float = 12.0  # constraint samples (the margins widened by SAMPLED_MARGIN cover between them)
     noise: tuple[float, float] = PAPER_NOISE  # rad, m per residual component
     prior: tuple[float, float] = DESIGN_PRIOR  # m, rad
     max_iterations: int = 150
@@ -445,12 +436,6 @@ def seen_by(chain, limits: np.ndarray, n: int = 40, seed: int = 0) -> np.ndarray
     return d > 1e-12 * d.max()  # (the first link's parameters cancel to rounding)
 
 
-def _symmetric(bound: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """``(-b, b)``, ``b`` the bound narrowed by :data:`LINEAR_MARGIN`."""
-    b = bound / LINEAR_MARGIN
-    return -b, b
-
-
 def excite(robot: Robot, stance: Stance, dsg: Design, options: PlanOptions, rng: np.random.Generator,
            constraints, q_from: np.ndarray | None = None, q_to: np.ndarray | None = None,
            start: np.ndarray | None = None) -> tuple[np.ndarray, dict]:
@@ -495,24 +480,21 @@ def excite(robot: Robot, stance: Stance, dsg: Design, options: PlanOptions, rng:
     M = max(8, int(round(T * options.samples_per_s)))
     s = (np.arange(M) + 0.5) / M
     Phi, dPhi, ddPhi = basis(s, K), basis(s, K, 1) / T, basis(s, K, 2) / T**2
-    path, path_d, path_dd = minimum_jerk_move(q_from, q_to, T, s * T)
-    g, lbg, ubg = [], [], []
-    # the linear constraints at dense samples, nearly unwidened (LINEAR_MARGIN)
-    M_lin = LINEAR_SAMPLES * M
-    s_lin = (np.arange(M_lin) + 0.5) / M_lin
-    lin = minimum_jerk_move(q_from, q_to, T, s_lin * T)
     lim = robot.limits(var)
-    margin = LINEAR_MARGIN * options.limit_margin_rad
+    margin = SAMPLED_MARGIN * options.limit_margin_rad
     lo_q = np.where(np.isfinite(lim[:, 0]), lim[:, 0] + margin, -1e3)
     hi_q = np.where(np.isfinite(lim[:, 1]), lim[:, 1] - margin, 1e3)
-    acc = np.full(nv, options.acceleration_rad_s2)
-    for D, P0, lo_b, hi_b in ((basis(s_lin, K), lin[0], lo_q, hi_q),
-                              (basis(s_lin, K, 1) / T, lin[1], *_symmetric(speed_bounds(robot, var, options))),
-                              (basis(s_lin, K, 2) / T**2, lin[2], *_symmetric(acc))):
-        g.append(cs.vec(cs.DM(P0[:, iv]) + cs.DM(D) @ C))
-        lbg.append(np.repeat(lo_b, M_lin))  # vec is column-major: joint by joint
-        ubg.append(np.repeat(hi_b, M_lin))
+    path, path_d, path_dd = minimum_jerk_move(q_from, q_to, T, s * T)
+    g, lbg, ubg = [], [], []
     Qs = cs.DM(path[:, iv]) + cs.DM(Phi) @ C
+    g.append(cs.vec(Qs))
+    lbg.append(np.repeat(lo_q, M))
+    ubg.append(np.repeat(hi_q, M))
+    for D, P0, bound in ((dPhi, path_d, speed_bounds(robot, var, options) / SAMPLED_MARGIN),
+                         (ddPhi, path_dd, np.full(nv, options.acceleration_rad_s2 / SAMPLED_MARGIN))):
+        g.append(cs.vec(cs.DM(P0[:, iv]) + cs.DM(D) @ C))
+        lbg.append(np.repeat(-bound, M))  # vec is column-major: joint by joint
+        ubg.append(np.repeat(bound, M))
     f_con, lo_c, hi_c, f_zmp, lo_z, hi_z = constraints
     full, full_d, full_dd = (cs.MX(cs.DM(x)) for x in (path, path_d, path_dd))
     Qd, Qdd = cs.DM(path_d[:, iv]) + cs.DM(dPhi) @ C, cs.DM(path_dd[:, iv]) + cs.DM(ddPhi) @ C
