@@ -6,6 +6,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import run_cli
 
 from poecal import codegen, lie, residual, streaming, urdf
 
@@ -224,8 +225,8 @@ def test_hostile_names_compile_and_stay_strings(tmp_path):
 
 
 def test_codegen_command(tmp_path):
-    r = subprocess.run(["python", "-m", "poecal.cli", "codegen", "--result", str(tmp_path), "--out",
-                        str(tmp_path / "c")], capture_output=True, text=True)
+    # the interpreter running the tests (a bare "python" is whatever PATH finds first, without poecal's packages)
+    r = run_cli("codegen", "--result", tmp_path, "--out", tmp_path / "c")
     assert r.returncode == 2 and "not a poecal result folder" in r.stderr and "Traceback" not in r.stderr
 
 
