@@ -8,6 +8,7 @@ import json
 import re
 import warnings
 
+import casadi as cs
 import numpy as np
 import pandas as pd
 import pytest
@@ -133,11 +134,14 @@ def test_dyros_plan_predicts_more_than_a_walk_and_draws_it(dyros_plan):
     assert "A-optimal" in summary["criterion"]
     hist = summary["history"]["random_rms_mm"]
     assert all(b <= a + 1e-9 for a, b in zip(hist, hist[1:]))  # each phase adds information
-    # the refinement pass re-optimised the first phase knowing the second and kept the better plan; the
-    # history's end is the criterion of the written motion itself, recomputed from motion.csv
-    sequential = float(re.search(r"stance 2/2 .*?error ([0-9.]+) mm", r.stderr).group(1))
-    refined = float(re.search(r"refinement 1/1, phase 1/1 .*?error ([0-9.]+) mm", r.stderr).group(1))
-    assert refined <= sequential
+    # the refinement pass re-optimised the first phase knowing the second and kept the better plan (by the
+    # criterion: random configurations and walking); the history's end is the prediction of the written motion
+    # itself, recomputed from motion.csv
+    number = r"([0-9.]+) mm \(criterion ([0-9.e+-]+)\)"
+    sequential = [float(x) for x in re.search(r"stance 2/2 .*?error " + number, r.stderr).groups()]
+    refined = [float(x) for x in re.search(r"refinement 1/1, phase 1/1 .*?error " + number, r.stderr).groups()]
+    assert refined[1] <= sequential[1]
+    refined = refined[0]
     robot = Robot.load(RobotSpec.from_dir(out))
     motion = M.read_motion(out / "motion.csv", robot.joint_names)
     opts = P.PlanOptions(duration_s=DURATION_S)
@@ -353,6 +357,53 @@ def test_a_phase_travels_to_a_far_feasible_posture_and_keeps_every_constraint(na
     before = design.predicted_error(dsg.S, dsg.F, dsg.prior_var)
     dsg.add(robot, q, "right", opts.rate_hz, opts.camera_rate_hz)
     assert dsg.error_m() < 0.9 * before
+
+
+@pytest.mark.parametrize("name", ["dyros_jet", "talos"])
+def test_phase_constraint_jacobian_is_the_finite_difference_of_the_constraints(name, dyros):
+    """The excitation's constraints carry their Jacobian in the coefficients by the chain rule (each sample's
+    Jacobian in q, q', q'' times the basis there): it is the central difference of the constraints themselves,
+    on DYROS-JET (the pelvis as centre of mass) and TALOS (the URDF's inertials)."""
+    robot = dyros if name == "dyros_jet" else talos()
+    opts = P.PlanOptions(excite_s=2.0, samples_per_s=6.0)
+    st = P.stance_postures(robot, opts)[0]["left"]
+    cons = P.constraint_functions(robot, "left", opts)
+    rng = np.random.default_rng(3)
+    target = P.posture_pool(robot, st, opts, cons, rng, 1)[0]
+    g, lbg, ubg = P.phase_constraints(robot, "left", opts, cons, st.up, target)
+    nv = len(P.phase_variables(robot, "left"))
+    assert lbg.shape == ubg.shape == (g.size1_out(0),) and g.size1_in(0) == opts.bases * nv
+    x = rng.normal(0.0, 0.05, g.size1_in(0))
+    xs = cs.MX.sym("x", x.size)
+    J = np.asarray(cs.Function("phase_jacobian", [xs], [cs.jacobian(g(xs), xs)])(x))
+    h = 1e-6
+    fd = np.column_stack([(np.asarray(g(x + h * e)) - np.asarray(g(x - h * e))).ravel() / (2 * h)
+                          for e in np.eye(x.size)])
+    assert np.abs(J).max() > 1.0  # (not a vacuous comparison)
+    np.testing.assert_allclose(J, fd, atol=1e-6 * np.abs(J).max(), rtol=1e-5)
+
+
+def test_a_phase_that_breaks_a_bound_between_samples_is_planned_again_with_wide_margins(dyros, monkeypatch):
+    """The speeds and accelerations are bounded at the samples with a margin of a few % (the phase's top
+    frequency times the samples' spacing, :func:`poecal.plan.sampled_rate_margin`); the written phase is
+    checked at its own rate, and one that breaks a bound there is planned again with the margins widened. With
+    the samples' bounds set 20 % above the true ones, the fine plan breaks them and the wide one keeps them."""
+    opts = P.PlanOptions(excite_s=3.0, candidates=10, pool=100)
+    st = P.stance_postures(dyros, opts)[0]["left"]
+    cons = P.constraint_functions(dyros, "left", opts)
+    rng = np.random.default_rng(5)
+    dsg = empty_design(dyros, opts, n=50)
+    target = P.next_posture(dyros, st, dsg, opts, rng, cons, st.up, P.posture_pool(dyros, st, opts, cons, rng, 100))
+    q, rep = P.excite(dyros, st, dsg, opts, np.random.default_rng(0), cons, st.up, target)
+    assert rep["margins"] == "fine" and P.linear_excess(dyros, q, opts) == 0.0
+    speed = np.abs(np.diff(q, axis=0)).max() * opts.rate_hz
+    assert speed > opts.velocity_rad_s / P.SAMPLED_MARGIN  # faster than the wide margins allow
+    checked = []
+    real = P.linear_excess
+    monkeypatch.setattr(P, "linear_excess", lambda *a: checked.append(real(*a)) or checked[-1])
+    monkeypatch.setattr(P, "sampled_rate_margin", lambda *a: 1 / 1.2)
+    q, rep = P.excite(dyros, st, dsg, opts, np.random.default_rng(0), cons, st.up, target)
+    assert checked[0] > 0.05 and rep["margins"] == "wide" and real(dyros, q, opts) == 0.0
 
 
 def test_a_travelling_phase_ipopt_cannot_solve_falls_back_to_the_move_alone(dyros, monkeypatch):

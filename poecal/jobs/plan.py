@@ -41,6 +41,7 @@ from typing import Callable
 
 import casadi as cs
 import numpy as np
+from scipy import sparse
 
 from .. import files
 from .. import simulate as sim_mod
@@ -61,8 +62,10 @@ PLAN_JSON = "plan.json"
 PAPER_NOISE = (1e-4 / np.sqrt(3), 2e-4 / np.sqrt(3))
 #: The design prior: uniform +-5 mm / +-10 mrad deviations, as std.
 DESIGN_PRIOR = (5e-3 / np.sqrt(3), 1e-2 / np.sqrt(3))
-#: The excite constraints hold at samples; their margins are widened by this factor so that they also hold
-#: between samples (the checks measure the written motion at its own rate against the options' margins).
+#: The nonlinear excite constraints (balance, clearance) hold at samples; their margins are widened by this factor
+#: so that they also hold between samples (the checks measure the written motion at its own rate against the
+#: options' margins); a phase whose joint values, speeds or accelerations break a bound between its samples is
+#: planned again with theirs widened too.
 SAMPLED_MARGIN = 1.25
 #: The shortest excitation phase a plan schedules (s).
 MIN_EXCITE_S = 2.0
@@ -87,7 +90,7 @@ class PlanOptions:
     feet: Feet = field(default_factory=Feet)
     crouch: float = 0.92  # pelvis height over the soles, as a share of the straight-leg height
     bases: int = 5
-    samples_per_s: float = 12.0  # constraint samples (the margins widened by SAMPLED_MARGIN cover between them)
+    samples_per_s: float = 12.0  # constraint samples (the margins of sampled_rate_margin, SAMPLED_MARGIN cover between)
     noise: tuple[float, float] = PAPER_NOISE  # rad, m per residual component
     prior: tuple[float, float] = DESIGN_PRIOR  # m, rad
     max_iterations: int = 150
@@ -374,9 +377,24 @@ def walk_sensitivity(robot: Robot, seed: int = 0, n: int = 300) -> np.ndarray:
     return design.sensitivity(robot.model, pairs)
 
 
-def constraint_functions(robot: Robot, side: str, options: PlanOptions):
-    """Symbolic constraints of a posture in single support on ``side``: (g(q), lower, upper) over the full
-    joint vector ``q`` (``Robot.joint_names`` order)."""
+@dataclass(frozen=True, eq=False)
+class Constraints:
+    """The nonlinear constraints of single support on one side, over the full joint vector ``q``
+    (``Robot.joint_names`` order), with their bounds and their Jacobians in ``q`` (and ``q'``, ``q''``), so that an
+    excitation phase's Jacobian in its coefficients is a product with the basis (:func:`excite`)."""
+
+    static: cs.Function  # q -> g (paper eq. 1, the swing sole's corners and side, the centre of mass)
+    lo: np.ndarray
+    hi: np.ndarray
+    zmp: cs.Function  # q, q', q'' -> the zero-moment point (x, y) in the support sole's frame
+    zmp_lo: np.ndarray
+    zmp_hi: np.ndarray
+    static_jac: cs.Function  # q -> dg/dq
+    zmp_jac: cs.Function  # q, q', q'' -> dz/dq, dz/dq', dz/dq''
+
+
+def constraint_functions(robot: Robot, side: str, options: PlanOptions) -> Constraints:
+    """Symbolic constraints of a posture in single support on ``side`` (:class:`Constraints`)."""
     names = robot.joint_names
     other = "right" if side == "left" else "left"
     q = cs.SX.sym("q", len(names))
@@ -414,16 +432,19 @@ def constraint_functions(robot: Robot, side: str, options: PlanOptions):
     g += [com[0], com[1]]
     lo += [-f.length_m / 2 + m, -f.width_m / 2 + m]
     hi += [f.length_m / 2 - m, f.width_m / 2 - m]
-    static = cs.Function(f"plan_constraints_{side}", [q], [cs.vertcat(*g)])
+    g = cs.vertcat(*g)
+    static = cs.Function(f"plan_constraints_{side}", [q], [g])
     # the zero-moment point of the point-mass model, z = c_xy - c_z c''_xy / (g + c''_z), over the sole:
     # c'' = J_c q'' + (dJ_c/dt) q', as directional derivatives (forward mode: a few evaluations of c, not n)
     qd, qdd = cs.SX.sym("qd", len(names)), cs.SX.sym("qdd", len(names))
     c_vel = cs.jtimes(com, q, qd)
     c_acc = cs.jtimes(com, q, qdd) + cs.jtimes(c_vel, q, qd)
     zmp = com[0:2] - com[2] * c_acc[0:2] / (motion_mod.GRAVITY_M_S2 + c_acc[2])
-    dynamic = cs.Function(f"plan_zmp_{side}", [q, qd, qdd], [zmp])
-    return (static, np.array(lo), np.array(hi), dynamic,
-            np.array([-f.length_m / 2 + m, -f.width_m / 2 + m]), np.array([f.length_m / 2 - m, f.width_m / 2 - m]))
+    return Constraints(
+        static, np.array(lo), np.array(hi), cs.Function(f"plan_zmp_{side}", [q, qd, qdd], [zmp]),
+        np.array([-f.length_m / 2 + m, -f.width_m / 2 + m]), np.array([f.length_m / 2 - m, f.width_m / 2 - m]),
+        cs.Function(f"plan_constraints_jac_{side}", [q], [cs.jacobian(g, q)]),
+        cs.Function(f"plan_zmp_jac_{side}", [q, qd, qdd], [cs.jacobian(zmp, v) for v in (q, qd, qdd)]))
 
 
 def seen_by(chain, limits: np.ndarray, n: int = 40, seed: int = 0) -> np.ndarray:
@@ -436,9 +457,99 @@ def seen_by(chain, limits: np.ndarray, n: int = 40, seed: int = 0) -> np.ndarray
     return d > 1e-12 * d.max()  # (the first link's parameters cancel to rounding)
 
 
+def sampled_rate_margin(duration_s: float, spacing_s: float, bases: int) -> float:
+    """The factor by which an excitation phase's speed and acceleration bounds are divided at its samples. A
+    signal of angular frequency w at most whose samples ``spacing_s`` = h apart keep a bound keeps it everywhere
+    within a share (w h)^2 / 8 of it (at its maximum the first derivative vanishes, the second is at most w^2
+    times the signal); a phase's top frequency is the basis's (``bases`` - 1) pi / T plus about its window's
+    2 pi / T, and the share is taken 1.5 times.
+
+    >>> round(sampled_rate_margin(6.45, 6.45 / 77, 5), 4)  # a 60 s plan's phases at 12 samples per second
+    1.0112
+    >>> round(sampled_rate_margin(3.0, 3.0 / 36, 5), 4)  # short phases are faster
+    1.0514
+    """
+    w = (bases + 1) * np.pi / duration_s
+    return float(1.0 + 1.5 * (w * spacing_s) ** 2 / 8)
+
+
+def phase_variables(robot: Robot, side: str) -> list[str]:
+    """The joints an excitation phase on ``side`` moves: the support chain's (to the camera) and the swing leg's."""
+    other = "right" if side == "left" else "left"
+    return list(dict.fromkeys(list(robot.model.chains[side].joint_names) +
+                              list(robot.legs.chains[other].joint_names)))
+
+
+def phase_constraints(robot: Robot, side: str, options: PlanOptions, constraints: Constraints, q_from: np.ndarray,
+                      q_to: np.ndarray, wide: bool = False) -> tuple[cs.Function, np.ndarray, np.ndarray]:
+    """The constraints of an excitation phase of ``excite_s`` from ``q_from`` to ``q_to`` on ``side`` as a function
+    of its coefficients ``vec(C)`` (:func:`excite`; ``C`` is (``bases``, :func:`phase_variables`)), with their
+    lower and upper bounds: the joint values, speeds and accelerations (linear in ``C``) and the
+    :class:`Constraints` (nonlinear) at ``samples_per_s``."""
+    names = robot.joint_names
+    var = phase_variables(robot, side)
+    iv = [names.index(j) for j in var]
+    K, nv, T = options.bases, len(var), options.excite_s
+    xs = cs.MX.sym("x", K * nv)  # vec(C), column-major: joint by joint
+    # the linear constraints (joint values, speeds, accelerations) at the samples: between samples h apart a
+    # value exceeds its largest sample by at most h^2/8 times its second derivative's bound, so the joint values
+    # keep ``limit_margin_rad`` plus that (the accelerations are bounded), and the speeds and accelerations lose
+    # only :func:`sampled_rate_margin` of their bounds; :func:`linear_excess` checks the written motion, and a
+    # phase that breaks a bound anyway is planned again with the margins widened by SAMPLED_MARGIN
+    lim = robot.limits(var)
+    M = max(8, int(round(T * options.samples_per_s)))
+    s = (np.arange(M) + 0.5) / M
+    h = T / M
+    margin = SAMPLED_MARGIN * options.limit_margin_rad if wide else \
+        options.limit_margin_rad + options.acceleration_rad_s2 * h**2 / 8
+    lo_q = np.where(np.isfinite(lim[:, 0]), lim[:, 0] + margin, -1e3)
+    hi_q = np.where(np.isfinite(lim[:, 1]), lim[:, 1] - margin, 1e3)
+    bases = [basis(s, K, d) / T**d for d in range(3)]
+    path = minimum_jerk_move(q_from, q_to, T, s * T)
+    rate_margin = SAMPLED_MARGIN if wide else sampled_rate_margin(T, h, K)
+    J_lin, off, lbg, ubg = [], [], [], []
+    for d, bound in ((0, None), (1, speed_bounds(robot, var, options) / rate_margin),
+                     (2, np.full(nv, options.acceleration_rad_s2 / rate_margin))):
+        J_lin.append(np.kron(np.eye(nv), bases[d]))  # rows joint by joint, then sample
+        off.append(path[d][:, iv].T.ravel())
+        lbg.append(np.repeat(lo_q, M) if bound is None else np.repeat(-bound, M))
+        ubg.append(np.repeat(hi_q, M) if bound is None else np.repeat(bound, M))
+    g_lin = cs.DM(sparse.csc_matrix(np.vstack(J_lin))) @ xs + cs.DM(np.concatenate(off))
+    # the nonlinear constraints at the same samples (their margins widened by SAMPLED_MARGIN), with their
+    # Jacobian by the chain rule: each sample's Jacobian in (q, q', q'') times the basis there (CasADi's own AD
+    # would sweep every coefficient through every sample)
+    Cm = cs.reshape(xs, K, nv)
+    full = [cs.MX(cs.DM(x)) for x in path]
+    for Q_d, B in zip(full, bases):  # the phase's joint values, speeds, accelerations at the samples
+        Qv = Q_d[:, iv] + cs.DM(B) @ Cm
+        for k, col in enumerate(iv):
+            Q_d[:, col] = Qv[:, k]
+    args = [Q_d.T for Q_d in full]
+    g_nl = cs.vertcat(cs.vec(constraints.static.map(M)(args[0])), cs.vec(constraints.zmp.map(M)(*args)))
+    J_static = constraints.static_jac.map(M)(args[0])  # (rows, n M): sample by sample
+    J_zmp = constraints.zmp_jac.map(M)(*args)
+    n = len(names)
+    cols = np.add.outer(np.arange(M) * n, iv).ravel()  # each sample's chain and swing joints
+
+    def chain_rule(Js):  # [(rows, n M) per input] -> (M rows, K nv): sample i's rows J_i[:, iv] kron basis_i
+        blocks = [sum(cs.mtimes(J[:, cols[i * nv:(i + 1) * nv]], cs.DM(np.kron(np.eye(nv), B[i:i + 1])))
+                      for J, B in zip(Js, bases)) for i in range(M)]
+        return cs.vertcat(*blocks)
+
+    jac_nl = cs.vertcat(chain_rule([J_static]), chain_rule(list(J_zmp)))
+    out = cs.MX.sym("out", g_nl.sparsity())
+    f_nl = cs.Function("plan_excite_nl", [xs], [g_nl],
+                       {"custom_jacobian": cs.Function("jac_plan_excite_nl", [xs, out], [jac_nl]),
+                        "jac_penalty": 0, "never_inline": True})
+    lbg += [np.tile(constraints.lo, M), np.tile(constraints.zmp_lo, M)]
+    ubg += [np.tile(constraints.hi, M), np.tile(constraints.zmp_hi, M)]
+    return (cs.Function("plan_excite_g", [xs], [cs.vertcat(g_lin, f_nl(xs))]), np.concatenate(lbg),
+            np.concatenate(ubg))
+
+
 def excite(robot: Robot, stance: Stance, dsg: Design, options: PlanOptions, rng: np.random.Generator,
            constraints, q_from: np.ndarray | None = None, q_to: np.ndarray | None = None,
-           start: np.ndarray | None = None) -> tuple[np.ndarray, dict]:
+           start: np.ndarray | None = None, wide: bool = False) -> tuple[np.ndarray, dict]:
     """The excite phase from ``q_from`` to ``q_to`` (both at rest; default ``stance.up``): the minimum-jerk move
     between them plus the Fourier terms IPOPT chooses (from ``start``, an earlier phase's ``coefficients``, if
     given); its joint trajectory at ``rate_hz`` and IPOPT's report, with the ``coefficients`` (an array)."""
@@ -446,9 +557,7 @@ def excite(robot: Robot, stance: Stance, dsg: Design, options: PlanOptions, rng:
     q_to = stance.up if q_to is None else q_to
     names = robot.joint_names
     side = stance.side
-    other = "right" if side == "left" else "left"
-    var = [j for j in dict.fromkeys(list(robot.model.chains[side].joint_names) +
-                                     list(robot.legs.chains[other].joint_names))]
+    var = phase_variables(robot, side)
     iv = [names.index(j) for j in var]
     K, nv, T = options.bases, len(var), options.excite_s
     C = cs.MX.sym("C", K, nv)
@@ -476,38 +585,9 @@ def excite(robot: Robot, stance: Stance, dsg: Design, options: PlanOptions, rng:
     floor = float(np.trace(A @ np.linalg.inv(X0 + np.diag(1e8 * seen_by(chain, robot.limits(chain.joint_names))
                                                           / dsg.prior_var))))
     objective = (cs.trace(cs.mtimes(cs.DM(A), cs.inv(X))) - floor) / max(now - floor, 1e-12 * now)
-    # constraints at dense samples
-    M = max(8, int(round(T * options.samples_per_s)))
-    s = (np.arange(M) + 0.5) / M
-    Phi, dPhi, ddPhi = basis(s, K), basis(s, K, 1) / T, basis(s, K, 2) / T**2
-    lim = robot.limits(var)
-    margin = SAMPLED_MARGIN * options.limit_margin_rad
-    lo_q = np.where(np.isfinite(lim[:, 0]), lim[:, 0] + margin, -1e3)
-    hi_q = np.where(np.isfinite(lim[:, 1]), lim[:, 1] - margin, 1e3)
-    path, path_d, path_dd = minimum_jerk_move(q_from, q_to, T, s * T)
-    g, lbg, ubg = [], [], []
-    Qs = cs.DM(path[:, iv]) + cs.DM(Phi) @ C
-    g.append(cs.vec(Qs))
-    lbg.append(np.repeat(lo_q, M))
-    ubg.append(np.repeat(hi_q, M))
-    for D, P0, bound in ((dPhi, path_d, speed_bounds(robot, var, options) / SAMPLED_MARGIN),
-                         (ddPhi, path_dd, np.full(nv, options.acceleration_rad_s2 / SAMPLED_MARGIN))):
-        g.append(cs.vec(cs.DM(P0[:, iv]) + cs.DM(D) @ C))
-        lbg.append(np.repeat(-bound, M))  # vec is column-major: joint by joint
-        ubg.append(np.repeat(bound, M))
-    f_con, lo_c, hi_c, f_zmp, lo_z, hi_z = constraints
-    full, full_d, full_dd = (cs.MX(cs.DM(x)) for x in (path, path_d, path_dd))
-    Qd, Qdd = cs.DM(path_d[:, iv]) + cs.DM(dPhi) @ C, cs.DM(path_dd[:, iv]) + cs.DM(ddPhi) @ C
-    for k, col in enumerate(iv):
-        full[:, col], full_d[:, col], full_dd[:, col] = Qs[:, k], Qd[:, k], Qdd[:, k]
-    g.append(cs.vec(f_con.map(M)(full.T)))
-    lbg.append(np.tile(lo_c, M))
-    ubg.append(np.tile(hi_c, M))
-    g.append(cs.vec(f_zmp.map(M)(full.T, full_d.T, full_dd.T)))
-    lbg.append(np.tile(lo_z, M))
-    ubg.append(np.tile(hi_z, M))
+    g_fun, lbg, ubg = phase_constraints(robot, side, options, constraints, q_from, q_to, wide)
     x = cs.vec(C)
-    solver = cs.nlpsol("plan_excite", "ipopt", {"x": x, "f": objective, "g": cs.vertcat(*g)},
+    solver = cs.nlpsol("plan_excite", "ipopt", {"x": x, "f": objective, "g": g_fun(x)},
                        {"ipopt.hessian_approximation": "limited-memory", "ipopt.print_level": 0, "print_time": 0,
                         "ipopt.max_iter": options.max_iterations, "ipopt.tol": 1e-6,
                         "ipopt.acceptable_tol": 1e-4, "ipopt.sb": "yes"})
@@ -520,19 +600,18 @@ def excite(robot: Robot, stance: Stance, dsg: Design, options: PlanOptions, rng:
             x0 = np.asarray(start, float)
         else:
             x0 = np.zeros(K * nv) if attempt == 0 and moving else rng.normal(0.0, 0.05 / (attempt + 1), K * nv)
-        sol = solver(x0=x0, lbg=np.concatenate(lbg), ubg=np.concatenate(ubg))
+        sol = solver(x0=x0, lbg=lbg, ubg=ubg)
         stats = solver.stats()
         gval = np.asarray(sol["g"]).ravel()
-        viol = float(np.max(np.r_[np.concatenate(lbg) - gval, gval - np.concatenate(ubg), 0.0]))
+        viol = float(np.max(np.r_[lbg - gval, gval - ubg, 0.0]))
         if viol < 1e-6 and (best is None or float(sol["f"]) < best[1]):
             best = (np.asarray(sol["x"]).ravel(), float(sol["f"]), stats["return_status"], int(stats["iter_count"]))
         if best is not None and stats["success"]:
             break
     if best is None and moving:
         # IPOPT can leave even a feasible start; the move alone (no Fourier terms) is a phase that keeps the bounds
-        nlp_g = cs.Function("plan_excite_g", [x], [cs.vertcat(*g)])
-        gval = np.asarray(nlp_g(np.zeros(K * nv))).ravel()
-        if np.all(gval >= np.concatenate(lbg) - 1e-9) and np.all(gval <= np.concatenate(ubg) + 1e-9):
+        gval = np.asarray(g_fun(np.zeros(K * nv))).ravel()
+        if np.all(gval >= lbg - 1e-9) and np.all(gval <= ubg + 1e-9):
             best = (np.zeros(K * nv), 1.0, "the move alone (IPOPT found no feasible excitation)", 0)
     if best is None:
         raise SolveError(f"no feasible excitation for the {side} support: the constraints (joint limits with "
@@ -542,7 +621,24 @@ def excite(robot: Robot, stance: Stance, dsg: Design, options: PlanOptions, rng:
     t = _times(T, options.rate_hz)
     q = minimum_jerk_move(q_from, q_to, T, t)[0]
     q[:, iv] += basis(t / T, K) @ coef
-    return q, {"side": side, "ipopt": best[2], "iterations": best[3], "coefficients": best[0]}
+    if not wide and linear_excess(robot, q, options) > 0:
+        return excite(robot, stance, dsg, options, rng, constraints, q_from, q_to, start, wide=True)
+    return q, {"side": side, "ipopt": best[2], "iterations": best[3], "coefficients": best[0],
+               "margins": "wide" if wide else "fine"}
+
+
+def linear_excess(robot: Robot, q: np.ndarray, options: PlanOptions) -> float:
+    """How far the trajectory ``q`` (full joint vectors at ``rate_hz``) breaks its joint limits with
+    ``limit_margin_rad`` (rad), its speed bounds (rad/s) or its acceleration bound (rad/s^2) as the checks of
+    :func:`poecal.motion.check` measure them (differences at the motion's rate); 0 if it keeps them all."""
+    lim = robot.limits(robot.joint_names)
+    lo = np.where(np.isfinite(lim[:, 0]), lim[:, 0] + options.limit_margin_rad, -np.inf)
+    hi = np.where(np.isfinite(lim[:, 1]), lim[:, 1] - options.limit_margin_rad, np.inf)
+    v = np.diff(q, axis=0) * options.rate_hz
+    a = np.diff(v, axis=0) * options.rate_hz
+    return float(max(np.max(lo - q, initial=0.0), np.max(q - hi, initial=0.0),
+                     np.max(np.abs(v) - speed_bounds(robot, robot.joint_names, options), initial=0.0),
+                     np.max(np.abs(a) - options.acceleration_rad_s2, initial=0.0)))
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -600,7 +696,7 @@ def posture_pool(robot: Robot, stance: Stance, options: PlanOptions, constraints
     margin = SAMPLED_MARGIN * options.limit_margin_rad
     lo = np.where(np.isfinite(lim[:, 0]), lim[:, 0] + margin, -np.pi)
     hi = np.where(np.isfinite(lim[:, 1]), lim[:, 1] - margin, np.pi)
-    f_con, lo_c, hi_c = constraints[:3]
+    f_con, lo_c, hi_c = constraints.static, constraints.lo, constraints.hi
     batch_n, found, drawn = 100_000, [], 0
     f_batch = f_con.map(batch_n)  # built once: the same size every draw
     while sum(len(x) for x in found) < n and drawn < 40 * batch_n:
@@ -618,7 +714,8 @@ def feasible_move(q_from: np.ndarray, q_to: np.ndarray, duration_s: float, optio
                   constraints) -> np.ndarray | None:
     """The minimum-jerk move's samples at ``rate_hz`` (without its end point) if every one keeps the static
     constraints and the zero-moment point over the sole, else None."""
-    f_con, lo_c, hi_c, f_zmp, lo_z, hi_z = constraints
+    c = constraints
+    f_con, lo_c, hi_c, f_zmp, lo_z, hi_z = c.static, c.lo, c.hi, c.zmp, c.zmp_lo, c.zmp_hi
     t = np.arange(int(round(duration_s * options.rate_hz))) / options.rate_hz
     q, qd, qdd = minimum_jerk_move(q_from, q_to, duration_s, t)
     G = np.asarray(batch.mapped(f_con, t.size)(q.T)).T  # every move of a phase has the same size: built once
@@ -757,8 +854,8 @@ def plan(robot: Robot, options: PlanOptions = PlanOptions(), progress: Callable[
             increments.append(dsg.F - F_start)
             F_start = dsg.F.copy()
             say(f"stance {k + 1}/{n_stances} ({side} support), phase {e + 1}/{n_excite}: predicted "
-                f"random-configuration error {dsg.error_m() * 1e3:.2f} mm; {rep['ipopt']} after "
-                f"{rep['iterations']} iterations")
+                f"random-configuration error {dsg.error_m() * 1e3:.2f} mm (criterion {dsg.criterion():.4e}); "
+                f"{rep['ipopt']} after {rep['iterations']} iterations")
         q_prev, T_prev = st.down, st.T_world_pelvis
     # the sequential design chose each phase knowing only the phases before it: each pass re-optimises every
     # phase but the last knowing all the others (same ends, so the motion stays C2), from its own coefficients,
@@ -779,8 +876,8 @@ def plan(robot: Robot, options: PlanOptions = PlanOptions(), progress: Callable[
                 ph.update(coefficients=x, F=trial.F - rest, report={**rep, "refined": r + 1})
                 dsg.F = trial.F
             say(f"refinement {r + 1}/{opts.refine_passes}, phase {i + 1}/{len(phases) - 1} ({side} support): "
-                f"predicted random-configuration error {dsg.error_m() * 1e3:.2f} mm"
-                + ("" if kept else " (the earlier phase kept)"))
+                f"predicted random-configuration error {dsg.error_m() * 1e3:.2f} mm (criterion {dsg.criterion():.4e})"
+                + ("" if kept else "; the earlier phase kept"))
     reports = [ph["report"] for ph in phases]
     history = {"time_s": times, "random_rms_mm": [], "walk_rms_mm": []}
     probe = replace(dsg, F=np.zeros_like(dsg.F))
