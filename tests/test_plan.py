@@ -306,7 +306,7 @@ def test_demo_shows_nominal_walk_and_plan_side_by_side(tmp_path):
     assert r.returncode == 0, r.stderr
     line = next(ln for ln in r.stdout.splitlines() if ln.strip().startswith("random configurations"))
     nominal, walk, planned = (float(x) for x in line.split()[2::2])
-    # measured: 62.65 mm nominal (the paper's Table I deformation), 40.68 from the walk, 5.19 from the plan
+    # measured: 62.65 mm nominal (the paper's Table I deformation), 40.68 from the walk, 3.45 from the plan
     assert planned < 0.2 * walk < 0.2 * nominal
     from poecal.outputs import results
 
@@ -363,7 +363,7 @@ def test_a_phase_travels_to_a_far_feasible_posture_and_keeps_every_constraint(na
 def test_phase_constraint_jacobian_is_the_finite_difference_of_the_constraints(name, dyros):
     """The excitation's constraints carry their Jacobian in the coefficients by the chain rule (each sample's
     Jacobian in q, q', q'' times the basis there): it is the central difference of the constraints themselves,
-    on DYROS-JET (the pelvis as centre of mass) and TALOS (the URDF's inertials)."""
+    and CasADi's own AD of them, on DYROS-JET (the pelvis as centre of mass) and TALOS (the URDF's inertials)."""
     robot = dyros if name == "dyros_jet" else talos()
     opts = P.PlanOptions(excite_s=2.0, samples_per_s=6.0)
     st = P.stance_postures(robot, opts)[0]["left"]
@@ -381,6 +381,9 @@ def test_phase_constraint_jacobian_is_the_finite_difference_of_the_constraints(n
                           for e in np.eye(x.size)])
     assert np.abs(J).max() > 1.0  # (not a vacuous comparison)
     np.testing.assert_allclose(J, fd, atol=1e-6 * np.abs(J).max(), rtol=1e-5)
+    g_ad = P.phase_constraints(robot, "left", opts, cons, st.up, target, chain_rule=False)[0]  # CasADi's AD
+    J_ad = np.asarray(cs.Function("phase_jacobian_ad", [xs], [cs.jacobian(g_ad(xs), xs)])(x))
+    np.testing.assert_allclose(J, J_ad, atol=1e-12 * np.abs(J).max(), rtol=1e-12)
 
 
 def test_a_phase_that_breaks_a_bound_between_samples_is_planned_again_with_wide_margins(dyros, monkeypatch):

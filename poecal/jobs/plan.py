@@ -481,11 +481,13 @@ def phase_variables(robot: Robot, side: str) -> list[str]:
 
 
 def phase_constraints(robot: Robot, side: str, options: PlanOptions, constraints: Constraints, q_from: np.ndarray,
-                      q_to: np.ndarray, wide: bool = False) -> tuple[cs.Function, np.ndarray, np.ndarray]:
+                      q_to: np.ndarray, wide: bool = False, chain_rule: bool = True
+                      ) -> tuple[cs.Function, np.ndarray, np.ndarray]:
     """The constraints of an excitation phase of ``excite_s`` from ``q_from`` to ``q_to`` on ``side`` as a function
     of its coefficients ``vec(C)`` (:func:`excite`; ``C`` is (``bases``, :func:`phase_variables`)), with their
     lower and upper bounds: the joint values, speeds and accelerations (linear in ``C``) and the
-    :class:`Constraints` (nonlinear) at ``samples_per_s``."""
+    :class:`Constraints` (nonlinear) at ``samples_per_s``. The nonlinear part's Jacobian is the chain rule of
+    its samples' Jacobians (``chain_rule=False``: CasADi's own AD, the reference of tests and benchmarks)."""
     names = robot.joint_names
     var = phase_variables(robot, side)
     iv = [names.index(j) for j in var]
@@ -531,16 +533,16 @@ def phase_constraints(robot: Robot, side: str, options: PlanOptions, constraints
     n = len(names)
     cols = np.add.outer(np.arange(M) * n, iv).ravel()  # each sample's chain and swing joints
 
-    def chain_rule(Js):  # [(rows, n M) per input] -> (M rows, K nv): sample i's rows J_i[:, iv] kron basis_i
+    def by_sample(Js):  # [(rows, n M) per input] -> (M rows, K nv): sample i's rows J_i[:, iv] kron basis_i
         blocks = [sum(cs.mtimes(J[:, cols[i * nv:(i + 1) * nv]], cs.DM(np.kron(np.eye(nv), B[i:i + 1])))
                       for J, B in zip(Js, bases)) for i in range(M)]
         return cs.vertcat(*blocks)
 
-    jac_nl = cs.vertcat(chain_rule([J_static]), chain_rule(list(J_zmp)))
+    jac_nl = cs.vertcat(by_sample([J_static]), by_sample(list(J_zmp)))
     out = cs.MX.sym("out", g_nl.sparsity())
     f_nl = cs.Function("plan_excite_nl", [xs], [g_nl],
                        {"custom_jacobian": cs.Function("jac_plan_excite_nl", [xs, out], [jac_nl]),
-                        "jac_penalty": 0, "never_inline": True})
+                        "jac_penalty": 0, "never_inline": True} if chain_rule else {})
     lbg += [np.tile(constraints.lo, M), np.tile(constraints.zmp_lo, M)]
     ubg += [np.tile(constraints.hi, M), np.tile(constraints.zmp_hi, M)]
     return (cs.Function("plan_excite_g", [xs], [cs.vertcat(g_lin, f_nl(xs))]), np.concatenate(lbg),
