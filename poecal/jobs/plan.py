@@ -90,7 +90,7 @@ class PlanOptions:
     feet: Feet = field(default_factory=Feet)
     crouch: float = 0.92  # pelvis height over the soles, as a share of the straight-leg height
     bases: int = 5
-    samples_per_s: float = 12.0  # constraint samples (the margins of sampled_rate_margin, SAMPLED_MARGIN cover between)
+    samples_per_s: float = 12.0  # constraint samples (sampled_rate_margin and SAMPLED_MARGIN cover between them)
     noise: tuple[float, float] = PAPER_NOISE  # rad, m per residual component
     prior: tuple[float, float] = DESIGN_PRIOR  # m, rad
     max_iterations: int = 150
