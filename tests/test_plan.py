@@ -73,6 +73,17 @@ def empty_design(robot, opts, n: int) -> P.Design:
                     np.zeros((robot.model.n_params,) * 2))
 
 
+def left_phase_ends(robot, opts, seed: int):
+    """A left stance, its constraints, an empty design and the posture the next phase travels to from the lifted
+    posture (of a pool of 100), and the generator that drew them."""
+    st = P.stance_postures(robot, opts)[0]["left"]
+    cons = P.constraint_functions(robot, "left", opts)
+    rng = np.random.default_rng(seed)
+    dsg = empty_design(robot, opts, n=50)
+    target = P.next_posture(robot, st, dsg, opts, rng, cons, st.up, P.posture_pool(robot, st, opts, cons, rng, 100))
+    return st, cons, dsg, target, rng
+
+
 def assert_keeps_the_contract(robot, motion, opts, checks):
     """Every constraint of the plan's contract, on the nominal kinematics of the written motion."""
     assert motion.rate_hz >= 100 - 1e-9 and np.all(np.diff(motion.time_s) > 0)
@@ -392,11 +403,7 @@ def test_a_phase_that_breaks_a_bound_between_samples_is_planned_again_with_wide_
     checked at its own rate, and one that breaks a bound there is planned again with the margins widened. With
     the samples' bounds set 20 % above the true ones, the fine plan breaks them and the wide one keeps them."""
     opts = P.PlanOptions(excite_s=3.0, candidates=10, pool=100)
-    st = P.stance_postures(dyros, opts)[0]["left"]
-    cons = P.constraint_functions(dyros, "left", opts)
-    rng = np.random.default_rng(5)
-    dsg = empty_design(dyros, opts, n=50)
-    target = P.next_posture(dyros, st, dsg, opts, rng, cons, st.up, P.posture_pool(dyros, st, opts, cons, rng, 100))
+    st, cons, dsg, target, rng = left_phase_ends(dyros, opts, seed=5)
     q, rep = P.excite(dyros, st, dsg, opts, np.random.default_rng(0), cons, st.up, target)
     assert rep["margins"] == "fine" and P.linear_excess(dyros, q, opts) == 0.0
     speed = np.abs(np.diff(q, axis=0)).max() * opts.rate_hz
@@ -412,11 +419,7 @@ def test_a_phase_that_breaks_a_bound_between_samples_is_planned_again_with_wide_
 def test_a_travelling_phase_ipopt_cannot_solve_falls_back_to_the_move_alone(dyros, monkeypatch):
     """IPOPT can end infeasible even from a feasible start: the phase is then the checked move by itself."""
     opts = P.PlanOptions(excite_s=3.0, candidates=10, pool=100)
-    st = P.stance_postures(dyros, opts)[0]["left"]
-    cons = P.constraint_functions(dyros, "left", opts)
-    rng = np.random.default_rng(5)
-    dsg = empty_design(dyros, opts, n=50)
-    target = P.next_posture(dyros, st, dsg, opts, rng, cons, st.up, P.posture_pool(dyros, st, opts, cons, rng, 100))
+    st, cons, dsg, target, rng = left_phase_ends(dyros, opts, seed=5)
 
     class Failing:  # an IPOPT that ends far outside the bounds
         def __init__(self, *args, **kwargs):
@@ -463,11 +466,7 @@ def test_a_phase_never_asks_a_joint_for_more_speed_than_its_urdf_declares(tmp_pa
     assert any(m.endswith("below --velocity 1: L_KneePitch 0.3, L_HipPitch 0.3") for m in said), said
     with pytest.raises(InputError, match="refine_passes is True; give 0 or more passes"):
         P.PlanOptions(refine_passes=True)
-    st = P.stance_postures(robot, opts)[0]["left"]
-    cons = P.constraint_functions(robot, "left", opts)
-    rng = np.random.default_rng(2)
-    dsg = empty_design(robot, opts, n=50)
-    target = P.next_posture(robot, st, dsg, opts, rng, cons, st.up, P.posture_pool(robot, st, opts, cons, rng, 100))
+    st, cons, dsg, target, rng = left_phase_ends(robot, opts, seed=2)
     q, _ = P.excite(robot, st, dsg, opts, rng, cons, st.up, target)
     q = np.vstack([q, target])
     phase = M.Motion(np.arange(len(q)) / opts.rate_hz, names, q, np.full(len(q), "left"))

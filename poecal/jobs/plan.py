@@ -550,11 +550,13 @@ def phase_constraints(robot: Robot, side: str, options: PlanOptions, constraints
 
 
 def excite(robot: Robot, stance: Stance, dsg: Design, options: PlanOptions, rng: np.random.Generator,
-           constraints, q_from: np.ndarray | None = None, q_to: np.ndarray | None = None,
+           constraints: Constraints, q_from: np.ndarray | None = None, q_to: np.ndarray | None = None,
            start: np.ndarray | None = None, wide: bool = False) -> tuple[np.ndarray, dict]:
     """The excite phase from ``q_from`` to ``q_to`` (both at rest; default ``stance.up``): the minimum-jerk move
     between them plus the Fourier terms IPOPT chooses (from ``start``, an earlier phase's ``coefficients``, if
-    given); its joint trajectory at ``rate_hz`` and IPOPT's report, with the ``coefficients`` (an array)."""
+    given); its joint trajectory at ``rate_hz`` and IPOPT's report, with the ``coefficients`` (an array) and the
+    ``margins`` its linear constraints kept (``fine``; ``wide`` when the fine ones broke a bound between samples,
+    :func:`phase_constraints`)."""
     q_from = stance.up if q_from is None else q_from
     q_to = stance.up if q_to is None else q_to
     names = robot.joint_names
