@@ -16,6 +16,9 @@ GOLDEN = Path(__file__).resolve().parent / "golden"
 CC = shutil.which("cc") or shutil.which("gcc")
 pytestmark = pytest.mark.skipif(CC is None, reason="no C compiler")  # the python machine ships gcc
 
+#: CasADi's kernels take arguments they do not read (iw, mem): the one warning excused.
+STRICT = ["-Wall", "-Wextra", "-Werror", "-Wno-unused-parameter"]
+
 HARNESS = r"""
 #include <stdio.h>
 #include <string.h>
@@ -78,9 +81,9 @@ def build(src: Path, harness: bool = True) -> Path:
     objs = []
     for name in ("poecal_model.c", "poecal_robot.c"):
         obj = src / (name[:-2] + ".o")
-        subprocess.run([CC, "-O1", "-std=c99", "-c", str(src / name), "-o", str(obj)], check=True)
+        subprocess.run([CC, "-O1", "-std=c99", *STRICT, "-c", str(src / name), "-o", str(obj)], check=True)
         objs.append(str(obj))
-    subprocess.run([CC, "-O1", "-std=c99", "-o", str(src / "example"), str(src / "example.c"), *objs, "-lm"],
+    subprocess.run([CC, "-O1", "-std=c99", *STRICT, "-o", str(src / "example"), str(src / "example.c"), *objs, "-lm"],
                    check=True)
     if harness:
         for name, text in (("harness", HARNESS), ("harness_anchored", HARNESS_ANCHORED)):
@@ -237,3 +240,88 @@ def test_identifiers():
     lit = codegen.c_string('x"*/\\n\u00e9')
     assert lit.startswith('"') and lit.endswith('"') and '*/' not in lit and "\u00e9" not in lit
     np.testing.assert_allclose(lie.exp(np.zeros(6)), np.eye(4))
+
+
+# ---- portability: every generated file in the build modes robot code uses ----
+
+#: A two-leg robot small enough to compile in every mode quickly; CasADi emits the same constructs (helpers,
+#: casts, work arrays) for any chain, and the DYROS-JET kernels are compiled by the tests above.
+SMALL_URDF = """<robot name="small">
+  <link name="pelvis"/><link name="camera"/>
+  <joint name="neck" type="fixed"><parent link="pelvis"/><child link="camera"/><origin xyz="0.05 0 0.4"/></joint>
+""" + "".join(f"""
+  <link name="{s}_thigh"/><link name="{s}_shin"/><link name="{s}_sole"/>
+  <joint name="{s}_hip" type="revolute"><parent link="pelvis"/><child link="{s}_thigh"/>
+    <origin xyz="0 {y} -0.05" rpy="0.01 0 0"/><axis xyz="0 1 0"/><limit lower="-1" upper="1" effort="1" velocity="1"/></joint>
+  <joint name="{s}_knee" type="revolute"><parent link="{s}_thigh"/><child link="{s}_shin"/>
+    <origin xyz="0 0 -0.3"/><axis xyz="0 1 0"/><limit lower="0" upper="2" effort="1" velocity="1"/></joint>
+  <joint name="{s}_ankle" type="revolute"><parent link="{s}_shin"/><child link="{s}_sole"/>
+    <origin xyz="0 0 -0.3"/><axis xyz="1 0 0"/><limit lower="-1" upper="1" effort="1" velocity="1"/></joint>
+""" for s, y in (("l", 0.1), ("r", -0.1))) + "</robot>"
+
+C_MODES = [("gcc", ["-std=c99"]), ("gcc", ["-std=gnu17"]), ("gcc", ["-std=c11"]),
+           ("g++", ["-x", "c++", "-std=c++17"]), ("clang", ["-std=c99"]), ("clang", ["-std=gnu17"]),
+           ("clang++", ["-x", "c++", "-std=c++17"])]
+
+CPP_USER = r"""
+#include <cstdio>
+#include "small_robot.h"
+#include "small_monitor.h"
+static small_monitor_state state;
+int main() {
+    double q[SMALL_LEFT_N_JOINTS] = {0.1, 0.4, -0.2}, T[16];
+    if (small_fk_left(q, T) || small_monitor_init(&state)) return 1;
+    for (int i = 0; i < 16; ++i) std::printf("%.17g ", T[i]);
+    std::printf("\n");
+    return 0;
+}
+"""
+
+
+@pytest.fixture(scope="module")
+def small_sources(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("small")
+    (folder / "small.urdf").write_text(SMALL_URDF)
+    model = urdf.build_model(urdf.load(folder / "small.urdf"), {"left": ("l_sole", "camera"),
+                                                                 "right": ("r_sole", "camera")})
+    P = model.n_params
+    mon = streaming.Monitor(model, model.nominal.copy(), np.eye(P) * 1e-8, np.full(6, 1e4), np.full(P, 0.005))
+    codegen.generate(model, folder / "c", prefix="small", monitor=mon)
+    return model, folder / "c"
+
+
+@pytest.mark.parametrize("compiler,flags", C_MODES, ids=lambda v: v if isinstance(v, str) else " ".join(v))
+def test_every_generated_file_compiles_strictly(small_sources, compiler, flags, tmp_path):
+    """No identifier a system header may declare (glibc's <math.h> declares finite(), y0(), j1() outside strict
+    ISO mode), headers usable from C++, no warning under -Wall -Wextra."""
+    exe = shutil.which(compiler)
+    if exe is None:
+        assert compiler.startswith("clang"), f"{compiler} is missing: the python machine ships gcc and g++"
+        pytest.skip(f"{compiler} is not installed (.ci/run installs clang)")
+    _, src = small_sources
+    sources = sorted(src.glob("*.c"))
+    assert {p.name for p in sources} == {"small_model.c", "small_robot.c", "small_monitor.c", "example.c",
+                                         "monitor_replay.c"}
+    for path in sources:
+        # -O0: these are front-end checks (the optimiser's warnings are checked at -O1 by build() above)
+        r = subprocess.run([exe, *flags, *STRICT, "-O0", "-c", str(path), "-o", str(tmp_path / (path.stem + ".o"))],
+                           capture_output=True, text=True)
+        assert r.returncode == 0, f"{compiler} {' '.join(flags)} {path.name}:\n{r.stderr[:2000]}"
+
+
+def test_generated_headers_link_from_cpp(small_sources, tmp_path):
+    """The C objects called from a C++ program through the generated headers (extern "C"), same FK as Python."""
+    gxx = shutil.which("g++")
+    assert gxx is not None, "the python machine ships g++"
+    model, src = small_sources
+    objs = []
+    for name in ("small_model.c", "small_robot.c", "small_monitor.c"):
+        obj = tmp_path / (name[:-2] + ".o")
+        subprocess.run([CC, "-std=gnu17", "-O0", "-c", str(src / name), "-o", str(obj)], check=True)
+        objs.append(str(obj))
+    (tmp_path / "user.cpp").write_text(CPP_USER)
+    subprocess.run([gxx, "-std=c++17", *STRICT, "-I", str(src), "-o", str(tmp_path / "user"),
+                    str(tmp_path / "user.cpp"), *objs, "-lm"], check=True)
+    out = subprocess.run([str(tmp_path / "user")], capture_output=True, text=True, check=True).stdout
+    T = np.array([float(v) for v in out.split()]).reshape(4, 4)
+    np.testing.assert_allclose(T, model.chains["left"].fk(np.array([[0.1, 0.4, -0.2]]))[0], atol=1e-12, rtol=0)

@@ -157,27 +157,27 @@ def _monitor_sources(monitor: streaming.Monitor, funcs, pre: str) -> dict[str, s
     dispatch = "\n".join(f"    case {i}: return {pre}_residual_{cid}(q_a, q_b, dg, p, r, J);"
                          for i, (cid, _) in enumerate(chains))
     constants = "\n".join([
-        f"static const double p_ref[N] = {{\n    {_c_array(monitor.p_ref)}\n}};",
-        f"static const double covariance[N * N] = {{\n    {_c_array(monitor.covariance)}\n}};",
-        f"static const double prior_std[N] = {{\n    {_c_array(monitor.prior_std)}\n}};",
-        f"static const double w[6] = {{{_c_array(monitor.w)}}};",
-        f"static const double scale[N] = {{\n    {_c_array(parameter_scale(model.param_names))}\n}};",
-        f"static const int block_of[N] = {{{', '.join(str(int(b)) for b in block_of)}}};",
-        f"static const int windows[NW] = {{{', '.join(str(int(n)) for n in monitor.windows)}}};",
+        f"static const double pcm_p_ref[N] = {{\n    {_c_array(monitor.p_ref)}\n}};",
+        f"static const double pcm_covariance[N * N] = {{\n    {_c_array(monitor.covariance)}\n}};",
+        f"static const double pcm_prior_std[N] = {{\n    {_c_array(monitor.prior_std)}\n}};",
+        f"static const double pcm_w[6] = {{{_c_array(monitor.w)}}};",
+        f"static const double pcm_scale[N] = {{\n    {_c_array(parameter_scale(model.param_names))}\n}};",
+        f"static const int pcm_block_of[N] = {{{', '.join(str(int(b)) for b in block_of)}}};",
+        f"static const int pcm_windows[NW] = {{{', '.join(str(int(n)) for n in monitor.windows)}}};",
         f"const int {pre}_monitor_windows[NW] = {{{', '.join(str(int(n)) for n in monitor.windows)}}};",
         f"const double {pre}_monitor_false_alarm = {float(monitor.false_alarm)!r};",
         "/* the 1 - false_alarm / NW quantile of chi-square with 0..N degrees of freedom */",
-        "static const double chi2_threshold[N + 1] = {\n    INFINITY, "
+        "static const double pcm_chi2_threshold[N + 1] = {\n    INFINITY, "
         + _c_array(thresholds[1:]) + "\n};",
-        f"static const double min_information = {float(monitor.min_information)!r};",
-        f"static const double forgetting = {float(monitor.forgetting)!r};",
-        f"static const double name_sigma = {float(streaming.NAME_SIGMA)!r};",
-        f"static const int min_phases_between_alarms = {int(monitor.min_phases_between_alarms)};",
+        f"static const double pcm_min_information = {float(monitor.min_information)!r};",
+        f"static const double pcm_forgetting = {float(monitor.forgetting)!r};",
+        f"static const double pcm_name_sigma = {float(streaming.NAME_SIGMA)!r};",
+        f"static const int pcm_min_phases_between_alarms = {int(monitor.min_phases_between_alarms)};",
         f"const char* const {pre}_monitor_block_names[NB] = {{\n    "
         + ",\n    ".join(c_string(b) for b in blocks) + "\n};",
         "",
-        "static int residual_of_chain(int chain, const double* q_a, const double* q_b, const double dg[16],",
-        "                             const double p[N], double r[6], double J[6 * N]) {",
+        "static int pcm_chain_residual(int chain, const double* q_a, const double* q_b, const double dg[16],",
+        "                              const double p[N], double r[6], double J[6 * N]) {",
         "    switch (chain) {", dispatch, "    default: return 2;", "    }", "}"])
     fill["@CONSTANTS@"] = constants
     fill["@MAX_JOINTS@"] = str(max(chain.n_joints for _, chain in chains))
