@@ -386,8 +386,10 @@ def cmd_codegen(args) -> int:
                                           progress=_say)
     print(f"wrote {len(written)} files to {args.out}: " + ", ".join(p.name for p in written))
     print(f"build: make -C {args.out} && {args.out}/example")
-    if any(p.name == "monitor_replay.c" for p in written):
-        print(f"monitor: {args.out}/<prefix>_monitor.h (init/update/solve); replay a walk: {args.out}/monitor_replay")
+    header = next((p for p in written if p.name.endswith("_monitor.h")), None)
+    if header is not None:
+        print(f"monitor: {header} (init/update/solve); replay a walk: make -C {args.out} && "
+              f"{args.out}/monitor_replay < PAIRS.txt (its format: the top of monitor_replay.c)")
     return 0
 
 

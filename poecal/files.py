@@ -17,9 +17,12 @@ import ctypes.util
 import errno
 import os
 import shutil
+import stat
 import tempfile
 from pathlib import Path
 from typing import Iterator
+
+from .errors import InputError
 
 STAGING = ".poecal-"  # marker in the names of staging folders: .NAME.poecal-PID-RANDOM
 
@@ -49,6 +52,26 @@ def atomic_path(target: str | os.PathLike) -> Iterator[Path]:
     finally:
         if tmp_path.exists():
             tmp_path.unlink()
+
+
+def check_regular(path: str | os.PathLike, what: str) -> None:
+    """Refuse an existing input that is not a regular file (or a folder): a device such as ``/dev/zero`` has no
+    end and no size to check, and reading a named pipe blocks until someone writes to it.
+
+    >>> check_regular("/dev/null", "URDF")
+    Traceback (most recent call last):
+    ...
+    poecal.errors.InputError: /dev/null: not a regular file (a character device); give the URDF file itself
+    """
+    try:
+        mode = os.stat(path).st_mode
+    except OSError:
+        return  # a missing path: the reader's own "not found" names what to give
+    if stat.S_ISREG(mode) or stat.S_ISDIR(mode):
+        return
+    kind = ("a character device" if stat.S_ISCHR(mode) else "a block device" if stat.S_ISBLK(mode)
+            else "a named pipe" if stat.S_ISFIFO(mode) else "a socket" if stat.S_ISSOCK(mode) else "not a file")
+    raise InputError(f"{path}: not a regular file ({kind}); give the {what} file itself")
 
 
 def umask() -> int:

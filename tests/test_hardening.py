@@ -5,6 +5,7 @@ wrong inputs caught, and the readers fuzzed."""
 from __future__ import annotations
 
 import json
+import re
 import os
 import signal
 import subprocess
@@ -499,3 +500,73 @@ def test_fuzz_study_files(tmp_path_factory, content):
 @given(mutated(GOOD_TUM.replace(b" ", b",").replace(b"# t", b"timestamp,tx,ty,tz,qx,qy,qz,qw")))
 def test_fuzz_pose_csv(tmp_path_factory, content):
     only_input_errors(data.read_poses, tmp_path_factory.getbasetemp() / "f.csv", content)
+
+
+@pytest.mark.parametrize("estimator", [("--prior", "2mm,4mrad"), ("--max-std", "2"), ("--prior-groups", "joint"),
+                                       ("--prior-groups", "component")], ids=lambda e: " ".join(e))
+def test_every_estimator_option_deploys_and_monitors(walk_files, tmp_path, estimator):
+    """A result of any estimator option gives its monitor (the prior it was calibrated with) and the C."""
+    from poecal import results
+    from poecal.jobs.monitor import MonitorOptions, monitor_of
+    from poecal.robot import Robot
+
+    out = tmp_path / "result"
+    r = run_cli(*calibrate_args(walk_files, out, *estimator))
+    assert r.returncode == 0, r.stderr
+    res = results.read(out)
+    robot = Robot.load(res.robot_spec("calibrated"))
+    mon = monitor_of(res, robot, MonitorOptions())
+    std = np.sqrt(np.diag(mon.covariance))
+    if res.summary["estimator"]["kind"] != "truncate":  # the monitor trusts the model as the fit did
+        np.testing.assert_allclose(std, np.asarray(res.columns("parameters")["std"], float), rtol=0.02)
+    if estimator[0] == "--prior":  # the first link, which relative poses cannot see, keeps the fixed 2 mm / 4 mrad
+        rot = np.array([n.rsplit(".", 1)[1].startswith("w") for n in robot.model.param_names[:6]])
+        np.testing.assert_allclose(std[:6], np.where(rot, 4e-3, 2e-3), rtol=1e-9)
+    assert np.all(np.linalg.eigvalsh(mon.covariance) > 0)
+    r = run_cli("monitor", "--result", out, "--joints", walk_files / "joints.csv", "--poses",
+                walk_files / "camera.tum", "--out", tmp_path / "monitor")
+    assert r.returncode == 0 and "no change" in r.stdout, r.stderr
+    if estimator[0] == "--prior":  # the C of the same result (the kernels are the same for every estimator)
+        r = run_cli("codegen", "--result", out, "--out", out / "c")
+        assert r.returncode == 0 and "poecal_monitor.h (init/update/solve)" in r.stdout, r.stderr
+        assert "<prefix>" not in r.stdout
+
+
+def test_codegen_and_others_refuse_a_poecal_folder_of_another_kind(walk_files, tmp_path):
+    """The manifest says what a poecal folder holds: no command replaces a folder of another kind."""
+    out = tmp_path / "result"
+    assert run_cli(*calibrate_args(walk_files, out)).returncode == 0
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+    r = run_cli("codegen", "--result", out, "--out", out)
+    assert one_line_error(r) and "holds the input" in r.stderr, r.stderr
+    r = run_cli("simulate", "--robot", DYROS_DIR, "--duration", "2", "--out", out)
+    assert one_line_error(r) and "holds a poecal walking calibration result" in r.stderr, r.stderr
+    other = tmp_path / "other"
+    assert run_cli(*calibrate_args(walk_files, other)).returncode == 0
+    r = run_cli("codegen", "--result", out, "--out", other)
+    assert one_line_error(r) and "holds a poecal walking calibration result" in r.stderr, r.stderr
+    sim = tmp_path / "sim"
+    assert run_cli("simulate", "--robot", DYROS_DIR, "--duration", "3", "--out", sim).returncode == 0
+    r = run_cli(*calibrate_args(walk_files, sim))
+    assert one_line_error(r) and "holds a poecal simulated walk" in r.stderr, r.stderr
+    assert run_cli("codegen", "--result", out, "--out", out / "c").returncode == 0  # inside the result: derived
+    assert {p.name: p.read_bytes() for p in out.iterdir() if p.name not in ("c", "manifest.json")} == {
+        k: v for k, v in before.items() if k != "manifest.json"}
+
+
+def test_devices_and_named_pipes_are_refused_not_read(walk_files, tmp_path):
+    """/dev/zero has no end (it slipped past the URDF size limit) and a named pipe blocks until written."""
+    fifo = tmp_path / "joints.csv"
+    os.mkfifo(fifo)
+    args = list(calibrate_args(walk_files, tmp_path / "out"))
+    for flag, path, what in (("--urdf", "/dev/zero", "a character device"), ("--joints", fifo, "a named pipe"),
+                             ("--poses", fifo, "a named pipe")):
+        a = list(args)
+        a[a.index(flag) + 1] = path
+        r = subprocess.run([sys.executable, "-m", "poecal.cli", *map(str, a)], capture_output=True, text=True,
+                           timeout=60)
+        assert one_line_error(r) and f"not a regular file ({what})" in r.stderr, r.stderr
+    for reader, what in ((lambda: urdf.load(fifo), "URDF"), (lambda: data.read_poses(fifo), "camera pose"),
+                         (lambda: study.load(fifo), "study (TOML)")):
+        with pytest.raises(InputError, match=f"not a regular file \\(a named pipe\\); give the {re.escape(what)} file"):
+            reader()

@@ -586,7 +586,9 @@ def fit_problem(prob, settings: Settings, say, groups: "prior_mod.Groups", fixed
     weights = prob.robust_weights_by_chain()
     cov = post.covariance
     extra = {"estimator": settings.estimator, "prior_std": dict(zip(groups.names, map(float, std))),
-             "prior_groups": settings.prior_groups, "log_evidence": post.log_evidence,
+             # the grouping the fit used: a fixed prior's is translation / rotation, whatever settings.prior_groups says
+             "prior_groups": "component" if settings.prior is not None else settings.prior_groups,
+             "log_evidence": post.log_evidence,
              "effective_parameters": dict(zip(groups.names, map(float, post.effective)))}
     if ipopt_status:
         extra["ipopt_status"] = ipopt_status

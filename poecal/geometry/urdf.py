@@ -170,6 +170,7 @@ def _screen(path: Path) -> tuple[str, object]:
     import defusedxml.ElementTree as DET
     from xml.etree.ElementTree import ParseError
 
+    files.check_regular(path, "URDF")
     try:
         if path.is_dir():
             raise InputError(f"{path}: is a folder; give the URDF file")

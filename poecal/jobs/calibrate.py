@@ -386,7 +386,7 @@ def run(inputs: Inputs, settings: solve.Settings, out: str | os.PathLike,
 
     t0 = time.perf_counter()
     say = progress or (lambda _msg: None)
-    results.check_destination(out, inputs.files())
+    results.check_destination(out, inputs.files(), "walking")
     say(f"reading {inputs.robot.urdf.name}, {inputs.describe()}")
     note = PAIRS_NOTES.get((inputs.pairs.strategy, inputs.pairs.odometry))
     if note:

@@ -34,7 +34,7 @@ def run(out: str | os.PathLike = "poecal-demo", duration_s: float = 15.0, seed: 
     errors beside the walk's in the summary's ``evaluation``)."""
     t0 = time.perf_counter()
     say = progress or (lambda _m: None)
-    results.check_destination(out)
+    results.check_destination(out, kind="walking")
     robot = Robot.load(datasets.robot_spec("dyros_jet"))
     gait = sim_mod.Gait(duration_s=duration_s)
     say(f"simulating DYROS-JET: {duration_s:g} s circle walk, Table I actual parameters, paper noise")

@@ -27,6 +27,7 @@ def generate_for_result(result_dir: str | os.PathLike, out: str | os.PathLike, p
     (``None``: no monitor). C code written inside the result folder is recorded there (and replaced with it
     by the next run)."""
     res = results.read(result_dir)
+    results.check_destination(out, [res.folder], "c")  # never over the result itself, nor another poecal folder
     if res.kind == "tracker":  # an arm's chain base -> tool, calibrated against a tracker: no walk to monitor
         written = codegen.generate(tracker_models(res)[1], out, prefix)
         _register(res, out)

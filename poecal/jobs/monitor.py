@@ -118,7 +118,7 @@ def run(result: str | Path, walk: WalkSource, out: str | Path, options: MonitorO
         raise InputError(f"{res.folder}: not a walking calibration (no pairs table); poecal monitor replays walks "
                          "against a poecal calibrate or poecal demo result")
     inputs_paths = [p for p in (walk.joints, walk.poses) if p is not None]
-    results.check_destination(out, inputs_paths + [res.folder])
+    results.check_destination(out, inputs_paths + [res.folder], "monitor")
     robot = Robot.load(res.robot_spec("calibrated"))
     prep, source = validate.read_walk(res, walk, robot, "calibrated", say)
     mon = monitor_of(res, robot, options)

@@ -983,7 +983,7 @@ def write_files(folder: Path, robot: Robot, p: Plan, summ: dict) -> list[str]:
 def run(spec: RobotSpec, options: PlanOptions, out, progress: Callable[[str], None] | None = None) -> dict:
     """Plan, check, predict and write the plan folder ``out`` (all or nothing; see :func:`write_files`)."""
     say = progress or (lambda _m: None)
-    results.check_destination(out, [spec.urdf])
+    results.check_destination(out, [spec.urdf], "plan")
     robot = Robot.load(spec)
     say(f"planning {options.duration_s:g} s for {robot.description.name}: {len(robot.joint_names)} joints on the "
         "chains" + ("" if motion_mod.has_inertials(robot.description) else

@@ -55,7 +55,7 @@ def run(robot_name: str | os.PathLike, gait: sim_mod.Gait, noise: sim_mod.Noise,
     that motion instead of walking the ``gait`` (of which only the camera rate is used). With ``change = (t_s,
     {parameter: amount})`` the robot's joint origins change by those amounts (m, rad; names as
     ``JOINT.vx``) at ``t_s``, as after a knock (``changed.urdf``, the ``changed`` column of the truth)."""
-    results.check_destination(out, [motion] if motion is not None else [])
+    results.check_destination(out, [motion] if motion is not None else [], "simulation")
     robot = Robot.load(datasets.robot_spec(robot_name))
     params = robot.actual_parameters() if actual == "table" else sim_mod.random_actual(robot.model, seed)
     if motion is not None:

@@ -115,6 +115,7 @@ def load(path: str | os.PathLike) -> dict:
         import tomli as tomllib
 
     path = Path(path)
+    files.check_regular(path, "study (TOML)")
     if path.is_dir():
         raise InputError(f"{path}: is a folder; give a study file (TOML), e.g. studies/noise.toml")
     try:

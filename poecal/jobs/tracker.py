@@ -335,7 +335,7 @@ def run(inputs: TrackerInputs, settings: solve.Settings, out: str | os.PathLike,
     summary."""
     t0 = time.perf_counter()
     say = progress or (lambda _m: None)
-    results.check_destination(out, [inputs.urdf, inputs.measurements])
+    results.check_destination(out, [inputs.urdf, inputs.measurements], "tracker")
     say(f"reading {inputs.urdf.name}, {inputs.measurements.name}")
     setup = load(inputs)
     meas = setup.measurements

@@ -73,8 +73,17 @@ def _manifest(folder: Path) -> dict | None:
     return d if isinstance(d, dict) and isinstance(d.get("files"), dict) else None
 
 
-def check_destination(out: str | os.PathLike, inputs: Iterable[str | os.PathLike] = ()) -> Path:
-    """The result folder ``out`` resolved, or a one-line error if writing a result there would be wrong."""
+#: What each kind of poecal folder is, in the words of an error that refuses to replace it.
+KINDS = {"walking": "walking calibration result", "tracker": "tracker calibration result",
+         "simulation": "simulated walk", "plan": "excitation plan", "monitor": "monitor result",
+         "c": "generated C sources"}
+
+
+def check_destination(out: str | os.PathLike, inputs: Iterable[str | os.PathLike] = (),
+                      kind: str | None = None) -> Path:
+    """The result folder ``out`` resolved, or a one-line error if writing a result there would be wrong; with
+    ``kind``, a poecal folder of another kind is refused too (codegen over a calibration, a calibration over a
+    simulation: the manifest says what the folder holds)."""
     out = Path(out)
     if out.is_symlink() and not out.exists():
         raise InputError(f"{out}: is a symbolic link to {os.readlink(out)}, which does not exist; give a folder")
@@ -95,6 +104,10 @@ def check_destination(out: str | os.PathLike, inputs: Iterable[str | os.PathLike
             if m is None:
                 raise InputError(f"{out}: is not empty and is not a poecal result folder ({', '.join(entries[:4])}"
                                  f"{' ...' if len(entries) > 4 else ''}); give a new or empty folder")
+            held = m.get("kind")
+            if kind is not None and isinstance(held, str) and held != kind:
+                raise InputError(f"{out}: holds a poecal {KINDS.get(held, held)}; writing the "
+                                 f"{KINDS.get(kind, kind)} there would replace it: give another folder")
             known = set(m.get("entries", [])) | set(m["files"]) | set(m.get("derived", [])) | {MANIFEST}
             foreign = [e for e in entries if e not in known]
             if foreign:
@@ -158,7 +171,7 @@ class Writer:
 def writing(out: str | os.PathLike, kind: str, inputs: Iterable = ()) -> Iterator[Writer]:
     """Write one result into ``out`` all-or-nothing: check the destination, yield a :class:`Writer` on a
     staging folder, and swap it in when the block completes (nothing changes when it raises)."""
-    dest = check_destination(out, inputs)
+    dest = check_destination(out, inputs, kind)
     with files.staged_folder(dest) as stage:
         w = Writer(stage, kind)
         yield w

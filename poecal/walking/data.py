@@ -70,6 +70,7 @@ def _suffix(path: Path) -> str:
 
 
 def _exists(path: Path, what: str) -> None:
+    files.check_regular(path, what)
     if not path.exists():
         raise InputError(f"{path}: {what} file not found; check the path")
     if path.is_dir():

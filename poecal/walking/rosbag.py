@@ -22,6 +22,7 @@ from typing import Mapping, Sequence
 
 import numpy as np
 
+from .. import files
 from ..errors import InputError, option
 from ..geometry import lie
 from .data import JointLog, PoseLog, joints_from_columns, poses_from_array
@@ -78,6 +79,7 @@ def read(source: BagSource, joint_names: Sequence[str], frozen: Mapping[str, flo
     """The joint log (columns ``joint_names``) and camera poses of a bag; see the module docstring."""
     AnyReader = _rosbags()
     path = source.path
+    files.check_regular(path, "bag")
     if not path.exists():
         raise InputError(f"{path}: bag not found; give the bag folder (with metadata.yaml) or its .mcap/.db3 file")
     if path.is_dir() and path.suffix == ".bag":
