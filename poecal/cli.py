@@ -25,7 +25,7 @@ FLAGS = {
     "prior": "--prior", "prior_groups": "--prior-groups", "loss": "--loss", "max_std": "--max-std", "sigma_rot_rad": "--noise-std",
     "sigma_trans_m": "--noise-std", "damping_matrix": "--damping", "accept_misfit": "--accept-misfit",
     "prefix": "--prefix", "pose_frames": "--pose-frames", "tool": "--tool", "base": "--base",
-    "compliance": "--compliance", "folds": "--folds",
+    "compliance": "--compliance", "folds": "--folds", "out": "--out", "fresh": "--fresh",
 }
 
 _LENGTH = {"mm": 1e-3, "m": 1.0, "cm": 1e-2}
@@ -205,7 +205,7 @@ def add_monitor_arguments(parser, whose: str = "") -> None:
     defaults = MonitorOptions()
     parser.add_argument("--false-alarm", type=positive, default=defaults.false_alarm,
                         help=f"false-alarm probability per support phase{whose}")
-    parser.add_argument("--windows", type=int, nargs="+", default=list(defaults.windows),
+    parser.add_argument("--windows", type=count, nargs="+", default=list(defaults.windows),
                         help=f"phases in each test window{whose} (short: large changes fast; long: small changes)")
 
 
@@ -363,7 +363,8 @@ def cmd_study_run(args) -> int:
 
     spec = study.load(args.study)
     n_total = len(study.trials(spec))
-    ran = study.run(spec, args.out, workers=args.workers, scheduler=args.scheduler, progress=not args.quiet)
+    ran = study.run(spec, args.out, workers=args.workers, scheduler=args.scheduler, progress=not args.quiet,
+                    fresh=args.fresh)
     print(f"study {spec['name']}: {ran} trial(s) run now, {n_total - ran} already finished; results in {args.out}")
     return 0
 
@@ -519,7 +520,7 @@ def build_parser() -> argparse.ArgumentParser:
     d = sub.add_parser("demo", help="the paper's experiment end to end (simulate, calibrate, evaluate, report)")
     d.add_argument("--out", default="poecal-demo", help="result folder (default: ./poecal-demo)")
     d.add_argument("--duration", type=positive, default=15.0, help="walk duration [s]")
-    d.add_argument("--seed", type=int, default=1)
+    d.add_argument("--seed", type=count, default=1, help="the simulation's random seed (a whole number >= 0)")
     d.add_argument("--solver", default="gn", choices=options.SOLVERS)
     d.add_argument("--plan", action="store_true",
                    help="also plan a calibration motion of the same duration and calibrate from it (side by side)")
@@ -534,9 +535,12 @@ def build_parser() -> argparse.ArgumentParser:
     sr = st_sub.add_parser("run", help="run a study file's unfinished trials")
     sr.add_argument("study", help="study file (TOML), e.g. studies/noise.toml")
     sr.add_argument("--out", required=True, help="results folder (one Parquet file per trial)")
-    sr.add_argument("--workers", type=int, default=max(1, (os.cpu_count() or 1)), help="local processes")
+    sr.add_argument("--workers", type=count, default=max(1, (os.cpu_count() or 1)), help="local processes")
     sr.add_argument("--scheduler", default=None, help="Dask scheduler address, e.g. tcp://HOST:8786")
     sr.add_argument("--quiet", action="store_true", help="no progress bar")
+    sr.add_argument("--fresh", action="store_true",
+                    help="if --out holds trials of another study definition (an edited grid), remove them and start "
+                         "again (without it such a folder is refused: one folder, one definition)")
     sr.set_defaults(func=cmd_study_run)
     ss = st_sub.add_parser("summarize", help="grouped tables and plots of a results folder")
     ss.add_argument("dir")
@@ -660,7 +664,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="actual model: the robot's actual_parameters table, or a seeded random perturbation")
     s.add_argument("--epsilon", type=positive, default=options.DEFAULT_EPSILON_M,
                    help="support threshold for the printed pair count [m]")
-    s.add_argument("--seed", type=int, default=1)
+    s.add_argument("--seed", type=count, default=1, help="random seed of the deformation and the noise (>= 0)")
     s.add_argument("--format", default="files", choices=["files", "bag"],
                    help="files: joints.csv and camera.tum; bag: also bag/, a ROS 2 bag of both")
     s.add_argument("--bag-storage", default="mcap", choices=["mcap", "sqlite3"])
@@ -692,7 +696,7 @@ def build_parser() -> argparse.ArgumentParser:
     pl.add_argument("--freeze", nargs="*", metavar="JOINT=VALUE", help="hold joints at a value (e.g. arms, head)")
     pl.add_argument("--out", required=True, help="plan folder: motion.csv, plan.json, plan.png, robot.json")
     pl.add_argument("--duration", type=positive, default=60.0, help="seconds")
-    pl.add_argument("--seed", type=int, default=0)
+    pl.add_argument("--seed", type=count, default=0, help="random seed of the planner's starts (>= 0)")
     plan_defaults = plan_options_defaults()
     pl.add_argument("--stance", type=positive, default=plan_defaults.stance_s,
                     help="about how long the robot stands on one foot [s] (each change of foot costs a transfer and "

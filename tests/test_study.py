@@ -169,3 +169,35 @@ def test_shipped_studies_load():
     root = Path(__file__).resolve().parent.parent / "studies"
     counts = {p.stem: len(study.trials(study.load(p))) for p in sorted(root.glob("*.toml"))}
     assert counts == {"clock": 27, "estimator": 324, "identifiability": 12, "noise": 15, "pairs": 15, "solvers": 33}
+
+
+def test_a_folder_holds_one_study_definition(tiny, reference, tmp_path):
+    """An edited grid rerun into the same folder is refused (its rows would mix with the removed levels'), or
+    with fresh started again; a file or a dangling link as --out is a one-line error."""
+    import shutil
+
+    from helpers import one_line_error, run_cli
+
+    spec, d = tiny
+    out = tmp_path / "copy"
+    shutil.copytree(d / "serial", out)
+    edited = TINY.replace("noise_level = [0.5, 2.0]", "noise_level = [0.5]")
+    (tmp_path / "edited.toml").write_text(edited)
+    spec2 = study.load(tmp_path / "edited.toml")
+    with pytest.raises(InputError, match="holds 4 trial\\(s\\) of another definition \\(study 'tiny'\\)"):
+        study.run(spec2, out, workers=1, progress=False)
+    assert len(study.read(out)) == 4  # refused before anything changed
+    assert study.run(spec2, out, workers=1, progress=False, fresh=True) == 2
+    rows = deterministic(study.read(out))
+    assert len(rows) == 2 and set(rows.noise_level) == {0.5}
+    pd.testing.assert_frame_equal(rows, reference[reference.noise_level == 0.5].reset_index(drop=True))
+    assert study.run(spec2, out, workers=1, progress=False) == 0  # the same definition resumes as before
+    (tmp_path / "a_file").write_text("x")
+    (tmp_path / "dangling").symlink_to(tmp_path / "nowhere")
+    (tmp_path / "link_to_file").symlink_to(tmp_path / "a_file")
+    for target, says in (("a_file", "is a file, not a folder"), ("link_to_file", "is a file, not a folder"),
+                         ("dangling", "which does not exist")):
+        r = run_cli("study", "run", tmp_path / "edited.toml", "--out", tmp_path / target, "--quiet")
+        assert one_line_error(r) and says in r.stderr, r.stderr
+    r = run_cli("study", "run", tmp_path / "edited.toml", "--out", d / "serial", "--quiet")
+    assert one_line_error(r) and "--fresh to remove them" in r.stderr, r.stderr

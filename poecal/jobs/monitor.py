@@ -33,6 +33,11 @@ TABLE = "monitor.parquet"
 RECALIBRATED_URDF = "recalibrated.urdf"
 
 
+#: The longest test window [single-support phases]: some hours of walking; the ring of per-phase information
+#: (8 P^2 bytes a phase, 65 kB for 90 parameters) stays within a few hundred MB, in Python and in the C state.
+MAX_WINDOW_PHASES = 5000
+
+
 @dataclass(frozen=True)
 class MonitorOptions:
     false_alarm: float = 1e-4  # per single-support phase
@@ -45,6 +50,10 @@ class MonitorOptions:
             raise InputError(f"--false-alarm {self.false_alarm}: give a probability between 0 and 1, e.g. 1e-4")
         if not self.windows or min(self.windows) < 1:
             raise InputError(f"--windows {self.windows}: give phase counts of at least 1, e.g. 5 20 80")
+        if max(self.windows) > MAX_WINDOW_PHASES:
+            raise InputError(f"--windows {max(self.windows)}: the monitor keeps every phase of its longest window "
+                             f"(its information, P x P numbers each); give at most {MAX_WINDOW_PHASES} phases, e.g. "
+                             "5 20 80")
         if not (0 < self.forgetting <= 1):
             raise InputError(f"--forgetting {self.forgetting}: give a factor in (0, 1]")
 

@@ -27,6 +27,7 @@ import itertools
 import json
 import math
 import os
+import shutil
 import time
 import traceback
 from dataclasses import replace
@@ -37,7 +38,7 @@ import numpy as np
 
 from .. import datasets, files, options
 from .. import simulate as sim_mod
-from ..errors import InputError, PoecalError
+from ..errors import InputError, PoecalError, option
 from ..estimation import evaluate, solve
 from ..geometry.robot import Robot
 from ..walking import pairs
@@ -398,13 +399,52 @@ def pending(spec: dict, out: Path) -> list[dict]:
     return [t for t in trials(spec) if not _part_path(out, t["trial_id"]).exists()]
 
 
-def run(spec: dict, out: str | os.PathLike, workers: int = 1, scheduler: str | None = None,
-        progress: bool = True, client=None) -> int:
-    """Run the study's unfinished trials into ``out``; returns how many ran now."""
+STUDY_FILE = "_study.json"  # names starting with "_" are skipped by pyarrow: read_parquet(out) reads the trials
+
+
+def spec_digest(spec: dict) -> str:
+    """SHA-256 of a study definition as it expands (key order and formatting of the file do not count)."""
+    return hashlib.sha256(json.dumps(spec, sort_keys=True, default=str).encode()).hexdigest()
+
+
+def claim(spec: dict, out: str | os.PathLike, fresh: bool = False) -> Path:
+    """The results folder ``out`` for ``spec``: a new folder, or one holding this same definition's trials. A
+    folder of another definition (an edited grid, another study) is refused, or with ``fresh`` emptied of its
+    trials, so that one folder never mixes the rows of two definitions."""
     out = Path(out)
+    if out.is_symlink() and not out.exists():
+        raise InputError(f"{out}: is a symbolic link to {os.readlink(out)}, which does not exist; give a folder")
+    if out.exists() and not out.is_dir():
+        raise InputError(f"{out}: is a file, not a folder; give a new folder or one of this study's results")
+    digest = spec_digest(spec)
+    meta = out / STUDY_FILE
+    parts = sorted(out.glob("trial-*.parquet")) if out.is_dir() else []
+    if meta.is_file() or parts:
+        try:
+            old = json.loads(meta.read_text(encoding="utf-8")) if meta.is_file() else None
+        except (ValueError, OSError):
+            old = None
+        old_digest = (old.get("digest") if isinstance(old, dict) and "digest" in old
+                      else spec_digest(old) if isinstance(old, dict) else None)
+        if old_digest != digest:
+            if not fresh:
+                what = (f"study {old.get('spec', old).get('name')!r}" if isinstance(old, dict) else
+                        "trials of an unknown study")
+                raise InputError(f"{out}: holds {len(parts)} trial(s) of another definition ({what}); its rows "
+                                 f"would mix with these: give another {option('out')}, or {option('fresh')} to "
+                                 "remove them and start again")
+            for p in parts:
+                p.unlink()
+            shutil.rmtree(out / "_summary", ignore_errors=True)
     out.mkdir(parents=True, exist_ok=True)
-    # names starting with "_" are skipped by pyarrow: pandas.read_parquet(out) reads just the trial rows
-    files.write_text(out / "_study.json", json.dumps(spec, indent=1, default=str))
+    files.write_text(meta, json.dumps({"digest": digest, "spec": spec}, indent=1, default=str))
+    return out
+
+
+def run(spec: dict, out: str | os.PathLike, workers: int = 1, scheduler: str | None = None,
+        progress: bool = True, client=None, fresh: bool = False) -> int:
+    """Run the study's unfinished trials into ``out`` (see :func:`claim`); returns how many ran now."""
+    out = claim(spec, out, fresh)
     todo = pending(spec, out)
     total = len(trials(spec))
     bar = _progress(total, total - len(todo), spec["name"]) if progress else None

@@ -12,9 +12,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..errors import InputError
+from ..errors import InputError, option
 from ..options import INTERPOLATIONS
 from .data import JointLog
+
+#: The kernel's reach (+-4 bandwidths) in joint samples at most: beyond it the smoothing removes the motion itself,
+#: and the work and memory per camera frame grow with it (an hour at 1e6 s would ask for terabytes).
+MAX_KERNEL_SAMPLES = 4000
 
 
 
@@ -96,6 +100,12 @@ def kernel(t: np.ndarray, q: np.ndarray, t_query: np.ndarray, bandwidth_s: float
     if bandwidth_s <= 0:
         raise InputError(f"kernel bandwidth must be positive, got {bandwidth_s} s")
     dt = np.median(np.diff(t))
+    window = 8 * bandwidth_s / dt  # samples within +-4 bandwidths: the work and memory per query
+    if not window <= MAX_KERNEL_SAMPLES:
+        raise InputError(f"{option('bandwidth_s')} {bandwidth_s:g} s spans {window:.3g} joint samples of "
+                         f"{dt * 1e3:.3g} ms (limit {MAX_KERNEL_SAMPLES}): kernel smoothing is for encoder noise, a "
+                         f"few joint periods (default two, {2 * dt:.3g} s); give at most "
+                         f"{MAX_KERNEL_SAMPLES * dt / 8:.3g} s")
     half = int(np.ceil(4 * bandwidth_s / dt)) + 1
     centre = np.searchsorted(t, t_query)
     idx = np.clip(centre[:, None] + np.arange(-half, half + 1)[None, :], 0, t.size - 1)  # (M, K)
