@@ -570,3 +570,43 @@ def test_devices_and_named_pipes_are_refused_not_read(walk_files, tmp_path):
                          (lambda: study.load(fifo), "study (TOML)")):
         with pytest.raises(InputError, match=f"not a regular file \\(a named pipe\\); give the {re.escape(what)} file"):
             reader()
+
+
+def plan_args(urdf_path, out, *extra):
+    return ("plan", "--urdf", urdf_path, "--left-foot", "L_Sole", "--right-foot", "R_Sole", "--camera", "Camera",
+            "--pelvis", "base_link", "--duration", "15", "--out", out, *extra)
+
+
+def test_plan_options_beyond_the_robot_or_the_machine_are_refused_at_once(tmp_path):
+    """Each was a CasADi assertion, a broadcast error, a 521 GiB allocation or a run without end."""
+    import re as re_mod
+
+    nominal = DYROS_DIR / "nominal.urdf"
+    text = nominal.read_text()
+    no_limits = tmp_path / "no_limits.urdf"
+    no_limits.write_text(re_mod.sub(r'<limit lower="[^"]*" upper="[^"]*"', "<limit", text, count=3))
+    slow = tmp_path / "slow.urdf"
+    slow.write_text(text.replace('velocity="3"', 'velocity="1e-9"'))
+    cases = [
+        (plan_args(no_limits, tmp_path / "p"), "(and 2 more) has no <limit lower upper>"),
+        (plan_args(nominal, tmp_path / "p", "--limit-margin", "10"), "give a margin from 0 to 0.5 rad"),
+        (plan_args(nominal, tmp_path / "p", "--limit-margin", "0.49"), "leaves empty: give a smaller --limit-margin"),
+        (plan_args(nominal, tmp_path / "p", "--velocity", "1e-6"), "needs"),
+        (plan_args(slow, tmp_path / "p"), "check the URDF's velocity limits (rad/s)"),
+        (plan_args(nominal, tmp_path / "p", "--duration", "1e6"), "duration_s is 1e+06; at most 600"),
+        (plan_args(nominal, tmp_path / "p", "--rate", "1e6"), "rate_hz is 1e+06; at most 1000"),
+        (plan_args(nominal, tmp_path / "p", "--camera-rate", "1e6"), "camera_rate_hz is 1e+06; at most 1000"),
+        (plan_args(nominal, tmp_path / "p", "--seed", "-1"), "'-1' must not be negative"),
+        (("simulate", "--robot", DYROS_DIR, "--seed", "-3", "--out", tmp_path / "s"), "'-3' must not be negative"),
+        (("demo", "--seed", "-1", "--out", tmp_path / "d"), "'-1' must not be negative"),
+    ]
+    args = list(plan_args(nominal, tmp_path / "p"))
+    args[args.index("--camera") + 1] = "L_KneePitch_Link"
+    cases.append((args, "the camera link 'L_KneePitch_Link' is on a leg"))
+    for a, says in cases:
+        t = time.perf_counter()
+        r = subprocess.run([sys.executable, "-m", "poecal.cli", *map(str, a)], capture_output=True, text=True,
+                           timeout=120)
+        assert one_line_error(r) and says in r.stderr, (a, r.stderr)
+        assert time.perf_counter() - t < 30, a  # before the work, not after it
+    assert not (tmp_path / "p").exists() and not (tmp_path / "s").exists()

@@ -71,6 +71,15 @@ SAMPLED_MARGIN = 1.25
 MIN_EXCITE_S = 2.0
 
 
+#: The longest motion one plan makes [s]: a 600 s plan takes over an hour to design on a laptop core.
+MAX_PLAN_S = 600.0
+#: The rates a plan samples at most [Hz] (motion.csv, the camera).
+MAX_RATE_HZ = 1000.0
+MAX_DESIGN_RATE_HZ = 100.0
+#: A limit margin this large leaves no range on common joints (a knee's range is about 2.5 rad).
+MAX_LIMIT_MARGIN_RAD = 0.5
+
+
 @dataclass(frozen=True)
 class PlanOptions:
     duration_s: float = 60.0
@@ -111,6 +120,18 @@ class PlanOptions:
             raise InputError(f"plan option refine_passes is {self.refine_passes!r}; give 0 or more passes")
         if self.rate_hz < 100:
             raise InputError(f"plan option rate_hz is {self.rate_hz:g}; a motion is written at 100 Hz or more")
+        # what the machine can do, checked before any work (the planner's time grows with the duration, its
+        # samples with the rates)
+        for name, top, why in (("duration_s", MAX_PLAN_S, "plan several shorter motions and walk them in turn"),
+                               ("rate_hz", MAX_RATE_HZ, "a motion is executed at a servo rate of at most 1 kHz"),
+                               ("camera_rate_hz", MAX_RATE_HZ, "the odometry the design assumes"),
+                               ("design_rate_hz", MAX_DESIGN_RATE_HZ, "the objective's pairs; the camera's own "
+                                                                      "pairs are added")):
+            if getattr(self, name) > top:
+                raise InputError(f"plan option {name} is {getattr(self, name):g}; at most {top:g} ({why})")
+        if not (0 <= self.limit_margin_rad < MAX_LIMIT_MARGIN_RAD):
+            raise InputError(f"plan option limit_margin_rad is {self.limit_margin_rad:g} rad; give a margin from 0 "
+                             f"to {MAX_LIMIT_MARGIN_RAD:g} rad inside each joint limit")
 
     @property
     def lift(self) -> float:
@@ -320,6 +341,13 @@ def slowed(robot: Robot, segment: Callable[[float], np.ndarray], duration_s: flo
         if factor == 1.0:
             return T
         T = float(np.ceil(T * factor * 1.02 * 10) / 10)
+        if T > options.duration_s / 4:  # before the next segment(T) samples it: at 1e-6 rad/s, gigabytes
+            slow = np.argmax(v_share)
+            raise InputError(f"the {support} support's {'transfer' if support == 'double' else 'lift'} needs "
+                             f"{T:.3g} s or more at the speed bounds ({robot.joint_names[slow]} "
+                             f"{speed_bounds(robot, robot.joint_names, options)[slow]:g} rad/s, the lower of "
+                             f"--velocity and the URDF's <limit velocity>), over a quarter of the {options.duration_s:g} s "
+                             "plan: check the URDF's velocity limits (rad/s) and --velocity")
     raise SolveError(f"no duration keeps the {support} support's transfer within the balance margin "
                      f"({options.feet.com_margin_m} m): check the sole size (--sole) and the feet links")
 
@@ -770,10 +798,39 @@ class Plan:
     history: dict  # time_s, predicted random-configuration error (mm) after each phase
 
 
+def check_robot(robot: Robot, options: PlanOptions) -> None:
+    """One-line errors for a robot the planner cannot plan for as given, before any work: a chain joint without
+    a range (a plan would assume +-pi, far beyond a real hip or knee), a range the limit margin leaves empty,
+    or a camera on a leg (the planner moves the legs under a camera it assumes on the upper body)."""
+    names = tuple(dict.fromkeys(j for c in robot.model.chains.values() for j in c.joint_names))
+    lim = robot.limits(names)
+    where = robot.spec.urdf
+    missing = [j for j, (lo, hi) in zip(names, lim) if not (np.isfinite(lo) and np.isfinite(hi))]
+    if missing:
+        raise InputError(f"{where}: joint {missing[0]!r}{f' (and {len(missing) - 1} more)' if len(missing) > 1 else ''}"
+                         " has no <limit lower upper>; a plan keeps every joint inside its range, so give the "
+                         "robot's real limits in the URDF")
+    margin = SAMPLED_MARGIN * options.limit_margin_rad
+    narrow = [(j, hi - lo) for j, (lo, hi) in zip(names, lim) if hi - lo <= 2 * margin]
+    if narrow:
+        j, width = narrow[0]
+        raise InputError(f"{where}: joint {j!r} has a range of {width:.3g}, which the limit margin "
+                         f"({options.limit_margin_rad:g} rad, {SAMPLED_MARGIN:g}x at the pool's postures) leaves "
+                         "empty: give a smaller --limit-margin")
+    for side, other in (("left", "right"), ("right", "left")):
+        chain = set(robot.model.chains[side].joint_names)
+        own, foreign = set(robot.legs.chains[side].joint_names), set(robot.legs.chains[other].joint_names)
+        if not own <= chain or chain & foreign:
+            raise InputError(f"{where}: the camera link {robot.spec.camera!r} is on a leg (the {side} sole -> camera "
+                             "chain does not run through the pelvis); a plan moves the legs under a camera on the "
+                             "upper body: give the head camera's link as --camera")
+
+
 def plan(robot: Robot, options: PlanOptions = PlanOptions(), progress: Callable[[str], None] | None = None) -> Plan:
     """The motion of the module docstring for ``robot``, its checks and what it is predicted to determine."""
     say = progress or (lambda _m: None)
     t0 = time.perf_counter()
+    check_robot(robot, options)
     rng = np.random.default_rng(options.seed)
     stances, neutral, feet = stance_postures(robot, options)
     limits = {k: robot.limits(c.joint_names) for k, c in robot.model.chains.items()}
