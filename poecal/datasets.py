@@ -51,12 +51,15 @@ def robots() -> list[str]:
 
 
 def robot_spec(name_or_folder: str | os.PathLike) -> RobotSpec:
-    """The :class:`RobotSpec` of a shipped robot (``dyros_jet``) or of a folder with a ``robot.json``."""
+    """The :class:`RobotSpec` of a shipped robot (``dyros_jet``) or of a folder with a ``robot.json``. A bare
+    shipped name is the shipped robot even where the current folder has a folder of that name (``./dyros_jet``
+    names that one)."""
+    text = str(name_or_folder)
+    if text in robots() and os.sep not in text and (os.altsep is None or os.altsep not in text):
+        return RobotSpec.from_dir(root() / text)
     folder = Path(name_or_folder)
     if (folder / "robot.json").is_file():
         return RobotSpec.from_dir(folder)
-    if str(name_or_folder) in robots():
-        return RobotSpec.from_dir(root() / str(name_or_folder))
     if folder.name in robots() and not folder.exists():  # e.g. datasets/dyros_jet from another folder
         return RobotSpec.from_dir(root() / folder.name)
     raise InputError(f"{name_or_folder}: neither a shipped robot ({', '.join(robots())}) nor a folder with "

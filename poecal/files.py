@@ -138,7 +138,8 @@ def numpy_column(column):
     out = []
     for c in chunks:
         if not pa.types.is_floating(c.type):
-            c = c.cast(pa.float64())
+            # unsafe: int64 nanosecond stamps (1.7e18) exceed float64's exact integers; 256 ns resolution is kept
+            c = c.cast(pa.float64(), safe=False)
         v = np.frombuffer(c.buffers()[1], dtype=np.float64)[c.offset: c.offset + len(c)].copy()
         if c.null_count:
             valid = np.unpackbits(np.frombuffer(c.buffers()[0], np.uint8), bitorder="little")

@@ -610,3 +610,36 @@ def test_plan_options_beyond_the_robot_or_the_machine_are_refused_at_once(tmp_pa
         assert one_line_error(r) and says in r.stderr, (a, r.stderr)
         assert time.perf_counter() - t < 30, a  # before the work, not after it
     assert not (tmp_path / "p").exists() and not (tmp_path / "s").exists()
+
+
+def test_parquet_joint_logs_with_integer_nanosecond_stamps(walk_files, tmp_path):
+    """ROS stamps as int64 nanoseconds since 1970 (1.7e18, beyond float64's exact integers) read as the same
+    log as seconds in a CSV: 256 ns resolution, far below a joint period."""
+    import pandas as pd
+
+    names = urdf.load(walk_files / "nominal.urdf").joints
+    df = pd.read_csv(walk_files / "joints.csv")
+    joint_names = [c for c in df.columns if c != "time" and c in names]
+    ref = data.read_joints(walk_files / "joints.csv", joint_names)
+    epoch_ns = 1_700_000_000_000_000_000
+    df["time"] = np.round(df["time"].to_numpy() * 1e9).astype(np.int64) + epoch_ns
+    df.to_parquet(tmp_path / "joints.parquet")
+    log = data.read_joints(tmp_path / "joints.parquet", joint_names, time_unit="ns")
+    np.testing.assert_allclose(log.time_s - epoch_ns * 1e-9, ref.time_s, atol=1e-6, rtol=0)
+    np.testing.assert_array_equal(log.q, ref.q)
+
+
+def test_a_bad_cell_is_named_in_its_own_column_when_the_order_differs_from_the_urdf(tmp_path):
+    path = tmp_path / "joints.csv"
+    path.write_text("b_joint,time,a_joint\n0.1,0.00,0.2\n0.1,0.01,0.2\n0.1,0.02,oops\n0.1,0.03,0.2\n")
+    with pytest.raises(InputError, match="column 'a_joint' line 4 is 'oops', not a number"):
+        data.read_joints(path, ["a_joint", "b_joint"])
+
+
+def test_a_shipped_robot_name_is_the_shipped_robot_whatever_the_current_folder_holds(tmp_path, monkeypatch):
+    local = tmp_path / "dyros_jet"
+    local.mkdir()
+    (local / "robot.json").write_text('{"urdf": "missing.urdf", "left_foot": "a", "right_foot": "b", "camera": "c"}')
+    monkeypatch.chdir(tmp_path)
+    assert datasets.robot_spec("dyros_jet").urdf == datasets.root() / "dyros_jet" / "nominal.urdf"
+    assert datasets.robot_spec(f".{os.sep}dyros_jet").urdf.resolve() == local / "missing.urdf"

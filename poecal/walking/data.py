@@ -94,7 +94,7 @@ def _first_bad_row(path: Path, column: str, skip: int) -> tuple[int, str]:
         for _ in range(skip):
             f.readline()
         reader = csv.reader(f, skipinitialspace=True)
-        header = next(reader, [])
+        header = [c.strip() for c in next(reader, [])]
         k = header.index(column)
         for lineno, row in enumerate(reader, skip + 2):
             raw = row[k] if k < len(row) else ""
@@ -153,11 +153,13 @@ def read_columns(path: Path, what: str, wanted: Sequence[str], required: Sequenc
         msg = str(e).splitlines()[0] if str(e) else type(e).__name__
         if suffix not in (".parquet", ".pq") and "conversion error" in msg:
             col_no = msg.split("#", 1)[1].split(":", 1)[0] if "#" in msg else ""
-            col = take[int(col_no)] if col_no.isdigit() and int(col_no) < len(take) else None
+            # pyarrow numbers the file's columns, not the ones read
+            col = names[int(col_no)] if col_no.isdigit() and int(col_no) < len(names) else None
             if col is not None:
                 line, raw = _first_bad_row(path, col, skip)
-                raise InputError(f"{path}: column {col!r} line {line} is {raw!r}, not a number; repair or drop that "
-                                 "row") from None
+                bad = msg.split("invalid value", 1)[1].strip() if "invalid value" in msg else "a value"
+                where = f"line {line} is {raw!r}" if line > 0 else f"holds {bad}"
+                raise InputError(f"{path}: column {col!r} {where}, not a number; repair or drop that row") from None
         raise InputError(f"{path}: cannot parse the {what} ({msg[:160]}); check the file format") from None
     import pyarrow as pa
 
