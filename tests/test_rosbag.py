@@ -161,3 +161,33 @@ def test_calibrate_from_a_bag_equals_calibrate_from_its_files(tmp_path):
     r3 = run_cli("calibrate", *common, "--bag", out / "bag", "--pose-topic", "/odom", "--out", tmp_path / "x")
     assert r3.returncode == 2 and "no topic '/odom' for the poses; the bag has /joint_states (JointState), " \
         "/vo/pose (Odometry)" in r3.stderr and "Traceback" not in r3.stderr
+
+
+def _joint_bag(path, stamps, names_of):
+    """A bag of JointState messages at ``stamps`` (names per message from ``names_of(k)``) and three poses."""
+    with Writer(path, version=9, storage_plugin=StoragePlugin.MCAP) as w:
+        cj = w.add_connection("/joint_states", "sensor_msgs/msg/JointState", typestore=TS)
+        cp = w.add_connection("/vo/pose", "geometry_msgs/msg/PoseStamped", typestore=TS)
+        for k, t in enumerate(stamps):
+            names = names_of(k)
+            msg = T["sensor_msgs/msg/JointState"](header=header(t), name=names, position=np.arange(len(names)) * 0.1,
+                                                  velocity=np.array([], float), effort=np.array([], float))
+            w.write(cj, int(100e9) + k * 1000, TS.serialize_cdr(msg, "sensor_msgs/msg/JointState"))
+        for k in range(3):
+            msg = T["geometry_msgs/msg/PoseStamped"](header=header(100.0 + k / 30), pose=pose_msg([0, 0, 0], [0, 0, 0, 1]))
+            w.write(cp, int(100e9) + k, TS.serialize_cdr(msg, "geometry_msgs/msg/PoseStamped"))
+
+
+def test_a_joint_named_twice_and_stamps_that_go_backwards_are_errors_as_in_a_csv(tmp_path):
+    stamps = 100.0 + np.arange(20) * 0.01
+    _joint_bag(tmp_path / "twice", stamps, lambda k: ["hip", "knee", "hip"] if k == 7 else ["hip", "knee"])
+    with pytest.raises(InputError, match=r"message 8 on '/joint_states' names joint\(s\) \['hip'\] twice"):
+        rosbag.read(BagSource(tmp_path / "twice"), ["hip", "knee"])
+    back = stamps.copy()
+    back[12] = back[10] - 0.001
+    _joint_bag(tmp_path / "back", back, lambda k: ["hip", "knee"])
+    with pytest.raises(InputError, match="the stamps on '/joint_states' go backwards at message 13"):
+        rosbag.read(BagSource(tmp_path / "back"), ["hip", "knee"])
+    _joint_bag(tmp_path / "fine", stamps, lambda k: ["hip", "knee"])  # the same bag in order reads
+    walk = rosbag.read(BagSource(tmp_path / "fine"), ["hip", "knee"])
+    np.testing.assert_allclose(walk.joints.time_s, stamps, atol=1e-9)

@@ -113,6 +113,11 @@ def read(source: BagSource, joint_names: Sequence[str], frozen: Mapping[str, flo
                 msg = reader.deserialize(raw, conn.msgtype)
                 if conn.topic == source.joint_topic:
                     names = list(msg.name)
+                    if len(set(names)) != len(names):
+                        twice = sorted({j for j in names if names.count(j) > 1})
+                        raise InputError(f"{path}: message {len(joint_rows) + skipped_missing + 1} on "
+                                         f"{source.joint_topic!r} names joint(s) {twice[:4]} twice; which value "
+                                         "is the joint's is not known: fix the publisher")
                     seen_names.update(names)
                     pos = dict(zip(names, np.asarray(msg.position, float)))
                     if any(j not in pos for j in needed):
@@ -148,8 +153,8 @@ def read(source: BagSource, joint_names: Sequence[str], frozen: Mapping[str, flo
         what = f"no transform {source.pose_frames[0]} -> {source.pose_frames[1]}" if source.pose_frames and \
             topics[source.pose_topic] == POSE_TYPES["TFMessage"] else "no message"
         raise InputError(f"{path}: {what} on {source.pose_topic!r}; check the topic and frames")
-    J, dup_j = _sorted_unique(np.asarray(joint_rows, float))
-    P, dup_p = _sorted_unique(np.asarray(pose_rows, float))
+    J, dup_j = _increasing(path, source.joint_topic, np.asarray(joint_rows, float))
+    P, dup_p = _increasing(path, source.pose_topic, np.asarray(pose_rows, float))
     cols = {"time": J[:, 0], **{j: J[:, k + 1] for k, j in enumerate(joint_names)}}
     joints = joints_from_columns(path, cols, ["time", *joint_names], joint_names, frozen, angular)
     poses = poses_from_array(path, P)
@@ -165,10 +170,16 @@ def read(source: BagSource, joint_names: Sequence[str], frozen: Mapping[str, flo
     return BagWalk(joints, poses, report)
 
 
-def _sorted_unique(rows: np.ndarray) -> tuple[np.ndarray, int]:
-    """Rows sorted by their stamp (column 0), a repeated stamp's later rows dropped; and how many were."""
-    rows = rows[np.argsort(rows[:, 0], kind="stable")]
-    keep = np.r_[True, np.diff(rows[:, 0]) > 0]
+def _increasing(path: Path, topic: str, rows: np.ndarray) -> tuple[np.ndarray, int]:
+    """Rows in the bag's order, a repeated stamp's later rows dropped (and how many were); a stamp that goes
+    backwards is an error, as in a CSV log: a clock that jumped back, not an order to repair silently."""
+    d = np.diff(rows[:, 0])
+    back = np.flatnonzero(d < 0)
+    if back.size:
+        i = int(back[0]) + 1
+        raise InputError(f"{path}: the stamps on {topic!r} go backwards at message {i + 1} ({rows[i, 0]:.9f} s "
+                         f"after {rows[i - 1, 0]:.9f} s); a clock jumped back: cut the bag there or fix the stamps")
+    keep = np.r_[True, d > 0]
     return rows[keep], int((~keep).sum())
 
 
