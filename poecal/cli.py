@@ -7,6 +7,7 @@ as this command line's flags (:data:`FLAGS`); a warning as one ``poecal: warning
 from __future__ import annotations
 
 import argparse
+import errno
 import math
 import os
 import sys
@@ -313,7 +314,8 @@ def cmd_validate(args) -> int:
     elif not args.measurements:
         raise PoecalError("give what to validate on: --measurements M.csv (a tracker result), or --joints J "
                           "--poses P or --bag B (a walking result)")
-    out = validate.run(args.result, Path(args.measurements) if args.measurements else None, walk, progress=_say)
+    out = validate.run(args.result, Path(args.measurements) if args.measurements else None, walk, progress=_say,
+                       out=args.out)
     what = f"{out['postures']} postures" if out["kind"] == "tracker" else \
         f"{out['pairs']['left'] + out['pairs']['right']} pairs of the new walk"
     print(f"validated        {what}")
@@ -643,6 +645,9 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("--measurements", default=None, help="tracker result: new postures (the M.csv format)")
     add_walk_arguments(v)
     v.add_argument("--time-unit", default="s", choices=list(options.TIME_UNITS), help="walk: unit of the stamps")
+    v.add_argument("--out", default=None,
+                   help="folder for the validation (validation.parquet, validation.json); default: validation.parquet "
+                        "inside the result folder (give --out for a read-only result)")
     v.set_defaults(func=cmd_validate)
 
     s = sub.add_parser("simulate", help="simulate a walk and its joint and camera logs")
@@ -724,6 +729,25 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+#: What a failed write says, and what to do about it (results are staged: the previous one is left as it was).
+STORAGE_ERRORS = {
+    errno.ENOSPC: "the disk is full; free space (or write elsewhere) and run again",
+    errno.EDQUOT: "the disk quota is used up; free space (or write elsewhere) and run again",
+    errno.EROFS: "the file system is read-only; write elsewhere",
+    errno.EACCES: "permission denied; write to a folder you can write",
+    errno.EPERM: "not permitted; write to a folder you can write",
+}
+
+
+def storage_error(e: OSError) -> str | None:
+    """One line for an operating-system error of writing (full disk, read-only folder), None for others."""
+    why = STORAGE_ERRORS.get(e.errno)
+    if why is None:
+        return None
+    where = e.filename or "the output"
+    return f"{where}: cannot write: {why} (nothing was replaced: a result is written whole or not at all)"
+
+
 def _show_warning(message, category, filename, lineno, file=None, line=None):
     if issubclass(category, PoecalWarning):
         print(f"poecal: warning: {render(str(message), FLAGS)}", file=sys.stderr)
@@ -741,6 +765,12 @@ def main(argv=None) -> int:
         return args.func(args)
     except PoecalError as e:
         print(f"poecal: error: {e.render(FLAGS)}", file=sys.stderr)
+        return 2
+    except OSError as e:
+        line = storage_error(e)
+        if line is None:
+            raise
+        print(f"poecal: error: {line}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("poecal: interrupted", file=sys.stderr)

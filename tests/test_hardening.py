@@ -643,3 +643,57 @@ def test_a_shipped_robot_name_is_the_shipped_robot_whatever_the_current_folder_h
     monkeypatch.chdir(tmp_path)
     assert datasets.robot_spec("dyros_jet").urdf == datasets.root() / "dyros_jet" / "nominal.urdf"
     assert datasets.robot_spec(f".{os.sep}dyros_jet").urdf.resolve() == local / "missing.urdf"
+
+
+def test_validate_writes_to_its_own_folder_and_a_read_only_result_says_so(walk_files, tmp_path, monkeypatch, capsys):
+    from poecal import cli
+    from poecal.jobs import validate
+
+    out = tmp_path / "result"
+    assert run_cli(*calibrate_args(walk_files, out)).returncode == 0
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+    walk = ("--joints", walk_files / "joints.csv", "--poses", walk_files / "camera.tum")
+    r = run_cli("validate", "--result", out, *walk, "--out", tmp_path / "val")
+    assert r.returncode == 0, r.stderr
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == before  # the result is only read
+    summary = json.loads((tmp_path / "val" / "validation.json").read_text())
+    import pandas as pd
+
+    rows = pd.read_parquet(tmp_path / "val" / "validation.parquet")
+    moved = rows.frame_a != rows.frame_b
+    assert summary["err_pos_mm"]["calibrated"]["mean"] == pytest.approx(rows.err_pos_mm_calibrated[moved].mean())
+    r = run_cli("validate", "--result", out, *walk, "--out", out / "calibrated.urdf")
+    assert one_line_error(r) and "is a file, not a folder" in r.stderr
+    monkeypatch.setattr(validate.os, "access", lambda *a, **k: False)  # a read-only mount (root ignores modes)
+    assert cli.main(["validate", "--result", str(out), *map(str, walk)]) == 2
+    err = capsys.readouterr().err
+    assert "cannot write validation.parquet into the result (read-only); give --out FOLDER" in err
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == before
+
+
+@pytest.mark.parametrize("code,says", [(28, "the disk is full"), (30, "the file system is read-only")])
+def test_a_full_disk_or_read_only_folder_is_one_line_and_replaces_nothing(walk_files, tmp_path, monkeypatch, capsys,
+                                                                         code, says):
+    from poecal import cli, files
+
+    out = tmp_path / "result"
+    assert run_cli(*calibrate_args(walk_files, out)).returncode == 0
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+    real = files.write_table
+
+    def failing(target, columns):
+        if str(target).endswith("pairs.parquet"):  # part way through the result
+            raise OSError(code, os.strerror(code), str(target))
+        return real(target, columns)
+
+    monkeypatch.setattr(files, "write_table", failing)
+    assert cli.main([str(a) for a in calibrate_args(walk_files, out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len([ln for ln in err if "error" in ln]) == 1 and says in err[-1] and "pairs.parquet" in err[-1]
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == before
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]  # no staging folder left
+    walk = ("--joints", walk_files / "joints.csv", "--poses", walk_files / "camera.tum")
+    monkeypatch.setattr(files, "write_table", lambda target, columns: failing(str(target) + "/pairs.parquet", 0))
+    assert cli.main(["validate", "--result", str(out), *map(str, walk)]) == 2
+    assert says in capsys.readouterr().err
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == before

@@ -11,6 +11,7 @@ calibration into the folder replaces it) and the summary returned holds the mean
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
@@ -18,7 +19,7 @@ from typing import Callable
 import numpy as np
 
 from .. import files
-from ..errors import InputError
+from ..errors import InputError, option
 from ..estimation import tracking
 from ..geometry import inertia, urdf
 from ..geometry.robot import Robot
@@ -43,8 +44,29 @@ def stats(x) -> dict:
     return {"mean": float(x.mean()), "rms": float(np.sqrt(np.mean(x**2))), "max": float(x.max())}
 
 
-def _write(res: results.ResultFolder, columns: dict) -> Path:
-    path = res.folder / results.TABLES["validation"]
+VALIDATION_JSON = "validation.json"
+
+
+def check_output(res: results.ResultFolder, out: str | os.PathLike | None) -> None:
+    """Before any work: ``out`` a folder a validation may be written to, or (no ``out``) the result folder one
+    that can take its ``validation.parquet``."""
+    if out is not None:
+        results.check_destination(out, [res.folder], "validation")
+    elif not os.access(res.folder, os.W_OK | os.X_OK):
+        raise InputError(f"{res.folder}: cannot write validation.parquet into the result (read-only); give "
+                         f"{option('out', 'FOLDER')} for the validation")
+
+
+def _write(res: results.ResultFolder, columns: dict, out: str | os.PathLike | None, summary: dict) -> Path:
+    """The validation's rows: into ``out`` (a folder of its own, with the summary), or into the result folder
+    (recorded there as derived: the next calibration into the folder replaces it)."""
+    name = results.TABLES["validation"]
+    if out is not None:
+        with results.writing(out, "validation", [res.folder]) as w:
+            w.table("validation", columns)
+            w.json(VALIDATION_JSON, {**summary, "result": str(res.folder), "table": str(Path(out) / name)})
+        return Path(out) / name
+    path = res.folder / name
     files.write_table(path, columns)
     results.register_derived(res.folder, [path.name])
     return path
@@ -71,7 +93,7 @@ def tracker_models(res: results.ResultFolder):
     return urdf.build_model(nom_desc, chains, freeze), urdf.build_model(cal_desc, chains, freeze), robot, nom_desc
 
 
-def validate_tracker(res: results.ResultFolder, measurements: Path, say) -> dict:
+def validate_tracker(res: results.ResultFolder, measurements: Path, say, dest=None) -> dict:
     summ = res.summary
     nominal, calibrated, robot, nom_desc = tracker_models(res)
     chain = nominal.chains["arm"]
@@ -111,7 +133,7 @@ def validate_tracker(res: results.ResultFolder, measurements: Path, say) -> dict
         out["pairs_pos_mm"] = {"nominal": stats(p_nom), "calibrated": stats(p_cal)}
     if _same_file(measurements, (summ.get("inputs") or {}).get("measurements")):
         out["note"] = "these are the measurements the result was calibrated on: a training check, not a held-out one"
-    out["table"] = str(_write(res, columns))
+    out["table"] = str(_write(res, columns, dest, out))
     return out
 
 
@@ -138,7 +160,7 @@ def read_walk(res: results.ResultFolder, walk: WalkSource, robot: Robot, which: 
     return calibrate.prepare_logs(robot, joints, poses, opts, inputs, source), source
 
 
-def validate_walking(res: results.ResultFolder, walk: WalkSource, say) -> dict:
+def validate_walking(res: results.ResultFolder, walk: WalkSource, say, dest=None) -> dict:
     summ = res.summary
     nominal = Robot.load(res.robot_spec("nominal"))
     calibrated = Robot.load(res.robot_spec("calibrated"))
@@ -157,20 +179,22 @@ def validate_walking(res: results.ResultFolder, walk: WalkSource, say) -> dict:
     trained = (summ.get("inputs") or {})
     if walk.joints is not None and _same_file(walk.joints, trained.get("joints")):
         out["note"] = "this is the walk the result was calibrated on: a training check, not a held-out one"
-    out["table"] = str(_write(res, columns))
+    out["table"] = str(_write(res, columns, dest, out))
     return out
 
 
 def run(result: str | Path, measurements: Path | None = None, walk: WalkSource | None = None,
-        progress: Callable[[str], None] | None = None) -> dict:
-    """Validate the result folder ``result`` on new tracker ``measurements`` or a new ``walk``."""
+        progress: Callable[[str], None] | None = None, out: str | os.PathLike | None = None) -> dict:
+    """Validate the result folder ``result`` on new tracker ``measurements`` or a new ``walk``; the rows go to
+    ``out`` (a validation folder) or, by default, into the result folder."""
     say = progress or (lambda _m: None)
     res = results.read(result)
+    check_output(res, out)
     if res.kind == "tracker":
         if measurements is None:
             raise InputError(f"{result}: is a tracker result; validate it with new measurements (M.csv)")
-        return validate_tracker(res, Path(measurements), say)
+        return validate_tracker(res, Path(measurements), say, out)
     if walk is None:
         raise InputError(f"{result}: is a walking result; validate it on a new walk (its joint log and camera poses, "
                          "or a bag)")
-    return validate_walking(res, walk, say)
+    return validate_walking(res, walk, say, out)

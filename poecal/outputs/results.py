@@ -76,7 +76,7 @@ def _manifest(folder: Path) -> dict | None:
 #: What each kind of poecal folder is, in the words of an error that refuses to replace it.
 KINDS = {"walking": "walking calibration result", "tracker": "tracker calibration result",
          "simulation": "simulated walk", "plan": "excitation plan", "monitor": "monitor result",
-         "c": "generated C sources"}
+         "c": "generated C sources", "validation": "validation"}
 
 
 def check_destination(out: str | os.PathLike, inputs: Iterable[str | os.PathLike] = (),
