@@ -456,7 +456,12 @@ def cmd_monitor(args) -> int:
     if summ["alarms"]:
         for a in summ["alarms"]:
             print(f"alarm            t = {a['t_s']:.1f} s: {', '.join(a['joints']) or 'no single joint named'}")
-        print(f"wrote            {args.out}/recalibrated.urdf (re-estimated after the last alarm), monitor.parquet")
+        if summ["refused"]:
+            print(f"poecal: warning: {summ['refused']}", file=sys.stderr)
+            print(f"wrote            {args.out}/recalibrated.urdf (the result's model: the re-estimate was refused), "
+                  "monitor.parquet")
+        else:
+            print(f"wrote            {args.out}/recalibrated.urdf (re-estimated after the last alarm), monitor.parquet")
     else:
         print(f"no change        the walk agrees with the result; {args.out}/recalibrated.urdf is its model")
     return 0

@@ -257,3 +257,24 @@ def test_the_generated_c_monitor_matches_python_on_talos(tmp_path):
     alarms = [k for k, (rep, _) in enumerate(expected) if rep.alarm]
     assert alarms and alarms[0] < len(expected) - 10 and expected[alarms[0]][0].changed_joints
     assert worst_stat < 1e-9 and worst_p < 1e-9, (worst_stat, worst_p)
+
+
+@same_worker
+def test_a_walk_no_kinematic_change_explains_keeps_the_last_good_model(calibrated):
+    """A VO that lost its translation at 30 s (camera positions frozen, rotations still tracked): the monitor
+    alarms, but its re-estimate fails the misfit checks of a calibration, so it keeps the result's model."""
+    root, robot, actual = calibrated
+    joints, poses = write_walk(S.simulate(robot, S.Gait(duration_s=60), S.Noise.preset("paper"), seed=53,
+                                          actual=actual), root / "frozen")
+    lines = poses.read_text().splitlines()
+    body = [x.split() for x in lines if not x.startswith("#")]
+    frozen_at = next(k for k, x in enumerate(body) if float(x[0]) >= 30.0)
+    for x in body[frozen_at:]:
+        x[1:4] = body[frozen_at][1:4]
+    poses.write_text("\n".join([x for x in lines if x.startswith("#")] + [" ".join(x) for x in body]) + "\n")
+    r, table = monitor(root, joints, poses, "mon-frozen")
+    assert table.alarm.any() and (table.t_start_s[table.alarm] >= 29.0).all()
+    summary = json.loads((root / "mon-frozen" / "monitor.json").read_text())
+    assert not summary["recalibrated"] and "no kinematic change explains it" in summary["refused"]
+    assert "poecal: warning: the walk changed after the alarm" in r.stderr
+    assert (root / "mon-frozen" / "recalibrated.urdf").read_text() == (root / "cal" / "calibrated.urdf").read_text()

@@ -13,6 +13,28 @@ from ..geometry.chain import Chain
 from ..walking.pairs import frame_pairs
 
 
+#: A calibrated fit whose residuals are this many times the stated noise contradicts the model: a wrong input
+#: (quaternion order, swapped columns, wrong link, units, clock) is likelier than a bent robot, which the
+#: calibration would have explained. The one threshold of calibrate, calibrate-tracker and monitor.
+MISFIT_SCALE = 4.0
+#: Nor does a calibration that needs joint origins moved farther than this (metre-equivalent: the largest
+#: origin change, rotations at a 0.5 m lever), or a prior the data want wider than MAX_PRIOR_STD_M: the
+#: calibration would be bending the robot to explain a wrong input.
+MAX_CHANGE_M = 0.05
+MAX_PRIOR_STD_M = 0.02
+
+
+def largest_change_m(nominal: np.ndarray, params: np.ndarray) -> float:
+    """The largest change of one joint origin between two parameter vectors, metre-equivalent (translation
+    norm, rotation norm x 0.5 m).
+
+    >>> largest_change_m(np.zeros(12), np.r_[np.zeros(6), 0.01, 0, 0, 0.002, 0, 0])
+    0.005
+    """
+    d = (np.asarray(params, float) - np.asarray(nominal, float)).reshape(-1, 6)
+    return float(np.max(np.maximum(np.linalg.norm(d[:, 3:], axis=1), 0.5 * np.linalg.norm(d[:, :3], axis=1))))
+
+
 def pose_errors(dg_ref: np.ndarray, dg_pred: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(err_pos_mm, err_rot_mrad) per pair of (N, 4, 4) transforms.
 

@@ -215,6 +215,18 @@ def _named_changes(monitor: Monitor, F: np.ndarray, delta: np.ndarray) -> tuple[
     return named[:3], {b: size[b] for b in named[:3]}
 
 
+def noise_scale(monitor: Monitor, phases, p: np.ndarray) -> float:
+    """The RMS of the whitened residuals of ``phases`` (``(chain, q_a, q_b, dg)`` each) at ``p``, per component:
+    about 1 where the model explains them to the calibration's noise, as a calibration's ``sigma_scale``."""
+    total, count = 0.0, 0
+    for chain, q_a, q_b, dg in phases:
+        r, _ = residual.relative_residuals(monitor.model.chains[chain], q_a, q_b, dg, p)
+        rw = np.asarray(r) * monitor.w[None, :]
+        total += float(np.sum(rw**2))
+        count += rw.size
+    return float(np.sqrt(total / count)) if count else 0.0
+
+
 def update(monitor: Monitor, state: MonitorState, q_a: dict, q_b: dict, dg: dict) -> PhaseReport:
     """Consume one single-support phase's pairs (``{chain: (N, n)}`` joint values and ``(N, 4, 4)`` measured
     relative poses): test it with the last phases of each window, and on an alarm or while re-estimating update

@@ -284,15 +284,6 @@ def check_result(result: solve.Result) -> None:
                          f"({result.cost_initial:.6g}); try {option('solver', 'lm')} or ipopt, or check the data")
 
 
-#: A calibrated fit whose residuals are this many times the stated noise contradicts the model: a wrong input
-#: (quaternion order, swapped columns, wrong link, units, clock) is likelier than a bent robot, which the
-#: calibration would have explained.
-MISFIT_SCALE = 4.0
-#: Nor does a calibration that needs joint origins moved farther than this (metre-equivalent: the largest
-#: origin change, rotations at a 0.5 m lever), or a prior the data want wider than MAX_PRIOR_STD_M: the
-#: calibration would be bending the robot to explain a wrong input.
-MAX_CHANGE_M = 0.05
-MAX_PRIOR_STD_M = 0.02
 
 
 def nominal_noise_scale(robot: Robot, joints: data.JointLog, poses: data.PoseLog, options: pairs.PairOptions,
@@ -351,27 +342,22 @@ def diagnose(prep: Prepared, settings: solve.Settings) -> list[str]:
     return found + generic
 
 
-def largest_change_m(model: Model, params) -> float:
-    """The largest change of one joint origin, metre-equivalent (translation norm, rotation norm x 0.5 m)."""
-    d = (np.asarray(params) - model.nominal).reshape(-1, 6)
-    return float(np.max(np.maximum(np.linalg.norm(d[:, 3:], axis=1), 0.5 * np.linalg.norm(d[:, :3], axis=1))))
-
-
 def check_misfit(prep: Prepared, result: solve.Result, settings: solve.Settings, accept: bool = False) -> str | None:
     """A one-line error when the data contradict the model far beyond the stated noise: the calibrated
     residuals stay far above it, or the fit needs joint origins moved implausibly far (or, with ``accept``,
     the same text as a warning to record); None when the fit is consistent."""
-    change = largest_change_m(prep.model, result.params)
+    change = evaluate.largest_change_m(prep.model.nominal, result.params)
     prior_m = (result.extra.get("prior_std") or {}).get("metre_equivalent", 0.0) \
         if result.extra.get("estimator") == "evidence" else 0.0
-    if result.sigma_scale <= MISFIT_SCALE and change <= MAX_CHANGE_M and prior_m <= MAX_PRIOR_STD_M:
+    if (result.sigma_scale <= evaluate.MISFIT_SCALE and change <= evaluate.MAX_CHANGE_M
+            and prior_m <= evaluate.MAX_PRIOR_STD_M):
         return None
     causes = diagnose(prep, settings)
-    if result.sigma_scale > MISFIT_SCALE:
+    if result.sigma_scale > evaluate.MISFIT_SCALE:
         what = f"after calibration the residuals are {result.sigma_scale:.3g}x the stated noise (about 1 expected)"
     else:
         what = (f"explaining them needs a joint origin moved by {change * 1e3:.0f} mm(-equivalent)"
-                + (f" and a prior of {prior_m * 1e3:.0f} mm" if prior_m > MAX_PRIOR_STD_M else "")
+                + (f" and a prior of {prior_m * 1e3:.0f} mm" if prior_m > evaluate.MAX_PRIOR_STD_M else "")
                 + ", far beyond a bent robot")
     text = f"the data contradict the model: {what}; likely causes: {'; '.join(causes)}"
     if accept:
@@ -405,7 +391,7 @@ def run(inputs: Inputs, settings: solve.Settings, out: str | os.PathLike,
         result = solve.fit(prep.model, prep.observations, settings, progress=say)
     except SolveError as e:  # nothing determined: a misfit far above the noise is the likelier story
         at_nominal = nominal_noise_scale(prep.robot, prep.joints, prep.poses, prep.options, settings)
-        if at_nominal > 10 * MISFIT_SCALE:
+        if at_nominal > 10 * evaluate.MISFIT_SCALE:
             raise MisfitError(f"the data contradict the model: the residuals are {at_nominal:.3g}x the stated noise "
                               f"and no calibration explains them; likely causes: {'; '.join(diagnose(prep, settings))}"
                               ) from None

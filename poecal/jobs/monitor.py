@@ -19,7 +19,7 @@ import numpy as np
 
 from .. import files
 from ..errors import InputError
-from ..estimation import residual, streaming
+from ..estimation import evaluate, residual, streaming
 from ..estimation.prior import START_STD, Groups
 from ..estimation.residual import weights
 from ..geometry import urdf
@@ -118,6 +118,22 @@ def walk_phases(table: pairs_mod.PairTable, robot: Robot):
         yield sel, foot, qa, qb, dg
 
 
+def check_reestimate(mon: streaming.Monitor, p: np.ndarray, since_alarm) -> str | None:
+    """Why the model re-estimated after an alarm is not to be trusted (the misfit checks of a calibration, on the
+    phases since the first alarm: residuals far above the noise, or a joint origin moved implausibly far), or
+    None. A walk no kinematic change explains (a VO that lost its translation, a wrong input) then keeps the
+    last good model instead of bending the robot to fit it."""
+    scale = streaming.noise_scale(mon, [(foot, qa, qb, dg) for _, foot, qa, qb, dg in since_alarm], p)
+    change = evaluate.largest_change_m(mon.p_ref, p)
+    if scale <= evaluate.MISFIT_SCALE and change <= evaluate.MAX_CHANGE_M:
+        return None
+    what = (f"its residuals stay {scale:.3g}x the calibration's noise" if scale > evaluate.MISFIT_SCALE else
+            f"it moves a joint origin by {change * 1e3:.0f} mm(-equivalent), far beyond a knocked robot")
+    return (f"the walk changed after the alarm, but no kinematic change explains it: re-estimated, {what}; "
+            "recalibrated.urdf keeps the result's model: check the odometry (lost tracking, frozen poses) and the "
+            "logs, then calibrate again")
+
+
 def run(result: str | Path, walk: WalkSource, out: str | Path, options: MonitorOptions = MonitorOptions(),
         progress: Callable[[str], None] | None = None) -> dict:
     say = progress or (lambda _m: None)
@@ -155,14 +171,16 @@ def run(result: str | Path, walk: WalkSource, out: str | Path, options: MonitorO
                 f"({rep.dof} directions, {rep.window} phases); changed: {', '.join(rep.changed_joints) or 'no single joint'}")
     per_phase_ms = (time.perf_counter() - t_mon) / max(len(walked), 1) * 1e3
     columns = {k: np.array(v) for k, v in rows.items()}
+    refused = check_reestimate(mon, state.p, [w for w in walked if w[0].t_a_s.min() >= alarms[0]["t_s"]]) \
+        if alarms else None
     summary = {"kind": "monitor", "result": str(res.folder), "source": source, "phases": len(walked),
-               "alarms": alarms, "options": asdict(options), "recalibrated": bool(alarms),
-               "per_phase_ms": per_phase_ms, "wall_time_s": time.perf_counter() - t0}
+               "alarms": alarms, "options": asdict(options), "recalibrated": bool(alarms) and refused is None,
+               "refused": refused, "per_phase_ms": per_phase_ms, "wall_time_s": time.perf_counter() - t0}
     from ..outputs import report
 
     with results.writing(out, "monitor", inputs_paths) as w:
         files.write_table(w.path(TABLE), columns)
-        text = urdf.export_text(robot.model, state.p) if alarms else robot.description.text
+        text = urdf.export_text(robot.model, state.p) if summary["recalibrated"] else robot.description.text
         w.text(RECALIBRATED_URDF, text)
         w.text("monitor.json", json.dumps(summary, indent=1, default=results.json_default))
         for name in report.monitor_figure(w.folder, columns, alarms):

@@ -341,12 +341,12 @@ def slowed(robot: Robot, segment: Callable[[float], np.ndarray], duration_s: flo
         if factor == 1.0:
             return T
         T = float(np.ceil(T * factor * 1.02 * 10) / 10)
-        if T > options.duration_s / 4:  # before the next segment(T) samples it: at 1e-6 rad/s, gigabytes
+        if T > options.duration_s:  # before the next segment(T) samples it: at 1e-6 rad/s, gigabytes
             slow = np.argmax(v_share)
             raise InputError(f"the {support} support's {'transfer' if support == 'double' else 'lift'} needs "
                              f"{T:.3g} s or more at the speed bounds ({robot.joint_names[slow]} "
                              f"{speed_bounds(robot, robot.joint_names, options)[slow]:g} rad/s, the lower of "
-                             f"--velocity and the URDF's <limit velocity>), over a quarter of the {options.duration_s:g} s "
+                             f"--velocity and the URDF's <limit velocity>), longer than the whole {options.duration_s:g} s "
                              "plan: check the URDF's velocity limits (rad/s) and --velocity")
     raise SolveError(f"no duration keeps the {support} support's transfer within the balance margin "
                      f"({options.feet.com_margin_m} m): check the sole size (--sole) and the feet links")

@@ -21,7 +21,7 @@ from typing import Callable, Mapping
 import numpy as np
 
 from ..errors import InputError, MisfitError, PoecalWarning, option
-from ..estimation import identify, solve, tracking
+from ..estimation import evaluate, identify, solve, tracking
 from ..estimation import prior as prior_mod
 from ..geometry import inertia, lie, urdf
 from ..geometry.chain import Model
@@ -259,9 +259,8 @@ def choose_compliance(setup: Setup, settings: solve.Settings, k: int = 5, say=No
 #: A nominal chain whose best tracker frame and marker body still leave the measurements this far off (RMS
 #: position, mm) is not a bent arm (a bent arm is millimetres off): an input is wrong.
 MAX_NOMINAL_RMS_MM = 20.0
-#: After calibration, residuals this many times the stated noise are unmodelled effects (an arm bending under
-#: gravity, backlash) or a noise stated too low: said as a warning; cross-validation tells what to trust.
-MISFIT_SCALE = 4.0
+# After calibration, residuals evaluate.MISFIT_SCALE times the stated noise are unmodelled effects (an arm bending
+# under gravity, backlash) or a noise stated too low: said as a warning; cross-validation tells what to trust.
 
 
 def nominal_rms_mm(model: Model, meas: data.Measurements) -> float:
@@ -355,7 +354,7 @@ def run(inputs: TrackerInputs, settings: solve.Settings, out: str | os.PathLike,
     say(f"{meas.count} postures, {what} each; {setup.chain.n_joints} joints"
         + (f", compliance of {', '.join(compliant)}" if compliant else ""))
     result, prob = fit(setup, settings, compliant=compliant, say=say)
-    if result.sigma_scale > MISFIT_SCALE:
+    if result.sigma_scale > evaluate.MISFIT_SCALE:
         note = (f"after calibration the residuals are {result.sigma_scale:.3g}x the stated noise: unmodelled effects "
                 f"(an arm bending under gravity: try {option('compliance', 'auto')}; backlash) or a noise stated too "
                 "low; trust the cross-validated errors, not the training fit")
@@ -533,7 +532,7 @@ def tracker_verdict(summ: dict) -> str:
     if worst and worst["heldout_mm"] > 3 * h["calibrated_mean"]:
         parts.append(f"Row {worst['row']} is off by {worst['heldout_mm']:.3g} mm held out, "
                      f"{worst['heldout_mm'] / h['calibrated_mean']:.2g}x the mean: check that posture.")
-    if summ["rms_err_pos_mm_after"] > 0 and summ["estimator"]["noise_scale"] > MISFIT_SCALE:
+    if summ["rms_err_pos_mm_after"] > 0 and summ["estimator"]["noise_scale"] > evaluate.MISFIT_SCALE:
         parts.append(f"The training fit stays {summ['estimator']['noise_scale']:.2g}x above the stated noise: "
                      "something the geometry does not model remains (bending, backlash).")
     comp = summ["compliance"]
