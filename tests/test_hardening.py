@@ -122,6 +122,21 @@ def test_a_read_only_cache_serves_its_kernels(warm_cache, tmp_path):
         os.chmod(cache, 0o700)
 
 
+@NEEDS_CC
+def test_a_full_cache_disk_says_once_that_the_kernels_run_slower(tmp_path):
+    """Compiled, but the library cannot be written (ENOSPC): the virtual machine serves, said once per run."""
+    code = ("import errno, warnings\nwarnings.simplefilter('always')\nfrom poecal import compiled, datasets, urdf\n"
+            "def full(path, data):\n    raise OSError(errno.ENOSPC, 'No space left on device', str(path))\n"
+            "compiled._write_durably = full\n"
+            "ok1 = compiled.kernel(datasets.paper_left_chain())[1]\n"
+            f"m = urdf.build_model(urdf.load({str(DYROS_DIR / 'nominal.urdf')!r}), {{'right': ('R_Sole', 'Camera')}})\n"
+            "ok2 = compiled.kernel(m.chains['right'])[1]\nprint(ok1, ok2)\n")
+    r = kernel_in(tmp_path / "poecal", code=code)
+    assert r.returncode == 0 and r.stdout.strip() == "False False", r.stderr
+    assert r.stderr.count("virtual machine for this run") == 1 and "No space left on device" in r.stderr, r.stderr
+    assert not list((tmp_path / "poecal").glob("*.so"))
+
+
 def test_kernel_keys_name_the_cpu():
     """-march=native code is keyed by the CPU: another machine sharing the folder builds its own."""
     chain = datasets.paper_left_chain()

@@ -22,6 +22,7 @@ machine.
 from __future__ import annotations
 
 import atexit
+import contextlib
 import functools
 import hashlib
 import json
@@ -296,27 +297,52 @@ def _write_durably(path: Path, data: bytes) -> None:
     os.replace(tmp, path)
 
 
+#: The slow-path notes already given in this process: each is said once, not per kernel.
+_SAID: set[str] = set()
+
+
+def _fallback(d: Path, why: str) -> bool:
+    """Say once that kernels run on CasADi's virtual machine (correct, several times slower) and why."""
+    if why not in _SAID:
+        _SAID.add(why)
+        _note(f"kernel cache {d}: {why}; the kernels run on CasADi's virtual machine for this run (the same "
+              "results, several times slower): free space there or set POECAL_CACHE to a writable folder")
+    return False
+
+
 def _build(f: cs.Function, d: Path, so: Path, record: Path) -> bool:
-    """Generate and compile ``f`` into ``so`` with its digest in ``record``; False when no compiler works."""
+    """Generate and compile ``f`` into ``so`` with its digest in ``record``; False when no compiler works (or the
+    cache cannot take the library: a full disk), said once."""
     cc = compiler()
     if cc is None:
         return False
-    with tempfile.TemporaryDirectory(dir=d) as tmp:
-        src = Path(tmp) / f"{f.name()}.c"
-        cg = cs.CodeGenerator(src.name, {"casadi_real": "double"})
-        cg.add(f)
-        cg.generate(tmp + os.sep)
-        out = Path(tmp) / so.name
-        try:
-            subprocess.run([cc, *CFLAGS, str(src), "-o", str(out), "-lm"], check=True, capture_output=True,
-                           timeout=600)
-        except (subprocess.CalledProcessError, subprocess.TimeoutExpired, OSError):
-            return False  # no usable compiler: the caller falls back to the virtual machine
-        data = out.read_bytes()
-    # the library first, then its record: a reader that finds a record finds the library it describes
-    _write_durably(so, data)
-    _write_durably(record, json.dumps({"sha256": hashlib.sha256(data).hexdigest(), "function": f.name(),
-                                       "signature": signature(f), "cflags": list(CFLAGS), "compiler": cc}).encode())
+    try:
+        with tempfile.TemporaryDirectory(dir=d) as tmp:
+            src = Path(tmp) / f"{f.name()}.c"
+            cg = cs.CodeGenerator(src.name, {"casadi_real": "double"})
+            cg.add(f)
+            cg.generate(tmp + os.sep)
+            out = Path(tmp) / so.name
+            try:
+                subprocess.run([cc, *CFLAGS, str(src), "-o", str(out), "-lm"], check=True, capture_output=True,
+                               timeout=600)
+            except subprocess.CalledProcessError as e:
+                first = (e.stderr or b"").decode(errors="replace").strip().splitlines()[-1:] or ["no output"]
+                return _fallback(d, f"{cc} failed to compile a kernel ({first[0][:160]})")
+            except (subprocess.TimeoutExpired, OSError) as e:
+                return _fallback(d, f"{cc} could not compile a kernel ({type(e).__name__})")
+            data = out.read_bytes()
+        # the library first, then its record: a reader that finds a record finds the library it describes
+        _write_durably(so, data)
+        _write_durably(record, json.dumps({"sha256": hashlib.sha256(data).hexdigest(), "function": f.name(),
+                                           "signature": signature(f), "cflags": list(CFLAGS),
+                                           "compiler": cc}).encode())
+    except (OSError, RuntimeError) as e:  # a full or failing disk (CasADi's generator raises RuntimeError)
+        for p in (so, record):
+            with contextlib.suppress(OSError):
+                p.unlink()
+        why = os.strerror(e.errno) if isinstance(e, OSError) and e.errno else str(e).splitlines()[0][:160]
+        return _fallback(d, f"cannot write a compiled kernel ({why})")
     files.fsync_dir(d)
     return True
 
