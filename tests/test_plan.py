@@ -506,5 +506,17 @@ def test_a_phase_on_one_foot_is_judged_by_what_that_chain_can_lower(dyros):
         dsg = P.Design(S, pv, residual.weights(*opts.noise), F)
         q, _ = P.excite(dyros, st, dsg, opts, np.random.default_rng(0), cons)
         phases.append(q)
-    np.testing.assert_allclose(phases[0], phases[1], atol=0.02)  # rad: the same motion
-    assert np.ptp(phases[0], axis=0).max() > 0.2  # (and a motion)
+    assert np.ptp(phases[0], axis=0).max() > 0.2  # a motion
+    # each phase judged by both objectives: the one designed ignoring the right leg is as good where it is known,
+    # and the other way round (IPOPT's path between equal optima depends on the BLAS build, so the two
+    # trajectories themselves need not be the same to the hundredth of a radian)
+    for F in (np.zeros_like(F_right), F_right):
+        before = P.Design(S, pv, residual.weights(*opts.noise), F).criterion()
+        after = []
+        for q in phases:
+            d = P.Design(S, pv, residual.weights(*opts.noise), F.copy())
+            d.add(dyros, q, "left", opts.rate_hz, opts.camera_rate_hz)
+            after.append(d.criterion())
+        gain = before - np.array(after)
+        # measured: gains 0.5359 and 0.5340 under either objective (0.35 % apart)
+        assert gain.min() > 0 and abs(gain[0] - gain[1]) < 0.02 * gain.max(), (before, after)

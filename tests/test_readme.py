@@ -41,4 +41,8 @@ def test_ci_runs_exactly_the_readme_test_command():
     demo, tests = blocks
     assert demo.endswith("poecal demo") and tests.endswith("python -m pytest")
     ci = [ln for ln in (REPO / ".ci" / "run").read_text().splitlines() if ln and not ln.startswith(("#", "set ", "cd "))]
-    assert ci == [tests]
+    # the one step before it: clang for the generated C's second compiler, installed when it can be
+    assert ci[-1] == tests and ci[0].startswith("if ! command -v clang") and ci[-2] == "fi", ci
+    assert all("clang" in ln for ln in ci[:-2] if ln.strip() != "|| echo \"clang could not be installed: the generated "
+               "C is compiled with gcc and g++ only\"")
+    assert "installs clang first" in text

@@ -350,5 +350,26 @@ def test_svd_falls_back_where_lapack_gesdd_does_not_converge():
     M = np.load(Path(__file__).parent / "golden" / "gesdd_nonconvergent.npy")
     U, s, Vt = linalg.svd(M)
     np.testing.assert_allclose((U * s) @ Vt, M, atol=1e-10 * np.abs(M).max())
-    assert np.all(np.diff(s) <= 0) and np.allclose(U.T @ U, np.eye(U.shape[1]), atol=1e-12)
+    # (newer OpenBLAS builds' gesdd converge on it, with U orthogonal to a few 1e-12)
+    assert np.all(np.diff(s) <= 0) and np.allclose(U.T @ U, np.eye(U.shape[1]), atol=1e-10)
     np.testing.assert_allclose(linalg.svd(M, compute_uv=False), s, rtol=0, atol=1e-12 * s[0])
+    # each fallback, where gesdd does not converge: on M's transpose first, then the QR-iteration driver
+    real = np.linalg.svd
+    for failing in (1, 2):
+        calls = []
+
+        def gesdd(A, *args, **kwargs):
+            calls.append(A.shape)
+            if len(calls) <= failing:
+                raise np.linalg.LinAlgError("SVD did not converge")
+            return real(A, *args, **kwargs)
+
+        np.linalg.svd = gesdd
+        try:
+            U2, s2, Vt2 = linalg.svd(M)
+        finally:
+            np.linalg.svd = real
+        assert calls[:2] == [M.shape, M.T.shape][:len(calls[:2])]
+        np.testing.assert_allclose(s2, s, rtol=0, atol=1e-12 * s[0])
+        np.testing.assert_allclose((U2 * s2) @ Vt2, M, atol=1e-10 * np.abs(M).max())
+        assert np.allclose(U2.T @ U2, np.eye(U2.shape[1]), atol=1e-10)

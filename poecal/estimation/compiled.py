@@ -419,8 +419,9 @@ def _buffered(f: cs.Function, n: int):
     return f.map(f"{f.name()}_map", "serial", n, [3], []).buffer()
 
 
-def _run(f: cs.Function, n: int, args, results) -> None:
-    """Evaluate ``f`` over n items straight from and into numpy arrays (column-major layouts)."""
+def run_mapped(f: cs.Function, n: int, args, results) -> None:
+    """Evaluate ``f`` over n items straight from and into numpy arrays (column-major layouts: an (N, k) C-order
+    array is k x N column-major); its input 3 is shared by all items, given once."""
     buf, run = _buffered(f, n)
     for i, a in enumerate(args):
         buf.set_arg(i, memoryview(a))
@@ -445,7 +446,7 @@ def evaluate_kernel(chain: Chain, q_a, q_b, dg, E: np.ndarray, compile: bool = T
     r = np.empty((n, 6))
     Jt = np.empty((n, F6, 6))  # column-major 6 x 6F per pair == (6F, 6) C order
     if n:
-        _run(f, n, (q_a, q_b, _poses_column_major(dg), Ec), (r, Jt))
+        run_mapped(f, n, (q_a, q_b, _poses_column_major(dg), Ec), (r, Jt))
     return r, Jt.transpose(0, 2, 1)
 
 
@@ -461,7 +462,7 @@ def evaluate_anchored(chain: Chain, q, T, A, E: np.ndarray, compile: bool = True
     JA = np.empty((n, 6, 6))
     Jt = np.empty((n, F6, 6))
     if n:
-        _run(f, n, (q, _poses_column_major(T), _poses_column_major(A), Ec), (r, JA, Jt))
+        run_mapped(f, n, (q, _poses_column_major(T), _poses_column_major(A), Ec), (r, JA, Jt))
     return r, JA.transpose(0, 2, 1), Jt.transpose(0, 2, 1)
 
 

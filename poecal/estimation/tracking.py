@@ -24,10 +24,10 @@ import casadi as cs
 import numpy as np
 
 from ..errors import InputError
-from ..geometry import batch, lie
+from ..geometry import lie
 from ..geometry.chain import COMPONENTS, Model
 from ..walking.data import Measurements
-from . import residual
+from . import compiled, residual
 from .problem import Linearisation, Workspace
 
 #: The frames' prior std (m or rad): flat for any tracker or marker placement.
@@ -192,29 +192,39 @@ class TrackerProblem:
         return {"arm": (self.robust_w or {}).get("arm", np.ones(self.count)).copy()}
 
     # ----------------------------------------------------------------------------------------------------------
-    @property
-    def _function(self) -> cs.Function:
-        L = self.layout
-        return residual_function(self.model.chains["arm"], L.kind, L.markers,
-                                 tuple(nm.rsplit(".", 1)[0] for nm in L.names[L.compliance]))
-
     def _data(self) -> np.ndarray:
         if self.layout.kind == "points":
             return self.meas.points.reshape(self.count, -1)
         return self.meas.poses.reshape(self.count, 16)  # row-major
 
-    def raw(self, theta, jacobian: bool = True):
-        """Residuals (N, R) and Jacobians (N, R, P), unwhitened."""
-        N = self.count
-        tau = self.torque if self.torque is not None else np.zeros_like(self.meas.q)
-        f = batch.mapped(self._function, N)
-        r, J = f(self.meas.q.T, self._data().T, tau.T, np.asarray(theta, float))
-        R = self._function.size1_out(0)
-        r = np.asarray(r).T
-        return r, (batch.unstack(J, N, R, len(self.names)) if jacobian else None)
+    @property
+    def _kernel(self) -> cs.Function:
+        L = self.layout
+        return tracker_kernel(self.model.chains["arm"], L.kind, L.markers,
+                              tuple(nm.rsplit(".", 1)[0] for nm in L.names[L.compliance]))[0]
+
+    def raw(self, theta, jacobian: bool = True, rows: slice = slice(None)):
+        """Residuals (N, R) and Jacobians (N, R, P), unwhitened, of the postures ``rows``: the compiled kernel
+        straight from and into numpy memory (no DM copies: a posture costs microseconds, not the 0.1 ms of
+        CasADi's virtual machine and DM conversions)."""
+        q = np.ascontiguousarray(self.meas.q[rows], float)
+        n = q.shape[0]
+        meas = np.ascontiguousarray(self._data()[rows], float)
+        tau = np.ascontiguousarray(self.torque[rows] if self.torque is not None else np.zeros_like(q), float)
+        f = self._kernel
+        R, P = f.size1_out(0), len(self.names)
+        r = np.empty((n, R))
+        Jt = np.empty((n, P, R))  # column-major R x P per posture == (P, R) C order
+        if n:
+            compiled.run_mapped(f, n, (q, meas, tau, np.ascontiguousarray(theta, float)), (r, Jt))
+        return r, (Jt.transpose(0, 2, 1) if jacobian else None)
+
+    def chunks(self):
+        """Slices of at most :data:`CHUNK` postures: bounded memory for any number of postures."""
+        return [slice(i, min(i + CHUNK, self.count)) for i in range(0, self.count, CHUNK)] or [slice(0, 0)]
 
     def _whitening(self) -> np.ndarray:
-        R = self._function.size1_out(0)
+        R = self._kernel.size1_out(0)
         w = np.tile(self.w, R // self.w.size)
         rw = (self.robust_w or {}).get("arm")
         sw = np.ones(self.count) if rw is None else np.sqrt(rw)
@@ -231,19 +241,25 @@ class TrackerProblem:
         return 0.5 * c
 
     def linearise(self, theta, ws=None) -> Linearisation:
-        r, J = self.raw(theta)
-        sw = self._whitening()
-        Jw = (J * sw[:, :, None]).reshape(-1, len(self.names))
-        rw = (r * sw).reshape(-1)
-        R = np.linalg.qr(np.c_[Jw, rw], mode="r")
+        """The square-root form, folded chunk by chunk (``[R; J_chunk r_chunk] -> R'`` by QR): the full
+        Jacobian of 100 000 postures (about 1 GB) is never formed."""
         P = len(self.names)
-        k = min(R.shape[0], P)
-        A, z = R[:k, :P], R[:k, P]
-        rho2 = float(R[P, P] ** 2) if R.shape[0] > P else 0.0
+        sw_all = self._whitening()
+        Rf = np.zeros((0, P + 1))
+        rows = 0
+        for sl in self.chunks():
+            r, J = self.raw(theta, rows=sl)
+            sw = sw_all[sl]
+            block = np.c_[(J * sw[:, :, None]).reshape(-1, P), (r * sw).reshape(-1)]
+            rows += block.shape[0]
+            Rf = np.linalg.qr(np.vstack([Rf, block]), mode="r")
+        k = min(Rf.shape[0], P)
+        A, z = Rf[:k, :P], Rf[:k, P]
+        rho2 = float(Rf[P, P] ** 2) if Rf.shape[0] > P else 0.0
         if self.prior_w is not None:
             A = np.vstack([A, np.diag(self.prior_w)])
             z = np.r_[z, (np.asarray(theta) - self.nominal) * self.prior_w]
-        return Linearisation(A, z, rho2, 0.5 * (float(z @ z) + rho2), Jw.shape[0], 0)
+        return Linearisation(A, z, rho2, 0.5 * (float(z @ z) + rho2), rows, 0)
 
     def pair_norms(self, theta, ws=None) -> dict:
         """Per posture, the RMS whitened residual component (noise units)."""
@@ -268,6 +284,38 @@ class TrackerProblem:
         else:
             out["Y"] = np.asarray(lie.exp(th[L.marker]))
         return out
+
+
+#: Postures per kernel call and QR fold: bounded memory (a chunk's Jacobian is ~20 MB) at full kernel speed.
+CHUNK = 8192
+
+
+@functools.lru_cache(maxsize=1)
+def _source_version() -> str:
+    """The source of the code that writes the tracker kernel: a change to it is a new kernel."""
+    import hashlib
+    from pathlib import Path
+
+    here = Path(__file__).resolve()
+    return hashlib.sha256(b"".join(p.read_bytes() for p in (here, here.with_name("residual.py")))).hexdigest()[:16]
+
+
+@functools.lru_cache(maxsize=32)
+def tracker_kernel(chain, kind: str, markers: int, compliant: tuple[str, ...], compile: bool = True
+                   ) -> tuple[cs.Function, bool]:
+    """:func:`residual_function` with dense outputs, compiled and cached like the walking kernels (CasADi's
+    virtual machine where no compiler works): (function, is_compiled)."""
+    def build():
+        f = residual_function(chain, kind, markers, compliant)
+        ins = [cs.SX.sym(f.name_in(i), f.sparsity_in(i)) for i in range(f.n_in())]
+        outs = f(*ins)
+        return cs.Function("poecal_tracker", ins, [cs.densify(o) for o in outs],
+                           [f.name_in(i) for i in range(f.n_in())], ["r", "J"])
+
+    if not compile:
+        return build(), False
+    key = compiled.structure_key(chain, f"tracker:{kind}:{markers}:{','.join(compliant)}:{_source_version()}")
+    return compiled.load_kernel(build, "poecal_tracker", key)
 
 
 @functools.lru_cache(maxsize=32)

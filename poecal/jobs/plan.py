@@ -76,6 +76,8 @@ MAX_PLAN_S = 600.0
 #: The rates a plan samples at most [Hz] (motion.csv, the camera).
 MAX_RATE_HZ = 1000.0
 MAX_DESIGN_RATE_HZ = 100.0
+#: A transfer or lift slowed beyond this (or the plan's duration) means speed bounds in the wrong unit.
+MAX_SEGMENT_S = 60.0
 #: A limit margin this large leaves no range on common joints (a knee's range is about 2.5 rad).
 MAX_LIMIT_MARGIN_RAD = 0.5
 
@@ -341,13 +343,14 @@ def slowed(robot: Robot, segment: Callable[[float], np.ndarray], duration_s: flo
         if factor == 1.0:
             return T
         T = float(np.ceil(T * factor * 1.02 * 10) / 10)
-        if T > options.duration_s:  # before the next segment(T) samples it: at 1e-6 rad/s, gigabytes
+        if T > max(options.duration_s, MAX_SEGMENT_S):  # before segment(T) samples it: at 1e-6 rad/s, gigabytes
             slow = np.argmax(v_share)
             raise InputError(f"the {support} support's {'transfer' if support == 'double' else 'lift'} needs "
                              f"{T:.3g} s or more at the speed bounds ({robot.joint_names[slow]} "
                              f"{speed_bounds(robot, robot.joint_names, options)[slow]:g} rad/s, the lower of "
-                             f"--velocity and the URDF's <limit velocity>), longer than the whole {options.duration_s:g} s "
-                             "plan: check the URDF's velocity limits (rad/s) and --velocity")
+                             f"--velocity and the URDF's <limit velocity>), longer than "
+                             f"{max(options.duration_s, MAX_SEGMENT_S):g} s: check the URDF's velocity limits (rad/s) "
+                             "and --velocity")
     raise SolveError(f"no duration keeps the {support} support's transfer within the balance margin "
                      f"({options.feet.com_margin_m} m): check the sole size (--sole) and the feet links")
 

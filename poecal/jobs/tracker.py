@@ -159,34 +159,61 @@ def rotation_errors(pred: np.ndarray, meas: data.Measurements) -> np.ndarray | N
     return np.linalg.norm(np.asarray(lie.log_so3(dR)).reshape(-1, 3), axis=1) * 1e3
 
 
+#: The pair check compares every ordered pair of postures up to this many postures; beyond, each posture is
+#: compared with PAIR_PARTNERS others drawn once (seeded): linear in the postures, where all pairs of 100 000
+#: postures would be 10^10 (80 GB).
+ALL_PAIRS_UP_TO = 400
+PAIR_PARTNERS = 200
+
+
+def pair_partners(n: int, seed: int = 0) -> list[np.ndarray]:
+    """Per posture ``a``, the postures ``b != a`` it is compared with: all of them up to
+    :data:`ALL_PAIRS_UP_TO` postures, else :data:`PAIR_PARTNERS` drawn without repetition (seeded).
+
+    >>> [b.tolist() for b in pair_partners(3)]
+    [[1, 2], [0, 2], [0, 1]]
+    >>> {len(b) for b in pair_partners(1000)}, any(a in b for a, b in enumerate(pair_partners(1000)))
+    ({200}, False)
+    """
+    if n <= ALL_PAIRS_UP_TO:
+        return [np.delete(np.arange(n), a) for a in range(n)]
+    rng = np.random.default_rng(seed)
+    out = []
+    for a in range(n):
+        b = rng.choice(n - 1, PAIR_PARTNERS, replace=False)
+        out.append(np.sort(b + (b >= a)))  # skip a itself
+    return out
+
+
 def relative_point_errors(pred: np.ndarray, measured: np.ndarray) -> np.ndarray:
-    """The tracker-frame-free check of predicted marker points (N, M, 3) against measured ones: for every
-    ordered pair of postures (a, b), b's points in a's marker-body frame, measured against predicted (each
-    body frame the rigid fit of a's own points onto a's measured layout), mean over the points (mm); one value
-    per pair a != b. A rigid error of the predictions' tracker frame cancels exactly.
+    """The tracker-frame-free check of predicted marker points (N, M, 3) against measured ones: for ordered
+    pairs of postures (a, b) (:func:`pair_partners`), b's points in a's marker-body frame, measured against
+    predicted (each body frame the rigid fit of a's own points onto a's measured layout), mean over the points
+    (mm); one value per pair. A rigid error of the predictions' tracker frame cancels exactly.
 
     >>> P = np.random.default_rng(0).normal(size=(4, 3, 3))
     >>> bool(np.allclose(relative_point_errors(P @ np.diag([1.0, -1, -1]) + 2.0, P), 0.0))
     True
     """
-    N = measured.shape[0]
     centred = measured - measured.mean(1, keepdims=True)  # each posture's layout, the body frame's reference
-    err = np.zeros((N, N))
-    for a in range(N):
+    err = []
+    for a, b in enumerate(pair_partners(measured.shape[0])):
         Tm = tracking.kabsch(centred[a], measured[a])  # measured body frame of a (a translation)
         Tp = tracking.kabsch(centred[a], pred[a])  # predicted body frame of a
-        seen = (measured - Tm[:3, 3]) @ Tm[:3, :3]  # (N, M, 3): every posture's points in a's measured frame
-        said = (pred - Tp[:3, 3]) @ Tp[:3, :3]
-        err[a] = np.linalg.norm(seen - said, axis=2).mean(1) * 1e3
-    return err[~np.eye(N, dtype=bool)]
+        seen = (measured[b] - Tm[:3, 3]) @ Tm[:3, :3]  # b's points in a's measured frame
+        said = (pred[b] - Tp[:3, 3]) @ Tp[:3, :3]
+        err.append(np.linalg.norm(seen - said, axis=2).mean(1) * 1e3)
+    return np.concatenate(err) if err else np.zeros(0)
 
 
 def relative_pose_errors(pred: np.ndarray, measured: np.ndarray) -> np.ndarray:
-    """The same for body poses (N, 4, 4): the position error (mm) of b's pose in a's, every pair a != b."""
-    meas_rel = np.linalg.inv(measured)[:, None] @ measured[None, :]
-    pred_rel = np.linalg.inv(pred)[:, None] @ pred[None, :]
-    err = np.linalg.norm(meas_rel[..., :3, 3] - pred_rel[..., :3, 3], axis=2) * 1e3
-    return err[~np.eye(measured.shape[0], dtype=bool)]
+    """The same for body poses (N, 4, 4): the position error (mm) of b's pose in a's, per pair."""
+    meas_inv, pred_inv = np.linalg.inv(measured), np.linalg.inv(pred)
+    err = []
+    for a, b in enumerate(pair_partners(measured.shape[0])):
+        d = (meas_inv[a] @ measured[b])[:, :3, 3] - (pred_inv[a] @ pred[b])[:, :3, 3]
+        err.append(np.linalg.norm(d, axis=1) * 1e3)
+    return np.concatenate(err) if err else np.zeros(0)
 
 
 def pair_errors(model: Model, chain_params, frames: dict, meas: data.Measurements, compliance=None, torque=None
