@@ -283,3 +283,72 @@ def test_walking_pipeline_end_to_end(dyros_support, tmp_path):
     with pytest.raises(InputError, match="do not overlap the joint log"):
         pairs.walking_pairs(data.read_joints(jp, names), data.read_poses(tmp_path / "camera.tum"), dyros_support,
                             pairs.PairOptions(clock_offset_s=100.0))
+
+
+# ---- dropouts: frozen odometry and stuck encoders, named and dropped ----
+
+
+@pytest.fixture(scope="module")
+def deformed_walk(dyros):
+    from poecal import simulate as S
+
+    actual = S.random_actual(dyros.model, 3)
+    return S.simulate(dyros, S.Gait(duration_s=15), S.Noise.preset("paper"), seed=3, actual=actual), actual
+
+
+def _fit(dyros, joints, poses, **settings):
+    import warnings as w
+
+    from helpers import PAPER_SIGMA
+
+    from poecal import solve
+    from poecal.calibrate import prepare_logs
+    from poecal.errors import PoecalWarning
+
+    with w.catch_warnings(record=True) as said:
+        w.simplefilter("always")
+        prep = prepare_logs(dyros, joints, poses)
+    result = solve.fit(prep.model, prep.observations, solve.Settings(**PAPER_SIGMA, **settings))
+    return prep, result, [str(x.message) for x in said if issubclass(x.category, PoecalWarning)]
+
+
+def test_frozen_odometry_and_a_stuck_encoder_are_named_and_dropped(dyros, deformed_walk):
+    """VO lost for 3 s (its last pose repeated) under a robust loss, and a knee encoder stuck for 3 s: both
+    named, their frames dropped, and the calibration as good as on the intact walk (the issue measured 2.40 ->
+    2.45 mm with the frozen poses fitted under huber)."""
+    from dataclasses import replace as dc_replace
+
+    sim, actual = deformed_walk
+    joints, poses = sim.joint_log(), sim.pose_log()
+    prep0, clean, said0 = _fit(dyros, joints, poses, loss="huber")
+    assert not said0 and prep0.walking.summary["dropouts"] == []
+    T = poses.T_world_camera.copy()
+    lost = (poses.time_s >= 5.0) & (poses.time_s < 8.0)
+    T[lost] = T[np.flatnonzero(lost)[0]]
+    prep1, frozen, said1 = _fit(dyros, joints, dc_replace(poses, T_world_camera=T), loss="huber")
+    (d,) = prep1.walking.summary["dropouts"]
+    assert d["kind"] == "frozen camera" and d["t_start_s"] == pytest.approx(5.0, abs=0.04)
+    assert d["t_end_s"] == pytest.approx(8.0, abs=0.04) and d["frames"] == lost.sum() - 1
+    assert len(said1) == 1 and "camera poses frozen from 5.00" in said1[0]
+    q = joints.q.copy()
+    knee = joints.joint_names.index("L_KneePitch")
+    held = (joints.time_s >= 6.0) & (joints.time_s < 9.0)
+    q[held, knee] = q[np.flatnonzero(held)[0], knee]
+    prep2, stuck, said2 = _fit(dyros, dc_replace(joints, q=q), poses)
+    (d,) = prep2.walking.summary["dropouts"]
+    assert d["kind"] == "stuck encoder" and d["joint"] == "L_KneePitch" and d["t_start_s"] == pytest.approx(6.0, abs=0.01)
+    assert "joint 'L_KneePitch' stuck at one value" in said2[0]
+    # no pair spans a dropout, and the calibrations are as good as the intact walk's
+    for prep, (t0, t1) in ((prep1, (5.0, 8.0)), (prep2, (6.0, 9.0))):
+        t = prep.walking.pairs
+        assert not np.any((t.t_b_s > t0 + 0.05) & (t.t_a_s < t1 - 0.05))
+    from poecal import evaluate
+    from poecal import simulate as S
+
+    held = S.simulate(dyros, S.Gait(), S.Noise(), seed=2, actual=actual)  # the same deformed robot walks again
+    err = {k: evaluate.walk_errors(held, r.params)[0].mean()
+           for k, r in (("clean", clean), ("frozen", frozen), ("stuck", stuck))}
+    nominal = evaluate.walk_errors(held, dyros.model.nominal)[0].mean()
+    # measured: nominal 0.80, intact 0.252, frozen 0.286 (3 of its 15 s dropped), stuck 0.258 mm
+    assert err["clean"] < 0.5 * nominal
+    assert err["frozen"] < 1.2 * err["clean"] and err["stuck"] < 1.2 * err["clean"], (err, nominal)

@@ -18,14 +18,16 @@ dg_y_m, dg_z_m``.
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass, field, replace
 from typing import Mapping, Sequence
 
 import numpy as np
 
-from ..errors import InputError, option
+from ..errors import InputError, PoecalWarning, option
 from ..geometry.chain import Model
 from ..options import ODOMETRY, STRATEGIES, PairOptions
+from . import dropouts
 from . import support as support_mod
 from . import sync as sync_mod
 from .data import JointLog, PoseLog
@@ -199,6 +201,37 @@ class WalkingData:
     options: PairOptions = PairOptions()
 
 
+def dropped_frames(joints: JointLog, poses: PoseLog, synced, o: PairOptions
+                   ) -> tuple[np.ndarray, np.ndarray, list[dict]]:
+    """(frozen, stuck, found): the synchronised frames whose camera pose repeats the previous one while the
+    joints move, those whose joint values come from a stuck encoder (:mod:`poecal.walking.dropouts`), and one
+    record per dropout, each also said as a warning."""
+    T = poses.T_world_camera[synced.frame]
+    frozen = dropouts.frozen_increments(T, synced.q)
+    found = []
+    for a, b in dropouts.runs(frozen):
+        found.append({"kind": "frozen camera", "t_start_s": float(synced.time_s[a - 1]),
+                      "t_end_s": float(synced.time_s[b - 1]), "frames": b - a})
+    t = joints.time_s
+    period = float(np.median(np.diff(t))) if t.size > 1 else 0.0
+    reach = 4 * period + (4 * (o.bandwidth_s or 2 * period) if o.interpolation == "kernel" else 0.0)
+    t_joint = synced.time_s + o.clock_offset_s
+    stuck = np.zeros(synced.frame.size, bool)
+    for run in dropouts.stuck_runs(t, joints.q, joints.joint_names):
+        hit = (t_joint >= t[run.start] - reach) & (t_joint <= t[min(run.stop, t.size - 1)] + reach)
+        stuck |= hit
+        found.append({"kind": "stuck encoder", "joint": run.joint, "t_start_s": float(t[run.start]),
+                      "t_end_s": float(t[run.stop - 1]), "frames": int(hit.sum())})
+    for d in found:
+        what = (f"camera poses frozen from {d['t_start_s']:.2f} to {d['t_end_s']:.2f} s while the joints moved "
+                "(the odometry lost tracking?)" if d["kind"] == "frozen camera" else
+                f"joint {d['joint']!r} stuck at one value from {d['t_start_s']:.2f} to {d['t_end_s']:.2f} s while "
+                "the others moved, then jumped (a stuck encoder?)")
+        warnings.warn(f"{poses.path if d['kind'] == 'frozen camera' else joints.path}: {what}; its {d['frames']} "
+                      "camera frame(s) dropped", PoecalWarning, stacklevel=3)
+    return frozen, stuck, found
+
+
 def walking_pairs(joints: JointLog, poses: PoseLog, support: Model, options: PairOptions = PairOptions()
                   ) -> WalkingData:
     """Logs -> synchronised frames -> support phases -> pairs (paper sections II-A, II-B).
@@ -238,6 +271,10 @@ def walking_pairs(joints: JointLog, poses: PoseLog, support: Model, options: Pai
         contact_values = (sig[0][i], sig[1][i])
     sup = support_mod.detect(left, right, cols(left), cols(right), synced.time_s, synced.frame, o.epsilon_m,
                              contact_values, o.contact_threshold, o.min_phase_s, o.margin_s)
+    frozen, stuck, found = dropped_frames(joints, poses, synced, o)
+    phase = dropouts.split_phases(sup.phase, frozen | stuck)
+    if phase is not sup.phase:
+        sup = replace(sup, phase=phase)
     idx = frame_pairs(sup.phase, synced.frame, synced.time_s, o.strategy, o.max_span_s)
     a, b = idx[:, 0], idx[:, 1]
     T = poses.T_world_camera[synced.frame]
@@ -255,6 +292,9 @@ def walking_pairs(joints: JointLog, poses: PoseLog, support: Model, options: Pai
         "dropped_double_support": int((sup.foot == support_mod.DOUBLE).sum()),
         "dropped_short_phase": sup.dropped_short,
         "dropped_switch_margin": sup.dropped_margin,
+        "dropped_frozen_camera": int(frozen.sum()),
+        "dropped_stuck_joint": int((stuck & ~frozen).sum()),
+        "dropouts": found,
         "frames_used": int(used.sum()),
         "phases": {f: int(np.unique(sup.phase[used & (sup.foot == f)]).size) for f in FEET},
         "pairs": table.counts(),
