@@ -1,9 +1,10 @@
 """Sensor dropouts a walk shows by itself, found and named before any pair is formed.
 
 - **Frozen odometry**: a visual odometry that loses tracking repeats its last pose (or its last position, when
-  it still tracks rotation) while the robot walks on. A camera increment that is exactly zero in translation
-  or in rotation (below :data:`FROZEN_M` / :data:`FROZEN_RAD`, far below any real odometry's noise) while the
-  synchronised joints move by more than :data:`MOVING_RAD` is such a frame.
+  it still tracks rotation) while the robot walks on. A camera increment that is zero in translation (below
+  :data:`FROZEN_M`, far below any real odometry's noise) while the synchronised joints move by more than
+  :data:`MOVING_RAD` is such a frame. (A repeated rotation alone is not: a walk that keeps the pelvis level
+  keeps a noise-free camera's rotation constant too, and the camera always travels while the joints move.)
 - **Stuck encoders**: an encoder that stops updating holds its value while the other joints move, and jumps
   to the joint's real value when it recovers. A run of exactly repeated samples at least :data:`STUCK_MIN_S`
   long, during which other joints move, ended (or begun) by a step larger than :data:`JUMP_FACTOR` times the
@@ -25,9 +26,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-#: A camera increment this small in translation (m) or rotation (rad) is a repeated pose, not a measurement.
+#: A camera increment this small in translation (m) is a repeated position, not a measurement.
 FROZEN_M = 1e-9
-FROZEN_RAD = 1e-9
 #: ... when the joints moved by more than this between the two frames (rad, prismatic m).
 MOVING_RAD = 1e-4
 #: A stuck encoder holds its value this long at least (s); shorter repeats are quantisation at low speed.
@@ -46,22 +46,19 @@ class StuckRun:
 
 
 def frozen_increments(T_world_camera: np.ndarray, q: np.ndarray) -> np.ndarray:
-    """Per synchronised frame k >= 1, True when its pose repeats frame k-1's in translation or rotation while
-    the joints moved (frame 0: False).
+    """Per synchronised frame k >= 1, True when its camera position repeats frame k-1's while the joints moved
+    (frame 0: False).
 
-    >>> T = np.repeat(np.eye(4)[None], 3, 0); T[1, 0, 3] = 0.01; T[2] = T[1]
-    >>> frozen_increments(T, np.array([[0.0], [0.1], [0.2]])).tolist()
-    [False, False, True]
+    >>> T = np.repeat(np.eye(4)[None], 4, 0); T[1, 0, 3] = 0.01; T[2] = T[1]; T[3, 0, 3] = 0.02
+    >>> frozen_increments(T, np.array([[0.0], [0.1], [0.2], [0.3]])).tolist()
+    [False, False, True, False]
     """
     T = np.asarray(T_world_camera, float)
     if T.shape[0] < 2:
         return np.zeros(T.shape[0], bool)
     dp = np.linalg.norm(np.diff(T[:, :3, 3], axis=0), axis=1)
-    dR = np.einsum("nji,njk->nik", T[:-1, :3, :3], T[1:, :3, :3])  # R_a^T R_b
-    # the rotation angle from the trace, |R - I| for tiny angles: exact zero for a repeated rotation
-    dr = np.linalg.norm((dR - np.eye(3)).reshape(-1, 9), axis=1)
     moving = np.abs(np.diff(np.asarray(q, float), axis=0)).max(axis=1, initial=0.0) > MOVING_RAD
-    return np.r_[False, ((dp < FROZEN_M) | (dr < FROZEN_RAD)) & moving]
+    return np.r_[False, (dp < FROZEN_M) & moving]
 
 
 def stuck_runs(time_s: np.ndarray, q: np.ndarray, joint_names, min_s: float = STUCK_MIN_S) -> list[StuckRun]:
