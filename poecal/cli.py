@@ -27,6 +27,7 @@ FLAGS = {
     "sigma_trans_m": "--noise-std", "damping_matrix": "--damping", "accept_misfit": "--accept-misfit",
     "prefix": "--prefix", "pose_frames": "--pose-frames", "tool": "--tool", "base": "--base",
     "compliance": "--compliance", "folds": "--folds", "out": "--out", "fresh": "--fresh",
+    "odometry_scale": "--odometry-scale",
 }
 
 _LENGTH = {"mm": 1e-3, "m": 1.0, "cm": 1e-2}
@@ -110,6 +111,18 @@ def parse_clock_offset(text: str) -> tuple[float, bool]:
             from None
 
 
+def parse_odometry_scale(args) -> tuple[float, bool]:
+    """--odometry-scale '1.02' -> (1.02, False): a known scale; 'auto' -> (1.0, True): estimate it."""
+    text = getattr(args, "odometry_scale", None) or "1"
+    if text.strip().lower() == "auto":
+        return 1.0, True
+    try:
+        return positive(text), False
+    except argparse.ArgumentTypeError:
+        raise PoecalError(f"--odometry-scale {text!r}: give the odometry's translations over the real ones (e.g. "
+                          "1.02) or auto") from None
+
+
 def parse_tolerance(text: str, option: str) -> tuple[float, float]:
     """'10mm,20mrad' -> (0.01 m, 0.02 rad); units mm, cm, m and mrad, rad, deg, in either order."""
     trans = rot = None
@@ -148,7 +161,7 @@ def _pair_options(args):
         epsilon_m=args.epsilon, strategy=args.pairs, max_span_s=args.max_span, odometry=args.odometry,
         interpolation=args.interpolation, bandwidth_s=args.bandwidth, clock_offset_s=offset,
         contacts=tuple(args.contacts) if args.contacts else None, contact_threshold=args.contact_threshold,
-        min_phase_s=args.min_phase, margin_s=args.margin)
+        min_phase_s=args.min_phase, margin_s=args.margin, odometry_scale=parse_odometry_scale(args)[0])
 
 
 def _settings(args):
@@ -176,7 +189,8 @@ def cmd_calibrate(args) -> int:
     joints, poses, bag = walk_source(args)
     inputs = calibrate.Inputs(robot=spec, joints=joints, poses=poses, bag=bag, pairs=_pair_options(args),
                               time_unit=args.time_unit,
-                              clock_offset_search_s=args.clock_offset_search if estimate else None)
+                              clock_offset_search_s=args.clock_offset_search if estimate else None,
+                              estimate_odometry_scale=parse_odometry_scale(args)[1])
     summ = calibrate.run(inputs, _settings(args), args.out, progress=_say, report=not args.no_report,
                          accept_misfit=args.accept_misfit)
     print_summary(summ, args.out)
@@ -228,6 +242,10 @@ def print_summary(summ: dict, out) -> None:
         print(line)
     print(f"rms error        position {summ['rms_err_pos_mm_before']:.4g} -> {summ['rms_err_pos_mm_after']:.4g} mm, "
           f"orientation {summ['rms_err_rot_mrad_before']:.4g} -> {summ['rms_err_rot_mrad_after']:.4g} mrad")
+    scale = summ.get("odometry_scale") or {}
+    if scale.get("estimated"):
+        print(f"odometry scale   {scale['scale']:.4f} +- {scale['std']:.4f} (estimated: the camera's translations "
+              "over the robot's)")
     clock = summ.get("clock_offset") or {}
     if clock.get("estimated"):
         print(f"clock offset     camera lags {clock['offset_s'] * 1e3:.2f} +- {clock['std_s'] * 1e3:.2f} ms "
@@ -593,6 +611,10 @@ def build_parser() -> argparse.ArgumentParser:
     k.add_argument("--clock-offset", default="0", help="camera clock lag behind the joint clock [s], or auto: "
                                                       "estimate it (within --clock-offset-search of 0)")
     k.add_argument("--clock-offset-search", type=positive, default=0.2, help="auto clock offset: search range [s]")
+    k.add_argument("--odometry-scale", default="1",
+                   help="the odometry's translations over the real ones (a monocular or stereo odometry a few per "
+                        "cent off), divided out; or auto: estimated from the walk and the prior on the link lengths "
+                        "(default 1: the odometry is taken as metric)")
     k.add_argument("--freeze", nargs="*", metavar="JOINT=VALUE", help="joints held at a value (torso, neck)")
     k.add_argument("--noise-std", default="0.2mm,0.1mrad",
                    help="odometry noise std per residual component, e.g. 0.2mm,0.1mrad")

@@ -43,6 +43,10 @@ def _finite(name: str, value, positive: bool = False, nonnegative: bool = False)
         raise InputError(f"{option(name)} is {value!r}; give {need} number")
 
 
+#: The odometry scales a walk may be given or estimated at: beyond, the positions are in another unit.
+ODOMETRY_SCALE_RANGE = (0.5, 2.0)
+
+
 @dataclass(frozen=True)
 class PairOptions:
     """How a walk's logs become measurement pairs (support detection, synchronisation, pairing, weights)."""
@@ -58,9 +62,15 @@ class PairOptions:
     contact_threshold: float = 0.5
     min_phase_s: float = 0.0
     margin_s: float = 0.0
+    odometry_scale: float = 1.0  # the odometry's translations are this many times the real ones (divided out)
 
     def __post_init__(self):
         _finite("epsilon_m", self.epsilon_m, positive=True)
+        _finite("odometry_scale", self.odometry_scale, positive=True)
+        if not ODOMETRY_SCALE_RANGE[0] <= self.odometry_scale <= ODOMETRY_SCALE_RANGE[1]:
+            raise InputError(f"{option('odometry_scale')} {self.odometry_scale:g} is outside "
+                             f"{ODOMETRY_SCALE_RANGE[0]:g}..{ODOMETRY_SCALE_RANGE[1]:g}: a camera whose translations "
+                             "are off by more than that is in another unit (check the unit of the positions)")
         _finite("max_span_s", self.max_span_s, positive=True)
         _finite("clock_offset_s", self.clock_offset_s)
         _finite("contact_threshold", self.contact_threshold)

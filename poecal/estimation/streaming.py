@@ -52,6 +52,9 @@ class Monitor:
     min_information: float = 3.0  # a direction enters the test when the window determines it this well
     forgetting: float = 1.0  # per phase, in the re-estimation
     min_phases_between_alarms: int = 5
+    # the odometry's translations over the real ones, as calibrated: the pairs the Python monitor is given are
+    # already divided by it (the walking pipeline); the generated C divides the raw dg it is given
+    odometry_scale: float = 1.0
 
     def __post_init__(self):
         if not (0 < self.false_alarm < 1):

@@ -18,6 +18,7 @@ import numpy as np
 
 from ..errors import InputError, MisfitError, PoecalWarning, SolveError, option
 from ..estimation import evaluate, solve
+from ..estimation import scale as scale_mod
 from ..estimation.problem import Observations
 from ..geometry import urdf
 from ..geometry.chain import COMPONENT_UNITS, COMPONENTS, Model
@@ -48,6 +49,7 @@ class Inputs:
     pairs: pairs.PairOptions = field(default_factory=pairs.PairOptions)
     time_unit: str = "s"  # of both logs' stamps: s, ms, us, ns
     clock_offset_search_s: float | None = None  # estimate the camera's lag within this distance of the given one
+    estimate_odometry_scale: bool = False  # estimate the odometry's scale (from pairs.odometry_scale on)
 
     def __post_init__(self):
         if (self.bag is None) == (self.joints is None or self.poses is None):
@@ -387,6 +389,17 @@ def run(inputs: Inputs, settings: solve.Settings, out: str | os.PathLike,
         say(f"clock offset: camera lags {clock.offset_s * 1e3:.2f} +- {clock.std_s * 1e3:.2f} ms; pairs again there")
         prep = prepare_logs(prep.robot, prep.joints, prep.poses,
                             replace(inputs.pairs, clock_offset_s=clock.offset_s), inputs, prep.walking.summary.get("source"))
+    scale_found = None
+    if inputs.estimate_odometry_scale:
+        if settings.estimator == "truncate":
+            raise InputError(f"{option('odometry_scale', 'auto')} is estimated through the prior on the link lengths; "
+                             f"not with {option('max_std')} (truncation): drop it, or give the scale")
+        scale_found = scale_mod.estimate(prep.model, prep.walking, settings, start=inputs.pairs.odometry_scale)
+        say(f"odometry scale: {scale_found.scale:.4f} +- {scale_found.std:.4f} (the evidence's maximum); pairs "
+            "again at it")
+        prep = prepare_logs(prep.robot, prep.joints, prep.poses,
+                            replace(prep.options, odometry_scale=scale_found.scale), inputs,
+                            prep.walking.summary.get("source"))
     try:
         result = solve.fit(prep.model, prep.observations, settings, progress=say)
     except SolveError as e:  # nothing determined: a misfit far above the noise is the likelier story
@@ -405,6 +418,9 @@ def run(inputs: Inputs, settings: solve.Settings, out: str | os.PathLike,
         hint = clock_mod.lag_hint(prep, settings)
         if hint:
             warnings.warn(hint, PoecalWarning, stacklevel=2)
+    scale_summary = {"value": prep.options.odometry_scale, "estimated": scale_found is not None}
+    if scale_found is not None:
+        scale_summary.update(scale_found.to_json())
     say("writing the result")
     return write_results(out, prep, result, settings, t0, clock=clock, report=report,
-                         extra_summary={"misfit": misfit, "clock_hint": hint})
+                         extra_summary={"misfit": misfit, "clock_hint": hint, "odometry_scale": scale_summary})

@@ -96,8 +96,9 @@ def monitor_of(res: results.ResultFolder, robot: Robot, options: MonitorOptions)
         Jw = J * w[None, :, None] * np.sqrt(pair_w[rows])[:, None, None]
         F += np.einsum("nki,nkj->ij", Jw, Jw)
     covariance = np.linalg.inv(F + np.diag(1.0 / prior**2))
+    scale = float((summ.get("pair_options") or {}).get("odometry_scale", 1.0))
     return streaming.Monitor(model, model.nominal.copy(), covariance, w, change_std, options.false_alarm,
-                             tuple(options.windows), forgetting=options.forgetting)
+                             tuple(options.windows), forgetting=options.forgetting, odometry_scale=scale)
 
 
 def phases(table: pairs_mod.PairTable) -> list[np.ndarray]:

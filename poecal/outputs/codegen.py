@@ -173,6 +173,8 @@ def _monitor_sources(monitor: streaming.Monitor, funcs, pre: str) -> dict[str, s
         f"static const double pcm_forgetting = {float(monitor.forgetting)!r};",
         f"static const double pcm_name_sigma = {float(streaming.NAME_SIGMA)!r};",
         f"static const int pcm_min_phases_between_alarms = {int(monitor.min_phases_between_alarms)};",
+        "/* the odometry's translations over the real ones (poecal calibrate --odometry-scale): divided out */",
+        f"static const double pcm_odometry_scale = {float(monitor.odometry_scale)!r};",
         f"const char* const {pre}_monitor_block_names[NB] = {{\n    "
         + ",\n    ".join(c_string(b) for b in blocks) + "\n};",
         "",

@@ -278,9 +278,12 @@ def walking_pairs(joints: JointLog, poses: PoseLog, support: Model, options: Pai
     idx = frame_pairs(sup.phase, synced.frame, synced.time_s, o.strategy, o.max_span_s)
     a, b = idx[:, 0], idx[:, 1]
     T = poses.T_world_camera[synced.frame]
+    dg = relative_poses(T[a], T[b])
+    if o.odometry_scale != 1.0:  # translations in the robot's metres (scaling them is exact: an automorphism)
+        dg[:, :3, 3] /= o.odometry_scale
     table = PairTable(tuple(names), sup.foot[a].astype(str), sup.phase[a].astype(np.int64),
                       synced.frame[a].astype(np.int64), synced.frame[b].astype(np.int64), synced.time_s[a],
-                      synced.time_s[b], synced.q[a], synced.q[b], relative_poses(T[a], T[b]))
+                      synced.time_s[b], synced.q[a], synced.q[b], dg)
     frames = {"frame": synced.frame.astype(np.int64), "t_s": synced.time_s, "foot": sup.foot.astype(str),
               "phase": sup.phase.astype(np.int64), "z_left_m": sup.z_left_m, "z_right_m": sup.z_right_m}
     used = sup.phase >= 0
