@@ -24,6 +24,7 @@ from typing import Mapping
 
 import numpy as np
 
+from .. import files
 from ..errors import InputError
 from . import urdf
 from .chain import Model
@@ -144,6 +145,7 @@ class RobotSpec:
         """The spec in ``folder/robot.json`` (paths in it relative to the folder)."""
         folder = Path(folder)
         meta = folder / "robot.json"
+        files.check_regular(meta, "robot.json")
         if not meta.is_file():
             raise InputError(f"{meta}: no robot.json; it names urdf, left_foot, right_foot, camera and pelvis")
         try:
