@@ -261,20 +261,29 @@ def test_the_generated_c_monitor_matches_python_on_talos(tmp_path):
 
 @same_worker
 def test_a_walk_no_kinematic_change_explains_keeps_the_last_good_model(calibrated):
-    """A VO that lost its translation at 30 s (camera positions frozen, rotations still tracked): the monitor
-    alarms, but its re-estimate fails the misfit checks of a calibration, so it keeps the result's model."""
+    """A VO that lost its translation at 30 s and reports its last position with a little jitter (rotations
+    still tracked): the monitor alarms, but its re-estimate fails the misfit checks of a calibration, so it
+    keeps the result's model. Positions repeated exactly are found before that, as a frozen camera."""
     root, robot, actual = calibrated
     joints, poses = write_walk(S.simulate(robot, S.Gait(duration_s=60), S.Noise.preset("paper"), seed=53,
                                           actual=actual), root / "frozen")
     lines = poses.read_text().splitlines()
+    header = [x for x in lines if x.startswith("#")]
     body = [x.split() for x in lines if not x.startswith("#")]
-    frozen_at = next(k for k, x in enumerate(body) if float(x[0]) >= 30.0)
-    for x in body[frozen_at:]:
-        x[1:4] = body[frozen_at][1:4]
-    poses.write_text("\n".join([x for x in lines if x.startswith("#")] + [" ".join(x) for x in body]) + "\n")
+    lost_at = next(k for k, x in enumerate(body) if float(x[0]) >= 30.0)
+    jitter = np.random.default_rng(0).normal(0.0, 2e-5, (len(body) - lost_at, 3))
+    for x, e in zip(body[lost_at:], jitter):
+        x[1:4] = [repr(float(v) + float(d)) for v, d in zip(body[lost_at][1:4], e)]
+    poses.write_text("\n".join(header + [" ".join(x) for x in body]) + "\n")
     r, table = monitor(root, joints, poses, "mon-frozen")
     assert table.alarm.any() and (table.t_start_s[table.alarm] >= 29.0).all()
     summary = json.loads((root / "mon-frozen" / "monitor.json").read_text())
     assert not summary["recalibrated"] and "no kinematic change explains it" in summary["refused"]
     assert "poecal: warning: the walk changed after the alarm" in r.stderr
     assert (root / "mon-frozen" / "recalibrated.urdf").read_text() == (root / "cal" / "calibrated.urdf").read_text()
+    for x in body[lost_at:]:  # the same positions repeated exactly: a frozen camera, its frames dropped
+        x[1:4] = body[lost_at][1:4]
+    poses.write_text("\n".join(header + [" ".join(x) for x in body]) + "\n")
+    r, table = monitor(root, joints, poses, "mon-frozen-exact")
+    assert "camera poses frozen from 30.00" in r.stderr and not table.alarm.any()
+    assert table.t_end_s.max() < 30.5

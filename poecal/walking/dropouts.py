@@ -2,8 +2,8 @@
 
 - **Frozen odometry**: a visual odometry that loses tracking repeats its last pose (or its last position, when
   it still tracks rotation) while the robot walks on. A camera increment that is zero in translation (below
-  :data:`FROZEN_M`, far below any real odometry's noise) while the synchronised joints move by more than
-  :data:`MOVING_RAD` is such a frame. (A repeated rotation alone is not: a walk that keeps the pelvis level
+  :data:`FROZEN_M`, far below any real odometry's noise) while the support leg's joints move by more than
+  :data:`MOVING_RAD` is such a frame (the swing leg alone may move under a camera that is really still). (A repeated rotation alone is not: a walk that keeps the pelvis level
   keeps a noise-free camera's rotation constant too, and the camera always travels while the joints move.)
 - **Stuck encoders**: an encoder that stops updating holds its value while the other joints move, and jumps
   to the joint's real value when it recovers. A run of exactly repeated samples at least :data:`STUCK_MIN_S`
@@ -30,6 +30,9 @@ import numpy as np
 FROZEN_M = 1e-9
 #: ... when the joints moved by more than this between the two frames (rad, prismatic m).
 MOVING_RAD = 1e-4
+#: ... for this many frames in a row at least: a noise-free camera can stand still for a frame while the support
+#: leg turns through a posture that keeps it there (a planned motion's start); a lost odometry stays lost.
+MIN_FROZEN_FRAMES = 3
 #: A stuck encoder holds its value this long at least (s); shorter repeats are quantisation at low speed.
 STUCK_MIN_S = 0.2
 #: The step that ends (or begins) a stuck run is this many times the joint's largest step elsewhere.
@@ -45,20 +48,25 @@ class StuckRun:
     stop: int
 
 
-def frozen_increments(T_world_camera: np.ndarray, q: np.ndarray) -> np.ndarray:
-    """Per synchronised frame k >= 1, True when its camera position repeats frame k-1's while the joints moved
-    (frame 0: False).
+def frozen_increments(T_world_camera: np.ndarray, q: np.ndarray, min_frames: int = MIN_FROZEN_FRAMES
+                      ) -> np.ndarray:
+    """Per synchronised frame k >= 1, True when its camera position repeats frame k-1's while the joints moved,
+    in runs of at least ``min_frames`` (frame 0: False).
 
-    >>> T = np.repeat(np.eye(4)[None], 4, 0); T[1, 0, 3] = 0.01; T[2] = T[1]; T[3, 0, 3] = 0.02
-    >>> frozen_increments(T, np.array([[0.0], [0.1], [0.2], [0.3]])).tolist()
-    [False, False, True, False]
+    >>> T = np.repeat(np.eye(4)[None], 5, 0); T[1, 0, 3] = 0.01; T[2:4] = T[1]; T[4, 0, 3] = 0.02
+    >>> frozen_increments(T, np.arange(5.0)[:, None] / 10, min_frames=2).tolist()
+    [False, False, True, True, False]
     """
     T = np.asarray(T_world_camera, float)
     if T.shape[0] < 2:
         return np.zeros(T.shape[0], bool)
     dp = np.linalg.norm(np.diff(T[:, :3, 3], axis=0), axis=1)
     moving = np.abs(np.diff(np.asarray(q, float), axis=0)).max(axis=1, initial=0.0) > MOVING_RAD
-    return np.r_[False, (dp < FROZEN_M) & moving]
+    frozen = np.r_[False, (dp < FROZEN_M) & moving]
+    for a, b in runs(frozen):
+        if b - a < min_frames:
+            frozen[a:b] = False
+    return frozen
 
 
 def stuck_runs(time_s: np.ndarray, q: np.ndarray, joint_names, min_s: float = STUCK_MIN_S) -> list[StuckRun]:

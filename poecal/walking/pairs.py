@@ -201,17 +201,20 @@ class WalkingData:
     options: PairOptions = PairOptions()
 
 
-def dropped_frames(joints: JointLog, poses: PoseLog, synced, o: PairOptions
+def dropped_frames(joints: JointLog, poses: PoseLog, synced, o: PairOptions, q_support: np.ndarray
                    ) -> tuple[np.ndarray, np.ndarray, list[dict]]:
-    """(frozen, stuck, found): the synchronised frames whose camera pose repeats the previous one while the
-    joints move, those whose joint values come from a stuck encoder (:mod:`poecal.walking.dropouts`), and one
-    record per dropout, each also said as a warning."""
+    """(frozen, stuck, found): the synchronised frames whose camera position repeats the previous one while the
+    support leg's joints (``q_support``, per frame) move, those whose joint values come from a stuck encoder
+    (:mod:`poecal.walking.dropouts`), and one record per dropout, each also said as a warning."""
     T = poses.T_world_camera[synced.frame]
-    frozen = dropouts.frozen_increments(T, synced.q)
+    frozen = dropouts.frozen_increments(T, q_support)
     found = []
-    for a, b in dropouts.runs(frozen):
-        found.append({"kind": "frozen camera", "t_start_s": float(synced.time_s[a - 1]),
-                      "t_end_s": float(synced.time_s[b - 1]), "frames": b - a})
+    # said once per span of repeated positions (a loss across double support is one loss)
+    repeated = np.r_[False, np.linalg.norm(np.diff(T[:, :3, 3], axis=0), axis=1) < dropouts.FROZEN_M]
+    for a, b in dropouts.runs(repeated):
+        if frozen[a:b].any():
+            found.append({"kind": "frozen camera", "t_start_s": float(synced.time_s[a - 1]),
+                          "t_end_s": float(synced.time_s[b - 1]), "frames": int(frozen[a:b].sum())})
     t = joints.time_s
     period = float(np.median(np.diff(t))) if t.size > 1 else 0.0
     reach = 4 * period + (4 * (o.bandwidth_s or 2 * period) if o.interpolation == "kernel" else 0.0)
@@ -271,7 +274,13 @@ def walking_pairs(joints: JointLog, poses: PoseLog, support: Model, options: Pai
         contact_values = (sig[0][i], sig[1][i])
     sup = support_mod.detect(left, right, cols(left), cols(right), synced.time_s, synced.frame, o.epsilon_m,
                              contact_values, o.contact_threshold, o.min_phase_s, o.margin_s)
-    frozen, stuck, found = dropped_frames(joints, poses, synced, o)
+    # the joints under the camera in each single-support frame: the support leg's (the swing leg may move under a
+    # still camera, and may in double support too: a lifting foot); frames of double support are not used
+    q_support = np.zeros((synced.frame.size, max(left.n_joints, right.n_joints)))
+    for foot, chain in ((support_mod.LEFT, left), (support_mod.RIGHT, right)):
+        on = sup.foot == foot
+        q_support[on, :chain.n_joints] = cols(chain)[on]
+    frozen, stuck, found = dropped_frames(joints, poses, synced, o, q_support)
     phase = dropouts.split_phases(sup.phase, frozen | stuck)
     if phase is not sup.phase:
         sup = replace(sup, phase=phase)
