@@ -101,3 +101,21 @@ def test_the_demo_command_it_names_gives_the_same_calibration(demo_dir, tmp_path
     # the demo calibrates from memory, the command from the files it wrote: the camera.tum quaternions make the
     # poses orthonormal again (they differ by ~5e-15), which the estimator's stopping rule turns into ~1e-9
     np.testing.assert_allclose(b, a, atol=1e-8)
+
+
+def test_a_long_walks_distribution_is_drawn_through_few_quantiles():
+    """The report draws a cumulative distribution through at most CDF_POINTS quantiles: the same curve (within
+    one quantile step) for the 3600 pairs of a 120 s walk, a ninth of the drawing."""
+    from poecal.outputs import report
+
+    plt = report.pyplot()
+    x = np.random.default_rng(0).lognormal(size=3600)
+    fig, ax = plt.subplots()
+    report.draw_cdf(ax, x)
+    xs, ys = ax.lines[0].get_data()
+    plt.close(fig)
+    assert len(xs) <= report.CDF_POINTS and xs[0] == x.min() and xs[-1] == x.max() and ys[-1] == 1.0
+    exact = np.searchsorted(np.sort(x), xs, side="right") / x.size
+    np.testing.assert_allclose(ys, exact, atol=0, rtol=0)  # every drawn point lies on the exact distribution
+    gaps = np.diff(ys)
+    assert gaps.max() <= 1.0 / (report.CDF_POINTS - 1) + 1.0 / x.size

@@ -61,16 +61,28 @@ def _load(res: results.ResultFolder) -> dict:
 def save_png(fig, path: Path) -> bytes:
     """Write a figure as PNG (atomically) and return its bytes."""
     buf = io.BytesIO()
-    fig.savefig(buf, format="png", bbox_inches="tight")
+    # laid out once as the figure is drawn (bbox_inches="tight" drew every figure twice: half the report's time)
+    if fig.get_layout_engine() is None:
+        fig.set_layout_engine("tight")
+    fig.savefig(buf, format="png")
     data = buf.getvalue()
     files.write_bytes(path, data)
     return data
 
 
-def _cdf(ax, x, **kw):
+#: A cumulative distribution is drawn through this many quantiles at most (a 120 s walk has 3600 pairs; the
+#: curve is the same to a pixel, at a fraction of the drawing).
+CDF_POINTS = 400
+
+
+def draw_cdf(ax, x, **kw):
     x = np.sort(np.asarray(x, float))
     if x.size:
-        ax.plot(x, np.arange(1, x.size + 1) / x.size, **kw)
+        share = np.arange(1, x.size + 1) / x.size
+        if x.size > CDF_POINTS:
+            keep = np.unique(np.linspace(0, x.size - 1, CDF_POINTS).round().astype(int))
+            x, share = x[keep], share[keep]
+        ax.plot(x, share, **kw)
 
 
 def fig_errors(d, plt):
@@ -95,10 +107,10 @@ def fig_errors(d, plt):
     for ax, (title, df, nom, cal) in zip(axes[0], panels):
         if "frame_a" in df.columns:
             df = df[df.frame_a != df.frame_b]  # not an anchored phase's first frame with itself
-        _cdf(ax, df[nom], color=COLORS["nominal"], lw=2, label=f"nominal (mean {df[nom].mean():.3g} mm)")
-        _cdf(ax, df[cal], color=COLORS["calibrated"], lw=2, label=f"calibrated (mean {df[cal].mean():.3g} mm)")
+        draw_cdf(ax, df[nom], color=COLORS["nominal"], lw=2, label=f"nominal (mean {df[nom].mean():.3g} mm)")
+        draw_cdf(ax, df[cal], color=COLORS["calibrated"], lw=2, label=f"calibrated (mean {df[cal].mean():.3g} mm)")
         if "pred_std_pos_mm" in df.columns:
-            _cdf(ax, 2 * df["pred_std_pos_mm"], color=COLORS["prior"], ls="--", lw=1.2, label="2 x predicted std")
+            draw_cdf(ax, 2 * df["pred_std_pos_mm"], color=COLORS["prior"], ls="--", lw=1.2, label="2 x predicted std")
         ax.set_xscale("log")
         ax.xaxis.set_minor_formatter(plt.NullFormatter())
         ax.set_xlabel(xlabel)
