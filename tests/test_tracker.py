@@ -433,3 +433,31 @@ def test_cli_calibrate_tracker_and_validate_end_to_end(tmp_path):
     # different markers than the training's: one line
     r = run_cli("validate", "--result", out, "--measurements", tmp_path / "res" / "nominal.urdf")
     assert one_line_error(r)
+
+
+def test_the_compiled_tracker_kernel_equals_casadis_own(tmp_path):
+    """The compiled, cached tracker kernel against the same function on CasADi's virtual machine, and the
+    chunked square-root form against one QR of the whole Jacobian."""
+    inputs, sim, truth, model = simulated(tmp_path, "jvrc1_camera_hand", n=40)
+    meas = data.read_measurements(inputs.measurements, model.chains["arm"].joint_names)
+    prob = tracking.TrackerProblem.build(model, meas)
+    L = prob.layout
+    compliant = tuple(nm.rsplit(".", 1)[0] for nm in L.names[L.compliance])
+    fast, compiled_ok = tracking.tracker_kernel(model.chains["arm"], L.kind, L.markers, compliant)
+    vm, _ = tracking.tracker_kernel(model.chains["arm"], L.kind, L.markers, compliant, compile=False)
+    theta = prob.nominal + np.random.default_rng(0).normal(0, 1e-3, prob.nominal.size)
+    q, m = meas.q[0], prob.meas.points.reshape(meas.count, -1)[0]
+    for a, b in zip(fast(q, m, np.zeros_like(q), theta), vm(q, m, np.zeros_like(q), theta)):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=1e-12, rtol=0)
+    r, J = prob.raw(theta)
+    Jw = (J * prob.whitening()[:, :, None]).reshape(-1, len(prob.names))
+    rw = (r * prob.whitening()).reshape(-1)
+    old = tracking.CHUNK
+    try:
+        tracking.CHUNK = 7  # several folds
+        lin = prob.linearise(theta)
+    finally:
+        tracking.CHUNK = old
+    # the same normal equations as the whole Jacobian's
+    np.testing.assert_allclose(lin.A.T @ lin.A, Jw.T @ Jw, rtol=1e-9, atol=1e-9 * np.abs(Jw.T @ Jw).max())
+    np.testing.assert_allclose(lin.A.T @ lin.z, Jw.T @ rw, rtol=1e-9, atol=1e-9 * np.abs(Jw.T @ rw).max())

@@ -223,7 +223,8 @@ class TrackerProblem:
         """Slices of at most :data:`CHUNK` postures: bounded memory for any number of postures."""
         return [slice(i, min(i + CHUNK, self.count)) for i in range(0, self.count, CHUNK)] or [slice(0, 0)]
 
-    def _whitening(self) -> np.ndarray:
+    def whitening(self) -> np.ndarray:
+        """Per posture and residual row, 1 / std (the stated noise, times the square root of the robust weight)."""
         R = self._kernel.size1_out(0)
         w = np.tile(self.w, R // self.w.size)
         rw = (self.robust_w or {}).get("arm")
@@ -235,7 +236,7 @@ class TrackerProblem:
 
     def cost(self, theta, ws=None) -> float:
         r, _ = self.raw(theta, jacobian=False)
-        c = float(np.sum((r * self._whitening()) ** 2))
+        c = float(np.sum((r * self.whitening()) ** 2))
         if self.prior_w is not None:
             c += float(np.sum(((np.asarray(theta) - self.nominal) * self.prior_w) ** 2))
         return 0.5 * c
@@ -244,7 +245,7 @@ class TrackerProblem:
         """The square-root form, folded chunk by chunk (``[R; J_chunk r_chunk] -> R'`` by QR): the full
         Jacobian of 100 000 postures (about 1 GB) is never formed."""
         P = len(self.names)
-        sw_all = self._whitening()
+        sw_all = self.whitening()
         Rf = np.zeros((0, P + 1))
         rows = 0
         for sl in self.chunks():

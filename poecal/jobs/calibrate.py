@@ -286,8 +286,6 @@ def check_result(result: solve.Result) -> None:
                          f"({result.cost_initial:.6g}); try {option('solver', 'lm')} or ipopt, or check the data")
 
 
-
-
 def nominal_noise_scale(robot: Robot, joints: data.JointLog, poses: data.PoseLog, options: pairs.PairOptions,
                         settings: solve.Settings) -> float:
     """The residuals' size at nominal in units of the stated noise (median pair, robust to outliers)."""
@@ -375,6 +373,9 @@ def run(inputs: Inputs, settings: solve.Settings, out: str | os.PathLike,
     t0 = time.perf_counter()
     say = progress or (lambda _msg: None)
     results.check_destination(out, inputs.files(), "walking")
+    if inputs.estimate_odometry_scale and settings.estimator == "truncate":
+        raise InputError(f"{option('odometry_scale', 'auto')} is estimated through the prior on the link lengths; "
+                         f"not with {option('max_std')} (truncation): drop it, or give the scale")
     say(f"reading {inputs.robot.urdf.name}, {inputs.describe()}")
     note = PAIRS_NOTES.get((inputs.pairs.strategy, inputs.pairs.odometry))
     if note:
@@ -391,9 +392,6 @@ def run(inputs: Inputs, settings: solve.Settings, out: str | os.PathLike,
                             replace(inputs.pairs, clock_offset_s=clock.offset_s), inputs, prep.walking.summary.get("source"))
     scale_found = None
     if inputs.estimate_odometry_scale:
-        if settings.estimator == "truncate":
-            raise InputError(f"{option('odometry_scale', 'auto')} is estimated through the prior on the link lengths; "
-                             f"not with {option('max_std')} (truncation): drop it, or give the scale")
         scale_found = scale_mod.estimate(prep.model, prep.walking, settings, start=inputs.pairs.odometry_scale)
         say(f"odometry scale: {scale_found.scale:.4f} +- {scale_found.std:.4f} (the evidence's maximum); pairs "
             "again at it")
