@@ -461,3 +461,24 @@ def test_the_compiled_tracker_kernel_equals_casadis_own(tmp_path):
     # the same normal equations as the whole Jacobian's
     np.testing.assert_allclose(lin.A.T @ lin.A, Jw.T @ Jw, rtol=1e-9, atol=1e-9 * np.abs(Jw.T @ Jw).max())
     np.testing.assert_allclose(lin.A.T @ lin.z, Jw.T @ rw, rtol=1e-9, atol=1e-9 * np.abs(Jw.T @ rw).max())
+
+
+def test_compliance_sets_in_any_order_share_one_kernel(tmp_path):
+    """The residuals and Jacobian of a layout with compliances (in the order cross-validation added them, not
+    the chain's) against the same function built for exactly that set on CasADi's virtual machine."""
+    inputs, sim, truth, model = simulated(tmp_path, "jvrc1_camera_hand", n=30, seed=5)
+    chain = model.chains["arm"]
+    meas = data.read_measurements(inputs.measurements, chain.joint_names)
+    torque = np.random.default_rng(1).normal(0, 2.0, meas.q.shape)
+    compliant = (chain.joint_names[-1], chain.joint_names[1])  # not the chain's order
+    prob = tracking.TrackerProblem.build(model, meas, compliant=compliant, torque=torque)
+    theta = prob.nominal.copy()
+    theta[prob.layout.compliance] = [0.02, -0.01]
+    r, J = prob.raw(theta)
+    ref = tracking.residual_function(chain, prob.layout.kind, prob.layout.markers, compliant)
+    pts = meas.points.reshape(meas.count, -1)
+    for k in (0, 7, 29):
+        r_ref, J_ref = (np.asarray(a) for a in ref(meas.q[k], pts[k], torque[k], theta))
+        np.testing.assert_allclose(r[k], r_ref.ravel(), atol=1e-12, rtol=0)
+        np.testing.assert_allclose(J[k], J_ref, atol=1e-12, rtol=0)
+    assert tracking.tracker_kernel.cache_info().currsize >= 1

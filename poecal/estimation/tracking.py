@@ -199,9 +199,20 @@ class TrackerProblem:
 
     @property
     def _kernel(self) -> cs.Function:
+        """One kernel per chain and marker layout, with a compliance for every joint: the compliance sets that
+        ``--compliance auto`` tries all use it (zeros for the joints left rigid), none is compiled again."""
         L = self.layout
-        return tracker_kernel(self.model.chains["arm"], L.kind, L.markers,
-                              tuple(nm.rsplit(".", 1)[0] for nm in L.names[L.compliance]))[0]
+        chain = self.model.chains["arm"]
+        return tracker_kernel(chain, L.kind, L.markers, tuple(chain.joint_names))[0]
+
+    def _full(self) -> np.ndarray:
+        """Where each entry of the kernel's parameter vector (every joint compliant) sits in this layout's (-1:
+        a joint this layout keeps rigid)."""
+        L = self.layout
+        chain = self.model.chains["arm"]
+        compliant = [nm.rsplit(".", 1)[0] for nm in L.names[L.compliance]]
+        at = {j: L.compliance.start + k for k, j in enumerate(compliant)}
+        return np.r_[np.arange(L.compliance.start), [at.get(j, -1) for j in chain.joint_names]].astype(int)
 
     def raw(self, theta, jacobian: bool = True, rows: slice = slice(None)):
         """Residuals (N, R) and Jacobians (N, R, P), unwhitened, of the postures ``rows``: the compiled kernel
@@ -212,12 +223,19 @@ class TrackerProblem:
         meas = np.ascontiguousarray(self._data()[rows], float)
         tau = np.ascontiguousarray(self.torque[rows] if self.torque is not None else np.zeros_like(q), float)
         f = self._kernel
-        R, P = f.size1_out(0), len(self.names)
+        full = self._full()
+        theta_full = np.where(full >= 0, np.asarray(theta, float)[np.maximum(full, 0)], 0.0)
+        R, P_full = f.size1_out(0), full.size
         r = np.empty((n, R))
-        Jt = np.empty((n, P, R))  # column-major R x P per posture == (P, R) C order
+        Jt = np.empty((n, P_full, R))  # column-major R x P per posture == (P, R) C order
         if n:
-            compiled.run_mapped(f, n, (q, meas, tau, np.ascontiguousarray(theta, float)), (r, Jt))
-        return r, (Jt.transpose(0, 2, 1) if jacobian else None)
+            compiled.run_mapped(f, n, (q, meas, tau, np.ascontiguousarray(theta_full)), (r, Jt))
+        if not jacobian:
+            return r, None
+        used = np.flatnonzero(full >= 0)
+        column = np.empty(len(self.names), int)  # layout parameter -> the kernel's column
+        column[full[used]] = used
+        return r, Jt[:, column, :].transpose(0, 2, 1)
 
     def chunks(self):
         """Slices of at most :data:`CHUNK` postures: bounded memory for any number of postures."""
