@@ -45,10 +45,6 @@ class ScaleEstimate:
     scales: tuple[float, ...]
     log_evidence: tuple[float, ...]
 
-    def z(self, reference: float = 1.0) -> float:
-        """How many std the estimate lies from ``reference``."""
-        return (self.scale - reference) / self.std if self.std > 0 else float("inf")
-
     def to_json(self) -> dict:
         return {"scale": self.scale, "std": self.std, "profile": {"scale": list(self.scales),
                                                                    "log_evidence": list(self.log_evidence)}}
