@@ -1,6 +1,6 @@
 """Wall time of the full calibration of the paper's 15 s DYROS-JET walk (both legs), per solver, against
 scipy.optimize.least_squares with finite-difference Jacobians on the same residuals, in one run. The
-solvers use the compiled kernel (poecal.compiled, built and cached before timing).
+solvers use the compiled kernel (poecal.estimation.compiled, built and cached before timing).
 
 Run by hand: ``python benchmarks/calibration.py``. Prints a table; asserts nothing.
 """
@@ -18,11 +18,11 @@ from pathlib import Path  # noqa: E402
 import numpy as np  # noqa: E402
 import scipy.optimize  # noqa: E402
 
-from poecal import compiled, evaluate, residual, solve  # noqa: E402
-from poecal.calibrate import prepare_logs  # noqa: E402
+from poecal.estimation import compiled, evaluate, residual, solve  # noqa: E402
+from poecal.estimation.pipeline import prepare_logs
 from poecal.options import DEFAULT_MAX_STD  # noqa: E402
 from poecal import simulate as S  # noqa: E402
-from poecal.robot import Robot, RobotSpec  # noqa: E402
+from poecal.geometry.robot import Robot, RobotSpec  # noqa: E402
 
 REPO = Path(__file__).resolve().parent.parent
 SIGMA = dict(sigma_rot_rad=1e-4 / np.sqrt(3), sigma_trans_m=2e-4 / np.sqrt(3))

@@ -47,7 +47,7 @@ def median_of(cmd, cwd, warm=True):
 
 
 def held_out_error(robot, params, actual, seed):
-    from poecal import evaluate
+    from poecal.estimation import evaluate
     from poecal import simulate as S
 
     held = S.simulate(robot, S.Gait(duration_s=15.0), S.Noise(), seed=seed + 500, actual=actual)
@@ -56,7 +56,7 @@ def held_out_error(robot, params, actual, seed):
 
 def baseline_params(robot, origins: dict) -> np.ndarray:
     """The baseline's fitted origins as poecal's parameter vector (DYROS-JET: one joint per block)."""
-    from poecal import lie
+    from poecal.geometry import lie
 
     src = robot.model.source
     p = robot.model.nominal.copy().reshape(-1, 6)
@@ -72,7 +72,7 @@ def main():
 
     from poecal import datasets
     from poecal import simulate as S
-    from poecal.robot import Robot
+    from poecal.geometry.robot import Robot
 
     hour = "--hour" in sys.argv
     robot = Robot.load(datasets.robot_spec("dyros_jet"))

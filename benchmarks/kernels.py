@@ -14,8 +14,10 @@ import time  # noqa: E402
 import casadi as cs  # noqa: E402
 import numpy as np  # noqa: E402
 
-from poecal import compiled, datasets, residual, urdf  # noqa: E402
-from poecal.problem import Observations, Problem  # noqa: E402
+from poecal import datasets  # noqa: E402
+from poecal.estimation import compiled, residual
+from poecal.geometry import urdf
+from poecal.estimation.problem import Observations, Problem  # noqa: E402
 
 
 def per_pair_us(fn, n, repeat=5):

@@ -1,6 +1,6 @@
 """Cost of the on-board monitor per camera frame: the generated C (``poecal codegen``: ``poecal_monitor_update``
 per frame pair, ``poecal_monitor_solve`` per support phase) against the Python monitor (``poecal monitor``'s
-:func:`poecal.streaming.update`) in the same run, on a replayed 120 s walk of DYROS-JET knocked at 40 s.
+:func:`poecal.estimation.streaming.update`) in the same run, on a replayed 120 s walk of DYROS-JET knocked at 40 s.
 
 Run by hand: ``python benchmarks/monitor.py [--cflags "-O2"]``. Prints a table; asserts nothing. It needs a C
 compiler; building the generated kinematics at -O2 takes about half a minute.
@@ -21,12 +21,15 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import numpy as np  # noqa: E402
 
-from poecal import datasets, streaming  # noqa: E402
+from poecal import datasets  # noqa: E402
+from poecal.estimation import streaming
 from poecal import simulate as S  # noqa: E402
-from poecal.jobs import deploy, simulation, validate  # noqa: E402
-from poecal.jobs import monitor as M  # noqa: E402
+from poecal.jobs import deploy, simulation  # noqa: E402
 from poecal.outputs import results  # noqa: E402
-from poecal.robot import Robot  # noqa: E402
+from poecal.geometry.robot import Robot  # noqa: E402
+from poecal.estimation import monitoring
+from poecal.estimation import pipeline
+from poecal.outputs import stored
 
 #: Times each call with a monotonic clock; the replay input is read into memory first.
 HARNESS = r"""
@@ -109,10 +112,10 @@ def main(argv=None) -> int:
 
     res = results.read(work / "cal")
     calibrated = Robot.load(res.robot_spec("calibrated"))
-    walk = validate.WalkSource(work / "knock" / "joints.csv", work / "knock" / "camera.tum", None, "s")
-    prep, _ = validate.read_walk(res, walk, calibrated, "calibrated", lambda _m: None)
-    mon = M.monitor_of(res, calibrated, M.MonitorOptions())
-    phases = list(M.walk_phases(prep.walking.pairs, calibrated))
+    walk = pipeline.WalkSource(work / "knock" / "joints.csv", work / "knock" / "camera.tum", None, "s")
+    prep, _ = stored.read_walk(res, walk, calibrated, "calibrated", lambda _m: None)
+    mon = stored.monitor_of(res, calibrated, monitoring.MonitorOptions())
+    phases = list(monitoring.walk_phases(prep.walking.pairs, calibrated))
     lines = []
     for _, foot, qa, qb, dg in phases:
         lines += [foot + " " + " ".join(repr(float(x)) for x in np.concatenate([a, b, d.ravel()]))

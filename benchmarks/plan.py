@@ -1,5 +1,5 @@
 """Cost of ``poecal plan``'s excitation constraints: their Jacobian by the chain rule of the samples'
-Jacobians (:func:`poecal.plan.phase_constraints`, the default) against CasADi's own AD of the same constraints
+Jacobians (:func:`poecal.planning.constraints.phase_constraints`, the default) against CasADi's own AD of the same constraints
 (``chain_rule=False``) in the same run: per Jacobian evaluation of one phase, and for a whole plan.
 
 Run by hand: ``python benchmarks/plan.py [--robot dyros_jet] [--duration 15]``. Prints a table; asserts nothing.
@@ -20,8 +20,11 @@ import casadi as cs  # noqa: E402
 import numpy as np  # noqa: E402
 
 from poecal import datasets  # noqa: E402
-from poecal.jobs import plan as P  # noqa: E402
-from poecal.robot import Robot  # noqa: E402
+from poecal.geometry.robot import Robot  # noqa: E402
+from poecal.planning import constraints
+from poecal.planning import options
+from poecal.planning import postures
+from poecal.planning import schedule
 
 
 def best_of(f, repeat: int = 20) -> float:
@@ -41,29 +44,29 @@ def main(argv=None) -> int:
     ap.add_argument("--excite", type=float, default=6.45, help="one phase's duration (s), for the Jacobian")
     args = ap.parse_args(argv)
     robot = Robot.load(datasets.robot_spec(args.robot))
-    opts = P.PlanOptions(excite_s=args.excite)
-    st = P.stance_postures(robot, opts)[0]["left"]
-    cons = P.constraint_functions(robot, "left", opts)
-    target = P.posture_pool(robot, st, opts, cons, np.random.default_rng(0), 1)[0]
-    x = np.random.default_rng(1).normal(0.0, 0.05, opts.bases * len(P.phase_variables(robot, "left")))
+    opts = options.PlanOptions(excite_s=args.excite)
+    st = postures.stance_postures(robot, opts)[0]["left"]
+    cons = constraints.constraint_functions(robot, "left", opts)
+    target = postures.posture_pool(robot, st, opts, cons, np.random.default_rng(0), 1)[0]
+    x = np.random.default_rng(1).normal(0.0, 0.05, opts.bases * len(constraints.phase_variables(robot, "left")))
     xs = cs.MX.sym("x", x.size)
     rows = []
     for label, chain_rule in (("CasADi AD", False), ("chain rule", True)):
-        g = P.phase_constraints(robot, "left", opts, cons, st.up, target, chain_rule=chain_rule)[0]
+        g = constraints.phase_constraints(robot, "left", opts, cons, st.up, target, chain_rule=chain_rule)[0]
         jac = cs.Function("phase_jacobian", [xs], [cs.jacobian(g(xs), xs)])
         rows.append((label, best_of(lambda: jac(x)) * 1e3, g.size1_out(0)))
     print(f"{args.robot}: the Jacobian of one {args.excite:g} s phase's constraints ({rows[0][2]} rows, {x.size} "
           "coefficients), best of 20")
     for label, ms, _ in rows:
         print(f"  {label:12s} {ms:8.2f} ms   {rows[0][1] / ms:5.1f}x")
-    real = P.phase_constraints
+    real = constraints.phase_constraints
     plans = []
     for label, chain_rule in (("CasADi AD", False), ("chain rule", True)):
-        P.phase_constraints = lambda *a, _c=chain_rule, **k: real(*a, **{**k, "chain_rule": _c})
+        constraints.phase_constraints = lambda *a, _c=chain_rule, **k: real(*a, **{**k, "chain_rule": _c})
         t0 = time.perf_counter()
-        p = P.plan(robot, P.PlanOptions(duration_s=args.duration))
-        plans.append((label, time.perf_counter() - t0, p.history["random_rms_mm"][-1]))
-    P.phase_constraints = real
+        p = schedule.plan(robot, options.PlanOptions(duration_s=args.duration))
+        plans.append((label, time.perf_counter() - t0, p.history.random_rms_mm[-1]))
+    constraints.phase_constraints = real
     print(f"{args.robot}: a whole {args.duration:g} s plan (predicted random-configuration error)")
     for label, s, mm in plans:
         print(f"  {label:12s} {s:8.1f} s    {plans[0][1] / s:5.1f}x   {mm:.3f} mm")

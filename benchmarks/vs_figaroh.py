@@ -23,8 +23,8 @@ the relative pose of the sole between two held-out random postures, against the 
 The second part is the real TIAGo file (``../shared/datasets/tiago_qualisys``: 34 postures, Qualisys, three
 distinct marker points on the wrist): poecal's tracker calibration and FIGAROH's (positions of 3 markers,
 full_params, unknown base and tip frames from its config's guesses, its outlier threshold 0.05 m) on the same
-5-fold split of the postures (``poecal.tracking.Split``, seed 0), both scored on the held-out postures' marker
-points and on the tracker-frame-free pair check (``poecal.tracker.relative_point_errors``), with the nominal
+5-fold split of the postures (``poecal.estimation.tracking.Split``, seed 0), both scored on the held-out postures' marker
+points and on the tracker-frame-free pair check (``poecal.estimation.tracker_fit.relative_point_errors``), with the nominal
 chain (tracker frame and marker fitted on the same folds) as the baseline.
 
 Run by hand, in an environment with figaroh (it pins Pinocchio; a separate venv keeps it apart)::
@@ -54,8 +54,10 @@ import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
 from scipy.spatial.transform import Rotation  # noqa: E402
 
-from poecal import evaluate, lie, solve, urdf  # noqa: E402
-from poecal import tracker, tracking  # noqa: E402
+from poecal.estimation import evaluate, solve  # noqa: E402
+from poecal.geometry import lie, urdf
+from poecal.estimation import tracking  # noqa: E402
+from poecal.estimation import tracker_fit
 
 REPO = Path(__file__).resolve().parent.parent
 DATASET = REPO / "datasets" / "dyros_jet"
@@ -223,7 +225,7 @@ def kinematic_urdf(src: Path, out: Path) -> Path:
 
 def tiago_poecal(setup, label, settings, compliant=()):
     t = time.perf_counter()
-    cv = tracker.cross_validate(setup, settings, compliant)
+    cv = tracker_fit.cross_validate(setup, settings, compliant)
     return (label, time.perf_counter() - t, cv["heldout_mm_calibrated"].ravel(), cv["pairs_mm_calibrated"],
             cv["heldout_mm_nominal"].ravel(), cv["pairs_mm_nominal"])
 
@@ -262,7 +264,7 @@ def tiago_figaroh(setup, workdir: Path):
         flat = calc_updated_fkm(cal.model, cal.data, result.x, q_full, dict(cfg, NbSample=test.size))
         pred = flat.reshape(M, 3, test.size).transpose(2, 0, 1)  # marker, component, sample
         held[test] = np.linalg.norm(pred - meas.points[test], axis=2) * 1e3
-        pairs.append(tracker.relative_point_errors(pred, meas.points[test]))
+        pairs.append(tracker_fit.relative_point_errors(pred, meas.points[test]))
     return (f"figaroh lm, {n_par} parameters", total, held.ravel(), np.concatenate(pairs))
 
 
@@ -271,7 +273,7 @@ def tiago_main():
     if not csv.is_file():
         print(f"\nthe real TIAGo file is not here ({TIAGO}): that part is skipped")
         return
-    setup = tracker.load(tracker.TrackerInputs(TIAGO / "tiago_48_schunk.urdf", "base_footprint", "wrist_ft_tool_link",
+    setup = tracker_fit.load(tracker_fit.TrackerInputs(TIAGO / "tiago_48_schunk.urdf", "base_footprint", "wrist_ft_tool_link",
                                                csv, compliance="on"))
     rows = []
     noise = dict(sigma_trans_m=5e-4, sigma_rot_rad=1e-3)  # calibrate-tracker's default
@@ -280,7 +282,7 @@ def tiago_main():
     rows.append(("nominal chain, frames fitted", "-", held0, pairs0))
     rows.append((label, dt, held, pairs))
     rows.append(tiago_poecal(setup, "poecal gn, l2", solve.Settings(**noise))[:4])
-    chosen, _ = tracker.choose_compliance(setup, solve.Settings(loss="huber", **noise))
+    chosen, _ = tracker_fit.choose_compliance(setup, solve.Settings(loss="huber", **noise))
     rows.append(tiago_poecal(setup, f"poecal + compliance of {', '.join(c.split('_joint')[0] for c in chosen)}",
                              solve.Settings(loss="huber", **noise), chosen)[:4])
     if BaseCalibration is not None:

@@ -4,16 +4,21 @@ The method: the sole of the support foot is a temporary fixed frame during singl
 camera is a local product of exponentials whose link twists are identified from relative camera poses.
 
 The package reads like the pipeline: ``geometry`` (lie, chain, urdf, robot) -> ``walking`` (data, rosbag,
-support, sync, pairs) -> ``estimation`` (residual, compiled, identify, prior, solve, evaluate) -> ``simulate``
--> ``outputs`` (results, report, codegen) -> ``jobs`` (calibrate, clock, demo, study, ...) -> ``cli``. Every
-module is importable from here by its name (``from poecal import urdf, solve``); they load on first use.
+support, sync, pairs, motion) -> ``estimation`` (residual, solve, pipeline, calibration, streaming, ...) and
+``planning`` (trajectory, postures, constraints, excitation, schedule) -> ``outputs`` (results, tables, report,
+codegen) -> ``jobs`` (one per command) -> ``cli``. Each module has one import path
+(``from poecal.geometry import urdf``); this package exports the handful of names a user needs:
+
+>>> import poecal
+>>> poecal.Settings().solver, poecal.PlanOptions().duration_s
+('gn', 60.0)
 """
 
+from __future__ import annotations
+
 import importlib as _importlib
-import importlib.abc as _abc
-import importlib.util as _util
 import os as _os
-import sys as _sys
+from typing import TYPE_CHECKING
 
 # Small dense matrices (6x42, 42x42): multi-threaded BLAS only adds synchronisation cost on them. Set before
 # numpy loads; every entry point (the command line, study workers) imports this package first.
@@ -22,54 +27,46 @@ for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
 
 __version__ = "0.2.0"
 
-#: Public module name -> the subpackage that holds it.
-MODULES = {
-    "lie": "geometry", "batch": "geometry", "chain": "geometry", "urdf": "geometry", "robot": "geometry",
-    "inertia": "geometry",
-    "data": "walking", "rosbag": "walking", "support": "walking", "sync": "walking", "pairs": "walking",
-    "motion": "walking", "design": "estimation",
-    "residual": "estimation", "compiled": "estimation", "identify": "estimation", "prior": "estimation",
-    "problem": "estimation", "tracking": "estimation",
-    "solve": "estimation", "evaluate": "estimation", "streaming": "estimation",
-    "results": "outputs", "report": "outputs", "codegen": "outputs",
-    "calibrate": "jobs", "clock": "jobs", "demo": "jobs", "study": "jobs", "simulation": "jobs", "tracker": "jobs",
-    "validate": "jobs", "plan": "jobs", "monitor": "jobs", "deploy": "jobs",
-    "simulate": None, "datasets": None, "errors": None, "files": None, "options": None, "linalg": None,
+#: The public names and the modules that own them; they load on first use, so that ``import poecal`` (and the
+#: command line's start) does not load numpy or CasADi.
+_EXPORTS = {
+    "Robot": "geometry.robot", "RobotSpec": "geometry.robot",
+    "PairOptions": "walking.pairs",
+    "Inputs": "estimation.pipeline", "WalkSource": "estimation.pipeline", "prepare": "estimation.pipeline",
+    "prepare_logs": "estimation.pipeline",
+    "Calibration": "estimation.calibration", "calibrate": "estimation.calibration",
+    "Settings": "options", "fit": "estimation.solve",
+    "MonitorOptions": "estimation.monitoring",
+    "TrackerInputs": "estimation.tracker_fit", "calibrate_tracker": "estimation.tracker_fit",
+    "PlanOptions": "planning.options", "plan": "planning.schedule",
+    "Gait": "simulate", "Noise": "simulate",
+    "PoecalError": "errors", "InputError": "errors", "MisfitError": "errors", "SolveError": "errors",
+    "PoecalWarning": "errors",
 }
+__all__ = sorted(_EXPORTS) + ["__version__"]
 
-
-def _target(name: str) -> str:
-    package = MODULES[name]
-    return f"{__name__}.{package}.{name}" if package else f"{__name__}.{name}"
+if TYPE_CHECKING:  # what the lazy exports are, for type checkers and editors
+    from .errors import InputError, MisfitError, PoecalError, PoecalWarning, SolveError
+    from .estimation.calibration import Calibration, calibrate
+    from .estimation.monitoring import MonitorOptions
+    from .estimation.pipeline import Inputs, WalkSource, prepare, prepare_logs
+    from .estimation.solve import fit
+    from .estimation.tracker_fit import TrackerInputs, calibrate_tracker
+    from .geometry.robot import Robot, RobotSpec
+    from .planning.options import PlanOptions
+    from .planning.schedule import plan
+    from .options import Settings
+    from .simulate import Gait, Noise
+    from .walking.pairs import PairOptions
 
 
 def __getattr__(name: str):
-    if name not in MODULES:
+    if name not in _EXPORTS:
         raise AttributeError(f"module 'poecal' has no attribute {name!r}")
-    module = _importlib.import_module(_target(name))
-    globals()[name] = module
-    return module
-
-
-class _Alias(_abc.MetaPathFinder, _abc.Loader):
-    """``import poecal.urdf`` (and ``from poecal.urdf import ...``) give the module ``poecal.geometry.urdf``."""
-
-    def find_spec(self, fullname, path=None, target=None):
-        head, _, name = fullname.rpartition(".")
-        if head == __name__ and MODULES.get(name):
-            return _util.spec_from_loader(fullname, self)
-        return None
-
-    def create_module(self, spec):
-        return _importlib.import_module(_target(spec.name.rpartition(".")[2]))
-
-    def exec_module(self, module):
-        pass
-
-
-if not any(isinstance(f, _Alias) for f in _sys.meta_path):
-    _sys.meta_path.append(_Alias())
+    value = getattr(_importlib.import_module(f"{__name__}.{_EXPORTS[name]}"), name)
+    globals()[name] = value
+    return value
 
 
 def __dir__():
-    return sorted(list(globals()) + list(MODULES))
+    return sorted(set(globals()) | set(_EXPORTS))

@@ -19,6 +19,8 @@ from .errors import InputError
 from .geometry.chain import COMPONENTS, Chain
 from .geometry.robot import RobotSpec
 
+__all__ = ["PACKAGE", "root", "path", "robots", "robot_spec", "paper_table1", "paper_left_chain", "paper_left_params"]
+
 #: The package that holds the shipped datasets in an installed poecal (mapped to ``datasets/`` in the source).
 PACKAGE = "poecal.datasets_files"
 

@@ -16,6 +16,8 @@ from __future__ import annotations
 import re
 from typing import Mapping
 
+__all__ = ["option", "render", "PoecalError", "InputError", "SolveError", "MisfitError", "PoecalWarning"]
+
 _MARK = re.compile("\u27e8([A-Za-z_][A-Za-z0-9_]*)(?:=([^\u27e9]*))?\u27e9")
 
 

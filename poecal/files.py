@@ -24,6 +24,9 @@ from typing import Iterator
 
 from .errors import InputError
 
+__all__ = ["STAGING", "atomic_path", "check_regular", "umask", "write_text", "write_bytes", "write_table",
+           "arrow_array", "numpy_column", "fsync_tree", "fsync_dir", "exchange", "staging_folders", "staged_folder"]
+
 STAGING = ".poecal-"  # marker in the names of staging folders: .NAME.poecal-PID-RANDOM
 
 

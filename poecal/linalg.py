@@ -14,6 +14,8 @@ from __future__ import annotations
 
 import numpy as np
 
+__all__ = ["svd"]
+
 
 def svd(M, full_matrices: bool = False, compute_uv: bool = True):
     """``numpy.linalg.svd(M, full_matrices, compute_uv)``, with the fallbacks of the module docstring."""

@@ -10,8 +10,22 @@ from dataclasses import dataclass
 
 from .errors import InputError, option
 
+__all__ = ["DEFAULT_EPSILON_M", "PAPER_NOISE_HALF_WIDTH_ROT_RAD", "PAPER_NOISE_HALF_WIDTH_TRANS_M",
+           "PAPER_NOISE_STD_ROT_RAD", "PAPER_NOISE_STD_TRANS_M", "STRATEGIES", "ODOMETRY", "INTERPOLATIONS",
+           "TIME_UNITS", "SOLVERS", "LOSSES", "DAMPING", "DEFAULT_MAX_STD", "PRIOR_GROUPS", "ESTIMATORS", "PATTERNS",
+           "NOISE_PRESETS", "ODOMETRY_SCALE_RANGE", "PairOptions", "Settings"]
+
 #: Support threshold of paper eq. 1 [m].
 DEFAULT_EPSILON_M = 0.05
+#: Rotations are compared with translations at this lever arm (about a leg's length): 1 mrad ~ 0.5 mm, in the
+#: identifiability scale, the tied prior and every metre-equivalent poecal reports.
+LEVER_M = 0.5
+#: The paper's increment noise: uniform within +-0.1 mrad per rotation axis and +-0.2 mm per translation axis.
+PAPER_NOISE_HALF_WIDTH_ROT_RAD = 1e-4
+PAPER_NOISE_HALF_WIDTH_TRANS_M = 2e-4
+#: ... as standard deviations per residual component (a uniform variable's std is its half-width / sqrt 3).
+PAPER_NOISE_STD_ROT_RAD = PAPER_NOISE_HALF_WIDTH_ROT_RAD / math.sqrt(3)
+PAPER_NOISE_STD_TRANS_M = PAPER_NOISE_HALF_WIDTH_TRANS_M / math.sqrt(3)
 STRATEGIES = ("consecutive", "span", "anchored")
 ODOMETRY = ("increment", "pose")
 INTERPOLATIONS = ("cubic", "kernel")
@@ -26,6 +40,7 @@ PRIOR_GROUPS = ("tied", "component", "joint")
 ESTIMATORS = ("evidence", "prior", "truncate")
 PATTERNS = ("circle", "straight", "turn")
 NOISE_PRESETS = ("none", "paper", "gaussian", "keyframe")
+DEFAULT_NOISE_PRESET = "paper"
 
 
 def _is_positive(v) -> bool:
@@ -108,7 +123,7 @@ class Settings:
     max_iterations: int = 50
     tolerance: float = 1e-12  # relative cost decrease and step size (metre-equivalent) to stop
     irls_iterations: int = 10
-    compiled: bool = True  # use the compiled per-pair kernel (poecal.compiled) when a C compiler exists
+    compiled: bool = True  # use the compiled per-pair kernel (poecal.estimation.compiled) when a C compiler exists
     adaptive_noise: bool = True  # re-estimate the noise scale from the residuals and re-choose the rank
     noise_rounds: int = 16
 

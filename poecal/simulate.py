@@ -20,7 +20,7 @@ import csv
 import io
 import json
 import os
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import casadi as cs
@@ -28,14 +28,21 @@ import numpy as np
 
 from . import files
 from .errors import InputError
+from .estimation import compiled
 from .geometry import batch, lie, urdf
 from .geometry.chain import COMPONENT_UNITS, COMPONENTS, Chain, Model
 from .geometry.robot import Robot
-from .options import NOISE_PRESETS, PATTERNS
+from .options import NOISE_PRESETS, PAPER_NOISE_HALF_WIDTH_ROT_RAD, PAPER_NOISE_HALF_WIDTH_TRANS_M, PATTERNS
+from .walking import data
+from .walking.motion import minimum_jerk
+
+__all__ = ["REFERENCE_LEG_HEIGHT_M", "random_actual", "Gait", "step_factors", "gait_poses", "solve_ik", "Noise",
+           "increment_noise", "Simulation", "simulate", "ik_walk", "measure", "camera_noise", "encoders", "simulate_motion",
+           "true_parameter_table", "write_joint_csv", "write", "TrackerSimulation", "random_postures",
+           "simulate_tracker"]
 
 #: DYROS-JET's pelvis height over its soles with straight legs [m]: the gait's default lengths are for it.
 REFERENCE_LEG_HEIGHT_M = 0.8939
-from .walking import data
 
 
 
@@ -109,11 +116,6 @@ def _path(gait: Gait, s: np.ndarray):
     return np.zeros((s.size, 2)), heading
 
 
-def _minjerk(x):
-    x = np.clip(x, 0.0, 1.0)
-    return x**3 * (10 - 15 * x + 6 * x**2)
-
-
 def _planar_pose(xy, yaw, z):
     T = np.tile(np.eye(4), (len(yaw), 1, 1))
     c, s = np.cos(yaw), np.sin(yaw)
@@ -162,7 +164,7 @@ def gait_poses(gait: Gait, t: np.ndarray, pelvis_height_m: float, foot_spacing_m
     last_left = np.where(landed % 2 == 0, landed, landed - 1)
     last_right = np.maximum(last_right, 0)
     last_left = np.maximum(last_left, 0)
-    alpha = np.where(swinging, _minjerk(within / tss), 0.0)
+    alpha = np.where(swinging, minimum_jerk(within / tss), 0.0)
     height_k = gait.step_height_m * f_lift[np.clip(k, 0, f_lift.size - 1)]
     lift = np.where(swinging, height_k * np.sin(np.pi * np.clip(within / tss, 0, 1)) ** 2, 0.0)
 
@@ -202,13 +204,19 @@ def gait_poses(gait: Gait, t: np.ndarray, pelvis_height_m: float, foot_spacing_m
 # inverse kinematics (batched Newton on the nominal model)
 
 
-def _ik_function(chain: Chain) -> cs.Function:
+def _ik_symbolic(chain: Chain) -> cs.Function:
     q = cs.SX.sym("q", chain.n_joints)
     p = cs.SX.sym("p", chain.n_params)
     Tgoal = cs.SX.sym("T", 4, 4)
     T = chain.fk_sym(q, p)
     e = lie.log(lie.inverse(T) @ Tgoal)  # body-frame pose error
-    return cs.Function(f"ik_{chain.name}", [q, Tgoal, p], [e, cs.jacobian(e, q)])
+    return cs.Function("poecal_ik", [q, Tgoal, p], [e, cs.jacobian(e, q)])
+
+
+def _ik_function(chain: Chain) -> cs.Function:
+    """The pose error of ``chain`` and its Jacobian in the joints, compiled (the kernel cache) when a compiler
+    works: a walk's inverse kinematics evaluates it some ten times per sample."""
+    return compiled.load_kernel(lambda: _ik_symbolic(chain), "poecal_ik", compiled.structure_key(chain, "ik"))[0]
 
 
 def solve_ik(chain: Chain, T_goal: np.ndarray, q0: np.ndarray, limits: np.ndarray | None = None,
@@ -268,7 +276,8 @@ class Noise:
         if name == "none":
             return cls()
         if name == "paper":  # +-0.1 mrad per rotation axis, +-0.2 mm per translation axis, uniform
-            return cls(increment="uniform", increment_rot=1e-4, increment_trans=2e-4)
+            return cls(increment="uniform", increment_rot=PAPER_NOISE_HALF_WIDTH_ROT_RAD,
+                       increment_trans=PAPER_NOISE_HALF_WIDTH_TRANS_M)
         if name == "gaussian":
             return cls(increment="gaussian", increment_rot=1e-4, increment_trans=2e-4)
         if name == "keyframe":
@@ -322,6 +331,10 @@ class Simulation:
     increment_xi: np.ndarray  # (M - 1, 6) injected increment noise, frame k -> k + 1
     pose_xi: np.ndarray  # (M, 6) injected per-pose noise
     change: tuple[float, np.ndarray] | None = None  # (t_s, actual parameters from then on)
+    signals: dict = field(default_factory=dict)  # extra joint-log columns at the joint stamps (contact forces)
+    engine: str = "kinematic"
+    physics: dict | None = None  # the physics engine's settings and what it did (poecal.physics)
+    tables: dict = field(default_factory=dict)  # extra files: name -> columns (foot wrenches, per-phase physics)
 
     @property
     def joint_rate_hz(self) -> float:
@@ -339,11 +352,12 @@ class Simulation:
         return {j: float(np.ptp(self.truth_q[:, i])) for i, j in enumerate(self.robot.joint_names)}
 
     def joint_log(self) -> data.JointLog:
-        """The logged joint angles, as :func:`poecal.data.read_joints` would read them from ``joints.csv``."""
-        return data.JointLog(Path("simulated-joints"), self.joint_time_s, self.robot.joint_names, self.joint_q)
+        """The logged joint angles, as :func:`poecal.walking.data.read_joints` would read them from ``joints.csv``."""
+        return data.JointLog(Path("simulated-joints"), self.joint_time_s, self.robot.joint_names, self.joint_q,
+                             signals=dict(self.signals))
 
     def pose_log(self) -> data.PoseLog:
-        """The measured camera poses, as :func:`poecal.data.read_poses` would read them from ``camera.tum``."""
+        """The measured camera poses, as :func:`poecal.walking.data.read_poses` would read them from ``camera.tum``."""
         return data.PoseLog(Path("simulated-camera"), self.camera_time_s, self.T_world_camera)
 
 
@@ -373,8 +387,8 @@ def simulate(robot: Robot, gait: Gait = Gait(), noise: Noise = Noise(), seed: in
         inv_p = np.linalg.inv(Tp)
         goal_l, goal_r = inv_p @ Tl, inv_p @ Tr  # sole in pelvis frame
         try:  # initial guess: the standing pose solved once from a slightly bent knee, then all samples
-            q_l = _ik_all(left_leg, robot.description, goal_l)
-            q_r = _ik_all(right_leg, robot.description, goal_r)
+            q_l = ik_walk(left_leg, robot.description, goal_l)
+            q_r = ik_walk(right_leg, robot.description, goal_r)
             break
         except InputError:
             if k == len(crouches) - 1:
@@ -433,7 +447,15 @@ def measure(robot: Robot, actual: np.ndarray, q_cam: np.ndarray, reference_foot:
             W = W @ g_old @ np.linalg.inv(g_new)
         T_true[k] = W @ (g_l[k] if ref[k] == "left" else g_r[k])
 
-    # camera noise: increments, outliers, then independent per-pose noise
+    T_meas, xi_inc, xi_pose = camera_noise(T_true, noise, rng)
+    return T_meas, T_true, xi_inc, xi_pose
+
+
+def camera_noise(T_true: np.ndarray, noise: Noise, rng: np.random.Generator
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The odometry's measurement of the true camera poses ``T_true`` (M, 4, 4): increment noise (with its
+    outliers) integrated along the trajectory, then independent per-pose noise: ``(T_meas, xi_inc, xi_pose)``."""
+    M = T_true.shape[0]
     xi_inc = increment_noise(noise, M - 1, rng)
     T_meas = T_true.copy()
     if np.any(xi_inc):
@@ -445,7 +467,7 @@ def measure(robot: Robot, actual: np.ndarray, q_cam: np.ndarray, reference_foot:
         xi_pose[:, :3] = rng.normal(0, noise.pose_rot_std, (M, 3))
         xi_pose[:, 3:] = rng.normal(0, noise.pose_trans_std, (M, 3))
         T_meas = T_meas @ np.asarray(lie.exp(xi_pose))
-    return T_meas, T_true, xi_inc, xi_pose
+    return T_meas, xi_inc, xi_pose
 
 
 def encoders(q: np.ndarray, noise: Noise, rng: np.random.Generator) -> np.ndarray:
@@ -460,7 +482,7 @@ def encoders(q: np.ndarray, noise: Noise, rng: np.random.Generator) -> np.ndarra
 
 def simulate_motion(robot: Robot, motion, noise: Noise = Noise(), seed: int = 1, actual: np.ndarray | None = None,
                     camera_rate_hz: float = 30.0) -> Simulation:
-    """Execute a planned motion (:class:`poecal.motion.Motion`) on the actual robot and measure it: the joint
+    """Execute a planned motion (:class:`poecal.walking.motion.Motion`) on the actual robot and measure it: the joint
     log is the motion at its own samples (with encoder noise), the camera runs at ``camera_rate_hz`` on the
     motion linearly interpolated between samples (what a joint controller tracking it does); the sole the
     motion names as support is fixed in the world, and through double support the last single-support sole
@@ -502,13 +524,26 @@ def _upper_body(robot: Robot, gait: Gait, t: np.ndarray, q_all: np.ndarray) -> N
         q_all[:, names.index(j)] = amp * np.sin(2 * np.pi * freq * t + 1.7 * k)
 
 
-def _ik_all(chain: Chain, robot: urdf.Description, goals: np.ndarray) -> np.ndarray:
+#: The walk's inverse kinematics is solved first at every this many samples, and each sample then starts from
+#: the interpolation of those solutions: Newton then needs two or three steps instead of up to thirty.
+IK_COARSE_STEP = 16
+
+
+def ik_walk(chain: Chain, robot: urdf.Description, goals: np.ndarray) -> np.ndarray:
+    """The joints (N, n) of ``chain`` reaching the sole poses ``goals`` (N, 4, 4) of a walk (in time order),
+    within the joint limits."""
     limits = urdf.joint_limits(robot, chain.joint_names)
     # a bent-knee standing guess: solve the first goal from mid-range, then all from that solution
     mid = np.where(np.isfinite(limits).all(1), limits.mean(1), 0.0)
     q_first = solve_ik(chain, goals[:1], mid, None, iterations=60)
     lim = np.where(np.isfinite(limits), limits, [-np.inf, np.inf])
-    return solve_ik(chain, goals, q_first[0], lim)
+    n = goals.shape[0]
+    if n <= 4 * IK_COARSE_STEP:
+        return solve_ik(chain, goals, q_first[0], lim)
+    coarse = np.unique(np.r_[np.arange(0, n, IK_COARSE_STEP), n - 1])
+    q_coarse = solve_ik(chain, goals[coarse], q_first[0])
+    start = np.column_stack([np.interp(np.arange(n), coarse, q_coarse[:, j]) for j in range(chain.n_joints)])
+    return solve_ik(chain, goals, start, lim)
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -526,16 +561,19 @@ def true_parameter_table(model: Model, actual: np.ndarray) -> dict:
     }
 
 
-def write_joint_csv(path: Path, time_s: np.ndarray, joint_names, q: np.ndarray) -> None:
-    """A joint log as CSV (``time`` + one column per joint), every value round-tripping exactly."""
+def write_joint_csv(path: Path, time_s: np.ndarray, joint_names, q: np.ndarray, signals: dict | None = None) -> None:
+    """A joint log as CSV (``time`` + one column per joint, then any ``signals``), every value round-tripping
+    exactly."""
     import pyarrow as pa
     import pyarrow.csv as pcsv
 
-    table = pa.table({"time": np.asarray(time_s, float), **{j: q[:, k] for k, j in enumerate(joint_names)}})
+    extra = dict(signals or {})
+    table = pa.table({"time": np.asarray(time_s, float), **{j: q[:, k] for k, j in enumerate(joint_names)},
+                      **{k: np.asarray(v, float) for k, v in extra.items()}})
     with files.atomic_path(path) as tmp:
         with open(tmp, "wb") as f:
             header = io.StringIO()
-            csv.writer(header, lineterminator="\n").writerow(["time", *joint_names])
+            csv.writer(header, lineterminator="\n").writerow(["time", *joint_names, *extra])
             f.write(header.getvalue().encode())
             pcsv.write_csv(table, f, pcsv.WriteOptions(include_header=False, quoting_style="none"))
 
@@ -546,7 +584,13 @@ def write(sim: Simulation, out: str | os.PathLike) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     robot = sim.robot
     names = robot.joint_names
-    write_joint_csv(out / "joints.csv", sim.joint_time_s, names, sim.joint_q)
+    write_joint_csv(out / "joints.csv", sim.joint_time_s, names, sim.joint_q, sim.signals)
+    for name, columns in sim.tables.items():
+        if name.endswith(".csv"):
+            write_joint_csv(out / name, columns["time"], [], np.zeros((len(columns["time"]), 0)),
+                            {k: v for k, v in columns.items() if k != "time"})
+        else:
+            files.write_table(out / name, columns)
     what = f"{sim.gait.pattern} walk" if sim.gait is not None else "planned motion"
     data.write_tum(out / "camera.tum", sim.camera_time_s, sim.T_world_camera,
                    header=f"poecal simulate: {what}, seed {sim.seed}, pose of link "
@@ -559,6 +603,8 @@ def write(sim: Simulation, out: str | os.PathLike) -> dict:
         table["changed"] = np.asarray(sim.change[1], float)
     files.write_table(out / "true_parameters.parquet", table)
     meta = {
+        "engine": sim.engine,
+        "physics": sim.physics,
         "robot": {**robot.spec.to_json(), "urdf": "nominal.urdf", "actual_parameters": None},
         "gait": asdict(sim.gait) if sim.gait is not None else None,
         "noise": asdict(sim.noise),

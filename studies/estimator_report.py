@@ -46,7 +46,7 @@ def table(df: pd.DataFrame) -> pd.DataFrame:
 
 
 def main(folder: str) -> None:
-    from poecal import study
+    from poecal.jobs import study
 
     per_seed = table(study.read(folder))
     keys = ["robot", "pattern", "duration_s"]

@@ -1,6 +1,6 @@
 """What change can the on-board monitor see, and how fast? DYROS-JET deformed at random (+-5 mm / +-10 mrad,
 seeds 1-N), calibrated from a 60 s circle walk, then a 120 s walk (independent noise) whose robot changes at
-40 s by one joint-origin change of a given size; the walk replayed through :mod:`poecal.streaming` as
+40 s by one joint-origin change of a given size; the walk replayed through :mod:`poecal.estimation.streaming` as
 ``poecal monitor`` does, with the calibration's posterior covariance and default settings. Per trial: detected or
 not, the delay in single-support phases and seconds, whether the changed joint is named first, and the false
 alarms before the change.
@@ -36,14 +36,17 @@ import numpy as np
 import pandas as pd
 from scipy.stats import norm
 
-from poecal import datasets, evaluate
+from poecal import datasets
+from poecal.estimation import evaluate
 from poecal import simulate as S
 from poecal.estimation import solve, streaming
 from poecal.estimation.identify import is_rotation
 from poecal.estimation.prior import START_STD, Groups
 from poecal.estimation.residual import weights
-from poecal.jobs import calibrate, monitor, simulation
-from poecal.robot import Robot
+from poecal.jobs import simulation
+from poecal.geometry.robot import Robot
+from poecal.estimation import monitoring
+from poecal.estimation import pipeline
 
 SIGMA = dict(sigma_trans_m=2e-4 / np.sqrt(3), sigma_rot_rad=1e-4 / np.sqrt(3))
 CHANGES = [("R_AnklePitch.wz", v) for v in (0.001, 0.002, 0.005, 0.01, 0.02)] + \
@@ -60,7 +63,7 @@ def calibrated_monitor(robot: Robot, seed: int) -> tuple[np.ndarray, streaming.M
     the calibration's posterior covariance)."""
     actual = S.random_actual(robot.model, seed)
     train = S.simulate(robot, S.Gait(duration_s=60), S.Noise.preset("paper"), seed=seed, actual=actual)
-    prep = calibrate.prepare_logs(robot, train.joint_log(), train.pose_log())
+    prep = pipeline.prepare_logs(robot, train.joint_log(), train.pose_log())
     res = solve.fit(prep.model, prep.observations, solve.Settings(**SIGMA))
     component = Groups.make("component", robot.model.param_names)
     return actual, streaming.Monitor(robot.model, res.params, res.covariance,
@@ -73,7 +76,7 @@ def trial(robot: Robot, seed: int, name: str, amount: float) -> dict:
     changed = simulation.changed_parameters(robot, actual, {name: amount})
     walk = S.simulate(robot, S.Gait(duration_s=120), S.Noise.preset("paper"), seed=seed + 1000, actual=actual,
                       change=(CHANGE_AT_S, changed))
-    table = calibrate.prepare_logs(robot, walk.joint_log(), walk.pose_log()).walking.pairs
+    table = pipeline.prepare_logs(robot, walk.joint_log(), walk.pose_log()).walking.pairs
     t0 = time.perf_counter()
     _, delay, named, false_alarms, t_alarm, state = replay(mon, robot, table, CHANGE_AT_S)
     return {"seed": seed, "parameter": name, "amount": amount, "detected": delay is not None,
@@ -88,7 +91,7 @@ def replay(mon: streaming.Monitor, robot: Robot, table, change_at_s: float):
     or None), the joints named then, false alarms before it, the first alarm's start time, the final state)."""
     state = streaming.MonitorState.start(mon)
     after, first, named, false_alarms, t_alarm = 0, None, (), 0, np.nan
-    for sel, foot, qa, qb, dg in monitor.walk_phases(table, robot):
+    for sel, foot, qa, qb, dg in monitoring.walk_phases(table, robot):
         rep = streaming.update(mon, state, {foot: qa}, {foot: qb}, {foot: dg})
         is_after = sel.t_b_s.max() > change_at_s
         after += int(is_after)
@@ -106,10 +109,10 @@ def versus_batch(name: str, seed: int, parameter: str, amount: float, change_at_
     walk = S.simulate(robot, S.Gait(duration_s=2 * change_at_s), S.Noise.preset("paper"), seed=seed + 2000,
                       actual=actual, change=(change_at_s, changed))
     joints, poses = walk.joint_log(), walk.pose_log()
-    table = calibrate.prepare_logs(robot, joints, poses).walking.pairs
+    table = pipeline.prepare_logs(robot, joints, poses).walking.pairs
     after, first, named, false_alarms, _, state = replay(mon, robot, table, change_at_s)
     keep_j, keep_p = joints.time_s >= change_at_s, poses.time_s >= change_at_s
-    post = calibrate.prepare_logs(robot, replace(joints, time_s=joints.time_s[keep_j], q=joints.q[keep_j]),
+    post = pipeline.prepare_logs(robot, replace(joints, time_s=joints.time_s[keep_j], q=joints.q[keep_j]),
                                   replace(poses, time_s=poses.time_s[keep_p],
                                           T_world_camera=poses.T_world_camera[keep_p]))
     batch = solve.fit(post.model, post.observations, solve.Settings(**SIGMA))
@@ -131,9 +134,9 @@ def detection_bound(name: str, seed: int = 1, window: int = 5, translation_m: fl
     robot = Robot.load(datasets.robot_spec(name))
     actual, mon = calibrated_monitor(robot, seed)
     walk = S.simulate(robot, S.Gait(duration_s=120), S.Noise.preset("paper"), seed=seed + 4000, actual=actual)
-    table = calibrate.prepare_logs(robot, walk.joint_log(), walk.pose_log()).walking.pairs
+    table = pipeline.prepare_logs(robot, walk.joint_log(), walk.pose_log()).walking.pairs
     diag = []
-    for _, foot, qa, qb, dg in monitor.walk_phases(table, robot):
+    for _, foot, qa, qb, dg in monitoring.walk_phases(table, robot):
         _, F = streaming.phase_terms(mon, {foot: qa}, {foot: qb}, {foot: dg}, mon.p_ref)
         diag.append(np.diag(F))
     diag = np.array(diag)
@@ -153,11 +156,11 @@ def unchanged_hour(name: str, seed: int) -> dict:
     robot = Robot.load(datasets.robot_spec(name))
     actual, mon = calibrated_monitor(robot, seed)
     walk = S.simulate(robot, S.Gait(duration_s=3600), S.Noise.preset("paper"), seed=seed + 777, actual=actual)
-    table = calibrate.prepare_logs(robot, walk.joint_log(), walk.pose_log()).walking.pairs
+    table = pipeline.prepare_logs(robot, walk.joint_log(), walk.pose_log()).walking.pairs
     state = streaming.MonitorState.start(mon)
     alarms, ratios = 0, []
     t0 = time.perf_counter()
-    for _, foot, qa, qb, dg in monitor.walk_phases(table, robot):
+    for _, foot, qa, qb, dg in monitoring.walk_phases(table, robot):
         rep = streaming.update(mon, state, {foot: qa}, {foot: qb}, {foot: dg})
         alarms += int(rep.alarm)
         ratios.append(rep.statistic / max(rep.dof, 1))

@@ -27,20 +27,22 @@ import numpy as np
 
 from poecal import datasets
 from poecal.estimation import design, residual
-from poecal.jobs import plan as P
-from poecal.robot import Robot
+from poecal.geometry.robot import Robot
+from poecal.planning import constraints
+from poecal.planning import options as plan_options
+from poecal.planning import postures as plan_postures
 
 
-def candidates(robot: Robot, options: P.PlanOptions, postures: int, seed: int) -> np.ndarray:
+def candidates(robot: Robot, options: plan_options.PlanOptions, postures: int, seed: int) -> np.ndarray:
     """(N, 6, n_params) whitened residual Jacobians of the candidate pairs of both feet."""
     rng = np.random.default_rng(seed)
-    stances, _, _ = P.stance_postures(robot, options)
+    stances, _, _ = plan_postures.stance_postures(robot, options)
     names = robot.joint_names
     w = residual.weights(*options.noise)
     out = []
     for side in ("left", "right"):
-        cons = P.constraint_functions(robot, side, options)
-        pool = P.posture_pool(robot, stances[side], options, cons, rng, postures)
+        cons = constraints.constraint_functions(robot, side, options)
+        pool = plan_postures.posture_pool(robot, stances[side], options, cons, rng, postures)
         chain = robot.model.chains[side]
         ic = [names.index(j) for j in chain.joint_names]
         n = chain.n_joints
@@ -77,7 +79,7 @@ def main(argv=None) -> int:
     for name in args.robots:
         t0 = time.perf_counter()
         robot = Robot.load(datasets.robot_spec(name))
-        options = P.PlanOptions()
+        options = plan_options.PlanOptions()
         limits = {k: robot.limits(c.joint_names) for k, c in robot.model.chains.items()}
         S = design.random_sensitivity(robot.model, limits, n=200, seed=options.seed)  # the planner's criterion
         prior_var = design.prior_variance(robot.model.param_names, *options.prior)

@@ -22,12 +22,14 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from poecal import datasets, evaluate
+from poecal import datasets
+from poecal.estimation import evaluate
 from poecal import simulate as S
 from poecal.estimation import solve
-from poecal.jobs import calibrate
-from poecal.jobs import plan as P
-from poecal.robot import Robot
+from poecal.geometry.robot import Robot
+from poecal.estimation import pipeline
+from poecal.planning import options
+from poecal.planning import schedule
 
 SIGMA = dict(sigma_trans_m=2e-4 / np.sqrt(3), sigma_rot_rad=1e-4 / np.sqrt(3))  # the paper's noise as std
 
@@ -37,7 +39,7 @@ def one_robot(name: str, durations: list[float], seeds: int) -> list[dict]:
     rows = []
     for duration in durations:
         t0 = time.perf_counter()
-        planned = P.plan(robot, P.PlanOptions(duration_s=duration))
+        planned = schedule.plan(robot, options.PlanOptions(duration_s=duration))
         plan_s = time.perf_counter() - t0
         print(f"{name} {duration:g} s: planned in {plan_s:.0f} s, predicted "
               f"{planned.history['random_rms_mm'][-1]:.2f} mm RMS", flush=True)
@@ -51,7 +53,7 @@ def one_robot(name: str, durations: list[float], seeds: int) -> list[dict]:
                 else:
                     sim = S.simulate(robot, S.Gait(duration_s=duration), S.Noise.preset("paper"), seed=seed,
                                      actual=actual)
-                prep = calibrate.prepare_logs(robot, sim.joint_log(), sim.pose_log())
+                prep = pipeline.prepare_logs(robot, sim.joint_log(), sim.pose_log())
                 result = solve.fit(prep.model, prep.observations, solve.Settings(**SIGMA))
                 rows.append({
                     "robot": name, "duration_s": duration, "seed": seed, "motion": motion,

@@ -7,9 +7,10 @@ paper noise, random +-5 mm / +-10 mrad deformations, 3 seeds; 5 folds of whole s
 import time
 from dataclasses import replace
 import numpy as np
-from poecal import simulate as S, datasets, evaluate
-from poecal.robot import Robot
-from poecal.calibrate import prepare_logs, pair_errors
+from poecal import simulate as S, datasets
+from poecal.estimation import evaluate
+from poecal.geometry.robot import Robot
+from poecal.estimation.pipeline import prepare_logs, pair_errors
 from poecal.estimation import solve
 from poecal.estimation.problem import Observations
 SIG = dict(sigma_rot_rad=1e-4/np.sqrt(3), sigma_trans_m=2e-4/np.sqrt(3))

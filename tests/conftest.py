@@ -7,7 +7,7 @@ import json
 import pytest
 from helpers import DYROS_DIR, run_cli
 
-from poecal.robot import Robot, RobotSpec
+from poecal.geometry.robot import Robot, RobotSpec
 
 
 @pytest.fixture(scope="session")

@@ -8,9 +8,9 @@ from pathlib import Path
 
 import numpy as np
 
-from poecal import evaluate
+from poecal.estimation import evaluate
 from poecal import simulate as S
-from poecal.calibrate import prepare_logs
+from poecal.estimation.pipeline import prepare_logs
 from poecal.options import PairOptions
 
 REPO = Path(__file__).resolve().parent.parent

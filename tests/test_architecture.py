@@ -6,13 +6,16 @@ from __future__ import annotations
 import ast
 from pathlib import Path
 
+import pytest
+
 import poecal
 
 ROOT = Path(poecal.__file__).resolve().parent
 TESTS = Path(__file__).resolve().parent
 #: Lower layers first; a module may import its own layer and those below it.
 LAYERS = {"errors": 0, "files": 0, "options": 0, "linalg": 0, "__version__": 0, "geometry": 1, "walking": 2,
-          "datasets": 2, "estimation": 3, "simulate": 3, "outputs": 4, "jobs": 5, "cli": 6}
+          "datasets": 2, "estimation": 3, "simulate": 3, "physics": 3, "planning": 3.5, "outputs": 4, "jobs": 5,
+          "cli": 6}
 
 
 def _imports(path: Path, package: str):
@@ -83,9 +86,103 @@ def test_no_module_uses_another_modules_private_names():
     assert not found, found
 
 
-def test_every_public_module_name_resolves():
+def _module_graph() -> dict[str, set[str]]:
+    """poecal module -> the poecal modules it imports (``from pkg import module`` resolved to the module)."""
+    graph = {}
+    for path in ROOT.rglob("*.py"):
+        rel = path.relative_to(ROOT.parent).with_suffix("")
+        module = ".".join(rel.parts[:-1] if path.name == "__init__.py" else rel.parts)
+        package = module if path.name == "__init__.py" else module.rsplit(".", 1)[0]
+        deps = set()
+        for target, names, _ in _imports(path, package):
+            for name in names or [None]:
+                full = f"{target}.{name}" if name else target
+                if (ROOT.parent / Path(*full.split("."))).with_suffix(".py").exists():
+                    deps.add(full)
+                elif (ROOT.parent / Path(*target.split("."))).with_suffix(".py").exists() or target == "poecal":
+                    deps.add(target)
+        deps.discard(module)
+        graph[module] = deps
+    return graph
+
+
+def test_no_job_imports_another_job():
+    """A job reads options, calls the library and writes files: what two jobs share lives below them."""
+    wrong = [f"{m} imports {d}" for m, deps in _module_graph().items() if m.startswith("poecal.jobs.")
+             for d in deps if d.startswith("poecal.jobs.")]
+    assert not wrong, wrong
+
+
+def test_no_import_cycles():
+    """Within a layer too, imports form no cycle (at module level or inside functions)."""
+    graph = _module_graph()
+    state, cycles = {}, []
+
+    def visit(m, stack):
+        state[m] = "open"
+        for d in sorted(graph.get(m, ())):
+            if d == "poecal":
+                continue
+            if state.get(d) == "open":
+                cycles.append(" -> ".join(stack[stack.index(d):] + [d]))
+            elif d not in state:
+                visit(d, stack + [d])
+        state[m] = "done"
+
+    for m in sorted(graph):
+        if m not in state:
+            visit(m, [m])
+    assert not cycles, cycles
+
+
+def test_the_graph_sees_the_imports():
+    """The checks above read real edges: the calibrate job imports the calibration, the planner's excitation
+    its constraints."""
+    graph = _module_graph()
+    assert "poecal.estimation.calibration" in graph["poecal.jobs.calibrate"]
+    assert "poecal.planning.constraints" in graph["poecal.planning.excitation"]
+
+
+def test_every_module_declares_its_public_names():
+    """``__all__`` in every module, naming only what it defines or re-exports on purpose, and only names that
+    exist."""
     import importlib
 
-    for name, package in poecal.MODULES.items():
-        target = f"poecal.{package}.{name}" if package else f"poecal.{name}"
-        assert importlib.import_module(target) is importlib.import_module(f"poecal.{name}"), name
+    missing, wrong = [], []
+    for path in ROOT.rglob("*.py"):
+        if path.name == "__main__.py":  # importing it runs the command
+            continue
+        rel = path.relative_to(ROOT.parent).with_suffix("")
+        name = ".".join(rel.parts[:-1] if path.name == "__init__.py" else rel.parts)
+        module = importlib.import_module(name)
+        if not hasattr(module, "__all__"):
+            missing.append(name)
+            continue
+        wrong += [f"{name}.{n}" for n in module.__all__ if not hasattr(module, n)]
+    assert not missing and not wrong, (missing, wrong)
+
+
+def test_the_package_exports_a_small_api():
+    """``poecal`` exports a handful of names, each resolving to its owner; a module has one import path."""
+    import importlib
+
+    assert len(poecal.__all__) <= 30
+    for name in poecal.__all__:
+        assert getattr(poecal, name) is not None, name
+    with pytest.raises(ModuleNotFoundError):
+        importlib.import_module("poecal.urdf")  # only poecal.geometry.urdf
+    with pytest.raises(AttributeError):
+        poecal.no_such_name
+
+
+def test_no_module_or_function_is_too_long():
+    """No module over 700 lines, no function over 100: a reader sees a concept, not a grab-bag."""
+    long = []
+    for path in ROOT.rglob("*.py"):
+        text = path.read_text()
+        if text.count("\n") > 700:
+            long.append(f"{path.relative_to(ROOT)}: {text.count(chr(10))} lines")
+        for node in ast.walk(ast.parse(text)):
+            if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)) and node.end_lineno - node.lineno + 1 > 100:
+                long.append(f"{path.relative_to(ROOT)}:{node.lineno} {node.name}: {node.end_lineno - node.lineno + 1}")
+    assert not long, long

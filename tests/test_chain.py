@@ -5,8 +5,10 @@ import numpy as np
 import pytest
 import scipy.linalg
 
-from poecal import datasets, lie, residual
-from poecal.chain import Chain
+from poecal import datasets
+from poecal.estimation import residual
+from poecal.geometry import lie
+from poecal.geometry.chain import Chain
 
 RNG = np.random.default_rng(2024)
 

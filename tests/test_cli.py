@@ -7,7 +7,7 @@ import pandas as pd
 import pytest
 from helpers import DYROS_DIR, run_cli
 
-from poecal import urdf
+from poecal.geometry import urdf
 
 DYROS = DYROS_DIR / "nominal.urdf"
 
@@ -147,3 +147,69 @@ def test_bad_input_is_one_line_without_traceback(tmp_path):
     assert r.returncode == 2 and "malformed XML" in r.stderr and "Traceback" not in r.stderr
     r = run_cli("chain", "--urdf", str(DYROS), "--from", "L_Sole", "--to", "Camera", "--freeze", "L_KneePitch")
     assert r.returncode == 2 and "expected JOINT=VALUE" in r.stderr
+
+
+def test_every_command_default_is_the_library_default():
+    """``poecal X`` with only its required arguments builds exactly the library's default options, so that the
+    library called with its defaults does what the command does (and a changed default has one owner)."""
+    import inspect
+    from pathlib import Path
+
+    from poecal import simulate as sim_mod
+    from poecal.cli import build_parser, common
+    from poecal.cli import calibrate as cli_calibrate
+    from poecal.cli import plan as cli_plan
+    from poecal.cli import simulate as cli_simulate
+    from poecal.cli import tracker as cli_tracker
+    from poecal.estimation import clock
+    from poecal.estimation.monitoring import MonitorOptions
+    from poecal.estimation.pipeline import Inputs
+    from poecal.estimation.tracker_fit import TRACKER_SETTINGS, TrackerInputs
+    from poecal.geometry.robot import RobotSpec
+    from poecal.jobs import demo, deploy, simulation
+    from poecal.options import PairOptions, Settings
+    from poecal.planning.options import PlanOptions
+
+    parse = build_parser().parse_args
+    robot = ["--urdf", "u.urdf", "--left-foot", "L", "--right-foot", "R", "--camera", "C"]
+    a = parse(["calibrate", *robot, "--joints", "j.csv", "--poses", "p.tum", "--out", "o"])
+    assert cli_calibrate.pair_options(a) == PairOptions()
+    assert common.settings(a, Settings()) == Settings()
+    assert a.clock_offset_search == clock.DEFAULT_SEARCH_S
+    assert cli_calibrate.inputs(a) == Inputs(RobotSpec(Path("u.urdf"), "L", "R", "C"), Path("j.csv"), Path("p.tum"))
+    t = parse(["calibrate-tracker", "--urdf", "u.urdf", "--base", "b", "--tool", "t", "--measurements", "m.csv",
+               "--out", "o"])
+    assert common.settings(t, TRACKER_SETTINGS) == TRACKER_SETTINGS and TRACKER_SETTINGS.loss == "huber"
+    assert t.noise_std == "0.5mm,1mrad"
+    assert cli_tracker.inputs(t) == TrackerInputs(Path("u.urdf"), "b", "t", Path("m.csv"))
+    s = parse(["simulate", "--robot", "dyros_jet", "--out", "o"])
+    assert cli_simulate.gait(s) == sim_mod.Gait() and cli_simulate.noise(s) == sim_mod.Noise.preset("paper")
+    assert (s.seed, s.actual, s.epsilon) == (simulation.DEFAULT_SEED, simulation.ACTUAL[0], PairOptions().epsilon_m)
+    assert simulation.BagFormat(s.bag_storage, s.pose_type, s.stamp_start) == simulation.BagFormat()
+    p = parse(["plan", *robot, "--out", "o"])
+    assert cli_plan.plan_options(p) == PlanOptions()
+    for cmd in (["monitor", "--result", "r", "--joints", "j", "--poses", "p", "--out", "o"],
+                ["codegen", "--result", "r", "--out", "o"]):
+        assert common.monitor_options(parse(cmd)) == MonitorOptions()
+    g = parse(["codegen", "--result", "r", "--out", "o"])
+    assert g.prefix == inspect.signature(deploy.generate_for_result).parameters["prefix"].default
+    d = parse(["demo"])
+    defaults = {k: v.default for k, v in inspect.signature(demo.run).parameters.items()}
+    assert (d.out, d.duration, d.seed, d.solver) == (defaults["out"], defaults["duration_s"], defaults["seed"],
+                                                      defaults["solver"])
+
+
+def test_the_command_line_loads_only_the_chosen_command(tmp_path):
+    """``poecal --help`` lists every command without the numerical libraries; a command loads its own module."""
+    import subprocess
+    import sys
+
+    code = ("import sys; from poecal.cli import main; main(['--help'])")
+    r = subprocess.run([sys.executable, "-c", code + "\n"], capture_output=True, text=True)
+    assert r.returncode == 0 and "calibrate-tracker" in r.stdout and "monitor" in r.stdout
+    probe = ("import sys\nfrom poecal.cli import build_parser\nbuild_parser([]).parse_known_args(['chain'])\n"
+             "print('numpy' in sys.modules, 'casadi' in sys.modules)")
+    r = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True)
+    assert r.stdout.split() == ["False", "False"], r.stderr
+    r = run_cli("chain", "--urdf", DYROS, "--from", "L_Sole", "--to", "Camera")
+    assert r.returncode == 0 and "joints" in r.stdout, r.stderr

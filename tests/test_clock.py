@@ -6,16 +6,17 @@ import numpy as np
 import pytest
 from helpers import PAPER_SIGMA
 
-from poecal import calibrate, clock, solve
+from poecal.estimation import clock, solve
 from poecal import simulate as S
 from poecal.errors import InputError
 from poecal.options import PairOptions
-from poecal.robot import RobotSpec
+from poecal.geometry.robot import RobotSpec
+from poecal.estimation import pipeline
 
 
 def inputs_of(folder, **options):
     spec = RobotSpec(folder / "nominal.urdf", "L_Sole", "R_Sole", "Camera")
-    return calibrate.Inputs(robot=spec, joints=folder / "joints.csv", poses=folder / "camera.tum",
+    return pipeline.Inputs(robot=spec, joints=folder / "joints.csv", poses=folder / "camera.tum",
                             pairs=PairOptions(**options))
 
 
@@ -25,7 +26,7 @@ def test_clock_offset_is_estimated_from_the_walk(dyros, tmp_path):
     sim = S.simulate(dyros, S.Gait(), replace(S.Noise.preset("paper"), clock_offset_s=0.023), seed=1)
     S.write(sim, tmp_path)
     inputs = inputs_of(tmp_path)
-    prep = calibrate.prepare(inputs)
+    prep = pipeline.prepare(inputs)
     est = clock.estimate_clock_offset(prep, solve.Settings(**PAPER_SIGMA))
     print(f"clock offset: {est.offset_s * 1e3:.2f} +- {est.std_s * 1e3:.2f} ms (true 23 ms)")
     assert abs(est.offset_s - 0.023) < max(3 * est.std_s, 1e-4) and est.std_s < 3e-3
@@ -34,7 +35,7 @@ def test_clock_offset_is_estimated_from_the_walk(dyros, tmp_path):
     assert abs(prof["offset_s"][np.argmin(prof["cost"])] - est.offset_s) < 2e-3
     assert prof["cost"][0] > 3 * prof["cost"].min() and prof["cost"][-1] > 3 * prof["cost"].min()
     with pytest.raises(InputError, match="edge of the search"):
-        clock.estimate_clock_offset(calibrate.prepare(replace(inputs, pairs=PairOptions(clock_offset_s=-0.05))),
+        clock.estimate_clock_offset(pipeline.prepare(replace(inputs, pairs=PairOptions(clock_offset_s=-0.05))),
                                     solve.Settings(**PAPER_SIGMA), search_s=0.03)
 
 
@@ -42,7 +43,7 @@ def test_clock_offset_that_the_walk_does_not_determine_is_an_error(walk_files, m
     """A flat cost profile (joints that barely move at the camera times) gives an error, not a made-up lag."""
     from types import SimpleNamespace
 
-    prep = calibrate.prepare(inputs_of(walk_files))
+    prep = pipeline.prepare(inputs_of(walk_files))
     tried = {}
     resync = clock.resynchronised
 

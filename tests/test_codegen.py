@@ -8,7 +8,9 @@ import numpy as np
 import pytest
 from helpers import run_cli
 
-from poecal import codegen, lie, residual, streaming, urdf
+from poecal.estimation import residual, streaming
+from poecal.geometry import lie, urdf
+from poecal.outputs import codegen
 
 REPO = Path(__file__).resolve().parent.parent
 DYROS = REPO / "datasets" / "dyros_jet"
@@ -147,7 +149,7 @@ def test_residual_and_jacobian_match_python(compiled, calibrated):
 
 
 def test_anchored_residual_matches_python(compiled, calibrated):
-    from poecal import lie
+    from poecal.geometry import lie
 
     rng = np.random.default_rng(2)
     lines, expected = [], []

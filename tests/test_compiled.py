@@ -6,8 +6,10 @@ import sys
 import numpy as np
 import pytest
 
-from poecal import compiled, datasets, residual, urdf
-from poecal.chain import Chain
+from poecal import datasets
+from poecal.estimation import compiled, residual
+from poecal.geometry import urdf
+from poecal.geometry.chain import Chain
 
 pytestmark = pytest.mark.skipif(compiled.compiler() is None, reason="no C compiler")  # gcc ships here
 
@@ -42,7 +44,7 @@ def test_hoisted_kernel_equals_ad(which):
 
 @pytest.mark.parametrize("which", ["left", "right"])
 def test_anchored_kernel_equals_ad(which):
-    from poecal import lie
+    from poecal.geometry import lie
 
     chain = dyros_model().chains[which]
     rng = np.random.default_rng(4)
@@ -62,7 +64,7 @@ def test_anchored_fit_is_the_same_compiled_or_not(dyros):
     from helpers import observations
 
     from poecal import simulate as S
-    from poecal import solve
+    from poecal.estimation import solve
 
     sim = S.simulate(dyros, S.Gait(duration_s=6.0), S.Noise.preset("keyframe"), seed=2)
     obs = observations(sim, "anchored", "pose")
@@ -101,7 +103,7 @@ def test_cache_on_disk_and_fallback(tmp_path):
     """A fresh process reuses the cached library (no recompile); without a compiler the VM serves."""
     code = (
         "import time, numpy as np\n"
-        "from poecal import compiled, datasets\n"
+        "from poecal import datasets\nfrom poecal.estimation import compiled\n"
         "c = datasets.paper_left_chain()\n"
         "t = time.perf_counter(); f, ok = compiled.kernel(c); dt = time.perf_counter() - t\n"
         "print(ok, type(f).__name__, round(dt, 3), len(list(compiled.cache_dir().glob('*.so'))))\n"
@@ -120,7 +122,7 @@ def test_cache_on_disk_and_fallback(tmp_path):
                          text=True, check=True)
     assert off.stdout.split()[0] == "False"
     # and the fallback computes the same numbers
-    run = ("import numpy as np\nfrom poecal import compiled, datasets\nc = datasets.paper_left_chain()\n"
+    run = ("import numpy as np\nfrom poecal import datasets\nfrom poecal.estimation import compiled\nc = datasets.paper_left_chain()\n"
            "rng = np.random.default_rng(0); qa = rng.uniform(-1, 1, (3, 6)); qb = qa + 0.05\n"
            "dg = c.relative_pose(qa, qb); r, J = compiled.residuals(c, qa, qb, dg, c.nominal + 0.01)\n"
            "print(repr(float(np.abs(J).sum())))\n")

@@ -9,7 +9,8 @@ import sys
 import numpy as np
 import pytest
 
-from poecal import demo, report
+from poecal.jobs import demo
+from poecal.outputs import report
 from poecal.errors import InputError
 
 PNG = b"\x89PNG\r\n\x1a\n"
@@ -79,7 +80,7 @@ def test_report_of_a_non_result_folder(tmp_path):
 def test_demo_library_call_is_deterministic(tmp_path):
     a = demo.run(tmp_path / "a", duration_s=4.0, seed=3)
     b = demo.run(tmp_path / "b", duration_s=4.0, seed=3)
-    assert a["evaluation"] == b["evaluation"]
+    assert a.extra["evaluation"] == b.extra["evaluation"]
 
 
 def test_the_demo_command_it_names_gives_the_same_calibration(demo_dir, tmp_path):

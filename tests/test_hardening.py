@@ -18,7 +18,11 @@ import numpy as np
 import pytest
 from helpers import DYROS_DIR, one_line_error, run_cli
 
-from poecal import compiled, data, datasets, study, urdf
+from poecal import datasets
+from poecal.estimation import compiled
+from poecal.geometry import urdf
+from poecal.jobs import study
+from poecal.walking import data
 from poecal.errors import InputError
 
 NEEDS_CC = pytest.mark.skipif(compiled.compiler() is None, reason="no C compiler")  # gcc ships here
@@ -26,7 +30,7 @@ NEEDS_CC = pytest.mark.skipif(compiled.compiler() is None, reason="no C compiler
 
 def kernel_in(cache: Path, extra_env=None, code=None) -> subprocess.CompletedProcess:
     """Load the paper chain's kernel in a fresh process with ``cache`` as POECAL_CACHE."""
-    code = code or ("import warnings\nwarnings.simplefilter('always')\nfrom poecal import compiled, datasets\n"
+    code = code or ("import warnings\nwarnings.simplefilter('always')\nfrom poecal import datasets\nfrom poecal.estimation import compiled\n"
                     "f, ok = compiled.kernel(datasets.paper_left_chain())\nprint('compiled' if ok else 'vm')\n")
     env = {**os.environ, "POECAL_CACHE": str(cache), **(extra_env or {})}
     return subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
@@ -125,7 +129,7 @@ def test_a_read_only_cache_serves_its_kernels(warm_cache, tmp_path):
 @NEEDS_CC
 def test_a_full_cache_disk_says_once_that_the_kernels_run_slower(tmp_path):
     """Compiled, but the library cannot be written (ENOSPC): the virtual machine serves, said once per run."""
-    code = ("import errno, warnings\nwarnings.simplefilter('always')\nfrom poecal import compiled, datasets, urdf\n"
+    code = ("import errno, warnings\nwarnings.simplefilter('always')\nfrom poecal import datasets\nfrom poecal.estimation import compiled\nfrom poecal.geometry import urdf\n"
             "def full(path, data):\n    raise OSError(errno.ENOSPC, 'No space left on device', str(path))\n"
             "compiled._write_durably = full\n"
             "ok1 = compiled.kernel(datasets.paper_left_chain())[1]\n"
@@ -164,7 +168,7 @@ def calibrate_args(walk, out, *extra):
 def assert_complete(folder: Path) -> str:
     """The folder is one whole result: every file matches the manifest, nothing else is inside; returns
     the run's identity (the summary's wall time)."""
-    from poecal import results
+    from poecal.outputs import results
 
     res = results.read(folder)  # verifies every file's digest
     listed = set(res.manifest["entries"]) | set(res.manifest["derived"]) | {results.MANIFEST}
@@ -384,7 +388,7 @@ def test_a_report_of_names_with_dollars_and_backslashes(tmp_path):
     text = (DYROS_DIR / "nominal.urdf").read_text().replace('"L_KneePitch"', '"$\\foo$_knee"')
     (tmp_path / "odd.urdf").write_text(text)
     from poecal import simulate as S
-    from poecal.robot import Robot, RobotSpec
+    from poecal.geometry.robot import Robot, RobotSpec
 
     spec = RobotSpec(tmp_path / "odd.urdf", "L_Sole", "R_Sole", "Camera")
     robot = Robot.load(spec)
@@ -401,7 +405,7 @@ def test_a_report_of_names_with_dollars_and_backslashes(tmp_path):
 
 @pytest.mark.parametrize("prefix", ["int", "main", "casadi", "9lives", "__"])
 def test_codegen_prefixes_that_are_keywords(tmp_path, prefix):
-    from poecal import codegen
+    from poecal.outputs import codegen
 
     model = urdf.build_model(urdf.load(DYROS_DIR / "nominal.urdf"), {"left": ("L_Sole", "Camera")})
     written = codegen.generate(model, tmp_path / "c", prefix=prefix)
@@ -521,9 +525,10 @@ def test_fuzz_pose_csv(tmp_path_factory, content):
                                        ("--prior-groups", "component")], ids=lambda e: " ".join(e))
 def test_every_estimator_option_deploys_and_monitors(walk_files, tmp_path, estimator):
     """A result of any estimator option gives its monitor (the prior it was calibrated with) and the C."""
-    from poecal import results
-    from poecal.jobs.monitor import MonitorOptions, monitor_of
-    from poecal.robot import Robot
+    from poecal.outputs import results
+    from poecal.estimation.monitoring import MonitorOptions
+    from poecal.outputs.stored import monitor_of
+    from poecal.geometry.robot import Robot
 
     out = tmp_path / "result"
     r = run_cli(*calibrate_args(walk_files, out, *estimator))

@@ -8,7 +8,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
-from poecal import lie, residual
+from poecal.estimation import residual
+from poecal.geometry import lie
 
 RNG = np.random.default_rng(12345)
 SWITCH = np.sqrt(lie.SMALL)

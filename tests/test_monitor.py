@@ -13,14 +13,18 @@ import pandas as pd
 import pytest
 from helpers import one_line_error, run_cli
 
-from poecal import codegen, datasets, evaluate, results, streaming
-from poecal.calibrate import prepare_logs
+from poecal import datasets
+from poecal.estimation import evaluate, streaming
+from poecal.outputs import codegen, results
+from poecal.estimation.pipeline import prepare_logs
 from poecal.estimation.prior import START_STD, Groups
 from poecal.estimation.residual import weights
 from poecal import simulate as S
-from poecal.jobs import monitor as monitor_job
-from poecal.jobs import simulation, validate
-from poecal.robot import Robot, RobotSpec
+from poecal.jobs import simulation
+from poecal.geometry.robot import Robot, RobotSpec
+from poecal.estimation import monitoring
+from poecal.estimation import pipeline
+from poecal.outputs import stored
 
 same_worker = pytest.mark.xdist_group("monitor")
 CHANGE = {"R_AnklePitch.wz": 0.02}  # a knock: 20 mrad on one joint origin
@@ -162,9 +166,9 @@ def test_the_generated_c_monitor_matches_python(calibrated, knock):
 
     res = results.read(root / "cal")
     robot = Robot.load(res.robot_spec("calibrated"))
-    prep, _ = validate.read_walk(res, validate.WalkSource(joints, poses, None, "s"), robot, "calibrated",
+    prep, _ = stored.read_walk(res, pipeline.WalkSource(joints, poses, None, "s"), robot, "calibrated",
                                  lambda _m: None)
-    mon = monitor_job.monitor_of(res, robot, monitor_job.MonitorOptions())
+    mon = stored.monitor_of(res, robot, monitoring.MonitorOptions())
     expected, worst_stat, worst_p = replay_in_c_and_python(replay, mon, robot, prep.walking.pairs)
     assert expected[0][0].dof == 0 and np.isinf(expected[0][0].threshold)
     alarms = [k for k, (rep, _) in enumerate(expected) if rep.alarm]
@@ -189,7 +193,7 @@ def replay_in_c_and_python(replay, mon, robot, table):
     empty = {first: np.zeros((0, n))}
     expected = [(streaming.update(mon, state, empty, empty, {first: np.zeros((0, 4, 4))}), state.p.copy())]
     lines = ["end", "params"]
-    for _, foot, qa, qb, dg in monitor_job.walk_phases(table, robot):
+    for _, foot, qa, qb, dg in monitoring.walk_phases(table, robot):
         lines += [foot + " " + " ".join(repr(float(x)) for x in np.concatenate([a, b, d.ravel()]))
                   for a, b, d in zip(qa, qb, dg)]
         lines += ["end", "params"]

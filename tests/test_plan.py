@@ -5,6 +5,7 @@ calibrated end to end, better than a walk of the same duration."""
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 import re
 import warnings
 
@@ -14,14 +15,21 @@ import pandas as pd
 import pytest
 from helpers import DYROS_DIR, one_line_error, run_cli
 
-from poecal import datasets, evaluate
+from poecal import datasets
+from poecal.estimation import evaluate
 from poecal import simulate as S
 from poecal.errors import InputError, SolveError
 from poecal.estimation import design, residual
 from poecal.geometry import inertia
-from poecal.jobs import plan as P
-from poecal.robot import Robot, RobotSpec
+from poecal.geometry.robot import Robot, RobotSpec
 from poecal.walking import motion as M
+from poecal.planning import constraints
+from poecal.planning import excitation
+from poecal.planning import options
+from poecal.planning import postures
+from poecal.planning import schedule
+from poecal.planning import trajectory
+from poecal.walking import motion
 
 # the plan fixtures are computed once: the tests that use them run on one worker
 same_worker = pytest.mark.xdist_group("plan")
@@ -61,14 +69,14 @@ def talos() -> Robot:
 def talos_plan():
     """A 15 s TALOS plan (inertials from the URDF; torso and head frozen) from the library."""
     robot = talos()
-    opts = P.PlanOptions(duration_s=DURATION_S)
-    return robot, P.plan(robot, opts), opts
+    opts = options.PlanOptions(duration_s=DURATION_S)
+    return robot, schedule.plan(robot, opts), opts
 
 
-def empty_design(robot, opts, n: int) -> P.Design:
+def empty_design(robot, opts, n: int) -> design.Design:
     """The planner's design before any motion: no information, the random sensitivity of ``n`` pairs."""
     limits = {k: robot.limits(c.joint_names) for k, c in robot.model.chains.items()}
-    return P.Design(design.random_sensitivity(robot.model, limits, n=n, seed=0),
+    return design.Design(design.random_sensitivity(robot.model, limits, n=n, seed=0),
                     design.prior_variance(robot.model.param_names, *opts.prior), residual.weights(*opts.noise),
                     np.zeros((robot.model.n_params,) * 2))
 
@@ -76,11 +84,11 @@ def empty_design(robot, opts, n: int) -> P.Design:
 def left_phase_ends(robot, opts, seed: int):
     """A left stance, its constraints, an empty design and the posture the next phase travels to from the lifted
     posture (of a pool of 100), and the generator that drew them."""
-    st = P.stance_postures(robot, opts)[0]["left"]
-    cons = P.constraint_functions(robot, "left", opts)
+    st = postures.stance_postures(robot, opts)[0]["left"]
+    cons = constraints.constraint_functions(robot, "left", opts)
     rng = np.random.default_rng(seed)
     dsg = empty_design(robot, opts, n=50)
-    target = P.next_posture(robot, st, dsg, opts, rng, cons, st.up, P.posture_pool(robot, st, opts, cons, rng, 100))
+    target = excitation.next_posture(robot, st, dsg, opts, rng, cons, st.up, postures.posture_pool(robot, st, opts, cons, rng, 100))
     return st, cons, dsg, target, rng
 
 
@@ -111,7 +119,7 @@ def test_dyros_plan_keeps_every_constraint_on_the_written_motion(dyros_plan):
     assert header == ["time", *robot.joint_names, "support"]
     motion = M.read_motion(out / "motion.csv", robot.joint_names)
     summary = json.loads((out / "plan.json").read_text())
-    opts = P.PlanOptions()
+    opts = options.PlanOptions()
     checks = M.check(robot, motion, opts.feet)
     assert checks == pytest.approx(summary["checks"], abs=1e-12)
     assert_keeps_the_contract(robot, motion, opts, checks)
@@ -155,12 +163,12 @@ def test_dyros_plan_predicts_more_than_a_walk_and_draws_it(dyros_plan):
     refined = refined[0]
     robot = Robot.load(RobotSpec.from_dir(out))
     motion = M.read_motion(out / "motion.csv", robot.joint_names)
-    opts = P.PlanOptions(duration_s=DURATION_S)
+    opts = options.PlanOptions(duration_s=DURATION_S)
     dsg = empty_design(robot, opts, n=200)
     for side in ("left", "right"):  # each single-support segment of the motion, at the camera's rate
         rows = np.flatnonzero(motion.support == side)
         for seg in np.split(rows, np.flatnonzero(np.diff(rows) > 1) + 1):
-            dsg.add(robot, motion.q[seg], side, motion.rate_hz, opts.camera_rate_hz)
+            excitation.add_segment(dsg, robot, motion.q[seg], side, replace(opts, rate_hz=motion.rate_hz))
     # (the planner adds each segment's own pairs; the blocks here also pair across segments: ~1 % apart)
     assert dsg.error_m() * 1e3 == pytest.approx(hist[-1], rel=0.02) and hist[-1] == pytest.approx(refined, abs=0.01)
     assert (out / "plan.png").stat().st_size > 20_000
@@ -206,7 +214,7 @@ def test_simulated_plan_calibrates_random_configurations_far_better_than_a_walk(
 def test_talos_plan_balances_its_centre_of_mass_from_the_urdf_inertials(talos_plan):
     robot, p, opts = talos_plan
     checks = M.check(robot, p.motion, opts.feet)
-    assert checks == pytest.approx(p.summary["checks"], abs=1e-12)
+    assert checks == pytest.approx(p.summary.checks, abs=1e-12)
     assert_keeps_the_contract(robot, p.motion, opts, checks)
     # the centre of mass in the support sole's frame from yourdfpy's transforms and inertials
     ref = ydf(robot.spec.urdf)
@@ -238,10 +246,10 @@ def test_basis_derivatives_match_finite_differences_and_vanish_at_the_ends():
     s = np.linspace(0.01, 0.99, 50)
     h = 1e-6
     for d in (1, 2):
-        fd = (P.basis(s + h, 6, d - 1) - P.basis(s - h, 6, d - 1)) / (2 * h)
-        np.testing.assert_allclose(P.basis(s, 6, d), fd, atol=1e-5 * max(1.0, np.abs(fd).max()))
+        fd = (trajectory.basis(s + h, 6, d - 1) - trajectory.basis(s - h, 6, d - 1)) / (2 * h)
+        np.testing.assert_allclose(trajectory.basis(s, 6, d), fd, atol=1e-5 * max(1.0, np.abs(fd).max()))
     for d in (0, 1, 2):
-        assert np.abs(P.basis(np.array([0.0, 1.0]), 6, d)).max() == 0.0
+        assert np.abs(trajectory.basis(np.array([0.0, 1.0]), 6, d)).max() == 0.0
 
 
 def test_lumped_centre_of_mass_matches_every_link_summed():
@@ -330,19 +338,19 @@ def test_demo_shows_nominal_walk_and_plan_side_by_side(tmp_path):
 @pytest.mark.parametrize("name", ["dyros_jet", "talos"])
 def test_a_phase_travels_to_a_far_feasible_posture_and_keeps_every_constraint(name, dyros):
     """The excitation phases of a long stance travel between postures drawn from the whole feasible set: the
-    drawn postures keep the static constraints (measured by :func:`poecal.motion.check`, not the planner's
+    drawn postures keep the static constraints (measured by :func:`poecal.walking.motion.check`, not the planner's
     symbolic constraints), the chosen destination lowers the criterion more than staying, and the phase IPOPT
     shapes around the move keeps every bound of the contract."""
     robot = dyros if name == "dyros_jet" else talos()
-    opts = P.PlanOptions(excite_s=3.0, candidates=15, pool=200)
-    stances, _, _ = P.stance_postures(robot, opts)
+    opts = options.PlanOptions(excite_s=3.0, candidates=15, pool=200)
+    stances, _, _ = postures.stance_postures(robot, opts)
     st = stances["right"]
-    cons = P.constraint_functions(robot, "right", opts)
+    cons = constraints.constraint_functions(robot, "right", opts)
     rng = np.random.default_rng(4)
-    pool = P.posture_pool(robot, st, opts, cons, rng, opts.pool)
+    pool = postures.posture_pool(robot, st, opts, cons, rng, opts.pool)
     assert pool.shape[0] == opts.pool
-    postures = M.Motion(np.arange(len(pool)) * 10.0, robot.joint_names, pool, np.full(len(pool), "right"))
-    c = M.check(robot, postures, opts.feet)
+    drawn = M.Motion(np.arange(len(pool)) * 10.0, robot.joint_names, pool, np.full(len(pool), "right"))
+    c = M.check(robot, drawn, opts.feet)
     assert c["limit_margin_min"] >= opts.limit_margin_rad
     assert c["com_margin_min_m"] >= opts.feet.com_margin_m
     assert c["swing_clearance_min_m"] >= opts.clearance_m
@@ -353,9 +361,9 @@ def test_a_phase_travels_to_a_far_feasible_posture_and_keeps_every_constraint(na
     walk = S.simulate(robot, S.Gait(), S.Noise(), seed=1, actual=robot.model.nominal).truth_q[:, ic]
     assert np.all(np.ptp(pool[:, ic], axis=0) > 2 * np.ptp(walk, axis=0))
     dsg = empty_design(robot, opts, n=100)
-    target = P.next_posture(robot, st, dsg, opts, rng, cons, st.up, pool)
+    target = excitation.next_posture(robot, st, dsg, opts, rng, cons, st.up, pool)
     assert not np.array_equal(target, st.up) and any(np.array_equal(target, p) for p in pool)
-    q, _ = P.excite(robot, st, dsg, opts, rng, cons, st.up, target)
+    q, _ = excitation.excite(robot, st, dsg, opts, rng, cons, st.up, target)
     q = np.vstack([q, target])
     phase = M.Motion(np.arange(len(q)) / opts.rate_hz, robot.joint_names, q, np.full(len(q), "right"))
     c = M.check(robot, phase, opts.feet)
@@ -366,7 +374,7 @@ def test_a_phase_travels_to_a_far_feasible_posture_and_keeps_every_constraint(na
     np.testing.assert_allclose(q[0], st.up, atol=1e-12)
     assert np.abs(np.diff(q[-3:], axis=0)).max() * opts.rate_hz < 0.01  # at rest at the destination (rad/s)
     before = design.predicted_error(dsg.S, dsg.F, dsg.prior_var)
-    dsg.add(robot, q, "right", opts.rate_hz, opts.camera_rate_hz)
+    excitation.add_segment(dsg, robot, q, "right", opts)
     assert dsg.error_m() < 0.9 * before
 
 
@@ -376,13 +384,13 @@ def test_phase_constraint_jacobian_is_the_finite_difference_of_the_constraints(n
     Jacobian in q, q', q'' times the basis there): it is the central difference of the constraints themselves,
     and CasADi's own AD of them, on DYROS-JET (the pelvis as centre of mass) and TALOS (the URDF's inertials)."""
     robot = dyros if name == "dyros_jet" else talos()
-    opts = P.PlanOptions(excite_s=2.0, samples_per_s=6.0)
-    st = P.stance_postures(robot, opts)[0]["left"]
-    cons = P.constraint_functions(robot, "left", opts)
+    opts = options.PlanOptions(excite_s=2.0, samples_per_s=6.0)
+    st = postures.stance_postures(robot, opts)[0]["left"]
+    cons = constraints.constraint_functions(robot, "left", opts)
     rng = np.random.default_rng(3)
-    target = P.posture_pool(robot, st, opts, cons, rng, 1)[0]
-    g, lbg, ubg = P.phase_constraints(robot, "left", opts, cons, st.up, target)
-    nv = len(P.phase_variables(robot, "left"))
+    target = postures.posture_pool(robot, st, opts, cons, rng, 1)[0]
+    g, lbg, ubg = constraints.phase_constraints(robot, "left", opts, cons, st.up, target)
+    nv = len(constraints.phase_variables(robot, "left"))
     assert lbg.shape == ubg.shape == (g.size1_out(0),) and g.size1_in(0) == opts.bases * nv
     x = rng.normal(0.0, 0.05, g.size1_in(0))
     xs = cs.MX.sym("x", x.size)
@@ -392,33 +400,33 @@ def test_phase_constraint_jacobian_is_the_finite_difference_of_the_constraints(n
                           for e in np.eye(x.size)])
     assert np.abs(J).max() > 1.0  # (not a vacuous comparison)
     np.testing.assert_allclose(J, fd, atol=1e-6 * np.abs(J).max(), rtol=1e-5)
-    g_ad = P.phase_constraints(robot, "left", opts, cons, st.up, target, chain_rule=False)[0]  # CasADi's AD
+    g_ad = constraints.phase_constraints(robot, "left", opts, cons, st.up, target, chain_rule=False)[0]  # CasADi's AD
     J_ad = np.asarray(cs.Function("phase_jacobian_ad", [xs], [cs.jacobian(g_ad(xs), xs)])(x))
     np.testing.assert_allclose(J, J_ad, atol=1e-12 * np.abs(J).max(), rtol=1e-12)
 
 
 def test_a_phase_that_breaks_a_bound_between_samples_is_planned_again_with_wide_margins(dyros, monkeypatch):
     """The speeds and accelerations are bounded at the samples with a margin of a few % (the phase's top
-    frequency times the samples' spacing, :func:`poecal.plan.sampled_rate_margin`); the written phase is
+    frequency times the samples' spacing, :func:`poecal.planning.trajectory.sampled_rate_margin`); the written phase is
     checked at its own rate, and one that breaks a bound there is planned again with the margins widened. With
     the samples' bounds set 20 % above the true ones, the fine plan breaks them and the wide one keeps them."""
-    opts = P.PlanOptions(excite_s=3.0, candidates=10, pool=100)
+    opts = options.PlanOptions(excite_s=3.0, candidates=10, pool=100)
     st, cons, dsg, target, rng = left_phase_ends(dyros, opts, seed=5)
-    q, rep = P.excite(dyros, st, dsg, opts, np.random.default_rng(0), cons, st.up, target)
-    assert rep["margins"] == "fine" and P.linear_excess(dyros, q, opts) == 0.0
+    q, rep = excitation.excite(dyros, st, dsg, opts, np.random.default_rng(0), cons, st.up, target)
+    assert rep.margins == "fine" and trajectory.linear_excess(dyros, q, opts) == 0.0
     speed = np.abs(np.diff(q, axis=0)).max() * opts.rate_hz
-    assert speed > opts.velocity_rad_s / P.SAMPLED_MARGIN  # faster than the wide margins allow
+    assert speed > opts.velocity_rad_s / options.SAMPLED_MARGIN  # faster than the wide margins allow
     checked = []
-    real = P.linear_excess
-    monkeypatch.setattr(P, "linear_excess", lambda *a: checked.append(real(*a)) or checked[-1])
-    monkeypatch.setattr(P, "sampled_rate_margin", lambda *a: 1 / 1.2)
-    q, rep = P.excite(dyros, st, dsg, opts, np.random.default_rng(0), cons, st.up, target)
-    assert checked[0] > 0.05 and rep["margins"] == "wide" and real(dyros, q, opts) == 0.0
+    real = trajectory.linear_excess
+    monkeypatch.setattr(excitation, "linear_excess", lambda *a: checked.append(real(*a)) or checked[-1])
+    monkeypatch.setattr(constraints, "sampled_rate_margin", lambda *a: 1 / 1.2)
+    q, rep = excitation.excite(dyros, st, dsg, opts, np.random.default_rng(0), cons, st.up, target)
+    assert checked[0] > 0.05 and rep.margins == "wide" and real(dyros, q, opts) == 0.0
 
 
 def test_a_travelling_phase_ipopt_cannot_solve_falls_back_to_the_move_alone(dyros, monkeypatch):
     """IPOPT can end infeasible even from a feasible start: the phase is then the checked move by itself."""
-    opts = P.PlanOptions(excite_s=3.0, candidates=10, pool=100)
+    opts = options.PlanOptions(excite_s=3.0, candidates=10, pool=100)
     st, cons, dsg, target, rng = left_phase_ends(dyros, opts, seed=5)
 
     class Failing:  # an IPOPT that ends far outside the bounds
@@ -432,13 +440,13 @@ def test_a_travelling_phase_ipopt_cannot_solve_falls_back_to_the_move_alone(dyro
         def stats(self):
             return {"success": False, "return_status": "Infeasible_Problem_Detected", "iter_count": 3}
 
-    monkeypatch.setattr(P.cs, "nlpsol", Failing)
-    q, rep = P.excite(dyros, st, dsg, opts, rng, cons, st.up, target)
-    assert rep["ipopt"].startswith("the move alone")
+    monkeypatch.setattr(excitation.cs, "nlpsol", Failing)
+    q, rep = excitation.excite(dyros, st, dsg, opts, rng, cons, st.up, target)
+    assert rep.ipopt.startswith("the move alone")
     t = np.arange(q.shape[0]) / opts.rate_hz
-    np.testing.assert_allclose(q, P.minimum_jerk_move(st.up, target, opts.excite_s, t)[0], atol=1e-12)
+    np.testing.assert_allclose(q, motion.minimum_jerk_move(st.up, target, opts.excite_s, t)[0], atol=1e-12)
     with pytest.raises(SolveError, match="no feasible excitation"):  # a phase at rest has no move to fall back to
-        P.excite(dyros, st, dsg, opts, rng, cons, st.up, st.up)
+        excitation.excite(dyros, st, dsg, opts, rng, cons, st.up, st.up)
 
 
 def test_a_phase_never_asks_a_joint_for_more_speed_than_its_urdf_declares(tmp_path):
@@ -458,16 +466,16 @@ def test_a_phase_never_asks_a_joint_for_more_speed_than_its_urdf_declares(tmp_pa
     names = robot.joint_names
     np.testing.assert_array_equal(robot.velocity_limits(), [reference.joint_map[j].limit.velocity for j in names])
     assert [j for j in names if robot.velocity_limits([j])[0] == 0.3] == list(slow)
-    opts = P.PlanOptions(excite_s=4.0, candidates=10, pool=100)
-    np.testing.assert_array_equal(P.speed_bounds(robot, names, opts), [0.3 if j in slow else 1.0 for j in names])
+    opts = options.PlanOptions(excite_s=4.0, candidates=10, pool=100)
+    np.testing.assert_array_equal(trajectory.speed_bounds(robot, names, opts), [0.3 if j in slow else 1.0 for j in names])
     said = []  # the capped joints are named up front (here in a plan too short to go on)
     with pytest.raises(InputError, match="cannot hold an excitation phase"):
-        P.plan(robot, P.PlanOptions(duration_s=1.0), said.append)
+        schedule.plan(robot, options.PlanOptions(duration_s=1.0), said.append)
     assert any(m.endswith("below --velocity 1: L_KneePitch 0.3, L_HipPitch 0.3") for m in said), said
     with pytest.raises(InputError, match="refine_passes is True; give 0 or more passes"):
-        P.PlanOptions(refine_passes=True)
+        options.PlanOptions(refine_passes=True)
     st, cons, dsg, target, rng = left_phase_ends(robot, opts, seed=2)
-    q, _ = P.excite(robot, st, dsg, opts, rng, cons, st.up, target)
+    q, _ = excitation.excite(robot, st, dsg, opts, rng, cons, st.up, target)
     q = np.vstack([q, target])
     phase = M.Motion(np.arange(len(q)) / opts.rate_hz, names, q, np.full(len(q), "left"))
     speed = np.abs(np.diff(q, axis=0)).max(axis=0) * opts.rate_hz
@@ -484,7 +492,7 @@ def test_a_phase_on_one_foot_is_judged_by_what_that_chain_can_lower(dyros):
     same phase whether the right leg is unknown or known (only the shared camera mount couples them)."""
     chain = dyros.model.chains["left"]
     names = np.array(dyros.model.param_names)
-    seen = P.seen_by(chain, dyros.limits(chain.joint_names))
+    seen = excitation.seen_by(chain, dyros.limits(chain.joint_names))
     assert {n.split(".")[0] for n in names[seen]} == {"camera_mount", *chain.joint_names}
     # every parameter of the camera mount and of the links after the ankle pitch; of the ankle roll's, not the
     # two a rotation about or a translation along its own axis (x) would change: the first link's
@@ -492,9 +500,9 @@ def test_a_phase_on_one_foot_is_judged_by_what_that_chain_can_lower(dyros):
     assert unseen == [f"L_Sole_joint.{c}" for c in ("wx", "wy", "wz", "vx", "vy", "vz")] + ["L_AnkleRoll.wx",
                                                                                              "L_AnkleRoll.vx"]
     assert seen.sum() == 6 + 5 * 6 + 4 and not any(n.startswith("R_") for n in names[seen])
-    opts = P.PlanOptions(excite_s=3.0)
-    st = P.stance_postures(dyros, opts)[0]["left"]
-    cons = P.constraint_functions(dyros, "left", opts)
+    opts = options.PlanOptions(excite_s=3.0)
+    st = postures.stance_postures(dyros, opts)[0]["left"]
+    cons = constraints.constraint_functions(dyros, "left", opts)
     S = design.random_sensitivity(dyros.model, {k: dyros.limits(c.joint_names) for k, c in
                                                  dyros.model.chains.items()}, n=50)
     pv = design.prior_variance(dyros.model.param_names, *opts.prior)
@@ -503,19 +511,19 @@ def test_a_phase_on_one_foot_is_judged_by_what_that_chain_can_lower(dyros):
     F_right[right, right] = 1e6 / pv[right]  # the right leg known to a thousandth of its prior std
     phases = []
     for F in (np.zeros_like(F_right), F_right):
-        dsg = P.Design(S, pv, residual.weights(*opts.noise), F)
-        q, _ = P.excite(dyros, st, dsg, opts, np.random.default_rng(0), cons)
+        dsg = design.Design(S, pv, residual.weights(*opts.noise), F)
+        q, _ = excitation.excite(dyros, st, dsg, opts, np.random.default_rng(0), cons)
         phases.append(q)
     assert np.ptp(phases[0], axis=0).max() > 0.2  # a motion
     # each phase judged by both objectives: the one designed ignoring the right leg is as good where it is known,
     # and the other way round (IPOPT's path between equal optima depends on the BLAS build, so the two
     # trajectories themselves need not be the same to the hundredth of a radian)
     for F in (np.zeros_like(F_right), F_right):
-        before = P.Design(S, pv, residual.weights(*opts.noise), F).criterion()
+        before = design.Design(S, pv, residual.weights(*opts.noise), F).criterion()
         after = []
         for q in phases:
-            d = P.Design(S, pv, residual.weights(*opts.noise), F.copy())
-            d.add(dyros, q, "left", opts.rate_hz, opts.camera_rate_hz)
+            d = design.Design(S, pv, residual.weights(*opts.noise), F.copy())
+            excitation.add_segment(d, dyros, q, "left", opts)
             after.append(d.criterion())
         gain = before - np.array(after)
         # measured: gains 0.5359 and 0.5340 under either objective (0.35 % apart)

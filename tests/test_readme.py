@@ -6,7 +6,8 @@ from pathlib import Path
 
 import numpy as np
 
-from poecal import evaluate, urdf
+from poecal.estimation import evaluate
+from poecal.geometry import urdf
 
 REPO = Path(__file__).resolve().parent.parent
 

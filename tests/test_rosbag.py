@@ -1,11 +1,11 @@
-"""ROS 2 bags (sqlite3 and MCAP) written with rosbags' own writer, read back through poecal.rosbag."""
+"""ROS 2 bags (sqlite3 and MCAP) written with rosbags' own writer, read back through poecal.walking.rosbag."""
 
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from poecal import rosbag
-from poecal.rosbag import BagSource
+from poecal.walking import rosbag
+from poecal.walking.rosbag import BagSource
 from poecal.errors import InputError
 
 rosbags = pytest.importorskip("rosbags")  # in the test extra; always installed by .ci/run
@@ -140,7 +140,7 @@ def test_calibrate_from_a_bag_equals_calibrate_from_its_files(tmp_path):
     from helpers import held_out_errors, run_cli
 
     from poecal import datasets
-    from poecal.robot import Robot
+    from poecal.geometry.robot import Robot
 
     out = tmp_path / "sim"
     r = run_cli("simulate", "--robot", "dyros_jet", "--duration", "60", "--actual", "random", "--seed", "4",

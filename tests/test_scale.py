@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 from helpers import PAPER_SIGMA, one_line_error, run_cli
 
-from poecal import evaluate, solve
+from poecal.estimation import evaluate, solve
 from poecal import simulate as S
-from poecal.calibrate import prepare_logs
+from poecal.estimation.pipeline import prepare_logs
 from poecal.errors import InputError
 from poecal.estimation import scale
 from poecal.options import PairOptions

@@ -7,10 +7,12 @@ import pandas as pd
 import pytest
 from helpers import DYROS_DIR, REPO, run_cli
 
-from poecal import data, lie, pairs, residual, urdf
+from poecal.estimation import residual
+from poecal.geometry import lie, urdf
+from poecal.walking import data, pairs
 from poecal import simulate as S
 from poecal.errors import InputError
-from poecal.robot import RobotSpec
+from poecal.geometry.robot import RobotSpec
 
 
 @pytest.fixture(scope="module")

@@ -7,10 +7,10 @@ import numpy as np
 import pytest
 from helpers import PAPER_SIGMA, held_out_errors, observations
 
-from poecal import evaluate, residual, solve
+from poecal.estimation import evaluate, residual, solve
 from poecal import simulate as S
 from poecal.errors import InputError, SolveError
-from poecal.problem import Problem
+from poecal.estimation.problem import Problem
 
 
 @pytest.fixture(scope="module")

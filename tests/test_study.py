@@ -10,7 +10,7 @@ from pathlib import Path
 import pandas as pd
 import pytest
 
-from poecal import study
+from poecal.jobs import study
 from poecal.errors import InputError
 
 TINY = """

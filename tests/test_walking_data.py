@@ -8,8 +8,9 @@ import pytest
 from helpers import DYROS_DIR
 from scipy.spatial.transform import Rotation
 
-from poecal import data, lie, pairs, support, sync, urdf
-from poecal.chain import Model
+from poecal.geometry import lie, urdf
+from poecal.walking import data, pairs, support, sync
+from poecal.geometry.chain import Model
 from poecal.errors import InputError
 
 DYROS = DYROS_DIR / "nominal.urdf"
@@ -301,8 +302,8 @@ def _fit(dyros, joints, poses, **settings):
 
     from helpers import PAPER_SIGMA
 
-    from poecal import solve
-    from poecal.calibrate import prepare_logs
+    from poecal.estimation import solve
+    from poecal.estimation.pipeline import prepare_logs
     from poecal.errors import PoecalWarning
 
     with w.catch_warnings(record=True) as said:
@@ -343,7 +344,7 @@ def test_frozen_odometry_and_a_stuck_encoder_are_named_and_dropped(dyros, deform
     for prep, (t0, t1) in ((prep1, (5.0, 8.0)), (prep2, (6.0, 9.0))):
         t = prep.walking.pairs
         assert not np.any((t.t_b_s > t0 + 0.05) & (t.t_a_s < t1 - 0.05))
-    from poecal import evaluate
+    from poecal.estimation import evaluate
     from poecal import simulate as S
 
     held = S.simulate(dyros, S.Gait(), S.Noise(), seed=2, actual=actual)  # the same deformed robot walks again

@@ -26,7 +26,7 @@ import pandas as pd
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parent.parent))
 
-from poecal import lie  # noqa: E402
+from poecal.geometry import lie  # noqa: E402
 from poecal.geometry.chain import COMPONENTS, COMPONENT_UNITS  # noqa: E402
 from poecal.geometry.urdf import format_number  # noqa: E402
 

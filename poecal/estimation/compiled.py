@@ -7,7 +7,7 @@ the residual and its derivative with respect to a right perturbation of each fac
 ``E_f -> E_f e^[delta_f]``. The parameter Jacobian is then ``J = J_delta B`` with
 ``B[f, b] = s_f J_r(s_f xi_b)`` (since ``e^(s(xi + dxi)) = e^(s xi) e^(J_r(s xi) s dxi)``), one BLAS product.
 
-Anchored frames (:func:`poecal.residual.anchored_residual`) have a kernel of the same kind, with the
+Anchored frames (:func:`poecal.estimation.residual.anchored_residual`) have a kernel of the same kind, with the
 derivative with respect to the anchor's right perturbation as a third output.
 
 Cache: ``$POECAL_CACHE``, ``$XDG_CACHE_HOME/poecal`` or ``~/.cache/poecal``, keyed by a hash of the chain
@@ -43,6 +43,10 @@ from .. import files
 from ..errors import InputError, PoecalWarning, SolveError
 from ..geometry import lie
 from ..geometry.chain import Chain
+
+__all__ = ["CFLAGS", "cache_dir", "compiler", "factors", "cpu_identity", "structure_key", "hoisted_kernel",
+           "anchored_kernel", "factor_function", "CacheRefused", "signature", "load_kernel", "kernel", "anchored",
+           "factors_at", "run_mapped", "evaluate_kernel", "evaluate_anchored", "residuals"]
 
 # -O3 compiles 10x slower and runs no faster; -march=native runs 18 % faster than a portable build, so the
 # key names the CPU (a cache shared between machines never loads code built for another instruction set)
@@ -104,7 +108,7 @@ def structure_key(chain: Chain, kind: str) -> str:
     h = hashlib.sha256()
     h.update(kind.encode())
     h.update(np.asarray(chain.screws, float).round(15).tobytes())
-    h.update(repr([[(int(s)) for _, s in link] for link in chain.links]).encode())
+    h.update(repr([[(int(b), int(s)) for b, s in link] for link in chain.links]).encode())  # blocks index p
     h.update(cs.__version__.encode())
     h.update(_code_version())
     h.update(platform.machine().encode())
@@ -186,7 +190,7 @@ def hoisted_kernel(chain: Chain, closed_form: bool = True) -> cs.Function:
 
 def anchored_kernel(chain: Chain) -> cs.Function:
     """``(q, T, A, E[4 x 4F]) -> (r[6], J_A[6x6], J_delta[6 x 6F])`` for anchored frames,
-    ``r = log((A g(q))^-1 T)`` (:func:`poecal.residual.anchored_residual`).
+    ``r = log((A g(q))^-1 T)`` (:func:`poecal.estimation.residual.anchored_residual`).
 
     Closed form: a right perturbation of ``E_f`` is ``g -> g e^[Ad(S_f^-1) delta]`` and one of ``A`` is
     ``A g -> A g e^[Ad(g^-1) delta]``; both enter ``r`` on the left, so ``dr/d delta_f = -J_l^-1(r) Ad(S_f^-1)``

@@ -10,7 +10,7 @@ posterior covariance is ``C = (F + D^-1)^-1`` and
   (``G``: the position rows of the relative pose's Jacobian), and on the pairs of a walk the same with that
   walk's ``S``: the A-optimal criteria a planner minimises;
 - a direction is determined when its posterior std is below half the prior's: an eigenvalue of
-  ``D^1/2 F D^1/2`` above 3 (the same rule as :func:`poecal.identify.classify`).
+  ``D^1/2 F D^1/2`` above 3 (the same rule as :func:`poecal.estimation.identify.classify`).
 
 >>> import numpy as np
 >>> F, D = np.diag([12.0, 1.0]), np.diag([1.0, 1.0])
@@ -27,9 +27,16 @@ import functools
 import casadi as cs
 import numpy as np
 
+from dataclasses import dataclass
+
 from ..geometry import batch
 from ..geometry.chain import Chain, Model, is_rotation
 from . import residual
+from .identify import DETERMINED
+
+__all__ = ["CHUNK", "pair_jacobian_function", "pair_information_function", "information", "symbolic_information",
+           "sensitivity", "random_sensitivity", "prior_variance", "predicted_error", "determined", "a_optimal",
+           "Design"]
 
 #: Pairs per mapped evaluation: a map is built once per size.
 CHUNK = 1024
@@ -132,4 +139,65 @@ def determined(F: np.ndarray, prior_var: np.ndarray) -> int:
     """How many directions the information ``F`` determines (posterior std below half the prior's)."""
     d = np.sqrt(prior_var)
     lam = np.linalg.eigvalsh(d[:, None] * F * d[None, :])
-    return int(np.sum(lam > 3.0))
+    return int(np.sum(lam > 1.0 / DETERMINED**2 - 1.0))  # posterior std 1/sqrt(1 + lam) of the prior's
+
+
+
+def a_optimal(A, precision):
+    """The A-optimal criterion ``tr(A X^-1)`` of the posterior precision ``X = F + D^-1`` (information plus the
+    prior's): a float for a numpy ``X``, a CasADi expression for a symbolic one (what a planner's IPOPT
+    minimises).
+
+    >>> round(a_optimal(np.eye(2), np.diag([13.0, 2.0])), 4)  # 1/13 + 1/2
+    0.5769
+    """
+    if isinstance(precision, (cs.SX, cs.MX)):
+        return cs.trace(cs.mtimes(cs.DM(A), cs.inv(precision)))
+    return float(np.trace(A @ np.linalg.inv(precision)))
+
+
+@dataclass
+class Design:
+    """What a sequential design accumulates: the information so far ``F`` and the criterion's pieces. The
+    criterion is :func:`a_optimal` of :meth:`weighting`'s ``A`` at the precision ``F + D^-1`` plus whatever a
+    candidate motion adds."""
+
+    S: np.ndarray  # random-configuration sensitivity
+    prior_var: np.ndarray
+    w: np.ndarray  # whitening per residual component
+    F: np.ndarray  # information so far
+    S_walk: np.ndarray | None = None  # a walk's sensitivity
+    walk_weight: float = 0.0
+
+    def error_m(self) -> float:
+        return predicted_error(self.S, self.F, self.prior_var)
+
+    def walk_error_m(self) -> float:
+        return predicted_error(self.S_walk, self.F, self.prior_var) if self.S_walk is not None else np.nan
+
+    def precision(self) -> np.ndarray:
+        """``F + D^-1``: the posterior precision of the design so far."""
+        return self.F + np.diag(1.0 / self.prior_var)
+
+    def criterion(self, added=None):
+        """``tr(A (F + D^-1 + added)^-1)``: what the design minimises, with the information ``added`` (numpy, or
+        a CasADi expression) on top of what it holds."""
+        X = self.precision()
+        if added is not None:
+            X = cs.DM(X) + added if isinstance(added, (cs.SX, cs.MX)) else X + added
+        return a_optimal(self.weighting(), X)
+
+    def weighting(self) -> np.ndarray:
+        """The criterion's matrix ``A``: ``tr(A C)`` is the squared random-configuration error relative to the
+        nominal model's, plus ``walk_weight`` times the same on walking."""
+        zero = np.zeros_like(self.F)
+        A = self.S / predicted_error(self.S, zero, self.prior_var) ** 2
+        if self.S_walk is not None and self.walk_weight > 0:
+            A = A + self.walk_weight * self.S_walk / predicted_error(self.S_walk, zero, self.prior_var) ** 2
+        return A
+
+    def add(self, chain: Chain, q: np.ndarray) -> None:
+        """The information of consecutive samples of a single-support segment of ``chain`` (its joint values
+        ``q``, (N, n), at the camera's rate)."""
+        if q.shape[0] >= 2:
+            self.F = self.F + information(chain, q[:-1], q[1:], self.w)

@@ -12,6 +12,10 @@ from ..geometry import lie
 from ..geometry.chain import Chain
 from ..walking.pairs import frame_pairs
 
+__all__ = ["MISFIT_SCALE", "MAX_CHANGE_M", "MAX_PRIOR_STD_M", "largest_change_m", "pose_errors", "pair_errors",
+           "model_errors", "random_configurations", "within_phase_pairs", "walk_errors",
+           "random_configuration_errors", "position_covariance", "coverage", "truth_table"]
+
 
 #: A calibrated fit whose residuals are this many times the stated noise contradicts the model: a wrong input
 #: (quaternion order, swapped columns, wrong link, units, clock) is likelier than a bent robot, which the
@@ -92,7 +96,7 @@ def walk_errors(sim, params) -> tuple[np.ndarray, np.ndarray]:
 
 def random_configuration_errors(robot, params, actual, n: int = 400, seed: int = 0) -> np.ndarray:
     """Position errors (mm) of ``params`` against ``actual`` on n random pairs of configurations within the
-    joint limits, for each foot's chain of a :class:`poecal.robot.Robot`."""
+    joint limits, for each foot's chain of a :class:`poecal.geometry.robot.Robot`."""
     out = []
     for k, foot in enumerate(("left", "right")):
         chain = robot.model.chains[foot]

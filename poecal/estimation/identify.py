@@ -18,15 +18,18 @@ import numpy as np
 
 from .. import linalg
 from ..geometry.chain import is_rotation
-from ..options import DEFAULT_MAX_STD
+from ..options import DEFAULT_MAX_STD, LEVER_M
 
-#: Rotations are compared with translations at this lever arm (about a leg's length): 1 mrad ~ 0.5 mm.
-DEFAULT_LENGTH_M = 0.5
+__all__ = ["DETERMINED", "STRUCTURAL_RTOL", "parameter_scale", "Identifiability", "analyse", "pivoted_columns",
+           "covariance", "classify", "determined_directions"]
+
+#: A direction is determined by the data when its posterior std is at most this fraction of its prior std.
+DETERMINED = 0.5
 #: Singular values below this fraction of the largest are structural zeros.
 STRUCTURAL_RTOL = 1e-9
 
 
-def parameter_scale(names: Sequence[str], length_m: float = DEFAULT_LENGTH_M) -> np.ndarray:
+def parameter_scale(names: Sequence[str], length_m: float = LEVER_M) -> np.ndarray:
     """Metre-equivalent size of one unit of each parameter (``length_m`` per radian, 1 per metre)."""
     return np.where(is_rotation(names), length_m, 1.0)
 
@@ -51,9 +54,9 @@ class Identifiability:
 
 
 def analyse(J_whitened: np.ndarray, names: Sequence[str], max_std: float = DEFAULT_MAX_STD,
-            length_m: float = DEFAULT_LENGTH_M, sigma_scale: float = 1.0, details: bool = True) -> Identifiability:
+            length_m: float = LEVER_M, sigma_scale: float = 1.0, details: bool = True) -> Identifiability:
     """Identifiability of the parameters from the stacked whitened Jacobian (rows = whitened residuals), or any
-    matrix with the same Gram ``J^T J`` (the square-root form of :meth:`poecal.problem.Problem.linearise`).
+    matrix with the same Gram ``J^T J`` (the square-root form of :meth:`poecal.estimation.problem.Problem.linearise`).
 
     ``sigma_scale`` multiplies the assumed measurement std (e.g. a reduced chi-square estimate);
     ``details=False`` skips naming the null directions and the base parameters (a solver's inner loop).
@@ -166,7 +169,7 @@ def covariance(J_whitened: np.ndarray, ident: Identifiability, sigma_scale: floa
 
 
 def classify(A: np.ndarray, names: Sequence[str], prior_std: np.ndarray, noise_scale: float,
-             determined: float = 0.5, length_m: float = DEFAULT_LENGTH_M, details: bool = True) -> Identifiability:
+             determined: float = DETERMINED, length_m: float = LEVER_M, details: bool = True) -> Identifiability:
     """What the data decided and what the prior decided, from the square-root form ``A`` of the whitened
     Jacobian and a Gaussian prior of std ``prior_std`` (per parameter) at noise scale ``noise_scale``.
 

@@ -33,16 +33,15 @@ import numpy as np
 
 from .. import linalg
 from ..geometry.chain import is_rotation
+from ..options import LEVER_M
 from .identify import STRUCTURAL_RTOL
+
+__all__ = ["START_STD", "STD_RANGE", "NOISE_FLOOR", "Groups", "Posterior", "posterior"]
 
 #: Where the fixed point starts (m, rad): the size of the deformations poecal is meant for.
 START_STD = (5e-3, 1e-2)
-#: A tied prior counts one radian as this many metres (about a leg's length, as the identifiability scale).
-LEVER_M = 0.5
 #: The scales a group may take (m or rad): a prior tighter than 1 nm or looser than 1 m is a fit gone wrong.
 STD_RANGE = (1e-9, 1.0)
-#: A direction is determined by the data when its posterior std is at most this fraction of its prior std.
-DETERMINED = 0.5
 #: The noise is never taken below this fraction of the stated: residuals that vanish (a noise-free simulation,
 #: or data that cannot tell any model apart) must not make rounding-level Jacobians look informative.
 NOISE_FLOOR = 1e-6

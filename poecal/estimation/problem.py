@@ -29,6 +29,8 @@ from ..geometry import lie
 from ..geometry.chain import Model, is_rotation
 from . import compiled, residual
 
+__all__ = ["CHUNK", "Observations", "Workspace", "Linearisation", "Problem", "group_sum", "FOLD_ROWS"]
+
 #: Pairs evaluated per kernel call: bounded memory (a chunk's Jacobian is ~20 MB) at full kernel speed.
 CHUNK = 8192
 
@@ -47,7 +49,7 @@ class Observations:
 
     @classmethod
     def from_walking(cls, walking, model: Model) -> "Observations":
-        """Both feet's observations from the walking pipeline (:class:`poecal.pairs.WalkingData`): arrays,
+        """Both feet's observations from the walking pipeline (:class:`poecal.walking.pairs.WalkingData`): arrays,
         weights for the odometry's noise model and, for anchored pairs, the groups (support phases)."""
         opts = walking.options
         pairs, weights, groups = {}, {}, {}

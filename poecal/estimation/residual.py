@@ -17,6 +17,11 @@ import numpy as np
 from ..geometry import batch, lie
 from ..geometry.chain import Chain
 
+__all__ = ["relative_residual", "absolute_residual", "anchored_residual", "paper_A", "paper_B", "paper_jacobian",
+           "paper_residual_jacobian", "relative_function", "relative_value_function", "paper_function", "evaluate",
+           "relative_residuals", "absolute_function", "absolute_residuals", "anchored_function", "anchored_residuals",
+           "weights", "tracker_tool", "point_residual", "tracked_pose_residual"]
+
 # ----------------------------------------------------------------------------------------------------------------
 # symbolic residuals
 
@@ -62,8 +67,8 @@ def paper_A(xi):
     """The paper's ``A_i`` (eq. 17): ``[d(e^[xi]) e^-[xi]]^v = A dxi``, a polynomial in Omega = ad_xi.
 
     Written as printed, with theta = |omega|. Where omega = 0 (the nominal of most links) the printed
-    coefficients are 0/0; their limits are used (Taylor series below theta^2 = 0.05, as in :mod:`poecal.lie`).
-    It equals the SE(3) left Jacobian :func:`poecal.lie.jac_left` (tested to 1e-13).
+    coefficients are 0/0; their limits are used (Taylor series below theta^2 = 0.05, as in :mod:`poecal.geometry.lie`).
+    It equals the SE(3) left Jacobian :func:`poecal.geometry.lie.jac_left` (tested to 1e-13).
     """
     theta2 = cs.dot(xi[0:3], xi[0:3])
     a1, a2, a3, a4 = _paper_coefficients(theta2)

@@ -29,6 +29,8 @@ from ..options import ODOMETRY_SCALE_RANGE, Settings
 from . import solve
 from .problem import Observations
 
+__all__ = ["SEARCH", "TOLERANCE", "SLOPE_SPAN", "ScaleEstimate", "scaled", "log_evidence", "length_norm", "estimate"]
+
 #: The search: the evidence's maximum within this factor of the start, to this relative tolerance.
 SEARCH = 1.25
 TOLERANCE = 1e-3

@@ -1,7 +1,7 @@
 """Least-squares calibration of the local-POE link twists (paper sections II-E and III-B).
 
 Solvers, all over the same whitened relative-pose residuals of both legs and one parameter vector
-(:class:`poecal.problem.Problem`, in square-root form):
+(:class:`poecal.estimation.problem.Problem`, in square-root form):
 
 - ``gn``: Gauss-Newton with the paper's damping (eq. 28: ``(J^T J + sigma D) dx = -J^T r`` with
   ``sigma = 0.01 lambda_min^+(J^T J)``; ``D = I``, or inversely proportional to link length), minimum-norm
@@ -11,7 +11,7 @@ Solvers, all over the same whitened relative-pose residuals of both legs and one
   around nominal and a Tikhonov prior toward nominal; cost and gradient come from the same numeric residuals
   as Gauss-Newton's (compiled kernels, anchors by variable projection) through a ``casadi.Callback``.
 
-Directions the data cannot identify (see :mod:`poecal.identify`) are never moved: steps live in the identified
+Directions the data cannot identify (see :mod:`poecal.estimation.identify`) are never moved: steps live in the identified
 subspace (with a prior, the prior's rows count as data). Robust losses (Huber, Cauchy) by iteratively
 reweighted least squares on each pair's whitened residual norm, scaled by a robust estimate of the noise.
 """
@@ -59,7 +59,7 @@ class Result:
     prior_std: np.ndarray | None = None  # (P,) the prior's std per parameter (None: truncation)
 
     def directions(self, nominal, actual=None) -> list[dict]:
-        """The combinations the data determine, best first (:func:`poecal.identify.determined_directions`)."""
+        """The combinations the data determine, best first (:func:`poecal.estimation.identify.determined_directions`)."""
         return identify.determined_directions(self.identifiability, self.params, nominal, self.covariance,
                                               self.prior_std, actual)
 
@@ -152,15 +152,8 @@ def _gauss_newton(prob: Problem, ws: Workspace, p0, scale, settings, history: _H
             status = "converged"
             break
         dp, predicted, _ = _subspace_step(lin, scale, B_s, D, lam)
-        step = 1.0
-        accepted = False
-        for _ in range(30 if not lm else 1):
-            p_try = p + step * dp
-            c_try = prob.cost(p_try, ws)
-            if np.isfinite(c_try) and c_try <= cost * (1 + 1e-15):
-                accepted = True
-                break
-            step *= 0.5
+        step, c_try, accepted = halving_line_search(lambda q: prob.cost(q, ws), p, dp, cost, 30 if not lm else 1)
+        p_try = p + step * dp
         if lm:
             if accepted:
                 rho = (cost - c_try) / max(predicted, 1e-300)
@@ -321,6 +314,49 @@ def _ipopt(prob: Problem, ws: Workspace, p0, B_s, scale, settings: Settings, his
     return p_final, status, int(stats["iter_count"]), stats["return_status"], grad_ref
 
 
+def halving_line_search(cost: Callable[[np.ndarray], float], p: np.ndarray, step: np.ndarray, cost_now: float,
+                        tries: int = 30) -> tuple[float, float, bool]:
+    """``(t, cost(p + t step), accepted)`` for the first of ``t = 1, 1/2, 1/4, ...`` (at most ``tries``) at which
+    the cost is finite and does not rise (to rounding); ``accepted`` False when none does.
+
+    >>> halving_line_search(lambda q: float((q[0] - 1.0) ** 2), np.zeros(1), np.array([4.0]), 1.0)
+    (0.5, 1.0, True)
+    """
+    t = 1.0
+    for _ in range(tries):
+        c = cost(p + t * step)
+        if np.isfinite(c) and c <= cost_now * (1 + 1e-15):
+            return t, c, True
+        t *= 0.5
+    return t, c, False
+
+
+def _ipopt_recentred(prob: Problem, ws: Workspace, p0, basis: Callable[[np.ndarray, int], np.ndarray], scale,
+                     settings: Settings, history: _History, g_ref, rounds: int, check_first: bool = True):
+    """IPOPT (its Gauss-Newton Hessian constant within a call) re-centred at each solution, in the subspace
+    ``basis(p, round)``, until it stops moving or ends unconverged (``check_first=False``: the first call, from a
+    clipped start, always re-centres); ``(p, status, iterations, ipopt status)``."""
+    p, its, status, ipopt_status = p0, 0, "converged", None
+    for k in range(rounds):
+        p_new, status, it, ipopt_status, g_ref = _ipopt(prob, ws, p, basis(p, k), scale, settings, history, g_ref)
+        its += it
+        moved = float(np.linalg.norm((p_new - p) * scale))
+        p = p_new
+        if (k > 0 or check_first) and (moved < 1e-10 or status != "converged"):
+            break
+    return p, status, its, ipopt_status
+
+
+def robust_noise_scale(norms: np.ndarray) -> float:
+    """The residuals' noise scale in units of the stated noise, robust to outliers: the median pair's
+    per-component RMS over its value for pure noise (:data:`MEDIAN_CHI6`).
+
+    >>> round(robust_noise_scale(np.full(5, 2 * MEDIAN_CHI6)), 12)
+    2.0
+    """
+    return float(np.median(norms) / MEDIAN_CHI6)
+
+
 def box(names, nominal, bounds) -> tuple[np.ndarray, np.ndarray]:
     """(lower, upper) of ``|p - nominal| <= (trans_m, rot_rad)``."""
     trans_m, rot_rad = bounds
@@ -340,7 +376,7 @@ def _noise_scale(prob: Problem, ws: Workspace, p) -> float:
     """A-posteriori factor on the assumed noise std, robust to outliers: the median per-pair RMS whitened
     residual over its value for unit Gaussian noise (equals sqrt of the reduced chi-square for clean data)."""
     u = _pooled(prob.pair_norms(p, ws))
-    return float(np.clip(np.median(u) / MEDIAN_CHI6, 1e-12, 1e12))
+    return float(np.clip(robust_noise_scale(u), 1e-12, 1e12))
 
 
 def _fit(prob: Problem, ws: Workspace, p, ident, settings: Settings, history: _History, noise: float,
@@ -353,7 +389,7 @@ def _fit(prob: Problem, ws: Workspace, p, ident, settings: Settings, history: _H
     for rnd in range(rounds):
         if settings.loss != "l2":
             norms = prob.pair_norms(p, ws)
-            s_hat = np.median(_pooled(norms)) / MEDIAN_CHI6
+            s_hat = robust_noise_scale(_pooled(norms))
             new_w = {k: robust_weights(u / max(s_hat, 1e-300), settings.loss) for k, u in norms.items()}
             if rnd > 0 and max(np.max(np.abs(new_w[k] - prob.robust_w[k])) for k in new_w) < 1e-6:
                 break
@@ -365,15 +401,11 @@ def _fit(prob: Problem, ws: Workspace, p, ident, settings: Settings, history: _H
             p, status, it = _gauss_newton(prob, ws, p, scale, settings, history, noise, lm=settings.solver == "lm")
             iterations += it
         else:  # IPOPT in a fixed subspace; re-centred on the current row space until it stops moving
-            B_k, g_ref = B_s, None
-            for _ in range(5):
-                p_new, status, it, ipopt_status, g_ref = _ipopt(prob, ws, p, B_k, scale, settings, history, g_ref)
-                iterations += it
-                moved = float(np.linalg.norm((p_new - p) * scale))
-                p = p_new
-                if moved < 1e-10 or status != "converged":
-                    break
-                B_k = _row_space(prob.linearise(p, ws), prob.names, settings, noise)
+            def basis(q, k, prob=prob):
+                return B_s if k == 0 else _row_space(prob.linearise(q, ws), prob.names, settings, noise)
+
+            p, status, it, ipopt_status = _ipopt_recentred(prob, ws, p, basis, scale, settings, history, None, 5)
+            iterations += it
     return p, status, iterations, ipopt_status, prob
 
 
@@ -469,9 +501,47 @@ def _prior_groups(groups, names, settings: Settings, fixed_groups: dict):
     return merged, std, tuple(range(2, 2 + len(extra)))
 
 
+def _polish_map(mapped: Problem, ws: Workspace, p, settings: Settings, history: _History, count: int):
+    """The MAP of ``mapped`` (the problem with the prior's rows) from ``p`` by Levenberg-Marquardt or by IPOPT
+    under the bounds: ``(p, status, iterations, ipopt status)``."""
+    names, nom = mapped.names, mapped.nominal
+    scale = identify.parameter_scale(names)
+    if settings.solver == "lm":
+        p, status, it = _gauss_newton(mapped, ws, p, scale, settings, history, 1.0, lm=True, full_space=True)
+        return p, status, it, None
+    start = np.clip(p, *box(names, nom, settings.bounds)) if settings.bounds else p
+    # IPOPT's tolerance against the gradient at nominal (at the MAP start it is ~0)
+    g_ref = float(np.abs(mapped.linearise(nom, mapped.workspace()).gradient).max()) / max(1, 6 * count)
+    # from the box's start, then re-centring the constant Gauss-Newton Hessian at the solution
+    return _ipopt_recentred(mapped, ws, start, lambda q, k: np.diag(scale), scale, settings, history, g_ref, 5,
+                            check_first=False)
+
+
+def _nothing_determined(prob, ws: Workspace, p, s: float) -> SolveError:
+    """The error of a fit whose data determine no direction better than the prior, with the likelier cause."""
+    median = _noise_scale(prob, ws, p)
+    tails = (f"; the residuals are heavy-tailed (their RMS is {s:.3g}x the stated noise, their median "
+             f"{median:.3g}x): outliers? use {option('loss', 'huber')}") if s > 2 * median else ""
+    return SolveError(f"rank 0: the {prob.count} {prob.unit} determine no parameter direction better than the prior; "
+                      f"the motion does not excite the joints or the odometry is too noisy for these pairs "
+                      f"(try {option('strategy', 'span')}, a longer walk){tails}")
+
+
+def _evidence_record(settings: Settings, groups, std, post, ipopt_status) -> dict:
+    """What a MAP fit records of its prior: the estimator, the groups' std, their grouping, the evidence."""
+    extra = {"estimator": settings.estimator, "prior_std": dict(zip(groups.names, map(float, std))),
+             # the grouping the fit used: a fixed prior's is translation / rotation, whatever settings.prior_groups says
+             "prior_groups": "component" if settings.prior is not None else settings.prior_groups,
+             "log_evidence": post.log_evidence,
+             "effective_parameters": dict(zip(groups.names, map(float, post.effective)))}
+    if ipopt_status:
+        extra["ipopt_status"] = ipopt_status
+    return extra
+
+
 def fit_problem(prob, settings: Settings, say, groups: "prior_mod.Groups", fixed_groups: dict | None = None) -> Result:
     """The MAP estimate of any problem (walking pairs, a tracker's measurements) under a Gaussian prior on the
-    deviations from nominal, its scale chosen by the data (maximum evidence, :mod:`poecal.prior`) unless
+    deviations from nominal, its scale chosen by the data (maximum evidence, :mod:`poecal.estimation.prior`) unless
     ``settings.prior`` fixes it, the noise scale estimated along. ``fixed_groups`` (group index -> std) keeps
     some groups' std as given (a tracker frame or marker offsets: a prior so wide it is flat).
 
@@ -502,7 +572,7 @@ def fit_problem(prob, settings: Settings, say, groups: "prior_mod.Groups", fixed
         if robust:  # reweight (IRLS) at the current fit and a robust noise scale (the median pair), which then
             # stands for the noise: outliers would inflate a sum of squares, even down-weighted
             norms = prob.pair_norms(p, ws)
-            s = float(np.clip(np.median(_pooled(norms)) / MEDIAN_CHI6, prior_mod.NOISE_FLOOR, 1e12)) \
+            s = float(np.clip(robust_noise_scale(_pooled(norms)), prior_mod.NOISE_FLOOR, 1e12)) \
                 if settings.adaptive_noise else s
             prob = prob.with_robust_weights({k: robust_weights(u / s, settings.loss) for k, u in norms.items()})
             lin = prob.linearise(p, ws)
@@ -520,13 +590,8 @@ def fit_problem(prob, settings: Settings, say, groups: "prior_mod.Groups", fixed
 
         c_now = map_cost(p, lin.cost)
         step = post.mean - d
-        t = 1.0
-        for _ in range(30):
-            c_try = map_cost(p + t * step)
-            if np.isfinite(c_try) and c_try <= c_now * (1 + 1e-15):
-                break
-            t *= 0.5
-        else:
+        t, c_try, accepted = halving_line_search(map_cost, p, step, c_now)
+        if not accepted:
             if not np.isfinite(c_try):
                 raise SolveError("the fit diverged: the residuals became non-finite")
             # at the floor of rounding the quadratic model predicts no real decrease either: converged
@@ -552,46 +617,20 @@ def fit_problem(prob, settings: Settings, say, groups: "prior_mod.Groups", fixed
     ipopt_status = None
     iterations = it
     if settings.solver != "gn":  # polish the MAP with the chosen solver, the scales fixed
-        mapped = prob.with_prior(tau / s)
-        scale = identify.parameter_scale(names)
-        if settings.solver == "lm":
-            p, status, extra_it = _gauss_newton(mapped, ws, p, scale, settings, history, 1.0, lm=True, full_space=True)
-        else:
-            start = np.clip(p, *box(names, nom, settings.bounds)) if settings.bounds else p
-            # IPOPT's tolerance against the gradient at nominal (at the MAP start it is ~0)
-            g_ref = float(np.abs(mapped.linearise(nom, mapped.workspace()).gradient).max()) / max(1, 6 * prob.count)
-            p, status, extra_it, ipopt_status, _ = _ipopt(mapped, ws, start, np.diag(scale), scale, settings, history,
-                                                          g_ref)
-            for _ in range(4):  # re-centre the constant Gauss-Newton Hessian at the solution
-                p_new, status, k, ipopt_status, _ = _ipopt(mapped, ws, p, np.diag(scale), scale, settings, history,
-                                                           g_ref)
-                extra_it += k
-                shift, p = float(np.linalg.norm((p_new - p) * scale)), p_new
-                if shift < 1e-10 or status != "converged":
-                    break
+        p, status, extra_it, ipopt_status = _polish_map(prob.with_prior(tau / s), ws, p, settings, history,
+                                                        prob.count)
         iterations += extra_it
         lin = prob.linearise(p, ws)
         post = prior_mod.posterior(lin.A, lin.A @ (p - nom) - lin.z, lin.rho2, lin.rows - lin.anchors, groups, std,
                                    s, fit_std=False, fit_noise=False)
     if not np.all(np.isfinite(p)):
         raise SolveError("the fit produced non-finite parameters")
-    ident = identify.classify(lin.A, names, tau, s, prior_mod.DETERMINED)
+    ident = identify.classify(lin.A, names, tau, s)
     if ident.rank == 0:
-        median = _noise_scale(prob, ws, p)
-        tails = (f"; the residuals are heavy-tailed (their RMS is {s:.3g}x the stated noise, their median "
-                 f"{median:.3g}x): outliers? use {option('loss', 'huber')}") if s > 2 * median else ""
-        raise SolveError(f"rank 0: the {prob.count} {prob.unit} determine no parameter direction better than the prior; "
-                         f"the motion does not excite the joints or the odometry is too noisy for these pairs "
-                         f"(try {option('strategy', 'span')}, a longer walk){tails}")
+        raise _nothing_determined(prob, ws, p, s)
     weights = prob.robust_weights_by_chain()
     cov = post.covariance
-    extra = {"estimator": settings.estimator, "prior_std": dict(zip(groups.names, map(float, std))),
-             # the grouping the fit used: a fixed prior's is translation / rotation, whatever settings.prior_groups says
-             "prior_groups": "component" if settings.prior is not None else settings.prior_groups,
-             "log_evidence": post.log_evidence,
-             "effective_parameters": dict(zip(groups.names, map(float, post.effective)))}
-    if ipopt_status:
-        extra["ipopt_status"] = ipopt_status
+    extra = _evidence_record(settings, groups, std, post, ipopt_status)
     return Result(p, status, iterations, history.table(), ident, cov, np.sqrt(np.clip(np.diag(cov), 0, None)), s,
                   weights, time.perf_counter() - t0, settings.solver, cost0, lin.cost,
                   box(names, nom, settings.bounds) if settings.bounds else None, extra, tau)

@@ -34,6 +34,9 @@ import numpy as np
 from ..geometry.chain import Model
 from . import residual
 
+__all__ = ["NAME_SIGMA", "Monitor", "MonitorState", "PhaseReport", "chi2_threshold", "phase_terms", "score_test",
+           "joint_blocks", "noise_scale", "update"]
+
 #: Joint-origin blocks whose estimated change is at least this many std are named on an alarm.
 NAME_SIGMA = 3.0
 

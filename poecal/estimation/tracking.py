@@ -10,8 +10,8 @@ under its own weight). The frames get a prior so wide it is flat; their starting
 nominal chain first (alternating closed-form steps), which is also the nominal baseline validation compares
 with.
 
-:class:`TrackerProblem` speaks the same interface as :class:`poecal.problem.Problem` (square-root
-linearisation, robust weights, a prior), so that :func:`poecal.solve.fit_problem` solves both.
+:class:`TrackerProblem` speaks the same interface as :class:`poecal.estimation.problem.Problem` (square-root
+linearisation, robust weights, a prior), so that :func:`poecal.estimation.solve.fit_problem` solves both.
 """
 
 from __future__ import annotations
@@ -29,6 +29,9 @@ from ..geometry.chain import COMPONENTS, Model
 from ..walking.data import Measurements
 from . import compiled, residual
 from .problem import Linearisation, Workspace
+
+__all__ = ["FLAT_STD", "Layout", "kabsch", "initial_frames", "frames_dict", "fitted_frames", "TrackerProblem",
+           "CHUNK", "tracker_kernel", "residual_function", "predict", "Split"]
 
 #: The frames' prior std (m or rad): flat for any tracker or marker placement.
 FLAT_STD = 10.0
@@ -170,7 +173,7 @@ class TrackerProblem:
             raise InputError("compliance needs the joints' gravity torques")
         return cls(model, meas, layout, nominal, w, torque)
 
-    # the interface poecal.solve.fit_problem uses ------------------------------------------------------------
+    # the interface poecal.estimation.solve.fit_problem uses ------------------------------------------------------------
     @property
     def names(self) -> tuple[str, ...]:
         return self.layout.names

@@ -17,6 +17,8 @@ import functools
 import casadi as cs
 import numpy as np
 
+__all__ = ["mapped", "stack_poses", "unstack"]
+
 
 @functools.lru_cache(maxsize=256)
 def mapped(f: cs.Function, n: int) -> cs.Function:

@@ -28,6 +28,9 @@ import numpy as np
 
 from . import lie
 
+__all__ = ["COMPONENTS", "COMPONENT_UNITS", "block_param_names", "is_rotation", "Chain", "Model", "rigid_inverse",
+           "screw_motion"]
+
 COMPONENTS = ("wx", "wy", "wz", "vx", "vy", "vz")
 COMPONENT_UNITS = ("rad", "rad", "rad", "m", "m", "m")
 
@@ -242,7 +245,7 @@ class Chain:
 class Model:
     """Chains of one robot over one shared parameter vector (e.g. ``{"left": ..., "right": ...}``).
 
-    ``source`` carries what an importer needs to write the parameters back (see :mod:`poecal.urdf`).
+    ``source`` carries what an importer needs to write the parameters back (see :mod:`poecal.geometry.urdf`).
     """
 
     blocks: tuple[str, ...]

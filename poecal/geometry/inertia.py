@@ -17,6 +17,9 @@ import numpy as np
 from ..errors import InputError
 from . import lie
 
+__all__ = ["GRAVITY", "total_mass", "link_poses", "centre_of_mass", "rigid_bodies", "centre_of_mass_function",
+           "subtrees", "gravity_torques"]
+
 GRAVITY = 9.80665  # m/s^2
 
 

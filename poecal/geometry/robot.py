@@ -29,6 +29,8 @@ from ..errors import InputError
 from . import urdf
 from .chain import Model
 
+__all__ = ["SIDES", "SPEC_KEYS", "PACKAGED", "packaged_urdf", "FixedLink", "RobotSpec", "Robot"]
+
 SIDES = ("left", "right")
 SPEC_KEYS = ("urdf", "left_foot", "right_foot", "camera", "pelvis", "freeze", "actual_parameters", "add_links",
              "description")

@@ -30,6 +30,11 @@ from ..errors import InputError, option
 from . import lie
 from .chain import Chain, Model
 
+__all__ = ["MAX_URDF_BYTES", "MOVING", "KNOWN_TYPES", "Joint", "Description", "BlockSource", "UrdfSource",
+           "rpy_matrix", "rpy_from_matrix", "origin_matrix", "with_links", "load", "path_joints", "common_ancestor",
+           "build_model", "build_chain", "joint_limits", "joint_velocity_limits", "format_number",
+           "calibrated_origins", "joint_origin_spans", "export_text", "export", "physics_text"]
+
 MAX_URDF_BYTES = 64 * 1024 * 1024
 MOVING = ("revolute", "continuous", "prismatic")
 KNOWN_TYPES = MOVING + ("fixed", "floating", "planar")
@@ -613,3 +618,36 @@ def export(model: Model, params, out_path: str | os.PathLike) -> Path:
         raise InputError(f"{out_path}: refusing to overwrite the input URDF; write the calibrated one elsewhere")
     files.write_text(out_path, export_text(model, params))
     return out_path
+
+
+def physics_text(text: str, where: str = "URDF") -> str:
+    """The URDF ``text`` for a physics engine's own URDF import (MuJoCo's): every ``<visual>`` and
+    ``<collision>`` removed (meshes are never needed: contacts are the soles the caller adds) and a
+    ``<mujoco><compiler .../>`` element that keeps the fixed links (soles, camera) as bodies. Parsed with
+    defusedxml like every URDF poecal reads.
+
+    >>> t = physics_text('<robot name="r"><link name="a"><visual><geometry><box size="1 1 1"/></geometry>'
+    ...                  '</visual><inertial><mass value="1"/></inertial></link></robot>')
+    >>> "<visual" in t, 'fusestatic="false"' in t
+    (False, True)
+    """
+    import xml.etree.ElementTree as ET
+
+    import defusedxml
+    import defusedxml.ElementTree as DET
+
+    try:
+        root = DET.fromstring(text.encode("utf-8"), forbid_dtd=True, forbid_entities=True, forbid_external=True)
+    except (defusedxml.DefusedXmlException, ET.ParseError) as e:
+        raise InputError(f"{where}: cannot be read for physics ({e}); check the URDF") from None
+    for link in root.iter("link"):
+        for tag in ("visual", "collision"):
+            for el in link.findall(tag):
+                link.remove(el)
+    for old in root.findall("mujoco"):
+        root.remove(old)
+    mj = ET.Element("mujoco")
+    ET.SubElement(mj, "compiler", {"fusestatic": "false", "discardvisual": "true", "balanceinertia": "true",
+                                    "strippath": "true"})
+    root.insert(0, mj)
+    return ET.tostring(root, encoding="unicode")

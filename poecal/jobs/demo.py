@@ -13,22 +13,24 @@ import time
 from pathlib import Path
 from typing import Callable
 
-import numpy as np
-
 from .. import datasets
 from .. import simulate as sim_mod
 from ..estimation import evaluate, solve
+from ..estimation.calibration import check_result
+from ..estimation.pipeline import pair_errors, prepare_logs
 from ..geometry.robot import Robot
-from ..outputs import results
-from . import calibrate
-from . import plan as plan_mod
+from ..options import PAPER_NOISE_STD_ROT_RAD, PAPER_NOISE_STD_TRANS_M
+from ..outputs import plans, results, tables
+from ..outputs.summary import WalkingSummary
+from ..planning.options import PlanOptions
+from ..planning.schedule import describe, plan as make_plan
 
-#: The paper's uniform increment noise (+-0.1 mrad, +-0.2 mm) has these standard deviations.
-PAPER_STD = (2e-4 / np.sqrt(3), 1e-4 / np.sqrt(3))
+__all__ = ["run", "same_command"]
+
 
 
 def run(out: str | os.PathLike = "poecal-demo", duration_s: float = 15.0, seed: int = 1, solver: str = "gn",
-        progress: Callable[[str], None] | None = None, plan: bool = False) -> dict:
+        progress: Callable[[str], None] | None = None, plan: bool = False) -> WalkingSummary:
     """The demo into ``out``; with ``plan``, also a ``poecal plan`` motion of the same duration, executed by the
     same actual robot with the same noise and calibrated the same way (``plan/`` in the result folder, its
     errors beside the walk's in the summary's ``evaluation``)."""
@@ -39,20 +41,20 @@ def run(out: str | os.PathLike = "poecal-demo", duration_s: float = 15.0, seed: 
     gait = sim_mod.Gait(duration_s=duration_s)
     say(f"simulating DYROS-JET: {duration_s:g} s circle walk, Table I actual parameters, paper noise")
     sim = sim_mod.simulate(robot, gait, sim_mod.Noise.preset("paper"), seed=seed)
-    settings = solve.Settings(solver=solver, sigma_trans_m=PAPER_STD[0], sigma_rot_rad=PAPER_STD[1])
+    settings = solve.Settings(solver=solver, sigma_trans_m=PAPER_NOISE_STD_TRANS_M, sigma_rot_rad=PAPER_NOISE_STD_ROT_RAD)
     say("support detection, synchronisation, pairs")
-    prep = calibrate.prepare_logs(robot, sim.joint_log(), sim.pose_log())
+    prep = prepare_logs(robot, sim.joint_log(), sim.pose_log())
     c = prep.walking.summary["pairs"]
     say(f"{c['left']} left / {c['right']} right pairs; calibrating (the first run builds the kernels)")
     result = solve.fit(prep.model, prep.observations, settings, progress=say)
-    calibrate.check_result(result)
+    check_result(result)
     say("evaluating on a held-out walk and on random configurations")
     held = sim_mod.simulate(robot, gait, sim_mod.Noise(), seed=seed + 1)
     table = evaluate.truth_table(robot, result.params, result.covariance, held, sim.actual, n_random=500)
     h_nom, h_cal = (table[c][table["kind"] == "held-out walk"] for c in ("err_pos_mm_nominal", "err_pos_mm_calibrated"))
     r_nom, r_cal = (table[c][table["kind"] == "random configurations"]
                     for c in ("err_pos_mm_nominal", "err_pos_mm_calibrated"))
-    train_nom, train_cal = (calibrate.pair_errors(prep, p)[0] for p in (robot.model.nominal, result.params))
+    train_nom, train_cal = (pair_errors(prep, p)[0] for p in (robot.model.nominal, result.params))
     evaluation = {
         "training": {"nominal_mm": float(train_nom.mean()), "calibrated_mm": float(train_cal.mean())},
         "held-out walk": {"nominal_mm": float(h_nom.mean()), "calibrated_mm": float(h_cal.mean())},
@@ -70,11 +72,11 @@ def run(out: str | os.PathLike = "poecal-demo", duration_s: float = 15.0, seed: 
         sim_mod.write(sim, stage / "inputs")
         if planned is None:
             return ["inputs"]
-        plan_mod.write_files(stage / "plan", robot, planned["plan"], planned["summary"])
+        plans.write_files(stage / "plan", robot, planned["plan"], planned["summary"])
         return ["inputs", "plan"]
 
     say("writing the result and the report")
-    return calibrate.write_results(out, prep, result, settings, t0, actual=sim.actual,
+    return tables.write_results(out, prep, result, settings, t0, actual=sim.actual,
                                    extra_summary={"evaluation": evaluation,
                                                   "demo": {"seed": seed, "duration_s": duration_s, "plan": plan,
                                                            "same_as": same_command(duration_s, seed, solver)}},
@@ -83,15 +85,15 @@ def run(out: str | os.PathLike = "poecal-demo", duration_s: float = 15.0, seed: 
 
 def _from_plan(robot: Robot, duration_s: float, seed: int, settings: solve.Settings, actual, held, say) -> dict:
     """Plan a motion of ``duration_s``, execute it on the actual robot with the paper's noise, calibrate."""
-    options = plan_mod.PlanOptions(duration_s=duration_s, seed=seed)
+    options = PlanOptions(duration_s=duration_s, seed=seed)
     say(f"planning a {duration_s:g} s calibration motion (poecal plan)")
-    planned = plan_mod.plan(robot, options, say)
-    summary = plan_mod.describe(robot, planned, options)
+    planned = make_plan(robot, options, say)
+    summary = describe(robot, planned, options)
     say("executing the plan on the actual robot (paper noise) and calibrating from it")
     psim = sim_mod.simulate_motion(robot, planned.motion, sim_mod.Noise.preset("paper"), seed=seed, actual=actual)
-    prep = calibrate.prepare_logs(robot, psim.joint_log(), psim.pose_log())
+    prep = prepare_logs(robot, psim.joint_log(), psim.pose_log())
     result = solve.fit(prep.model, prep.observations, settings)
-    calibrate.check_result(result)
+    check_result(result)
     table = evaluate.truth_table(robot, result.params, result.covariance, held, actual, n_random=500)
     return {"plan": planned, "summary": summary, "table": table}
 
@@ -100,4 +102,4 @@ def same_command(duration_s: float, seed: int, solver: str) -> str:
     """The ``poecal calibrate`` command that gives this demo's calibration from its ``inputs/``."""
     return ("poecal calibrate --urdf inputs/nominal.urdf --joints inputs/joints.csv --poses inputs/camera.tum "
             "--left-foot L_Sole --right-foot R_Sole --camera Camera --pelvis base_link "
-            f"--noise-std {PAPER_STD[0] * 1e3:.17g}mm,{PAPER_STD[1] * 1e3:.17g}mrad --solver {solver} --out OUT")
+            f"--noise-std {PAPER_NOISE_STD_TRANS_M * 1e3:.17g}mm,{PAPER_NOISE_STD_ROT_RAD * 1e3:.17g}mrad --solver {solver} --out OUT")

@@ -3,7 +3,7 @@
 The calibrated kinematics and residuals always (of the two sole -> camera chains, or of a tracker result's
 base -> tool chain); for a walking calibration (a result with its pairs) also the
 on-board monitor, whose constants (the calibrated parameters, their covariance, the noise) are those
-``poecal monitor`` uses (:func:`poecal.jobs.monitor.monitor_of`), so the C and the Python monitor agree.
+``poecal monitor`` uses (:func:`poecal.outputs.stored.monitor_of`), so the C and the Python monitor agree.
 """
 
 from __future__ import annotations
@@ -14,15 +14,17 @@ from typing import Callable
 
 from ..errors import InputError
 from ..geometry.robot import Robot
+from ..estimation.monitoring import MonitorOptions
 from ..outputs import codegen, results
-from .monitor import MonitorOptions, monitor_of
-from .validate import tracker_models
+from ..outputs.stored import monitor_of, tracker_models
+
+__all__ = ["generate_for_result"]
 
 
 def generate_for_result(result_dir: str | os.PathLike, out: str | os.PathLike, prefix: str = "poecal",
                         monitor: MonitorOptions | None = MonitorOptions(),
                         progress: Callable[[str], None] | None = None) -> list[Path]:
-    """:func:`poecal.codegen.generate` for the calibrated model of a result folder (its calibrated.urdf and the
+    """:func:`poecal.outputs.codegen.generate` for the calibrated model of a result folder (its calibrated.urdf and the
     robot setup of its run), with the monitor of ``monitor`` options when the result is a walking calibration
     (``None``: no monitor). C code written inside the result folder is recorded there (and replaced with it
     by the next run)."""

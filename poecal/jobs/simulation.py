@@ -14,6 +14,13 @@ from ..outputs import results
 from ..walking import motion as motion_mod
 from ..walking import pairs, rosbag
 
+__all__ = ["ACTUAL", "DEFAULT_SEED", "BagFormat", "SimulationSummary", "changed_parameters", "run"]
+
+#: The actual robot of a simulation: its actual_parameters table, or a seeded random deformation.
+ACTUAL = ("table", "random")
+#: The seed of the deformation and the noise when none is given.
+DEFAULT_SEED = 1
+
 
 @dataclass(frozen=True)
 class BagFormat:

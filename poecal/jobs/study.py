@@ -42,7 +42,12 @@ from ..errors import InputError, PoecalError, option
 from ..estimation import evaluate, solve
 from ..geometry.robot import Robot
 from ..walking import pairs
-from . import calibrate, clock
+from ..estimation import clock
+from ..estimation.pipeline import prepare_logs
+
+__all__ = ["DEFAULTS", "CHOICES", "STUDY_KEYS", "MAX_TRIALS", "TIMING_COLUMNS", "load", "trials", "trial_id",
+           "COVERAGE_PAIRS", "run_trial", "pending", "STUDY_FILE", "spec_digest", "claim", "run", "read", "METRICS",
+           "varying_factors", "summarize", "format_table", "PRINTED", "printed_table"]
 
 DEFAULTS = {
     "robot": "dyros_jet",  # a shipped robot, or a folder with robot.json
@@ -229,7 +234,7 @@ def _noise_std(noise: sim_mod.Noise, anchored: bool = False) -> tuple[float, flo
 
 def _observations(sim: sim_mod.Simulation, options: pairs.PairOptions) -> tuple[solve.Observations, dict]:
     """The walking pipeline on the simulated logs, in memory."""
-    prep = calibrate.prepare_logs(sim.robot, sim.joint_log(), sim.pose_log(), options)
+    prep = prepare_logs(sim.robot, sim.joint_log(), sim.pose_log(), options)
     return prep.observations, prep.walking.summary
 
 
@@ -237,8 +242,8 @@ def _estimated_lag_observations(sim: sim_mod.Simulation, options: pairs.PairOpti
                                 settings: solve.Settings) -> tuple[solve.Observations, dict, dict]:
     """What ``poecal calibrate --clock-offset auto`` does: estimate the lag, then pair again there."""
     joints, poses = sim.joint_log(), sim.pose_log()
-    est = clock.estimate_clock_offset(calibrate.prepare_logs(sim.robot, joints, poses, options), settings)
-    prep = calibrate.prepare_logs(sim.robot, joints, poses, replace(options, clock_offset_s=est.offset_s))
+    est = clock.estimate_clock_offset(prepare_logs(sim.robot, joints, poses, options), settings)
+    prep = prepare_logs(sim.robot, joints, poses, replace(options, clock_offset_s=est.offset_s))
     return prep.observations, prep.walking.summary, {"clock_offset_est_s": est.offset_s,
                                                      "clock_offset_std_s": est.std_s}
 

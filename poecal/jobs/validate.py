@@ -12,7 +12,6 @@ calibration into the folder replaces it) and the summary returned holds the mean
 from __future__ import annotations
 
 import os
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
@@ -20,22 +19,14 @@ import numpy as np
 
 from .. import files
 from ..errors import InputError, option
-from ..estimation import tracking
-from ..geometry import inertia, urdf
+from ..estimation import pipeline, tracker_fit, tracking
+from ..estimation.pipeline import WalkSource
+from ..geometry import inertia
 from ..geometry.robot import Robot
-from ..outputs import results
-from ..walking import data, pairs as pairs_mod
-from . import calibrate, tracker
+from ..outputs import results, stored
+from ..walking import data
 
-
-@dataclass(frozen=True)
-class WalkSource:
-    """A new walk: its joint log and camera poses, or a bag (``rosbag.BagSource``)."""
-
-    joints: Path | None = None
-    poses: Path | None = None
-    bag: object | None = None
-    time_unit: str = "s"
+__all__ = ["stats", "VALIDATION_JSON", "check_output", "validate_tracker", "validate_walking", "run"]
 
 
 def stats(x) -> dict:
@@ -83,19 +74,9 @@ def _same_file(a, b) -> bool:
 # tracker results
 
 
-def tracker_models(res: results.ResultFolder):
-    """(nominal model, calibrated model, robot record) of a tracker result, from the folder's two URDFs."""
-    robot = res.summary["robot"]
-    chains = {"arm": (robot["base"], robot["tool"])}
-    freeze = robot.get("freeze") or {}
-    nom_desc = urdf.load(res.folder / results.NOMINAL_URDF)
-    cal_desc = urdf.load(res.folder / results.CALIBRATED_URDF)
-    return urdf.build_model(nom_desc, chains, freeze), urdf.build_model(cal_desc, chains, freeze), robot, nom_desc
-
-
 def validate_tracker(res: results.ResultFolder, measurements: Path, say, dest=None) -> dict:
     summ = res.summary
-    nominal, calibrated, robot, nom_desc = tracker_models(res)
+    nominal, calibrated, robot, nom_desc = stored.tracker_models(res)
     chain = nominal.chains["arm"]
     meas = data.read_measurements(measurements, chain.joint_names, robot.get("freeze") or {})
     kind = "points" if meas.points is not None else "pose"
@@ -107,8 +88,8 @@ def validate_tracker(res: results.ResultFolder, measurements: Path, say, dest=No
         raise InputError(f"{measurements}: has marker points {list(meas.point_ids)}, the result was calibrated on "
                          f"{summ['points']}; give the same markers (x1,y1,z1 ... numbered as in training)")
     cols = res.columns("frames_fitted")
-    frames_cal = tracker.frames_from_table(cols, "calibrated")
-    frames_nom = tracker.frames_from_table(cols, "nominal")
+    frames_cal = tracker_fit.frames_from_table(cols, "calibrated")
+    frames_nom = tracker_fit.frames_from_table(cols, "nominal")
     comp = (summ.get("compliance") or {}).get("values_rad_per_Nm") or {}
     torque = None
     if comp:
@@ -116,7 +97,7 @@ def validate_tracker(res: results.ResultFolder, measurements: Path, say, dest=No
                                           tuple(robot.get("gravity", (0.0, 0.0, -1.0))), robot.get("freeze") or {})
     pred_cal = tracking.predict(calibrated, calibrated.nominal, frames_cal, meas.q, comp, torque)
     pred_nom = tracking.predict(nominal, nominal.nominal, frames_nom, meas.q)
-    e_cal, e_nom = tracker.point_errors(pred_cal, meas), tracker.point_errors(pred_nom, meas)
+    e_cal, e_nom = tracker_fit.point_errors(pred_cal, meas), tracker_fit.point_errors(pred_nom, meas)
     N, M = e_cal.shape
     columns = {"row": np.repeat(meas.rows.astype(np.int64), M),
                "point": np.tile(np.array(meas.point_ids if kind == "points" else [0], np.int64), N),
@@ -124,12 +105,12 @@ def validate_tracker(res: results.ResultFolder, measurements: Path, say, dest=No
     out = {"kind": "tracker", "measurements": str(measurements), "postures": N,
            "err_pos_mm": {"nominal": stats(e_nom), "calibrated": stats(e_cal)}}
     if kind == "pose":
-        r_cal, r_nom = tracker.rotation_errors(pred_cal, meas), tracker.rotation_errors(pred_nom, meas)
+        r_cal, r_nom = tracker_fit.rotation_errors(pred_cal, meas), tracker_fit.rotation_errors(pred_nom, meas)
         columns.update(err_rot_mrad_nominal=r_nom, err_rot_mrad_calibrated=r_cal)
         out["err_rot_mrad"] = {"nominal": stats(r_nom), "calibrated": stats(r_cal)}
     if N >= 2:
-        p_cal = tracker.pair_errors(calibrated, calibrated.nominal, frames_cal, meas, comp, torque)
-        p_nom = tracker.pair_errors(nominal, nominal.nominal, frames_nom, meas)
+        p_cal = tracker_fit.pair_errors(calibrated, calibrated.nominal, frames_cal, meas, comp, torque)
+        p_nom = tracker_fit.pair_errors(nominal, nominal.nominal, frames_nom, meas)
         out["pairs_pos_mm"] = {"nominal": stats(p_nom), "calibrated": stats(p_cal)}
     if _same_file(measurements, (summ.get("inputs") or {}).get("measurements")):
         out["note"] = "these are the measurements the result was calibrated on: a training check, not a held-out one"
@@ -141,25 +122,6 @@ def validate_tracker(res: results.ResultFolder, measurements: Path, say, dest=No
 # walking results
 
 
-def recorded_pair_options(res: results.ResultFolder) -> pairs_mod.PairOptions:
-    """The calibration's pair options, its clock offset (given or estimated) included."""
-    recorded = dict(res.summary["pair_options"])
-    if recorded.get("contacts"):
-        recorded["contacts"] = tuple(recorded["contacts"])
-    return pairs_mod.PairOptions(**recorded)
-
-
-def read_walk(res: results.ResultFolder, walk: WalkSource, robot: Robot, which: str, say):
-    """A new walk through the walking pipeline with the result's pair options, on the result's ``which``
-    (``nominal`` or ``calibrated``) URDF: ``(prepared, source)``."""
-    opts = recorded_pair_options(res)
-    inputs = calibrate.Inputs(robot=res.robot_spec(which), joints=walk.joints, poses=walk.poses, bag=walk.bag,
-                              pairs=opts, time_unit=walk.time_unit)
-    say(f"reading {inputs.describe()}")
-    joints, poses, source = calibrate.read_logs(inputs, robot)
-    return calibrate.prepare_logs(robot, joints, poses, opts, inputs, source), source
-
-
 def validate_walking(res: results.ResultFolder, walk: WalkSource, say, dest=None) -> dict:
     summ = res.summary
     nominal = Robot.load(res.robot_spec("nominal"))
@@ -167,11 +129,11 @@ def validate_walking(res: results.ResultFolder, walk: WalkSource, say, dest=None
     if nominal.model.param_names != calibrated.model.param_names:
         raise InputError(f"{res.folder / results.CALIBRATED_URDF}: its chains differ from the nominal URDF's; run "
                          "the calibration again")
-    prep, source = read_walk(res, walk, nominal, "nominal", say)
+    prep, source = stored.read_walk(res, walk, nominal, "nominal", say)
     t = prep.walking.pairs
     columns = t.columns()
     for label, params in (("nominal", nominal.model.nominal), ("calibrated", calibrated.model.nominal)):
-        columns[f"err_pos_mm_{label}"], columns[f"err_rot_mrad_{label}"] = calibrate.pair_errors(prep, params)
+        columns[f"err_pos_mm_{label}"], columns[f"err_rot_mrad_{label}"] = pipeline.pair_errors(prep, params)
     moved = columns["frame_a"] != columns["frame_b"]
     out = {"kind": "walking", "source": source, "pairs": prep.walking.summary["pairs"],
            "err_pos_mm": {k: stats(columns[f"err_pos_mm_{k}"][moved]) for k in ("nominal", "calibrated")},

@@ -27,6 +27,8 @@ from ..estimation.identify import parameter_scale
 from ..geometry.chain import Chain, Model
 from . import results
 
+__all__ = ["C_KEYWORDS", "c_identifier", "c_string", "generate"]
+
 C_KEYWORDS = {
     "auto", "break", "case", "char", "const", "continue", "default", "do", "double", "else", "enum", "extern",
     "float", "for", "goto", "if", "inline", "int", "long", "register", "restrict", "return", "short", "signed",

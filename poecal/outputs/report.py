@@ -21,6 +21,11 @@ import numpy as np
 from .. import files
 from . import results
 
+__all__ = ["COLORS", "pyplot", "plain", "save_png", "CDF_POINTS", "draw_cdf", "fig_errors", "fig_postures",
+           "fig_directions", "fig_information", "fig_convergence", "fig_support", "fig_clock_offset", "FIGURES",
+           "MOTIONS", "verdict", "plan_figure", "monitor_figure", "labelled", "saved", "render", "CAPTIONS",
+           "TRACKER_CAPTIONS", "render_into"]
+
 COLORS = {"left": "#1f77b4", "right": "#d62728", "nominal": "#7f7f7f", "calibrated": "#2ca02c", "actual": "#ff7f0e",
           "prior": "#9467bd"}
 

@@ -26,6 +26,9 @@ import numpy as np
 from .. import __version__, files
 from ..errors import InputError
 
+__all__ = ["MANIFEST", "SUMMARY", "CALIBRATED_URDF", "NOMINAL_URDF", "REPORT", "TABLES", "REQUIRED", "KINDS",
+           "check_destination", "Writer", "writing", "json_default", "register_derived", "ResultFolder", "read"]
+
 MANIFEST = "manifest.json"
 SUMMARY = "summary.json"
 CALIBRATED_URDF = "calibrated.urdf"

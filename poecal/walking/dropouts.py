@@ -26,6 +26,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+__all__ = ["FROZEN_M", "MOVING_RAD", "MIN_FROZEN_FRAMES", "STUCK_MIN_S", "JUMP_FACTOR", "StuckRun",
+           "frozen_increments", "stuck_runs", "split_phases", "runs"]
+
 #: A camera increment this small in translation (m) is a repeated position, not a measurement.
 FROZEN_M = 1e-9
 #: ... when the joints moved by more than this between the two frames (rad, prismatic m).

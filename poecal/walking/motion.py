@@ -24,6 +24,10 @@ from ..errors import InputError
 from ..geometry import batch, inertia
 from .data import read_columns
 
+__all__ = ["SUPPORTS", "GRAVITY_M_S2", "Motion", "write_motion", "read_motion", "minimum_jerk", "minimum_jerk_move",
+           "Feet", "centre_of_mass", "has_inertials", "pelvis_function", "signed_distance_inside", "convex_hull",
+           "zero_moment_point", "check"]
+
 SUPPORTS = ("left", "right", "double")
 GRAVITY_M_S2 = 9.81
 
@@ -101,6 +105,33 @@ def read_motion(path: str | os.PathLike, joint_names: Sequence[str]) -> Motion:
 
 # ----------------------------------------------------------------------------------------------------------------
 # constraints
+
+
+def minimum_jerk(x: np.ndarray) -> np.ndarray:
+    """The minimum-jerk blend ``10 x^3 - 15 x^4 + 6 x^5`` of the share ``x`` of a rest-to-rest move (clipped to
+    [0, 1]): at rest, with zero acceleration, at both ends.
+
+    >>> minimum_jerk(np.array([-1.0, 0.0, 0.5, 1.0, 2.0])).tolist()
+    [0.0, 0.0, 0.5, 1.0, 1.0]
+    """
+    x = np.clip(x, 0.0, 1.0)
+    return x**3 * (10 - 15 * x + 6 * x**2)
+
+
+def minimum_jerk_move(q_from: np.ndarray, q_to: np.ndarray, duration_s: float, t: np.ndarray):
+    """Joint values, speeds and accelerations at times ``t`` of the minimum-jerk move from ``q_from`` to
+    ``q_to`` in ``duration_s`` (at rest at both ends).
+
+    >>> q, qd, qdd = minimum_jerk_move(np.zeros(1), np.ones(1), 2.0, np.array([0.0, 1.0, 2.0]))
+    >>> q.ravel().tolist(), qd.ravel().tolist(), np.abs(qdd).ravel().tolist()  # half way at full speed
+    ([0.0, 0.5, 1.0], [0.0, 0.9375, 0.0], [0.0, 0.0, 0.0])
+    """
+    x = np.clip(t / duration_s, 0.0, 1.0)[:, None]
+    d = (q_to - q_from)[None, :]
+    q = q_from + d * minimum_jerk(x)
+    qd = d * 30 * x**2 * (1 - x) ** 2 / duration_s
+    qdd = d * 60 * x * (1 - x) * (1 - 2 * x) / duration_s**2
+    return q, qd, qdd
 
 
 @dataclass(frozen=True)

@@ -32,6 +32,9 @@ from . import support as support_mod
 from . import sync as sync_mod
 from .data import JointLog, PoseLog
 
+__all__ = ["DG_COLUMNS", "FEET", "frame_pairs", "relative_poses", "PairTable", "span_weights", "WalkingData",
+           "dropped_frames", "walking_pairs"]
+
 DG_COLUMNS = tuple(f"dg_r{i}{j}" for i in range(3) for j in range(3)) + ("dg_x_m", "dg_y_m", "dg_z_m")
 FEET = (support_mod.LEFT, support_mod.RIGHT)
 
@@ -239,7 +242,7 @@ def walking_pairs(joints: JointLog, poses: PoseLog, support: Model, options: Pai
                   ) -> WalkingData:
     """Logs -> synchronised frames -> support phases -> pairs (paper sections II-A, II-B).
 
-    ``support`` has the chains ``left`` and ``right``, each sole -> pelvis (:attr:`poecal.robot.Robot.support`).
+    ``support`` has the chains ``left`` and ``right``, each sole -> pelvis (:attr:`poecal.geometry.robot.Robot.support`).
     """
     o = options
     t_cam = poses.time_s

@@ -27,6 +27,8 @@ from ..errors import InputError, option
 from ..geometry import lie
 from .data import JointLog, PoseLog, joints_from_columns, poses_from_array
 
+__all__ = ["JOINT_STATE", "POSE_TYPES", "STORAGES", "BagSource", "BagWalk", "read", "write"]
+
 JOINT_STATE = "sensor_msgs/msg/JointState"
 POSE_TYPES = {"PoseStamped": "geometry_msgs/msg/PoseStamped", "Odometry": "nav_msgs/msg/Odometry",
               "TFMessage": "tf2_msgs/msg/TFMessage"}

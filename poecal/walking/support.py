@@ -16,6 +16,8 @@ import numpy as np
 from ..geometry.chain import Chain
 from ..options import DEFAULT_EPSILON_M
 
+__all__ = ["Support", "pelvis_heights", "classify", "from_contacts", "phases", "detect"]
+
 LEFT, RIGHT, DOUBLE = "left", "right", "double"
 
 

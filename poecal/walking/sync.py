@@ -16,6 +16,8 @@ from ..errors import InputError, option
 from ..options import INTERPOLATIONS
 from .data import JointLog
 
+__all__ = ["MAX_KERNEL_SAMPLES", "Synced", "stencil_slopes", "cubic", "kernel", "at_times", "synchronise"]
+
 #: The kernel's reach (+-4 bandwidths) in joint samples at most: beyond it the smoothing removes the motion itself,
 #: and the work and memory per camera frame grow with it (an hour at 1e6 s would ask for terabytes).
 MAX_KERNEL_SAMPLES = 4000

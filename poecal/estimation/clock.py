@@ -8,10 +8,15 @@ from typing import Callable
 import numpy as np
 
 from ..errors import InputError, PoecalError, option
-from ..estimation import solve
-from ..estimation.problem import Observations
 from ..options import DEFAULT_MAX_STD
-from .calibrate import MIN_PAIRS, Prepared
+from . import solve
+from .pipeline import MIN_PAIRS, Prepared
+from .problem import Observations
+
+__all__ = ["DEFAULT_SEARCH_S", "ClockOffset", "resynchronised", "estimate_clock_offset", "HINT_PAIRS", "lag_hint"]
+
+#: How far from the given lag the camera's lag is searched by default [s].
+DEFAULT_SEARCH_S = 0.2
 
 
 @dataclass(frozen=True, eq=False)
@@ -30,7 +35,7 @@ def resynchronised(prep: Prepared, offset_s: float, rows: np.ndarray) -> Observa
     return Observations.from_walking(replace(prep.walking, pairs=t), prep.model)
 
 
-def estimate_clock_offset(prep: Prepared, settings: solve.Settings, search_s: float = 0.2,
+def estimate_clock_offset(prep: Prepared, settings: solve.Settings, search_s: float = DEFAULT_SEARCH_S,
                           progress: Callable[[str], None] | None = None) -> ClockOffset:
     """The camera clock's lag that best explains the walk, within ``search_s`` of the prepared offset.
 
@@ -84,7 +89,6 @@ def estimate_clock_offset(prep: Prepared, settings: solve.Settings, search_s: fl
     tried = sorted((k, f.cost_final) for k, f in fits.items())
     profile = {"offset_s": np.array([k for k, _ in tried]) + base, "cost": np.array([c for _, c in tried])}
     return ClockOffset(base + d, std, profile)
-
 
 
 #: At most this many pairs (evenly spaced) for the lag check of every calibration: it must stay cheap.

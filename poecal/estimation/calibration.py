@@ -1,0 +1,160 @@
+"""A walking calibration from prepared pairs: the camera clock's lag and the odometry's scale when asked, the
+fit, and the checks that keep a wrong input from becoming a silently wrong result (:func:`check_misfit` with
+the likely causes tried on the data by :func:`diagnose`).
+"""
+
+from __future__ import annotations
+
+import warnings
+from dataclasses import dataclass, replace
+from typing import Callable
+
+import numpy as np
+
+from ..errors import InputError, MisfitError, PoecalWarning, SolveError, option
+from ..geometry import lie
+from . import clock as clock_mod
+from . import evaluate, solve
+from . import scale as scale_mod
+from .pipeline import PAIRS_NOTES, Inputs, Prepared, nominal_noise_scale, prepare, prepare_logs
+
+__all__ = ["Calibration", "calibrate", "check_result", "diagnose", "check_misfit"]
+
+@dataclass(frozen=True, eq=False)
+class Calibration:
+    """A walking calibration: the pairs it was fitted on, the fit, and what was estimated or found on the way."""
+
+    prepared: Prepared
+    result: solve.Result
+    clock: clock_mod.ClockOffset | None = None  # the estimated camera lag (None: the given one was used)
+    scale: scale_mod.ScaleEstimate | None = None  # the estimated odometry scale (None: the given one)
+    misfit: str | None = None  # the data contradict the model (accepted): why
+    clock_hint: str | None = None  # the walk fits better at another camera lag than the given one: how much
+
+    def scale_summary(self) -> dict:
+        out = {"value": self.prepared.options.odometry_scale, "estimated": self.scale is not None}
+        if self.scale is not None:
+            out.update(self.scale.to_json())
+        return out
+
+
+def calibrate(inputs: Inputs, settings: solve.Settings, progress: Callable[[str], None] | None = None,
+              accept_misfit: bool = False) -> Calibration:
+    """Read the logs of ``inputs``, pair them, estimate the clock lag and the odometry scale if asked, fit, and
+    check the fit against the stated noise (a :class:`MisfitError`, or with ``accept_misfit`` a warning)."""
+    say = progress or (lambda _msg: None)
+    if inputs.estimate_odometry_scale and settings.estimator == "truncate":
+        raise InputError(f"{option('odometry_scale', 'auto')} is estimated through the prior on the link lengths; "
+                         f"not with {option('max_std')} (truncation): drop it, or give the scale")
+    say(f"reading {inputs.robot.urdf.name}, {inputs.describe()}")
+    note = PAIRS_NOTES.get((inputs.pairs.strategy, inputs.pairs.odometry))
+    if note:
+        say(f"note: {note}")
+    prep = prepare(inputs)
+    c = prep.walking.summary["pairs"]
+    say(f"{c['left']} left / {c['right']} right pairs; building the residual functions (first run of a robot "
+        "takes a few seconds)")
+    clock = None
+    if inputs.clock_offset_search_s is not None:
+        clock = clock_mod.estimate_clock_offset(prep, settings, inputs.clock_offset_search_s, say)
+        say(f"clock offset: camera lags {clock.offset_s * 1e3:.2f} +- {clock.std_s * 1e3:.2f} ms; pairs again there")
+        prep = prepare_logs(prep.robot, prep.joints, prep.poses, replace(inputs.pairs, clock_offset_s=clock.offset_s),
+                            inputs, prep.walking.summary.get("source"))
+    scale_found = None
+    if inputs.estimate_odometry_scale:
+        scale_found = scale_mod.estimate(prep.model, prep.walking, settings, start=inputs.pairs.odometry_scale)
+        say(f"odometry scale: {scale_found.scale:.4f} +- {scale_found.std:.4f} (the evidence's maximum); pairs "
+            "again at it")
+        prep = prepare_logs(prep.robot, prep.joints, prep.poses,
+                            replace(prep.options, odometry_scale=scale_found.scale), inputs,
+                            prep.walking.summary.get("source"))
+    try:
+        result = solve.fit(prep.model, prep.observations, settings, progress=say)
+    except SolveError as e:  # nothing determined: a misfit far above the noise is the likelier story
+        at_nominal = nominal_noise_scale(prep.robot, prep.joints, prep.poses, prep.options, settings)
+        if at_nominal > 10 * evaluate.MISFIT_SCALE:
+            raise MisfitError(f"the data contradict the model: the residuals are {at_nominal:.3g}x the stated noise "
+                              f"and no calibration explains them; likely causes: {'; '.join(diagnose(prep, settings))}"
+                              ) from None
+        raise e from None
+    check_result(result)
+    misfit = check_misfit(prep, result, settings, accept_misfit)
+    if misfit:
+        warnings.warn(misfit, PoecalWarning, stacklevel=2)
+    hint = None
+    if clock is None:  # a lag the user did not give and did not ask to estimate: is the clock plausible?
+        hint = clock_mod.lag_hint(prep, settings)
+        if hint:
+            warnings.warn(hint, PoecalWarning, stacklevel=2)
+    return Calibration(prep, result, clock, scale_found, misfit, hint)
+
+
+def check_result(result: solve.Result) -> None:
+    if result.status == "stalled" and not result.cost_final < result.cost_initial:
+        raise SolveError(f"the {result.solver} solver stalled without reducing the cost "
+                         f"({result.cost_initial:.6g}); try {option('solver', 'lm')} or ipopt, or check the data")
+
+
+def diagnose(prep: Prepared, settings: solve.Settings) -> list[str]:
+    """Likely causes of a misfit, each tried on the data: the residuals at nominal if the quaternions were
+    w x y z, the legs' joint columns swapped, the positions in millimetres, or the camera lagging (or leading)
+    by up to 0.1 s; a variant that halves them is named first, then the causes the data cannot test."""
+    robot, joints, poses, o = prep.robot, prep.joints, prep.poses, prep.options
+
+    def scale(j=joints, p=poses, opts=o):
+        try:
+            return nominal_noise_scale(robot, j, p, opts, settings)
+        except InputError:
+            return float("inf")
+
+    base = scale()
+    T = poses.T_world_camera
+    q = np.asarray(lie.quat_from_matrix(T[:, :3, :3])).reshape(-1, 4)  # w x y z as read (file x y z w)
+    wxyz = T.copy()
+    wxyz[:, :3, :3] = np.asarray(lie.matrix_from_quat(q[:, [1, 2, 3, 0]])).reshape(-1, 3, 3)
+    mm = T.copy()
+    mm[:, :3, 3] *= 1e-3
+    left, right = robot.model.chains["left"].joint_names, robot.model.chains["right"].joint_names
+    swap = {a: b for a, b in zip(left, right) if a != b} | {b: a for a, b in zip(left, right) if a != b}
+    cols = [joints.joint_names.index(swap.get(j, j)) for j in joints.joint_names]
+    swapped = replace(joints, q=joints.q[:, cols])
+    candidates = [
+        ("the poses' quaternions are w x y z, not x y z w (reorder the columns to qx qy qz qw)",
+         scale(p=replace(poses, T_world_camera=wxyz))),
+        ("the left and right legs' joint columns are swapped", scale(j=swapped)),
+        ("the poses' positions are millimetres (poses are metres)", scale(p=replace(poses, T_world_camera=mm))),
+    ]
+    lags = [(d, scale(opts=replace(o, clock_offset_s=o.clock_offset_s + d)))
+            for d in (-0.1, -0.05, -0.02, 0.02, 0.05, 0.1)]
+    d, best = min(lags, key=lambda x: x[1])
+    candidates.append((f"the camera clock is off by about {d * 1e3:+.0f} ms (give "
+                       f"{option('clock_offset_s', 'auto')})", best))
+    found = [f"{why} (read so, the residuals at nominal are {s:.2g}x the stated noise instead of {base:.2g}x)"
+             for why, s in sorted(candidates, key=lambda x: x[1]) if s < base / 2]
+    generic = ["a wrong camera link (the odometry's frame is another link)", "a wrong URDF or foot links",
+               "odometry noise far above the stated (give the real one with "
+               f"{option('sigma_trans_m')})"]
+    return found + generic
+
+
+def check_misfit(prep: Prepared, result: solve.Result, settings: solve.Settings, accept: bool = False) -> str | None:
+    """A one-line error when the data contradict the model far beyond the stated noise: the calibrated
+    residuals stay far above it, or the fit needs joint origins moved implausibly far (or, with ``accept``,
+    the same text as a warning to record); None when the fit is consistent."""
+    change = evaluate.largest_change_m(prep.model.nominal, result.params)
+    prior_m = (result.extra.get("prior_std") or {}).get("metre_equivalent", 0.0) \
+        if result.extra.get("estimator") == "evidence" else 0.0
+    if (result.sigma_scale <= evaluate.MISFIT_SCALE and change <= evaluate.MAX_CHANGE_M
+            and prior_m <= evaluate.MAX_PRIOR_STD_M):
+        return None
+    causes = diagnose(prep, settings)
+    if result.sigma_scale > evaluate.MISFIT_SCALE:
+        what = f"after calibration the residuals are {result.sigma_scale:.3g}x the stated noise (about 1 expected)"
+    else:
+        what = (f"explaining them needs a joint origin moved by {change * 1e3:.0f} mm(-equivalent)"
+                + (f" and a prior of {prior_m * 1e3:.0f} mm" if prior_m > evaluate.MAX_PRIOR_STD_M else "")
+                + ", far beyond a bent robot")
+    text = f"the data contradict the model: {what}; likely causes: {'; '.join(causes)}"
+    if accept:
+        return text
+    raise MisfitError(f"{text}; fix the input, or keep this result with {option('accept_misfit')}")

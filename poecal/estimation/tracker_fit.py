@@ -1,0 +1,484 @@
+"""Tracker calibration: a fixed-base chain (an arm; on a humanoid, camera -> hand) calibrated
+from postures measured by a tracker, with the tracker frame and the marker body fitted along; and the
+cross-validation that says how well it predicts postures it has not seen.
+
+The result folder is a calibration result like ``poecal calibrate``'s (calibrated and nominal URDF, the
+parameter, direction, history and spectrum tables, summary, report), plus ``measurements.parquet`` (per
+posture: the residual before and after, its held-out error in cross-validation, the robust weight) and
+``frames_fitted.parquet`` (the tracker frame and marker body fitted with the calibrated chain, and with the
+nominal chain: the baseline that ``poecal validate`` compares with).
+"""
+
+from __future__ import annotations
+
+import warnings
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Callable, Mapping
+
+import numpy as np
+
+from ..errors import InputError, MisfitError, PoecalWarning, option
+from ..geometry import inertia, lie, urdf
+from ..geometry.chain import Model
+from ..walking import data
+from . import evaluate, identify, solve, tracking
+from . import prior as prior_mod
+
+__all__ = ['TrackerCalibration', 'calibrate_tracker', 'COMPLIANCE', 'TRACKER_SETTINGS', 'TrackerInputs', 'Setup', 'load', 'check_size', 'fit', 'nominal_frames', 'frames_of', 'compliance_of', 'point_errors', 'rotation_errors', 'ALL_PAIRS_UP_TO', 'PAIR_PARTNERS', 'pair_partners', 'relative_point_errors', 'relative_pose_errors', 'pair_errors', 'cross_validate', 'choose_compliance', 'MAX_NOMINAL_RMS_MM', 'nominal_rms_mm', 'diagnose', 'check_nominal', 'loaded_joints', 'chain_result', 'result_information', 'frames_table', 'frames_from_table']
+
+
+@dataclass(frozen=True, eq=False)
+class TrackerCalibration:
+    """A tracker calibration: the setup, the fit with its problem, the frames fitted with it and with the nominal
+    chain, the cross-validation, the compliances chosen and what the checks found."""
+
+    setup: Setup
+    result: solve.Result
+    problem: tracking.TrackerProblem
+    frames: dict  # the tracker frame and marker body fitted with the calibrated chain
+    nominal_frames: dict  # ... and with the nominal chain (the baseline)
+    cross_validation: dict
+    compliant: tuple[str, ...]
+    compliance: dict[str, float]  # rad/Nm per compliant joint
+    scores: dict | None  # the cross-validated errors of the compliance choice (auto)
+    misfit: str | None
+    train_calibrated_mm: np.ndarray  # per posture and point
+    train_nominal_mm: np.ndarray
+    predicted: np.ndarray  # the calibrated chain's predictions of the measured postures
+    predicted_nominal: np.ndarray
+
+    @property
+    def chain_params(self) -> np.ndarray:
+        return self.result.params[self.problem.layout.chain]
+
+
+def calibrate_tracker(inputs: TrackerInputs, settings: solve.Settings, progress: Callable[[str], None] | None = None,
+                      accept_misfit: bool = False) -> TrackerCalibration:
+    """Load, check, calibrate and cross-validate (:class:`TrackerCalibration`)."""
+    say = progress or (lambda _m: None)
+    say(f"reading {inputs.urdf.name}, {inputs.measurements.name}")
+    setup = load(inputs)
+    meas = setup.measurements
+    for note in meas.notes:
+        say(f"note: {note}")
+    check_size(setup, (), inputs.folds)
+    misfit = check_nominal(setup, inputs, accept_misfit)
+    compliant: tuple[str, ...] = ()
+    scores = None
+    if inputs.compliance == "on":
+        compliant = loaded_joints(setup)
+    elif inputs.compliance == "auto":
+        say("choosing the joints whose compliance cross-validation keeps (greedy, one cross-validation per try)")
+        compliant, scores = choose_compliance(setup, settings, inputs.folds, say)
+    check_size(setup, compliant, inputs.folds)
+    what = f"{meas.points.shape[1]} marker points" if meas.points is not None else "a marker body's pose"
+    say(f"{meas.count} postures, {what} each; {setup.chain.n_joints} joints"
+        + (f", compliance of {', '.join(compliant)}" if compliant else ""))
+    result, prob = fit(setup, settings, compliant=compliant, say=say)
+    if result.sigma_scale > evaluate.MISFIT_SCALE:
+        note = (f"after calibration the residuals are {result.sigma_scale:.3g}x the stated noise: unmodelled effects "
+                f"(an arm bending under gravity: try {option('compliance', 'auto')}; backlash) or a noise stated too "
+                "low; trust the cross-validated errors, not the training fit")
+        misfit = f"{misfit}; {note}" if misfit else note
+    if misfit:
+        warnings.warn(misfit, PoecalWarning, stacklevel=2)
+    base = nominal_frames(setup, settings)
+    say(f"{inputs.folds}-fold cross-validation over the postures (each fold calibrated again)")
+    cv = cross_validate(setup, settings, compliant, inputs.folds)
+    chain_params = result.params[prob.layout.chain]
+    frames = prob.frames(result.params)
+    comp = compliance_of(result, prob)
+    pred = tracking.predict(setup.model, chain_params, frames, meas.q, comp, setup.torque)
+    pred0 = tracking.predict(setup.model, setup.model.nominal, base, meas.q)
+    train_cal, train_nom = point_errors(pred, meas), point_errors(pred0, meas)
+    return TrackerCalibration(setup, result, prob, frames, base, cv, compliant, comp, scores, misfit, train_cal,
+                              train_nom, pred, pred0)
+
+
+COMPLIANCE = ("off", "on", "auto")
+#: How a tracker calibration is solved by default: a motion-capture marker's noise (0.5 mm per coordinate, 1 mrad
+#: per rotation component of a body's pose) and the Huber loss, since real postures include a few that disagree
+#: with the rest.
+TRACKER_SETTINGS = solve.Settings(sigma_rot_rad=1e-3, sigma_trans_m=5e-4, loss="huber")
+
+
+@dataclass(frozen=True)
+class TrackerInputs:
+    urdf: Path
+    base: str
+    tool: str
+    measurements: Path
+    freeze: Mapping[str, float] = field(default_factory=dict)
+    compliance: str = "off"  # off | on (every joint) | auto (the joints cross-validation keeps)
+    gravity: tuple[float, float, float] = (0.0, 0.0, -1.0)  # in the base frame
+    folds: int = 5
+
+    def __post_init__(self):
+        if self.compliance not in COMPLIANCE:
+            raise InputError(f"unknown {option('compliance')} {self.compliance!r}; use one of {', '.join(COMPLIANCE)}")
+        if self.folds < 2:
+            raise InputError(f"{option('folds')} is {self.folds}; cross-validation needs at least 2 folds")
+
+
+@dataclass(frozen=True, eq=False)
+class Setup:
+    description: urdf.Description
+    model: Model  # chain "arm": base -> tool
+    measurements: data.Measurements
+    torque: np.ndarray | None  # gravity torques per posture (compliance)
+
+    @property
+    def chain(self):
+        return self.model.chains["arm"]
+
+
+def load(inputs: TrackerInputs) -> Setup:
+    desc = urdf.load(inputs.urdf)
+    model = urdf.build_model(desc, {"arm": (inputs.base, inputs.tool)}, inputs.freeze)
+    chain = model.chains["arm"]
+    meas = data.read_measurements(inputs.measurements, chain.joint_names, inputs.freeze)
+    torque = None
+    if inputs.compliance != "off":
+        torque = inertia.gravity_torques(desc, chain.joint_names, meas.q, inputs.base, inputs.gravity, inputs.freeze)
+    return Setup(desc, model, meas, torque)
+
+
+def check_size(setup: Setup, compliant=(), folds: int = 5) -> None:
+    """One line when the postures cannot determine the unknowns: fewer equations than unknowns (the chain's
+    parameters, the tracker frame, the marker, the compliances), or too few postures for the folds."""
+    meas = setup.measurements
+    layout = tracking.Layout.make(setup.model, "points" if meas.points is not None else "pose",
+                                  meas.points.shape[1] if meas.points is not None else 0, compliant)
+    unknowns = len(layout.names)
+    if meas.equations < unknowns:
+        per = meas.equations // meas.count
+        raise InputError(f"{meas.path}: {meas.count} postures give {meas.equations} equations for {unknowns} unknowns "
+                         f"({setup.model.n_params} joint-origin parameters, {unknowns - setup.model.n_params} of the "
+                         f"tracker frame, marker and compliance); record at least {-(-unknowns // per)} postures")
+    if meas.count < 2 * folds:
+        raise InputError(f"{meas.path}: {meas.count} postures are too few for {folds}-fold cross-validation; record "
+                         f"at least {2 * folds}, or give {option('folds', max(2, meas.count // 2))}")
+
+
+def fit(setup: Setup, settings: solve.Settings, meas: data.Measurements | None = None,
+        compliant: tuple[str, ...] = (), say=None) -> tuple[solve.Result, tracking.TrackerProblem]:
+    """The calibration of ``meas`` (default: all of the setup's), frames fitted along."""
+    meas = meas if meas is not None else setup.measurements
+    torque = None
+    if compliant:
+        rows = _rows_of(setup.measurements, meas)
+        torque = setup.torque[rows]
+    prob = tracking.TrackerProblem.build(setup.model, meas, settings.sigma_trans_m, settings.sigma_rot_rad,
+                                         compliant, torque)
+    groups, fixed = _groups(prob)
+    return solve.fit_problem(prob, settings, say or (lambda _m: None), groups, fixed), prob
+
+
+def _rows_of(all_meas: data.Measurements, meas: data.Measurements) -> np.ndarray:
+    if meas is all_meas:
+        return np.arange(all_meas.count)
+    lookup = {int(r): k for k, r in enumerate(all_meas.rows)}
+    return np.array([lookup[int(r)] for r in meas.rows])
+
+
+def _groups(prob: tracking.TrackerProblem) -> tuple[prior_mod.Groups, dict]:
+    """The chain's parameters in one tied group (chosen by the data), the frames flat, compliance apart."""
+    L = prob.layout
+    names = L.names
+    base = prior_mod.Groups.make("tied", names[L.chain])
+    index = np.zeros(len(names), int)
+    factor = np.ones(len(names))
+    index[L.chain], factor[L.chain] = base.index, base.factor
+    index[L.tracker], index[L.marker] = 1, 1
+    group_names = ["metre_equivalent", "frames"]
+    if L.compliance.stop > L.compliance.start:
+        index[L.compliance] = 2
+        group_names.append("compliance")
+    groups = prior_mod.Groups(index, tuple(group_names), factor)
+    return groups, {1: tracking.FLAT_STD}
+
+
+def nominal_frames(setup: Setup, settings: solve.Settings, meas: data.Measurements | None = None) -> dict:
+    """The baseline: the nominal chain, only the tracker frame and the marker body fitted."""
+    fixed = replace(settings, prior=(1e-12, 1e-12), solver="gn", bounds=None, loss="l2")
+    res, prob = fit(setup, fixed, meas)
+    return prob.frames(res.params)
+
+
+def frames_of(setup: Setup, result: solve.Result, prob: tracking.TrackerProblem) -> dict:
+    return prob.frames(result.params)
+
+
+def compliance_of(result: solve.Result, prob: tracking.TrackerProblem) -> dict[str, float]:
+    L = prob.layout
+    return {n.rsplit(".", 1)[0]: float(v) for n, v in zip(L.names[L.compliance], result.params[L.compliance])}
+
+
+def point_errors(pred: np.ndarray, meas: data.Measurements) -> np.ndarray:
+    """Per posture and point: the distance between predicted and measured marker points (mm); for poses the
+    position error (mm)."""
+    if meas.points is not None:
+        return np.linalg.norm(pred - meas.points, axis=2) * 1e3
+    return np.linalg.norm(pred[:, :3, 3] - meas.poses[:, :3, 3], axis=1)[:, None] * 1e3
+
+
+def rotation_errors(pred: np.ndarray, meas: data.Measurements) -> np.ndarray | None:
+    if meas.poses is None:
+        return None
+    dR = np.transpose(pred[:, :3, :3], (0, 2, 1)) @ meas.poses[:, :3, :3]
+    return np.linalg.norm(np.asarray(lie.log_so3(dR)).reshape(-1, 3), axis=1) * 1e3
+
+
+#: The pair check compares every ordered pair of postures up to this many postures; beyond, each posture is
+#: compared with PAIR_PARTNERS others drawn once (seeded): linear in the postures, where all pairs of 100 000
+#: postures would be 10^10 (80 GB).
+ALL_PAIRS_UP_TO = 400
+
+
+PAIR_PARTNERS = 200
+
+
+def pair_partners(n: int, seed: int = 0) -> list[np.ndarray]:
+    """Per posture ``a``, the postures ``b != a`` it is compared with: all of them up to
+    :data:`ALL_PAIRS_UP_TO` postures, else :data:`PAIR_PARTNERS` drawn without repetition (seeded).
+
+    >>> [b.tolist() for b in pair_partners(3)]
+    [[1, 2], [0, 2], [0, 1]]
+    >>> {len(b) for b in pair_partners(1000)}, any(a in b for a, b in enumerate(pair_partners(1000)))
+    ({200}, False)
+    """
+    if n <= ALL_PAIRS_UP_TO:
+        return [np.delete(np.arange(n), a) for a in range(n)]
+    rng = np.random.default_rng(seed)
+    out = []
+    for a in range(n):
+        b = rng.choice(n - 1, PAIR_PARTNERS, replace=False)
+        out.append(np.sort(b + (b >= a)))  # skip a itself
+    return out
+
+
+def relative_point_errors(pred: np.ndarray, measured: np.ndarray) -> np.ndarray:
+    """The tracker-frame-free check of predicted marker points (N, M, 3) against measured ones: for ordered
+    pairs of postures (a, b) (:func:`pair_partners`), b's points in a's marker-body frame, measured against
+    predicted (each body frame the rigid fit of a's own points onto a's measured layout), mean over the points
+    (mm); one value per pair. A rigid error of the predictions' tracker frame cancels exactly.
+
+    >>> P = np.random.default_rng(0).normal(size=(4, 3, 3))
+    >>> bool(np.allclose(relative_point_errors(P @ np.diag([1.0, -1, -1]) + 2.0, P), 0.0))
+    True
+    """
+    centred = measured - measured.mean(1, keepdims=True)  # each posture's layout, the body frame's reference
+    err = []
+    for a, b in enumerate(pair_partners(measured.shape[0])):
+        Tm = tracking.kabsch(centred[a], measured[a])  # measured body frame of a (a translation)
+        Tp = tracking.kabsch(centred[a], pred[a])  # predicted body frame of a
+        seen = (measured[b] - Tm[:3, 3]) @ Tm[:3, :3]  # b's points in a's measured frame
+        said = (pred[b] - Tp[:3, 3]) @ Tp[:3, :3]
+        err.append(np.linalg.norm(seen - said, axis=2).mean(1) * 1e3)
+    return np.concatenate(err) if err else np.zeros(0)
+
+
+def relative_pose_errors(pred: np.ndarray, measured: np.ndarray) -> np.ndarray:
+    """The same for body poses (N, 4, 4): the position error (mm) of b's pose in a's, per pair."""
+    meas_inv, pred_inv = np.linalg.inv(measured), np.linalg.inv(pred)
+    err = []
+    for a, b in enumerate(pair_partners(measured.shape[0])):
+        d = (meas_inv[a] @ measured[b])[:, :3, 3] - (pred_inv[a] @ pred[b])[:, :3, 3]
+        err.append(np.linalg.norm(d, axis=1) * 1e3)
+    return np.concatenate(err) if err else np.zeros(0)
+
+
+def pair_errors(model: Model, chain_params, frames: dict, meas: data.Measurements, compliance=None, torque=None
+                ) -> np.ndarray:
+    """The tracker-frame-free check of a chain and its frames on ``meas``: :func:`relative_point_errors` (or
+    :func:`relative_pose_errors`) of its predictions."""
+    pred = tracking.predict(model, chain_params, frames, meas.q, compliance, torque)
+    if meas.points is not None:
+        return relative_point_errors(pred, meas.points)
+    return relative_pose_errors(pred, meas.poses)
+
+
+def cross_validate(setup: Setup, settings: solve.Settings, compliant: tuple[str, ...] = (), k: int = 5,
+                   seed: int = 0) -> dict:
+    """K-fold over postures: per posture (each held out once) the held-out errors of the calibrated chain and
+    of the nominal chain (frames fitted on the same training folds), and the tracker-frame-free pair check on
+    the held-out postures of every fold."""
+    meas = setup.measurements
+    split = tracking.Split.make(meas.count, k, seed)
+    cal = np.zeros((meas.count, meas.points.shape[1] if meas.points is not None else 1))
+    nom = np.zeros_like(cal)
+    rot_cal = np.zeros(meas.count)
+    rot_nom = np.zeros(meas.count)
+    pairs_cal, pairs_nom = [], []
+    for test in split.folds:
+        train = np.setdiff1d(np.arange(meas.count), test)
+        m_train, m_test = meas.select(train), meas.select(test)
+        res, prob = fit(setup, settings, m_train, compliant)
+        frames = prob.frames(res.params)
+        comp = compliance_of(res, prob)
+        torque = setup.torque[test] if setup.torque is not None else None
+        pred = tracking.predict(setup.model, res.params[prob.layout.chain], frames, m_test.q, comp, torque)
+        base = nominal_frames(setup, settings, m_train)
+        pred_nom = tracking.predict(setup.model, setup.model.nominal, base, m_test.q)
+        cal[test], nom[test] = point_errors(pred, m_test), point_errors(pred_nom, m_test)
+        if meas.poses is not None:
+            rot_cal[test], rot_nom[test] = rotation_errors(pred, m_test), rotation_errors(pred_nom, m_test)
+        pairs_cal.append(pair_errors(setup.model, res.params[prob.layout.chain], frames, m_test, comp, torque))
+        pairs_nom.append(pair_errors(setup.model, setup.model.nominal, base, m_test))
+    out = {"heldout_mm_calibrated": cal, "heldout_mm_nominal": nom, "pairs_mm_calibrated": np.concatenate(pairs_cal),
+           "pairs_mm_nominal": np.concatenate(pairs_nom), "folds": [f.tolist() for f in split.folds]}
+    if meas.poses is not None:
+        out.update(heldout_mrad_calibrated=rot_cal, heldout_mrad_nominal=rot_nom)
+    return out
+
+
+def choose_compliance(setup: Setup, settings: solve.Settings, k: int = 5, say=None) -> tuple[tuple[str, ...], dict]:
+    """The joints whose compliance lowers the cross-validated error (greedy forward selection, each kept only
+    if it lowers the mean held-out error by more than 1 %), and the scores tried."""
+    say = say or (lambda _m: None)
+    score = {(): float(cross_validate(setup, settings, (), k)["heldout_mm_calibrated"].mean())}
+    chosen: tuple[str, ...] = ()
+    candidates = list(loaded_joints(setup))
+    improved = True
+    while improved and candidates:
+        improved = False
+        trials = {}
+        for j in candidates:
+            trial = chosen + (j,)
+            trials[j] = float(cross_validate(setup, settings, trial, k)["heldout_mm_calibrated"].mean())
+            score[trial] = trials[j]
+        best = min(trials, key=trials.get)
+        if trials[best] < 0.99 * score[chosen]:
+            chosen, improved = chosen + (best,), True
+            candidates.remove(best)
+            say(f"compliance of {best}: cross-validated error {trials[best]:.3f} mm")
+    return chosen, {",".join(key) or "none": v for key, v in score.items()}
+
+
+#: A nominal chain whose best tracker frame and marker body still leave the measurements this far off (RMS
+#: position, mm) is not a bent arm (a bent arm is millimetres off): an input is wrong.
+MAX_NOMINAL_RMS_MM = 20.0
+
+
+def nominal_rms_mm(model: Model, meas: data.Measurements) -> float:
+    """The RMS position error (mm) of the nominal chain with its best-fitting tracker frame and marker body."""
+    frames = tracking.fitted_frames(model, meas)
+    pred = tracking.predict(model, model.nominal, frames, meas.q)
+    return float(np.sqrt(np.mean(point_errors(pred, meas) ** 2)))
+
+
+def diagnose(setup: Setup, inputs: TrackerInputs) -> list[str]:
+    """Likely causes of a nominal misfit, each tried on the data: joint angles in degrees, positions in
+    millimetres, (poses) quaternions w x y z, or the marker on an earlier link of the chain; the variants that
+    at least halve the error are named first, then the causes the data cannot test."""
+    meas, model = setup.measurements, setup.model
+    base = nominal_rms_mm(model, meas)
+    chain = setup.chain
+    angular = np.array([setup.description.joints[j].type != "prismatic" for j in chain.joint_names])
+    deg = np.array(meas.q, float)
+    deg[:, angular] *= np.pi / 180
+    candidates = [("the joint angles are degrees (poecal reads radians)", replace(meas, q=deg), model)]
+    if meas.points is not None:
+        candidates.append(("the marker points are millimetres (give metres)", replace(meas, points=meas.points * 1e-3),
+                           model))
+    else:
+        mm = meas.poses.copy()
+        mm[:, :3, 3] *= 1e-3
+        candidates.append(("the poses' positions are millimetres (give metres)", replace(meas, poses=mm), model))
+        q = np.asarray(lie.quat_from_matrix(meas.poses[:, :3, :3])).reshape(-1, 4)
+        wxyz = meas.poses.copy()
+        wxyz[:, :3, :3] = np.asarray(lie.matrix_from_quat(q[:, [1, 2, 3, 0]])).reshape(-1, 3, 3)
+        candidates.append(("the quaternions are w x y z, not x y z w (reorder the columns to qx qy qz qw)",
+                           replace(meas, poses=wxyz), model))
+    for k, j in enumerate(chain.joint_names[:-1]):  # the marker on the link after joint k
+        link = setup.description.joints[j].child
+        try:
+            m = urdf.build_model(setup.description, {"arm": (inputs.base, link)}, inputs.freeze)
+        except InputError:
+            continue
+        names = m.chains["arm"].joint_names
+        sub = replace(meas, q=meas.q[:, [chain.joint_names.index(n) for n in names]], joint_names=names)
+        candidates.append((f"the marker is on {link!r}, not {inputs.tool!r} (give {option('tool', link)})", sub, m))
+    tried = []
+    for why, mv, mdl in candidates:
+        try:
+            tried.append((why, nominal_rms_mm(mdl, mv)))
+        except (InputError, np.linalg.LinAlgError):
+            continue
+    found = [f"{why} (read so, the nominal fit is {e:.3g} mm RMS off instead of {base:.3g} mm)"
+             for why, e in sorted(tried, key=lambda x: x[1]) if e < base / 2]
+    return found + ["joint columns in another order or of another robot", "a wrong base or tool link",
+                    "rows of the joints and of the tracker that are not the same posture"]
+
+
+def check_nominal(setup: Setup, inputs: TrackerInputs, accept: bool = False) -> str | None:
+    """A one-line error when no tracker frame and marker body make the nominal chain come within
+    :data:`MAX_NOMINAL_RMS_MM` of the measurements (with ``accept``: the text, to warn and record)."""
+    rms = nominal_rms_mm(setup.model, setup.measurements)
+    if rms <= MAX_NOMINAL_RMS_MM:
+        return None
+    text = (f"{setup.measurements.path}: the data contradict the model: with the best tracker frame and marker "
+            f"body the nominal chain is {rms:.3g} mm RMS off (a bent arm is millimetres off); likely causes: "
+            f"{'; '.join(diagnose(setup, inputs))}")
+    if accept:
+        return text
+    raise MisfitError(f"{text}; fix the input, or keep this result with {option('accept_misfit')}")
+
+
+def loaded_joints(setup: Setup) -> tuple[str, ...]:
+    """The chain's joints that gravity loads in some posture (a compliance can only show there)."""
+    return tuple(j for j, t in zip(setup.chain.joint_names, np.abs(setup.torque).max(0)) if t > 1e-6)
+
+
+def chain_result(result: solve.Result, prob: tracking.TrackerProblem) -> solve.Result:
+    """The result restricted to the chain's own parameters (the URDF's)."""
+    L = prob.layout
+    c = L.chain
+    names = L.names[c]
+    ident = identify.classify(result_information(result, prob), names,
+                              result.prior_std[c] if result.prior_std is not None else np.full(len(names), np.inf),
+                              result.sigma_scale)
+    return replace(result, params=result.params[c], covariance=result.covariance[c, c], std=result.std[c],
+                   identifiability=ident, prior_std=None if result.prior_std is None else result.prior_std[c])
+
+
+def result_information(result: solve.Result, prob: tracking.TrackerProblem) -> np.ndarray:
+    """The square-root information of the chain's parameters with the frames eliminated (their Schur
+    complement), at the result."""
+    lin = replace(prob, prior_w=None).linearise(result.params)
+    L = prob.layout
+    A = lin.A
+    c = np.zeros(A.shape[1], bool)
+    c[L.chain] = True
+    Q, _ = np.linalg.qr(A[:, ~c])  # project out the frames' (and compliance's) columns
+    return A[:, c] - Q @ (Q.T @ A[:, c])
+
+
+def frames_table(frames: dict, base: dict) -> dict:
+    rows = []
+    for fit_name, fr in (("calibrated", frames), ("nominal", base)):
+        rows.append((fit_name, "tracker", np.asarray(lie.log(fr["X"]))))
+        if "markers" in fr:
+            for k, m in enumerate(fr["markers"]):
+                rows.append((fit_name, f"marker_{k + 1}", np.r_[0.0, 0.0, 0.0, m]))
+        else:
+            rows.append((fit_name, "marker", np.asarray(lie.log(fr["Y"]))))
+    cols = {"fit": np.array([r[0] for r in rows]), "frame": np.array([r[1] for r in rows])}
+    for k, c in enumerate(("wx", "wy", "wz", "vx", "vy", "vz")):
+        cols[c] = np.array([r[2][k] for r in rows])
+    return cols
+
+
+def frames_from_table(cols: Mapping[str, np.ndarray], fit_name: str) -> dict:
+    """The frames of ``frames_fitted.parquet`` for the ``calibrated`` or ``nominal`` fit."""
+    sel = np.asarray(cols["fit"]).astype(str) == fit_name
+    fr = np.asarray(cols["frame"]).astype(str)[sel]
+    xi = np.column_stack([np.asarray(cols[c], float)[sel] for c in ("wx", "wy", "wz", "vx", "vy", "vz")])
+    out = {"X": np.asarray(lie.exp(xi[list(fr).index("tracker")]))}
+    markers = [k for k, f in enumerate(fr) if f.startswith("marker_")]
+    if markers:
+        out["markers"] = xi[markers, 3:]
+    else:
+        out["Y"] = np.asarray(lie.exp(xi[list(fr).index("marker")]))
+    return out

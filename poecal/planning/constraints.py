@@ -1,0 +1,168 @@
+"""The constraints of single support as CasADi functions of a posture (and of an excitation phase's
+coefficients): paper eq. 1, the swing sole's clearance and side, the centre of mass and the zero-moment point
+over the support sole, the joint limits, speeds and accelerations.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import casadi as cs
+import numpy as np
+from scipy import sparse
+
+from ..geometry import inertia, lie
+from ..geometry.robot import Robot
+from ..walking import motion as motion_mod
+from ..walking.motion import minimum_jerk_move
+from .options import SAMPLED_MARGIN, PlanOptions
+from .postures import footprints
+from .trajectory import basis, sampled_rate_margin, speed_bounds
+
+__all__ = ['Constraints', 'constraint_functions', 'phase_variables', 'phase_constraints']
+
+
+@dataclass(frozen=True, eq=False)
+class Constraints:
+    """The nonlinear constraints of single support on one side, over the full joint vector ``q``
+    (``Robot.joint_names`` order), with their bounds and their Jacobians in ``q`` (and ``q'``, ``q''``), so that an
+    excitation phase's Jacobian in its coefficients is a product with the basis (:func:`excite`)."""
+
+    static: cs.Function  # q -> g (paper eq. 1, the swing sole's corners and side, the centre of mass)
+    lo: np.ndarray
+    hi: np.ndarray
+    zmp: cs.Function  # q, q', q'' -> the zero-moment point (x, y) in the support sole's frame
+    zmp_lo: np.ndarray
+    zmp_hi: np.ndarray
+    static_jac: cs.Function  # q -> dg/dq
+    zmp_jac: cs.Function  # q, q', q'' -> dz/dq, dz/dq', dz/dq''
+
+
+def constraint_functions(robot: Robot, side: str, options: PlanOptions) -> Constraints:
+    """Symbolic constraints of a posture in single support on ``side`` (:class:`Constraints`)."""
+    names = robot.joint_names
+    other = "right" if side == "left" else "left"
+    q = cs.SX.sym("q", len(names))
+    sup = robot.support.chains
+
+    def part(chain):
+        return cs.vertcat(*[q[names.index(j)] for j in chain.joint_names])
+
+    T_s = sup[side].fk_sym(part(sup[side]), cs.DM(sup[side].nominal))  # support sole -> pelvis
+    T_o = sup[other].fk_sym(part(sup[other]), cs.DM(sup[other].nominal))  # swing sole -> pelvis
+    T_so = T_s @ lie.inverse(T_o)  # swing sole in the support sole's frame
+    g, lo, hi = [], [], []
+    # eq. 1: the support detected with a 2 cm margin
+    g.append(T_s[2, 3] - T_o[2, 3])
+    lo.append(options.epsilon_m + 0.02)
+    hi.append(np.inf)
+    for c in options.feet.corners():  # the swing sole's corners above the ground
+        g.append((T_so @ cs.DM(np.r_[c, 1.0]))[2])
+        lo.append(options.clearance_m)
+        hi.append(np.inf)
+    _, _, spacing = footprints(robot)
+    sign = -1.0 if side == "left" else 1.0  # the swing foot stays on its own side
+    g.append(sign * T_so[1, 3])
+    lo.append(0.6 * spacing)
+    hi.append(np.inf)
+    # the centre of mass over the support sole
+    desc = robot.description
+    base = robot.spec.left_foot if side == "left" else robot.spec.right_foot
+    if motion_mod.has_inertials(desc):
+        com = inertia.centre_of_mass_function(desc, base, tuple(names), tuple(sorted(robot.spec.freeze.items())))(q)
+    else:
+        com = T_s[0:3, 3]
+    f = options.feet
+    m = SAMPLED_MARGIN * f.com_margin_m
+    g += [com[0], com[1]]
+    lo += [-f.length_m / 2 + m, -f.width_m / 2 + m]
+    hi += [f.length_m / 2 - m, f.width_m / 2 - m]
+    g = cs.vertcat(*g)
+    static = cs.Function(f"plan_constraints_{side}", [q], [g])
+    # the zero-moment point of the point-mass model, z = c_xy - c_z c''_xy / (g + c''_z), over the sole:
+    # c'' = J_c q'' + (dJ_c/dt) q', as directional derivatives (forward mode: a few evaluations of c, not n)
+    qd, qdd = cs.SX.sym("qd", len(names)), cs.SX.sym("qdd", len(names))
+    c_vel = cs.jtimes(com, q, qd)
+    c_acc = cs.jtimes(com, q, qdd) + cs.jtimes(c_vel, q, qd)
+    zmp = com[0:2] - com[2] * c_acc[0:2] / (motion_mod.GRAVITY_M_S2 + c_acc[2])
+    return Constraints(
+        static, np.array(lo), np.array(hi), cs.Function(f"plan_zmp_{side}", [q, qd, qdd], [zmp]),
+        np.array([-f.length_m / 2 + m, -f.width_m / 2 + m]), np.array([f.length_m / 2 - m, f.width_m / 2 - m]),
+        cs.Function(f"plan_constraints_jac_{side}", [q], [cs.jacobian(g, q)]),
+        cs.Function(f"plan_zmp_jac_{side}", [q, qd, qdd], [cs.jacobian(zmp, v) for v in (q, qd, qdd)]))
+
+
+def phase_variables(robot: Robot, side: str) -> list[str]:
+    """The joints an excitation phase on ``side`` moves: the support chain's (to the camera) and the swing leg's."""
+    other = "right" if side == "left" else "left"
+    return list(dict.fromkeys(list(robot.model.chains[side].joint_names) +
+                              list(robot.legs.chains[other].joint_names)))
+
+
+def phase_constraints(robot: Robot, side: str, options: PlanOptions, constraints: Constraints, q_from: np.ndarray,
+                      q_to: np.ndarray, wide: bool = False, chain_rule: bool = True
+                      ) -> tuple[cs.Function, np.ndarray, np.ndarray]:
+    """The constraints of an excitation phase of ``excite_s`` from ``q_from`` to ``q_to`` on ``side`` as a function
+    of its coefficients ``vec(C)`` (:func:`excite`; ``C`` is (``bases``, :func:`phase_variables`)), with their
+    lower and upper bounds: the joint values, speeds and accelerations (linear in ``C``) and the
+    :class:`Constraints` (nonlinear) at ``samples_per_s``. The nonlinear part's Jacobian is the chain rule of
+    its samples' Jacobians (``chain_rule=False``: CasADi's own AD, the reference of tests and benchmarks)."""
+    names = robot.joint_names
+    var = phase_variables(robot, side)
+    iv = [names.index(j) for j in var]
+    K, nv, T = options.bases, len(var), options.excite_s
+    xs = cs.MX.sym("x", K * nv)  # vec(C), column-major: joint by joint
+    # the linear constraints (joint values, speeds, accelerations) at the samples: between samples h apart a
+    # value exceeds its largest sample by at most h^2/8 times its second derivative's bound, so the joint values
+    # keep ``limit_margin_rad`` plus that (the accelerations are bounded), and the speeds and accelerations lose
+    # only :func:`sampled_rate_margin` of their bounds; :func:`linear_excess` checks the written motion, and a
+    # phase that breaks a bound anyway is planned again with the margins widened by SAMPLED_MARGIN
+    lim = robot.limits(var)
+    M = max(8, int(round(T * options.samples_per_s)))
+    s = (np.arange(M) + 0.5) / M
+    h = T / M
+    margin = SAMPLED_MARGIN * options.limit_margin_rad if wide else \
+        options.limit_margin_rad + options.acceleration_rad_s2 * h**2 / 8
+    lo_q = np.where(np.isfinite(lim[:, 0]), lim[:, 0] + margin, -1e3)
+    hi_q = np.where(np.isfinite(lim[:, 1]), lim[:, 1] - margin, 1e3)
+    bases = [basis(s, K, d) / T**d for d in range(3)]
+    path = minimum_jerk_move(q_from, q_to, T, s * T)
+    rate_margin = SAMPLED_MARGIN if wide else sampled_rate_margin(T, h, K)
+    J_lin, off, lbg, ubg = [], [], [], []
+    for d, bound in ((0, None), (1, speed_bounds(robot, var, options) / rate_margin),
+                     (2, np.full(nv, options.acceleration_rad_s2 / rate_margin))):
+        J_lin.append(np.kron(np.eye(nv), bases[d]))  # rows joint by joint, then sample
+        off.append(path[d][:, iv].T.ravel())
+        lbg.append(np.repeat(lo_q, M) if bound is None else np.repeat(-bound, M))
+        ubg.append(np.repeat(hi_q, M) if bound is None else np.repeat(bound, M))
+    g_lin = cs.DM(sparse.csc_matrix(np.vstack(J_lin))) @ xs + cs.DM(np.concatenate(off))
+    # the nonlinear constraints at the same samples (their margins widened by SAMPLED_MARGIN), with their
+    # Jacobian by the chain rule: each sample's Jacobian in (q, q', q'') times the basis there (CasADi's own AD
+    # would sweep every coefficient through every sample)
+    Cm = cs.reshape(xs, K, nv)
+    full = [cs.MX(cs.DM(x)) for x in path]
+    for Q_d, B in zip(full, bases):  # the phase's joint values, speeds, accelerations at the samples
+        Qv = Q_d[:, iv] + cs.DM(B) @ Cm
+        for k, col in enumerate(iv):
+            Q_d[:, col] = Qv[:, k]
+    args = [Q_d.T for Q_d in full]
+    g_nl = cs.vertcat(cs.vec(constraints.static.map(M)(args[0])), cs.vec(constraints.zmp.map(M)(*args)))
+    J_static = constraints.static_jac.map(M)(args[0])  # (rows, n M): sample by sample
+    J_zmp = constraints.zmp_jac.map(M)(*args)
+    n = len(names)
+    cols = np.add.outer(np.arange(M) * n, iv).ravel()  # each sample's chain and swing joints
+
+    def by_sample(Js):  # [(rows, n M) per input] -> (M rows, K nv): sample i's rows J_i[:, iv] kron basis_i
+        blocks = [sum(cs.mtimes(J[:, cols[i * nv:(i + 1) * nv]], cs.DM(np.kron(np.eye(nv), B[i:i + 1])))
+                      for J, B in zip(Js, bases)) for i in range(M)]
+        return cs.vertcat(*blocks)
+
+    jac_nl = cs.vertcat(by_sample([J_static]), by_sample(list(J_zmp)))
+    out = cs.MX.sym("out", g_nl.sparsity())
+    f_nl = cs.Function("plan_excite_nl", [xs], [g_nl],
+                       {"custom_jacobian": cs.Function("jac_plan_excite_nl", [xs, out], [jac_nl]),
+                        "jac_penalty": 0, "never_inline": True} if chain_rule else {})
+    lbg += [np.tile(constraints.lo, M), np.tile(constraints.zmp_lo, M)]
+    ubg += [np.tile(constraints.hi, M), np.tile(constraints.zmp_hi, M)]
+    return (cs.Function("plan_excite_g", [xs], [cs.vertcat(g_lin, f_nl(xs))]), np.concatenate(lbg),
+            np.concatenate(ubg))

@@ -1,0 +1,320 @@
+"""The plan: stances alternating the support foot, each a transfer, a lift, a chain of excitation phases and a
+lowering, designed in sequence and refined; its checks and what it is predicted to determine.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import asdict, dataclass, replace
+from typing import Callable
+
+import numpy as np
+
+from .. import simulate as sim_mod
+from ..errors import InputError
+from ..estimation import design, identify, residual
+from ..estimation.design import Design
+from ..estimation.pipeline import prepare_logs
+from ..geometry.robot import Robot
+from ..walking import motion as motion_mod
+from ..walking.motion import Motion
+from .constraints import constraint_functions
+from .excitation import ExciteReport, add_segment, excite, next_posture, walk_sensitivity
+from .options import MIN_EXCITE_S, SAMPLED_MARGIN, PlanOptions
+from .postures import Stance, footprints, lift, posture_pool, slowed, stance_postures, transfer
+
+__all__ = ['DesignedPhase', 'PlanHistory', 'PlanSummary', 'Plan', 'check_robot', 'plan', 'scheduled_options', 'refine', 'design_history', 'plan_summary',
+           'options_json', 'predicted', 'describe']
+
+
+@dataclass(eq=False)
+class DesignedPhase:
+    """An excitation phase of the sequential design, as the refinement replaces it: where it is in the motion's
+    segments and the history, its stance and ends, the information it adds and how it was found."""
+
+    segment: int
+    stance: Stance
+    q_from: np.ndarray
+    q_to: np.ndarray
+    F: np.ndarray
+    record: int
+    report: ExciteReport
+
+
+@dataclass(frozen=True)
+class PlanHistory:
+    """The predicted RMS errors (mm) of the calibrated model after each point of the plan (``time_s``): on random
+    configurations and on a walk's frame pairs."""
+
+    time_s: list[float]
+    random_rms_mm: list[float]
+    walk_rms_mm: list[float]
+
+    def to_json(self) -> dict:
+        return asdict(self)
+
+
+@dataclass(frozen=True)
+class PlanSummary:
+    """What a plan is: the robot, its duration and rate, its excitation phases, the criterion, the design's noise
+    and prior, the checks of the written motion (:func:`poecal.walking.motion.check`), the options."""
+
+    robot: dict
+    duration_s: float
+    rate_hz: float
+    phases: tuple[ExciteReport, ...]
+    criterion: str
+    design: dict
+    checks: dict
+    options: PlanOptions
+    plan_time_s: float
+
+    def to_json(self) -> dict:
+        return {"kind": "plan", "robot": self.robot, "duration_s": self.duration_s, "rate_hz": self.rate_hz,
+                "phases": [r.to_json() for r in self.phases], "criterion": self.criterion, "design": self.design,
+                "checks": self.checks, "options": options_json(self.options), "plan_time_s": self.plan_time_s}
+
+
+@dataclass(frozen=True, eq=False)
+class Plan:
+    motion: Motion
+    summary: PlanSummary
+    history: PlanHistory
+
+
+def check_robot(robot: Robot, options: PlanOptions) -> None:
+    """One-line errors for a robot the planner cannot plan for as given, before any work: a chain joint without
+    a range (a plan would assume +-pi, far beyond a real hip or knee), a range the limit margin leaves empty,
+    or a camera on a leg (the planner moves the legs under a camera it assumes on the upper body)."""
+    names = tuple(dict.fromkeys(j for c in robot.model.chains.values() for j in c.joint_names))
+    lim = robot.limits(names)
+    where = robot.spec.urdf
+    missing = [j for j, (lo, hi) in zip(names, lim) if not (np.isfinite(lo) and np.isfinite(hi))]
+    if missing:
+        raise InputError(f"{where}: joint {missing[0]!r}{f' (and {len(missing) - 1} more)' if len(missing) > 1 else ''}"
+                         " has no <limit lower upper>; a plan keeps every joint inside its range, so give the "
+                         "robot's real limits in the URDF")
+    margin = SAMPLED_MARGIN * options.limit_margin_rad
+    narrow = [(j, hi - lo) for j, (lo, hi) in zip(names, lim) if hi - lo <= 2 * margin]
+    if narrow:
+        j, width = narrow[0]
+        raise InputError(f"{where}: joint {j!r} has a range of {width:.3g}, which the limit margin "
+                         f"({options.limit_margin_rad:g} rad, {SAMPLED_MARGIN:g}x at the pool's postures) leaves "
+                         "empty: give a smaller --limit-margin")
+    for side, other in (("left", "right"), ("right", "left")):
+        chain = set(robot.model.chains[side].joint_names)
+        own, foreign = set(robot.legs.chains[side].joint_names), set(robot.legs.chains[other].joint_names)
+        if not own <= chain or chain & foreign:
+            raise InputError(f"{where}: the camera link {robot.spec.camera!r} is on a leg (the {side} sole -> camera "
+                             "chain does not run through the pelvis); a plan moves the legs under a camera on the "
+                             "upper body: give the head camera's link as --camera")
+
+
+def plan(robot: Robot, options: PlanOptions = PlanOptions(), progress: Callable[[str], None] | None = None) -> Plan:
+    """The motion of the module docstring for ``robot``, its checks and what it is predicted to determine."""
+    say = progress or (lambda _m: None)
+    t0 = time.perf_counter()
+    check_robot(robot, options)
+    rng = np.random.default_rng(options.seed)
+    stances, neutral, feet = stance_postures(robot, options)
+    limits = {k: robot.limits(c.joint_names) for k, c in robot.model.chains.items()}
+    S = design.random_sensitivity(robot.model, limits, n=200, seed=options.seed)
+    prior_var = design.prior_variance(robot.model.param_names, options.prior[0], options.prior[1])
+    w = residual.weights(*options.noise)
+    dsg = Design(S, prior_var, w, np.zeros((robot.model.n_params,) * 2), walk_sensitivity(robot, options.seed),
+                 options.walk_weight)
+    cons = {s: constraint_functions(robot, s, options) for s in ("left", "right")}
+    segments: list[tuple[np.ndarray, str, str]] = []  # (q, support label, kind)
+    T_neutral = np.eye(4)
+    T_neutral[2, 3] = options.crouch * footprints(robot)[1]
+    opts, n_stances, n_excite = scheduled_options(robot, stances, neutral, feet, T_neutral, options, say)
+    say(f"{n_stances} stances alternating the support foot, each {n_excite} excitation phase(s) of "
+        f"{opts.excite_s:.1f} s; nominal model: predicted random-configuration error {dsg.error_m() * 1e3:.1f} mm "
+        "(RMS)")
+    q_prev, T_prev = neutral, T_neutral
+    t_now = 0.0
+    half = opts.transfer_s / 2
+    # what each point of the history adds (so that the refinement can replace a phase's share) and the phases
+    times, increments, phases = [0.0], [np.zeros_like(dsg.F)], []
+    pools: dict[str, np.ndarray] = {}
+    for k in range(n_stances):
+        side = ("left", "right")[k % 2]
+        st = stances[side]
+        dt = half if k == 0 else opts.transfer_s
+        segments.append((transfer(robot, feet, q_prev, st.down, T_prev, st.T_world_pelvis, dt, opts.rate_hz),
+                         "double", "transfer"))
+        F_start = dsg.F.copy()
+        up = lift(robot, feet, st, opts)
+        segments.append((up, side, "lift"))
+        add_segment(dsg, robot, up, side, opts)
+        here = st.up
+        for e in range(n_excite):
+            target = st.up
+            if e < n_excite - 1:
+                if side not in pools:
+                    pools[side] = posture_pool(robot, st, opts, cons[side], rng, opts.pool)
+                target = next_posture(robot, st, dsg, opts, rng, cons[side], here, pools[side])
+            F_before = dsg.F.copy()
+            q_ex, rep = excite(robot, st, dsg, opts, rng, cons[side], here, target)
+            segments.append((q_ex, side, "excite"))
+            add_segment(dsg, robot, q_ex, side, opts)
+            phases.append(DesignedPhase(len(segments) - 1, st, here, target, dsg.F - F_before, len(times), rep))
+            here = target
+            if e == n_excite - 1:
+                down = lift(robot, feet, st, opts, down=True)
+                segments.append((down, side, "lower"))
+                add_segment(dsg, robot, down, side, opts)
+            t_now += (dt + opts.lift_s if e == 0 else 0.0) + opts.excite_s + (opts.lift_s if e == n_excite - 1 else 0.0)
+            times.append(t_now)
+            increments.append(dsg.F - F_start)
+            F_start = dsg.F.copy()
+            say(f"stance {k + 1}/{n_stances} ({side} support), phase {e + 1}/{n_excite}: predicted "
+                f"random-configuration error {dsg.error_m() * 1e3:.2f} mm (criterion {dsg.criterion():.4e}); "
+                f"{rep.ipopt} after {rep.iterations} iterations")
+        q_prev, T_prev = st.down, st.T_world_pelvis
+    refine(robot, dsg, phases, segments, increments, cons, opts, rng, say)
+    reports = [ph.report for ph in phases]
+    history = design_history(dsg, times, increments)
+    segments.append((transfer(robot, feet, q_prev, neutral, T_prev, T_neutral, half, opts.rate_hz), "double",
+                     "transfer"))
+    q = np.vstack([s[0] for s in segments])
+    support = np.concatenate([np.full(s[0].shape[0], s[1]) for s in segments])
+    motion = Motion(np.arange(q.shape[0]) / opts.rate_hz, robot.joint_names, q, support)
+    return Plan(motion, plan_summary(robot, motion, reports, opts, t0), history)
+
+
+def scheduled_options(robot: Robot, stances: dict, neutral: np.ndarray, feet: dict, T_neutral: np.ndarray,
+                      options: PlanOptions, say) -> tuple[PlanOptions, int, int]:
+    """The options with the transfers and lifts slowed where the speed and balance bounds need it and the
+    excitation phases' length that fills the duration; the number of stances and of phases per stance."""
+    # the transfers and lifts slowed where the speed bounds need it, so that the schedule is known up front
+    lift_s, transfer_s = options.lift_s, options.transfer_s
+    for side, other in (("left", "right"), ("right", "left")):
+        st, so = stances[side], stances[other]
+        lift_s = slowed(robot, lambda T: lift(robot, feet, st, replace(options, lift_s=T)), lift_s, side, options)
+        transfer_s = slowed(robot, lambda T: transfer(robot, feet, so.down, st.down, so.T_world_pelvis,
+                                                      st.T_world_pelvis, T, options.rate_hz),
+                            transfer_s, "double", options)
+        transfer_s = 2 * slowed(robot, lambda T: transfer(robot, feet, neutral, st.down, T_neutral, st.T_world_pelvis,
+                                                          T, options.rate_hz), transfer_s / 2, "double", options)
+    options = replace(options, lift_s=lift_s, transfer_s=transfer_s)
+    capped = {j: v for j, v in zip(robot.joint_names, robot.velocity_limits()) if v < options.velocity_rad_s}
+    if capped:  # a plausible URDF in the wrong unit shows here, before the plan is slow for no visible reason
+        say("speed bounds from the URDF's <limit velocity>, below --velocity "
+            f"{options.velocity_rad_s:g}: " + ", ".join(f"{j} {v:g}" for j, v in capped.items()))
+    say(f"transfers of {transfer_s:.1f} s, lifts of {lift_s:.1f} s (the speed and balance bounds)")
+    # stances of about stance_s, at least one per foot, filling the duration (a stance costs one transfer and two
+    # lifts, which the support chains cannot see: few stances, each holding several excitation phases)
+    overhead = options.transfer_s + 2 * options.lift_s
+    n_stances = max(2, int(round(options.duration_s / options.stance_s)))
+    per_stance = options.duration_s / n_stances - overhead
+    n_excite = max(1, int(round(per_stance / options.excite_s)))
+    excite_s = per_stance / n_excite
+    if excite_s < MIN_EXCITE_S:
+        raise InputError(f"a plan of {options.duration_s:g} s cannot hold an excitation phase of "
+                         f"{MIN_EXCITE_S:g} s on each foot: the transfers ({options.transfer_s:.1f} s) and lifts "
+                         f"({options.lift_s:.1f} s) the speed and balance bounds need take "
+                         f"{2 * overhead:.1f} s; give --duration {math.ceil(2 * (overhead + MIN_EXCITE_S)):d} or more")
+    return replace(options, excite_s=excite_s), n_stances, n_excite
+
+
+def refine(robot: Robot, dsg: Design, phases: list[DesignedPhase], segments: list, increments: list, cons: dict,
+           opts: PlanOptions, rng: np.random.Generator, say) -> None:
+    """Re-optimise the designed phases knowing all the others (``refine_passes``), in place."""
+    # the sequential design chose each phase knowing only the phases before it: each pass re-optimises every
+    # phase but the last knowing all the others (same ends, so the motion stays C2), from its own coefficients,
+    # and keeps the new one only where the whole plan's criterion drops
+    for r in range(opts.refine_passes):
+        for i, ph in enumerate(phases[:-1]):
+            side = ph.stance.side
+            rest = dsg.F - ph.F
+            trial = replace(dsg, F=rest.copy())
+            q_ex, rep = excite(robot, ph.stance, trial, opts, rng, cons[side], ph.q_from, ph.q_to,
+                               start=ph.report.coefficients)
+            add_segment(trial, robot, q_ex, side, opts)
+            kept = trial.criterion() < dsg.criterion()
+            if kept:
+                increments[ph.record] = increments[ph.record] + (trial.F - rest) - ph.F
+                segments[ph.segment] = (q_ex, side, "excite")
+                ph.F, ph.report = trial.F - rest, replace(rep, refined=r + 1)
+                dsg.F = trial.F
+            say(f"refinement {r + 1}/{opts.refine_passes}, phase {i + 1}/{len(phases) - 1} ({side} support): "
+                f"predicted random-configuration error {dsg.error_m() * 1e3:.2f} mm (criterion {dsg.criterion():.4e})"
+                + ("" if kept else "; the earlier phase kept"))
+
+
+def design_history(dsg: Design, times: list[float], increments: list[np.ndarray]) -> PlanHistory:
+    """The predicted random-configuration and walk errors (mm) after each point of the plan's history."""
+    history = PlanHistory(times, [], [])
+    probe = replace(dsg, F=np.zeros_like(dsg.F))
+    for inc in increments:
+        probe.F = probe.F + inc
+        history.random_rms_mm.append(probe.error_m() * 1e3)
+        history.walk_rms_mm.append(probe.walk_error_m() * 1e3)
+    return history
+
+
+def plan_summary(robot: Robot, motion: Motion, reports: list[ExciteReport], opts: PlanOptions,
+                 t0: float) -> PlanSummary:
+    """The plan's summary: the robot, the phases' IPOPT reports, the criterion, the design and the checks."""
+    return PlanSummary(
+        {**robot.spec.to_json(), "source_urdf": str(robot.spec.urdf)}, motion.duration_s, opts.rate_hz, tuple(reports),
+        (f"A-optimal: tr(A (F + D^-1)^-1), A = S_random / e_random^2 + {opts.walk_weight:g} S_walk / "
+                      "e_walk^2: the squared predicted RMS position error of the calibrated model on random pairs "
+                      "of leg configurations within the joint limits, relative to the nominal model's e_random, "
+                      "plus the same on the frame pairs of a walk; F the Fisher information of the consecutive "
+                      "camera frames in single support, D the prior (sequential design, one excitation phase at "
+                      "a time)"),
+        {"noise_std": {"rot_rad": opts.noise[0], "trans_m": opts.noise[1]},
+         "prior_std": {"trans_m": opts.prior[0], "rot_rad": opts.prior[1]}, "camera_rate_hz": opts.camera_rate_hz},
+        motion_mod.check(robot, motion, opts.feet), opts, time.perf_counter() - t0)
+
+
+def options_json(options: PlanOptions) -> dict:
+    d = asdict(options)
+    d["feet"] = asdict(options.feet)
+    return d
+
+
+def predicted(robot: Robot, motion: Motion, options: PlanOptions) -> dict:
+    """What calibrating from the motion, and from a plain walk of the same duration, is predicted to give: both
+    simulated on the nominal robot without noise and run through the calibration's pipeline (support detection,
+    consecutive pairs); from their information and the design prior, the predicted RMS position error (the
+    error's std; m -> mm) on random configurations and on a walk's frame pairs, the directions determined
+    (posterior std below half the prior's, as :func:`poecal.estimation.identify.classify` counts them), the parameters
+    leading them and the directions left weak; and the nominal model's errors."""
+    limits = {k: robot.limits(c.joint_names) for k, c in robot.model.chains.items()}
+    S = design.random_sensitivity(robot.model, limits, n=200, seed=options.seed + 1)
+    S_walk = walk_sensitivity(robot, options.seed + 1)
+    names = robot.model.param_names
+    prior_var = design.prior_variance(names, options.prior[0], options.prior[1])
+    w = residual.weights(*options.noise)
+    zero = np.zeros_like(S)
+    out = {"nominal": {"random_rms_mm": design.predicted_error(S, zero, prior_var) * 1e3,
+                       "walk_rms_mm": design.predicted_error(S_walk, zero, prior_var) * 1e3, "determined": 0}}
+    gait = sim_mod.Gait(duration_s=motion.duration_s, camera_rate_hz=options.camera_rate_hz)
+    for name, sim in (("plan", sim_mod.simulate_motion(robot, motion, sim_mod.Noise(), actual=robot.model.nominal,
+                                                       camera_rate_hz=options.camera_rate_hz)),
+                      ("walk", sim_mod.simulate(robot, gait, sim_mod.Noise(), seed=1, actual=robot.model.nominal))):
+        prep = prepare_logs(robot, sim.joint_log(), sim.pose_log())
+        F = np.zeros_like(S)
+        for side, (qa, qb, _) in prep.observations.pairs.items():
+            F += design.information(robot.model.chains[side], qa, qb, w)
+        lam, V = np.linalg.eigh(F)
+        lam = np.where(lam > 1e-14 * lam.max(), lam, 0.0)  # rounding, not information (as the solver's own SVD)
+        root = (V * np.sqrt(lam)) @ V.T  # root.T @ root = F
+        ident = identify.classify(root, names, np.sqrt(prior_var), 1.0)
+        out[name] = {"random_rms_mm": design.predicted_error(S, F, prior_var) * 1e3,
+                     "walk_rms_mm": design.predicted_error(S_walk, F, prior_var) * 1e3,
+                     "determined": ident.rank, "visible": ident.structural_rank,
+                     "leading_parameters": list(ident.base_parameters),
+                     "weak": ident.structural_rank - ident.rank,
+                     "weak_directions": [d["label"] for d in ident.null_directions if d["kind"] == "weak"][:10],
+                     "pairs": {k: int(v[0].shape[0]) for k, v in prep.observations.pairs.items()}}
+    return out
+
+
+def describe(robot: Robot, p: Plan, options: PlanOptions) -> dict:
+    """``plan.json``: the plan's summary with its predicted gain (:func:`predicted`) and design history."""
+    return {**p.summary.to_json(), "predicted": predicted(robot, p.motion, options), "history": p.history.to_json()}
