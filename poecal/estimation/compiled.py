@@ -46,7 +46,7 @@ from ..geometry.chain import Chain
 
 __all__ = ["CFLAGS", "cache_dir", "compiler", "factors", "cpu_identity", "structure_key", "hoisted_kernel",
            "anchored_kernel", "factor_function", "CacheRefused", "signature", "load_kernel", "kernel", "anchored",
-           "factors_at", "run_mapped", "evaluate_kernel", "evaluate_anchored", "residuals"]
+           "factors_at", "run_mapped", "poses_column_major", "evaluate_kernel", "evaluate_anchored", "residuals"]
 
 # -O3 compiles 10x slower and runs no faster; -march=native runs 18 % faster than a portable build, so the
 # key names the CPU (a cache shared between machines never loads code built for another instruction set)
@@ -415,18 +415,18 @@ def factors_at(chain: Chain, p) -> tuple[np.ndarray, np.ndarray]:
 
 
 @functools.lru_cache(maxsize=256)
-def _buffered(f: cs.Function, n: int):
+def _buffered(f: cs.Function, n: int, shared: tuple[int, ...] = (3,)):
     """``f`` mapped over n pairs with a raw buffer: arguments and results are numpy memory, no DM copies
     (a DM -> numpy conversion costs ~120 ns per element, more than the kernel). Serial: a threaded map of the
     external kernel is far slower here."""
-    # input 3 (the link factors) is shared by all pairs, not repeated
-    return f.map(f"{f.name()}_map", "serial", n, [3], []).buffer()
+    # the ``shared`` inputs (a kernel's link factors, a chain's parameters) are the same for all items
+    return f.map(f"{f.name()}_map", "serial", n, list(shared), []).buffer()
 
 
-def run_mapped(f: cs.Function, n: int, args, results) -> None:
+def run_mapped(f: cs.Function, n: int, args, results, shared: tuple[int, ...] = (3,)) -> None:
     """Evaluate ``f`` over n items straight from and into numpy arrays (column-major layouts: an (N, k) C-order
-    array is k x N column-major); its input 3 is shared by all items, given once."""
-    buf, run = _buffered(f, n)
+    array is k x N column-major); its inputs ``shared`` are the same for all items, given once."""
+    buf, run = _buffered(f, n, tuple(shared))
     for i, a in enumerate(args):
         buf.set_arg(i, memoryview(a))
     for i, a in enumerate(results):
@@ -434,7 +434,7 @@ def run_mapped(f: cs.Function, n: int, args, results) -> None:
     run()
 
 
-def _poses_column_major(T) -> np.ndarray:
+def poses_column_major(T) -> np.ndarray:
     """(N, 4, 4) -> the memory of a 4 x 4N column-major matrix: per pose the transposed 4x4 in C order."""
     return np.ascontiguousarray(np.asarray(T, float).reshape(-1, 4, 4).transpose(0, 2, 1))
 
@@ -450,7 +450,7 @@ def evaluate_kernel(chain: Chain, q_a, q_b, dg, E: np.ndarray, compile: bool = T
     r = np.empty((n, 6))
     Jt = np.empty((n, F6, 6))  # column-major 6 x 6F per pair == (6F, 6) C order
     if n:
-        run_mapped(f, n, (q_a, q_b, _poses_column_major(dg), Ec), (r, Jt))
+        run_mapped(f, n, (q_a, q_b, poses_column_major(dg), Ec), (r, Jt))
     return r, Jt.transpose(0, 2, 1)
 
 
@@ -466,7 +466,7 @@ def evaluate_anchored(chain: Chain, q, T, A, E: np.ndarray, compile: bool = True
     JA = np.empty((n, 6, 6))
     Jt = np.empty((n, F6, 6))
     if n:
-        run_mapped(f, n, (q, _poses_column_major(T), _poses_column_major(A), Ec), (r, JA, Jt))
+        run_mapped(f, n, (q, poses_column_major(T), poses_column_major(A), Ec), (r, JA, Jt))
     return r, JA.transpose(0, 2, 1), Jt.transpose(0, 2, 1)
 
 

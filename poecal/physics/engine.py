@@ -1,0 +1,295 @@
+"""The robot under contact physics (MuJoCo): the model built from the robot setup, and a motion executed on it.
+
+The model is MuJoCo's own import of the *actual* robot's URDF (the deformed joint origins written into it, so
+that ``actual.urdf`` is the truth of what was simulated), without visual or collision geometry, on a floor;
+each sole a box of the setup's sole size (the only contacts); the URDF root on a free joint; a position servo
+per joint (the chains', the frozen ones held at their value, the others at 0) with gains scaled to the robot:
+``kp = servo_stiffness m g h`` (``m`` the robot's mass, ``h`` its straight-leg height) and ``kv = servo_damping_s
+kp``; a rotor inertia per joint scaled with the mass. A compliant transmission of stiffness ``k`` (N m/rad)
+between motor and link makes the servo's stiffness ``kp k / (kp + k)`` as seen from the link, and the encoder,
+on the motor side, reads ``q_link + tau / k``. A 6-D force/torque sensor sits at each sole's origin.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field
+from typing import Callable, Mapping
+
+import numpy as np
+
+from ..errors import InputError, PoecalError, option
+from ..geometry import urdf
+from ..geometry.robot import Robot
+from ..walking.motion import GRAVITY_M_S2, Feet
+
+__all__ = ["PhysicsOptions", "FallError", "PhysicsModel", "require_mujoco", "build", "Trajectory", "ground_wrench",
+           "place", "run"]
+
+
+@dataclass(frozen=True)
+class PhysicsOptions:
+    """How the robot is simulated under physics (every value recorded in ``meta.json``)."""
+
+    servo_stiffness: float = 12.0  # kp in units of the robot's weight times its leg length, per radian
+    servo_damping_s: float = 0.02  # kv / kp
+    armature_kgm2: float = 0.1  # rotor inertia per joint of a 90 kg robot, scaled with the mass
+    timestep_s: float = 0.001
+    friction: float = 1.0  # sole-floor
+    feet: Feet = field(default_factory=Feet)  # the soles' contact boxes
+    stiffness: Mapping[str, float] | float | None = None  # transmission stiffness [N m/rad]: one, per joint, None rigid
+    settle_s: float = 1.0  # standing still on both feet before the motion starts (not recorded)
+    max_tilt_rad: float = 0.5  # a fall: the base tilts beyond this
+    min_height_share: float = 0.6  # ... or sinks below this share of its starting height
+
+    def __post_init__(self):
+        for name in ("servo_stiffness", "servo_damping_s", "timestep_s", "friction", "max_tilt_rad",
+                     "min_height_share"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise InputError(f"physics option {name} is {v!r}; give a positive number")
+        if not (math.isfinite(self.armature_kgm2) and self.armature_kgm2 >= 0):
+            raise InputError(f"physics option armature_kgm2 is {self.armature_kgm2!r}; give 0 or more")
+        values = self.stiffness.values() if isinstance(self.stiffness, Mapping) else \
+            [] if self.stiffness is None else [self.stiffness]
+        for v in values:
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise InputError(f"{option('stiffness')} {v!r}: a transmission's stiffness is a positive number "
+                                 "of N m/rad (a harmonic drive: 1e4 to 1e5); leave it out for a rigid one")
+
+    def stiffness_of(self, joint: str) -> float:
+        """The transmission stiffness of ``joint`` [N m/rad] (inf: rigid)."""
+        if self.stiffness is None:
+            return math.inf
+        if isinstance(self.stiffness, Mapping):
+            return float(self.stiffness.get(joint, math.inf))
+        return float(self.stiffness)
+
+    def to_json(self) -> dict:
+        d = asdict(self)
+        d["stiffness"] = dict(self.stiffness) if isinstance(self.stiffness, Mapping) else self.stiffness
+        return d
+
+
+class FallError(PoecalError):
+    """The robot fell: the motion is not one it can execute on its feet."""
+
+
+def require_mujoco():
+    """The ``mujoco`` module, or a one-line error naming the extra that installs it."""
+    try:
+        import mujoco
+    except ImportError:
+        raise InputError("the physics engine needs MuJoCo: pip install 'poecal[physics]' (or pip install mujoco)") \
+            from None
+    return mujoco
+
+
+@dataclass(frozen=True, eq=False)
+class PhysicsModel:
+    """A compiled MuJoCo model of the robot and where poecal's names live in it."""
+
+    robot: Robot
+    options: PhysicsOptions
+    mj: object  # mujoco.MjModel
+    joints: tuple[str, ...]  # every actuated joint, in actuator order
+    qpos: np.ndarray  # qpos address of each of ``joints``
+    dof: np.ndarray  # dof address of each of ``joints``
+    hold: np.ndarray  # the servo target of each joint that is not driven by the motion (frozen: its value)
+    k_transmission: np.ndarray  # per joint (inf: rigid)
+    sole_bodies: tuple[int, int]  # left, right
+    camera_body: int
+    base_body: int
+    sensor_adr: dict  # "left_force", "left_torque", ... -> sensordata address
+    mass_kg: float
+    leg_height_m: float
+    legs: dict = field(default_factory=dict)  # side -> actuator indices of the leg chain's joints (pelvis -> sole)
+
+
+def _check_inertials(robot: Robot) -> None:
+    inert = robot.description.inertials
+    mass = sum(m for m, _ in inert.values()) if inert else 0.0
+    if not mass > 0:
+        raise InputError(f"{robot.spec.urdf}: the URDF has no <inertial> masses; physics needs them (the shipped "
+                         "DYROS-JET model has none: simulate it with the kinematic engine, or use talos or g1)")
+
+
+def build(robot: Robot, actual: np.ndarray, options: PhysicsOptions = PhysicsOptions()) -> PhysicsModel:
+    """The MuJoCo model of ``robot`` with the joint origins of ``actual`` (module docstring)."""
+    mujoco = require_mujoco()
+    _check_inertials(robot)
+    text = urdf.physics_text(urdf.export_text(robot.model, actual), str(robot.spec.urdf))
+    try:
+        spec = mujoco.MjSpec.from_string(text)
+    except Exception as e:  # noqa: BLE001 - MuJoCo raises its own errors for a URDF it cannot import
+        raise InputError(f"{robot.spec.urdf}: MuJoCo cannot import this URDF ({str(e).splitlines()[0]}); "
+                         "check its joints and inertials") from None
+    root = robot.description.root
+    spec.body(root).add_freejoint()
+    f = options.friction
+    spec.worldbody.add_geom(type=mujoco.mjtGeom.mjGEOM_PLANE, size=[50, 50, 0.1], friction=[f, 0.005, 0.0001])
+    feet = options.feet
+    for foot, side in ((robot.spec.left_foot, "left"), (robot.spec.right_foot, "right")):
+        b = spec.body(foot)
+        if b is None:
+            raise InputError(f"{robot.spec.urdf}: the sole link {foot!r} is not a body of the MuJoCo import")
+        b.add_geom(type=mujoco.mjtGeom.mjGEOM_BOX, size=[feet.length_m / 2, feet.width_m / 2, 0.005],
+                   pos=[0, 0, 0.005], friction=[f, 0.005, 0.0001], mass=1e-3)
+        b.add_site(name=f"poecal_{side}_sole", pos=[0, 0, 0])
+        spec.add_sensor(name=f"poecal_{side}_force", type=mujoco.mjtSensor.mjSENS_FORCE,
+                        objtype=mujoco.mjtObj.mjOBJ_SITE, objname=f"poecal_{side}_sole")
+        spec.add_sensor(name=f"poecal_{side}_torque", type=mujoco.mjtSensor.mjSENS_TORQUE,
+                        objtype=mujoco.mjtObj.mjOBJ_SITE, objname=f"poecal_{side}_sole")
+    legs = robot.legs.chains
+    T0l, T0r = (legs[s].fk(np.zeros(legs[s].n_joints)) for s in ("left", "right"))
+    leg_height = float(-(T0l[2, 3] + T0r[2, 3]) / 2)
+    mass = sum(m for m, _ in robot.description.inertials.values())
+    kp = options.servo_stiffness * mass * GRAVITY_M_S2 * leg_height
+    kv = options.servo_damping_s * kp
+    names, k_tr = [], []
+    for j in spec.joints:
+        if j.type not in (mujoco.mjtJoint.mjJNT_HINGE, mujoco.mjtJoint.mjJNT_SLIDE):
+            continue
+        j.armature = options.armature_kgm2 * mass / 90.0
+        k = options.stiffness_of(j.name)
+        scale = 1.0 / (1.0 + kp / k)  # servo and transmission in series, as seen from the link
+        a = spec.add_actuator(name=j.name, target=j.name, trntype=mujoco.mjtTrn.mjTRN_JOINT)
+        a.set_to_position(kp=kp * scale, kv=kv * scale)
+        names.append(j.name)
+        k_tr.append(k)
+    spec.option.timestep = options.timestep_s
+    try:
+        m = spec.compile()
+    except Exception as e:  # noqa: BLE001
+        raise InputError(f"{robot.spec.urdf}: MuJoCo cannot compile the model ({str(e).splitlines()[0]})") from None
+
+    def jid(n):
+        return mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, n)
+
+    def bid(n):
+        return mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, n)
+
+    hold = np.array([robot.spec.freeze.get(n, 0.0) for n in names])
+    adr = {}
+    for side in ("left", "right"):
+        for what in ("force", "torque"):
+            sid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SENSOR, f"poecal_{side}_{what}")
+            adr[f"{side}_{what}"] = int(m.sensor_adr[sid])
+    camera = bid(robot.spec.camera)
+    if camera < 0:
+        raise InputError(f"{robot.spec.urdf}: the camera link {robot.spec.camera!r} is not a body of the MuJoCo import")
+    leg_acts = {side: np.array([names.index(j) for j in legs[side].joint_names]) for side in ("left", "right")}
+    return PhysicsModel(robot, options, m, tuple(names), np.array([m.jnt_qposadr[jid(n)] for n in names]),
+                        np.array([m.jnt_dofadr[jid(n)] for n in names]), hold, np.array(k_tr),
+                        (bid(robot.spec.left_foot), bid(robot.spec.right_foot)), camera, bid(robot.description.root),
+                        adr, float(mass), leg_height, leg_acts)
+
+
+@dataclass(frozen=True, eq=False)
+class Trajectory:
+    """What a physics run recorded at ``time_s``: the links' joint angles (``q_link``, the model's joints in
+    ``PhysicsModel.joints`` order), the servo torques, the encoders (motor side), the floor's wrench on each sole
+    in the sole's frame (force then torque, N and N m; :func:`ground_wrench`), the soles', camera's and base's
+    world poses."""
+
+    time_s: np.ndarray
+    q_link: np.ndarray
+    torque: np.ndarray
+    q_encoder: np.ndarray
+    wrench: dict  # side -> (N, 6)
+    T_sole: dict  # side -> (N, 4, 4)
+    T_camera: np.ndarray
+    T_base: np.ndarray
+
+
+def _pose(d, body: int) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3] = d.xmat[body].reshape(3, 3)
+    T[:3, 3] = d.xpos[body]
+    return T
+
+
+def ground_wrench(pm: PhysicsModel, d, side: str) -> np.ndarray:
+    """The floor's wrench on a sole in the sole's frame at its origin (force N, torque N m): the sole sensor's
+    reading turned around (MuJoCo measures what the sole exerts on the foot above it)."""
+    a, b = pm.sensor_adr[f"{side}_force"], pm.sensor_adr[f"{side}_torque"]
+    return -np.r_[d.sensordata[a:a + 3], d.sensordata[b:b + 3]]
+
+
+def place(pm: PhysicsModel, d, q0: np.ndarray, T_world_left_sole: np.ndarray) -> None:
+    """Set the joints to ``q0`` (``pm.joints`` order) and move the free base so that the left sole is at
+    ``T_world_left_sole``, at rest."""
+    import mujoco
+
+    d.qpos[pm.qpos] = q0
+    d.qpos[3:7] = [1.0, 0.0, 0.0, 0.0]
+    d.qpos[:3] = 0.0
+    d.qvel[:] = 0.0
+    mujoco.mj_forward(pm.mj, d)
+    T_fix = T_world_left_sole @ np.linalg.inv(_pose(d, pm.sole_bodies[0]))
+    Tb = T_fix @ _pose(d, pm.base_body)
+    d.qpos[:3] = Tb[:3, 3]
+    mujoco.mju_mat2Quat(d.qpos[3:7], Tb[:3, :3].reshape(-1))
+    mujoco.mj_forward(pm.mj, d)
+    # a deformed robot's other sole may be below the floor where the nominal one is on it: lift the robot so
+    # that its lowest sole corner touches the floor
+    corners = pm.options.feet.corners()
+    low = min(float((d.xmat[b].reshape(3, 3) @ corners.T)[2].min() + d.xpos[b][2]) for b in pm.sole_bodies)
+    d.qpos[2] -= low
+    mujoco.mj_forward(pm.mj, d)
+
+
+def run(pm: PhysicsModel, time_s: np.ndarray, q_ref: np.ndarray, T_world_left_sole: np.ndarray,
+        record_every_s: float, progress: Callable[[str], None] | None = None) -> Trajectory:
+    """Execute the joint references ``q_ref`` (N, len(pm.joints)) given at ``time_s`` (linear between samples),
+    starting at rest at the first one with the left sole at ``T_world_left_sole``; record every
+    ``record_every_s``. A fall (the base tilting beyond ``max_tilt_rad`` or sinking below ``min_height_share``
+    of its height) is a :class:`FallError` naming the time."""
+    import mujoco
+
+    m, o = pm.mj, pm.options
+    d = mujoco.MjData(m)
+    place(pm, d, q_ref[0], T_world_left_sole)
+    dt = m.opt.timestep
+    d.ctrl[:] = q_ref[0]
+    for _ in range(int(round(o.settle_s / dt))):  # at rest on the floor, on both feet, before the motion
+        mujoco.mj_step(m, d)
+    n_steps = int(round((time_s[-1] - time_s[0]) / dt))
+    t_steps = time_s[0] + dt * np.arange(n_steps + 1)
+    refs = np.column_stack([np.interp(t_steps, time_s, q_ref[:, k]) for k in range(q_ref.shape[1])])
+    every = max(1, int(round(record_every_s / dt)))
+    rec = np.arange(0, n_steps + 1, every)
+    z0 = float(d.xpos[pm.base_body][2])
+    out = {k: [] for k in ("q", "tau", "lw", "rw", "ls", "rs", "cam", "base")}
+    say = progress or (lambda _m: None)
+    next_say = 10.0
+    for i in range(n_steps + 1):
+        if i % every == 0:
+            out["q"].append(d.qpos[pm.qpos].copy())
+            out["tau"].append(d.actuator_force.copy())
+            for side, key in (("left", "lw"), ("right", "rw")):
+                out[key].append(ground_wrench(pm, d, side))
+            out["ls"].append(_pose(d, pm.sole_bodies[0]))
+            out["rs"].append(_pose(d, pm.sole_bodies[1]))
+            out["cam"].append(_pose(d, pm.camera_body))
+            base = _pose(d, pm.base_body)
+            out["base"].append(base)
+            tilt = math.acos(max(-1.0, min(1.0, base[2, 2])))
+            if tilt > o.max_tilt_rad or base[2, 3] < o.min_height_share * z0:
+                raise FallError(f"the robot fell at t = {t_steps[i]:.2f} s (base tilted {tilt:.2f} rad, at "
+                                f"{base[2, 3]:.2f} m of {z0:.2f} m): the motion is not one it can execute on its "
+                                "feet; slow it down, or check the sole size and the robot's inertials")
+        if i == n_steps:
+            break
+        d.ctrl[:] = refs[i]
+        mujoco.mj_step(m, d)
+        if t_steps[i] >= next_say:
+            say(f"physics: {t_steps[i]:.0f} of {t_steps[-1]:.0f} s")
+            next_say += 10.0
+    tau = np.array(out["tau"])
+    q = np.array(out["q"])
+    k = pm.k_transmission
+    q_enc = q + np.where(np.isfinite(k), tau / np.where(np.isfinite(k), k, 1.0), 0.0)
+    return Trajectory(t_steps[rec], q, tau, q_enc, {"left": np.array(out["lw"]), "right": np.array(out["rw"])},
+                      {"left": np.array(out["ls"]), "right": np.array(out["rs"])}, np.array(out["cam"]),
+                      np.array(out["base"]))

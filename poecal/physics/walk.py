@@ -1,0 +1,196 @@
+"""Walks and planned motions under physics, measured as a robot measures itself, with the truth known.
+
+A walk's references are those of a position-controlled humanoid: the soles of the kinematic gait
+(:func:`poecal.simulate.gait_poses`), a centre-of-mass path from the ZMP by preview control
+(:mod:`poecal.physics.preview`), the pelvis moved until the URDF's centre of mass follows it, and the legs' joints
+by inverse kinematics of the *nominal* model (as the robot's own controller computes them). A planned motion
+(``poecal plan``) is executed as written. The robot (the *actual* one) then runs under MuJoCo
+(:mod:`poecal.physics.engine`), and what it records is what poecal reads: encoders (motor side, with the
+existing encoder noise), the camera's pose from the simulated link with the existing odometry noise, a 6-D
+wrench per foot and the vertical contact forces as joint-log columns (``--contacts``). Per single-support phase
+the run also says what physics did: the support sole's slip (mm) and tilt (mrad), each joint's deflection
+``tau / k`` (mrad).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+from typing import Callable
+
+import numpy as np
+
+from .. import simulate as sim_mod
+from ..errors import InputError
+from ..geometry.robot import Robot
+from ..walking import motion as motion_mod
+from . import engine, preview
+
+__all__ = ["CONTACT_COLUMNS", "WalkReference", "walk_reference", "motion_reference", "phase_table",
+           "simulate_physics"]
+
+#: The joint-log columns of the vertical contact force on each sole [N] (``--contacts`` reads them).
+CONTACT_COLUMNS = ("left_sole_force_z_n", "right_sole_force_z_n")
+#: How often the references are computed [s]; the servos interpolate between them.
+REFERENCE_DT_S = 0.005
+
+
+@dataclass(frozen=True, eq=False)
+class WalkReference:
+    """Joint references (N, n) in ``Robot.joint_names`` order at ``time_s``, the planned support per sample, the
+    planned left sole's first pose, the gait (None: a planned motion), and a walk's planned centre of mass and
+    ZMP (N, 2)."""
+
+    time_s: np.ndarray
+    q: np.ndarray
+    stance: np.ndarray
+    T_left0: np.ndarray
+    gait: sim_mod.Gait | None
+    com: np.ndarray | None = None
+    zmp: np.ndarray | None = None
+
+
+def _legs_ik(robot: Robot, T_pelvis, T_left, T_right) -> np.ndarray:
+    names = robot.joint_names
+    inv = np.linalg.inv(T_pelvis)
+    q = np.zeros((T_pelvis.shape[0], len(names)))
+    for chain, T in ((robot.legs.chains["left"], T_left), (robot.legs.chains["right"], T_right)):
+        qc = sim_mod.ik_walk(chain, robot.description, inv @ T)
+        for k, j in enumerate(chain.joint_names):
+            q[:, names.index(j)] = qc[:, k]
+    return q
+
+
+def walk_reference(robot: Robot, gait: sim_mod.Gait, seed: int, iterations: int = 3) -> WalkReference:
+    """The references of a walk of ``gait`` (module docstring), the centre of mass at its standing height."""
+    legs = robot.legs.chains
+    T0l, T0r = (legs[s].fk(np.zeros(legs[s].n_joints)) for s in ("left", "right"))
+    leg_height = float(-(T0l[2, 3] + T0r[2, 3]) / 2)
+    gait = gait.for_leg(leg_height)
+    spacing = gait.foot_spacing_m if gait.foot_spacing_m is not None else float(T0l[1, 3] - T0r[1, 3])
+    t = np.arange(0.0, gait.duration_s + 1e-12, REFERENCE_DT_S)
+    factors = sim_mod.step_factors(gait, seed)
+    crouches = [gait.pelvis_height_m] if gait.pelvis_height_m is not None else \
+        [c * leg_height for c in (0.90, 0.92, 0.94, 0.96)]
+    for k, height in enumerate(crouches):
+        Tp, Tl, Tr, stance, _, _ = sim_mod.gait_poses(gait, t, height, spacing, factors)
+        try:
+            q = _legs_ik(robot, Tp, Tl, Tr)
+            break
+        except InputError:
+            if k == len(crouches) - 1:
+                raise
+    zmp_ref = preview.zmp_reference(stance, Tl[:, :2, 3], Tr[:, :2, 3])
+
+    def com_world(q):  # the URDF's centre of mass, from the planned left sole
+        m = motion_mod.Motion(t, robot.joint_names, q, np.full(t.size, "double"))
+        c = motion_mod.centre_of_mass(robot, m, robot.spec.left_foot)
+        return np.einsum("nij,nj->ni", Tl[:, :3, :3], c) + Tl[:, :3, 3]
+
+    c0 = com_world(q)
+    com, zmp = preview.com_path(zmp_ref, REFERENCE_DT_S, float(np.median(c0[:, 2])), start=c0[0, :2])
+    Tp = Tp.copy()
+    Tp[:, :2, 3] += com - c0[:, :2]
+    for _ in range(iterations):  # the pelvis moved until the centre of mass follows the path
+        q = _legs_ik(robot, Tp, Tl, Tr)
+        Tp[:, :2, 3] -= com_world(q)[:, :2] - com
+    q = _legs_ik(robot, Tp, Tl, Tr)
+    return WalkReference(t, q, stance, Tl[0], replace(gait, pelvis_height_m=height), com, zmp)
+
+
+def motion_reference(robot: Robot, motion: motion_mod.Motion) -> WalkReference:
+    """A planned motion as references: its joints as written, its support labels, the left sole at the world's
+    origin."""
+    return WalkReference(np.asarray(motion.time_s, float) - motion.time_s[0], motion.select(robot.joint_names),
+                         np.asarray(motion.support), np.eye(4), None)
+
+
+def _rotation_angle(R: np.ndarray) -> np.ndarray:
+    return np.arccos(np.clip((np.trace(R, axis1=-2, axis2=-1) - 1) / 2, -1.0, 1.0))
+
+
+def phase_table(pm: engine.PhysicsModel, traj: engine.Trajectory, stance: np.ndarray, names) -> dict:
+    """Per single-support phase of the planned ``stance`` (at the trajectory's samples): its foot and times, the
+    support sole's largest slip [mm] and tilt [mrad] from its pose at the phase's start, and each joint of
+    ``names``'s largest deflection ``tau / k`` [mrad] (0 for a rigid transmission)."""
+    rows = {"phase": [], "foot": [], "t_start_s": [], "t_end_s": [], "slip_mm": [], "tilt_mrad": []}
+    k = pm.k_transmission
+    idx = [pm.joints.index(j) for j in names]
+    deflection = np.where(np.isfinite(k), traj.torque / np.where(np.isfinite(k), k, 1.0), 0.0)[:, idx] * 1e3
+    defl = {f"deflection_mrad_{j}": [] for j in names}
+    edges = np.flatnonzero(np.r_[True, stance[1:] != stance[:-1], True])
+    for n, (a, b) in enumerate(zip(edges[:-1], edges[1:])):
+        foot = stance[a]
+        if foot not in ("left", "right") or b - a < 2:
+            continue
+        T = traj.T_sole[foot][a:b]
+        rel = np.linalg.inv(T[0]) @ T
+        rows["phase"].append(n)
+        rows["foot"].append(foot)
+        rows["t_start_s"].append(float(traj.time_s[a]))
+        rows["t_end_s"].append(float(traj.time_s[b - 1]))
+        rows["slip_mm"].append(float(np.linalg.norm(T[:, :3, 3] - T[0, :3, 3], axis=1).max() * 1e3))
+        rows["tilt_mrad"].append(float(_rotation_angle(rel[:, :3, :3]).max() * 1e3))
+        for c, j in enumerate(names):
+            defl[f"deflection_mrad_{j}"].append(float(np.abs(deflection[a:b, c]).max()))
+    out = {k: np.array(v) for k, v in rows.items()}
+    out.update({k: np.array(v, float) for k, v in defl.items()})
+    return out
+
+
+def simulate_physics(robot: Robot, gait: sim_mod.Gait | None, noise: sim_mod.Noise, seed: int,
+                     actual: np.ndarray, options: engine.PhysicsOptions = engine.PhysicsOptions(),
+                     motion: motion_mod.Motion | None = None, camera_rate_hz: float | None = None,
+                     progress: Callable[[str], None] | None = None) -> sim_mod.Simulation:
+    """A walk of ``gait`` (or the planned ``motion``) of the actual robot under physics, measured
+    (module docstring)."""
+    rng = np.random.default_rng(seed)
+    pm = engine.build(robot, actual, options)
+    ref = motion_reference(robot, motion) if motion is not None else walk_reference(robot, gait, seed)
+    names = robot.joint_names
+    cols = [names.index(j) if j in names else -1 for j in pm.joints]
+    q_pm = np.column_stack([ref.q[:, c] if c >= 0 else np.full(ref.time_s.size, pm.hold[i])
+                            for i, c in enumerate(cols)])
+    traj = engine.run(pm, ref.time_s, q_pm, ref.T_left0, options.timestep_s, progress)
+    joint_rate = gait.joint_rate_hz if gait is not None else motion.rate_hz
+    cam_rate = camera_rate_hz or (gait.camera_rate_hz if gait is not None else 30.0)
+    step = options.timestep_s
+
+    def at(times):  # the recorded samples nearest to ``times``
+        return np.clip(np.rint((times - traj.time_s[0]) / step).astype(int), 0, traj.time_s.size - 1)
+
+    t_end = traj.time_s[-1]
+    j_idx = at(np.arange(0.0, t_end + 1e-12, 1.0 / joint_rate))
+    c_idx = np.unique(at(np.arange(0.0, t_end + 1e-12, 1.0 / cam_rate)))
+    in_names = [pm.joints.index(j) for j in names]
+    q_log = sim_mod.encoders(traj.q_encoder[j_idx][:, in_names], noise, rng)
+    T_true = traj.T_camera[c_idx]
+    T_meas, xi_inc, xi_pose = sim_mod.camera_noise(T_true, noise, rng)
+    k_ref = np.clip(np.searchsorted(ref.time_s, traj.time_s, side="right") - 1, 0, ref.time_s.size - 1)
+    stance_all = ref.stance[k_ref]
+    stance_cam = stance_all[c_idx]
+    reference = stance_cam.copy()
+    last = "left"
+    for i, s in enumerate(stance_cam):  # double support keeps the last single-support sole
+        reference[i] = last if s == "double" else s
+        last = reference[i]
+    wr = {s: traj.wrench[s][j_idx] for s in ("left", "right")}
+    signals = {CONTACT_COLUMNS[0]: wr["left"][:, 2], CONTACT_COLUMNS[1]: wr["right"][:, 2]}
+    wrench_cols = {"time": traj.time_s[j_idx]}
+    for s in ("left", "right"):
+        for c, axis in enumerate(("fx_n", "fy_n", "fz_n", "tx_nm", "ty_nm", "tz_nm")):
+            wrench_cols[f"{s}_{axis}"] = wr[s][:, c]
+    chain_joints = list(dict.fromkeys(j for c in robot.model.chains.values() for j in c.joint_names))
+    phases = phase_table(pm, traj, stance_all, chain_joints)
+    physics = {"engine": "mujoco", "options": options.to_json(), "mass_kg": pm.mass_kg,
+               "servo_kp_nm_per_rad": float(options.servo_stiffness * pm.mass_kg * motion_mod.GRAVITY_M_S2
+                                            * pm.leg_height_m),
+               "phases": int(phases["phase"].size),
+               "slip_mm_max": float(phases["slip_mm"].max(initial=0.0)),
+               "tilt_mrad_max": float(phases["tilt_mrad"].max(initial=0.0)),
+               "slip_mm_median": float(np.median(phases["slip_mm"])) if phases["slip_mm"].size else 0.0,
+               "tilt_mrad_median": float(np.median(phases["tilt_mrad"])) if phases["tilt_mrad"].size else 0.0}
+    return sim_mod.Simulation(robot, ref.gait if gait is not None else None, noise, seed, actual,
+                              traj.time_s[j_idx], q_log, traj.time_s[c_idx] - noise.clock_offset_s, T_meas,
+                              traj.q_link[c_idx][:, in_names], T_true, reference, stance_cam, xi_inc, xi_pose,
+                              None, signals, "mujoco", physics,
+                              {"foot_wrenches.csv": wrench_cols, "physics_phases.parquet": phases})
