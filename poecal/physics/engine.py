@@ -23,7 +23,8 @@ from ..geometry import urdf
 from ..geometry.robot import Robot
 from ..walking.motion import GRAVITY_M_S2, Feet
 
-__all__ = ["PhysicsOptions", "FallError", "PhysicsModel", "require_mujoco", "build", "Trajectory", "ground_wrench",
+__all__ = ["PhysicsOptions", "FallError", "PhysicsModel", "BalancePlan", "Balance", "require_mujoco", "build", "Trajectory",
+           "ground_wrench",
            "place", "run"]
 
 
@@ -39,6 +40,17 @@ class PhysicsOptions:
     feet: Feet = field(default_factory=Feet)  # the soles' contact boxes
     stiffness: Mapping[str, float] | float | None = None  # transmission stiffness [N m/rad]: one, per joint, None rigid
     settle_s: float = 1.0  # standing still on both feet before the motion starts (not recorded)
+    # the balance controller of a position-controlled humanoid: the legs' references shifted, through the nominal
+    # inverse kinematics, so that the pelvis moves against the centre of mass's error from its planned path
+    # (m of shift per m of error, and per m/s of velocity error); 0: open loop
+    balance_gain: float = 2.0
+    balance_damping_s: float = 0.2
+    # ... and in double support the legs lengthen or shorten with the error of the force difference between the
+    # soles against the share the centre of mass asks of each (m/s per the robot's weight), returning to the
+    # reference with a time constant: a deformed robot's legs are not the lengths the nominal model says
+    force_difference: float = 0.5
+    length_recovery_s: float = 2.0
+    control_dt_s: float = 0.005
     max_tilt_rad: float = 0.5  # a fall: the base tilts beyond this
     min_height_share: float = 0.6  # ... or sinks below this share of its starting height
 
@@ -104,6 +116,73 @@ class PhysicsModel:
     mass_kg: float
     leg_height_m: float
     legs: dict = field(default_factory=dict)  # side -> actuator indices of the leg chain's joints (pelvis -> sole)
+
+
+@dataclass(frozen=True, eq=False)
+class BalancePlan:
+    """What the balance controller follows, at the reference's times: the planned centre of mass (N, 2, world),
+    the left sole's share of the support (N,) and the planned soles (N, 4, 4). The centre of mass is followed
+    where the plan puts it relative to the soles the robot actually stands on (a deformed robot's feet land
+    elsewhere than planned), blended by the share."""
+
+    com: np.ndarray
+    share_left: np.ndarray
+    T_left: np.ndarray
+    T_right: np.ndarray
+
+
+class Balance:
+    """The balance controller of :class:`PhysicsOptions` (working data of one run: the last centre of mass)."""
+
+    def __init__(self, pm: "PhysicsModel"):
+        from .. import simulate as sim_mod
+
+        self.pm = pm
+        self.chains = {s: pm.robot.legs.chains[s] for s in ("left", "right")}
+        self.ik = {s: sim_mod.ik_function(c) for s, c in self.chains.items()}
+        self.last = None
+        self.length = 0.0
+        self.weight = pm.mass_kg * GRAVITY_M_S2
+
+    def target(self, d, plan: BalancePlan, k: int) -> np.ndarray:
+        """The planned centre of mass at reference sample ``k`` carried onto the soles as they are (x y)."""
+        p = np.r_[plan.com[k], 0.0, 1.0]
+        out = np.zeros(2)
+        for side, body, T_plan, w in (("left", self.pm.sole_bodies[0], plan.T_left[k], plan.share_left[k]),
+                                      ("right", self.pm.sole_bodies[1], plan.T_right[k], 1 - plan.share_left[k])):
+            if w > 0:
+                out += w * (_pose(d, body) @ np.linalg.solve(T_plan, p))[:2]
+        return out
+
+    def command(self, d, q: np.ndarray, com_ref: np.ndarray, vel_ref: np.ndarray, dt: float) -> np.ndarray:
+        """The servo targets for the reference ``q`` (``pm.joints`` order) at the centre of mass ``com_ref``
+        (world, x y) and its planned velocity."""
+        o = self.pm.options
+        c = np.array(d.subtree_com[self.pm.base_body][:2])
+        v = np.zeros(2) if self.last is None else (c - self.last) / dt
+        self.last = c
+        shift = np.zeros(3)
+        shift[:2] = np.clip(o.balance_gain * (com_ref - c) + o.balance_damping_s * (vel_ref - v), -0.05, 0.05)
+        fl, fr = (float(ground_wrench(self.pm, d, s)[2]) for s in ("left", "right"))
+        if min(fl, fr) > 0.05 * self.weight:  # double support: the force difference against the share asked
+            pl, pr = (np.array(d.xpos[b][:2]) for b in self.pm.sole_bodies)
+            a = float(np.clip(np.dot(com_ref - pr, pl - pr) / max(np.dot(pl - pr, pl - pr), 1e-9), 0.0, 1.0))
+            err = (fl - fr) - (2 * a - 1) * (fl + fr)
+            self.length += dt * o.force_difference * err / self.weight
+        self.length -= dt / o.length_recovery_s * self.length
+        self.length = float(np.clip(self.length, -0.05, 0.05))
+        R = d.xmat[self.pm.base_body].reshape(3, 3)
+        move = R.T @ -shift  # the soles, seen from the pelvis, move against the pelvis's shift
+        out = q.copy()
+        for s, chain in self.chains.items():
+            acts = self.pm.legs[s]
+            qs = q[acts]
+            goal = chain.fk(qs)
+            # the sole carrying more than its share rises toward the pelvis (its leg shortens)
+            goal[:3, 3] += move + R.T @ np.array([0.0, 0.0, (0.5 if s == "left" else -0.5) * self.length])
+            e, J = self.ik[s](qs, goal, chain.nominal)
+            out[acts] = qs - np.linalg.solve(np.asarray(J), np.asarray(e).ravel())
+        return out
 
 
 def _check_inertials(robot: Robot) -> None:
@@ -240,23 +319,34 @@ def place(pm: PhysicsModel, d, q0: np.ndarray, T_world_left_sole: np.ndarray) ->
 
 
 def run(pm: PhysicsModel, time_s: np.ndarray, q_ref: np.ndarray, T_world_left_sole: np.ndarray,
-        record_every_s: float, progress: Callable[[str], None] | None = None) -> Trajectory:
+        record_every_s: float, progress: Callable[[str], None] | None = None,
+        balance_plan: BalancePlan | None = None) -> Trajectory:
     """Execute the joint references ``q_ref`` (N, len(pm.joints)) given at ``time_s`` (linear between samples),
     starting at rest at the first one with the left sole at ``T_world_left_sole``; record every
-    ``record_every_s``. A fall (the base tilting beyond ``max_tilt_rad`` or sinking below ``min_height_share``
-    of its height) is a :class:`FallError` naming the time."""
+    ``record_every_s``. With a :class:`BalancePlan` the balance controller runs.
+    A fall (the base tilting beyond ``max_tilt_rad`` or sinking below ``min_height_share`` of its height) is a
+    :class:`FallError` naming the time."""
     import mujoco
 
     m, o = pm.mj, pm.options
     d = mujoco.MjData(m)
     place(pm, d, q_ref[0], T_world_left_sole)
     dt = m.opt.timestep
-    d.ctrl[:] = q_ref[0]
-    for _ in range(int(round(o.settle_s / dt))):  # at rest on the floor, on both feet, before the motion
+    balance = Balance(pm) if balance_plan is not None and o.balance_gain > 0 else None
+    control_every = max(1, int(round(o.control_dt_s / dt)))
+    ctrl = q_ref[0]
+    for i in range(int(round(o.settle_s / dt))):  # at rest on the floor, on both feet, before the motion
+        if balance is not None and i % control_every == 0:
+            ctrl = balance.command(d, q_ref[0], balance.target(d, balance_plan, 0), np.zeros(2),
+                                   control_every * dt)
+        d.ctrl[:] = ctrl
         mujoco.mj_step(m, d)
     n_steps = int(round((time_s[-1] - time_s[0]) / dt))
     t_steps = time_s[0] + dt * np.arange(n_steps + 1)
     refs = np.column_stack([np.interp(t_steps, time_s, q_ref[:, k]) for k in range(q_ref.shape[1])])
+    if balance is not None:
+        k_plan = np.clip(np.searchsorted(time_s, t_steps + 1e-12) - 1, 0, time_s.size - 1)
+        vel_plan = np.gradient(balance_plan.com, time_s, axis=0)
     every = max(1, int(round(record_every_s / dt)))
     rec = np.arange(0, n_steps + 1, every)
     z0 = float(d.xpos[pm.base_body][2])
@@ -281,7 +371,10 @@ def run(pm: PhysicsModel, time_s: np.ndarray, q_ref: np.ndarray, T_world_left_so
                                 "feet; slow it down, or check the sole size and the robot's inertials")
         if i == n_steps:
             break
-        d.ctrl[:] = refs[i]
+        if i % control_every == 0:
+            ctrl = refs[i] if balance is None else balance.command(
+                d, refs[i], balance.target(d, balance_plan, k_plan[i]), vel_plan[k_plan[i]], control_every * dt)
+        d.ctrl[:] = ctrl
         mujoco.mj_step(m, d)
         if t_steps[i] >= next_say:
             say(f"physics: {t_steps[i]:.0f} of {t_steps[-1]:.0f} s")

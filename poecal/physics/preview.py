@@ -23,7 +23,7 @@ import numpy as np
 
 from ..walking.motion import GRAVITY_M_S2
 
-__all__ = ["PreviewGains", "preview_gains", "com_path", "zmp_reference"]
+__all__ = ["PreviewGains", "preview_gains", "com_path", "support_share", "zmp_reference"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -80,6 +80,32 @@ def com_path(zmp_ref: np.ndarray, dt_s: float, z_c_m: float, start: np.ndarray |
     return com, zmp
 
 
+def support_share(stance: np.ndarray) -> np.ndarray:
+    """(N,) the left sole's share of the support: 1 in left single support, 0 in right, moving linearly
+    through double support from the sole that supported last (at the start, a half) to the next one.
+
+    >>> support_share(np.array(["double", "double", "left", "left", "double", "right"])).round(3).tolist()
+    [0.667, 0.833, 1.0, 1.0, 0.5, 0.0]
+    """
+    stance = np.asarray(stance)
+    w = np.where(stance == "left", 1.0, 0.0)
+    n = stance.size
+    last, i = 0.5, 0
+    while i < n:
+        if stance[i] != "double":
+            last = w[i]
+            i += 1
+            continue
+        j = i
+        while j < n and stance[j] == "double":
+            j += 1
+        nxt = w[j] if j < n else 0.5
+        a = np.linspace(0.0, 1.0, j - i + 2)[1:-1]
+        w[i:j] = last + a * (nxt - last)
+        i = j
+    return w
+
+
 def zmp_reference(stance: np.ndarray, left_xy: np.ndarray, right_xy: np.ndarray) -> np.ndarray:
     """The ZMP a walk should have (N, 2): the support sole's origin in single support, moving linearly from the
     sole that supported last (at the start, the middle of the feet) to the next one through double support;
@@ -90,21 +116,5 @@ def zmp_reference(stance: np.ndarray, left_xy: np.ndarray, right_xy: np.ndarray)
     >>> zmp_reference(st, L, R)[:, 1].round(3).tolist()
     [0.033, 0.067, 0.1, 0.1, 0.0, -0.1]
     """
-    stance = np.asarray(stance)
-    ref = np.where((stance == "left")[:, None], left_xy, right_xy).astype(float)
-    n = stance.size
-    last = 0.5 * (left_xy[0] + right_xy[0])
-    i = 0
-    while i < n:
-        if stance[i] != "double":
-            last = ref[i]
-            i += 1
-            continue
-        j = i
-        while j < n and stance[j] == "double":
-            j += 1
-        nxt = ref[j] if j < n else 0.5 * (left_xy[-1] + right_xy[-1])
-        a = np.linspace(0.0, 1.0, j - i + 2)[1:-1]
-        ref[i:j] = last[None] + a[:, None] * (nxt - last)[None]
-        i = j
-    return ref
+    w = support_share(stance)[:, None]
+    return w * np.asarray(left_xy, float) + (1 - w) * np.asarray(right_xy, float)

@@ -47,6 +47,14 @@ class WalkReference:
     gait: sim_mod.Gait | None
     com: np.ndarray | None = None
     zmp: np.ndarray | None = None
+    T_left: np.ndarray | None = None  # the planned soles (N, 4, 4)
+    T_right: np.ndarray | None = None
+
+    def balance_plan(self) -> engine.BalancePlan | None:
+        """What the balance controller follows (None: a planned motion, executed as written)."""
+        if self.com is None:
+            return None
+        return engine.BalancePlan(self.com, preview.support_share(self.stance), self.T_left, self.T_right)
 
 
 def _legs_ik(robot: Robot, T_pelvis, T_left, T_right) -> np.ndarray:
@@ -94,7 +102,7 @@ def walk_reference(robot: Robot, gait: sim_mod.Gait, seed: int, iterations: int 
         q = _legs_ik(robot, Tp, Tl, Tr)
         Tp[:, :2, 3] -= com_world(q)[:, :2] - com
     q = _legs_ik(robot, Tp, Tl, Tr)
-    return WalkReference(t, q, stance, Tl[0], replace(gait, pelvis_height_m=height), com, zmp)
+    return WalkReference(t, q, stance, Tl[0], replace(gait, pelvis_height_m=height), com, zmp, Tl, Tr)
 
 
 def motion_reference(robot: Robot, motion: motion_mod.Motion) -> WalkReference:
@@ -150,7 +158,7 @@ def simulate_physics(robot: Robot, gait: sim_mod.Gait | None, noise: sim_mod.Noi
     cols = [names.index(j) if j in names else -1 for j in pm.joints]
     q_pm = np.column_stack([ref.q[:, c] if c >= 0 else np.full(ref.time_s.size, pm.hold[i])
                             for i, c in enumerate(cols)])
-    traj = engine.run(pm, ref.time_s, q_pm, ref.T_left0, options.timestep_s, progress)
+    traj = engine.run(pm, ref.time_s, q_pm, ref.T_left0, options.timestep_s, progress, ref.balance_plan())
     joint_rate = gait.joint_rate_hz if gait is not None else motion.rate_hz
     cam_rate = camera_rate_hz or (gait.camera_rate_hz if gait is not None else 30.0)
     step = options.timestep_s
