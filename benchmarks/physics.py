@@ -1,9 +1,11 @@
-"""What the physics engine does today and what it costs: TALOS standing (the soles' load against the weight),
-walking slowly and at the default gait, nominal and deformed, each walk's wall time against the simulated time
-(the issue's budget: 60 s of physics in at most 60 s), the median phase's sole slip and tilt, and where it falls.
+"""What the physics engine does and what it costs: a robot standing (the soles' load against the weight), then
+TALOS and Unitree G1, each deformed as ``--actual random`` deforms them (seed 1, 5 mm / 10 mrad per joint
+origin), walking each pattern for 60 s, rigid and with a compliant (harmonic-drive) transmission: each walk's wall
+time against the simulated time (the budget: 60 s of physics in at most 60 s, so ``sim/wall >= 1``), the median
+phase's sole slip and tilt, and where it falls.
 
-Run by hand: ``python benchmarks/physics.py [--duration 60]`` (needs the ``[physics]`` extra). Prints a table;
-asserts nothing.
+Run by hand: ``python benchmarks/physics.py [--duration 60] [--robots talos g1]`` (needs the ``[physics]``
+extra). Prints a table; asserts nothing.
 """
 
 from __future__ import annotations
@@ -21,40 +23,46 @@ from poecal import simulate as S  # noqa: E402
 from poecal.geometry.robot import Robot  # noqa: E402
 from poecal.physics import engine, walk  # noqa: E402
 
-SLOW = dict(pattern="straight", single_support_s=0.8, double_support_s=0.4, step_length_m=0.10, jitter=0.0)
+#: A harmonic drive's torsional stiffness [N m/rad] (the compliant case).
+HARMONIC_DRIVE = 2.0e4
+
+
+def standing_load(robot: Robot) -> float:
+    """The soles' vertical load over the weight after 2 s standing still."""
+    pm = engine.build(robot, robot.model.nominal)
+    ref = walk.walk_reference(robot, S.Gait(duration_s=1.0), 1)
+    q0 = np.array([ref.q[0, robot.joint_names.index(j)] if j in robot.joint_names else pm.hold[i]
+                   for i, j in enumerate(pm.joints)])
+    traj = engine.run(pm, np.array([0.0, 2.0]), np.vstack([q0, q0]), ref.T_left0, 0.01)
+    return float((traj.wrench["left"][-1, 2] + traj.wrench["right"][-1, 2]) / (pm.mass_kg * 9.81))
 
 
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--duration", type=float, default=60.0)
+    ap.add_argument("--robots", nargs="+", default=["talos", "g1"])
     args = ap.parse_args()
-    robot = Robot.load(datasets.robot_spec("talos"))
-    pm = engine.build(robot, robot.model.nominal)
-    ref = walk.walk_reference(robot, S.Gait(duration_s=1.0, **SLOW), 1)
-    q0 = np.array([ref.q[0, robot.joint_names.index(j)] if j in robot.joint_names else pm.hold[i]
-                   for i, j in enumerate(pm.joints)])
-    traj = engine.run(pm, np.array([0.0, 2.0]), np.vstack([q0, q0]), ref.T_left0, 0.01)
-    load = (traj.wrench["left"][-1, 2] + traj.wrench["right"][-1, 2]) / (pm.mass_kg * 9.81)
-    print(f"standing 2 s: the soles carry {load:.4f} x the weight")
-    print(f"{'walk':44s} {'simulated':>10s} {'wall':>8s} {'slip mm':>8s} {'tilt mrad':>9s}  outcome")
-    cases = [("slow straight, nominal, 10 s", dict(SLOW), None),
-             ("slow straight, nominal", dict(SLOW), None),
-             ("default gait (circle, 0.6/0.2 s), nominal", {}, None),
-             ("slow straight, deformed 1 mm / 2 mrad", dict(SLOW), (0.001, 0.002)),
-             ("slow straight, deformed 5 mm / 10 mrad", dict(SLOW), (0.005, 0.010))]
-    for label, gait, deform in cases:
-        duration = 10.0 if label.endswith("10 s") else args.duration
-        actual = robot.model.nominal if deform is None else S.random_actual(robot.model, 1, *deform)
-        t0 = time.perf_counter()
-        try:
-            sim = walk.simulate_physics(robot, S.Gait(duration_s=duration, **gait), S.Noise(), 1, actual)
-            p = sim.physics
-            print(f"{label:44s} {duration:9.1f}s {time.perf_counter() - t0:7.1f}s {p['slip_mm_median']:8.2f} "
-                  f"{p['tilt_mrad_median']:9.1f}  kept its feet")
-        except engine.FallError as e:
-            fell = str(e).split("t = ")[1].split(" s")[0]
-            print(f"{label:44s} {float(fell):9.1f}s {time.perf_counter() - t0:7.1f}s {'':>8s} {'':>9s}  fell at "
-                  f"{fell} s")
+    print(f"{'robot':6s} {'walk':34s} {'simulated':>9s} {'wall':>7s} {'sim/wall':>8s} {'slip mm':>8s} "
+          f"{'tilt mrad':>9s}  outcome")
+    for name in args.robots:
+        robot = Robot.load(datasets.robot_spec(name))
+        print(f"{name:6s} standing 2 s: the soles carry {standing_load(robot):.4f} x the weight")
+        actual = S.random_actual(robot.model, 1)
+        cases = [(f"{p}, deformed, rigid", p, None) for p in ("circle", "straight", "turn")]
+        cases.append((f"circle, deformed, k = {HARMONIC_DRIVE:g} N m/rad", "circle", HARMONIC_DRIVE))
+        for label, pattern, k in cases:
+            t0 = time.perf_counter()
+            try:
+                sim = walk.simulate_physics(robot, S.Gait(duration_s=args.duration, pattern=pattern), S.Noise(), 1,
+                                            actual, engine.PhysicsOptions(stiffness=k))
+                wall, p = time.perf_counter() - t0, sim.physics
+                print(f"{name:6s} {label:34s} {args.duration:8.1f}s {wall:6.1f}s {args.duration / wall:8.2f} "
+                      f"{p['slip_mm_median']:8.2f} {p['tilt_mrad_median']:9.1f}  kept its feet", flush=True)
+            except engine.FallError as e:
+                fell = float(str(e).split("t = ")[1].split(" s")[0])
+                wall = time.perf_counter() - t0
+                print(f"{name:6s} {label:34s} {fell:8.1f}s {wall:6.1f}s {fell / wall:8.2f} {'':>8s} {'':>9s}  "
+                      f"fell at {fell:.2f} s", flush=True)
 
 
 if __name__ == "__main__":

@@ -164,3 +164,80 @@ def test_a_slow_walk_of_the_nominal_robot_keeps_its_feet_and_is_measured(talos):
                                                                 contact_threshold=0.8 * weight))
     c = prep.walking.summary["pairs"]
     assert c["left"] > 5 and c["right"] > 5
+
+
+@pytest.fixture(scope="module")
+def physics_walk(tmp_path_factory):
+    """``poecal simulate --engine mujoco``: 5 s of the default circle walk of a deformed TALOS."""
+    from helpers import run_cli
+
+    out = tmp_path_factory.mktemp("physics") / "walk"
+    r = run_cli("simulate", "--robot", "talos", "--engine", "mujoco", "--duration", 5, "--actual", "random",
+                "--out", out)
+    assert r.returncode == 0, r.stderr
+    return out, r
+
+
+def test_simulate_under_physics_writes_what_poecal_reads_and_what_physics_did(physics_walk):
+    """The same files as the kinematic simulator plus the foot wrenches and the per-phase account; meta.json
+    records the engine and every physics setting; the floor carries the robot's weight on average."""
+    import json
+
+    import pandas as pd
+
+    out, r = physics_walk
+    for name in ("joints.csv", "camera.tum", "nominal.urdf", "actual.urdf", "true_parameters.parquet",
+                 "meta.json", "foot_wrenches.csv", "physics_phases.parquet", "manifest.json"):
+        assert (out / name).is_file(), name
+    meta = json.loads((out / "meta.json").read_text())
+    assert meta["engine"] == "mujoco"
+    assert meta["physics"]["options"] == json.loads(json.dumps(engine.PhysicsOptions().to_json()))
+    assert meta["physics"]["mujoco_version"] == mujoco.__version__ and len(meta["physics"]["contact_solref"]) == 2
+    wrenches = pd.read_csv(out / "foot_wrenches.csv")
+    weight = meta["physics"]["mass_kg"] * 9.81
+    assert (wrenches.left_fz_n + wrenches.right_fz_n).mean() == pytest.approx(weight, rel=0.03)
+    joints = pd.read_csv(out / "joints.csv")
+    np.testing.assert_allclose(joints[walk.CONTACT_COLUMNS[0]].to_numpy(), wrenches.left_fz_n.to_numpy())
+    phases = pd.read_parquet(out / "physics_phases.parquet")
+    assert len(phases) >= 5 and set(phases.foot) == {"left", "right"}
+    assert "support sole slip median" in r.stdout
+
+
+def test_calibrate_on_a_physics_walk_says_the_soles_moved_beyond_the_model(physics_walk, tmp_path):
+    """The soles of a physics walk roll by tens of mrad within a stance (MuJoCo's soft contact, the balance
+    controller): the paper's model cannot explain that, and the default ``poecal calibrate`` says so in one line
+    and writes nothing; with ``--accept-misfit`` it keeps the result."""
+    from helpers import one_line_error, run_cli
+
+    out, _ = physics_walk
+    tilt = np.median(__import__("pandas").read_parquet(out / "physics_phases.parquet").tilt_mrad)
+    assert tilt > 5.0  # far beyond the paper's noise (0.06 mrad per increment)
+    setup = ["--urdf", out / "nominal.urdf", "--left-foot", "left_sole_link", "--right-foot", "right_sole_link",
+             "--camera", "rgbd_rgb_optical_frame", "--pelvis", "base_link", "--freeze", "torso_1_joint=0",
+             "torso_2_joint=0", "head_1_joint=0", "head_2_joint=0", "--joints", out / "joints.csv",
+             "--poses", out / "camera.tum", "--no-report"]
+    r = run_cli("calibrate", *setup, "--out", tmp_path / "cal")
+    assert one_line_error(r) and "contradict the model" in r.stderr, r.stderr
+    assert not (tmp_path / "cal").exists()
+    r = run_cli("calibrate", *setup, "--out", tmp_path / "kept", "--accept-misfit")
+    assert r.returncode == 0, r.stderr
+    assert (tmp_path / "kept" / "calibrated.urdf").is_file()
+
+
+def test_bad_physics_input_is_one_line_and_leaves_out_as_it_was(tmp_path):
+    from helpers import one_line_error, run_cli
+
+    out = tmp_path / "sim"
+    assert run_cli("simulate", "--robot", "talos", "--duration", 2, "--actual", "random", "--out", out).returncode == 0
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+    base = ["simulate", "--robot", "talos", "--engine", "mujoco", "--duration", 2, "--actual", "random", "--out", out]
+    for extra, said in ((["--stiffness", "0"], "--stiffness"), (["--stiffness", "leg_left_4_joint=-3"], "--stiffness"),
+                        (["--change-at", "1", "--change", "leg_left_4_joint.vx=0.001"], "--change-at"),
+                        (["--servo-stiffness", "0.3"], "the robot fell at t =")):
+        r = run_cli(*base, *extra)
+        assert one_line_error(r) and said in r.stderr, (extra, r.stderr)
+        assert {p.name: p.read_bytes() for p in out.iterdir()} == before
+    r = run_cli("simulate", "--robot", "dyros_jet", "--engine", "mujoco", "--duration", 2, "--out", out)
+    assert one_line_error(r) and "no <inertial> masses" in r.stderr, r.stderr
+    r = run_cli(*base, "--servo-damping", "-1")
+    assert r.returncode == 2 and "--servo-damping" in r.stderr

@@ -9,7 +9,7 @@ import sys
 
 from ..errors import PoecalError, render
 
-__all__ = ["FLAGS", "number", "positive", "non_negative", "count", "parse_freeze", "parse_change",
+__all__ = ["FLAGS", "number", "positive", "non_negative", "count", "parse_freeze", "parse_change", "parse_stiffness",
            "parse_clock_offset", "parse_odometry_scale", "parse_tolerance", "format_tolerance", "say",
            "add_robot_arguments", "robot_spec", "add_solver_arguments", "settings", "add_walk_arguments",
            "walk_source", "add_monitor_arguments", "monitor_options", "print_summary", "directions_lines"]
@@ -25,7 +25,7 @@ FLAGS = {
     "sigma_trans_m": "--noise-std", "damping_matrix": "--damping", "accept_misfit": "--accept-misfit",
     "prefix": "--prefix", "pose_frames": "--pose-frames", "tool": "--tool", "base": "--base",
     "compliance": "--compliance", "folds": "--folds", "out": "--out", "fresh": "--fresh",
-    "odometry_scale": "--odometry-scale",
+    "odometry_scale": "--odometry-scale", "stiffness": "--stiffness",
 }
 
 _LENGTH = {"mm": 1e-3, "m": 1.0, "cm": 1e-2}
@@ -77,6 +77,29 @@ def parse_freeze(items) -> dict[str, float]:
             out[name] = number(value)
         except (ValueError, argparse.ArgumentTypeError):
             raise PoecalError(f"--freeze {item!r}: expected JOINT=VALUE (radians or metres)") from None
+    return out
+
+
+def parse_stiffness(items):
+    """``--stiffness K`` (every chain joint) or ``--stiffness JOINT=K ...`` [N m/rad]; None: rigid. The values are
+    checked by :class:`poecal.physics.engine.PhysicsOptions`."""
+    if not items:
+        return None
+    if len(items) == 1 and "=" not in items[0]:
+        try:
+            return float(items[0])
+        except ValueError:
+            raise PoecalError(f"--stiffness {items[0]!r}: expected a number of N m/rad, or JOINT=VALUE ...") from None
+    out = {}
+    for item in items:
+        name, sep, value = item.partition("=")
+        try:
+            if not sep or not name:
+                raise ValueError
+            out[name] = float(value)
+        except ValueError:
+            raise PoecalError(f"--stiffness {item!r}: expected JOINT=VALUE (N m/rad) or one number for every "
+                              "joint") from None
     return out
 
 

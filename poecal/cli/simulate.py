@@ -10,7 +10,7 @@ from .. import simulate as sim_mod
 from ..jobs import simulation
 from . import common
 
-__all__ = ["register", "gait", "noise", "run"]
+__all__ = ["register", "gait", "noise", "physics", "run"]
 
 
 
@@ -55,7 +55,40 @@ def register(parser) -> None:
     parser.add_argument("--motion", default=None,
                         help="execute a planned motion (motion.csv of poecal plan; --robot its folder) instead of "
                              "walking")
+    p = _physics_defaults()
+    parser.add_argument("--engine", default=simulation.ENGINES[0], choices=simulation.ENGINES,
+                        help="kinematic: rigid links, a support sole exactly fixed; mujoco: contact physics (the "
+                             "[physics] extra)")
+    parser.add_argument("--stiffness", nargs="+", default=None, metavar="K|JOINT=K",
+                        help="mujoco: transmission stiffness [N m/rad], one value or per joint; the encoders read "
+                             "the motor side, q_link + tau/k (default rigid)")
+    parser.add_argument("--servo-stiffness", type=common.positive, default=p.servo_stiffness,
+                        help="mujoco: the joint servos' stiffness, in the robot's weight times its leg length per "
+                             "radian")
+    parser.add_argument("--servo-damping", type=common.positive, default=p.servo_damping_s,
+                        help="mujoco: the servos' damping over their stiffness [s]")
+    parser.add_argument("--friction", type=common.positive, default=p.friction, help="mujoco: sole-floor friction")
+    parser.add_argument("--balance-gain", type=common.non_negative, default=p.balance_gain,
+                        help="mujoco: pelvis shift per metre of centre-of-mass error (0: open loop)")
     parser.add_argument("--out", required=True)
+
+
+def _physics_defaults():
+    """The physics options' defaults (read without importing MuJoCo)."""
+    from ..physics.engine import PhysicsOptions
+
+    return PhysicsOptions()
+
+
+def physics(args):
+    """The physics options of ``--engine mujoco`` (None: the kinematic simulator)."""
+    if args.engine != "mujoco":
+        return None
+    from ..physics.engine import PhysicsOptions
+
+    return PhysicsOptions(servo_stiffness=args.servo_stiffness, servo_damping_s=args.servo_damping,
+                          friction=args.friction, balance_gain=args.balance_gain,
+                          stiffness=common.parse_stiffness(args.stiffness))
 
 
 def gait(args) -> sim_mod.Gait:
@@ -73,16 +106,24 @@ def noise(args) -> sim_mod.Noise:
 def run(args) -> int:
     gait_, noise_ = gait(args), noise(args)
     what = f"the motion {args.motion}" if args.motion else f"{gait_.pattern} walk, {gait_.duration_s:g} s"
-    print(f"simulating {what}, noise {args.noise}, seed {args.seed} ...", file=sys.stderr)
+    physics_ = physics(args)
+    engine = "" if physics_ is None else " under physics (MuJoCo)"
+    print(f"simulating {what}{engine}, noise {args.noise}, seed {args.seed} ...", file=sys.stderr)
     bag = None
     if args.format == "bag":
         bag = simulation.BagFormat(args.bag_storage, args.pose_type, args.stamp_start)
     done = simulation.run(args.robot, gait_, noise_, args.seed, args.actual, args.out,
                           options.PairOptions(epsilon_m=args.epsilon, clock_offset_s=args.clock_offset), bag=bag,
-                          motion=args.motion, change=common.parse_change(args.change_at, args.change))
+                          motion=args.motion, change=common.parse_change(args.change_at, args.change),
+                          physics=physics_, progress=common.say)
     sim = done.simulation
     print(f"wrote {args.out}: {sim.joint_time_s.size} joint samples at {sim.joint_rate_hz:g} Hz, "
           f"{sim.camera_time_s.size} camera frames at {sim.camera_rate_hz:g} Hz")
     print(f"single-support pairs (eps = {args.epsilon} m): left {done.pairs['left']}, right {done.pairs['right']}")
+    if sim.physics is not None:
+        p = sim.physics
+        print(f"physics: {p['phases']} single-support phases; support sole slip median {p['slip_mm_median']:.1f} "
+              f"mm (max {p['slip_mm_max']:.1f}), tilt median {p['tilt_mrad_median']:.1f} mrad (max "
+              f"{p['tilt_mrad_max']:.1f}); per phase in physics_phases.parquet")
     print("joint range [rad]: " + ", ".join(f"{k} {v:.3f}" for k, v in sim.joint_ranges().items()))
     return 0

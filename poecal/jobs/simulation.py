@@ -14,10 +14,13 @@ from ..outputs import results
 from ..walking import motion as motion_mod
 from ..walking import pairs, rosbag
 
-__all__ = ["ACTUAL", "DEFAULT_SEED", "BagFormat", "SimulationSummary", "changed_parameters", "run"]
+__all__ = ["ACTUAL", "ENGINES", "DEFAULT_SEED", "BagFormat", "SimulationSummary", "changed_parameters", "run"]
 
 #: The actual robot of a simulation: its actual_parameters table, or a seeded random deformation.
 ACTUAL = ("table", "random")
+#: The simulators: poecal's kinematic one (rigid links, a support sole exactly fixed) and MuJoCo's contact
+#: physics (the ``[physics]`` extra, :mod:`poecal.physics`).
+ENGINES = ("kinematic", "mujoco")
 #: The seed of the deformation and the noise when none is given.
 DEFAULT_SEED = 1
 
@@ -55,17 +58,34 @@ def changed_parameters(robot: Robot, params, amounts: dict[str, float]):
 def run(robot_name: str | os.PathLike, gait: sim_mod.Gait, noise: sim_mod.Noise, seed: int, actual: str,
         out: str | os.PathLike, options: pairs.PairOptions = pairs.PairOptions(),
         bag: BagFormat | None = None, motion: str | os.PathLike | None = None,
-        change: tuple[float, dict[str, float]] | None = None) -> SimulationSummary:
+        change: tuple[float, dict[str, float]] | None = None, physics=None,
+        progress=None) -> SimulationSummary:
     """Simulate ``robot_name`` (a shipped robot or a folder with robot.json) and write the logs into ``out``
     (replaced as a whole), and a ROS 2 bag of them with ``bag``. ``actual``: ``table`` (the robot's
     actual_parameters) or ``random``. With ``motion`` (a ``motion.csv`` of ``poecal plan``) the robot executes
     that motion instead of walking the ``gait`` (of which only the camera rate is used). With ``change = (t_s,
     {parameter: amount})`` the robot's joint origins change by those amounts (m, rad; names as
-    ``JOINT.vx``) at ``t_s``, as after a knock (``changed.urdf``, the ``changed`` column of the truth)."""
+    ``JOINT.vx``) at ``t_s``, as after a knock (``changed.urdf``, the ``changed`` column of the truth). With
+    ``physics`` (:class:`poecal.physics.engine.PhysicsOptions`) the robot walks or executes the motion under
+    MuJoCo's contact physics instead (``foot_wrenches.csv``, ``physics_phases.parquet``; ``progress`` is told of
+    the simulated time)."""
     results.check_destination(out, [motion] if motion is not None else [], "simulation")
+    if physics is not None:
+        if change:
+            raise InputError("--change-at: a change during the walk is simulated by the kinematic engine only; "
+                             "leave out --engine mujoco or --change-at")
+        from ..physics import engine as physics_engine
+        from ..physics import walk as physics_walk
+
+        physics_engine.require_mujoco()
     robot = Robot.load(datasets.robot_spec(robot_name))
     params = robot.actual_parameters() if actual == "table" else sim_mod.random_actual(robot.model, seed)
-    if motion is not None:
+    if physics is not None:
+        planned = motion_mod.read_motion(motion, robot.joint_names) if motion is not None else None
+        sim = physics_walk.simulate_physics(robot, None if planned is not None else gait, noise, seed, params,
+                                            physics, motion=planned, camera_rate_hz=gait.camera_rate_hz,
+                                            progress=progress)
+    elif motion is not None:
         planned = motion_mod.read_motion(motion, robot.joint_names)
         sim = sim_mod.simulate_motion(robot, planned, noise, seed, params, camera_rate_hz=gait.camera_rate_hz)
     else:

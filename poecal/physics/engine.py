@@ -140,13 +140,14 @@ class Balance:
         self.pm = pm
         self.chains = {s: pm.robot.legs.chains[s] for s in ("left", "right")}
         self.ik = {s: sim_mod.ik_function(c) for s, c in self.chains.items()}
+        self.fk = {s: c.fk_function for s, c in self.chains.items()}  # one CasADi call per control step
         self.last = None
         self.length = 0.0
         self.weight = pm.mass_kg * GRAVITY_M_S2
 
     def target(self, d, plan: BalancePlan, k: int) -> np.ndarray:
         """The planned centre of mass at reference sample ``k`` carried onto the soles as they are (x y)."""
-        p = np.r_[plan.com[k], 0.0, 1.0]
+        p = np.array([plan.com[k][0], plan.com[k][1], 0.0, 1.0])
         out = np.zeros(2)
         for side, body, T_plan, w in (("left", self.pm.sole_bodies[0], plan.T_left[k], plan.share_left[k]),
                                       ("right", self.pm.sole_bodies[1], plan.T_right[k], 1 - plan.share_left[k])):
@@ -177,7 +178,7 @@ class Balance:
         for s, chain in self.chains.items():
             acts = self.pm.legs[s]
             qs = q[acts]
-            goal = chain.fk(qs)
+            goal = np.array(self.fk[s](qs, chain.nominal))
             # the sole carrying more than its share rises toward the pelvis (its leg shortens)
             goal[:3, 3] += move + R.T @ np.array([0.0, 0.0, (0.5 if s == "left" else -0.5) * self.length])
             e, J = self.ik[s](qs, goal, chain.nominal)
@@ -213,7 +214,7 @@ def build(robot: Robot, actual: np.ndarray, options: PhysicsOptions = PhysicsOpt
         if b is None:
             raise InputError(f"{robot.spec.urdf}: the sole link {foot!r} is not a body of the MuJoCo import")
         b.add_geom(type=mujoco.mjtGeom.mjGEOM_BOX, size=[feet.length_m / 2, feet.width_m / 2, 0.005],
-                   pos=[0, 0, 0.005], friction=[f, 0.005, 0.0001], mass=1e-3)
+                   pos=[0, 0, 0.005], friction=[f, 0.005, 0.0001], mass=1e-3, name=f"poecal_{side}_sole_box")
         b.add_site(name=f"poecal_{side}_sole", pos=[0, 0, 0])
         spec.add_sensor(name=f"poecal_{side}_force", type=mujoco.mjtSensor.mjSENS_FORCE,
                         objtype=mujoco.mjtObj.mjOBJ_SITE, objname=f"poecal_{side}_sole")
@@ -350,24 +351,30 @@ def run(pm: PhysicsModel, time_s: np.ndarray, q_ref: np.ndarray, T_world_left_so
     every = max(1, int(round(record_every_s / dt)))
     rec = np.arange(0, n_steps + 1, every)
     z0 = float(d.xpos[pm.base_body][2])
-    out = {k: [] for k in ("q", "tau", "lw", "rw", "ls", "rs", "cam", "base")}
+    bodies = np.array([pm.sole_bodies[0], pm.sole_bodies[1], pm.camera_body, pm.base_body])
+    wrench_at = np.r_[np.arange(pm.sensor_adr["left_force"], pm.sensor_adr["left_force"] + 3),
+                      np.arange(pm.sensor_adr["left_torque"], pm.sensor_adr["left_torque"] + 3),
+                      np.arange(pm.sensor_adr["right_force"], pm.sensor_adr["right_force"] + 3),
+                      np.arange(pm.sensor_adr["right_torque"], pm.sensor_adr["right_torque"] + 3)]
+    n_rec = rec.size
+    out = {"q": np.empty((n_rec, len(pm.joints))), "tau": np.empty((n_rec, len(pm.joints))),
+           "wrench": np.empty((n_rec, 12)), "pos": np.empty((n_rec, 4, 3)), "mat": np.empty((n_rec, 4, 9))}
     say = progress or (lambda _m: None)
     next_say = 10.0
     for i in range(n_steps + 1):
-        if i % every == 0:
-            out["q"].append(d.qpos[pm.qpos].copy())
-            out["tau"].append(d.actuator_force.copy())
-            for side, key in (("left", "lw"), ("right", "rw")):
-                out[key].append(ground_wrench(pm, d, side))
-            out["ls"].append(_pose(d, pm.sole_bodies[0]))
-            out["rs"].append(_pose(d, pm.sole_bodies[1]))
-            out["cam"].append(_pose(d, pm.camera_body))
-            base = _pose(d, pm.base_body)
-            out["base"].append(base)
-            tilt = math.acos(max(-1.0, min(1.0, base[2, 2])))
-            if tilt > o.max_tilt_rad or base[2, 3] < o.min_height_share * z0:
+        if i % every == 0:  # raw copies here, poses after the run: the loop is the simulation's cost
+            r = i // every
+            out["q"][r] = d.qpos[pm.qpos]
+            out["tau"][r] = d.actuator_force
+            out["wrench"][r] = d.sensordata[wrench_at]
+            out["pos"][r] = d.xpos[bodies]
+            out["mat"][r] = d.xmat[bodies]
+            zz = float(d.xmat[pm.base_body][8])
+            tilt = math.acos(max(-1.0, min(1.0, zz)))
+            z = float(d.xpos[pm.base_body][2])
+            if tilt > o.max_tilt_rad or z < o.min_height_share * z0:
                 raise FallError(f"the robot fell at t = {t_steps[i]:.2f} s (base tilted {tilt:.2f} rad, at "
-                                f"{base[2, 3]:.2f} m of {z0:.2f} m): the motion is not one it can execute on its "
+                                f"{z:.2f} m of {z0:.2f} m): the motion is not one it can execute on its "
                                 "feet; slow it down, or check the sole size and the robot's inertials")
         if i == n_steps:
             break
@@ -379,6 +386,12 @@ def run(pm: PhysicsModel, time_s: np.ndarray, q_ref: np.ndarray, T_world_left_so
         if t_steps[i] >= next_say:
             say(f"physics: {t_steps[i]:.0f} of {t_steps[-1]:.0f} s")
             next_say += 10.0
+    poses = np.zeros((n_rec, 4, 4, 4))  # (sample, body, 4, 4)
+    poses[:, :, :3, :3] = out["mat"].reshape(n_rec, 4, 3, 3)
+    poses[:, :, :3, 3] = out["pos"]
+    poses[:, :, 3, 3] = 1.0
+    out["lw"], out["rw"] = -out["wrench"][:, :6], -out["wrench"][:, 6:]  # as ground_wrench: turned around
+    out["ls"], out["rs"], out["cam"], out["base"] = (poses[:, k] for k in range(4))
     tau = np.array(out["tau"])
     q = np.array(out["q"])
     k = pm.k_transmission
