@@ -241,3 +241,13 @@ def test_bad_physics_input_is_one_line_and_leaves_out_as_it_was(tmp_path):
     assert one_line_error(r) and "no <inertial> masses" in r.stderr, r.stderr
     r = run_cli(*base, "--servo-damping", "-1")
     assert r.returncode == 2 and "--servo-damping" in r.stderr
+
+
+def test_the_planned_soles_of_a_motion_are_the_gaits_own(talos):
+    """A planned motion's soles, chained by the nominal kinematics from its joint angles and support labels (what
+    the balance controller follows when it executes a ``poecal plan`` motion), are the soles the gait planned."""
+    ref = walk.walk_reference(talos, SLOW, 1)
+    Tl, Tr = walk.planned_soles(talos, ref.q, ref.stance)
+    origin = np.linalg.inv(ref.T_left[0])
+    for mine, planned in ((Tl, ref.T_left), (Tr, ref.T_right)):
+        np.testing.assert_allclose(mine, origin @ planned, atol=1e-6)

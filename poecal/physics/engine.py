@@ -44,7 +44,7 @@ class PhysicsOptions:
     # inverse kinematics, so that the pelvis moves against the centre of mass's error from its planned path
     # (m of shift per m of error, and per m/s of velocity error); 0: open loop
     balance_gain: float = 2.0
-    balance_damping_s: float = 0.2
+    balance_damping_s: float = 0.4
     # ... and in double support the legs lengthen or shorten with the error of the force difference between the
     # soles against the share the centre of mass asks of each (m/s per the robot's weight), returning to the
     # reference with a time constant: a deformed robot's legs are not the lengths the nominal model says

@@ -25,7 +25,7 @@ from ..geometry.robot import Robot
 from ..walking import motion as motion_mod
 from . import engine, preview
 
-__all__ = ["CONTACT_COLUMNS", "WalkReference", "walk_reference", "motion_reference", "phase_table",
+__all__ = ["CONTACT_COLUMNS", "WalkReference", "walk_reference", "planned_soles", "motion_reference", "phase_table",
            "simulate_physics"]
 
 #: The joint-log columns of the vertical contact force on each sole [N] (``--contacts`` reads them).
@@ -105,11 +105,33 @@ def walk_reference(robot: Robot, gait: sim_mod.Gait, seed: int, iterations: int 
     return WalkReference(t, q, stance, Tl[0], replace(gait, pelvis_height_m=height), com, zmp, Tl, Tr)
 
 
+def planned_soles(robot: Robot, q: np.ndarray, stance: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The soles' world poses (N, 4, 4) of the joint angles ``q`` (``Robot.joint_names`` order) by the nominal
+    model, the supporting sole fixed (the left one at the origin; in double support the last supporting one)."""
+    legs = robot.legs.chains
+    names = robot.joint_names
+    T_pelvis = {s: legs[s].fk(q[:, [names.index(j) for j in legs[s].joint_names]]) for s in ("left", "right")}
+    out = {s: np.empty_like(T_pelvis[s]) for s in ("left", "right")}
+    anchor, T_anchor = "left", np.eye(4)
+    for i, label in enumerate(stance):
+        if label in ("left", "right") and label != anchor:  # the other sole takes over where it is
+            T_anchor, anchor = out[label][i - 1] if i else np.eye(4), label
+        other = "right" if anchor == "left" else "left"
+        out[anchor][i] = T_anchor
+        out[other][i] = T_anchor @ np.linalg.solve(T_pelvis[anchor][i], T_pelvis[other][i])
+    return out["left"], out["right"]
+
+
 def motion_reference(robot: Robot, motion: motion_mod.Motion) -> WalkReference:
     """A planned motion as references: its joints as written, its support labels, the left sole at the world's
-    origin."""
-    return WalkReference(np.asarray(motion.time_s, float) - motion.time_s[0], motion.select(robot.joint_names),
-                         np.asarray(motion.support), np.eye(4), None)
+    origin; the balance controller follows the plan's centre of mass over the soles the plan stands on."""
+    t = np.asarray(motion.time_s, float) - motion.time_s[0]
+    q = motion.select(robot.joint_names)
+    stance = np.asarray(motion.support)
+    Tl, Tr = planned_soles(robot, q, stance)
+    c = motion_mod.centre_of_mass(robot, motion_mod.Motion(t, robot.joint_names, q, stance), robot.spec.left_foot)
+    com = (np.einsum("nij,nj->ni", Tl[:, :3, :3], c) + Tl[:, :3, 3])[:, :2]
+    return WalkReference(t, q, stance, np.eye(4), None, com, com, Tl, Tr)
 
 
 def _rotation_angle(R: np.ndarray) -> np.ndarray:
