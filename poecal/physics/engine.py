@@ -45,11 +45,16 @@ class PhysicsOptions:
     # (m of shift per m of error, and per m/s of velocity error); 0: open loop
     balance_gain: float = 2.0
     balance_damping_s: float = 0.4
+    balance_integral_s: float = 2.0  # ... and per m of error integrated over this time; 0: no integral action
     # ... and in double support the legs lengthen or shorten with the error of the force difference between the
     # soles against the share the centre of mass asks of each (m/s per the robot's weight), returning to the
     # reference with a time constant: a deformed robot's legs are not the lengths the nominal model says
     force_difference: float = 0.5
     length_recovery_s: float = 2.0
+    # ... and the steps are steered: the swing foot turns by this share of the support sole's heading error from
+    # the plan (a deformed robot's steps turn it), while the support leg's own turn relaxes over the planted foot;
+    # 0: off
+    steering: float = 0.5
     control_dt_s: float = 0.005
     max_tilt_rad: float = 0.5  # a fall: the base tilts beyond this
     min_height_share: float = 0.6  # ... or sinks below this share of its starting height
@@ -81,6 +86,10 @@ class PhysicsOptions:
         d = asdict(self)
         d["stiffness"] = dict(self.stiffness) if isinstance(self.stiffness, Mapping) else self.stiffness
         return d
+
+
+#: How fast a swing foot turns to its steered heading [s].
+STEER_S = 0.1
 
 
 class FallError(PoecalError):
@@ -143,16 +152,24 @@ class Balance:
         self.fk = {s: c.fk_function for s, c in self.chains.items()}  # one CasADi call per control step
         self.last = None
         self.length = 0.0
+        self.integral = np.zeros(2)  # the centre of mass's error, integrated over balance_integral_s [m]
+        self.heading_error = 0.0  # the support sole's heading from its planned one [rad]
+        self.share_left = 0.5
+        self.turn = {s: 0.0 for s in self.chains}  # each leg's turn about the vertical, seen from the pelvis [rad]
         self.weight = pm.mass_kg * GRAVITY_M_S2
 
     def target(self, d, plan: BalancePlan, k: int) -> np.ndarray:
         """The planned centre of mass at reference sample ``k`` carried onto the soles as they are (x y)."""
         p = np.array([plan.com[k][0], plan.com[k][1], 0.0, 1.0])
         out = np.zeros(2)
+        self.share_left = float(plan.share_left[k])
         for side, body, T_plan, w in (("left", self.pm.sole_bodies[0], plan.T_left[k], plan.share_left[k]),
                                       ("right", self.pm.sole_bodies[1], plan.T_right[k], 1 - plan.share_left[k])):
             if w > 0:
-                out += w * (_pose(d, body) @ np.linalg.solve(T_plan, p))[:2]
+                T = _pose(d, body)
+                out += w * (T @ np.linalg.solve(T_plan, p))[:2]
+                if w == 1:
+                    self.heading_error = _wrap(math.atan2(T[1, 0], T[0, 0]) - math.atan2(T_plan[1, 0], T_plan[0, 0]))
         return out
 
     def command(self, d, q: np.ndarray, com_ref: np.ndarray, vel_ref: np.ndarray, dt: float) -> np.ndarray:
@@ -163,7 +180,10 @@ class Balance:
         v = np.zeros(2) if self.last is None else (c - self.last) / dt
         self.last = c
         shift = np.zeros(3)
-        shift[:2] = np.clip(o.balance_gain * (com_ref - c) + o.balance_damping_s * (vel_ref - v), -0.05, 0.05)
+        err = com_ref - c
+        if o.balance_integral_s > 0:  # a steady error (a deformed robot's centre of mass is not the URDF's) goes
+            self.integral = np.clip(self.integral + dt / o.balance_integral_s * err, -0.03, 0.03)
+        shift[:2] = np.clip(o.balance_gain * (err + self.integral) + o.balance_damping_s * (vel_ref - v), -0.05, 0.05)
         fl, fr = (float(ground_wrench(self.pm, d, s)[2]) for s in ("left", "right"))
         if min(fl, fr) > 0.05 * self.weight:  # double support: the force difference against the share asked
             pl, pr = (np.array(d.xpos[b][:2]) for b in self.pm.sole_bodies)
@@ -173,6 +193,13 @@ class Balance:
         self.length -= dt / o.length_recovery_s * self.length
         self.length = float(np.clip(self.length, -0.05, 0.05))
         R = d.xmat[self.pm.base_body].reshape(3, 3)
+        if o.steering > 0:
+            for s, w in (("left", self.share_left), ("right", 1 - self.share_left)):
+                if w == 0:  # swinging: turn toward the steered heading
+                    goal_turn = float(np.clip(-o.steering * self.heading_error, -0.1, 0.1))
+                    self.turn[s] += dt / STEER_S * (goal_turn - self.turn[s])
+                elif w == 1:  # supporting: the pelvis turns back over the planted foot
+                    self.turn[s] -= dt / (3 * STEER_S) * self.turn[s]
         move = R.T @ -shift  # the soles, seen from the pelvis, move against the pelvis's shift
         out = q.copy()
         for s, chain in self.chains.items():
@@ -181,9 +208,21 @@ class Balance:
             goal = np.array(self.fk[s](qs, chain.nominal))
             # the sole carrying more than its share rises toward the pelvis (its leg shortens)
             goal[:3, 3] += move + R.T @ np.array([0.0, 0.0, (0.5 if s == "left" else -0.5) * self.length])
+            if self.turn[s] != 0.0:  # about the vertical through the pelvis
+                Rz = R.T @ _yaw_rotation(self.turn[s]) @ R
+                goal[:3, :3], goal[:3, 3] = Rz @ goal[:3, :3], Rz @ goal[:3, 3]
             e, J = self.ik[s](qs, goal, chain.nominal)
             out[acts] = qs - np.linalg.solve(np.asarray(J), np.asarray(e).ravel())
         return out
+
+
+def _wrap(a: float) -> float:
+    return (a + math.pi) % (2 * math.pi) - math.pi
+
+
+def _yaw_rotation(a: float) -> np.ndarray:
+    c, s = math.cos(a), math.sin(a)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
 def _check_inertials(robot: Robot) -> None:
