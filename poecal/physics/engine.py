@@ -19,6 +19,7 @@ from typing import Callable, Mapping
 import numpy as np
 
 from ..errors import InputError, PoecalError, option
+from ..estimation import compiled
 from ..geometry import urdf
 from ..geometry.robot import Robot
 from ..walking.motion import GRAVITY_M_S2, Feet
@@ -150,6 +151,8 @@ class Balance:
         self.chains = {s: pm.robot.legs.chains[s] for s in ("left", "right")}
         self.ik = {s: sim_mod.ik_function(c) for s, c in self.chains.items()}
         self.fk = {s: c.fk_function for s, c in self.chains.items()}  # one CasADi call per control step
+        n = self.chains["left"].n_joints
+        self._T, self._e, self._Jt = np.empty((4, 4)), np.empty(6), np.empty((n, 6))  # numpy buffers of the calls
         self.last = None
         self.length = 0.0
         self.integral = np.zeros(2)  # the centre of mass's error, integrated over balance_integral_s [m]
@@ -205,14 +208,17 @@ class Balance:
         for s, chain in self.chains.items():
             acts = self.pm.legs[s]
             qs = q[acts]
-            goal = np.array(self.fk[s](qs, chain.nominal))
+            qs = np.ascontiguousarray(qs)
+            compiled.run_mapped(self.fk[s], 1, (qs, chain.nominal), (self._T,), shared=(1,))
+            goal = self._T.T.copy()  # column-major 4 x 4
             # the sole carrying more than its share rises toward the pelvis (its leg shortens)
             goal[:3, 3] += move + R.T @ np.array([0.0, 0.0, (0.5 if s == "left" else -0.5) * self.length])
             if self.turn[s] != 0.0:  # about the vertical through the pelvis
                 Rz = R.T @ _yaw_rotation(self.turn[s]) @ R
                 goal[:3, :3], goal[:3, 3] = Rz @ goal[:3, :3], Rz @ goal[:3, 3]
-            e, J = self.ik[s](qs, goal, chain.nominal)
-            out[acts] = qs - np.linalg.solve(np.asarray(J), np.asarray(e).ravel())
+            compiled.run_mapped(self.ik[s], 1, (qs, compiled.poses_column_major(goal), chain.nominal),
+                                (self._e, self._Jt), shared=(2,))
+            out[acts] = qs - np.linalg.solve(self._Jt.T, self._e)
         return out
 
 
