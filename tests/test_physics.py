@@ -232,6 +232,8 @@ def test_bad_physics_input_is_one_line_and_leaves_out_as_it_was(tmp_path):
     before = {p.name: p.read_bytes() for p in out.iterdir()}
     base = ["simulate", "--robot", "talos", "--engine", "mujoco", "--duration", 2, "--actual", "random", "--out", out]
     for extra, said in ((["--stiffness", "0"], "--stiffness"), (["--stiffness", "leg_left_4_joint=-3"], "--stiffness"),
+                        (["--stiffness", "leg_left_44_joint=2e4"], "no such joint"),
+                        (["--stiffness", "nan"], "--stiffness"),
                         (["--change-at", "1", "--change", "leg_left_4_joint.vx=0.001"], "--change-at"),
                         (["--servo-stiffness", "0.3"], "the robot fell at t =")):
         r = run_cli(*base, *extra)

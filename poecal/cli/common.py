@@ -9,7 +9,8 @@ import sys
 
 from ..errors import PoecalError, render
 
-__all__ = ["FLAGS", "number", "positive", "non_negative", "count", "parse_freeze", "parse_change", "parse_stiffness",
+__all__ = ["FLAGS", "number", "positive", "non_negative", "count", "parse_joint_values", "parse_freeze", "parse_change",
+           "parse_stiffness",
            "parse_clock_offset", "parse_odometry_scale", "parse_tolerance", "format_tolerance", "say",
            "add_robot_arguments", "robot_spec", "add_solver_arguments", "settings", "add_walk_arguments",
            "walk_source", "add_monitor_arguments", "monitor_options", "print_summary", "directions_lines"]
@@ -67,7 +68,9 @@ def count(text: str) -> int:
     return v
 
 
-def parse_freeze(items) -> dict[str, float]:
+def parse_joint_values(items, flag: str, unit: str) -> dict[str, float]:
+    """``JOINT=VALUE ...`` as ``{joint: value}`` (finite numbers); anything else is a one-line error naming
+    ``flag`` and ``unit``."""
     out = {}
     for item in items or []:
         name, sep, value = item.partition("=")
@@ -76,31 +79,25 @@ def parse_freeze(items) -> dict[str, float]:
                 raise ValueError
             out[name] = number(value)
         except (ValueError, argparse.ArgumentTypeError):
-            raise PoecalError(f"--freeze {item!r}: expected JOINT=VALUE (radians or metres)") from None
+            raise PoecalError(f"{flag} {item!r}: expected JOINT=VALUE ({unit})") from None
     return out
+
+
+def parse_freeze(items) -> dict[str, float]:
+    return parse_joint_values(items, "--freeze", "radians or metres")
 
 
 def parse_stiffness(items):
     """``--stiffness K`` (every chain joint) or ``--stiffness JOINT=K ...`` [N m/rad]; None: rigid. The values are
-    checked by :class:`poecal.physics.engine.PhysicsOptions`."""
+    checked by :class:`poecal.physics.engine.PhysicsOptions`, the joints by :func:`poecal.physics.engine.build`."""
     if not items:
         return None
     if len(items) == 1 and "=" not in items[0]:
         try:
-            return float(items[0])
-        except ValueError:
+            return number(items[0])
+        except argparse.ArgumentTypeError:
             raise PoecalError(f"--stiffness {items[0]!r}: expected a number of N m/rad, or JOINT=VALUE ...") from None
-    out = {}
-    for item in items:
-        name, sep, value = item.partition("=")
-        try:
-            if not sep or not name:
-                raise ValueError
-            out[name] = float(value)
-        except ValueError:
-            raise PoecalError(f"--stiffness {item!r}: expected JOINT=VALUE (N m/rad) or one number for every "
-                              "joint") from None
-    return out
+    return parse_joint_values(items, "--stiffness", "N m/rad, or one number for every joint")
 
 
 def parse_change(at_s, items) -> tuple[float, dict[str, float]] | None:

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import os
 from dataclasses import dataclass
+from typing import TYPE_CHECKING, Callable
 
 from .. import datasets
 from .. import simulate as sim_mod
@@ -13,6 +14,9 @@ from ..geometry.robot import Robot
 from ..outputs import results
 from ..walking import motion as motion_mod
 from ..walking import pairs, rosbag
+
+if TYPE_CHECKING:  # the physics extra is imported only when it runs
+    from ..physics.engine import PhysicsOptions
 
 __all__ = ["ACTUAL", "ENGINES", "DEFAULT_SEED", "BagFormat", "SimulationSummary", "changed_parameters", "run"]
 
@@ -58,8 +62,8 @@ def changed_parameters(robot: Robot, params, amounts: dict[str, float]):
 def run(robot_name: str | os.PathLike, gait: sim_mod.Gait, noise: sim_mod.Noise, seed: int, actual: str,
         out: str | os.PathLike, options: pairs.PairOptions = pairs.PairOptions(),
         bag: BagFormat | None = None, motion: str | os.PathLike | None = None,
-        change: tuple[float, dict[str, float]] | None = None, physics=None,
-        progress=None) -> SimulationSummary:
+        change: tuple[float, dict[str, float]] | None = None, physics: "PhysicsOptions | None" = None,
+        progress: Callable[[str], None] | None = None) -> SimulationSummary:
     """Simulate ``robot_name`` (a shipped robot or a folder with robot.json) and write the logs into ``out``
     (replaced as a whole), and a ROS 2 bag of them with ``bag``. ``actual``: ``table`` (the robot's
     actual_parameters) or ``random``. With ``motion`` (a ``motion.csv`` of ``poecal plan``) the robot executes

@@ -24,9 +24,8 @@ from ..geometry import urdf
 from ..geometry.robot import Robot
 from ..walking.motion import GRAVITY_M_S2, Feet
 
-__all__ = ["PhysicsOptions", "FallError", "PhysicsModel", "BalancePlan", "Balance", "require_mujoco", "build", "Trajectory",
-           "ground_wrench",
-           "place", "run"]
+__all__ = ["PhysicsOptions", "FallError", "PhysicsModel", "BalancePlan", "Balance", "require_mujoco", "build",
+           "Trajectory", "wrench_indices", "ground_wrench", "place", "run"]
 
 
 @dataclass(frozen=True)
@@ -207,8 +206,7 @@ class Balance:
         out = q.copy()
         for s, chain in self.chains.items():
             acts = self.pm.legs[s]
-            qs = q[acts]
-            qs = np.ascontiguousarray(qs)
+            qs = np.ascontiguousarray(q[acts])
             compiled.run_mapped(self.fk[s], 1, (qs, chain.nominal), (self._T,), shared=(1,))
             goal = self._T.T.copy()  # column-major 4 x 4
             # the sole carrying more than its share rises toward the pelvis (its leg shortens)
@@ -282,6 +280,11 @@ def build(robot: Robot, actual: np.ndarray, options: PhysicsOptions = PhysicsOpt
         a.set_to_position(kp=kp * scale, kv=kv * scale)
         names.append(j.name)
         k_tr.append(k)
+    if isinstance(options.stiffness, Mapping):
+        unknown = sorted(set(options.stiffness) - set(names))
+        if unknown:
+            raise InputError(f"{option('stiffness')} {unknown[0]}=...: no such joint in {robot.spec.urdf}; "
+                             f"give joints of the robot ({', '.join(names[:4])}, ...)")
     spec.option.timestep = options.timestep_s
     try:
         m = spec.compile()
@@ -334,11 +337,17 @@ def _pose(d, body: int) -> np.ndarray:
     return T
 
 
+def wrench_indices(pm: PhysicsModel) -> np.ndarray:
+    """Where ``sensordata`` holds the left sole's force and torque, then the right's (12 indices)."""
+    return np.concatenate([np.arange(pm.sensor_adr[f"{side}_{what}"], pm.sensor_adr[f"{side}_{what}"] + 3)
+                           for side in ("left", "right") for what in ("force", "torque")])
+
+
 def ground_wrench(pm: PhysicsModel, d, side: str) -> np.ndarray:
     """The floor's wrench on a sole in the sole's frame at its origin (force N, torque N m): the sole sensor's
     reading turned around (MuJoCo measures what the sole exerts on the foot above it)."""
-    a, b = pm.sensor_adr[f"{side}_force"], pm.sensor_adr[f"{side}_torque"]
-    return -np.r_[d.sensordata[a:a + 3], d.sensordata[b:b + 3]]
+    at = wrench_indices(pm)
+    return -d.sensordata[at[:6] if side == "left" else at[6:]]
 
 
 def place(pm: PhysicsModel, d, q0: np.ndarray, T_world_left_sole: np.ndarray) -> None:
@@ -397,10 +406,7 @@ def run(pm: PhysicsModel, time_s: np.ndarray, q_ref: np.ndarray, T_world_left_so
     rec = np.arange(0, n_steps + 1, every)
     z0 = float(d.xpos[pm.base_body][2])
     bodies = np.array([pm.sole_bodies[0], pm.sole_bodies[1], pm.camera_body, pm.base_body])
-    wrench_at = np.r_[np.arange(pm.sensor_adr["left_force"], pm.sensor_adr["left_force"] + 3),
-                      np.arange(pm.sensor_adr["left_torque"], pm.sensor_adr["left_torque"] + 3),
-                      np.arange(pm.sensor_adr["right_force"], pm.sensor_adr["right_force"] + 3),
-                      np.arange(pm.sensor_adr["right_torque"], pm.sensor_adr["right_torque"] + 3)]
+    wrench_at = wrench_indices(pm)
     n_rec = rec.size
     out = {"q": np.empty((n_rec, len(pm.joints))), "tau": np.empty((n_rec, len(pm.joints))),
            "wrench": np.empty((n_rec, 12)), "pos": np.empty((n_rec, 4, 3)), "mat": np.empty((n_rec, 4, 9))}
@@ -435,12 +441,8 @@ def run(pm: PhysicsModel, time_s: np.ndarray, q_ref: np.ndarray, T_world_left_so
     poses[:, :, :3, :3] = out["mat"].reshape(n_rec, 4, 3, 3)
     poses[:, :, :3, 3] = out["pos"]
     poses[:, :, 3, 3] = 1.0
-    out["lw"], out["rw"] = -out["wrench"][:, :6], -out["wrench"][:, 6:]  # as ground_wrench: turned around
-    out["ls"], out["rs"], out["cam"], out["base"] = (poses[:, k] for k in range(4))
-    tau = np.array(out["tau"])
-    q = np.array(out["q"])
+    q, tau, wrench = out["q"], out["tau"], -out["wrench"]  # the floor's wrench, as ground_wrench turns it
     k = pm.k_transmission
     q_enc = q + np.where(np.isfinite(k), tau / np.where(np.isfinite(k), k, 1.0), 0.0)
-    return Trajectory(t_steps[rec], q, tau, q_enc, {"left": np.array(out["lw"]), "right": np.array(out["rw"])},
-                      {"left": np.array(out["ls"]), "right": np.array(out["rs"])}, np.array(out["cam"]),
-                      np.array(out["base"]))
+    return Trajectory(t_steps[rec], q, tau, q_enc, {"left": wrench[:, :6], "right": wrench[:, 6:]},
+                      {"left": poses[:, 0], "right": poses[:, 1]}, poses[:, 2], poses[:, 3])

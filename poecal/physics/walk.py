@@ -211,8 +211,9 @@ def simulate_physics(robot: Robot, gait: sim_mod.Gait | None, noise: sim_mod.Noi
             wrench_cols[f"{s}_{axis}"] = wr[s][:, c]
     chain_joints = list(dict.fromkeys(j for c in robot.model.chains.values() for j in c.joint_names))
     phases = phase_table(pm, traj, stance_all, chain_joints)
-    box = engine.require_mujoco().mj_name2id(pm.mj, engine.require_mujoco().mjtObj.mjOBJ_GEOM, "poecal_left_sole_box")
-    physics = {"engine": "mujoco", "mujoco_version": engine.require_mujoco().__version__,
+    mujoco = engine.require_mujoco()
+    box = mujoco.mj_name2id(pm.mj, mujoco.mjtObj.mjOBJ_GEOM, "poecal_left_sole_box")
+    physics = {"engine": "mujoco", "mujoco_version": mujoco.__version__,
                "options": options.to_json(), "mass_kg": pm.mass_kg,
                "contact_solref": [float(v) for v in pm.mj.geom_solref[box]],  # MuJoCo's defaults: a soft contact
                "contact_solimp": [float(v) for v in pm.mj.geom_solimp[box]],
