@@ -61,3 +61,8 @@ def test_wheel_installs_and_runs_outside_the_source_tree(tmp_path):
         Path(where[1]) / "tiago_qualisys" / "qualysis_base_hand_calibration.csv", "--out", "tiago", "--no-report",
         cwd=elsewhere)
     assert json.loads((elsewhere / "tiago" / "summary.json").read_text())["postures"] == 34
+    # and the real iCub walk with its licence notes, and its robot setup
+    shipped = {p.name for p in (Path(where[1]) / "icub_walking").iterdir()}
+    assert shipped == {p.name for p in (REPO / "datasets" / "icub_walking").iterdir()}, shipped
+    run(py, "-c", "from poecal import datasets; from poecal.geometry.robot import Robot; "
+                  "Robot.load(datasets.robot_spec('icub'))", cwd=elsewhere)

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from .. import options
-from ..estimation import clock
+from ..estimation import clock, odometry_frame
 from ..estimation.pipeline import Inputs
 from ..jobs import calibrate
 from . import common
@@ -48,6 +48,11 @@ def add_pair_arguments(parser) -> None:
 
 def register(parser) -> None:
     common.add_robot_arguments(parser)
+    parser.add_argument("--odometry-frame", default=Inputs.__dataclass_fields__["odometry_frame"].default,
+                        choices=odometry_frame.MODES,
+                        help="auto: find the odometry's own frame on the camera link from the walk (hand-eye) and "
+                             f"calibrate on it when it is turned more than {odometry_frame.ALIGN_MIN_RAD * 1e3:g} "
+                             "mrad (an optical or motion-capture frame); urdf: the odometry reports the camera link")
     common.add_walk_arguments(parser)
     parser.add_argument("--out", required=True)
     parser.add_argument("--time-unit", default=Inputs.__dataclass_fields__["time_unit"].default,
@@ -75,7 +80,7 @@ def inputs(args) -> Inputs:
     joints, poses, bag = common.walk_source(args)
     return Inputs(robot=common.robot_spec(args), joints=joints, poses=poses, bag=bag, pairs=pair_options(args),
                   time_unit=args.time_unit, clock_offset_search_s=args.clock_offset_search if estimate else None,
-                  estimate_odometry_scale=common.parse_odometry_scale(args)[1])
+                  estimate_odometry_scale=common.parse_odometry_scale(args)[1], odometry_frame=args.odometry_frame)
 
 
 def run(args) -> int:

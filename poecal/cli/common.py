@@ -26,7 +26,7 @@ FLAGS = {
     "sigma_trans_m": "--noise-std", "damping_matrix": "--damping", "accept_misfit": "--accept-misfit",
     "prefix": "--prefix", "pose_frames": "--pose-frames", "tool": "--tool", "base": "--base",
     "compliance": "--compliance", "folds": "--folds", "out": "--out", "fresh": "--fresh",
-    "odometry_scale": "--odometry-scale", "stiffness": "--stiffness",
+    "odometry_scale": "--odometry-scale", "stiffness": "--stiffness", "odometry_frame": "--odometry-frame",
 }
 
 _LENGTH = {"mm": 1e-3, "m": 1.0, "cm": 1e-2}
@@ -178,23 +178,39 @@ def say(message: str) -> None:
 
 
 def add_robot_arguments(parser, freeze_help: str = "joints held at a value (torso, neck)") -> None:
-    """The robot setup of a walking command: the URDF, the soles, the camera, the pelvis and frozen joints."""
-    parser.add_argument("--urdf", required=True)
-    parser.add_argument("--left-foot", required=True, help="left sole link")
-    parser.add_argument("--right-foot", required=True, help="right sole link")
-    parser.add_argument("--camera", required=True, help="camera link whose poses the odometry gives")
+    """The robot setup of a walking command: a shipped robot or a folder with robot.json (``--robot``), or the URDF,
+    the soles, the camera, the pelvis and frozen joints; a flag given beside ``--robot`` overrides its setup."""
+    parser.add_argument("--robot", default=None, metavar="NAME|DIR",
+                        help="a shipped robot setup (poecal robots: dyros_jet, talos, g1, jvrc1, icub) or a folder "
+                             "with robot.json; instead of --urdf --left-foot --right-foot --camera")
+    parser.add_argument("--urdf", default=None)
+    parser.add_argument("--left-foot", default=None, help="left sole link")
+    parser.add_argument("--right-foot", default=None, help="right sole link")
+    parser.add_argument("--camera", default=None, help="camera link whose poses the odometry gives")
     parser.add_argument("--pelvis", default=None, help="pelvis link for support detection (default: where the legs "
                                                        "meet)")
     parser.add_argument("--freeze", nargs="*", metavar="JOINT=VALUE", help=freeze_help)
 
 
 def robot_spec(args):
+    """The :class:`poecal.geometry.robot.RobotSpec` of ``--robot`` with the flags given beside it, or of the flags."""
+    from dataclasses import replace
     from pathlib import Path
 
+    from .. import datasets
     from ..geometry.robot import RobotSpec
 
-    return RobotSpec(Path(args.urdf), args.left_foot, args.right_foot, args.camera, args.pelvis,
-                     parse_freeze(args.freeze))
+    given = {"urdf": Path(args.urdf) if args.urdf else None, "left_foot": args.left_foot,
+             "right_foot": args.right_foot, "camera": args.camera, "pelvis": args.pelvis}
+    freeze = parse_freeze(args.freeze)
+    if getattr(args, "robot", None):
+        spec = datasets.robot_spec(args.robot)
+        return replace(spec, **{k: v for k, v in given.items() if v is not None}, freeze={**spec.freeze, **freeze})
+    missing = [f"--{k.replace('_', '-')}" for k in ("urdf", "left_foot", "right_foot", "camera") if not given[k]]
+    if missing:
+        raise PoecalError(f"give the robot: --robot NAME|DIR (a shipped setup or a folder with robot.json), or "
+                          f"{' '.join(missing)}")
+    return RobotSpec(given["urdf"], given["left_foot"], given["right_foot"], given["camera"], given["pelvis"], freeze)
 
 
 def add_solver_arguments(parser, defaults, noise_help: str, prior_example: str = "2mm,5mrad",

@@ -1,5 +1,5 @@
-"""A walking calibration from prepared pairs: the camera clock's lag and the odometry's scale when asked, the
-fit, and the checks that keep a wrong input from becoming a silently wrong result (:func:`check_misfit` with
+"""A walking calibration from prepared pairs: the odometry's own frame on the camera link, the camera clock's
+lag and the odometry's scale when asked, the fit, and the checks that keep a wrong input from becoming a silently wrong result (:func:`check_misfit` with
 the likely causes tried on the data by :func:`diagnose`).
 """
 
@@ -13,8 +13,10 @@ import numpy as np
 
 from ..errors import InputError, MisfitError, PoecalWarning, SolveError, option
 from ..geometry import lie
+from ..geometry.robot import Robot
 from . import clock as clock_mod
 from . import evaluate, solve
+from . import odometry_frame as frame_mod
 from . import scale as scale_mod
 from .pipeline import PAIRS_NOTES, Inputs, Prepared, nominal_noise_scale, prepare, prepare_logs
 
@@ -30,6 +32,7 @@ class Calibration:
     scale: scale_mod.ScaleEstimate | None = None  # the estimated odometry scale (None: the given one)
     misfit: str | None = None  # the data contradict the model (accepted): why
     clock_hint: str | None = None  # the walk fits better at another camera lag than the given one: how much
+    odometry_frame: frame_mod.OdometryFrame | None = None  # found (None: the URDF's camera link, as asked)
 
     def scale_summary(self) -> dict:
         out = {"value": self.prepared.options.odometry_scale, "estimated": self.scale is not None}
@@ -40,7 +43,8 @@ class Calibration:
 
 def calibrate(inputs: Inputs, settings: solve.Settings, progress: Callable[[str], None] | None = None,
               accept_misfit: bool = False) -> Calibration:
-    """Read the logs of ``inputs``, pair them, estimate the clock lag and the odometry scale if asked, fit, and
+    """Read the logs of ``inputs``, pair them, find the odometry's frame (applied when it is another frame than the
+    camera link's), estimate the clock lag and the odometry scale if asked, fit, and
     check the fit against the stated noise (a :class:`MisfitError`, or with ``accept_misfit`` a warning)."""
     say = progress or (lambda _msg: None)
     if inputs.estimate_odometry_scale and settings.estimator == "truncate":
@@ -54,6 +58,23 @@ def calibrate(inputs: Inputs, settings: solve.Settings, progress: Callable[[str]
     c = prep.walking.summary["pairs"]
     say(f"{c['left']} left / {c['right']} right pairs; building the residual functions (first run of a robot "
         "takes a few seconds)")
+    frame, spec, description = None, prep.robot.spec, prep.robot.description
+
+    def on_frame(p, f):  # the walk again on the robot with the odometry's frame f as its camera
+        robot = Robot.load(frame_mod.apply(spec, f), description)
+        with warnings.catch_warnings():  # the same logs again: their warnings were said
+            warnings.simplefilter("ignore", PoecalWarning)
+            return prepare_logs(robot, p.joints, p.poses, p.options, inputs, p.walking.summary.get("source"))
+
+    if inputs.odometry_frame == "auto":
+        frame = frame_mod.estimate(prep)
+        say(frame.describe())
+        if frame.applied:
+            prep = on_frame(prep, frame)
+            first = solve.fit(prep.model, prep.observations, settings)
+            frame = frame_mod.refine(prep, first.params, frame, spec)
+            say(f"found again through the legs calibrated on it: {frame.describe()}")
+            prep = on_frame(prep, frame)
     clock = None
     if inputs.clock_offset_search_s is not None:
         clock = clock_mod.estimate_clock_offset(prep, settings, inputs.clock_offset_search_s, say)
@@ -86,7 +107,7 @@ def calibrate(inputs: Inputs, settings: solve.Settings, progress: Callable[[str]
         hint = clock_mod.lag_hint(prep, settings)
         if hint:
             warnings.warn(hint, PoecalWarning, stacklevel=2)
-    return Calibration(prep, result, clock, scale_found, misfit, hint)
+    return Calibration(prep, result, clock, scale_found, misfit, hint, frame)
 
 
 def check_result(result: solve.Result) -> None:

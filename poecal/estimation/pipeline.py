@@ -49,10 +49,13 @@ class Inputs:
     time_unit: str = "s"  # of both logs' stamps: s, ms, us, ns
     clock_offset_search_s: float | None = None  # estimate the camera's lag within this distance of the given one
     estimate_odometry_scale: bool = False  # estimate the odometry's scale (from pairs.odometry_scale on)
+    odometry_frame: str = "auto"  # auto: find the odometry's frame on the camera link, apply it when large; urdf
 
     def __post_init__(self):
         if (self.bag is None) == (self.joints is None or self.poses is None):
             raise InputError("give the joint log and the camera poses, or a bag (not both)")
+        if self.odometry_frame not in ("auto", "urdf"):
+            raise InputError(f"{option('odometry_frame')} {self.odometry_frame!r}: use auto or urdf")
 
     def files(self) -> list[Path]:
         return [p for p in (self.robot.urdf, self.joints, self.poses, self.bag and self.bag.path) if p is not None]
@@ -65,7 +68,7 @@ class Inputs:
                 "poses": str(self.poses) if self.poses else None,
                 "bag": {**asdict(self.bag), "path": str(self.bag.path)} if self.bag else None,
                 "pairs": asdict(self.pairs), "time_unit": self.time_unit,
-                "clock_offset_search_s": self.clock_offset_search_s}
+                "clock_offset_search_s": self.clock_offset_search_s, "odometry_frame": self.odometry_frame}
 
 
 @dataclass(frozen=True, eq=False)

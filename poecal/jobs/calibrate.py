@@ -29,4 +29,7 @@ def run(inputs: Inputs, settings: solve.Settings, out: str | os.PathLike,
     say("writing the result")
     return tables.write_results(out, cal.prepared, cal.result, settings, t0, clock=cal.clock, report=report,
                                 extra_summary={"misfit": cal.misfit, "clock_hint": cal.clock_hint,
-                                               "odometry_scale": cal.scale_summary()})
+                                               "odometry_scale": cal.scale_summary(),
+                                               "odometry_frame": cal.odometry_frame.to_json()
+                                               if cal.odometry_frame is not None else {"applied": False,
+                                                                                       "mode": "urdf"}})

@@ -1,0 +1,177 @@
+"""The odometry's own frame on the camera link, found in closed form before the local fit.
+
+An odometry reports the motion of its own frame, which need not be the URDF's camera link: an optical frame is
+turned 90 degrees from the camera body's link, a motion-capture body is wherever its markers define it. The local
+fit linearises about the URDF, so it can absorb a mount bent by a few degrees but not another frame. Within each
+single-support phase the camera link's motion is the chain's prediction ``B`` and the odometry's is ``A`` (every
+frame against the phase's first); their fixed offset ``X = T_camera_odometry`` solves ``B X = X A``
+(:func:`poecal.geometry.hand_eye.solve`).
+
+When the rotation found exceeds :data:`ALIGN_MIN_RAD` and the walk determines it (turns about several axes),
+the frame is added to the robot as the link ``<camera>_odometry`` (a fixed child of the camera link) and the
+calibration runs on it: the nominal model then is the URDF with the odometry's frame, the mount that the fit
+refines is that frame's, and the result folder's URDFs, validation, monitor and generated C all predict the
+odometry's frame. A smaller rotation is left to the local fit (the paper's cases are unchanged).
+"""
+
+from __future__ import annotations
+
+import warnings
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from ..errors import PoecalWarning, option
+from ..geometry import hand_eye, lie
+from ..geometry.robot import FixedLink, RobotSpec
+from ..walking import pairs as pairs_mod
+from .pipeline import Prepared
+
+__all__ = ["ALIGN_MIN_RAD", "MAX_ROT_STD_RAD", "MODES", "OdometryFrame", "phase_motions", "estimate", "mount_blocks",
+           "refine", "link_name", "apply"]
+
+#: A rotation between the odometry's frame and the camera link beyond this (5.7 degrees) is another frame, not a
+#: bent mount: it is aligned before the local fit, whose linearisation holds for a few degrees.
+ALIGN_MIN_RAD = 0.1
+#: About an axis the walk determines the frame's rotation worse than this (std), the URDF's frame is kept.
+MAX_ROT_STD_RAD = 0.02
+#: ``auto``: find the frame and apply it when large; ``urdf``: the odometry reports the camera link itself.
+MODES = ("auto", "urdf")
+
+
+@dataclass(frozen=True)
+class OdometryFrame:
+    """Where the odometry's frame sits on the camera link, as the walk shows it."""
+
+    camera: str  # the URDF's camera link
+    T_camera_odometry: np.ndarray  # (4, 4) the rotation found, the origin the camera link's (see estimate)
+    rot_std_rad: np.ndarray  # (3,) about the camera link's axes (inf: not determined, the URDF's kept about it)
+    rank: int
+    rot_rms_urdf_mrad: float  # the anchored motions' rotation mismatch with the URDF's frame (per component)
+    rot_rms_found_mrad: float  # ... with the frame found
+    motions: int
+    applied: bool
+    link: str | None  # the link added to the robot (None: the URDF's camera link is used)
+
+    @property
+    def angle_rad(self) -> float:
+        return float(np.linalg.norm(np.asarray(lie.log_so3(self.T_camera_odometry[:3, :3])).reshape(3)))
+
+    @property
+    def rpy(self) -> tuple[float, float, float]:
+        """URDF roll, pitch, yaw of the rotation (R = Rz(yaw) Ry(pitch) Rx(roll))."""
+        from scipy.spatial.transform import Rotation
+
+        with warnings.catch_warnings():  # at pitch +-90 deg scipy warns of gimbal lock; the angles still compose R
+            warnings.simplefilter("ignore", UserWarning)
+            return tuple(float(v) for v in Rotation.from_matrix(self.T_camera_odometry[:3, :3]).as_euler("xyz"))
+
+    def describe(self) -> str:
+        axis = np.asarray(lie.log_so3(self.T_camera_odometry[:3, :3])).reshape(3)
+        axis = axis / (np.linalg.norm(axis) or 1.0)
+        std = self.rot_std_rad[np.isfinite(self.rot_std_rad)]
+        found = (f"the odometry's frame is turned {np.degrees(self.angle_rad):.1f} deg about "
+                 f"({axis[0]:.2f}, {axis[1]:.2f}, {axis[2]:.2f}) from {self.camera!r} (std "
+                 f"{std.max() * 1e3 if std.size else 0:.2g} mrad; the "
+                 f"phases' rotations agree to {self.rot_rms_found_mrad:.3g} mrad against "
+                 f"{self.rot_rms_urdf_mrad:.3g} with the URDF's frame)")
+        if self.rank < 3:
+            found += (f"; the walk turns the camera about {'one axis' if self.rank == 2 else 'no axis'} only, "
+                      "about which the URDF's frame is kept")
+        if self.applied:
+            return f"{found}: calibrating on it as the link {self.link!r}"
+        return f"{found}: within a bent mount's reach, left to the calibration"
+
+    def to_json(self) -> dict:
+        return {"camera": self.camera, "applied": self.applied, "link": self.link,
+                "angle_mrad": self.angle_rad * 1e3, "rpy_rad": list(self.rpy),
+                "rot_std_mrad": [v * 1e3 if np.isfinite(v) else None for v in self.rot_std_rad],
+                "rank": self.rank, "motions": self.motions, "rot_rms_urdf_mrad": self.rot_rms_urdf_mrad,
+                "rot_rms_found_mrad": self.rot_rms_found_mrad}
+
+
+def phase_motions(prep: Prepared, params: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """``(A, B)``: every used frame of each single-support phase against the phase's first, as the odometry
+    measured it (``A``) and as the chain with ``params`` (default nominal) predicts the camera link's (``B``),
+    (N, 4, 4) each."""
+    with warnings.catch_warnings():  # the walk's warnings were said when it was paired
+        warnings.simplefilter("ignore", PoecalWarning)
+        anchored = pairs_mod.walking_pairs(prep.joints, prep.poses, prep.robot.support,
+                                           replace(prep.options, strategy="anchored", odometry="pose"))
+    t = anchored.pairs
+    A, B = [], []
+    for foot, chain in prep.model.chains.items():
+        sel = t.select((t.foot == foot) & (t.frame_a != t.frame_b))
+        if len(sel):
+            qa, qb, dg = sel.arrays(chain.joint_names)
+            A.append(dg)
+            B.append(chain.relative_pose(qa, qb, params).reshape(-1, 4, 4))
+    if not A:
+        return np.zeros((0, 4, 4)), np.zeros((0, 4, 4))
+    return np.concatenate(A), np.concatenate(B)
+
+
+def estimate(prep: Prepared, params: np.ndarray | None = None) -> OdometryFrame:
+    """The odometry's frame from ``prep``'s walk, and whether it is to be applied.
+
+    Only the rotation is taken: the closed form's translation absorbs the legs' kinematic errors (on a bent
+    simulated DYROS-JET it is 18 mm off where the truth is 0), which the local fit then estimates jointly with the
+    mount's offset; the rotation is what the local fit cannot reach."""
+    A, B = phase_motions(prep, params)
+    camera = prep.robot.spec.camera
+    if len(A) < 3:
+        return OdometryFrame(camera, np.eye(4), np.full(3, np.inf), 0, float("nan"),
+                             float("nan"), len(A), False, None)
+    fit = hand_eye.solve(A, B, MAX_ROT_STD_RAD)
+    alpha = np.asarray(lie.log_so3(A[:, :3, :3])).reshape(-1, 3)
+    beta = np.asarray(lie.log_so3(B[:, :3, :3])).reshape(-1, 3)
+    urdf_rms = float(np.sqrt(np.mean((beta - alpha) ** 2))) * 1e3
+    applied = fit.angle_rad > ALIGN_MIN_RAD  # its undetermined part (a walk turning about one axis) is the URDF's
+    T = np.eye(4)
+    T[:3, :3] = fit.T_b_a[:3, :3]
+    frame = OdometryFrame(camera, T, fit.rot_std_rad, fit.rank, urdf_rms,
+                          fit.rot_rms_rad * 1e3, len(A), applied,
+                          link_name(prep.robot.spec, prep.robot.description.link_set) if applied else None)
+    return frame
+
+
+def mount_blocks(model) -> np.ndarray:
+    """Parameter indices of the camera's mount: the blocks the last links of all chains share (above the
+    pelvis; each leg's own blocks there are not the mount's)."""
+    chains = list(model.chains.values())
+    shared = set.intersection(*({b for b, _ in c.links[-1]} for c in chains))
+    return np.array([6 * b + k for b in sorted(shared) for k in range(6)], int)
+
+
+def refine(prep: Prepared, params: np.ndarray, frame: OdometryFrame, spec: RobotSpec) -> OdometryFrame:
+    """The frame found again through the chain calibrated on it (``params`` on ``prep``'s robot, which has
+    ``frame`` applied to ``spec``), its mount back at nominal: the nominal legs' errors bias the closed form's
+    turn about an axis the walk does not turn across (fixed by translations) by tens of mrad, the calibrated legs'
+    much less. The result is a frame of ``spec``'s camera link."""
+    p = np.array(params, float)
+    idx = mount_blocks(prep.model)
+    p[idx] = prep.model.nominal[idx]
+    again = estimate(prep, p)
+    T = frame.T_camera_odometry @ again.T_camera_odometry
+    return replace(again, camera=spec.camera, T_camera_odometry=T, applied=True, link=frame.link,
+                   rot_rms_urdf_mrad=frame.rot_rms_urdf_mrad)
+
+
+def link_name(spec: RobotSpec, links=()) -> str:
+    """The name of the odometry's frame as a link: ``<camera>_odometry``, numbered if the URDF (``links``) or the
+    setup's added links have that name."""
+    taken = {x.name for x in spec.add_links} | set(links)
+    name = f"{spec.camera}_odometry"
+    k = 1
+    while name in taken:
+        k += 1
+        name = f"{spec.camera}_odometry{k}"
+    return name
+
+
+def apply(spec: RobotSpec, frame: OdometryFrame) -> RobotSpec:
+    """``spec`` with the odometry's frame as a fixed link on the camera link, and that link as the camera."""
+    if frame.link is None:
+        raise ValueError("apply() takes a frame that estimate() chose to apply")
+    link = FixedLink(frame.link, spec.camera, tuple(float(v) for v in frame.T_camera_odometry[:3, 3]), frame.rpy)
+    return replace(spec, camera=link.name, add_links=(*spec.add_links, link))
