@@ -46,8 +46,10 @@ def test_the_icub_setup_matches_yourdfpy_and_ships_its_licences():
 
 @pytest.mark.slow
 def test_the_documented_command_says_the_model_does_not_fit(tmp_path):
-    """402 single-support pairs; the residuals stay about 24x the stated noise: a one-line refusal that writes
-    nothing, and with --accept-misfit the result with the misfit recorded."""
+    """402 single-support pairs; the walk's noise is 4.7 mrad per mm of rotation to translation (the stated 0.5),
+    so the fit is weighted with it; even so the fit needs joint origins moved by a third of a metre: a one-line
+    refusal that writes nothing, and with --accept-misfit the result with the misfit recorded (the residuals
+    3.5x the stated translation noise at the walk's ratio; 24x at the stated ratio)."""
     out = tmp_path / "icub"
     r = run_cli(*COMMAND, "--out", out, "--no-report")
     assert one_line_error(r) and "contradict the model" in r.stderr and not out.exists(), r.stderr
@@ -55,6 +57,8 @@ def test_the_documented_command_says_the_model_does_not_fit(tmp_path):
     r = run_cli(*COMMAND, "--out", out, "--no-report", "--accept-misfit")
     assert r.returncode == 0, r.stderr
     summary = json.loads((out / "summary.json").read_text())
-    assert 15 < summary["sigma_scale"] < 40 and "contradict the model" in summary["misfit"]
+    assert 2 < summary["sigma_scale"] < 6 and "contradict the model" in summary["misfit"]
+    noise = summary["noise_shape"]
+    assert noise["changed"] and 4 < noise["ratio_mrad_per_mm"] < 5.5
     frame = summary["odometry_frame"]
     assert not frame["applied"] and frame["angle_mrad"] < 100  # the Vicon body is near root_link's frame

@@ -59,7 +59,7 @@ def register(parser) -> None:
                         choices=list(options.TIME_UNITS), help="unit of both logs' stamps")
     add_pair_arguments(parser)
     common.add_solver_arguments(parser, options.Settings(),
-                                "odometry noise std per residual component, e.g. 0.2mm,0.1mrad")
+                                "odometry noise std per residual component, e.g. 0.2mm,0.1mrad", noise_from_data=True)
     parser.add_argument("--no-report", action="store_true", help="skip report.html and its figures")
     parser.add_argument("--accept-misfit", action="store_true",
                         help="write the result even when the residuals stay far above the stated noise (with a "
@@ -80,7 +80,8 @@ def inputs(args) -> Inputs:
     joints, poses, bag = common.walk_source(args)
     return Inputs(robot=common.robot_spec(args), joints=joints, poses=poses, bag=bag, pairs=pair_options(args),
                   time_unit=args.time_unit, clock_offset_search_s=args.clock_offset_search if estimate else None,
-                  estimate_odometry_scale=common.parse_odometry_scale(args)[1], odometry_frame=args.odometry_frame)
+                  estimate_odometry_scale=common.parse_odometry_scale(args)[1], odometry_frame=args.odometry_frame,
+                  noise_ratio="auto" if args.noise_std is None else "stated")
 
 
 def run(args) -> int:

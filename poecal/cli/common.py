@@ -214,7 +214,7 @@ def robot_spec(args):
 
 
 def add_solver_arguments(parser, defaults, noise_help: str, prior_example: str = "2mm,5mrad",
-                         loss_help: str | None = None) -> None:
+                         loss_help: str | None = None, noise_from_data: bool = False) -> None:
     """How a fit is solved (a :class:`poecal.options.Settings`; ``defaults`` the command's own)."""
     from .. import options
 
@@ -227,8 +227,10 @@ def add_solver_arguments(parser, defaults, noise_help: str, prior_example: str =
                         help="auto prior: one scale (rotations at a "
                              f"{options.LEVER_M:g} m lever), translations and rotations apart, or one per joint")
     parser.add_argument("--loss", default=defaults.loss, choices=options.LOSSES, help=loss_help)
-    parser.add_argument("--noise-std", default=format_tolerance(defaults.sigma_trans_m, defaults.sigma_rot_rad),
-                        help=noise_help)
+    stated = format_tolerance(defaults.sigma_trans_m, defaults.sigma_rot_rad)
+    parser.add_argument("--noise-std", default=None if noise_from_data else stated,
+                        help=noise_help + (f" (default {stated}, its ratio of rotation to translation the walk's "
+                                           "where that is far off)" if noise_from_data else ""))
     parser.add_argument("--max-std", type=positive, default=None,
                         help="truncate instead of a prior: identify a direction only if its std is at most this "
                              f"[mm-equivalent], e.g. {options.DEFAULT_MAX_STD * 1e3:g}; the others stay at nominal")
@@ -240,7 +242,8 @@ def settings(args, defaults):
     """The :class:`poecal.options.Settings` of the solver arguments, the others as ``defaults``."""
     from dataclasses import replace
 
-    noise = parse_tolerance(args.noise_std, "--noise-std")
+    noise = (parse_tolerance(args.noise_std, "--noise-std") if args.noise_std is not None
+             else (defaults.sigma_trans_m, defaults.sigma_rot_rad))
     prior = None if args.prior.strip().lower() == "auto" else parse_tolerance(args.prior, "--prior")
     return replace(defaults,
                    solver=args.solver, sigma_rot_rad=noise[1], sigma_trans_m=noise[0],

@@ -16,11 +16,12 @@ from ..geometry import lie
 from ..geometry.robot import Robot
 from . import clock as clock_mod
 from . import evaluate, solve
+from . import noise_shape as noise_mod
 from . import odometry_frame as frame_mod
 from . import scale as scale_mod
-from .pipeline import PAIRS_NOTES, Inputs, Prepared, nominal_noise_scale, prepare, prepare_logs
+from .pipeline import PAIRS_NOTES, Inputs, Prepared, nominal_noise_scale, phase_motions, prepare, prepare_logs
 
-__all__ = ["Calibration", "calibrate", "check_result", "diagnose", "check_misfit"]
+__all__ = ["Calibration", "calibrate", "on_frame", "settle_noise", "check_result", "diagnose", "check_misfit"]
 
 @dataclass(frozen=True, eq=False)
 class Calibration:
@@ -33,6 +34,16 @@ class Calibration:
     misfit: str | None = None  # the data contradict the model (accepted): why
     clock_hint: str | None = None  # the walk fits better at another camera lag than the given one: how much
     odometry_frame: frame_mod.OdometryFrame | None = None  # found (None: the URDF's camera link, as asked)
+    settings: solve.Settings | None = None  # as fitted (the noise ratio the walk's where the stated was far off)
+    noise: noise_mod.NoiseShape | None = None  # the noise the walk shows (None: not looked at)
+    noise_changed: bool = False  # the stated ratio of rotation to translation noise replaced by the walk's
+
+    def noise_summary(self) -> dict:
+        out = {"mode": self.prepared.inputs.noise_ratio if self.prepared.inputs else "stated",
+               "changed": self.noise_changed}
+        if self.noise is not None:
+            out.update(self.noise.to_json())
+        return out
 
     def scale_summary(self) -> dict:
         out = {"value": self.prepared.options.odometry_scale, "estimated": self.scale is not None}
@@ -58,23 +69,18 @@ def calibrate(inputs: Inputs, settings: solve.Settings, progress: Callable[[str]
     c = prep.walking.summary["pairs"]
     say(f"{c['left']} left / {c['right']} right pairs; building the residual functions (first run of a robot "
         "takes a few seconds)")
-    frame, spec, description = None, prep.robot.spec, prep.robot.description
-
-    def on_frame(p, f):  # the walk again on the robot with the odometry's frame f as its camera
-        robot = Robot.load(frame_mod.apply(spec, f), description)
-        with warnings.catch_warnings():  # the same logs again: their warnings were said
-            warnings.simplefilter("ignore", PoecalWarning)
-            return prepare_logs(robot, p.joints, p.poses, p.options, inputs, p.walking.summary.get("source"))
-
-    if inputs.odometry_frame == "auto":
-        frame = frame_mod.estimate(prep)
+    frame = frame_mod.estimate(prep) if inputs.odometry_frame == "auto" else None
+    if frame is not None:
         say(frame.describe())
-        if frame.applied:
-            prep = on_frame(prep, frame)
-            first = solve.fit(prep.model, prep.observations, settings)
-            frame = frame_mod.refine(prep, first.params, frame, spec)
-            say(f"found again through the legs calibrated on it: {frame.describe()}")
-            prep = on_frame(prep, frame)
+    spec = prep.robot.spec
+    if frame is not None and frame.applied:
+        prep = on_frame(prep, frame, spec)
+    settings, noise, changed = settle_noise(prep, settings, say)
+    if frame is not None and frame.applied:
+        first = solve.fit(prep.model, prep.observations, settings)
+        frame = frame_mod.refine(prep, first.params, frame, spec)
+        say(f"found again through the legs calibrated on it: {frame.describe()}")
+        prep = on_frame(prep, frame, spec)
     clock = None
     if inputs.clock_offset_search_s is not None:
         clock = clock_mod.estimate_clock_offset(prep, settings, inputs.clock_offset_search_s, say)
@@ -107,7 +113,32 @@ def calibrate(inputs: Inputs, settings: solve.Settings, progress: Callable[[str]
         hint = clock_mod.lag_hint(prep, settings)
         if hint:
             warnings.warn(hint, PoecalWarning, stacklevel=2)
-    return Calibration(prep, result, clock, scale_found, misfit, hint, frame)
+    return Calibration(prep, result, clock, scale_found, misfit, hint, frame, settings, noise, changed)
+
+
+def on_frame(prep: Prepared, frame: frame_mod.OdometryFrame, spec) -> Prepared:
+    """``prep``'s walk again on the robot of ``spec`` with the odometry's ``frame`` as its camera."""
+    robot = Robot.load(frame_mod.apply(spec, frame), prep.robot.description)
+    with warnings.catch_warnings():  # the same logs again: their warnings were said
+        warnings.simplefilter("ignore", PoecalWarning)
+        return prepare_logs(robot, prep.joints, prep.poses, prep.options, prep.inputs,
+                            prep.walking.summary.get("source"))
+
+
+def settle_noise(prep: Prepared, settings: solve.Settings, say: Callable[[str], None]
+                 ) -> tuple[solve.Settings, noise_mod.NoiseShape | None, bool]:
+    """The settings with the walk's ratio of rotation to translation noise where the stated one is far off
+    (:func:`poecal.estimation.noise_shape.settle`; unless the inputs say the noise was stated)."""
+    if prep.inputs is not None and prep.inputs.noise_ratio != "auto":
+        return settings, None, False
+    noise = noise_mod.estimate(*phase_motions(prep))
+    stated = settings.sigma_rot_rad / settings.sigma_trans_m
+    settled, changed = noise_mod.settle(settings, noise)
+    if changed:
+        say(f"the walk's noise is {noise.ratio_rad_per_m:.3g} mrad per mm of rotation to translation (its "
+            f"successive residual differences: {noise.rot_rad * 1e3:.3g} mrad, {noise.trans_m * 1e3:.3g} mm), the "
+            f"stated {stated:.3g}: weighting the fit with the walk's ({option('sigma_trans_m')} fixes it)")
+    return settled, noise, changed
 
 
 def check_result(result: solve.Result) -> None:

@@ -21,13 +21,11 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from ..errors import PoecalWarning, option
 from ..geometry import hand_eye, lie
 from ..geometry.robot import FixedLink, RobotSpec
-from ..walking import pairs as pairs_mod
-from .pipeline import Prepared
+from .pipeline import Prepared, phase_motions
 
-__all__ = ["ALIGN_MIN_RAD", "MAX_ROT_STD_RAD", "MODES", "OdometryFrame", "phase_motions", "estimate", "mount_blocks",
+__all__ = ["ALIGN_MIN_RAD", "MAX_ROT_STD_RAD", "MODES", "OdometryFrame", "estimate", "mount_blocks",
            "refine", "link_name", "apply"]
 
 #: A rotation between the odometry's frame and the camera link beyond this (5.7 degrees) is another frame, not a
@@ -90,34 +88,13 @@ class OdometryFrame:
                 "rot_rms_found_mrad": self.rot_rms_found_mrad}
 
 
-def phase_motions(prep: Prepared, params: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """``(A, B)``: every used frame of each single-support phase against the phase's first, as the odometry
-    measured it (``A``) and as the chain with ``params`` (default nominal) predicts the camera link's (``B``),
-    (N, 4, 4) each."""
-    with warnings.catch_warnings():  # the walk's warnings were said when it was paired
-        warnings.simplefilter("ignore", PoecalWarning)
-        anchored = pairs_mod.walking_pairs(prep.joints, prep.poses, prep.robot.support,
-                                           replace(prep.options, strategy="anchored", odometry="pose"))
-    t = anchored.pairs
-    A, B = [], []
-    for foot, chain in prep.model.chains.items():
-        sel = t.select((t.foot == foot) & (t.frame_a != t.frame_b))
-        if len(sel):
-            qa, qb, dg = sel.arrays(chain.joint_names)
-            A.append(dg)
-            B.append(chain.relative_pose(qa, qb, params).reshape(-1, 4, 4))
-    if not A:
-        return np.zeros((0, 4, 4)), np.zeros((0, 4, 4))
-    return np.concatenate(A), np.concatenate(B)
-
-
 def estimate(prep: Prepared, params: np.ndarray | None = None) -> OdometryFrame:
     """The odometry's frame from ``prep``'s walk, and whether it is to be applied.
 
     Only the rotation is taken: the closed form's translation absorbs the legs' kinematic errors (on a bent
     simulated DYROS-JET it is 18 mm off where the truth is 0), which the local fit then estimates jointly with the
     mount's offset; the rotation is what the local fit cannot reach."""
-    A, B = phase_motions(prep, params)
+    A, B, _ = phase_motions(prep, params)
     camera = prep.robot.spec.camera
     if len(A) < 3:
         return OdometryFrame(camera, np.eye(4), np.full(3, np.inf), 0, float("nan"),

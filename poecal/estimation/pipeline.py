@@ -7,7 +7,7 @@ pipeline with a calibration's recorded pair options (validation, monitoring).
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Callable
 
@@ -21,7 +21,7 @@ from . import evaluate, solve
 from .problem import Observations, Problem
 
 __all__ = ["MIN_PAIRS", "PAIRS_NOTES", "Inputs", "Prepared", "WalkSource", "read_logs", "prepare_logs", "prepare",
-           "read_walk", "pair_errors", "nominal_noise_scale"]
+           "read_walk", "pair_errors", "phase_motions", "nominal_noise_scale"]
 
 MIN_PAIRS = 12  # below this a 90-parameter fit is not worth attempting
 
@@ -50,12 +50,15 @@ class Inputs:
     clock_offset_search_s: float | None = None  # estimate the camera's lag within this distance of the given one
     estimate_odometry_scale: bool = False  # estimate the odometry's scale (from pairs.odometry_scale on)
     odometry_frame: str = "auto"  # auto: find the odometry's frame on the camera link, apply it when large; urdf
+    noise_ratio: str = "auto"  # auto: the rotation-to-translation noise ratio from the walk when far off; stated
 
     def __post_init__(self):
         if (self.bag is None) == (self.joints is None or self.poses is None):
             raise InputError("give the joint log and the camera poses, or a bag (not both)")
         if self.odometry_frame not in ("auto", "urdf"):
             raise InputError(f"{option('odometry_frame')} {self.odometry_frame!r}: use auto or urdf")
+        if self.noise_ratio not in ("auto", "stated"):
+            raise InputError(f"noise_ratio {self.noise_ratio!r}: use auto or stated")
 
     def files(self) -> list[Path]:
         return [p for p in (self.robot.urdf, self.joints, self.poses, self.bag and self.bag.path) if p is not None]
@@ -68,7 +71,8 @@ class Inputs:
                 "poses": str(self.poses) if self.poses else None,
                 "bag": {**asdict(self.bag), "path": str(self.bag.path)} if self.bag else None,
                 "pairs": asdict(self.pairs), "time_unit": self.time_unit,
-                "clock_offset_search_s": self.clock_offset_search_s, "odometry_frame": self.odometry_frame}
+                "clock_offset_search_s": self.clock_offset_search_s, "odometry_frame": self.odometry_frame,
+                "noise_ratio": self.noise_ratio}
 
 
 @dataclass(frozen=True, eq=False)
@@ -160,6 +164,32 @@ def pair_errors(prep: Prepared, params) -> tuple[np.ndarray, np.ndarray]:
         qa, qb, dg = t.select(m).arrays(chain.joint_names)
         pos[m], rot[m] = evaluate.pair_errors(chain, qa, qb, dg, params)
     return pos, rot
+
+
+def phase_motions(prep: Prepared, params: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(A, B, phase)``: every used frame of each single-support phase against the phase's first (in frame
+    order within each phase), as the odometry measured its motion (``A``) and as the chain with ``params``
+    (default nominal) predicts the camera link's (``B``), (N, 4, 4) each, and each frame's phase (N,)."""
+    import warnings
+
+    from ..errors import PoecalWarning
+
+    with warnings.catch_warnings():  # the walk's warnings were said when it was paired
+        warnings.simplefilter("ignore", PoecalWarning)
+        anchored = pairs.walking_pairs(prep.joints, prep.poses, prep.robot.support,
+                                       replace(prep.options, strategy="anchored", odometry="pose"))
+    t = anchored.pairs
+    A, B, phase = [], [], []
+    for foot, chain in prep.model.chains.items():
+        sel = t.select((t.foot == foot) & (t.frame_a != t.frame_b))
+        if len(sel):
+            qa, qb, dg = sel.arrays(chain.joint_names)
+            A.append(dg)
+            B.append(chain.relative_pose(qa, qb, params).reshape(-1, 4, 4))
+            phase.append(sel.phase)
+    if not A:
+        return np.zeros((0, 4, 4)), np.zeros((0, 4, 4)), np.zeros(0, np.int64)
+    return np.concatenate(A), np.concatenate(B), np.concatenate(phase)
 
 
 def nominal_noise_scale(robot: Robot, joints: data.JointLog, poses: data.PoseLog, options: pairs.PairOptions,

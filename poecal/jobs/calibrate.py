@@ -27,9 +27,11 @@ def run(inputs: Inputs, settings: solve.Settings, out: str | os.PathLike,
     results.check_destination(out, inputs.files(), "walking")
     cal = calibration.calibrate(inputs, settings, say, accept_misfit)
     say("writing the result")
-    return tables.write_results(out, cal.prepared, cal.result, settings, t0, clock=cal.clock, report=report,
+    return tables.write_results(out, cal.prepared, cal.result, cal.settings or settings, t0, clock=cal.clock,
+                                report=report,
                                 extra_summary={"misfit": cal.misfit, "clock_hint": cal.clock_hint,
                                                "odometry_scale": cal.scale_summary(),
                                                "odometry_frame": cal.odometry_frame.to_json()
                                                if cal.odometry_frame is not None else {"applied": False,
-                                                                                       "mode": "urdf"}})
+                                                                                       "mode": "urdf"},
+                                               "noise_shape": cal.noise_summary()})
