@@ -13,7 +13,7 @@ from .errors import InputError, option
 __all__ = ["DEFAULT_EPSILON_M", "PAPER_NOISE_HALF_WIDTH_ROT_RAD", "PAPER_NOISE_HALF_WIDTH_TRANS_M",
            "PAPER_NOISE_STD_ROT_RAD", "PAPER_NOISE_STD_TRANS_M", "STRATEGIES", "ODOMETRY", "INTERPOLATIONS",
            "TIME_UNITS", "SOLVERS", "LOSSES", "DAMPING", "DEFAULT_MAX_STD", "PRIOR_GROUPS", "ESTIMATORS", "PATTERNS",
-           "NOISE_PRESETS", "ODOMETRY_SCALE_RANGE", "PairOptions", "Settings"]
+           "NOISE_PRESETS", "ODOMETRY_SCALE_RANGE", "MAX_SOLE_DRIFT", "PairOptions", "Settings"]
 
 #: Support threshold of paper eq. 1 [m].
 DEFAULT_EPSILON_M = 0.05
@@ -62,6 +62,10 @@ def _finite(name: str, value, positive: bool = False, nonnegative: bool = False)
 ODOMETRY_SCALE_RANGE = (0.5, 2.0)
 
 
+#: The highest degree of the support sole's turn within a phase that ``sole_drift`` takes.
+MAX_SOLE_DRIFT = 3
+
+
 @dataclass(frozen=True)
 class PairOptions:
     """How a walk's logs become measurement pairs (support detection, synchronisation, pairing, weights)."""
@@ -78,6 +82,7 @@ class PairOptions:
     min_phase_s: float = 0.0
     margin_s: float = 0.0
     odometry_scale: float = 1.0  # the odometry's translations are this many times the real ones (divided out)
+    sole_drift: int = 0  # anchored pairs: the support sole's turn within a phase, a polynomial of this degree in time
 
     def __post_init__(self):
         _finite("epsilon_m", self.epsilon_m, positive=True)
@@ -100,6 +105,12 @@ class PairOptions:
         if self.strategy == "anchored" and self.odometry != "pose":
             raise InputError(f"anchored pairs model per-pose odometry noise: set {option('odometry', 'pose')} "
                              f"(for noise that accumulates per increment use {option('strategy', 'consecutive')})")
+        if not (isinstance(self.sole_drift, int) and 0 <= self.sole_drift <= MAX_SOLE_DRIFT):
+            raise InputError(f"{option('sole_drift')} {self.sole_drift!r}: give a degree 0..{MAX_SOLE_DRIFT} (0: the "
+                             "sole stays put within a phase)")
+        if self.sole_drift and self.strategy != "anchored":
+            raise InputError(f"{option('sole_drift')} models the sole's turn against its pose at the phase's "
+                             f"start: it needs {option('strategy', 'anchored')} (and {option('odometry', 'pose')})")
         if self.contacts is not None:
             object.__setattr__(self, "contacts", tuple(self.contacts))
 

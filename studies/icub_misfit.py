@@ -41,9 +41,9 @@ COMPONENTS = ("rot_x", "rot_y", "rot_z", "x", "y", "z")
 FOLDS = 5
 
 
-def prepared(strategy="anchored", odometry="pose"):
+def prepared(strategy="anchored", odometry="pose", sole_drift=0):
     inputs = Inputs(robot=datasets.robot_spec("icub"), joints=ICUB / "joints.csv", poses=ICUB / "base.tum",
-                    pairs=options.PairOptions(strategy=strategy, odometry=odometry,
+                    pairs=options.PairOptions(strategy=strategy, odometry=odometry, sole_drift=sole_drift,
                                               contacts=("l_foot_force_z_n", "r_foot_force_z_n"),
                                               contact_threshold=30))
     with warnings.catch_warnings():
@@ -157,13 +157,13 @@ def pair_position_errors(prep, rows_mask, params):
     return np.concatenate(out)
 
 
-def position_bounds(strategy, odometry, settings):
+def position_bounds(strategy, odometry, settings, sole_drift=0):
     """Held-out position error (mean, mm) over 5 folds of whole phases: nominal, the rigid calibration trained on
     the other folds, and the best of two rigid models fitted on the test fold itself (a prior of 1 m / 1 rad, so
     every direction the fold sees is free; weighted as ``settings``, and to the translations alone): what a rigid
     model could do on that fold if it were trained there (a local optimum, so an estimate of the bound, not a
     proof of it)."""
-    prep = prepared(strategy, odometry)
+    prep = prepared(strategy, odometry, sole_drift)
     t = prep.walking.pairs
     free = (replace(settings, prior=(1.0, 1.0)),
             replace(settings, prior=(1.0, 1.0), sigma_rot_rad=1e3 * settings.sigma_trans_m, adaptive_noise=False))
@@ -266,6 +266,9 @@ def main(argv=None):
         b = position_bounds(strategy, odometry, st)
         bounds.append(dict(pairs=strategy, weighting=weighting, **{f"{k}_mm": v for k, v in b.items()},
                            calibrated_gain=1 - b["calibrated"] / b["nominal"], bound_gain=1 - b["bound"] / b["nominal"]))
+    b = position_bounds("anchored", "pose", settings, sole_drift=1)  # the sole turning linearly in each phase
+    bounds.append(dict(pairs="anchored, sole_drift 1", weighting="the walk's ratio", **{f"{k}_mm": v for k, v in b.items()},
+                       calibrated_gain=1 - b["calibrated"] / b["nominal"], bound_gain=1 - b["bound"] / b["nominal"]))
     bt = pd.DataFrame(bounds)
     bt.to_parquet(out / "position_bounds.parquet")
     print("held-out position error (mean over 5 folds of whole phases): nominal, rigid calibration trained on the "

@@ -218,10 +218,31 @@ def test_calibrate_on_a_physics_walk_says_the_soles_moved_beyond_the_model(physi
              "--poses", out / "camera.tum", "--no-report"]
     r = run_cli("calibrate", *setup, "--out", tmp_path / "cal")
     assert one_line_error(r) and "contradict the model" in r.stderr, r.stderr
+    assert "the support sole moved within" in r.stderr  # the cause found on the data, named first
     assert not (tmp_path / "cal").exists()
     r = run_cli("calibrate", *setup, "--out", tmp_path / "kept", "--accept-misfit")
     assert r.returncode == 0, r.stderr
     assert (tmp_path / "kept" / "calibrated.urdf").is_file()
+    # every phase whose sole truly turned by more than 10 mrad or shifted by more than 2 mm over the frames the
+    # calibration uses (seen through the actual chain, the truth of the simulation) is named, and no other
+    import json
+
+    from poecal.estimation import calibration
+    from poecal.estimation.pipeline import Inputs, prepare
+    from poecal.geometry.robot import RobotSpec
+
+    meta = json.loads((out / "meta.json").read_text())
+    spec = RobotSpec.from_json({**meta["robot"], "urdf": str(out / "actual.urdf")}, "meta.json")
+    truth = calibration.walk_sole_motion(prepare(Inputs(spec, out / "joints.csv", out / "camera.tum")), None)
+    found = json.loads((tmp_path / "kept" / "summary.json").read_text())["sole_motion"]["per_phase"]
+
+    def named(m):
+        return any(f["moved"] and f["t_start_s"] < m.t_end_s and f["t_end_s"] > m.t_start_s for f in found)
+
+    big = [m for m in truth if m.turn_mrad > 10 or m.shift_mm > 2]
+    still = [m for m in truth if m.turn_mrad < 2 and m.shift_mm < 1]
+    assert len(big) >= 3 and sum(map(named, big)) >= 0.9 * len(big), (truth, found)
+    assert sum(map(named, still)) <= 0.05 * max(len(still), 1), (truth, found)
 
 
 def test_bad_physics_input_is_one_line_and_leaves_out_as_it_was(tmp_path):

@@ -34,6 +34,10 @@ def add_pair_arguments(parser) -> None:
                         help="the odometry's translations over the real ones (a monocular or stereo odometry a few "
                              "per cent off), divided out; or auto: estimated from the walk and the prior on the link "
                              "lengths (default 1: the odometry is taken as metric)")
+    parser.add_argument("--sole-drift", type=int, default=defaults.sole_drift, metavar="DEGREE",
+                        help="anchored pairs: the support sole turns within each phase as a polynomial of this degree "
+                             "in time (0: it stays put, the paper's model); costs about half of what a walk "
+                             "determines, pays where the sole rolls steadily (README)")
     parser.add_argument("--interpolation", default=defaults.interpolation, choices=options.INTERPOLATIONS)
     parser.add_argument("--bandwidth", type=common.positive, default=defaults.bandwidth_s,
                         help="kernel smoothing bandwidth [s]")
@@ -72,7 +76,8 @@ def pair_options(args) -> options.PairOptions:
         epsilon_m=args.epsilon, strategy=args.pairs, max_span_s=args.max_span, odometry=args.odometry,
         interpolation=args.interpolation, bandwidth_s=args.bandwidth, clock_offset_s=offset,
         contacts=tuple(args.contacts) if args.contacts else None, contact_threshold=args.contact_threshold,
-        min_phase_s=args.min_phase, margin_s=args.margin, odometry_scale=common.parse_odometry_scale(args)[0])
+        min_phase_s=args.min_phase, margin_s=args.margin, odometry_scale=common.parse_odometry_scale(args)[0],
+        sole_drift=args.sole_drift)
 
 
 def inputs(args) -> Inputs:

@@ -18,10 +18,12 @@ from . import clock as clock_mod
 from . import evaluate, solve
 from . import noise_shape as noise_mod
 from . import odometry_frame as frame_mod
+from . import sole_motion as sole_mod
 from . import scale as scale_mod
 from .pipeline import PAIRS_NOTES, Inputs, Prepared, nominal_noise_scale, phase_motions, prepare, prepare_logs
 
-__all__ = ["Calibration", "calibrate", "on_frame", "settle_noise", "check_result", "diagnose", "check_misfit"]
+__all__ = ["Calibration", "calibrate", "walk_sole_motion", "on_frame", "settle_noise", "check_result", "diagnose",
+           "check_misfit", "refusal"]
 
 @dataclass(frozen=True, eq=False)
 class Calibration:
@@ -37,6 +39,12 @@ class Calibration:
     settings: solve.Settings | None = None  # as fitted (the noise ratio the walk's where the stated was far off)
     noise: noise_mod.NoiseShape | None = None  # the noise the walk shows (None: not looked at)
     noise_changed: bool = False  # the stated ratio of rotation to translation noise replaced by the walk's
+    sole_motion: tuple = ()  # sole_motion.PhaseMotion per single-support phase, through the calibrated chain
+
+    def sole_summary(self) -> dict:
+        moved = sole_mod.moved_phases(list(self.sole_motion))
+        return {"phases": len(self.sole_motion), "moved": len(moved), "turn_rad_limit": sole_mod.TURN_RAD,
+                "shift_m_limit": sole_mod.SHIFT_M, "per_phase": [m.to_json() for m in self.sole_motion]}
 
     def noise_summary(self) -> dict:
         out = {"mode": self.prepared.inputs.noise_ratio if self.prepared.inputs else "stated",
@@ -72,9 +80,10 @@ def calibrate(inputs: Inputs, settings: solve.Settings, progress: Callable[[str]
     frame = frame_mod.estimate(prep) if inputs.odometry_frame == "auto" else None
     if frame is not None:
         say(frame.describe())
-    spec = prep.robot.spec
+    spec, as_read = prep.robot.spec, prep  # the likely causes of a misfit are tried on the walk as read
     if frame is not None and frame.applied:
         prep = on_frame(prep, frame, spec)
+    stated = settings  # the likely causes of a misfit are told apart at the stated noise, not the walk's own
     settings, noise, changed = settle_noise(prep, settings, say)
     if frame is not None and frame.applied:
         first = solve.fit(prep.model, prep.observations, settings)
@@ -101,19 +110,41 @@ def calibrate(inputs: Inputs, settings: solve.Settings, progress: Callable[[str]
         at_nominal = nominal_noise_scale(prep.robot, prep.joints, prep.poses, prep.options, settings)
         if at_nominal > 10 * evaluate.MISFIT_SCALE:
             raise MisfitError(f"the data contradict the model: the residuals are {at_nominal:.3g}x the stated noise "
-                              f"and no calibration explains them; likely causes: {'; '.join(diagnose(prep, settings))}"
+                              f"and no calibration explains them; likely causes: {'; '.join(diagnose(as_read, stated))}"
                               ) from None
         raise e from None
     check_result(result)
-    misfit = check_misfit(prep, result, settings, accept_misfit)
-    if misfit:
-        warnings.warn(misfit, PoecalWarning, stacklevel=2)
+    misfit = check_misfit(prep, result, settings, accept=True, stated=stated, as_read=as_read)
+    # the fixed sole tested through the calibrated chain, unless that chain is itself a misfit (it may have
+    # swallowed the sole's motion into the kinematics): then through the nominal one
+    motion = walk_sole_motion(prep, None if misfit else result.params, noise)
     hint = None
     if clock is None:  # a lag the user did not give and did not ask to estimate: is the clock plausible?
         hint = clock_mod.lag_hint(prep, settings)
         if hint:
             warnings.warn(hint, PoecalWarning, stacklevel=2)
-    return Calibration(prep, result, clock, scale_found, misfit, hint, frame, settings, noise, changed)
+    said = sole_mod.describe(motion)
+    if said and not hint:  # a camera lag moves every sole the model sees: the lag is the news then
+        warnings.warn(said, PoecalWarning, stacklevel=2)
+    if misfit and not accept_misfit:
+        raise MisfitError(refusal(misfit))
+    if misfit:
+        warnings.warn(misfit, PoecalWarning, stacklevel=2)
+    return Calibration(prep, result, clock, scale_found, misfit, hint, frame, settings, noise, changed,
+                       tuple(motion))
+
+
+def walk_sole_motion(prep: Prepared, params: np.ndarray | None, noise: noise_mod.NoiseShape | None = None
+                     ) -> list[sole_mod.PhaseMotion]:
+    """The per-phase test of the fixed sole (:mod:`poecal.estimation.sole_motion`) at ``params``, against the noise
+    the walk shows (found here if not given)."""
+    if noise is None:
+        noise = noise_mod.estimate(*phase_motions(prep))
+    # the differences of the increments' residuals have 6 s^2 for per-pose noise s (frame-to-frame odometry's small
+    # increments accumulate to far less than the limits within one stance)
+    rot, trans = (noise.rot_rad / np.sqrt(6.0), noise.trans_m / np.sqrt(6.0)) if np.isfinite(noise.rot_rad) \
+        else (0.0, 0.0)
+    return sole_mod.phases(prep, params, rot, trans)
 
 
 def on_frame(prep: Prepared, frame: frame_mod.OdometryFrame, spec) -> Prepared:
@@ -183,23 +214,29 @@ def diagnose(prep: Prepared, settings: solve.Settings) -> list[str]:
                        f"{option('clock_offset_s', 'auto')})", best))
     found = [f"{why} (read so, the residuals at nominal are {s:.2g}x the stated noise instead of {base:.2g}x)"
              for why, s in sorted(candidates, key=lambda x: x[1]) if s < base / 2]
+    rolled = sole_mod.describe(walk_sole_motion(prep, None))
+    if rolled:
+        found.append(rolled.replace(" (summary.json sole_motion)", " (through the nominal chain)"))
     generic = ["a wrong camera link (the odometry's frame is another link)", "a wrong URDF or foot links",
                "odometry noise far above the stated (give the real one with "
                f"{option('sigma_trans_m')})"]
     return found + generic
 
 
-def check_misfit(prep: Prepared, result: solve.Result, settings: solve.Settings, accept: bool = False) -> str | None:
+def check_misfit(prep: Prepared, result: solve.Result, settings: solve.Settings, accept: bool = False,
+                 stated: solve.Settings | None = None, as_read: Prepared | None = None) -> str | None:
     """A one-line error when the data contradict the model far beyond the stated noise: the calibrated
     residuals stay far above it, or the fit needs joint origins moved implausibly far (or, with ``accept``,
-    the same text as a warning to record); None when the fit is consistent."""
+    the same text as a warning to record); None when the fit is consistent. The likely causes are tried on the
+    walk ``as_read`` (before the odometry's frame was applied) at the ``stated`` noise (defaults: ``prep``,
+    ``settings``)."""
     change = evaluate.largest_change_m(prep.model.nominal, result.params)
     prior_m = (result.extra.get("prior_std") or {}).get("metre_equivalent", 0.0) \
         if result.extra.get("estimator") == "evidence" else 0.0
     if (result.sigma_scale <= evaluate.MISFIT_SCALE and change <= evaluate.MAX_CHANGE_M
             and prior_m <= evaluate.MAX_PRIOR_STD_M):
         return None
-    causes = diagnose(prep, settings)
+    causes = diagnose(as_read or prep, stated or settings)
     if result.sigma_scale > evaluate.MISFIT_SCALE:
         what = f"after calibration the residuals are {result.sigma_scale:.3g}x the stated noise (about 1 expected)"
     else:
@@ -209,4 +246,9 @@ def check_misfit(prep: Prepared, result: solve.Result, settings: solve.Settings,
     text = f"the data contradict the model: {what}; likely causes: {'; '.join(causes)}"
     if accept:
         return text
-    raise MisfitError(f"{text}; fix the input, or keep this result with {option('accept_misfit')}")
+    raise MisfitError(refusal(text))
+
+
+def refusal(misfit: str) -> str:
+    """The error of a misfit not accepted: what it is and the way out."""
+    return f"{misfit}; fix the input, or keep this result with {option('accept_misfit')}"

@@ -25,12 +25,17 @@ from ..geometry import hand_eye, lie
 from ..geometry.robot import FixedLink, RobotSpec
 from .pipeline import Prepared, phase_motions
 
-__all__ = ["ALIGN_MIN_RAD", "MAX_ROT_STD_RAD", "MODES", "OdometryFrame", "estimate", "mount_blocks",
+__all__ = ["ALIGN_MIN_RAD", "MIN_EXPLAINS", "MAX_ROT_STD_RAD", "MODES", "OdometryFrame", "estimate", "mount_blocks",
            "refine", "link_name", "apply"]
 
 #: A rotation between the odometry's frame and the camera link beyond this (5.7 degrees) is another frame, not a
 #: bent mount: it is aligned before the local fit, whose linearisation holds for a few degrees.
 ALIGN_MIN_RAD = 0.1
+#: A frame found is applied only if it explains the motions this many times better than the URDF's (its rotation
+#: or translation residual): a support sole that rolls biases the closed form by several degrees, which explain
+#: little (MuJoCo's soft contact under TALOS: 13 degrees found, residuals 1.3x lower; a real 90-degree optical
+#: frame: 60x).
+MIN_EXPLAINS = 3.0
 #: About an axis the walk determines the frame's rotation worse than this (std), the URDF's frame is kept.
 MAX_ROT_STD_RAD = 0.02
 #: ``auto``: find the frame and apply it when large; ``urdf``: the odometry reports the camera link itself.
@@ -47,6 +52,8 @@ class OdometryFrame:
     rank: int
     rot_rms_urdf_mrad: float  # the anchored motions' rotation mismatch with the URDF's frame (per component)
     rot_rms_found_mrad: float  # ... with the frame found
+    trans_rms_urdf_mm: float  # the translation equations' residual with the URDF's frame (its best offset)
+    trans_rms_found_mm: float  # ... with the frame found
     motions: int
     applied: bool
     link: str | None  # the link added to the robot (None: the URDF's camera link is used)
@@ -78,6 +85,9 @@ class OdometryFrame:
                       "about which the URDF's frame is kept")
         if self.applied:
             return f"{found}: calibrating on it as the link {self.link!r}"
+        if self.angle_rad > ALIGN_MIN_RAD:
+            return (f"{found}, but it explains the motions only {self.explains:.2g}x better than the URDF's frame "
+                    f"(a rolling or slipping sole biases it): the URDF's frame is kept")
         return f"{found}: within a bent mount's reach, left to the calibration"
 
     def to_json(self) -> dict:
@@ -85,7 +95,15 @@ class OdometryFrame:
                 "angle_mrad": self.angle_rad * 1e3, "rpy_rad": list(self.rpy),
                 "rot_std_mrad": [v * 1e3 if np.isfinite(v) else None for v in self.rot_std_rad],
                 "rank": self.rank, "motions": self.motions, "rot_rms_urdf_mrad": self.rot_rms_urdf_mrad,
-                "rot_rms_found_mrad": self.rot_rms_found_mrad}
+                "rot_rms_found_mrad": self.rot_rms_found_mrad, "trans_rms_urdf_mm": self.trans_rms_urdf_mm,
+                "trans_rms_found_mm": self.trans_rms_found_mm, "explains": self.explains}
+
+    @property
+    def explains(self) -> float:
+        """How much better the frame found explains the motions than the URDF's: the larger of the rotation and
+        translation residuals' ratios."""
+        return max(self.rot_rms_urdf_mrad / max(self.rot_rms_found_mrad, 1e-12),
+                   self.trans_rms_urdf_mm / max(self.trans_rms_found_mm, 1e-12))
 
 
 def estimate(prep: Prepared, params: np.ndarray | None = None) -> OdometryFrame:
@@ -97,18 +115,26 @@ def estimate(prep: Prepared, params: np.ndarray | None = None) -> OdometryFrame:
     A, B, _ = phase_motions(prep, params)
     camera = prep.robot.spec.camera
     if len(A) < 3:
-        return OdometryFrame(camera, np.eye(4), np.full(3, np.inf), 0, float("nan"),
-                             float("nan"), len(A), False, None)
+        nan = float("nan")
+        return OdometryFrame(camera, np.eye(4), np.full(3, np.inf), 0, nan, nan, nan, nan, len(A), False, None)
     fit = hand_eye.solve(A, B, MAX_ROT_STD_RAD)
     alpha = np.asarray(lie.log_so3(A[:, :3, :3])).reshape(-1, 3)
     beta = np.asarray(lie.log_so3(B[:, :3, :3])).reshape(-1, 3)
     urdf_rms = float(np.sqrt(np.mean((beta - alpha) ** 2))) * 1e3
-    applied = fit.angle_rad > ALIGN_MIN_RAD  # its undetermined part (a walk turning about one axis) is the URDF's
+
+    def trans_rms(R):  # the translation equations' residual at their best offset
+        M, y = hand_eye.translation_equations(R, A, B)
+        t = np.linalg.lstsq(M, y, rcond=None)[0]
+        return float(np.sqrt(np.mean((y - M @ t) ** 2))) * 1e3
+
     T = np.eye(4)
     T[:3, :3] = fit.T_b_a[:3, :3]
-    frame = OdometryFrame(camera, T, fit.rot_std_rad, fit.rank, urdf_rms,
-                          fit.rot_rms_rad * 1e3, len(A), applied,
-                          link_name(prep.robot.spec, prep.robot.description.link_set) if applied else None)
+    frame = OdometryFrame(camera, T, fit.rot_std_rad, fit.rank, urdf_rms, fit.rot_rms_rad * 1e3,
+                          trans_rms(np.eye(3)), trans_rms(T[:3, :3]), len(A), False, None)
+    # its undetermined part (a walk turning about one axis) is the URDF's
+    applied = fit.angle_rad > ALIGN_MIN_RAD and frame.explains >= MIN_EXPLAINS
+    frame = replace(frame, applied=applied,
+                    link=link_name(prep.robot.spec, prep.robot.description.link_set) if applied else None)
     return frame
 
 
@@ -131,7 +157,7 @@ def refine(prep: Prepared, params: np.ndarray, frame: OdometryFrame, spec: Robot
     again = estimate(prep, p)
     T = frame.T_camera_odometry @ again.T_camera_odometry
     return replace(again, camera=spec.camera, T_camera_odometry=T, applied=True, link=frame.link,
-                   rot_rms_urdf_mrad=frame.rot_rms_urdf_mrad)
+                   rot_rms_urdf_mrad=frame.rot_rms_urdf_mrad, trans_rms_urdf_mm=frame.trans_rms_urdf_mm)
 
 
 def link_name(spec: RobotSpec, links=()) -> str:

@@ -46,19 +46,25 @@ class Observations:
     # anchored chains: {chain name: (N,) group ids}; the pairs of a group share frame a (q_a, dg = T_a^-1 T_b)
     # and each is one frame b measured in the group's frame, fitted against one unknown pose of that frame
     groups: Mapping[str, np.ndarray] | None = None
+    # anchored chains with a moving group frame: {chain name: (N,) time of each pose since its group's first} [s]
+    group_time: Mapping[str, np.ndarray] | None = None
+    drift: int = 0  # the group frame's turn: 0 fixed (the paper's), d: a rotation polynomial of degree d in time
 
     @classmethod
     def from_walking(cls, walking, model: Model) -> "Observations":
         """Both feet's observations from the walking pipeline (:class:`poecal.walking.pairs.WalkingData`): arrays,
         weights for the odometry's noise model and, for anchored pairs, the groups (support phases)."""
         opts = walking.options
-        pairs, weights, groups = {}, {}, {}
+        pairs, weights, groups, times = {}, {}, {}, {}
         for foot in ("left", "right"):
             t = walking.pairs.of_foot(foot)
             pairs[foot] = t.arrays(model.chains[foot].joint_names)
             weights[foot] = t.weights(opts.odometry)
             groups[foot] = t.phase
-        return cls(pairs, weights, groups if opts.strategy == "anchored" else None)
+            times[foot] = t.t_b_s - t.t_a_s  # anchored: frame a is the phase's first
+        if opts.strategy != "anchored":
+            return cls(pairs, weights)
+        return cls(pairs, weights, groups, times, opts.sole_drift)
 
     @classmethod
     def from_poses(cls, poses: Mapping[str, tuple[np.ndarray, np.ndarray]],
@@ -106,6 +112,7 @@ class Workspace:
     evaluation). One per fit; a :class:`Problem` is shared."""
 
     anchors: dict = field(default_factory=dict)  # chain name -> (G, 4, 4)
+    drifts: dict = field(default_factory=dict)  # chain name -> (G, d, 3): the group frame's turn's coefficients
 
 
 @dataclass(frozen=True, eq=False)
@@ -119,7 +126,7 @@ class Linearisation:
     rho2: float  # the squared residual outside A's range
     cost: float  # 0.5 |r_w|^2 (prior included)
     rows: int  # residual rows (6 per pair), not counting the prior
-    anchors: int  # anchor parameters eliminated (6 per group)
+    anchors: int  # anchor parameters eliminated (6 per group, 3 more per degree of a turning group frame)
 
     @property
     def gradient(self) -> np.ndarray:
@@ -135,6 +142,31 @@ class _Anchored:
     index: np.ndarray  # group of each frame (N,)
     sizes: np.ndarray  # frames per group (G,)
     first: np.ndarray  # each group's first frame (G,)
+    powers: np.ndarray  # (N, d): (t / group duration)^j, j = 1..d, of each frame (d = 0: a fixed group frame)
+
+    @property
+    def columns(self) -> int:
+        """Unknowns per group: the frame's pose (6) and 3 per degree of its turn."""
+        return 6 + 3 * self.powers.shape[1]
+
+    def normal(self, JAw: np.ndarray) -> np.ndarray:
+        """Per group, the normal matrix of its unknowns (G, C, C); a group too short to show its frame's turn (a
+        single frame) keeps it at rest by a ridge 1e-12 of its pose's information on the turn's unknowns."""
+        H = group_sum(JAw, JAw, self.index, self.sizes.size)
+        if self.powers.shape[1]:
+            scale = np.trace(H[:, :6, :6], axis1=1, axis2=2)[:, None] / 6
+            k = np.arange(6, H.shape[1])
+            H[:, k, k] += 1e-12 * scale
+        return H
+
+    def frame_anchors(self, A: np.ndarray, nu: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``(A_k, delta_k)``: each frame's anchor ``A_g exp(delta_k)``, ``delta_k = (sum_j tau_k^j nu_gj, 0)``: a
+        turn of the group frame about its origin (the sole's), ``nu`` (G, d, 3)."""
+        if self.powers.shape[1] == 0:
+            return A[self.index], np.zeros((self.index.size, 6))
+        delta = np.zeros((self.index.size, 6))
+        delta[:, :3] = np.einsum("nj,njk->nk", self.powers, nu[self.index])
+        return A[self.index] @ np.asarray(lie.exp(delta)).reshape(-1, 4, 4), delta
 
 
 @dataclass(frozen=True, eq=False)
@@ -179,7 +211,17 @@ class Problem:
             if g.size == 0:
                 continue
             _, first, index, sizes = np.unique(g, return_index=True, return_inverse=True, return_counts=True)
-            anchored[name] = _Anchored(index, sizes, first)
+            d = int(obs.drift)
+            powers = np.zeros((g.size, 0))
+            if d > 0:
+                if obs.group_time is None or name not in obs.group_time:
+                    raise InputError(f"a moving group frame (drift {d}) needs the poses' times for chain {name!r}")
+                t = np.asarray(obs.group_time[name], float)
+                span = np.zeros(sizes.size)
+                np.maximum.at(span, index, t)
+                tau = t / np.maximum(span[index], 1e-9)
+                powers = tau[:, None] ** np.arange(1, d + 1)[None, :]
+            anchored[name] = _Anchored(index, sizes, first, powers)
         prob = cls(model, obs, residual.weights(sigma_rot_rad, sigma_trans_m), base, None, None, compile, anchored)
         return prob.with_prior(prior)
 
@@ -230,6 +272,7 @@ class Problem:
             _, qb, dg = self.obs.pairs[name]
             chain = self.model.chains[name]
             ws.anchors[name] = dg[a.first] @ np.linalg.inv(chain.fk(qb[a.first], self.model.nominal))
+            ws.drifts[name] = np.zeros((a.sizes.size, a.powers.shape[1], 3))
         return ws
 
     # ----------------------------------------------------------------------------------------------------------
@@ -243,28 +286,42 @@ class Problem:
         return compiled.evaluate_kernel(self.model.chains[name], qa[rows], qb[rows], dg[rows], E, self.compile)
 
     def _anchored_fit(self, name, E, ws: Workspace):
-        """Residuals (N, 6), anchor Jacobians (N, 6, 6) and J_delta (N, 6, 6F) of an anchored chain at the
-        anchors that minimise its cost for the link factors E (warm-started from and written to ``ws``)."""
+        """Residuals (N, 6), anchor Jacobians (N, 6, C) and J_delta (N, 6, 6F) of an anchored chain at the
+        anchors (C unknowns per group: its frame's pose and motion) that minimise its cost for the link factors
+        E (warm-started from and written to ``ws``)."""
         _, qb, dg = self.obs.pairs[name]
         chain = self.model.chains[name]
         a = self.anchored[name]
         G = a.sizes.size
         sw = self.w[None, :] * np.sqrt(self.pair_weights(name))[:, None]  # (N, 6) whitening
-        A = ws.anchors[name]
+        A, nu = ws.anchors[name], ws.drifts.get(name, np.zeros((G, 0, 3)))
         for _ in range(30):
-            r, J_A, J_d = compiled.evaluate_anchored(chain, qb, dg, A[a.index], E, self.compile)
+            r, J_A = self._anchored_eval(name, qb, dg, A, nu, E)[:2]
             JAw = J_A * sw[:, :, None]
-            d = -np.linalg.solve(group_sum(JAw, JAw, a.index, G), group_sum(JAw, (r * sw)[:, :, None], a.index, G))
+            d = -np.linalg.solve(a.normal(JAw), group_sum(JAw, (r * sw)[:, :, None], a.index, G))
             d = d[:, :, 0]
             if not np.all(np.isfinite(d)):
                 raise SolveError(f"the anchor poses of chain {name!r} became non-finite")
             if np.abs(d).max() < 1e-13:
-                ws.anchors[name] = A
-                return r, J_A, J_d
-            A = A @ np.asarray(lie.exp(d)).reshape(-1, 4, 4)
-        r, J_A, J_d = compiled.evaluate_anchored(chain, qb, dg, A[a.index], E, self.compile)
-        ws.anchors[name] = A
-        return r, J_A, J_d
+                break
+            A = A @ np.asarray(lie.exp(d[:, :6])).reshape(-1, 4, 4)
+            nu = nu + d[:, 6:].reshape(G, -1, 3)
+        ws.anchors[name], ws.drifts[name] = A, nu
+        return self._anchored_eval(name, qb, dg, A, nu, E)
+
+    def _anchored_eval(self, name, qb, dg, A, nu, E):
+        """(r, J wrt the group unknowns (N, 6, C), J_delta) at group frames ``A`` moving by ``nu``."""
+        a = self.anchored[name]
+        A_k, delta = a.frame_anchors(A, nu)
+        r, J_A, J_d = compiled.evaluate_anchored(self.model.chains[name], qb, dg, A_k, E, self.compile)
+        if a.powers.shape[1] == 0:
+            return r, J_A, J_d
+        # A_g exp(e) exp(delta) = A_k exp(Ad(exp(-delta)) e); exp(delta + tau^j e) ~ exp(delta) exp(J_r(delta) tau^j e)
+        Jr = np.asarray(lie.jac_right(delta)).reshape(-1, 6, 6)[:, :, :3]  # a turn: the rotation columns
+        Ad = np.asarray(lie.adjoint(np.asarray(lie.exp(-delta)).reshape(-1, 4, 4))).reshape(-1, 6, 6)
+        J_base = J_A @ Ad
+        J_move = (J_A @ Jr)[:, :, None, :] * a.powers[:, None, :, None]
+        return r, np.concatenate([J_base, J_move.reshape(r.shape[0], 6, -1)], axis=2), J_d
 
     def residuals(self, p, ws: Workspace) -> dict[str, np.ndarray]:
         """Unwhitened residuals (N, 6) per chain (anchored chains at their best anchors)."""
@@ -311,10 +368,10 @@ class Problem:
                 G = a.sizes.size
                 JAw, Jdw = J_A * sw[:, :, None], J_d * sw[:, :, None]
                 # the anchors' least-squares response to each link factor perturbation: (G, 6, 6F)
-                X = np.linalg.solve(group_sum(JAw, JAw, a.index, G), group_sum(JAw, Jdw, a.index, G))
+                X = np.linalg.solve(a.normal(JAw), group_sum(JAw, Jdw, a.index, G))
                 Jd_red = Jdw - np.einsum("nki,nij->nkj", JAw, X[a.index])
                 R = _fold(R, Jd_red.reshape(-1, F6), (r * sw).reshape(-1))
-                anchors += 6 * G
+                anchors += a.columns * G
             else:
                 for i in range(0, n, CHUNK):
                     sl = slice(i, i + CHUNK)
@@ -342,10 +399,11 @@ class Problem:
         out = {}
         for name, r in self.residuals(p, ws).items():
             u = np.sqrt(((r * self.w[None, :]) ** 2).mean(1) * self.base_w[name])
-            if name in self.anchored:  # a group of n frames spends 6 of its 6n degrees of freedom on its anchor
+            if name in self.anchored:  # a group of n frames spends C of its 6n degrees of freedom on its anchor
                 a = self.anchored[name]
                 n = a.sizes[a.index].astype(float)
-                u = u * np.sqrt(n / np.maximum(n - 1, 1))
+                k = a.columns / 6
+                u = u * np.sqrt(n / np.maximum(n - k, 1))
             out[name] = u
         return out
 

@@ -34,4 +34,5 @@ def run(inputs: Inputs, settings: solve.Settings, out: str | os.PathLike,
                                                "odometry_frame": cal.odometry_frame.to_json()
                                                if cal.odometry_frame is not None else {"applied": False,
                                                                                        "mode": "urdf"},
-                                               "noise_shape": cal.noise_summary()})
+                                               "noise_shape": cal.noise_summary(),
+                                               "sole_motion": cal.sole_summary()})

@@ -20,7 +20,7 @@ import numpy as np
 
 from ..errors import InputError, PoecalError, option
 from ..estimation import compiled
-from ..geometry import urdf
+from ..geometry import lie, urdf
 from ..geometry.robot import Robot
 from ..walking.motion import GRAVITY_M_S2, Feet
 
@@ -237,6 +237,39 @@ def _check_inertials(robot: Robot) -> None:
                          "DYROS-JET model has none: simulate it with the kinematic engine, or use talos or g1)")
 
 
+def weld_frozen(spec, freeze: Mapping[str, float]) -> list[str]:
+    """Remove the frozen joints from the MuJoCo spec, their bodies welded at the frozen value: a joint the log does
+    not carry (a torso, a neck held at a value) must not bend under the walk's loads, or the simulated camera
+    moves where no model of the log can follow (a servo of the legs' gains lets TALOS's torso give about 10 mrad).
+    Returns the welded joints."""
+    mujoco = require_mujoco()
+    welded = []
+    for j in list(spec.joints):
+        if j.name not in freeze or j.type not in (mujoco.mjtJoint.mjJNT_HINGE, mujoco.mjtJoint.mjJNT_SLIDE):
+            continue
+        name, v = str(j.name), float(freeze[j.name])
+        body = j.parent
+        if v != 0.0:
+            axis = np.asarray(j.axis, float) / np.linalg.norm(j.axis)
+            pos = np.asarray(j.pos, float)
+            if j.type == mujoco.mjtJoint.mjJNT_HINGE:  # T(p) R(axis, v) T(-p) after the body's own frame
+                R = np.asarray(lie.exp_so3(axis * v)).reshape(3, 3)
+                t = pos - R @ pos
+            else:
+                R, t = np.eye(3), axis * v
+            q_body = np.asarray(body.quat, float)
+            R_body = np.empty(9)
+            mujoco.mju_quat2Mat(R_body, q_body)
+            R_body = R_body.reshape(3, 3)
+            body.pos = np.asarray(body.pos, float) + R_body @ t
+            q = np.empty(4)
+            mujoco.mju_mat2Quat(q, (R_body @ R).reshape(-1))
+            body.quat = q
+        spec.delete(j)
+        welded.append(name)
+    return welded
+
+
 def build(robot: Robot, actual: np.ndarray, options: PhysicsOptions = PhysicsOptions()) -> PhysicsModel:
     """The MuJoCo model of ``robot`` with the joint origins of ``actual`` (module docstring)."""
     mujoco = require_mujoco()
@@ -269,6 +302,7 @@ def build(robot: Robot, actual: np.ndarray, options: PhysicsOptions = PhysicsOpt
     mass = sum(m for m, _ in robot.description.inertials.values())
     kp = options.servo_stiffness * mass * GRAVITY_M_S2 * leg_height
     kv = options.servo_damping_s * kp
+    weld_frozen(spec, robot.spec.freeze)
     names, k_tr = [], []
     for j in spec.joints:
         if j.type not in (mujoco.mjtJoint.mjJNT_HINGE, mujoco.mjtJoint.mjJNT_SLIDE):
