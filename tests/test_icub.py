@@ -48,17 +48,22 @@ def test_the_icub_setup_matches_yourdfpy_and_ships_its_licences():
 def test_the_documented_command_says_the_model_does_not_fit(tmp_path):
     """402 single-support pairs; the walk's noise is 4.7 mrad per mm of rotation to translation (the stated 0.5),
     so the fit is weighted with it; even so the fit needs joint origins moved by a third of a metre: a one-line
-    refusal that writes nothing, and with --accept-misfit the result with the misfit recorded (the residuals
-    3.5x the stated translation noise at the walk's ratio; 24x at the stated ratio)."""
+    refusal naming the support sole's motion first, that writes nothing, and with --accept-misfit the result with
+    the misfit recorded (the residuals 3.5x the stated translation noise at the walk's ratio; 24x at the stated
+    ratio) and the sole's motion per phase."""
     out = tmp_path / "icub"
     r = run_cli(*COMMAND, "--out", out, "--no-report")
     assert one_line_error(r) and "contradict the model" in r.stderr and not out.exists(), r.stderr
     assert "194 left / 208 right pairs" in r.stderr
+    assert "likely causes: the support sole moved within" in r.stderr
     r = run_cli(*COMMAND, "--out", out, "--no-report", "--accept-misfit")
     assert r.returncode == 0, r.stderr
     summary = json.loads((out / "summary.json").read_text())
     assert 2 < summary["sigma_scale"] < 6 and "contradict the model" in summary["misfit"]
     noise = summary["noise_shape"]
     assert noise["changed"] and 4 < noise["ratio_mrad_per_mm"] < 5.5
+    motion = summary["sole_motion"]  # the long stances' soles rolled and twisted far beyond the noise
+    assert motion["phases"] == 9 and motion["moved"] >= 6
+    assert max(p["turn_mrad"] for p in motion["per_phase"]) > 40
     frame = summary["odometry_frame"]
     assert not frame["applied"] and frame["angle_mrad"] < 100  # the Vicon body is near root_link's frame

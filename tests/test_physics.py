@@ -68,6 +68,33 @@ def test_the_model_is_mujocos_import_of_the_actual_urdf(talos):
     assert set(names) <= set(pm.joints)
 
 
+def test_frozen_joints_are_welded_at_their_value(talos):
+    """The joints a setup freezes are not MuJoCo joints (a servo would let them give under the walk's loads) and
+    their bodies sit at the frozen value: with the torso held at 0.1 and -0.2 rad and the head at 0.3 rad the
+    camera seen from the sole is poecal's forward kinematics of that setup, to rounding."""
+    from dataclasses import replace
+
+    freeze = {"torso_1_joint": 0.1, "torso_2_joint": -0.2, "head_1_joint": 0.0, "head_2_joint": 0.3}
+    robot = Robot.load(replace(talos.spec, freeze=freeze))
+    actual = S.random_actual(robot.model, 4)
+    pm = engine.build(robot, actual)
+    assert not set(freeze) & set(pm.joints)
+    d = mujoco.MjData(pm.mj)
+    chain = robot.model.chains["right"]
+    q = np.array([0.1 * (i % 3) - 0.1 if j in chain.joint_names else pm.hold[i] for i, j in enumerate(pm.joints)])
+    d.qpos[pm.qpos] = q
+    mujoco.mj_kinematics(pm.mj, d)
+
+    def pose(body):
+        T = np.eye(4)
+        T[:3, :3], T[:3, 3] = d.xmat[body].reshape(3, 3), d.xpos[body]
+        return T
+
+    T_sole_camera = np.linalg.inv(pose(pm.sole_bodies[1])) @ pose(pm.camera_body)
+    qc = np.array([q[pm.joints.index(j)] for j in chain.joint_names])
+    np.testing.assert_allclose(T_sole_camera, chain.fk(qc, actual), atol=1e-9)
+
+
 def test_a_robot_without_inertials_or_with_a_bad_stiffness_is_one_line():
     dyros = Robot.load(datasets.robot_spec("dyros_jet"))
     with pytest.raises(InputError, match="no <inertial> masses"):
