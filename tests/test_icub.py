@@ -67,3 +67,10 @@ def test_the_documented_command_says_the_model_does_not_fit(tmp_path):
     assert max(p["turn_mrad"] for p in motion["per_phase"]) > 40
     frame = summary["odometry_frame"]
     assert not frame["applied"] and frame["angle_mrad"] < 100  # the Vicon body is near root_link's frame
+    # the report says what was found about the inputs, in words (no option marks), with the soles' figure
+    assert run_cli("report", out).returncode == 0
+    page = (out / "report.html").read_text()
+    for words in ("Did the support sole stay put?", "support sole</th><td>moved in", "the walk&#x27;s noise",
+                  "odometry&#x27;s frame", "the data contradict the model"):
+        assert words in page, words
+    assert "\u27e8" not in page and (out / "sole_motion.png").is_file()

@@ -43,8 +43,10 @@ class Calibration:
 
     def sole_summary(self) -> dict:
         moved = sole_mod.moved_phases(list(self.sole_motion))
-        return {"phases": len(self.sole_motion), "moved": len(moved), "turn_rad_limit": sole_mod.TURN_RAD,
-                "shift_m_limit": sole_mod.SHIFT_M, "per_phase": [m.to_json() for m in self.sole_motion]}
+        nominal = self.misfit is not None  # tested through the nominal chain then (calibrate)
+        return {"phases": len(self.sole_motion), "moved": len(moved), "through": "nominal" if nominal else "calibrated",
+                "turn_rad_limit": sole_mod.TURN_RAD, "shift_m_limit": sole_mod.SHIFT_NOMINAL_M if nominal
+                else sole_mod.SHIFT_M, "per_phase": [m.to_json() for m in self.sole_motion]}
 
     def noise_summary(self) -> dict:
         out = {"mode": self.prepared.inputs.noise_ratio if self.prepared.inputs else "stated",

@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from .. import files
+from ..errors import render as render_message
 from . import results
 
 __all__ = ["COLORS", "pyplot", "plain", "save_png", "CDF_POINTS", "draw_cdf", "fig_errors", "fig_postures",
@@ -122,7 +123,9 @@ def fig_errors(d, plt):
         ax.set_ylabel(f"share of {unit}")
         ax.set_title(title)
         ax.legend(fontsize=8, loc="lower right")
-    fig.suptitle("Errors before and after calibration (cumulative distributions)")
+    # one panel is narrower than the title: the figure's width decides its wording
+    fig.suptitle("Errors before and after calibration (cumulative distributions)" if len(panels) > 1
+                 else "Errors before and after calibration\n(cumulative distributions)", fontsize=11)
     fig.tight_layout()
     return fig
 
@@ -251,6 +254,35 @@ def fig_clock_offset(d, plt):
     return fig
 
 
+def fig_sole_motion(d, plt):
+    """Per single-support phase, how far the support sole turned and shifted within it, against the limits."""
+    from matplotlib.patches import Patch
+
+    motion = d["summary"]["sole_motion"]
+    per = motion["per_phase"]
+    fig, (ax, bx) = plt.subplots(1, 2, figsize=(10, 3.4))
+    x = np.arange(len(per))
+    for a, key, limit, unit in ((ax, "turn_mrad", motion["turn_rad_limit"] * 1e3, "mrad"),
+                                (bx, "shift_mm", motion["shift_m_limit"] * 1e3, "mm")):
+        vals = np.array([p[key] for p in per])
+        a.bar(x, vals, color=[COLORS[p["foot"]] for p in per],
+              edgecolor=["k" if p["moved"] else "none" for p in per], linewidth=1.2)
+        a.axhline(limit, color="grey", ls="--", lw=1)
+        a.set_ylim(0, 1.3 * max(float(vals.max()), limit))
+        a.xaxis.set_major_locator(plt.MaxNLocator(integer=True))
+        a.set_xlabel("single-support phase (outlined: named as rolled or slipped)")
+        a.set_ylabel(f"[{unit}]")
+        a.legend(handles=[Patch(color=COLORS["left"], label="left support"),
+                          Patch(color=COLORS["right"], label="right support"),
+                          plt.Line2D([], [], color="grey", ls="--", label=f"limit {limit:g} {unit}")],
+                 fontsize=7, loc="upper left", ncol=3)
+    through = motion.get("through", "calibrated")
+    ax.set_title(f"Support sole's largest turn in the phase ({through} chain)", fontsize=10)
+    bx.set_title("... and its origin's largest shift", fontsize=10)
+    fig.tight_layout()
+    return fig
+
+
 #: The report's figures, in page order: name -> function(data, pyplot) -> figure (None: not drawn).
 FIGURES = {
     "errors": fig_errors,
@@ -302,8 +334,31 @@ def _rows(summ: dict) -> list[tuple[str, str]]:
     comp = summ.get("compliance") or {}
     if comp.get("joints"):
         rows.append(("compliance", ", ".join(f"{j} {v:.3g} rad/(N m)" for j, v in comp["values_rad_per_Nm"].items())))
+    rows += _walk_rows(summ)
     if summ.get("misfit"):
         rows.append(("warning", summ["misfit"]))
+    return rows
+
+
+def _walk_rows(summ: dict) -> list[tuple[str, str]]:
+    """What a walking calibration found about its inputs: the odometry's frame, its noise, the soles."""
+    rows = []
+    frame = summ.get("odometry_frame") or {}
+    if "angle_mrad" in frame:
+        rows.append(("odometry's frame", f"{frame['angle_mrad'] / 1e3 * 180 / np.pi:.1f} deg from {frame['camera']!r}; "
+                     + (f"calibrated on it as {frame['link']!r}" if frame["applied"]
+                        else "left to the calibration (within a bent mount's reach, or not explained better)")))
+    noise = summ.get("noise_shape") or {}
+    if "ratio_mrad_per_mm" in noise:
+        rows.append(("the walk's noise", f"{noise['ratio_mrad_per_mm']:.3g} mrad per mm of rotation to translation "
+                     f"(looks per {noise['looks']}); "
+                     + ("the fit weighted with it" if noise["changed"] else "the stated ratio kept")))
+    sole = summ.get("sole_motion") or {}
+    if sole.get("phases"):
+        worst = max(sole["per_phase"], key=lambda p: p["turn_mrad"])
+        rows.append(("support sole", f"moved in {sole['moved']} of {sole['phases']} phases (largest turn "
+                     f"{worst['turn_mrad']:.3g} mrad, at {worst['t_start_s']:.2f} s)"
+                     + ("" if sole["moved"] else ": the fixed-sole model holds")))
     return rows
 
 
@@ -450,6 +505,10 @@ CAPTIONS = {
     "support": "Pelvis height difference over the two soles; single support beyond +-eps, double support dropped.",
     "clock_offset": "The calibration's cost (link twists fitted again) at each camera clock lag tried; the "
                     "estimate is its minimum, the band its std.",
+    "sole_motion": "The paper's model holds while the support sole stays put. Through the calibrated chain (the "
+                   "nominal one when the fit is a misfit) each frame of a stance gives the sole's pose relative to "
+                   "the stance's first; a still sole of a robot bent by millimetres seems to turn by a milliradian "
+                   "or two. Outlined bars are phases named as rolled or slipped.",
 }
 
 
@@ -478,13 +537,17 @@ def render_into(folder: Path, summary: dict) -> list[str]:
         figures = {"errors": fig_errors, "postures": fig_postures, **{k: v for k, v in figures.items() if k != "errors"}}
     if d["clock_offset"] is not None:
         figures["clock_offset"] = fig_clock_offset
+    if (d["summary"].get("sole_motion") or {}).get("per_phase"):
+        figures["sole_motion"] = fig_sole_motion
     images = {}
     for name, draw in figures.items():
         fig = draw(d, plt)
         images[name] = save_png(fig, folder / f"{name}.png")
         plt.close(fig)
     summ = d["summary"]
-    summary_html = "".join(f"<tr><th>{html.escape(a)}</th><td>{html.escape(b)}</td></tr>" for a, b in _rows(summ))
+    # messages recorded with the library's option marks read as its keywords here
+    summary_html = "".join(f"<tr><th>{html.escape(a)}</th><td>{html.escape(render_message(b))}</td></tr>"
+                           for a, b in _rows(summ))
     nulls = "".join(f"<li><code>{html.escape(n)}</code></li>" for n in summ["unidentifiable_directions"])
     params = d["parameters"].copy()
     for c in ("nominal", "calibrated", "std") + (("actual",) if "actual" in params.columns else ()):
@@ -498,7 +561,8 @@ def render_into(folder: Path, summary: dict) -> list[str]:
                 f"<figcaption>{html.escape(captions[name])}</figcaption></figure>")
 
     sections = [("Errors", "errors"), ("Postures", "postures"), ("What the data determine", "directions"), ("Information", "information"),
-                ("Convergence", "convergence"), ("Support detection", "support"), ("Clock offset", "clock_offset")]
+                ("Convergence", "convergence"), ("Support detection", "support"),
+                ("Did the support sole stay put?", "sole_motion"), ("Clock offset", "clock_offset")]
     body = "\n".join(f"<h2>{title}</h2>\n{img(name)}" for title, name in sections if name in images)
     directions_html = ""
     if d["directions"] is not None and len(d["directions"]):
@@ -517,7 +581,7 @@ figure {{ margin: 1.2em 0; }} img {{ max-width: 100%; }} figcaption {{ font-size
 details {{ margin: 1em 0; }} code {{ font-size: 12px; }}
 </style></head><body>
 <h1>poecal calibration report</h1>
-<p class="verdict">{html.escape(verdict(d))}</p>
+<p class="verdict">{html.escape(render_message(verdict(d)))}</p>
 <table class="s">{summary_html}</table>
 {body}
 {directions_html}
