@@ -32,6 +32,7 @@ import pandas as pd
 
 from poecal import datasets, options
 from poecal.estimation import evaluate, noise_shape, solve
+from poecal.estimation import sole_motion as sole_motion_mod
 from poecal.estimation.pipeline import Inputs, phase_motions, prepare
 from poecal.estimation.problem import Observations
 from poecal.geometry import lie
@@ -65,16 +66,12 @@ def spatial_jacobian(chain, q, params=None, h=1e-6):
 def sole_motion(prep, params=None):
     """Per anchored pair: phase, foot, time in phase, the sole's apparent motion (N, 6) (w, v) in its frame,
     and the regressors of the joint models."""
-    t = prep.walking.pairs
     wrench = pd.read_csv(ICUB / "foot_wrenches.csv")
     joint_t = prep.joints.time_s
     rows = []
-    for ph in np.unique(t.phase):
-        sel = t.select(t.phase == ph)
-        foot = str(sel.foot[0])
+    for ph, foot, sel, S in sole_motion_mod.sole_poses(prep.walking.pairs, prep.model, params):
         chain = prep.model.chains[foot]
-        qa, qb, dg = sel.arrays(chain.joint_names)
-        S = chain.fk(qa, params).reshape(-1, 4, 4) @ dg @ np.linalg.inv(chain.fk(qb, params).reshape(-1, 4, 4))
+        qa, qb, _ = sel.arrays(chain.joint_names)
         y = np.asarray(lie.log(S)).reshape(-1, 6)
         i = np.clip(np.searchsorted(joint_t, sel.t_b_s), 0, len(wrench) - 1)
         side = "l_foot" if foot == "left" else "r_foot"

@@ -35,6 +35,13 @@ def standing(pm, robot, seconds: float, q=None):
     return engine.run(pm, t, np.vstack([q0, q0]), ref.T_left0, pm.options.timestep_s), q0
 
 
+def body_pose(d, body) -> np.ndarray:
+    """The 4x4 world pose of a MuJoCo body after ``mj_kinematics``."""
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = d.xmat[body].reshape(3, 3), d.xpos[body]
+    return T
+
+
 def replace_duration(gait, seconds):
     from dataclasses import replace
 
@@ -54,13 +61,7 @@ def test_the_model_is_mujocos_import_of_the_actual_urdf(talos):
         q = pm.hold + np.array([rng.uniform(-0.3, 0.3) if j in chain.joint_names else 0.0 for j in pm.joints])
         d.qpos[pm.qpos] = q
         mujoco.mj_kinematics(pm.mj, d)
-
-        def pose(body):
-            T = np.eye(4)
-            T[:3, :3], T[:3, 3] = d.xmat[body].reshape(3, 3), d.xpos[body]
-            return T
-
-        T_sole_camera = np.linalg.inv(pose(pm.sole_bodies[0])) @ pose(pm.camera_body)
+        T_sole_camera = np.linalg.inv(body_pose(d, pm.sole_bodies[0])) @ body_pose(d, pm.camera_body)
         qc = np.array([q[pm.joints.index(j)] for j in chain.joint_names])
         np.testing.assert_allclose(T_sole_camera, chain.fk(qc, actual), atol=1e-9)
     urdf_mass = sum(m for m, _ in talos.description.inertials.values())
@@ -84,13 +85,7 @@ def test_frozen_joints_are_welded_at_their_value(talos):
     q = np.array([0.1 * (i % 3) - 0.1 if j in chain.joint_names else pm.hold[i] for i, j in enumerate(pm.joints)])
     d.qpos[pm.qpos] = q
     mujoco.mj_kinematics(pm.mj, d)
-
-    def pose(body):
-        T = np.eye(4)
-        T[:3, :3], T[:3, 3] = d.xmat[body].reshape(3, 3), d.xpos[body]
-        return T
-
-    T_sole_camera = np.linalg.inv(pose(pm.sole_bodies[1])) @ pose(pm.camera_body)
+    T_sole_camera = np.linalg.inv(body_pose(d, pm.sole_bodies[1])) @ body_pose(d, pm.camera_body)
     qc = np.array([q[pm.joints.index(j)] for j in chain.joint_names])
     np.testing.assert_allclose(T_sole_camera, chain.fk(qc, actual), atol=1e-9)
 

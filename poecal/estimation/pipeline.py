@@ -21,7 +21,7 @@ from . import evaluate, solve
 from .problem import Observations, Problem
 
 __all__ = ["MIN_PAIRS", "PAIRS_NOTES", "Inputs", "Prepared", "WalkSource", "read_logs", "prepare_logs", "prepare",
-           "read_walk", "pair_errors", "phase_motions", "nominal_noise_scale"]
+           "read_walk", "pair_errors", "anchored_pairs", "phase_motions", "nominal_noise_scale"]
 
 MIN_PAIRS = 12  # below this a 90-parameter fit is not worth attempting
 
@@ -166,19 +166,24 @@ def pair_errors(prep: Prepared, params) -> tuple[np.ndarray, np.ndarray]:
     return pos, rot
 
 
-def phase_motions(prep: Prepared, params: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """``(A, B, phase)``: every used frame of each single-support phase against the phase's first (in frame
-    order within each phase), as the odometry measured its motion (``A``) and as the chain with ``params``
-    (default nominal) predicts the camera link's (``B``), (N, 4, 4) each, and each frame's phase (N,)."""
+def anchored_pairs(prep: Prepared) -> pairs.PairTable:
+    """``prep``'s walk paired anew as anchored pairs: every used frame of each single-support phase against the
+    phase's first (in frame order within each phase), whatever pairs ``prep`` itself holds."""
     import warnings
 
     from ..errors import PoecalWarning
 
     with warnings.catch_warnings():  # the walk's warnings were said when it was paired
         warnings.simplefilter("ignore", PoecalWarning)
-        anchored = pairs.walking_pairs(prep.joints, prep.poses, prep.robot.support,
-                                       replace(prep.options, strategy="anchored", odometry="pose"))
-    t = anchored.pairs
+        return pairs.walking_pairs(prep.joints, prep.poses, prep.robot.support,
+                                   replace(prep.options, strategy="anchored", odometry="pose")).pairs
+
+
+def phase_motions(prep: Prepared, params: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(A, B, phase)``: every used frame of each single-support phase against the phase's first
+    (:func:`anchored_pairs`), as the odometry measured its motion (``A``) and as the chain with ``params``
+    (default nominal) predicts the camera link's (``B``), (N, 4, 4) each, and each frame's phase (N,)."""
+    t = anchored_pairs(prep)
     A, B, phase = [], [], []
     for foot, chain in prep.model.chains.items():
         sel = t.select((t.foot == foot) & (t.frame_a != t.frame_b))

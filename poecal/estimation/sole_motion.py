@@ -24,9 +24,10 @@ import numpy as np
 
 from ..geometry import lie
 from ..walking import pairs as pairs_mod
-from .pipeline import Prepared
+from .pipeline import Prepared, anchored_pairs
 
-__all__ = ["TURN_RAD", "SHIFT_M", "SHIFT_NOMINAL_M", "NOISE_FACTOR", "PhaseMotion", "sole_excursion", "phases", "moved_phases", "describe"]
+__all__ = ["TURN_RAD", "SHIFT_M", "SHIFT_NOMINAL_M", "NOISE_FACTOR", "PhaseMotion", "sole_excursion", "sole_poses",
+           "phases", "moved_phases", "describe"]
 
 #: A support sole that turns more than this within a phase rolled or slipped (the fixed-sole model fails). A
 #: still sole seems to turn by up to 2 mrad through the nominal chain of a robot bent by +-5 mm / +-10 mrad
@@ -68,38 +69,37 @@ def sole_excursion(S: np.ndarray) -> tuple[float, float]:
     return float(turn.max()), float(np.linalg.norm(rel[:, :3, 3], axis=1).max())
 
 
+def sole_poses(table: pairs_mod.PairTable, model, params: np.ndarray | None = None):
+    """Per single-support phase of anchored pairs ``table``: ``(phase, foot, pairs, S)``, ``S`` (N, 4, 4) the
+    support sole's pose at each frame relative to the phase's first, ``g(q_0) dg_k g(q_k)^-1`` through the
+    ``model``'s chain at ``params`` (default nominal)."""
+    for ph in np.unique(table.phase):
+        sel = table.select(table.phase == ph)
+        foot = str(sel.foot[0])
+        chain = model.chains[foot]
+        qa, qb, dg = sel.arrays(chain.joint_names)
+        S = chain.fk(qa, params).reshape(-1, 4, 4) @ dg @ np.linalg.inv(chain.fk(qb, params).reshape(-1, 4, 4))
+        yield int(ph), foot, sel, S
+
+
 def phases(prep: Prepared, params: np.ndarray | None = None, noise_rot_rad: float = 0.0,
            noise_trans_m: float = 0.0) -> list[PhaseMotion]:
     """Each single-support phase's sole excursion through the chains at ``params`` (default nominal, judged
     against :data:`SHIFT_NOMINAL_M`, else :data:`SHIFT_M`); ``noise_*``: the odometry's per-pose noise std per
     component (what a still sole's excursion can reach)."""
     shift_limit = SHIFT_NOMINAL_M if params is None else SHIFT_M
-    import warnings
-
-    from dataclasses import replace
-
-    from ..errors import PoecalWarning
-
-    with warnings.catch_warnings():  # the walk's warnings were said when it was paired
-        warnings.simplefilter("ignore", PoecalWarning)
-        t = pairs_mod.walking_pairs(prep.joints, prep.poses, prep.robot.support,
-                                    replace(prep.options, strategy="anchored", odometry="pose")).pairs
     out, t0 = [], float(prep.poses.time_s[0])
-    for ph in np.unique(t.phase):
-        sel = t.select(t.phase == ph)
-        foot = str(sel.foot[0])
-        chain = prep.model.chains[foot]
-        qa, qb, dg = sel.arrays(chain.joint_names)
-        S = chain.fk(qa, params).reshape(-1, 4, 4) @ dg @ np.linalg.inv(chain.fk(qb, params).reshape(-1, 4, 4))
+    for ph, foot, sel, S in sole_poses(anchored_pairs(prep), prep.model, params):
         turn, shift = sole_excursion(S)
         # a still sole's excursion from two poses' noise (sqrt 2 x sqrt 3 components), at NOISE_FACTOR std (the
         # largest of tens of frames'): the camera's rotation noise reaches the sole through the chain's lever
-        lever = float(np.linalg.norm(chain.fk(qa[:1], params).reshape(4, 4)[:3, 3]))
+        chain = prep.model.chains[foot]
+        lever = float(np.linalg.norm(chain.fk(sel.arrays(chain.joint_names)[0][:1], params).reshape(4, 4)[:3, 3]))
         noise_turn = NOISE_FACTOR * np.sqrt(6.0) * noise_rot_rad
         noise_shift = NOISE_FACTOR * np.sqrt(6.0) * (noise_trans_m + noise_rot_rad * lever)
         moved = (turn > max(TURN_RAD, noise_turn)) or (shift > max(shift_limit, noise_shift))
-        out.append(PhaseMotion(int(ph), foot, float(sel.t_a_s[0]) - t0, float(sel.t_b_s.max()) - t0, len(sel), turn * 1e3,
-                               shift * 1e3, bool(moved)))
+        out.append(PhaseMotion(ph, foot, float(sel.t_a_s[0]) - t0, float(sel.t_b_s.max()) - t0, len(sel),
+                               turn * 1e3, shift * 1e3, bool(moved)))
     return out
 
 
