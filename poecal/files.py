@@ -93,8 +93,9 @@ def write_bytes(target: str | os.PathLike, data: bytes) -> None:
         tmp.write_bytes(data)
 
 
-def write_table(target: str | os.PathLike, columns) -> None:
-    """Write a table as Parquet atomically: a mapping of column name -> 1-D array, or a pandas DataFrame."""
+def write_table(target: str | os.PathLike, columns, metadata: dict | None = None) -> None:
+    """Write a table as Parquet atomically: a mapping of column name -> 1-D array, or a pandas DataFrame;
+    ``metadata``: JSON-able values stored in the file's schema metadata under ``poecal.<key>``."""
     import pyarrow as pa
     import pyarrow.parquet as pq
 
@@ -103,6 +104,11 @@ def write_table(target: str | os.PathLike, columns) -> None:
     else:
         names = list(columns)
         table = pa.Table.from_arrays([arrow_array(columns[k]) for k in names], names=names)
+    if metadata:
+        import json
+
+        extra = {f"poecal.{k}".encode(): json.dumps(v).encode() for k, v in metadata.items()}
+        table = table.replace_schema_metadata({**(table.schema.metadata or {}), **extra})
     with atomic_path(target) as tmp:
         pq.write_table(table, tmp)
 

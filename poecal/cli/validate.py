@@ -47,6 +47,10 @@ def run(args) -> int:
             a, b = out[key]["nominal"], out[key]["calibrated"]
             fmt = lambda s: f"{s['mean']:.3f} / {s['rms']:.3f} / {s['max']:.3f}"  # noqa: E731
             print(f"  {label:24s} {fmt(a):>16s}   {fmt(b):>24s}   (mean / rms / max)")
+    if out.get("verdict"):
+        from ..estimation.evaluate import Verdict
+
+        print(f"verdict          {Verdict(**out['verdict']).describe('postures' if out['kind'] == 'tracker' else 'phases')}")
     if out.get("note"):
         print(f"note             {out['note']}")
     print(f"wrote            {out['table']}")

@@ -6,13 +6,16 @@ orientation ``|log(R_a R_n^T)|`` in mrad (the paper's Fig. 5 measures).
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
 from ..geometry import lie
 from ..geometry.chain import Chain
 from ..walking.pairs import frame_pairs
 
-__all__ = ["MISFIT_SCALE", "MAX_CHANGE_M", "MAX_PRIOR_STD_M", "largest_change_m", "pose_errors", "pair_errors",
+__all__ = ["Verdict", "paired_verdict",
+           "MISFIT_SCALE", "MAX_CHANGE_M", "MAX_PRIOR_STD_M", "largest_change_m", "pose_errors", "pair_errors",
            "model_errors", "random_configurations", "within_phase_pairs", "walk_errors",
            "random_configuration_errors", "position_covariance", "coverage", "truth_table"]
 
@@ -64,6 +67,55 @@ def pair_errors(chain: Chain, q_a, q_b, dg_meas, params) -> tuple[np.ndarray, np
 def model_errors(chain: Chain, q_a, q_b, params, true_params) -> tuple[np.ndarray, np.ndarray]:
     """Errors of the prediction with ``params`` against the true model's relative poses (noise-free)."""
     return pose_errors(chain.relative_pose(q_a, q_b, true_params), chain.relative_pose(q_a, q_b, params))
+
+
+@dataclass(frozen=True)
+class Verdict:
+    """Did the calibrated model predict new data better than the nominal one, beyond the noise?"""
+
+    kind: str  # better, worse, no change beyond the noise, too few groups
+    mean_mm: float  # calibrated minus nominal error, mean over groups (negative: calibrated better)
+    low_mm: float  # its 95 % interval
+    high_mm: float
+    groups: int  # independent groups (support phases, postures) the interval is over
+
+    def describe(self, what: str = "phases") -> str:
+        if self.kind == "too few groups":
+            return f"too few independent {what} ({self.groups}) to tell a change from the noise"
+        change = (f"the calibrated model's errors are {abs(self.mean_mm):.3g} mm "
+                  f"{'lower' if self.mean_mm < 0 else 'higher'} than nominal's (95 % interval "
+                  f"{self.low_mm:+.3g} to {self.high_mm:+.3g} mm over {self.groups} {what})")
+        return f"{self.kind}: {change}"
+
+    def to_json(self) -> dict:
+        return {"kind": self.kind, "mean_mm": self.mean_mm, "low_mm": self.low_mm, "high_mm": self.high_mm,
+                "groups": self.groups}
+
+
+def paired_verdict(nominal_mm, calibrated_mm, groups) -> Verdict:
+    """The verdict of calibrated against nominal errors on the same items, ``groups`` the independent units they
+    come in (pairs of one support phase share its sole and its frames): the mean over groups of each group's mean
+    difference, with a Student-t 95 % interval; ``better`` / ``worse`` when the interval excludes zero.
+
+    >>> paired_verdict([1.0, 1.1, 0.9, 1.0, 1.2, 1.0], [0.5, 0.6, 0.4, 0.5, 0.7, 0.5], [0, 0, 1, 1, 2, 2]).kind
+    'better'
+    >>> paired_verdict([1.0, 1.0, 1.0], [1.1, 0.9, 1.0], [0, 1, 2]).kind
+    'no change beyond the noise'
+    """
+    from scipy import stats as st
+
+    d = np.asarray(calibrated_mm, float) - np.asarray(nominal_mm, float)
+    g = np.asarray(groups)
+    ids, inv = np.unique(g, return_inverse=True)
+    per = np.bincount(inv, weights=d) / np.bincount(inv)
+    G = ids.size
+    if G < 3:
+        m = float(per.mean()) if G else float("nan")
+        return Verdict("too few groups", m, float("nan"), float("nan"), int(G))
+    m, se = float(per.mean()), float(per.std(ddof=1) / np.sqrt(G))
+    half = float(st.t.ppf(0.975, G - 1)) * se
+    kind = "better" if m + half < 0 else "worse" if m - half > 0 else "no change beyond the noise"
+    return Verdict(kind, m, m - half, m + half, int(G))
 
 
 def random_configurations(limits: np.ndarray, n: int, seed: int) -> np.ndarray:

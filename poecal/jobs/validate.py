@@ -6,7 +6,9 @@ the baseline is the nominal chain with the frames fitted to it on the same train
 predicts a new walk's single-support pairs with its calibrated URDF against the nominal one.
 
 Either way the rows go to ``RESULT/validation.parquet`` (recorded in the manifest as derived: the next
-calibration into the folder replaces it) and the summary returned holds the mean, RMS and maximum errors.
+calibration into the folder replaces it) and the summary returned holds the mean, RMS and maximum errors and the
+verdict (:func:`poecal.estimation.evaluate.paired_verdict`: better, worse or no change beyond the noise, over the
+independent phases or postures; also in the table's metadata, ``poecal.verdict``).
 """
 
 from __future__ import annotations
@@ -19,7 +21,7 @@ import numpy as np
 
 from .. import files
 from ..errors import InputError, option
-from ..estimation import pipeline, tracker_fit, tracking
+from ..estimation import evaluate, pipeline, tracker_fit, tracking
 from ..estimation.pipeline import WalkSource
 from ..geometry import inertia
 from ..geometry.robot import Robot
@@ -52,13 +54,14 @@ def _write(res: results.ResultFolder, columns: dict, out: str | os.PathLike | No
     """The validation's rows: into ``out`` (a folder of its own, with the summary), or into the result folder
     (recorded there as derived: the next calibration into the folder replaces it)."""
     name = results.TABLES["validation"]
+    meta = {"verdict": summary["verdict"]} if "verdict" in summary else None
     if out is not None:
         with results.writing(out, "validation", [res.folder]) as w:
-            w.table("validation", columns)
+            w.table("validation", columns, meta)
             w.json(VALIDATION_JSON, {**summary, "result": str(res.folder), "table": str(Path(out) / name)})
         return Path(out) / name
     path = res.folder / name
-    files.write_table(path, columns)
+    files.write_table(path, columns, meta)
     results.register_derived(res.folder, [path.name])
     return path
 
@@ -108,6 +111,7 @@ def validate_tracker(res: results.ResultFolder, measurements: Path, say, dest=No
         r_cal, r_nom = tracker_fit.rotation_errors(pred_cal, meas), tracker_fit.rotation_errors(pred_nom, meas)
         columns.update(err_rot_mrad_nominal=r_nom, err_rot_mrad_calibrated=r_cal)
         out["err_rot_mrad"] = {"nominal": stats(r_nom), "calibrated": stats(r_cal)}
+    out["verdict"] = evaluate.paired_verdict(e_nom.mean(axis=1), e_cal.mean(axis=1), np.arange(N)).to_json()
     if N >= 2:
         p_cal = tracker_fit.pair_errors(calibrated, calibrated.nominal, frames_cal, meas, comp, torque)
         p_nom = tracker_fit.pair_errors(nominal, nominal.nominal, frames_nom, meas)
@@ -138,6 +142,10 @@ def validate_walking(res: results.ResultFolder, walk: WalkSource, say, dest=None
     out = {"kind": "walking", "source": source, "pairs": prep.walking.summary["pairs"],
            "err_pos_mm": {k: stats(columns[f"err_pos_mm_{k}"][moved]) for k in ("nominal", "calibrated")},
            "err_rot_mrad": {k: stats(columns[f"err_rot_mrad_{k}"][moved]) for k in ("nominal", "calibrated")}}
+    # the pairs of one support phase share its sole and frames: the phases are the independent units
+    phase = np.char.add(np.asarray(columns["foot"], str), np.asarray(columns["phase"]).astype(str))
+    out["verdict"] = evaluate.paired_verdict(columns["err_pos_mm_nominal"][moved], columns["err_pos_mm_calibrated"][moved],
+                                             phase[moved]).to_json()
     trained = (summ.get("inputs") or {})
     if walk.joints is not None and _same_file(walk.joints, trained.get("joints")):
         out["note"] = "this is the walk the result was calibrated on: a training check, not a held-out one"

@@ -139,9 +139,9 @@ class Writer:
             self.written.append(name)
         return self.folder / name
 
-    def table(self, name: str, columns) -> Path:
+    def table(self, name: str, columns, metadata: dict | None = None) -> Path:
         p = self.path(TABLES[name])
-        files.write_table(p, columns)
+        files.write_table(p, columns, metadata)
         return p
 
     def json(self, name: str, data: Mapping) -> Path:

@@ -1,0 +1,51 @@
+"""``poecal validate``'s verdict (poecal.estimation.evaluate.paired_verdict): better, worse or no change beyond the
+noise, over the new walk's independent support phases, right on simulated cases where the truth says which."""
+
+from __future__ import annotations
+
+import json
+import warnings
+
+import pyarrow.parquet as pq
+import pytest
+from helpers import run_cli
+
+from poecal import simulate as S
+from poecal.estimation import solve
+from poecal.estimation.pipeline import Inputs, WalkSource
+from poecal.jobs import calibrate, validate
+
+LOUD = S.Noise(increment="gaussian", increment_rot=2e-3, increment_trans=4e-3)  # 20x the paper's
+
+
+@pytest.mark.slow
+def test_the_verdict_is_right_where_calibration_helps_hurts_and_changes_nothing(dyros, tmp_path):
+    """A bent robot calibrated on a 15 s circle walk and validated on a turning walk: of the same robot with the
+    paper's noise, better; of the unbent robot (the calibration moved towards a bend it does not have), worse; of
+    the same robot with 20x the noise, no change beyond it. The verdict is printed, returned and stored in the
+    table's metadata."""
+    bent = S.random_actual(dyros.model, 1)
+
+    def walk(actual, seed, name, pattern="circle", noise=S.Noise.preset("paper")):
+        S.write(S.simulate(dyros, S.Gait(duration_s=15, pattern=pattern), noise, seed=seed, actual=actual),
+                tmp_path / name)
+        return tmp_path / name
+
+    train = walk(bent, 11, "train")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        calibrate.run(Inputs(robot=dyros.spec, joints=train / "joints.csv", poses=train / "camera.tum"),
+                      solve.Settings(), tmp_path / "cal", report=False)
+    for name, actual, noise, kind in (("same robot", bent, S.Noise.preset("paper"), "better"),
+                                      ("unbent robot", dyros.model.nominal, S.Noise.preset("paper"), "worse"),
+                                      ("loud odometry", bent, LOUD, "no change beyond the noise")):
+        test = walk(actual, 12, name, "turn", noise)
+        out = validate.run(tmp_path / "cal", walk=WalkSource(test / "joints.csv", test / "camera.tum"),
+                           out=tmp_path / f"v {name}")
+        verdict = out["verdict"]
+        assert verdict["kind"] == kind and verdict["groups"] >= 15, (name, verdict)
+        meta = pq.read_schema(tmp_path / f"v {name}" / "validation.parquet").metadata
+        assert json.loads(meta[b"poecal.verdict"]) == verdict
+    r = run_cli("validate", "--result", tmp_path / "cal", "--joints", test / "joints.csv", "--poses",
+                test / "camera.tum", "--out", tmp_path / "v cli")
+    assert r.returncode == 0 and "verdict          no change beyond the noise: the calibrated model's errors" in r.stdout
