@@ -701,10 +701,10 @@ def test_a_full_disk_or_read_only_folder_is_one_line_and_replaces_nothing(walk_f
     before = {p.name: p.read_bytes() for p in out.iterdir()}
     real = files.write_table
 
-    def failing(target, columns):
+    def failing(target, columns, metadata=None):
         if str(target).endswith("pairs.parquet"):  # part way through the result
             raise OSError(code, os.strerror(code), str(target))
-        return real(target, columns)
+        return real(target, columns, metadata)
 
     monkeypatch.setattr(files, "write_table", failing)
     assert cli.main([str(a) for a in calibrate_args(walk_files, out)]) == 2
@@ -713,7 +713,7 @@ def test_a_full_disk_or_read_only_folder_is_one_line_and_replaces_nothing(walk_f
     assert {p.name: p.read_bytes() for p in out.iterdir()} == before
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]  # no staging folder left
     walk = ("--joints", walk_files / "joints.csv", "--poses", walk_files / "camera.tum")
-    monkeypatch.setattr(files, "write_table", lambda target, columns: failing(str(target) + "/pairs.parquet", 0))
+    monkeypatch.setattr(files, "write_table", lambda target, columns, metadata=None: failing(str(target) + "/pairs.parquet", 0))
     assert cli.main(["validate", "--result", str(out), *map(str, walk)]) == 2
     assert says in capsys.readouterr().err
     assert {p.name: p.read_bytes() for p in out.iterdir()} == before
