@@ -5,7 +5,7 @@ import json
 import numpy as np
 import pandas as pd
 import pytest
-from helpers import DYROS_DIR, REPO, run_cli
+from helpers import DYROS_DIR, REPO, one_line_error, run_cli
 
 from poecal.estimation import residual
 from poecal.geometry import lie, urdf
@@ -205,3 +205,20 @@ def test_jvrc_walk_with_torso_and_head_motion(jvrc):
     for foot in ("left", "right"):
         r, _, _ = truth_residuals(sim, wd, foot)
         assert np.abs(r).max() < 1e-12
+
+
+def test_every_shipped_robot_simulates_with_the_documented_command(tmp_path):
+    """``poecal simulate --robot NAME`` needs no ``--actual``: a setup with an actual_parameters table (DYROS-JET)
+    walks it, the others a seeded random deformation; asking a setup without a table for it is one line naming
+    ``--actual random``."""
+    for name in ("talos", "g1", "dyros_jet"):
+        r = run_cli("simulate", "--robot", name, "--duration", 2, "--out", tmp_path / name)
+        assert r.returncode == 0, (name, r.stderr)
+        truth = pd.read_parquet(tmp_path / name / "true_parameters.parquet")
+        if name == "dyros_jet":
+            table = pd.read_csv(DYROS_DIR / "actual_parameters.csv").set_index("name").actual
+            assert (truth.set_index("name").actual == table.loc[truth.name].to_numpy()).all()
+        else:
+            assert 0.001 < (truth.actual - truth.nominal).abs().max() < 0.1  # deformed by millimetres
+    r = run_cli("simulate", "--robot", "talos", "--duration", 2, "--actual", "table", "--out", tmp_path / "t")
+    assert one_line_error(r) and "--actual random" in r.stderr and "site-packages" not in r.stderr, r.stderr

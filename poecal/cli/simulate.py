@@ -36,7 +36,8 @@ def register(parser) -> None:
                         help="encoder quantisation step [rad]")
     parser.add_argument("--clock-offset", type=common.number, default=n.clock_offset_s, help="camera clock lag [s]")
     parser.add_argument("--actual", default=simulation.ACTUAL[0], choices=simulation.ACTUAL,
-                        help="actual model: the robot's actual_parameters table, or a seeded random perturbation")
+                        help="actual model: auto (the setup's actual_parameters table where it has one, as DYROS-JET, "
+                             "else a random one), the table, or a seeded random perturbation (+-5 mm / +-10 mrad)")
     parser.add_argument("--epsilon", type=common.positive, default=options.PairOptions().epsilon_m,
                         help="support threshold for the printed pair count [m]")
     parser.add_argument("--seed", type=common.count, default=simulation.DEFAULT_SEED,

@@ -25,7 +25,7 @@ from typing import Mapping
 import numpy as np
 
 from .. import files
-from ..errors import InputError
+from ..errors import InputError, option
 from . import urdf
 from .chain import Model
 
@@ -222,8 +222,8 @@ class Robot:
     def actual_parameters(self) -> np.ndarray:
         """The actual parameter vector from ``spec.actual_parameters`` (a table with ``name`` and ``actual``)."""
         if self.spec.actual_parameters is None:
-            raise InputError(f"{self.spec.urdf.parent}: robot.json names no actual_parameters table; "
-                             "use a random actual model instead")
+            raise InputError(f"{self.spec.urdf.name}: this robot setup names no actual_parameters table; use a "
+                             f"random actual model ({option('actual', 'random')})")
         import pandas as pd
 
         t = pd.read_csv(self.spec.actual_parameters)

@@ -20,8 +20,9 @@ if TYPE_CHECKING:  # the physics extra is imported only when it runs
 
 __all__ = ["ACTUAL", "ENGINES", "DEFAULT_SEED", "BagFormat", "SimulationSummary", "changed_parameters", "run"]
 
-#: The actual robot of a simulation: its actual_parameters table, or a seeded random deformation.
-ACTUAL = ("table", "random")
+#: The actual robot of a simulation: ``auto`` its actual_parameters table if the setup has one (DYROS-JET's
+#: Table I), else a seeded random deformation; ``table``; ``random``.
+ACTUAL = ("auto", "table", "random")
 #: The simulators: poecal's kinematic one (rigid links, a support sole exactly fixed) and MuJoCo's contact
 #: physics (the ``[physics]`` extra, :mod:`poecal.physics`).
 ENGINES = ("kinematic", "mujoco")
@@ -66,7 +67,7 @@ def run(robot_name: str | os.PathLike, gait: sim_mod.Gait, noise: sim_mod.Noise,
         progress: Callable[[str], None] | None = None) -> SimulationSummary:
     """Simulate ``robot_name`` (a shipped robot or a folder with robot.json) and write the logs into ``out``
     (replaced as a whole), and a ROS 2 bag of them with ``bag``. ``actual``: ``table`` (the robot's
-    actual_parameters) or ``random``. With ``motion`` (a ``motion.csv`` of ``poecal plan``) the robot executes
+    actual_parameters), ``random`` or ``auto`` (the table where the setup has one, else random). With ``motion`` (a ``motion.csv`` of ``poecal plan``) the robot executes
     that motion instead of walking the ``gait`` (of which only the camera rate is used). With ``change = (t_s,
     {parameter: amount})`` the robot's joint origins change by those amounts (m, rad; names as
     ``JOINT.vx``) at ``t_s``, as after a knock (``changed.urdf``, the ``changed`` column of the truth). With
@@ -83,6 +84,8 @@ def run(robot_name: str | os.PathLike, gait: sim_mod.Gait, noise: sim_mod.Noise,
 
         physics_engine.require_mujoco()
     robot = Robot.load(datasets.robot_spec(robot_name))
+    if actual == "auto":
+        actual = "table" if robot.spec.actual_parameters is not None else "random"
     params = robot.actual_parameters() if actual == "table" else sim_mod.random_actual(robot.model, seed)
     if physics is not None:
         planned = motion_mod.read_motion(motion, robot.joint_names) if motion is not None else None
