@@ -377,6 +377,12 @@ def simulate(robot: Robot, gait: Gait = Gait(), noise: Noise = Noise(), seed: in
     left_leg, right_leg = legs.chains["left"], legs.chains["right"]
     # standing reference from the nominal zero pose: hip spacing and straight-leg height
     T0l, T0r = left_leg.fk(np.zeros(left_leg.n_joints)), right_leg.fk(np.zeros(right_leg.n_joints))
+    # the gait walks the soles' frame (x forward, z up); a pelvis link turned from it (iCub's root_link faces
+    # backwards) is the gait's pelvis turned by the soles' orientation in it at the zero posture
+    X_pw = np.eye(4)
+    if not np.allclose(T0l[:3, :3], np.eye(3), atol=1e-9):
+        X_pw[:3, :3] = T0l[:3, :3]
+        T0l, T0r = np.linalg.inv(X_pw) @ T0l, np.linalg.inv(X_pw) @ T0r
     leg_height = float(-(T0l[2, 3] + T0r[2, 3]) / 2)
     gait = gait.for_leg(leg_height)
     spacing = gait.foot_spacing_m if gait.foot_spacing_m is not None else float(T0l[1, 3] - T0r[1, 3])
@@ -389,7 +395,7 @@ def simulate(robot: Robot, gait: Gait = Gait(), noise: Noise = Noise(), seed: in
         [c * leg_height for c in (0.90, 0.92, 0.94, 0.96)]
     for k, height in enumerate(crouches):
         Tp, Tl, Tr, stance_all, step, within = gait_poses(gait, t_all, height, spacing, step_factors(gait, seed))
-        inv_p = np.linalg.inv(Tp)
+        inv_p = X_pw @ np.linalg.inv(Tp)
         goal_l, goal_r = inv_p @ Tl, inv_p @ Tr  # sole in pelvis frame
         try:  # initial guess: the standing pose solved once from a slightly bent knee, then all samples
             q_l = ik_walk(left_leg, robot.description, goal_l)

@@ -222,3 +222,19 @@ def test_every_shipped_robot_simulates_with_the_documented_command(tmp_path):
             assert 0.001 < (truth.actual - truth.nominal).abs().max() < 0.1  # deformed by millimetres
     r = run_cli("simulate", "--robot", "talos", "--duration", 2, "--actual", "table", "--out", tmp_path / "t")
     assert one_line_error(r) and "--actual random" in r.stderr and "site-packages" not in r.stderr, r.stderr
+
+
+def test_a_pelvis_link_turned_from_the_soles_walks_the_same(dyros):
+    """The gait walks the soles' frame; a pelvis link facing backwards (as iCub's root_link does) is that frame
+    turned: DYROS-JET with its pelvis declared as a link turned 180 degrees about z on base_link walks with the
+    same joint angles and camera poses (to rounding), instead of asking its hip yaw joints for pi."""
+    from dataclasses import replace
+
+    from poecal.geometry.robot import FixedLink, Robot
+
+    turned = Robot.load(replace(dyros.spec, pelvis="pelvis_backwards",
+                                add_links=(FixedLink("pelvis_backwards", "base_link", rpy=(0.0, 0.0, np.pi)),)))
+    gait = S.Gait(duration_s=4)
+    a, b = S.simulate(dyros, gait, S.Noise(), seed=1), S.simulate(turned, gait, S.Noise(), seed=1)
+    np.testing.assert_allclose(b.joint_q, a.joint_q, atol=1e-12, rtol=0)
+    np.testing.assert_allclose(b.T_world_camera, a.T_world_camera, atol=1e-12, rtol=0)
