@@ -13,7 +13,7 @@ from .errors import InputError, option
 __all__ = ["DEFAULT_EPSILON_M", "PAPER_NOISE_HALF_WIDTH_ROT_RAD", "PAPER_NOISE_HALF_WIDTH_TRANS_M",
            "PAPER_NOISE_STD_ROT_RAD", "PAPER_NOISE_STD_TRANS_M", "STRATEGIES", "ODOMETRY", "INTERPOLATIONS",
            "TIME_UNITS", "SOLVERS", "LOSSES", "DAMPING", "DEFAULT_MAX_STD", "PRIOR_GROUPS", "ESTIMATORS", "PATTERNS",
-           "NOISE_PRESETS", "ODOMETRY_SCALE_RANGE", "MAX_SOLE_DRIFT", "PairOptions", "Settings"]
+           "NOISE_PRESETS", "ODOMETRY_SCALE_RANGE", "ODOMETRY_FRAMES", "NOISE_RATIOS", "MAX_SOLE_DRIFT", "PairOptions", "Settings"]
 
 #: Support threshold of paper eq. 1 [m].
 DEFAULT_EPSILON_M = 0.05
@@ -60,6 +60,13 @@ def _finite(name: str, value, positive: bool = False, nonnegative: bool = False)
 
 #: The odometry scales a walk may be given or estimated at: beyond, the positions are in another unit.
 ODOMETRY_SCALE_RANGE = (0.5, 2.0)
+
+
+#: Where the odometry's frame comes from: ``auto`` found on the walk (applied when it is another frame), ``urdf``
+#: the camera link itself.
+ODOMETRY_FRAMES = ("auto", "urdf")
+#: The ratio of rotation to translation noise: ``auto`` the walk's where the stated is far off, ``stated``.
+NOISE_RATIOS = ("auto", "stated")
 
 
 #: The highest degree of the support sole's turn within a phase that ``sole_drift`` takes.

@@ -219,7 +219,8 @@ def main(argv=None):
                               max_abs_yaw_mrad=float(np.abs(yaw).max() * 1e3),
                               yaw_reached_early=float(np.abs(yaw[early]).max() / max(np.abs(yaw).max(), 1e-12)),
                               yaw_per_hip_yaw=slope, fz_min_n=float(r["fz_n"].min()),
-                              cop_x_start_mm=float(r["cop_x_mm"][:3].mean()), cop_x_end_mm=float(r["cop_x_mm"][-3:].mean())))
+                              cop_x_start_mm=float(r["cop_x_mm"][:3].mean()),
+                              cop_x_end_mm=float(r["cop_x_mm"][-3:].mean())))
     ph = pd.DataFrame(per_phase)
     ph.to_parquet(out / "phases.parquet")
     with pd.option_context("display.width", 200, "display.max_columns", 30, "display.precision", 3):
@@ -256,16 +257,16 @@ def main(argv=None):
     print("5-fold cross-validation over whole phases: held-out rms of the sole's apparent motion [mrad, mm]")
     with pd.option_context("display.width", 200, "display.precision", 2):
         print(table.to_string(index=False))
+    cases = [(strategy, odometry, weighting, st, 0)
+             for strategy, odometry in (("consecutive", "increment"), ("anchored", "pose"))
+             for weighting, st in (("stated 0.2mm,0.1mrad", solve.Settings()), ("the walk's ratio", settings))]
+    cases.append(("anchored", "pose", "the walk's ratio", settings, 1))  # the sole turning linearly in each phase
     bounds = []
-    for (strategy, odometry), (weighting, st) in [(p, w) for p in (("consecutive", "increment"), ("anchored", "pose"))
-                                                  for w in (("stated 0.2mm,0.1mrad", solve.Settings()),
-                                                            ("the walk's ratio", settings))]:
-        b = position_bounds(strategy, odometry, st)
-        bounds.append(dict(pairs=strategy, weighting=weighting, **{f"{k}_mm": v for k, v in b.items()},
-                           calibrated_gain=1 - b["calibrated"] / b["nominal"], bound_gain=1 - b["bound"] / b["nominal"]))
-    b = position_bounds("anchored", "pose", settings, sole_drift=1)  # the sole turning linearly in each phase
-    bounds.append(dict(pairs="anchored, sole_drift 1", weighting="the walk's ratio", **{f"{k}_mm": v for k, v in b.items()},
-                       calibrated_gain=1 - b["calibrated"] / b["nominal"], bound_gain=1 - b["bound"] / b["nominal"]))
+    for strategy, odometry, weighting, st, drift in cases:
+        b = position_bounds(strategy, odometry, st, sole_drift=drift)
+        bounds.append(dict(pairs=strategy + (f", sole_drift {drift}" if drift else ""), weighting=weighting,
+                           **{f"{k}_mm": v for k, v in b.items()}, calibrated_gain=1 - b["calibrated"] / b["nominal"],
+                           bound_gain=1 - b["bound"] / b["nominal"]))
     bt = pd.DataFrame(bounds)
     bt.to_parquet(out / "position_bounds.parquet")
     print("held-out position error (mean over 5 folds of whole phases): nominal, rigid calibration trained on the "

@@ -50,7 +50,8 @@ def test_settle_keeps_a_ratio_within_the_tolerance_and_nan():
     far = noise_shape.NoiseShape(rot_rad=2.1 * 0.5, trans_m=1.0, lag1=0.0, differences=100)
     assert noise_shape.settle(base, near) == (base, False)
     assert noise_shape.settle(base, far)[1]
-    assert noise_shape.settle(base, noise_shape.NoiseShape(float("nan"), float("nan"), float("nan"), 0)) == (base, False)
+    nan = float("nan")
+    assert noise_shape.settle(base, noise_shape.NoiseShape(nan, nan, nan, 0)) == (base, False)
 
 
 @pytest.mark.slow

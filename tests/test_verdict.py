@@ -48,4 +48,5 @@ def test_the_verdict_is_right_where_calibration_helps_hurts_and_changes_nothing(
         assert json.loads(meta[b"poecal.verdict"]) == verdict
     r = run_cli("validate", "--result", tmp_path / "cal", "--joints", test / "joints.csv", "--poses",
                 test / "camera.tum", "--out", tmp_path / "v cli")
-    assert r.returncode == 0 and "verdict          no change beyond the noise: the calibrated model's errors" in r.stdout
+    assert r.returncode == 0
+    assert "verdict          no change beyond the noise: the calibrated model's errors" in r.stdout

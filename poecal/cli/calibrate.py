@@ -53,7 +53,7 @@ def add_pair_arguments(parser) -> None:
 def register(parser) -> None:
     common.add_robot_arguments(parser)
     parser.add_argument("--odometry-frame", default=Inputs.__dataclass_fields__["odometry_frame"].default,
-                        choices=odometry_frame.MODES,
+                        choices=options.ODOMETRY_FRAMES,
                         help="auto: find the odometry's own frame on the camera link from the walk (hand-eye) and "
                              f"calibrate on it when it is turned more than {odometry_frame.ALIGN_MIN_RAD * 1e3:g} "
                              "mrad (an optical or motion-capture frame); urdf: the odometry reports the camera link")

@@ -50,7 +50,8 @@ def run(args) -> int:
     if out.get("verdict"):
         from ..estimation.evaluate import Verdict
 
-        print(f"verdict          {Verdict(**out['verdict']).describe('postures' if out['kind'] == 'tracker' else 'phases')}")
+        units = "postures" if out["kind"] == "tracker" else "phases"
+        print(f"verdict          {Verdict(**out['verdict']).describe(units)}")
     if out.get("note"):
         print(f"note             {out['note']}")
     print(f"wrote            {out['table']}")

@@ -1,6 +1,7 @@
-"""A walking calibration from prepared pairs: the odometry's own frame on the camera link, the camera clock's
-lag and the odometry's scale when asked, the fit, and the checks that keep a wrong input from becoming a silently wrong result (:func:`check_misfit` with
-the likely causes tried on the data by :func:`diagnose`).
+"""A walking calibration from prepared pairs: the odometry's own frame on the camera link, the walk's own noise
+ratio, the camera clock's lag and the odometry's scale when asked, the fit, the per-phase test of the fixed sole,
+and the checks that keep a wrong input from becoming a silently wrong result (:func:`check_misfit` with the likely
+causes tried on the data by :func:`diagnose`).
 """
 
 from __future__ import annotations
@@ -39,14 +40,14 @@ class Calibration:
     settings: solve.Settings | None = None  # as fitted (the noise ratio the walk's where the stated was far off)
     noise: noise_mod.NoiseShape | None = None  # the noise the walk shows (None: not looked at)
     noise_changed: bool = False  # the stated ratio of rotation to translation noise replaced by the walk's
-    sole_motion: tuple = ()  # sole_motion.PhaseMotion per single-support phase, through the calibrated chain
+    sole_motion: tuple = ()  # sole_motion.PhaseMotion per single-support phase
+    sole_through: str = "calibrated"  # the chain the sole was tested through (nominal where the fit is a misfit)
 
     def sole_summary(self) -> dict:
         moved = sole_mod.moved_phases(list(self.sole_motion))
-        nominal = self.misfit is not None  # tested through the nominal chain then (calibrate)
-        return {"phases": len(self.sole_motion), "moved": len(moved), "through": "nominal" if nominal else "calibrated",
-                "turn_rad_limit": sole_mod.TURN_RAD, "shift_m_limit": sole_mod.SHIFT_NOMINAL_M if nominal
-                else sole_mod.SHIFT_M, "per_phase": [m.to_json() for m in self.sole_motion]}
+        return {"phases": len(self.sole_motion), "moved": len(moved), "through": self.sole_through,
+                "turn_rad_limit": sole_mod.TURN_RAD, "shift_m_limit": sole_mod.shift_limit_m(self.sole_through),
+                "per_phase": [m.to_json() for m in self.sole_motion]}
 
     def noise_summary(self) -> dict:
         out = {"mode": self.prepared.inputs.noise_ratio if self.prepared.inputs else "stated",
@@ -65,8 +66,9 @@ class Calibration:
 def calibrate(inputs: Inputs, settings: solve.Settings, progress: Callable[[str], None] | None = None,
               accept_misfit: bool = False) -> Calibration:
     """Read the logs of ``inputs``, pair them, find the odometry's frame (applied when it is another frame than the
-    camera link's), estimate the clock lag and the odometry scale if asked, fit, and
-    check the fit against the stated noise (a :class:`MisfitError`, or with ``accept_misfit`` a warning)."""
+    camera link's) and the walk's noise ratio, estimate the clock lag and the odometry scale if asked, fit, test
+    the fixed sole per phase, and check the fit against the stated noise (a :class:`MisfitError`, or with
+    ``accept_misfit`` a warning)."""
     say = progress or (lambda _msg: None)
     if inputs.estimate_odometry_scale and settings.estimator == "truncate":
         raise InputError(f"{option('odometry_scale', 'auto')} is estimated through the prior on the link lengths; "
@@ -119,6 +121,7 @@ def calibrate(inputs: Inputs, settings: solve.Settings, progress: Callable[[str]
     misfit = check_misfit(prep, result, settings, accept=True, stated=stated, as_read=as_read)
     # the fixed sole tested through the calibrated chain, unless that chain is itself a misfit (it may have
     # swallowed the sole's motion into the kinematics): then through the nominal one
+    through = "nominal" if misfit else "calibrated"
     motion = walk_sole_motion(prep, None if misfit else result.params, noise)
     hint = None
     if clock is None:  # a lag the user did not give and did not ask to estimate: is the clock plausible?
@@ -133,7 +136,7 @@ def calibrate(inputs: Inputs, settings: solve.Settings, progress: Callable[[str]
     if misfit:
         warnings.warn(misfit, PoecalWarning, stacklevel=2)
     return Calibration(prep, result, clock, scale_found, misfit, hint, frame, settings, noise, changed,
-                       tuple(motion))
+                       tuple(motion), through)
 
 
 def walk_sole_motion(prep: Prepared, params: np.ndarray | None, noise: noise_mod.NoiseShape | None = None
@@ -142,10 +145,8 @@ def walk_sole_motion(prep: Prepared, params: np.ndarray | None, noise: noise_mod
     the walk shows (found here if not given)."""
     if noise is None:
         noise = noise_mod.estimate(*phase_motions(prep))
-    # the differences of the increments' residuals have 6 s^2 for per-pose noise s (frame-to-frame odometry's small
-    # increments accumulate to far less than the limits within one stance)
-    rot, trans = (noise.rot_rad / np.sqrt(6.0), noise.trans_m / np.sqrt(6.0)) if np.isfinite(noise.rot_rad) \
-        else (0.0, 0.0)
+    # taken per pose: frame-to-frame odometry's small increments accumulate to far less than the limits in a stance
+    rot, trans = noise.per_pose() if np.isfinite(noise.rot_rad) else (0.0, 0.0)
     return sole_mod.phases(prep, params, rot, trans)
 
 

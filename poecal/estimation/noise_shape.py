@@ -55,11 +55,10 @@ class NoiseShape:
         """``pose`` or ``increment``, whichever lag-1 correlation is nearer."""
         return "pose" if self.lag1 < -0.25 else "increment"
 
-    def std(self) -> tuple[float, float]:
-        """``(rot_rad, trans_m)``: the noise's std per component, per pose or per increment as :attr:`kind` says
-        (the differences have 6 or 2 times its variance)."""
-        k = np.sqrt(6.0 if self.kind == "pose" else 2.0)
-        return self.rot_rad / k, self.trans_m / k
+    def per_pose(self) -> tuple[float, float]:
+        """``(rot_rad, trans_m)``: the noise's std per component if it is per pose (the differences have 6 times its
+        variance)."""
+        return self.rot_rad / np.sqrt(6.0), self.trans_m / np.sqrt(6.0)
 
     def to_json(self) -> dict:
         return {"difference_rms_mrad": self.rot_rad * 1e3, "difference_rms_mm": self.trans_m * 1e3,

@@ -25,7 +25,7 @@ from ..geometry import hand_eye, lie
 from ..geometry.robot import FixedLink, RobotSpec
 from .pipeline import Prepared, phase_motions
 
-__all__ = ["ALIGN_MIN_RAD", "MIN_EXPLAINS", "MAX_ROT_STD_RAD", "MODES", "OdometryFrame", "estimate", "mount_blocks",
+__all__ = ["ALIGN_MIN_RAD", "MIN_EXPLAINS", "MAX_ROT_STD_RAD", "OdometryFrame", "estimate", "mount_blocks",
            "refine", "link_name", "apply"]
 
 #: A rotation between the odometry's frame and the camera link beyond this (5.7 degrees) is another frame, not a
@@ -38,8 +38,6 @@ ALIGN_MIN_RAD = 0.1
 MIN_EXPLAINS = 3.0
 #: About an axis the walk determines the frame's rotation worse than this (std), the URDF's frame is kept.
 MAX_ROT_STD_RAD = 0.02
-#: ``auto``: find the frame and apply it when large; ``urdf``: the odometry reports the camera link itself.
-MODES = ("auto", "urdf")
 
 
 @dataclass(frozen=True)

@@ -16,6 +16,7 @@ import numpy as np
 from ..errors import InputError, option
 from ..geometry.chain import Model
 from ..geometry.robot import Robot, RobotSpec
+from ..options import NOISE_RATIOS, ODOMETRY_FRAMES
 from ..walking import data, pairs, rosbag
 from . import evaluate, solve
 from .problem import Observations, Problem
@@ -55,10 +56,10 @@ class Inputs:
     def __post_init__(self):
         if (self.bag is None) == (self.joints is None or self.poses is None):
             raise InputError("give the joint log and the camera poses, or a bag (not both)")
-        if self.odometry_frame not in ("auto", "urdf"):
-            raise InputError(f"{option('odometry_frame')} {self.odometry_frame!r}: use auto or urdf")
-        if self.noise_ratio not in ("auto", "stated"):
-            raise InputError(f"noise_ratio {self.noise_ratio!r}: use auto or stated")
+        if self.odometry_frame not in ODOMETRY_FRAMES:
+            raise InputError(f"{option('odometry_frame')} {self.odometry_frame!r}: use {' or '.join(ODOMETRY_FRAMES)}")
+        if self.noise_ratio not in NOISE_RATIOS:
+            raise InputError(f"noise_ratio {self.noise_ratio!r}: use {' or '.join(NOISE_RATIOS)}")
 
     def files(self) -> list[Path]:
         return [p for p in (self.robot.urdf, self.joints, self.poses, self.bag and self.bag.path) if p is not None]

@@ -27,7 +27,7 @@ from ..walking import pairs as pairs_mod
 from .pipeline import Prepared, anchored_pairs
 
 __all__ = ["TURN_RAD", "SHIFT_M", "SHIFT_NOMINAL_M", "NOISE_FACTOR", "PhaseMotion", "sole_excursion", "sole_poses",
-           "phases", "moved_phases", "describe"]
+           "shift_limit_m", "phases", "moved_phases", "describe"]
 
 #: A support sole that turns more than this within a phase rolled or slipped (the fixed-sole model fails). A
 #: still sole seems to turn by up to 2 mrad through the nominal chain of a robot bent by +-5 mm / +-10 mrad
@@ -87,7 +87,7 @@ def phases(prep: Prepared, params: np.ndarray | None = None, noise_rot_rad: floa
     """Each single-support phase's sole excursion through the chains at ``params`` (default nominal, judged
     against :data:`SHIFT_NOMINAL_M`, else :data:`SHIFT_M`); ``noise_*``: the odometry's per-pose noise std per
     component (what a still sole's excursion can reach)."""
-    shift_limit = SHIFT_NOMINAL_M if params is None else SHIFT_M
+    shift_limit = shift_limit_m("nominal" if params is None else "calibrated")
     out, t0 = [], float(prep.poses.time_s[0])
     for ph, foot, sel, S in sole_poses(anchored_pairs(prep), prep.model, params):
         turn, shift = sole_excursion(S)
@@ -101,6 +101,11 @@ def phases(prep: Prepared, params: np.ndarray | None = None, noise_rot_rad: floa
         out.append(PhaseMotion(ph, foot, float(sel.t_a_s[0]) - t0, float(sel.t_b_s.max()) - t0, len(sel),
                                turn * 1e3, shift * 1e3, bool(moved)))
     return out
+
+
+def shift_limit_m(through: str) -> float:
+    """The shift limit through the ``nominal`` or the ``calibrated`` chain."""
+    return SHIFT_NOMINAL_M if through == "nominal" else SHIFT_M
 
 
 def moved_phases(motions: list[PhaseMotion]) -> list[PhaseMotion]:

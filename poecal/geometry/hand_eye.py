@@ -55,10 +55,10 @@ def nearest_identity_about(R: np.ndarray, u: np.ndarray) -> np.ndarray:
     >>> bool(np.allclose(nearest_identity_about(R, u), np.eye(3)))
     True
     """
-    K = np.asarray(lie.hat3(np.asarray(u, float)))
-    a, b = float(np.trace(K @ R)), float(np.trace(K @ K @ R))
-    phi = np.arctan2(a, -b)
-    return (np.eye(3) + np.sin(phi) * K + (1.0 - np.cos(phi)) * K @ K) @ R
+    u = np.asarray(u, float)
+    K = np.asarray(lie.hat3(u))
+    phi = np.arctan2(float(np.trace(K @ R)), -float(np.trace(K @ K @ R)))
+    return np.asarray(lie.exp_so3(u * phi)).reshape(3, 3) @ R
 
 
 def translation_equations(R: np.ndarray, A: np.ndarray, B: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -72,10 +72,10 @@ def turn_from_translations(R: np.ndarray, u: np.ndarray, A: np.ndarray, B: np.nd
     """``(R_u(phi) R, var(phi))``: the turn about ``u`` that the rotations leave open, chosen by the translation
     equations' least-squares residual (a scan over the whole circle, refined by a parabola; the variance from the
     residual's curvature). A walk that yaws only still moves the camera: its translations fix the yaw."""
-    K = np.asarray(lie.hat3(np.asarray(u, float)))
+    u = np.asarray(u, float)
 
     def turned(phi):
-        return (np.eye(3) + np.sin(phi) * K + (1.0 - np.cos(phi)) * K @ K) @ R
+        return np.asarray(lie.exp_so3(u * phi)).reshape(3, 3) @ R
 
     M, _ = translation_equations(R, A, B)
     Q, _ = np.linalg.qr(M)  # residual of the best t: y minus its projection on M's columns

@@ -144,8 +144,8 @@ def validate_walking(res: results.ResultFolder, walk: WalkSource, say, dest=None
            "err_rot_mrad": {k: stats(columns[f"err_rot_mrad_{k}"][moved]) for k in ("nominal", "calibrated")}}
     # the pairs of one support phase share its sole and frames: the phases are the independent units
     phase = np.char.add(np.asarray(columns["foot"], str), np.asarray(columns["phase"]).astype(str))
-    out["verdict"] = evaluate.paired_verdict(columns["err_pos_mm_nominal"][moved], columns["err_pos_mm_calibrated"][moved],
-                                             phase[moved]).to_json()
+    out["verdict"] = evaluate.paired_verdict(columns["err_pos_mm_nominal"][moved],
+                                             columns["err_pos_mm_calibrated"][moved], phase[moved]).to_json()
     trained = (summ.get("inputs") or {})
     if walk.joints is not None and _same_file(walk.joints, trained.get("joints")):
         out["note"] = "this is the walk the result was calibrated on: a training check, not a held-out one"

@@ -126,8 +126,7 @@ def fig_errors(d, plt):
     # one panel is narrower than the title: the figure's width decides its wording
     fig.suptitle("Errors before and after calibration (cumulative distributions)" if len(panels) > 1
                  else "Errors before and after calibration\n(cumulative distributions)", fontsize=11)
-    fig.tight_layout()
-    return fig
+    return fig  # laid out as it is drawn (save_png)
 
 
 def fig_postures(d, plt):
@@ -279,8 +278,7 @@ def fig_sole_motion(d, plt):
     through = motion.get("through", "calibrated")
     ax.set_title(f"Support sole's largest turn in the phase ({through} chain)", fontsize=10)
     bx.set_title("... and its origin's largest shift", fontsize=10)
-    fig.tight_layout()
-    return fig
+    return fig  # laid out as it is drawn (save_png)
 
 
 #: The report's figures, in page order: name -> function(data, pyplot) -> figure (None: not drawn).
