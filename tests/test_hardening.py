@@ -165,6 +165,30 @@ def calibrate_args(walk, out, *extra):
             "--out", out, "--no-report", *extra)
 
 
+def test_swapped_contact_columns_are_named_as_the_cause(walk_files, tmp_path):
+    """Contact forces given right foot first: every "support" sole is the swinging one, the fit is refused, and
+    the refusal names the swapped --contacts columns first (tried on the data: read the other way the residuals
+    at nominal are the noise's); in the right order the same file calibrates."""
+    import pandas as pd
+
+    from poecal.geometry.robot import Robot, RobotSpec
+
+    robot = Robot.load(RobotSpec.from_dir(DYROS_DIR))
+    joints = pd.read_csv(walk_files / "joints.csv")
+    chains = robot.support.chains
+    z = {side: chains[side].fk(joints[list(chains[side].joint_names)].to_numpy())[:, 2, 3] for side in ("left", "right")}
+    lift = z["left"] - z["right"]  # the pelvis over the left sole higher: the left foot carries the robot
+    joints["left_fz"] = np.where(lift > 0.05, 300.0, np.where(lift < -0.05, 2.0, 150.0))
+    joints["right_fz"] = np.where(lift < -0.05, 300.0, np.where(lift > 0.05, 2.0, 150.0))
+    joints.to_csv(tmp_path / "joints.csv", index=False)
+    args = ["calibrate", "--robot", DYROS_DIR, "--joints", tmp_path / "joints.csv", "--poses",
+            walk_files / "camera.tum", "--contact-threshold", "30", "--no-report"]
+    assert run_cli(*args, "--contacts", "left_fz", "right_fz", "--out", tmp_path / "ok").returncode == 0
+    r = run_cli(*args, "--contacts", "right_fz", "left_fz", "--out", tmp_path / "swapped")
+    assert one_line_error(r) and "likely causes: the --contacts columns are swapped" in r.stderr, r.stderr
+    assert not (tmp_path / "swapped").exists()
+
+
 def assert_complete(folder: Path) -> str:
     """The folder is one whole result: every file matches the manifest, nothing else is inside; returns
     the run's identity (the summary's wall time)."""

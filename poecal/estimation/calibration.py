@@ -183,7 +183,8 @@ def check_result(result: solve.Result) -> None:
 
 def diagnose(prep: Prepared, settings: solve.Settings) -> list[str]:
     """Likely causes of a misfit, each tried on the data: the residuals at nominal if the quaternions were
-    w x y z, the legs' joint columns swapped, the positions in millimetres, or the camera lagging (or leading)
+    w x y z, the legs' joint columns (or the contact columns) swapped, the positions in millimetres, or the camera
+    lagging (or leading)
     by up to 0.1 s; a variant that halves them is named first, then the causes the data cannot test."""
     robot, joints, poses, o = prep.robot, prep.joints, prep.poses, prep.options
 
@@ -210,6 +211,9 @@ def diagnose(prep: Prepared, settings: solve.Settings) -> list[str]:
         ("the left and right legs' joint columns are swapped", scale(j=swapped)),
         ("the poses' positions are millimetres (poses are metres)", scale(p=replace(poses, T_world_camera=mm))),
     ]
+    if o.contacts is not None:  # the left foot's contact column given as the right one's
+        candidates.append((f"the {option('contacts')} columns are swapped (give the left foot's first)",
+                           scale(opts=replace(o, contacts=(o.contacts[1], o.contacts[0])))))
     lags = [(d, scale(opts=replace(o, clock_offset_s=o.clock_offset_s + d)))
             for d in (-0.1, -0.05, -0.02, 0.02, 0.05, 0.1)]
     d, best = min(lags, key=lambda x: x[1])

@@ -124,7 +124,9 @@ def prepare_logs(robot: Robot, joints: data.JointLog, poses: data.PoseLog,
         c = wd.pairs.counts()
         raise InputError(f"{poses.path}: only {n} single-support pair(s) (left {c['left']}, right {c['right']}); "
                          f"need at least {MIN_PAIRS}: check {option('epsilon_m')} ({options.epsilon_m} m), the "
-                         f"foot links and {option('clock_offset_s')}, or record a longer walk")
+                         f"foot links and {option('clock_offset_s')}, give the feet's contact or force columns with "
+                         f"{option('contacts')} if the pelvis barely rises over the stance foot, or record a longer "
+                         "walk")
     return Prepared(robot, wd, Observations.from_walking(wd, robot.model), joints, poses, inputs)
 
 
