@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 from .. import options
 from ..estimation import clock, odometry_frame
 from ..estimation.pipeline import Inputs
@@ -58,6 +60,15 @@ def register(parser) -> None:
                              f"calibrate on it when it is turned more than {odometry_frame.ALIGN_MIN_RAD * 1e3:g} "
                              "mrad (an optical or motion-capture frame); urdf: the odometry reports the camera link")
     common.add_walk_arguments(parser)
+    parser.add_argument("--compliance", default=Inputs.__dataclass_fields__["compliance"].default,
+                        choices=options.COMPLIANCE,
+                        help="joint compliance of the support chain (encoder = link + tau / k): auto keeps a "
+                             "joint's where cross-validation over whole phases predicts better, looked for when the "
+                             "rigid fit leaves residuals above the noise; on: every loaded joint's; off: rigid")
+    parser.add_argument("--wrenches", default=None, metavar="FILE",
+                        help="the floor's wrench on each sole in the sole's frame (CSV/Parquet: time, "
+                             "left_fx_n .. left_tz_nm, right_...; or l_foot_/r_foot_ with _mx_nm): the torques the "
+                             "joints hold; without it, quasi-static from the URDF's masses")
     parser.add_argument("--out", required=True)
     parser.add_argument("--time-unit", default=Inputs.__dataclass_fields__["time_unit"].default,
                         choices=list(options.TIME_UNITS), help="unit of both logs' stamps")
@@ -86,7 +97,8 @@ def inputs(args) -> Inputs:
     return Inputs(robot=common.robot_spec(args), joints=joints, poses=poses, bag=bag, pairs=pair_options(args),
                   time_unit=args.time_unit, clock_offset_search_s=args.clock_offset_search if estimate else None,
                   estimate_odometry_scale=common.parse_odometry_scale(args)[1], odometry_frame=args.odometry_frame,
-                  noise_ratio="auto" if args.noise_std is None else "stated")
+                  noise_ratio="auto" if args.noise_std is None else "stated", compliance=args.compliance,
+                  wrenches=Path(args.wrenches) if args.wrenches else None)
 
 
 def run(args) -> int:

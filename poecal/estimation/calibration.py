@@ -15,15 +15,18 @@ import numpy as np
 from ..errors import InputError, MisfitError, PoecalWarning, SolveError, option
 from ..geometry import lie
 from ..geometry.robot import Robot
+from ..walking import data as data_mod
 from . import clock as clock_mod
+from . import compliance as compliance_mod
 from . import evaluate, solve
 from . import noise_shape as noise_mod
 from . import odometry_frame as frame_mod
 from . import sole_motion as sole_mod
 from . import scale as scale_mod
 from .pipeline import PAIRS_NOTES, Inputs, Prepared, nominal_noise_scale, phase_motions, prepare, prepare_logs
+from .problem import Problem
 
-__all__ = ["Calibration", "calibrate", "walk_sole_motion", "on_frame", "settle_noise", "check_result", "diagnose",
+__all__ = ["Calibration", "calibrate", "fit_compliance", "walk_sole_motion", "on_frame", "settle_noise", "check_result", "diagnose",
            "check_misfit", "refusal"]
 
 @dataclass(frozen=True, eq=False)
@@ -42,6 +45,16 @@ class Calibration:
     noise_changed: bool = False  # the stated ratio of rotation to translation noise replaced by the walk's
     sole_motion: tuple = ()  # sole_motion.PhaseMotion per single-support phase
     sole_through: str = "calibrated"  # the chain the sole was tested through (nominal where the fit is a misfit)
+    compliance: compliance_mod.Compliance | None = None  # the joints' compliances (None: off)
+    rigid: solve.Result | None = None  # the rigid fit, where compliance replaced it
+
+    def compliance_summary(self) -> dict:
+        if self.compliance is None:
+            return {"mode": "off"}
+        out = self.compliance.to_json()
+        if self.rigid is not None:
+            out["rigid_sigma_scale"] = self.rigid.sigma_scale
+        return out
 
     def sole_summary(self) -> dict:
         moved = sole_mod.moved_phases(list(self.sole_motion))
@@ -118,6 +131,9 @@ def calibrate(inputs: Inputs, settings: solve.Settings, progress: Callable[[str]
                               ) from None
         raise e from None
     check_result(result)
+    comp, rigid = None, None
+    if inputs.compliance != "off":
+        prep, result, comp, rigid = fit_compliance(prep, result, settings, inputs, say)
     misfit = check_misfit(prep, result, settings, accept=True, stated=stated, as_read=as_read)
     # the fixed sole tested through the calibrated chain, unless that chain is itself a misfit (it may have
     # swallowed the sole's motion into the kinematics): then through the nominal one
@@ -136,7 +152,54 @@ def calibrate(inputs: Inputs, settings: solve.Settings, progress: Callable[[str]
     if misfit:
         warnings.warn(misfit, PoecalWarning, stacklevel=2)
     return Calibration(prep, result, clock, scale_found, misfit, hint, frame, settings, noise, changed,
-                       tuple(motion), through)
+                       tuple(motion), through, comp, rigid)
+
+
+def fit_compliance(prep: Prepared, result: solve.Result, settings: solve.Settings, inputs: Inputs,
+                   say: Callable[[str], None]
+                   ) -> tuple[Prepared, solve.Result, compliance_mod.Compliance, solve.Result | None]:
+    """The joints' compliance (:mod:`poecal.estimation.compliance`) after the rigid fit ``result``: ``on`` fits
+    every loaded joint's, ``auto`` the joints cross-validation keeps, and only looks when the rigid fit leaves
+    residuals above :data:`~poecal.estimation.compliance.TRIGGER_SCALE` times the noise (or a URDF with masses).
+    Returns the pairs with the link angles (the encoders' less the deflections), the links' result, the
+    compliances and the rigid result they replaced (None if they did not)."""
+    source = "wrench" if inputs.wrenches is not None else "inertial"
+    mode = inputs.compliance
+
+    def none(note):
+        return prep, result, compliance_mod.Compliance(mode, source, (), (), (), None, note), None
+
+    if mode == "auto" and not prep.robot.description.inertials:
+        return none("the URDF has no <inertial> masses")
+    if mode == "auto" and result.sigma_scale <= compliance_mod.TRIGGER_SCALE:
+        return none(f"the rigid fit's residuals are {result.sigma_scale:.3g}x the noise: nothing left to explain")
+    wrenches = None
+    if inputs.wrenches is not None:
+        wrenches = data_mod.read_wrenches(inputs.wrenches, inputs.time_unit)
+        bad = compliance_mod.check_wrenches(prep, wrenches)
+        if bad:
+            warnings.warn(bad, PoecalWarning, stacklevel=3)
+    tau = compliance_mod.torques(prep, wrenches)
+    scores, note = None, None
+    if mode == "on":
+        compliant = compliance_mod.candidates(prep, tau)
+        if not compliant:
+            note = f"no joint holds a torque that varies by {compliance_mod.MIN_TORQUE_NM} N m or more"
+    else:
+        compliant, scores, note = compliance_mod.choose(prep, settings, tau, say)
+    if not compliant:
+        say(f"compliance: none kept ({note})")
+        return prep, result, compliance_mod.Compliance(mode, source, (), (), (), scores, note), None
+    obs = compliance_mod.observations(prep, compliant, tau)
+    full = solve.fit(prep.model, obs, settings, progress=say)
+    prob = Problem.build(prep.model, obs, settings.sigma_rot_rad, settings.sigma_trans_m, None, settings.compiled)
+    P = prep.model.n_params
+    values, std = tuple(map(float, full.params[P:])), tuple(map(float, full.std[P:]))
+    comp = compliance_mod.Compliance(mode, source, tuple(compliant), values, std, scores, None)
+    say("compliance: " + ", ".join(f"{j} {1 / c:.3g} N m/rad" if c > 0 else f"{j} {c:.3g} rad/N m"
+                                   for j, c in zip(compliant, values)))
+    links = compliance_mod.link_result(full, prob)
+    return compliance_mod.on_link_angles(prep, dict(zip(compliant, values)), tau), links, comp, result
 
 
 def walk_sole_motion(prep: Prepared, params: np.ndarray | None, noise: noise_mod.NoiseShape | None = None

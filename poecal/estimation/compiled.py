@@ -45,8 +45,9 @@ from ..geometry import lie
 from ..geometry.chain import Chain
 
 __all__ = ["CFLAGS", "cache_dir", "compiler", "factors", "cpu_identity", "structure_key", "hoisted_kernel",
-           "anchored_kernel", "factor_function", "CacheRefused", "signature", "load_kernel", "kernel", "anchored",
-           "factors_at", "run_mapped", "poses_column_major", "evaluate_kernel", "evaluate_anchored", "residuals"]
+           "anchored_kernel", "joint_kernel", "anchored_joint_kernel", "factor_function", "CacheRefused", "signature", "load_kernel", "kernel", "anchored",
+           "factors_at", "run_mapped", "poses_column_major", "evaluate_kernel", "evaluate_anchored", "residuals",
+           "joints", "anchored_joints", "evaluate_joints", "evaluate_anchored_joints"]
 
 # -O3 compiles 10x slower and runs no faster; -march=native runs 18 % faster than a portable build, so the
 # key names the CPU (a cache shared between machines never loads code built for another instruction set)
@@ -207,6 +208,58 @@ def anchored_kernel(chain: Chain) -> cs.Function:
     J_A = -Jl_inv @ lie.adjoint(lie.inverse(g))
     J = cs.horzcat(*[-Jl_inv @ lie.adjoint(lie.inverse(S[k])) for k in where])
     return cs.Function("poecal_anchored", [q, T, A, E], [r, J_A, J], ["q", "T", "A", "E"], ["r", "J_A", "J_delta"])
+
+
+def _joint_elements(chain: Chain) -> list[int]:
+    """The index of each joint's motion in :func:`_elements`'s list."""
+    out, k = [], 0
+    for i in range(chain.n_joints):
+        k += len(chain.links[i])
+        out.append(k)
+        k += 1
+    return out
+
+
+def joint_kernel(chain: Chain) -> cs.Function:
+    """``(q_a, q_b, dg, E[4 x 4F]) -> (J_qa[6 x n], J_qb[6 x n])``: the derivative of the pair residual with
+    respect to each joint angle of either pose (a compliant joint's angle is the encoder's minus its deflection).
+
+    Closed form: ``e^([s_i] (q_i + dq)) = e^([s_i] q_i) e^([s_i] dq)`` is a right perturbation of joint i's motion,
+    so ``g -> g e^[Ad(S_i^-1) s_i dq]`` with ``S_i`` the product after it, and as for a link factor
+    (:func:`hoisted_kernel`) ``dr/dq_a,i = J_r^-1(r) Ad(S_i(q_a)^-1) s_i``, ``dr/dq_b,i = -J_l^-1(r) Ad(dg
+    S_i(q_b)^-1) s_i``.
+    """
+    n, F = chain.n_joints, len(factors(chain))
+    qa, qb = cs.SX.sym("q_a", n), cs.SX.sym("q_b", n)
+    dg = cs.SX.sym("dg", 4, 4)
+    E = cs.SX.sym("E", 4, 4 * F)
+    el_a, _ = _elements(chain, qa, E)
+    el_b, _ = _elements(chain, qb, E)
+    S_a, g_a = _suffixes(el_a)
+    S_b, g_b = _suffixes(el_b)
+    r = lie.log(dg @ lie.inverse(g_b) @ g_a)
+    Jr_inv, Jl_inv = lie.jac_right_inv(r), lie.jac_left_inv(r)
+    where = _joint_elements(chain)
+    s = [cs.DM(chain.screws[i]) for i in range(n)]
+    J_a = cs.horzcat(*[Jr_inv @ lie.adjoint(lie.inverse(S_a[k])) @ s[i] for i, k in enumerate(where)])
+    J_b = cs.horzcat(*[-Jl_inv @ lie.adjoint(dg @ lie.inverse(S_b[k])) @ s[i] for i, k in enumerate(where)])
+    return cs.Function("poecal_joints", [qa, qb, dg, E], [J_a, J_b], ["q_a", "q_b", "dg", "E"], ["J_qa", "J_qb"])
+
+
+def anchored_joint_kernel(chain: Chain) -> cs.Function:
+    """``(q, T, A, E[4 x 4F]) -> J_q[6 x n]``: the anchored residual's (:func:`anchored_kernel`) derivative with
+    respect to each joint angle, ``-J_l^-1(r) Ad(S_i^-1) s_i``."""
+    n, F = chain.n_joints, len(factors(chain))
+    q = cs.SX.sym("q", n)
+    T, A = cs.SX.sym("T", 4, 4), cs.SX.sym("A", 4, 4)
+    E = cs.SX.sym("E", 4, 4 * F)
+    el, _ = _elements(chain, q, E)
+    S, g = _suffixes(el)
+    r = lie.log(lie.inverse(A @ g) @ T)
+    Jl_inv = lie.jac_left_inv(r)
+    J = cs.horzcat(*[-Jl_inv @ lie.adjoint(lie.inverse(S[k])) @ cs.DM(chain.screws[i])
+                     for i, k in enumerate(_joint_elements(chain))])
+    return cs.Function("poecal_anchored_joints", [q, T, A, E], [J], ["q", "T", "A", "E"], ["J_q"])
 
 
 @functools.lru_cache(maxsize=64)
@@ -408,6 +461,23 @@ def anchored(chain: Chain, compile: bool = True) -> tuple[cs.Function, bool]:
     return load_kernel(lambda: anchored_kernel(chain), "poecal_anchored", structure_key(chain, "anchored"))
 
 
+@functools.lru_cache(maxsize=128)
+def joints(chain: Chain, compile: bool = True) -> tuple[cs.Function, bool]:
+    """The joint-angle derivative kernel for ``chain`` (:func:`joint_kernel`): (function, is_compiled)."""
+    if not compile:
+        return joint_kernel(chain), False
+    return load_kernel(lambda: joint_kernel(chain), "poecal_joints", structure_key(chain, "joints"))
+
+
+@functools.lru_cache(maxsize=128)
+def anchored_joints(chain: Chain, compile: bool = True) -> tuple[cs.Function, bool]:
+    """The anchored joint-angle derivative kernel for ``chain`` (:func:`anchored_joint_kernel`)."""
+    if not compile:
+        return anchored_joint_kernel(chain), False
+    return load_kernel(lambda: anchored_joint_kernel(chain), "poecal_anchored_joints",
+                       structure_key(chain, "anchored_joints"))
+
+
 def factors_at(chain: Chain, p) -> tuple[np.ndarray, np.ndarray]:
     """(E (4, 4F), B (6F, P)): the link factors at ``p`` and the chain rule to the twists."""
     E, B = factor_function(chain)(np.asarray(p, float))
@@ -468,6 +538,31 @@ def evaluate_anchored(chain: Chain, q, T, A, E: np.ndarray, compile: bool = True
     if n:
         run_mapped(f, n, (q, poses_column_major(T), poses_column_major(A), Ec), (r, JA, Jt))
     return r, JA.transpose(0, 2, 1), Jt.transpose(0, 2, 1)
+
+
+def evaluate_joints(chain: Chain, q_a, q_b, dg, E: np.ndarray, compile: bool = True):
+    """(J_qa (N, 6, n), J_qb (N, 6, n)): the pair residuals' derivatives with respect to the joint angles."""
+    f, _ = joints(chain, compile)
+    q_a = np.ascontiguousarray(np.atleast_2d(q_a), dtype=float)
+    q_b = np.ascontiguousarray(np.atleast_2d(q_b), dtype=float)
+    n, nj = q_a.shape
+    Ec = np.ascontiguousarray(np.asarray(E, float).T)
+    Ja, Jb = np.empty((n, nj, 6)), np.empty((n, nj, 6))
+    if n:
+        run_mapped(f, n, (q_a, q_b, poses_column_major(dg), Ec), (Ja, Jb))
+    return Ja.transpose(0, 2, 1), Jb.transpose(0, 2, 1)
+
+
+def evaluate_anchored_joints(chain: Chain, q, T, A, E: np.ndarray, compile: bool = True) -> np.ndarray:
+    """J_q (N, 6, n): the anchored residuals' derivatives with respect to the joint angles."""
+    f, _ = anchored_joints(chain, compile)
+    q = np.ascontiguousarray(np.atleast_2d(q), dtype=float)
+    n, nj = q.shape
+    Ec = np.ascontiguousarray(np.asarray(E, float).T)
+    J = np.empty((n, nj, 6))
+    if n:
+        run_mapped(f, n, (q, poses_column_major(T), poses_column_major(A), Ec), (J,))
+    return J.transpose(0, 2, 1)
 
 
 def residuals(chain: Chain, q_a, q_b, dg, p, compile: bool = True):

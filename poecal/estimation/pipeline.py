@@ -16,7 +16,7 @@ import numpy as np
 from ..errors import InputError, option
 from ..geometry.chain import Model
 from ..geometry.robot import Robot, RobotSpec
-from ..options import NOISE_RATIOS, ODOMETRY_FRAMES
+from ..options import COMPLIANCE, NOISE_RATIOS, ODOMETRY_FRAMES
 from ..walking import data, pairs, rosbag
 from . import evaluate, solve
 from .problem import Observations, Problem
@@ -52,6 +52,8 @@ class Inputs:
     estimate_odometry_scale: bool = False  # estimate the odometry's scale (from pairs.odometry_scale on)
     odometry_frame: str = "auto"  # auto: find the odometry's frame on the camera link, apply it when large; urdf
     noise_ratio: str = "auto"  # auto: the rotation-to-translation noise ratio from the walk when far off; stated
+    compliance: str = "auto"  # joint compliance: off, on (every loaded joint), auto (the joints cross-validation keeps)
+    wrenches: Path | None = None  # the floor's wrench on each sole (compliance torques; else quasi-static)
 
     def __post_init__(self):
         if (self.bag is None) == (self.joints is None or self.poses is None):
@@ -60,9 +62,12 @@ class Inputs:
             raise InputError(f"{option('odometry_frame')} {self.odometry_frame!r}: use {' or '.join(ODOMETRY_FRAMES)}")
         if self.noise_ratio not in NOISE_RATIOS:
             raise InputError(f"noise_ratio {self.noise_ratio!r}: use {' or '.join(NOISE_RATIOS)}")
+        if self.compliance not in COMPLIANCE:
+            raise InputError(f"{option('compliance')} {self.compliance!r}: use {', '.join(COMPLIANCE)}")
 
     def files(self) -> list[Path]:
-        return [p for p in (self.robot.urdf, self.joints, self.poses, self.bag and self.bag.path) if p is not None]
+        return [p for p in (self.robot.urdf, self.joints, self.poses, self.bag and self.bag.path, self.wrenches)
+                if p is not None]
 
     def describe(self) -> str:
         return self.bag.path.name if self.bag is not None else f"{self.joints.name}, {self.poses.name}"
@@ -73,7 +78,8 @@ class Inputs:
                 "bag": {**asdict(self.bag), "path": str(self.bag.path)} if self.bag else None,
                 "pairs": asdict(self.pairs), "time_unit": self.time_unit,
                 "clock_offset_search_s": self.clock_offset_search_s, "odometry_frame": self.odometry_frame,
-                "noise_ratio": self.noise_ratio}
+                "noise_ratio": self.noise_ratio, "compliance": self.compliance,
+                "wrenches": str(self.wrenches) if self.wrenches else None}
 
 
 @dataclass(frozen=True, eq=False)

@@ -49,6 +49,19 @@ class Observations:
     # anchored chains with a moving group frame: {chain name: (N,) time of each pose since its group's first} [s]
     group_time: Mapping[str, np.ndarray] | None = None
     drift: int = 0  # the group frame's turn: 0 fixed (the paper's), d: a rotation polynomial of degree d in time
+    # compliant joints: one compliance c_j (rad per N m) each, appended to the parameters in this order; a joint's
+    # angle is then its encoder's minus c_j tau_j, with {chain name: (tau_a (N, n), tau_b (N, n))} the torque its
+    # actuator holds at either frame of each pair (chain joint order; 0 for a rigid one)
+    compliant: tuple[str, ...] = ()
+    torques: Mapping[str, tuple[np.ndarray, np.ndarray]] | None = None
+
+    def with_compliance(self, compliant: tuple[str, ...], torques) -> "Observations":
+        """The same observations with ``compliant`` joints loaded by ``torques`` (see the fields)."""
+        for name, (qa, _, _) in self.pairs.items():
+            ta, tb = torques[name]
+            if np.shape(ta) != qa.shape or np.shape(tb) != qa.shape:
+                raise InputError(f"chain {name!r}: torques of shape {np.shape(ta)} for joint values {qa.shape}")
+        return replace(self, compliant=tuple(compliant), torques=dict(torques))
 
     @classmethod
     def from_walking(cls, walking, model: Model) -> "Observations":
@@ -230,8 +243,9 @@ class Problem:
         if prior is None:
             return replace(self, prior_w=None)
         std = np.asarray(prior, float)
-        if std.shape == (2,):
-            std = np.where(is_rotation(self.model.param_names), std[1], std[0])
+        if std.shape == (2,):  # compliances without a prior
+            std = np.r_[np.where(is_rotation(self.model.param_names), std[1], std[0]),
+                        np.full(len(self.obs.compliant), np.inf)]
         return replace(self, prior_w=1.0 / std)
 
     def with_robust_weights(self, w: Mapping[str, np.ndarray] | None) -> "Problem":
@@ -245,11 +259,40 @@ class Problem:
     # what a solver needs of any problem (a tracker's too): its unknowns, its size, its robust weights
     @property
     def names(self) -> tuple[str, ...]:
-        return self.model.param_names
+        return self.model.param_names + tuple(f"{j}.compliance" for j in self.obs.compliant)
 
     @property
     def nominal(self) -> np.ndarray:
-        return self.model.nominal
+        return np.r_[self.model.nominal, np.zeros(len(self.obs.compliant))]
+
+    def joint_values(self, name: str, p) -> tuple[np.ndarray, np.ndarray]:
+        """(q_a, q_b) of chain ``name``'s pairs at ``p``: the encoders', less each compliant joint's deflection."""
+        qa, qb, _ = self.obs.pairs[name]
+        if not self.obs.compliant:
+            return qa, qb
+        c = self._compliance_per_joint(name, p)
+        ta, tb = self.obs.torques[name]
+        return qa - ta * c[None, :], qb - tb * c[None, :]
+
+    def _compliance_per_joint(self, name: str, p) -> np.ndarray:
+        P = self.model.n_params
+        at = {j: P + k for k, j in enumerate(self.obs.compliant)}
+        p = np.asarray(p, float)
+        return np.array([p[at[j]] if j in at else 0.0 for j in self.model.chains[name].joint_names])
+
+    def _compliance_columns(self, name: str, J_qa, J_qb) -> np.ndarray:
+        """(N, 6, C) the residuals' derivatives with respect to the compliances, from those with respect to the
+        joint angles (``dq = -tau dc``); ``J_qa`` None for anchored chains (frame a is the group's)."""
+        ta, tb = self.obs.torques[name]
+        joints = self.model.chains[name].joint_names
+        out = np.zeros(J_qb.shape[:2] + (len(self.obs.compliant),))
+        for k, j in enumerate(self.obs.compliant):
+            if j in joints:
+                i = joints.index(j)
+                out[:, :, k] = -J_qb[:, :, i] * tb[:, i, None]
+                if J_qa is not None:
+                    out[:, :, k] -= J_qa[:, :, i] * ta[:, i, None]
+        return out
 
     @property
     def count(self) -> int:
@@ -282,14 +325,19 @@ class Problem:
         return compiled.kernel(self.model.chains[name], self.compile)[0]
 
     def _relative(self, name, p, E, rows: slice):
-        qa, qb, dg = self.obs.pairs[name]
+        qa, qb = self.joint_values(name, p)
+        dg = self.obs.pairs[name][2]
         return compiled.evaluate_kernel(self.model.chains[name], qa[rows], qb[rows], dg[rows], E, self.compile)
 
-    def _anchored_fit(self, name, E, ws: Workspace):
+    def _factors(self, chain, p):
+        return compiled.factors_at(chain, np.asarray(p, float)[:self.model.n_params])
+
+    def _anchored_fit(self, name, E, ws: Workspace, p=None):
         """Residuals (N, 6), anchor Jacobians (N, 6, C) and J_delta (N, 6, 6F) of an anchored chain at the
         anchors (C unknowns per group: its frame's pose and motion) that minimise its cost for the link factors
-        E (warm-started from and written to ``ws``)."""
-        _, qb, dg = self.obs.pairs[name]
+        E (warm-started from and written to ``ws``); compliant joints at ``p``'s compliances."""
+        dg = self.obs.pairs[name][2]
+        qb = self.obs.pairs[name][1] if p is None else self.joint_values(name, p)[1]
         chain = self.model.chains[name]
         a = self.anchored[name]
         G = a.sizes.size
@@ -328,9 +376,9 @@ class Problem:
         out = {}
         for name in self.chains:
             chain = self.model.chains[name]
-            E, _ = compiled.factors_at(chain, p)
+            E, _ = self._factors(chain, p)
             if name in self.anchored:
-                out[name] = self._anchored_fit(name, E, ws)[0]
+                out[name] = self._anchored_fit(name, E, ws, p)[0]
             else:
                 n = self.obs.pairs[name][0].shape[0]
                 out[name] = np.concatenate([self._relative(name, p, E, slice(i, i + CHUNK))[0]
@@ -346,7 +394,7 @@ class Problem:
         for name, r in res.items():
             c += float(np.sum(((r * self.w[None, :]) ** 2).sum(1) * self.pair_weights(name)))
         if self.prior_w is not None:
-            c += float(np.sum(((p - self.model.nominal) * self.prior_w) ** 2))
+            c += float(np.sum(((p - self.nominal) * self.prior_w) ** 2))
         return 0.5 * c
 
     def linearise(self, p, ws: Workspace) -> Linearisation:
@@ -355,8 +403,12 @@ class Problem:
         rho2, cost, rows, anchors = 0.0, 0.0, 0, 0
         for name in self.chains:
             chain = self.model.chains[name]
-            E, B = compiled.factors_at(chain, p)
-            qa = self.obs.pairs[name][0]
+            E, B = self._factors(chain, p)
+            C = len(self.obs.compliant)
+            if C:  # the compliances' columns ride along the link factors' (an identity chain rule)
+                B = np.block([[B, np.zeros((B.shape[0], C))], [np.zeros((C, B.shape[1])), np.eye(C)]])
+            qa, qb = self.joint_values(name, p)
+            dg = self.obs.pairs[name][2]
             n = qa.shape[0]
             pw = np.sqrt(self.pair_weights(name))
             sw = self.w[None, :] * pw[:, None]  # (N, 6)
@@ -364,7 +416,11 @@ class Problem:
             R = np.zeros((0, F6 + 1))
             if name in self.anchored:
                 a = self.anchored[name]
-                r, J_A, J_d = self._anchored_fit(name, E, ws)
+                r, J_A, J_d = self._anchored_fit(name, E, ws, p)
+                if C:
+                    A_k = a.frame_anchors(ws.anchors[name], ws.drifts[name])[0]
+                    J_q = compiled.evaluate_anchored_joints(chain, qb, dg, A_k, E, self.compile)
+                    J_d = np.concatenate([J_d, self._compliance_columns(name, None, J_q)], axis=2)
                 G = a.sizes.size
                 JAw, Jdw = J_A * sw[:, :, None], J_d * sw[:, :, None]
                 # the anchors' least-squares response to each link factor perturbation: (G, 6, 6F)
@@ -376,17 +432,20 @@ class Problem:
                 for i in range(0, n, CHUNK):
                     sl = slice(i, i + CHUNK)
                     r, J_d = self._relative(name, p, E, sl)
+                    if C:
+                        J_qa, J_qb = compiled.evaluate_joints(chain, qa[sl], qb[sl], dg[sl], E, self.compile)
+                        J_d = np.concatenate([J_d, self._compliance_columns(name, J_qa, J_qb)[:, :, :]], axis=2)
                     R = _fold(R, (J_d * sw[sl, :, None]).reshape(-1, F6), (r * sw[sl]).reshape(-1))
             k = min(R.shape[0], F6)
             blocks.append(R[:k, :F6] @ B)
             zs.append(R[:k, F6])
             rho2 += float(R[F6, F6] ** 2) if R.shape[0] > F6 else 0.0
             rows += 6 * n
-        A = np.vstack(blocks) if blocks else np.zeros((0, self.model.n_params))
+        A = np.vstack(blocks) if blocks else np.zeros((0, len(self.names)))
         z = np.concatenate(zs) if zs else np.zeros(0)
         if self.prior_w is not None:
             A = np.vstack([A, np.diag(self.prior_w)])
-            z = np.r_[z, (p - self.model.nominal) * self.prior_w]
+            z = np.r_[z, (p - self.nominal) * self.prior_w]
         cost = 0.5 * (float(z @ z) + rho2)
         return Linearisation(A, z, rho2, cost, rows, anchors)
 
@@ -416,7 +475,7 @@ class Problem:
             qa, qb, dg = self.obs.pairs[name]
             keep = np.ones(r.shape[0], bool)
             if name in self.anchored:  # the pairs' own relative residuals, not the frames' anchored ones
-                r = np.concatenate([self._relative(name, p, compiled.factors_at(self.model.chains[name], p)[0],
+                r = np.concatenate([self._relative(name, p, self._factors(self.model.chains[name], p)[0],
                                                    slice(i, i + CHUNK))[0] for i in range(0, qa.shape[0], CHUNK)])
                 keep = np.any(qa != qb, axis=1)  # a group's first frame paired with itself says nothing
             dg_n = np.asarray(lie.exp(-r)).reshape(-1, 4, 4) @ dg

@@ -33,7 +33,7 @@ from . import identify
 from . import prior as prior_mod
 from .problem import Linearisation, Observations, Problem, Workspace
 
-__all__ = ["SOLVERS", "LOSSES", "Settings", "Observations", "Result", "fit"]
+__all__ = ["SOLVERS", "LOSSES", "Settings", "Observations", "Result", "fit", "walking_groups", "fit_problem"]
 
 HUBER_K, CAUCHY_K = 1.345, 2.3849  # 95 % efficiency at the normal distribution
 MEDIAN_CHI6 = 0.94418  # median of sqrt(chi2_6 / 6): per-component RMS of a 6-vector of unit normals
@@ -437,8 +437,8 @@ def _fit_truncated(model: Model, obs: Observations, settings: Settings, say) -> 
     prob = Problem.build(model, obs, settings.sigma_rot_rad, settings.sigma_trans_m, settings.prior,
                          settings.compiled)
     ws = prob.workspace()
-    names = model.param_names
-    p = model.nominal.copy()
+    names = prob.names
+    p = prob.nominal.copy()
     history = _History()
     lin = prob.linearise(p, ws)
     cost0 = lin.cost
@@ -471,14 +471,24 @@ def _fit_truncated(model: Model, obs: Observations, settings: Settings, say) -> 
     weights = {k: (robust[k].copy() if k in robust else np.ones(v[0].shape[0])) for k, v in obs.pairs.items()}
     return Result(p, status, iterations, history.table(), ident_final, cov, std, sigma_scale, weights,
                   time.perf_counter() - t0, settings.solver, cost0, lin.cost,
-                  box(model.param_names, model.nominal, settings.bounds) if settings.bounds else None,
+                  box(prob.names, prob.nominal, settings.bounds) if settings.bounds else None,
                   {"estimator": "truncate", **({"ipopt_status": ipopt_status} if ipopt_status else {})})
 
 
 def _fit_evidence(model: Model, obs: Observations, settings: Settings, say) -> Result:
     """The MAP estimate under a Gaussian prior on the deviations from nominal (see :func:`fit_problem`)."""
     prob = Problem.build(model, obs, settings.sigma_rot_rad, settings.sigma_trans_m, None, settings.compiled)
-    return fit_problem(prob, settings, say, prior_mod.Groups.make(settings.prior_groups, model.param_names))
+    return fit_problem(prob, settings, say, walking_groups(settings.prior_groups, model.param_names, obs.compliant))
+
+
+def walking_groups(kind: str, param_names, compliant: tuple[str, ...] = ()) -> "prior_mod.Groups":
+    """The prior's groups of a walking fit: the link parameters' (``kind``, :meth:`Groups.make`), and the
+    compliances, if any, in a group of their own whose scale the data choose too (rad per N m)."""
+    groups = prior_mod.Groups.make(kind, param_names)
+    if not compliant:
+        return groups
+    return prior_mod.Groups(np.r_[groups.index, np.full(len(compliant), len(groups.names))],
+                            groups.names + ("compliance",), np.r_[groups.factor, np.ones(len(compliant))])
 
 
 def _prior_groups(groups, names, settings: Settings, fixed_groups: dict):

@@ -18,6 +18,7 @@ from typing import Callable, Mapping
 
 import numpy as np
 
+from .. import options as options_mod
 from ..errors import InputError, MisfitError, PoecalWarning, option
 from ..geometry import inertia, lie, urdf
 from ..geometry.chain import Model
@@ -96,7 +97,7 @@ def calibrate_tracker(inputs: TrackerInputs, settings: solve.Settings, progress:
                               train_nom, pred, pred0)
 
 
-COMPLIANCE = ("off", "on", "auto")
+COMPLIANCE = options_mod.COMPLIANCE
 #: How a tracker calibration is solved by default: a motion-capture marker's noise (0.5 mm per coordinate, 1 mrad
 #: per rotation component of a body's pose) and the Huber loss, since real postures include a few that disagree
 #: with the rest.

@@ -2,7 +2,8 @@
 ways), the centre of mass, and the gravity torque about each joint.
 
 A planned motion keeps the centre of mass over the support sole (quasi-static balance); a tracker calibration
-may model joint compliance, which needs the torque gravity exerts about each joint. Both are computed at the
+may model joint compliance, which needs the torque gravity exerts about each joint, and a walking one the torque
+each joint's actuator holds while the robot stands on one sole (:func:`support_torques`). Both are computed at the
 nominal kinematics, numerically (numpy) or symbolically (CasADi, for an optimiser's constraints).
 """
 
@@ -18,7 +19,7 @@ from ..errors import InputError
 from . import lie
 
 __all__ = ["GRAVITY", "total_mass", "link_poses", "centre_of_mass", "rigid_bodies", "centre_of_mass_function",
-           "subtrees", "gravity_torques"]
+           "subtrees", "gravity_torques", "link_poses_batch", "support_torques"]
 
 GRAVITY = 9.80665  # m/s^2
 
@@ -190,4 +191,94 @@ def gravity_torques(robot, joint_names: Sequence[str], q: np.ndarray, base: str,
                     p = frames[link][:3, :3] @ c + frames[link][:3, 3]
                     tau += float(axis @ f) if j.type == "prismatic" else float(axis @ np.cross(p - o, f))
             out[n, k] = tau
+    return out
+
+
+def link_poses_batch(robot, base: str, values: Mapping[str, object], n: int) -> dict[str, np.ndarray]:
+    """:func:`link_poses` of ``n`` configurations at once: ``values`` maps joint names to (n,) arrays or numbers
+    (others at 0); every link's (n, 4, 4) pose in link ``base``'s frame."""
+    if base not in robot.link_set:
+        raise InputError(f"{robot.path}: no link {base!r}")
+    children = _children(robot)
+
+    def motion(j):
+        if j.type not in ("revolute", "continuous", "prismatic"):
+            return np.broadcast_to(np.eye(4), (n, 4, 4))
+        q = np.broadcast_to(np.asarray(values.get(j.name, 0.0), float), (n,))
+        return np.asarray(lie.exp(q[:, None] * j.screw[None, :])).reshape(n, 4, 4)
+
+    frames = {base: np.broadcast_to(np.eye(4), (n, 4, 4))}
+    stack = [base]
+    while stack:
+        link = stack.pop()
+        T = frames[link]
+        for jn in children.get(link, []):
+            j = robot.joints[jn]
+            if j.child not in frames:
+                frames[j.child] = T @ j.origin @ motion(j)
+                stack.append(j.child)
+        jn = robot.parent_joint.get(link)
+        if jn is not None:
+            j = robot.joints[jn]
+            if j.parent not in frames:
+                frames[j.parent] = T @ np.linalg.inv(j.origin @ motion(j))
+                stack.append(j.parent)
+    return frames
+
+
+def support_torques(robot, joint_names: Sequence[str], values: Mapping[str, object], sole: str, n: int,
+                    wrench: np.ndarray | None = None, gravity=(0.0, 0.0, -1.0)) -> np.ndarray:
+    """(n, J) the torque (N m; prismatic: force, N) each actuator of ``joint_names`` applies to its child link
+    while the robot stands on link ``sole``, at ``n`` configurations (``values``: joint name -> (n,) or a number).
+
+    The joint holds the side of the robot that holds the sole (its sole side) against what acts on that side: the
+    floor's wrench on the sole and gravity on the side's links, whose sum's moment ``M`` about the joint's axis it
+    cancels: ``tau = -a . M`` when the sole side is the child's, ``+a . M`` when it is the parent's. ``wrench``
+    (n, 6): the floor's wrench on the sole measured in the sole's frame at its origin (force N, then torque N m);
+    without it, quasi-static: the floor holds the whole robot's weight, so ``M`` is minus the moment of gravity on
+    the other side. Gravity along ``gravity`` in the sole's frame (a sole flat on the floor: -z).
+
+    >>> from poecal.geometry import urdf
+    >>> import tempfile, os
+    >>> xml = ('<robot name="r"><link name="foot"/><link name="body"><inertial><origin xyz="0.1 0 1"/>'
+    ...        '<mass value="10"/><inertia ixx="1" iyy="1" izz="1" ixy="0" ixz="0" iyz="0"/></inertial></link>'
+    ...        '<joint name="ankle" type="revolute"><parent link="body"/><child link="foot"/><origin xyz="0 0 -1"/>'
+    ...        '<axis xyz="0 1 0"/><limit lower="-1" upper="1" effort="1" velocity="1"/></joint></robot>')
+    >>> with tempfile.TemporaryDirectory() as d:
+    ...     path = os.path.join(d, "r.urdf"); _ = open(path, "w").write(xml); robot = urdf.load(path)
+    >>> # 10 kg 2 m up and 0.1 m in front of the ankle: gravity turns the body by +9.8 N m about +y, the ankle
+    >>> # holds it with -9.8 N m on the body, so +9.8 on its child, the foot
+    >>> round(float(support_torques(robot, ["ankle"], {"ankle": 0.0}, "foot", 1)[0, 0]), 3)
+    9.807
+    """
+    if not robot.inertials:
+        raise InputError(f"{robot.path}: the URDF has no <inertial> masses; compliance needs them")
+    gdir = np.asarray(gravity, float)
+    g = GRAVITY * gdir / np.linalg.norm(gdir)
+    below = subtrees(robot)
+    links = [link for link, (m, _) in robot.inertials.items() if m > 0]
+    mass = np.array([robot.inertials[x][0] for x in links])
+    frames = link_poses_batch(robot, sole, values, n)
+    # each link's mass times its centre of mass in the sole's frame (n, L, 3)
+    mp = np.stack([mass[i] * (frames[x][:, :3, :3] @ robot.inertials[x][1] + frames[x][:, :3, 3])
+                   for i, x in enumerate(links)], axis=1)
+    out = np.zeros((n, len(joint_names)))
+    for k, jn in enumerate(joint_names):
+        j = robot.joints[jn]
+        F = frames[j.parent] @ j.origin
+        axis, o = F[:, :3, :3] @ j.axis, F[:, :3, 3]
+        in_child = np.array([x in set(below[j.child]) for x in links])
+        sole_is_child = sole in below[j.child]
+        near = in_child == sole_is_child  # the links on the sole's side
+        if wrench is None:  # minus gravity on the side away from the sole
+            m_side, mp_side, sign = mass[~near].sum(), mp[:, ~near].sum(1), -1.0
+            force, moment = np.zeros((n, 3)), np.zeros((n, 3))
+        else:
+            w = np.asarray(wrench, float).reshape(n, 6)
+            m_side, mp_side, sign = mass[near].sum(), mp[:, near].sum(1), 1.0
+            force, moment = w[:, :3], w[:, 3:] + np.cross(-o, w[:, :3])
+        force = force + sign * m_side * g
+        moment = moment + sign * np.cross(mp_side - m_side * o, g)  # sum m (p - o) x g
+        held = np.einsum("ni,ni->n", axis, force if j.type == "prismatic" else moment)
+        out[:, k] = -held if sole_is_child else held
     return out

@@ -35,4 +35,5 @@ def run(inputs: Inputs, settings: solve.Settings, out: str | os.PathLike,
                                                if cal.odometry_frame is not None else {"applied": False,
                                                                                        "mode": "urdf"},
                                                "noise_shape": cal.noise_summary(),
-                                               "sole_motion": cal.sole_summary()})
+                                               "sole_motion": cal.sole_summary(),
+                                               "compliance": cal.compliance_summary()})

@@ -26,7 +26,7 @@ from ..errors import InputError, option
 from ..geometry import lie
 from ..options import TIME_UNITS
 
-__all__ = ["TUM_COLUMNS", "MIN_JOINT_SAMPLES", "MIN_CAMERA_FRAMES", "QUAT_NORM_TOLERANCE", "FROZEN_TOLERANCE",
+__all__ = ["WrenchLog", "WRENCH_PREFIXES", "read_wrenches", "TUM_COLUMNS", "MIN_JOINT_SAMPLES", "MIN_CAMERA_FRAMES", "QUAT_NORM_TOLERANCE", "FROZEN_TOLERANCE",
            "JOINT_SPACING_S", "CAMERA_SPACING_S", "JointLog", "PoseLog", "read_columns", "to_seconds", "read_joints",
            "joints_from_columns", "read_poses", "poses_from_array", "write_tum", "POSE_COLUMNS", "Measurements",
            "read_measurements", "write_measurements"]
@@ -64,6 +64,54 @@ class PoseLog:
     path: Path
     time_s: np.ndarray
     T_world_camera: np.ndarray
+
+
+@dataclass(frozen=True, eq=False)
+class WrenchLog:
+    """The floor's wrench on each sole, in the sole's frame at its origin: ``left`` and ``right`` (N, 6), force
+    (N) then torque (N m), at ``time_s`` (N,) on the joint log's clock."""
+
+    path: Path
+    time_s: np.ndarray
+    left: np.ndarray
+    right: np.ndarray
+
+    def at(self, foot: str, t_s: np.ndarray) -> np.ndarray:
+        """(M, 6) ``foot``'s wrench at joint-clock times ``t_s``, linearly interpolated (held at the ends)."""
+        w = self.left if foot == "left" else self.right
+        return np.column_stack([np.interp(t_s, self.time_s, w[:, k]) for k in range(6)])
+
+
+#: The column prefixes of each foot's wrench a file may use (poecal's simulator, a robot's own logs).
+WRENCH_PREFIXES = {"left": ("left", "l_foot", "l_sole"), "right": ("right", "r_foot", "r_sole")}
+
+
+def read_wrenches(path: str | os.PathLike, time_unit: str = "s") -> WrenchLog:
+    """Read foot wrenches: ``time`` and per foot ``<foot>_f{x,y,z}_n``, ``<foot>_t{x,y,z}_nm`` (or ``m`` for the
+    torque), ``<foot>`` one of :data:`WRENCH_PREFIXES` (``left``/``right``, ``l_foot``/``r_foot``, ...)."""
+    path = Path(path)
+    wanted = ["time"] + [f"{p}_{k}{a}_{u}" for ps in WRENCH_PREFIXES.values() for p in ps
+                         for k, u in (("f", "n"), ("t", "nm"), ("m", "nm")) for a in "xyz"]
+    cols, names, first_row = read_columns(path, "foot wrenches", wanted, required=["time"])
+    out = {}
+    for foot, prefixes in WRENCH_PREFIXES.items():
+        for p in prefixes:
+            t = "t" if f"{p}_tx_nm" in cols else "m"
+            keys = [f"{p}_f{a}_n" for a in "xyz"] + [f"{p}_{t}{a}_nm" for a in "xyz"]
+            if all(k in cols for k in keys):
+                out[foot] = np.column_stack([cols[k] for k in keys])
+                break
+        else:
+            raise InputError(f"{path}: no {foot} foot wrench columns; name them {prefixes[0]}_fx_n {prefixes[0]}_fy_n "
+                             f"{prefixes[0]}_fz_n {prefixes[0]}_tx_nm {prefixes[0]}_ty_nm {prefixes[0]}_tz_nm (or "
+                             f"{prefixes[1]}_...); columns are {list(names)[:8]}")
+        bad = np.flatnonzero(~np.isfinite(out[foot]).all(1))
+        if bad.size:
+            raise InputError(f"{path}: NaN or inf in the {foot} foot wrench at data row {bad[0] + first_row}; drop "
+                             "those rows")
+    _check_times(path, cols["time"], "time", first_row)
+    t = to_seconds(path, cols["time"], "time", time_unit, JOINT_SPACING_S, "foot wrench log")
+    return WrenchLog(path, t, out["left"], out["right"])
 
 
 # ----------------------------------------------------------------------------------------------------------------
