@@ -58,11 +58,15 @@ class Compliance:
         return {j: (1.0 / c if c > 0 else float("inf")) for j, c in zip(self.joints, self.values)}
 
     def to_json(self) -> dict:
+        """The summary's ``compliance`` (the keys a tracker calibration's has, and the std and stiffnesses)."""
         k = self.stiffness()
-        return {"mode": self.mode, "source": self.source, "note": self.note, "scores": self.scores,
-                "joints": {j: {"compliance_rad_per_nm": c, "std_rad_per_nm": s, "stiffness_nm_per_rad": k[j],
-                               "stiffness_std_nm_per_rad": (s / c ** 2 if c > 0 else float("nan"))}
-                           for j, c, s in zip(self.joints, self.values, self.std)}}
+        return {"mode": self.mode, "source": self.source, "joints": list(self.joints),
+                "values_rad_per_Nm": dict(zip(self.joints, self.values)),
+                "std_rad_per_Nm": dict(zip(self.joints, self.std)),
+                "stiffness_nm_per_rad": k,
+                "stiffness_std_nm_per_rad": {j: (s / c ** 2 if c > 0 else float("nan"))
+                                             for j, c, s in zip(self.joints, self.values, self.std)},
+                "cross_validated_mm": self.scores, "note": self.note}
 
 
 def _sole(prep: Prepared, foot: str) -> str:

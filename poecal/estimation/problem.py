@@ -338,7 +338,6 @@ class Problem:
         E (warm-started from and written to ``ws``); compliant joints at ``p``'s compliances."""
         dg = self.obs.pairs[name][2]
         qb = self.obs.pairs[name][1] if p is None else self.joint_values(name, p)[1]
-        chain = self.model.chains[name]
         a = self.anchored[name]
         G = a.sizes.size
         sw = self.w[None, :] * np.sqrt(self.pair_weights(name))[:, None]  # (N, 6) whitening

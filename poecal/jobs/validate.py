@@ -14,13 +14,14 @@ independent phases or postures; also in the table's metadata, ``poecal.verdict``
 from __future__ import annotations
 
 import os
+import warnings
 from pathlib import Path
 from typing import Callable
 
 import numpy as np
 
 from .. import files
-from ..errors import InputError, option
+from ..errors import InputError, PoecalWarning, option
 from ..estimation import evaluate, pipeline, tracker_fit, tracking
 from ..estimation.pipeline import WalkSource
 from ..geometry import inertia
@@ -134,6 +135,11 @@ def validate_walking(res: results.ResultFolder, walk: WalkSource, say, dest=None
         raise InputError(f"{res.folder / results.CALIBRATED_URDF}: its chains differ from the nominal URDF's; run "
                          "the calibration again")
     prep, source = stored.read_walk(res, walk, nominal, "nominal", say)
+    compliant = list((summ.get("compliance") or {}).get("joints") or [])
+    if compliant:
+        warnings.warn(f"{res.folder}: the calibration modelled the compliance of {', '.join(compliant)}, which "
+                      "validation does not apply: the calibrated links predict from the encoders as read, not the "
+                      "link angles they were fitted on", PoecalWarning, stacklevel=2)
     t = prep.walking.pairs
     columns = t.columns()
     for label, params in (("nominal", nominal.model.nominal), ("calibrated", calibrated.model.nominal)):

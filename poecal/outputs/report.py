@@ -330,7 +330,7 @@ def _rows(summ: dict) -> list[tuple[str, str]]:
         rows.append((f"worst posture, row {w['row']}", f"{w['heldout_mm']:.3g} mm held out, {w['train_mm']:.3g} mm "
                                                        f"in training, robust weight {w['robust_weight']:.2g}"))
     comp = summ.get("compliance") or {}
-    if comp.get("joints"):
+    if comp.get("joints") and "stiffness_nm_per_rad" not in comp:  # a tracker's (a walk's: its stiffness row)
         rows.append(("compliance", ", ".join(f"{j} {v:.3g} rad/(N m)" for j, v in comp["values_rad_per_Nm"].items())))
     rows += _walk_rows(summ)
     if summ.get("misfit"):
@@ -351,6 +351,13 @@ def _walk_rows(summ: dict) -> list[tuple[str, str]]:
         rows.append(("the walk's noise", f"{noise['ratio_mrad_per_mm']:.3g} mrad per mm of rotation to translation "
                      f"(looks per {noise['looks']}); "
                      + ("the fit weighted with it" if noise["changed"] else "the stated ratio kept")))
+    comp = summ.get("compliance") or {}
+    if comp.get("joints") and "stiffness_nm_per_rad" in comp:
+        rows.append(("joint stiffness", f"from the {comp['source']} torques: " + ", ".join(
+            f"{j} {comp['stiffness_nm_per_rad'][j]:.3g} +- {comp['stiffness_std_nm_per_rad'][j]:.2g} N m/rad"
+            for j in comp["joints"])))
+    elif comp.get("note") and comp.get("mode") != "off":
+        rows.append(("joint compliance", f"none kept: {comp['note']}"))
     sole = summ.get("sole_motion") or {}
     if sole.get("phases"):
         worst = max(sole["per_phase"], key=lambda p: p["turn_mrad"])
