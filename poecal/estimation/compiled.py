@@ -509,60 +509,54 @@ def poses_column_major(T) -> np.ndarray:
     return np.ascontiguousarray(np.asarray(T, float).reshape(-1, 4, 4).transpose(0, 2, 1))
 
 
+def _rows(q) -> np.ndarray:
+    """(N, n) joint values in C order, which is the n x N column-major memory a mapped kernel reads."""
+    return np.ascontiguousarray(np.atleast_2d(q), dtype=float)
+
+
+def _evaluate(f: cs.Function, n: int, args, E: np.ndarray, shapes) -> list[np.ndarray]:
+    """``f`` over n items (``args`` laid out for it, the link factors ``E`` shared); its results, of per-item
+    ``shapes`` (``(k,)`` a vector, ``(rows, cols)`` a matrix), as (n, k) and (n, rows, cols) arrays."""
+    Ec = np.ascontiguousarray(np.asarray(E, float).T)  # 4 x 4F column-major == (4F, 4) C order
+    out = [np.empty((n,) + tuple(reversed(sh))) for sh in shapes]  # a column-major matrix is its transpose in C
+    if n:
+        run_mapped(f, n, (*args, Ec), out)
+    return [o if o.ndim == 2 else o.transpose(0, 2, 1) for o in out]
+
+
 def evaluate_kernel(chain: Chain, q_a, q_b, dg, E: np.ndarray, compile: bool = True):
     """(r (N, 6), J_delta (N, 6, 6F)) of N pairs for the link factors E (4, 4F)."""
-    f, _ = kernel(chain, compile)
-    q_a = np.ascontiguousarray(np.atleast_2d(q_a), dtype=float)  # (N, n) C order == n x N column-major
-    q_b = np.ascontiguousarray(np.atleast_2d(q_b), dtype=float)
-    n = q_a.shape[0]
+    q_a, q_b = _rows(q_a), _rows(q_b)
     F6 = E.shape[1] // 4 * 6
-    Ec = np.ascontiguousarray(np.asarray(E, float).T)  # 4 x 4F column-major == (4F, 4) C order
-    r = np.empty((n, 6))
-    Jt = np.empty((n, F6, 6))  # column-major 6 x 6F per pair == (6F, 6) C order
-    if n:
-        run_mapped(f, n, (q_a, q_b, poses_column_major(dg), Ec), (r, Jt))
-    return r, Jt.transpose(0, 2, 1)
+    r, J = _evaluate(kernel(chain, compile)[0], q_a.shape[0], (q_a, q_b, poses_column_major(dg)), E,
+                     [(6,), (6, F6)])
+    return r, J
 
 
 def evaluate_anchored(chain: Chain, q, T, A, E: np.ndarray, compile: bool = True):
     """(r (N, 6), J_A (N, 6, 6), J_delta (N, 6, 6F)) of N anchored frames (poses T, anchors A, both (N, 4, 4))
     for the link factors E (4, 4F)."""
-    f, _ = anchored(chain, compile)
-    q = np.ascontiguousarray(np.atleast_2d(q), dtype=float)
-    n = q.shape[0]
+    q = _rows(q)
     F6 = E.shape[1] // 4 * 6
-    Ec = np.ascontiguousarray(np.asarray(E, float).T)
-    r = np.empty((n, 6))
-    JA = np.empty((n, 6, 6))
-    Jt = np.empty((n, F6, 6))
-    if n:
-        run_mapped(f, n, (q, poses_column_major(T), poses_column_major(A), Ec), (r, JA, Jt))
-    return r, JA.transpose(0, 2, 1), Jt.transpose(0, 2, 1)
+    r, J_A, J = _evaluate(anchored(chain, compile)[0], q.shape[0], (q, poses_column_major(T), poses_column_major(A)),
+                          E, [(6,), (6, 6), (6, F6)])
+    return r, J_A, J
 
 
 def evaluate_joints(chain: Chain, q_a, q_b, dg, E: np.ndarray, compile: bool = True):
     """(J_qa (N, 6, n), J_qb (N, 6, n)): the pair residuals' derivatives with respect to the joint angles."""
-    f, _ = joints(chain, compile)
-    q_a = np.ascontiguousarray(np.atleast_2d(q_a), dtype=float)
-    q_b = np.ascontiguousarray(np.atleast_2d(q_b), dtype=float)
+    q_a, q_b = _rows(q_a), _rows(q_b)
     n, nj = q_a.shape
-    Ec = np.ascontiguousarray(np.asarray(E, float).T)
-    Ja, Jb = np.empty((n, nj, 6)), np.empty((n, nj, 6))
-    if n:
-        run_mapped(f, n, (q_a, q_b, poses_column_major(dg), Ec), (Ja, Jb))
-    return Ja.transpose(0, 2, 1), Jb.transpose(0, 2, 1)
+    J_a, J_b = _evaluate(joints(chain, compile)[0], n, (q_a, q_b, poses_column_major(dg)), E, [(6, nj), (6, nj)])
+    return J_a, J_b
 
 
 def evaluate_anchored_joints(chain: Chain, q, T, A, E: np.ndarray, compile: bool = True) -> np.ndarray:
     """J_q (N, 6, n): the anchored residuals' derivatives with respect to the joint angles."""
-    f, _ = anchored_joints(chain, compile)
-    q = np.ascontiguousarray(np.atleast_2d(q), dtype=float)
+    q = _rows(q)
     n, nj = q.shape
-    Ec = np.ascontiguousarray(np.asarray(E, float).T)
-    J = np.empty((n, nj, 6))
-    if n:
-        run_mapped(f, n, (q, poses_column_major(T), poses_column_major(A), Ec), (J,))
-    return J.transpose(0, 2, 1)
+    return _evaluate(anchored_joints(chain, compile)[0], n, (q, poses_column_major(T), poses_column_major(A)), E,
+                     [(6, nj)])[0]
 
 
 def residuals(chain: Chain, q_a, q_b, dg, p, compile: bool = True):

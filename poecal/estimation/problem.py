@@ -433,7 +433,7 @@ class Problem:
                     r, J_d = self._relative(name, p, E, sl)
                     if C:
                         J_qa, J_qb = compiled.evaluate_joints(chain, qa[sl], qb[sl], dg[sl], E, self.compile)
-                        J_d = np.concatenate([J_d, self._compliance_columns(name, J_qa, J_qb)[:, :, :]], axis=2)
+                        J_d = np.concatenate([J_d, self._compliance_columns(name, J_qa, J_qb)], axis=2)
                     R = _fold(R, (J_d * sw[sl, :, None]).reshape(-1, F6), (r * sw[sl]).reshape(-1))
             k = min(R.shape[0], F6)
             blocks.append(R[:k, :F6] @ B)

@@ -10,7 +10,7 @@ nominal kinematics, numerically (numpy) or symbolically (CasADi, for an optimise
 from __future__ import annotations
 
 import functools
-from typing import Mapping, Sequence
+from typing import Callable, Mapping, Sequence
 
 import casadi as cs
 import numpy as np
@@ -36,24 +36,12 @@ def _children(robot) -> dict[str, list[str]]:
     return out
 
 
-def link_poses(robot, base: str, values: Mapping[str, object], symbolic: bool = False) -> dict:
-    """Every link's pose (4x4) in the frame of link ``base``: joints at ``values`` (name -> number, or CasADi
-    SX when ``symbolic``), the others at 0. The tree is walked down (parent -> child) and up (child ->
-    parent), so any link can be the base (a sole, a camera)."""
+def _walk_tree(robot, base: str, eye, step: Callable, invert: Callable) -> dict:
+    """Every link's pose in link ``base``'s frame, ``eye`` its own: down a joint ``T step(j)``, up one
+    ``T invert(step(j))``, so any link can be the base (a sole, a camera)."""
     if base not in robot.link_set:
         raise InputError(f"{robot.path}: no link {base!r}")
     children = _children(robot)
-
-    def motion(j):
-        q = values.get(j.name, 0.0)
-        if symbolic:
-            return cs.DM.eye(4) if j.type not in ("revolute", "continuous", "prismatic") else lie.exp(cs.DM(j.screw) * q)
-        return j.motion(float(q))
-
-    def origin(j):
-        return cs.DM(j.origin) if symbolic else j.origin
-
-    eye = cs.DM.eye(4) if symbolic else np.eye(4)
     frames = {base: eye}
     stack = [base]
     while stack:
@@ -62,16 +50,31 @@ def link_poses(robot, base: str, values: Mapping[str, object], symbolic: bool = 
         for jn in children.get(link, []):
             j = robot.joints[jn]
             if j.child not in frames:
-                frames[j.child] = T @ origin(j) @ motion(j)
+                frames[j.child] = T @ step(j)
                 stack.append(j.child)
         jn = robot.parent_joint.get(link)
         if jn is not None:
             j = robot.joints[jn]
             if j.parent not in frames:
-                M = origin(j) @ motion(j)
-                frames[j.parent] = T @ (lie.inverse(M) if symbolic else np.linalg.inv(M))
+                frames[j.parent] = T @ invert(step(j))
                 stack.append(j.parent)
     return frames
+
+
+def link_poses(robot, base: str, values: Mapping[str, object], symbolic: bool = False) -> dict:
+    """Every link's pose (4x4) in the frame of link ``base``: joints at ``values`` (name -> number, or CasADi
+    SX when ``symbolic``), the others at 0. The tree is walked down (parent -> child) and up (child ->
+    parent), so any link can be the base (a sole, a camera)."""
+    def step(j):
+        q = values.get(j.name, 0.0)
+        if symbolic:
+            moving = j.type in ("revolute", "continuous", "prismatic")
+            return cs.DM(j.origin) @ (lie.exp(cs.DM(j.screw) * q) if moving else cs.DM.eye(4))
+        return j.origin @ j.motion(float(q))
+
+    if symbolic:
+        return _walk_tree(robot, base, cs.DM.eye(4), step, lie.inverse)
+    return _walk_tree(robot, base, np.eye(4), step, np.linalg.inv)
 
 
 def centre_of_mass(robot, base: str, values: Mapping[str, object], symbolic: bool = False):
@@ -197,33 +200,13 @@ def gravity_torques(robot, joint_names: Sequence[str], q: np.ndarray, base: str,
 def link_poses_batch(robot, base: str, values: Mapping[str, object], n: int) -> dict[str, np.ndarray]:
     """:func:`link_poses` of ``n`` configurations at once: ``values`` maps joint names to (n,) arrays or numbers
     (others at 0); every link's (n, 4, 4) pose in link ``base``'s frame."""
-    if base not in robot.link_set:
-        raise InputError(f"{robot.path}: no link {base!r}")
-    children = _children(robot)
-
-    def motion(j):
+    def step(j):
         if j.type not in ("revolute", "continuous", "prismatic"):
-            return np.broadcast_to(np.eye(4), (n, 4, 4))
+            return np.broadcast_to(j.origin, (n, 4, 4))
         q = np.broadcast_to(np.asarray(values.get(j.name, 0.0), float), (n,))
-        return np.asarray(lie.exp(q[:, None] * j.screw[None, :])).reshape(n, 4, 4)
+        return j.origin @ np.asarray(lie.exp(q[:, None] * j.screw[None, :])).reshape(n, 4, 4)
 
-    frames = {base: np.broadcast_to(np.eye(4), (n, 4, 4))}
-    stack = [base]
-    while stack:
-        link = stack.pop()
-        T = frames[link]
-        for jn in children.get(link, []):
-            j = robot.joints[jn]
-            if j.child not in frames:
-                frames[j.child] = T @ j.origin @ motion(j)
-                stack.append(j.child)
-        jn = robot.parent_joint.get(link)
-        if jn is not None:
-            j = robot.joints[jn]
-            if j.parent not in frames:
-                frames[j.parent] = T @ np.linalg.inv(j.origin @ motion(j))
-                stack.append(j.parent)
-    return frames
+    return _walk_tree(robot, base, np.broadcast_to(np.eye(4), (n, 4, 4)), step, np.linalg.inv)
 
 
 def support_torques(robot, joint_names: Sequence[str], values: Mapping[str, object], sole: str, n: int,
