@@ -146,3 +146,50 @@ def test_wrench_files_are_read_by_either_naming_and_bad_ones_are_one_line(tmp_pa
     bad.write_text("time,left_fx_n\n0,1\n0.01,2\n")
     with pytest.raises(InputError, match=r"w.csv: no left foot wrench columns; name them left_fx_n"):
         data.read_wrenches(bad)
+
+
+@pytest.fixture(scope="module")
+def icub_walk():
+    import warnings
+
+    from poecal.estimation.pipeline import Inputs, prepare
+
+    walk = datasets.root() / "icub_walking"
+    inputs = Inputs(robot=datasets.robot_spec("icub"), joints=walk / "joints.csv", poses=walk / "base.tum",
+                    pairs=PairOptions(contacts=("l_foot_force_z_n", "r_foot_force_z_n"), contact_threshold=30))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return prepare(inputs), data.read_wrenches(walk / "foot_wrenches.csv")
+
+
+def test_the_real_walks_wrenches_pass_and_wrong_ones_are_one_line(icub_walk):
+    """The iCub's wrenches carry its weight in each foot's stances; the feet swapped, the force pointing down or
+    another walk's stamps are each a one-line error naming the fix."""
+    prep, w = icub_walk
+    C.check_wrenches(prep, w)
+    swapped = replace(w, left=w.right, right=w.left)
+    with pytest.raises(InputError, match=r"the right foot's columns carry it .*: the feet's columns are swapped"):
+        C.check_wrenches(prep, swapped)
+    with pytest.raises(InputError, match=r"normal force is -\d+ N .*in the sole's frame \(z up, N\)"):
+        C.check_wrenches(prep, replace(w, left=-w.left, right=-w.right))
+    with pytest.raises(InputError, match=r"its stamps span .* give this walk's wrenches"):
+        C.check_wrenches(prep, replace(w, time_s=w.time_s + 1000.0))
+
+
+def test_wrenches_without_compliance_or_masses_are_one_line(tmp_path):
+    from poecal.estimation.pipeline import Inputs
+
+    walk = datasets.root() / "icub_walking"
+    with pytest.raises(InputError, match=r"compliance='off' turns off: give compliance='auto' or on, or drop wrenches"):
+        Inputs(robot=datasets.robot_spec("icub"), joints=walk / "joints.csv", poses=walk / "base.tum",
+               compliance="off", wrenches=walk / "foot_wrenches.csv")
+    from helpers import one_line_error, run_cli
+
+    sim = tmp_path / "sim"
+    assert run_cli("simulate", "--robot", "dyros_jet", "--duration", 6, "--out", sim).returncode == 0
+    out = tmp_path / "out"
+    r = run_cli("calibrate", "--robot", "dyros_jet", "--joints", sim / "joints.csv", "--poses", sim / "camera.tum",
+                "--wrenches", walk / "foot_wrenches.csv", "--out", out)
+    assert one_line_error(r)
+    assert "no <inertial> masses, which the compliance needs beside --wrenches" in r.stderr
+    assert not out.exists()

@@ -27,7 +27,7 @@ FLAGS = {
     "prefix": "--prefix", "pose_frames": "--pose-frames", "tool": "--tool", "base": "--base",
     "compliance": "--compliance", "folds": "--folds", "out": "--out", "fresh": "--fresh",
     "odometry_scale": "--odometry-scale", "stiffness": "--stiffness", "odometry_frame": "--odometry-frame",
-    "sole_drift": "--sole-drift", "actual": "--actual",
+    "sole_drift": "--sole-drift", "actual": "--actual", "wrenches": "--wrenches",
 }
 
 _LENGTH = {"mm": 1e-3, "m": 1.0, "cm": 1e-2}

@@ -91,6 +91,10 @@ def calibrate(inputs: Inputs, settings: solve.Settings, progress: Callable[[str]
     if note:
         say(f"note: {note}")
     prep = prepare(inputs)
+    wrenches = None
+    if inputs.wrenches is not None:  # read and checked before any fit: a wrong file is said at once
+        wrenches = data_mod.read_wrenches(inputs.wrenches, inputs.time_unit)
+        compliance_mod.check_wrenches(prep, wrenches)
     c = prep.walking.summary["pairs"]
     say(f"{c['left']} left / {c['right']} right pairs; building the residual functions (first run of a robot "
         "takes a few seconds)")
@@ -133,7 +137,7 @@ def calibrate(inputs: Inputs, settings: solve.Settings, progress: Callable[[str]
     check_result(result)
     comp, rigid = None, None
     if inputs.compliance != "off":
-        prep, result, comp, rigid = fit_compliance(prep, result, settings, inputs, say)
+        prep, result, comp, rigid = fit_compliance(prep, result, settings, inputs.compliance, wrenches, say)
     misfit = check_misfit(prep, result, settings, accept=True, stated=stated, as_read=as_read)
     # the fixed sole tested through the calibrated chain, unless that chain is itself a misfit (it may have
     # swallowed the sole's motion into the kinematics): then through the nominal one
@@ -155,16 +159,16 @@ def calibrate(inputs: Inputs, settings: solve.Settings, progress: Callable[[str]
                        tuple(motion), through, comp, rigid)
 
 
-def fit_compliance(prep: Prepared, result: solve.Result, settings: solve.Settings, inputs: Inputs,
-                   say: Callable[[str], None]
+def fit_compliance(prep: Prepared, result: solve.Result, settings: solve.Settings, mode: str,
+                   wrenches: data_mod.WrenchLog | None, say: Callable[[str], None]
                    ) -> tuple[Prepared, solve.Result, compliance_mod.Compliance, solve.Result | None]:
-    """The joints' compliance (:mod:`poecal.estimation.compliance`) after the rigid fit ``result``: ``on`` fits
+    """The joints' compliance (:mod:`poecal.estimation.compliance`) after the rigid fit ``result``, loaded by the
+    measured ``wrenches`` (checked by :func:`~poecal.estimation.compliance.check_wrenches`) or quasi-static: ``on`` fits
     every loaded joint's, ``auto`` the joints cross-validation keeps, and only looks when the rigid fit leaves
     residuals above :data:`~poecal.estimation.compliance.TRIGGER_SCALE` times the noise (or a URDF with masses).
     Returns the pairs with the link angles (the encoders' less the deflections), the links' result, the
     compliances and the rigid result they replaced (None if they did not)."""
-    source = "wrench" if inputs.wrenches is not None else "inertial"
-    mode = inputs.compliance
+    source = "wrench" if wrenches is not None else "inertial"
 
     def none(note):
         return prep, result, compliance_mod.Compliance(mode, source, (), (), (), None, note), None
@@ -173,12 +177,6 @@ def fit_compliance(prep: Prepared, result: solve.Result, settings: solve.Setting
         return none("the URDF has no <inertial> masses")
     if mode == "auto" and result.sigma_scale <= compliance_mod.TRIGGER_SCALE:
         return none(f"the rigid fit's residuals are {result.sigma_scale:.3g}x the noise: nothing left to explain")
-    wrenches = None
-    if inputs.wrenches is not None:
-        wrenches = data_mod.read_wrenches(inputs.wrenches, inputs.time_unit)
-        bad = compliance_mod.check_wrenches(prep, wrenches)
-        if bad:
-            warnings.warn(bad, PoecalWarning, stacklevel=3)
     tau = compliance_mod.torques(prep, wrenches)
     scores, note = None, None
     if mode == "on":

@@ -262,19 +262,35 @@ def link_result(result: solve.Result, prob: Problem) -> solve.Result:
                    bounds=bounds)
 
 
-def check_wrenches(prep: Prepared, wrenches: WrenchLog) -> str | None:
-    """A warning when the wrenches do not read as the floor's on the soles in the soles' frames: in the stances
-    the sole's normal force should carry most of the robot's weight, upwards."""
+def check_wrenches(prep: Prepared, wrenches: WrenchLog) -> None:
+    """A one-line error when the wrenches cannot be the floor's on this walk's soles in the soles' frames (N): their
+    stamps do not cover the walk's pairs (another log, another time unit), or in a foot's stances its sole's normal
+    force does not carry the robot's weight (the URDF's masses) within a factor of 2 (the feet swapped, the force
+    down, another unit or frame)."""
+    if not prep.robot.description.inertials:
+        raise InputError(f"{prep.robot.spec.urdf}: the URDF has no <inertial> masses, which the compliance needs "
+                         f"beside {option('wrenches')}; drop it, or use a URDF with masses")
     t = prep.walking.pairs
-    bad = []
-    for foot in prep.model.chains:
+    offset = prep.options.clock_offset_s
+    times = np.r_[t.t_a_s, t.t_b_s] + offset
+    w_t = wrenches.time_s
+    slack = 2 * float(np.median(np.diff(w_t))) if w_t.size > 1 else 0.0
+    if w_t.size < 2 or times.min() < w_t[0] - slack or times.max() > w_t[-1] + slack:
+        raise InputError(f"{wrenches.path}: its stamps span {w_t[0]:.3f} to {w_t[-1]:.3f} s, the walk's pairs "
+                         f"{times.min():.3f} to {times.max():.3f} s (the joint log's clock): give this walk's "
+                         f"wrenches, on the joint log's clock and in its {option('time_unit')}")
+    weight = inertia.total_mass(prep.robot.description) * inertia.GRAVITY
+    for foot, other in (("left", "right"), ("right", "left")):
         sel = t.of_foot(foot)
         if not len(sel):
             continue
-        fz = wrenches.at(foot, sel.t_b_s + prep.options.clock_offset_s)[:, 2]
-        if np.median(fz) <= 0:
-            bad.append(f"the {foot} sole's normal force is {np.median(fz):.3g} N in its stances (median)")
-    if not bad:
-        return None
-    return (f"{wrenches.path}: {'; '.join(bad)}: the wrenches are not the floor's on the soles in the soles' "
-            "frames (force up, N); the compliance uses them as such")
+        at = sel.t_b_s + offset
+        own = float(np.median(wrenches.at(foot, at)[:, 2]))
+        theirs = float(np.median(wrenches.at(other, at)[:, 2]))
+        if 0.5 * weight <= own <= 2 * weight:
+            continue
+        why = (f"the {other} foot's columns carry it ({theirs:.3g} N): the feet's columns are swapped"
+               if 0.5 * weight <= theirs <= 2 * weight else
+               "give the floor's wrench on each sole in the sole's frame (z up, N)")
+        raise InputError(f"{wrenches.path}: in the {foot} foot's stances its sole's normal force is {own:.3g} N "
+                         f"(median), the robot weighs {weight:.3g} N (the URDF's masses); {why}")

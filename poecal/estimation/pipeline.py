@@ -64,6 +64,9 @@ class Inputs:
             raise InputError(f"noise_ratio {self.noise_ratio!r}: use {' or '.join(NOISE_RATIOS)}")
         if self.compliance not in COMPLIANCE:
             raise InputError(f"{option('compliance')} {self.compliance!r}: use {', '.join(COMPLIANCE)}")
+        if self.wrenches is not None and self.compliance == "off":
+            raise InputError(f"{option('wrenches')} loads the joints' compliance, which {option('compliance', 'off')} "
+                             f"turns off: give {option('compliance', 'auto')} or on, or drop {option('wrenches')}")
 
     def files(self) -> list[Path]:
         return [p for p in (self.robot.urdf, self.joints, self.poses, self.bag and self.bag.path, self.wrenches)
