@@ -193,3 +193,24 @@ def test_wrenches_without_compliance_or_masses_are_one_line(tmp_path):
     assert one_line_error(r)
     assert "no <inertial> masses, which the compliance needs beside --wrenches" in r.stderr
     assert not out.exists()
+
+
+def test_the_calibration_stage_returns_the_links_result_and_link_angles(compliant_walk):
+    """``fit_compliance`` with ``on``: the links' result alone (the URDF's parameters, their identifiability with
+    the compliances eliminated), the compliances with std, and pairs that carry link angles (a rigid fit on them
+    is as good as the compliant one)."""
+    from poecal.estimation.calibration import fit_compliance
+
+    prep, _ = compliant_walk
+    settings = solve.Settings()
+    rigid = solve.fit(prep.model, prep.observations, settings)
+    on_links, links, comp, replaced = fit_compliance(prep, rigid, settings, "on", None, lambda _m: None)
+    assert replaced is rigid and links.params.shape == (prep.model.n_params,)
+    assert links.identifiability.names == prep.model.param_names and links.covariance.shape == (prep.model.n_params,) * 2
+    assert set(TRUE_C) <= set(comp.joints) and all(s > 0 for s in comp.std)
+    k = comp.stiffness()
+    assert k["leg_left_4_joint"] == pytest.approx(2e4, rel=0.05)
+    again = solve.fit(prep.model, on_links.observations, settings)
+    assert again.sigma_scale < 0.2 * rigid.sigma_scale
+    auto = fit_compliance(prep, replace(rigid, sigma_scale=1.0), settings, "auto", None, lambda _m: None)
+    assert auto[1] is not None and auto[2].joints == () and "nothing left to explain" in auto[2].note

@@ -22,7 +22,7 @@ import numpy as np
 from ..errors import InputError, PoecalWarning, option
 from ..geometry import inertia
 from ..walking.data import WrenchLog
-from . import evaluate, identify, solve
+from . import evaluate, solve
 from .pipeline import Prepared
 from .problem import Observations, Problem
 
@@ -244,22 +244,12 @@ def choose(prep: Prepared, settings: solve.Settings, tau: dict, say: Callable[[s
 
 
 def link_result(result: solve.Result, prob: Problem) -> solve.Result:
-    """The result restricted to the links' parameters (the URDF's), the compliances' information eliminated
-    (their Schur complement) from the identifiability."""
+    """The result restricted to the links' parameters (the URDF's), the compliances' information eliminated."""
     P = prob.model.n_params
     if len(result.params) == P:
         return result
-    lin = replace(prob, prior_w=None).linearise(result.params, prob.workspace())
-    A = lin.A
-    Q, _ = np.linalg.qr(A[:, P:])
-    info = A[:, :P] - Q @ (Q.T @ A[:, :P])
-    names = prob.model.param_names
-    prior = result.prior_std[:P] if result.prior_std is not None else np.full(P, np.inf)
-    ident = identify.classify(info, names, prior, result.sigma_scale)
-    bounds = None if result.bounds is None else (result.bounds[0][:P], result.bounds[1][:P])
-    return replace(result, params=result.params[:P], covariance=result.covariance[:P, :P], std=result.std[:P],
-                   identifiability=ident, prior_std=None if result.prior_std is None else result.prior_std[:P],
-                   bounds=bounds)
+    A = replace(prob, prior_w=None).linearise(result.params, prob.workspace()).A
+    return solve.restrict(result, A, np.arange(len(result.params)) < P, prob.model.param_names)
 
 
 def check_wrenches(prep: Prepared, wrenches: WrenchLog) -> None:

@@ -20,7 +20,7 @@ from .. import linalg
 from ..geometry.chain import is_rotation
 from ..options import DEFAULT_MAX_STD, LEVER_M
 
-__all__ = ["DETERMINED", "STRUCTURAL_RTOL", "parameter_scale", "Identifiability", "analyse", "pivoted_columns",
+__all__ = ["schur_information", "DETERMINED", "STRUCTURAL_RTOL", "parameter_scale", "Identifiability", "analyse", "pivoted_columns",
            "covariance", "classify", "determined_directions"]
 
 #: A direction is determined by the data when its posterior std is at most this fraction of its prior std.
@@ -166,6 +166,19 @@ def covariance(J_whitened: np.ndarray, ident: Identifiability, sigma_scale: floa
     JB = J_whitened @ B
     info = JB.T @ JB
     return sigma_scale**2 * B @ np.linalg.solve(info, B.T) if ident.rank else np.zeros((len(ident.names),) * 2)
+
+
+def schur_information(A: np.ndarray, keep: np.ndarray) -> np.ndarray:
+    """The square-root information of the parameters at boolean ``keep`` with the others eliminated (their Schur
+    complement): ``A``'s kept columns projected off the span of the others'.
+
+    >>> A = np.array([[1.0, 1.0], [0.0, 1.0]])
+    >>> schur_information(A, np.array([True, False])).T @ schur_information(A, np.array([True, False]))
+    array([[0.5]])
+    """
+    keep = np.asarray(keep, bool)
+    Q, _ = np.linalg.qr(A[:, ~keep])
+    return A[:, keep] - Q @ (Q.T @ A[:, keep])
 
 
 def classify(A: np.ndarray, names: Sequence[str], prior_std: np.ndarray, noise_scale: float,

@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import os
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Callable
 
 import casadi as cs
@@ -33,7 +33,7 @@ from . import identify
 from . import prior as prior_mod
 from .problem import Linearisation, Observations, Problem, Workspace
 
-__all__ = ["SOLVERS", "LOSSES", "Settings", "Observations", "Result", "fit", "walking_groups", "fit_problem"]
+__all__ = ["SOLVERS", "LOSSES", "Settings", "Observations", "Result", "fit", "walking_groups", "fit_problem", "restrict"]
 
 HUBER_K, CAUCHY_K = 1.345, 2.3849  # 95 % efficiency at the normal distribution
 MEDIAN_CHI6 = 0.94418  # median of sqrt(chi2_6 / 6): per-component RMS of a 6-vector of unit normals
@@ -479,6 +479,19 @@ def _fit_evidence(model: Model, obs: Observations, settings: Settings, say) -> R
     """The MAP estimate under a Gaussian prior on the deviations from nominal (see :func:`fit_problem`)."""
     prob = Problem.build(model, obs, settings.sigma_rot_rad, settings.sigma_trans_m, None, settings.compiled)
     return fit_problem(prob, settings, say, walking_groups(settings.prior_groups, model.param_names, obs.compliant))
+
+
+def restrict(result: Result, A: np.ndarray, keep: np.ndarray, names) -> Result:
+    """``result`` restricted to the parameters at boolean ``keep`` (``names``: theirs), what the data determine of
+    them classified with the others' information eliminated from the square-root information ``A`` (at the
+    result, without the prior's rows): a tracker's frames, a walk's compliances."""
+    keep = np.asarray(keep, bool)
+    prior = result.prior_std[keep] if result.prior_std is not None else np.full(int(keep.sum()), np.inf)
+    ident = identify.classify(identify.schur_information(A, keep), names, prior, result.sigma_scale)
+    bounds = None if result.bounds is None else (result.bounds[0][keep], result.bounds[1][keep])
+    return replace(result, params=result.params[keep], covariance=result.covariance[np.ix_(keep, keep)],
+                   std=result.std[keep], identifiability=ident,
+                   prior_std=None if result.prior_std is None else result.prior_std[keep], bounds=bounds)
 
 
 def walking_groups(kind: str, param_names, compliant: tuple[str, ...] = ()) -> "prior_mod.Groups":

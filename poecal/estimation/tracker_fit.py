@@ -433,27 +433,22 @@ def loaded_joints(setup: Setup) -> tuple[str, ...]:
 
 
 def chain_result(result: solve.Result, prob: tracking.TrackerProblem) -> solve.Result:
-    """The result restricted to the chain's own parameters (the URDF's)."""
+    """The result restricted to the chain's own parameters (the URDF's), the frames' and compliances' information
+    eliminated."""
     L = prob.layout
-    c = L.chain
-    names = L.names[c]
-    ident = identify.classify(result_information(result, prob), names,
-                              result.prior_std[c] if result.prior_std is not None else np.full(len(names), np.inf),
-                              result.sigma_scale)
-    return replace(result, params=result.params[c], covariance=result.covariance[c, c], std=result.std[c],
-                   identifiability=ident, prior_std=None if result.prior_std is None else result.prior_std[c])
+    keep = np.zeros(len(L.names), bool)
+    keep[L.chain] = True
+    A = replace(prob, prior_w=None).linearise(result.params).A
+    return solve.restrict(result, A, keep, L.names[L.chain])
 
 
 def result_information(result: solve.Result, prob: tracking.TrackerProblem) -> np.ndarray:
-    """The square-root information of the chain's parameters with the frames eliminated (their Schur
-    complement), at the result."""
-    lin = replace(prob, prior_w=None).linearise(result.params)
+    """The square-root information of the chain's parameters with the frames (and compliances) eliminated (their
+    Schur complement), at the result."""
     L = prob.layout
-    A = lin.A
-    c = np.zeros(A.shape[1], bool)
-    c[L.chain] = True
-    Q, _ = np.linalg.qr(A[:, ~c])  # project out the frames' (and compliance's) columns
-    return A[:, c] - Q @ (Q.T @ A[:, c])
+    keep = np.zeros(len(L.names), bool)
+    keep[L.chain] = True
+    return identify.schur_information(replace(prob, prior_w=None).linearise(result.params).A, keep)
 
 
 def frames_table(frames: dict, base: dict) -> dict:
