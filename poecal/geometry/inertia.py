@@ -250,7 +250,8 @@ def support_torques(robot, joint_names: Sequence[str], values: Mapping[str, obje
         j = robot.joints[jn]
         F = frames[j.parent] @ j.origin
         axis, o = F[:, :3, :3] @ j.axis, F[:, :3, 3]
-        in_child = np.array([x in set(below[j.child]) for x in links])
+        child_side = set(below[j.child])
+        in_child = np.array([x in child_side for x in links])
         sole_is_child = sole in below[j.child]
         near = in_child == sole_is_child  # the links on the sole's side
         if wrench is None:  # minus gravity on the side away from the sole
