@@ -483,3 +483,38 @@ def test_compliance_sets_in_any_order_share_one_kernel(tmp_path):
         np.testing.assert_allclose(r[k], r_ref.ravel(), atol=1e-12, rtol=0)
         np.testing.assert_allclose(J[k], J_ref, atol=1e-12, rtol=0)
     assert tracking.tracker_kernel.cache_info().currsize >= 1
+
+
+def test_compliance_auto_keeps_exactly_the_joints_that_bend_at_a_few_full_cross_validations(tmp_path):
+    """An arm that bends at two of its eight loaded joints (known truth): screening the candidates from the
+    folds' fits and cross-validating only the most promising keeps exactly those two, and the held-out error
+    drops to the noise (6.3 -> 0.17 mm), with 3 sets cross-validated in full where cross-validating every
+    candidate set would take 22."""
+    from dataclasses import replace
+
+    truth_c = {"arm_right_2_joint": 2e-3, "arm_right_4_joint": 3e-3}
+    inputs, sim, truth, model = simulated(tmp_path, "talos_arm", sigma_m=1e-4, n=40, compliance=truth_c)
+    setup = tracker_fit.load(replace(inputs, compliance="auto"))
+    assert len(tracker_fit.loaded_joints(setup)) == 8
+    settings = solve.Settings(sigma_trans_m=1e-4, loss="huber")
+    choice = tracker_fit.choose_compliance(setup, settings)
+    assert set(choice.joints) == set(truth_c), choice.cross_validated_mm
+    held = choice.cv["heldout_mm_calibrated"].mean()
+    assert held < 0.25 < 5 < choice.cross_validated_mm["none"], choice.cross_validated_mm
+    assert len(choice.cross_validated_mm) - 1 <= 4, choice.cross_validated_mm
+    # the screening's estimate of the kept set is the full cross-validation's to a few per cent
+    assert choice.screened_mm[",".join(choice.joints)] == pytest.approx(held, rel=0.05)
+
+
+def test_compliance_auto_on_the_real_tiago_file_keeps_the_joints_full_cross_validation_keeps():
+    """On the real TIAGo file the exhaustive selection (every candidate set cross-validated in full: 19 sets,
+    95 fits) keeps arm_6 and arm_5 at 2.697 mm mean held out (measured with it, 5 folds, seed 0); the screened
+    selection keeps the same two at the same error."""
+    setup = tracker_fit.load(tracker_fit.TrackerInputs(TIAGO_URDF, "base_footprint", "wrist_ft_tool_link", TIAGO_CSV,
+                                                       compliance="auto"))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", PoecalWarning)
+        choice = tracker_fit.choose_compliance(setup, tracker_fit.TRACKER_SETTINGS)
+    assert choice.joints == ("arm_6_joint", "arm_5_joint")
+    assert float(choice.cv["heldout_mm_calibrated"].mean()) == pytest.approx(2.6974, rel=0.02)
+    assert len(choice.cross_validated_mm) <= 5, choice.cross_validated_mm

@@ -33,7 +33,7 @@ from . import identify
 from . import prior as prior_mod
 from .problem import Linearisation, Observations, Problem, Workspace
 
-__all__ = ["SOLVERS", "LOSSES", "Settings", "Observations", "Result", "fit", "walking_groups", "fit_problem", "restrict"]
+__all__ = ["SOLVERS", "LOSSES", "Settings", "Observations", "Result", "fit", "walking_groups", "EVIDENCE_STEPS", "fit_problem", "restrict"]
 
 HUBER_K, CAUCHY_K = 1.345, 2.3849  # 95 % efficiency at the normal distribution
 MEDIAN_CHI6 = 0.94418  # median of sqrt(chi2_6 / 6): per-component RMS of a 6-vector of unit normals
@@ -562,7 +562,14 @@ def _evidence_record(settings: Settings, groups, std, post, ipopt_status) -> dic
     return extra
 
 
-def fit_problem(prob, settings: Settings, say, groups: "prior_mod.Groups", fixed_groups: dict | None = None) -> Result:
+#: Fixed-point steps of the prior's scales per linearisation: the iterations re-linearise and continue the fixed
+#: point, so converging it at every intermediate point is wasted work (with several prior groups each step is an
+#: SVD); the fits stop only once the scales have settled (measured: the same iterations and results to 1e-8).
+EVIDENCE_STEPS = 3
+
+
+def fit_problem(prob, settings: Settings, say, groups: "prior_mod.Groups", fixed_groups: dict | None = None,
+                start: np.ndarray | None = None, start_std: np.ndarray | None = None) -> Result:
     """The MAP estimate of any problem (walking pairs, a tracker's measurements) under a Gaussian prior on the
     deviations from nominal, its scale chosen by the data (maximum evidence, :mod:`poecal.estimation.prior`) unless
     ``settings.prior`` fixes it, the noise scale estimated along. ``fixed_groups`` (group index -> std) keeps
@@ -572,15 +579,17 @@ def fit_problem(prob, settings: Settings, say, groups: "prior_mod.Groups", fixed
     prior std and the noise scale, and steps to the posterior mean (a Gauss-Newton step on the MAP objective
     ``0.5 (|r_w|^2 + s^2 |d / tau|^2)``, halved while it would raise it), until step and scales settle.
     ``lm`` then polishes the MAP with Levenberg-Marquardt, ``ipopt`` solves it under the bounds; the scales
-    stay as chosen.
+    stay as chosen. ``start`` (parameters) and ``start_std`` (per group; NaN: the default) warm-start it.
     """
     t0 = time.perf_counter()
     names, nom = prob.names, prob.nominal
     fit_std = settings.prior is None
     groups, std, fixed = _prior_groups(groups, names, settings, fixed_groups or {})
+    if start_std is not None and fit_std:
+        std = np.where(np.isfinite(start_std) & ~np.isin(np.arange(std.size), fixed), start_std, std)
     s = 1.0
     ws = prob.workspace()
-    p = nom.copy()
+    p = nom.copy() if start is None else np.asarray(start, float).copy()
     history = _History()
     lin = prob.linearise(p, ws)
     cost0 = lin.cost
@@ -602,7 +611,7 @@ def fit_problem(prob, settings: Settings, say, groups: "prior_mod.Groups", fixed
         d = p - nom
         post = prior_mod.posterior(lin.A, lin.A @ d - lin.z, lin.rho2, lin.rows - lin.anchors, groups, std, s,
                                    fit_std=fit_std, fit_noise=settings.adaptive_noise and not robust,
-                                   fixed=tuple(fixed))
+                                   fixed=tuple(fixed), max_iterations=EVIDENCE_STEPS)
         moved = np.max(np.abs(np.log(post.std) - np.log(std))) if fit_std else 0.0
         moved = max(moved, abs(np.log(post.noise_scale) - np.log(s)))
         std, s = post.std, post.noise_scale

@@ -26,7 +26,7 @@ from ..walking import data
 from . import evaluate, identify, solve, tracking
 from . import prior as prior_mod
 
-__all__ = ['TrackerCalibration', 'calibrate_tracker', 'COMPLIANCE', 'TRACKER_SETTINGS', 'TrackerInputs', 'Setup', 'load', 'check_size', 'fit', 'nominal_frames', 'frames_of', 'compliance_of', 'point_errors', 'rotation_errors', 'ALL_PAIRS_UP_TO', 'PAIR_PARTNERS', 'pair_partners', 'relative_point_errors', 'relative_pose_errors', 'pair_errors', 'cross_validate', 'choose_compliance', 'MAX_NOMINAL_RMS_MM', 'nominal_rms_mm', 'diagnose', 'check_nominal', 'loaded_joints', 'chain_result', 'result_information', 'frames_table', 'frames_from_table']
+__all__ = ['TrackerCalibration', 'calibrate_tracker', 'COMPLIANCE', 'TRACKER_SETTINGS', 'TrackerInputs', 'Setup', 'load', 'check_size', 'problem', 'fit', 'nominal_frames', 'frames_of', 'compliance_of', 'point_errors', 'rotation_errors', 'ALL_PAIRS_UP_TO', 'PAIR_PARTNERS', 'pair_partners', 'relative_point_errors', 'relative_pose_errors', 'pair_errors', 'Folds', 'fold_fits', 'cross_validate', 'SCREEN_STEPS', 'SCREEN_MARGIN', 'MIN_GAIN', 'screen_compliance', 'ComplianceChoice', 'choose_compliance', 'MAX_NOMINAL_RMS_MM', 'nominal_rms_mm', 'diagnose', 'check_nominal', 'loaded_joints', 'chain_result', 'result_information', 'frames_table', 'frames_from_table']
 
 
 @dataclass(frozen=True, eq=False)
@@ -42,7 +42,7 @@ class TrackerCalibration:
     cross_validation: dict
     compliant: tuple[str, ...]
     compliance: dict[str, float]  # rad/Nm per compliant joint
-    scores: dict | None  # the cross-validated errors of the compliance choice (auto)
+    choice: "ComplianceChoice | None"  # how auto chose the compliances
     misfit: str | None
     train_calibrated_mm: np.ndarray  # per posture and point
     train_nominal_mm: np.ndarray
@@ -66,12 +66,15 @@ def calibrate_tracker(inputs: TrackerInputs, settings: solve.Settings, progress:
     check_size(setup, (), inputs.folds)
     misfit = check_nominal(setup, inputs, accept_misfit)
     compliant: tuple[str, ...] = ()
-    scores = None
+    choice = None
+    folds = Folds.make(setup, settings, inputs.folds)
     if inputs.compliance == "on":
         compliant = loaded_joints(setup)
     elif inputs.compliance == "auto":
-        say("choosing the joints whose compliance cross-validation keeps (greedy, one cross-validation per try)")
-        compliant, scores = choose_compliance(setup, settings, inputs.folds, say)
+        say("choosing the joints whose compliance cross-validation keeps (greedy; each round screens every "
+            "joint from the folds' fits and cross-validates the best)")
+        choice = choose_compliance(setup, settings, inputs.folds, say, folds)
+        compliant = choice.joints
     check_size(setup, compliant, inputs.folds)
     what = f"{meas.points.shape[1]} marker points" if meas.points is not None else "a marker body's pose"
     say(f"{meas.count} postures, {what} each; {setup.chain.n_joints} joints"
@@ -86,14 +89,14 @@ def calibrate_tracker(inputs: TrackerInputs, settings: solve.Settings, progress:
         warnings.warn(misfit, PoecalWarning, stacklevel=2)
     base = nominal_frames(setup, settings)
     say(f"{inputs.folds}-fold cross-validation over the postures (each fold calibrated again)")
-    cv = cross_validate(setup, settings, compliant, inputs.folds)
+    cv = choice.cv if choice is not None else cross_validate(setup, settings, compliant, folds=folds)
     chain_params = result.params[prob.layout.chain]
     frames = prob.frames(result.params)
     comp = compliance_of(result, prob)
     pred = tracking.predict(setup.model, chain_params, frames, meas.q, comp, setup.torque)
     pred0 = tracking.predict(setup.model, setup.model.nominal, base, meas.q)
     train_cal, train_nom = point_errors(pred, meas), point_errors(pred0, meas)
-    return TrackerCalibration(setup, result, prob, frames, base, cv, compliant, comp, scores, misfit, train_cal,
+    return TrackerCalibration(setup, result, prob, frames, base, cv, compliant, comp, choice, misfit, train_cal,
                               train_nom, pred, pred0)
 
 
@@ -138,7 +141,7 @@ def load(inputs: TrackerInputs) -> Setup:
     desc = urdf.load(inputs.urdf)
     model = urdf.build_model(desc, {"arm": (inputs.base, inputs.tool)}, inputs.freeze)
     chain = model.chains["arm"]
-    meas = data.read_measurements(inputs.measurements, chain.joint_names, inputs.freeze)
+    meas = data.read_measurements(inputs.measurements, chain.joint_names, inputs.freeze, model.mimic)
     torque = None
     if inputs.compliance != "off":
         torque = inertia.gravity_torques(desc, chain.joint_names, meas.q, inputs.base, inputs.gravity, inputs.freeze)
@@ -162,16 +165,23 @@ def check_size(setup: Setup, compliant=(), folds: int = 5) -> None:
                          f"at least {2 * folds}, or give {option('folds', max(2, meas.count // 2))}")
 
 
-def fit(setup: Setup, settings: solve.Settings, meas: data.Measurements | None = None,
-        compliant: tuple[str, ...] = (), say=None) -> tuple[solve.Result, tracking.TrackerProblem]:
-    """The calibration of ``meas`` (default: all of the setup's), frames fitted along."""
+def problem(setup: Setup, settings: solve.Settings, meas: data.Measurements | None = None,
+            compliant: tuple[str, ...] = ()) -> tracking.TrackerProblem:
+    """The tracker problem of ``meas`` (default: all of the setup's), the frames' starting values fitted."""
     meas = meas if meas is not None else setup.measurements
-    torque = None
-    if compliant:
-        rows = _rows_of(setup.measurements, meas)
-        torque = setup.torque[rows]
-    prob = tracking.TrackerProblem.build(setup.model, meas, settings.sigma_trans_m, settings.sigma_rot_rad,
+    torque = None  # carried whenever the setup has it: a problem can then take any compliances
+    if setup.torque is not None:
+        torque = setup.torque[_rows_of(setup.measurements, meas)]
+    return tracking.TrackerProblem.build(setup.model, meas, settings.sigma_trans_m, settings.sigma_rot_rad,
                                          compliant, torque)
+
+
+def fit(setup: Setup, settings: solve.Settings, meas: data.Measurements | None = None,
+        compliant: tuple[str, ...] = (), say=None, prob: tracking.TrackerProblem | None = None
+        ) -> tuple[solve.Result, tracking.TrackerProblem]:
+    """The calibration of ``meas`` (default: all of the setup's), frames fitted along; ``prob``: the problem of
+    the same postures built before (:func:`problem`), given the compliances of ``compliant``."""
+    prob = problem(setup, settings, meas, compliant) if prob is None else prob.with_compliant(compliant)
     groups, fixed = _groups(prob)
     return solve.fit_problem(prob, settings, say or (lambda _m: None), groups, fixed), prob
 
@@ -200,10 +210,11 @@ def _groups(prob: tracking.TrackerProblem) -> tuple[prior_mod.Groups, dict]:
     return groups, {1: tracking.FLAT_STD}
 
 
-def nominal_frames(setup: Setup, settings: solve.Settings, meas: data.Measurements | None = None) -> dict:
+def nominal_frames(setup: Setup, settings: solve.Settings, meas: data.Measurements | None = None,
+                   prob: tracking.TrackerProblem | None = None) -> dict:
     """The baseline: the nominal chain, only the tracker frame and the marker body fitted."""
     fixed = replace(settings, prior=(1e-12, 1e-12), solver="gn", bounds=None, loss="l2")
-    res, prob = fit(setup, fixed, meas)
+    res, prob = fit(setup, fixed, meas, prob=prob)
     return prob.frames(res.params)
 
 
@@ -300,61 +311,155 @@ def pair_errors(model: Model, chain_params, frames: dict, meas: data.Measurement
     return relative_pose_errors(pred, meas.poses)
 
 
+@dataclass(frozen=True)
+class Folds:
+    """K folds of a setup's postures and what every model cross-validated on them shares: the nominal baseline
+    (the nominal chain, its tracker frame and marker fitted on each training fold) and its held-out errors."""
+
+    tests: tuple[np.ndarray, ...]
+    trains: tuple[np.ndarray, ...]
+    problems: tuple[tracking.TrackerProblem, ...]  # per fold: its training postures' problem (rigid)
+    baseline: tuple[dict, ...]  # per fold: the nominal chain's frames
+    nominal: dict  # the baseline's held-out errors, keyed like cross_validate's
+
+    @classmethod
+    def make(cls, setup: Setup, settings: solve.Settings, k: int = 5, seed: int = 0) -> "Folds":
+        meas = setup.measurements
+        tests = tracking.Split.make(meas.count, k, seed).folds
+        trains = tuple(np.setdiff1d(np.arange(meas.count), test) for test in tests)
+        problems = tuple(problem(setup, settings, meas.select(train)) for train in trains)
+        base = tuple(nominal_frames(setup, settings, prob=p) for p in problems)
+        nom = np.zeros((meas.count, meas.points.shape[1] if meas.points is not None else 1))
+        rot = np.zeros(meas.count)
+        pairs = []
+        for test, frames in zip(tests, base):
+            m_test = meas.select(test)
+            pred = tracking.predict(setup.model, setup.model.nominal, frames, m_test.q)
+            nom[test] = point_errors(pred, m_test)
+            if meas.poses is not None:
+                rot[test] = rotation_errors(pred, m_test)
+            pairs.append(pair_errors(setup.model, setup.model.nominal, frames, m_test))
+        out = {"heldout_mm_nominal": nom, "pairs_mm_nominal": np.concatenate(pairs)}
+        if meas.poses is not None:
+            out["heldout_mrad_nominal"] = rot
+        return cls(tests, trains, problems, base, out)
+
+
+def fold_fits(setup: Setup, settings: solve.Settings, folds: Folds, compliant: tuple[str, ...] = ()
+              ) -> list[tuple[solve.Result, tracking.TrackerProblem]]:
+    """The calibration of each training fold."""
+    return [fit(setup, settings, compliant=compliant, prob=p) for p in folds.problems]
+
+
 def cross_validate(setup: Setup, settings: solve.Settings, compliant: tuple[str, ...] = (), k: int = 5,
-                   seed: int = 0) -> dict:
+                   seed: int = 0, folds: Folds | None = None, fits=None) -> dict:
     """K-fold over postures: per posture (each held out once) the held-out errors of the calibrated chain and
     of the nominal chain (frames fitted on the same training folds), and the tracker-frame-free pair check on
-    the held-out postures of every fold."""
+    the held-out postures of every fold. ``folds`` and ``fits`` (:func:`fold_fits`) reuse what is computed."""
     meas = setup.measurements
-    split = tracking.Split.make(meas.count, k, seed)
-    cal = np.zeros((meas.count, meas.points.shape[1] if meas.points is not None else 1))
-    nom = np.zeros_like(cal)
+    folds = folds or Folds.make(setup, settings, k, seed)
+    fits = fits or fold_fits(setup, settings, folds, compliant)
+    cal = np.zeros_like(folds.nominal["heldout_mm_nominal"])
     rot_cal = np.zeros(meas.count)
-    rot_nom = np.zeros(meas.count)
-    pairs_cal, pairs_nom = [], []
-    for test in split.folds:
-        train = np.setdiff1d(np.arange(meas.count), test)
-        m_train, m_test = meas.select(train), meas.select(test)
-        res, prob = fit(setup, settings, m_train, compliant)
-        frames = prob.frames(res.params)
-        comp = compliance_of(res, prob)
+    pairs_cal = []
+    for test, (res, prob) in zip(folds.tests, fits):
+        m_test = meas.select(test)
+        frames, comp = prob.frames(res.params), compliance_of(res, prob)
         torque = setup.torque[test] if setup.torque is not None else None
         pred = tracking.predict(setup.model, res.params[prob.layout.chain], frames, m_test.q, comp, torque)
-        base = nominal_frames(setup, settings, m_train)
-        pred_nom = tracking.predict(setup.model, setup.model.nominal, base, m_test.q)
-        cal[test], nom[test] = point_errors(pred, m_test), point_errors(pred_nom, m_test)
+        cal[test] = point_errors(pred, m_test)
         if meas.poses is not None:
-            rot_cal[test], rot_nom[test] = rotation_errors(pred, m_test), rotation_errors(pred_nom, m_test)
+            rot_cal[test] = rotation_errors(pred, m_test)
         pairs_cal.append(pair_errors(setup.model, res.params[prob.layout.chain], frames, m_test, comp, torque))
-        pairs_nom.append(pair_errors(setup.model, setup.model.nominal, base, m_test))
-    out = {"heldout_mm_calibrated": cal, "heldout_mm_nominal": nom, "pairs_mm_calibrated": np.concatenate(pairs_cal),
-           "pairs_mm_nominal": np.concatenate(pairs_nom), "folds": [f.tolist() for f in split.folds]}
+    out = {"heldout_mm_calibrated": cal, "heldout_mm_nominal": folds.nominal["heldout_mm_nominal"],
+           "pairs_mm_calibrated": np.concatenate(pairs_cal), "pairs_mm_nominal": folds.nominal["pairs_mm_nominal"],
+           "folds": [f.tolist() for f in folds.tests]}
     if meas.poses is not None:
-        out.update(heldout_mrad_calibrated=rot_cal, heldout_mrad_nominal=rot_nom)
+        out.update(heldout_mrad_calibrated=rot_cal, heldout_mrad_nominal=folds.nominal["heldout_mrad_nominal"])
     return out
 
 
-def choose_compliance(setup: Setup, settings: solve.Settings, k: int = 5, say=None) -> tuple[tuple[str, ...], dict]:
-    """The joints whose compliance lowers the cross-validated error (greedy forward selection, each kept only
-    if it lowers the mean held-out error by more than 1 %), and the scores tried."""
-    say = say or (lambda _m: None)
-    score = {(): float(cross_validate(setup, settings, (), k)["heldout_mm_calibrated"].mean())}
-    chosen: tuple[str, ...] = ()
-    candidates = list(loaded_joints(setup))
-    improved = True
-    while improved and candidates:
-        improved = False
-        trials = {}
+#: Gauss-Newton steps of the screening: from a fold's fit without the candidate, each step re-weighting the
+#: postures and re-choosing the prior's scales as a full fit does; two reach the held-out error of the fit
+#: itself to within 1 % on the shipped TIAGo file (the ranking needs no more).
+SCREEN_STEPS = 2
+#: The screening's candidates within this factor of the best one are cross-validated in full (the screening
+#: ranks; the fits decide).
+SCREEN_MARGIN = 1.02
+#: A compliance is kept when it lowers the cross-validated held-out error by more than this share.
+MIN_GAIN = 0.01
+
+
+def screen_compliance(setup: Setup, settings: solve.Settings, folds: Folds, fits, chosen: tuple[str, ...],
+                      candidates) -> dict[str, float]:
+    """Per candidate joint, the cross-validated held-out error (mean, mm) of ``chosen + (joint,)`` estimated
+    without fitting it: each fold's fit of ``chosen`` warm-starts :data:`SCREEN_STEPS` steps of the fit with
+    the candidate's compliance added (the compliances' prior scale starting where a fit starts it)."""
+    meas = setup.measurements
+    quick = replace(settings, max_iterations=SCREEN_STEPS, solver="gn", bounds=None)
+    errors = {j: np.zeros(meas.count) for j in candidates}
+    for test, train, (res, prob) in zip(folds.tests, folds.trains, fits):
+        m_test = meas.select(test)
         for j in candidates:
-            trial = chosen + (j,)
-            trials[j] = float(cross_validate(setup, settings, trial, k)["heldout_mm_calibrated"].mean())
-            score[trial] = trials[j]
-        best = min(trials, key=trials.get)
-        if trials[best] < 0.99 * score[chosen]:
-            chosen, improved = chosen + (best,), True
-            candidates.remove(best)
-            say(f"compliance of {best}: cross-validated error {trials[best]:.3f} mm")
-    return chosen, {",".join(key) or "none": v for key, v in score.items()}
+            trial = prob.with_compliant(chosen + (j,))
+            start = np.r_[res.params, 0.0]
+            groups, fixed = _groups(trial)
+            std = np.full(len(groups.names), np.nan)
+            std[0] = res.extra["prior_std"]["metre_equivalent"]
+            r = solve.fit_problem(trial, quick, lambda _m: None, groups, fixed, start, std)
+            pred = tracking.predict(setup.model, r.params[trial.layout.chain], trial.frames(r.params), m_test.q,
+                                    compliance_of(r, trial), setup.torque[test])
+            errors[j][test] = point_errors(pred, m_test).mean(1)
+    return {j: float(e.mean()) for j, e in errors.items()}
+
+
+@dataclass(frozen=True)
+class ComplianceChoice:
+    """What ``--compliance auto`` chose: the joints, the cross-validation of the chain with them, and the
+    scores (mean held-out mm) of every set cross-validated in full and of every candidate screened."""
+
+    joints: tuple[str, ...]
+    cv: dict
+    cross_validated_mm: dict[str, float]
+    screened_mm: dict[str, float]
+
+
+def choose_compliance(setup: Setup, settings: solve.Settings, k: int = 5, say=None,
+                      folds: Folds | None = None) -> ComplianceChoice:
+    """The joints whose compliance lowers the cross-validated error: greedy forward selection, each joint kept
+    only if it lowers the mean held-out error by more than :data:`MIN_GAIN`. Each round screens every candidate
+    from the folds' current fits (:func:`screen_compliance`) and cross-validates in full only those within
+    :data:`SCREEN_MARGIN` of the best that the screening expects to gain: the same joints as a full
+    cross-validation of every candidate, at the cost of a few."""
+    say = say or (lambda _m: None)
+    folds = folds or Folds.make(setup, settings, k)
+    fits = fold_fits(setup, settings, folds)
+    cv = cross_validate(setup, settings, (), folds=folds, fits=fits)
+    chosen: tuple[str, ...] = ()
+    current = float(cv["heldout_mm_calibrated"].mean())
+    full, screened = {"none": current}, {}
+    candidates = list(loaded_joints(setup))
+    while candidates:
+        guess = screen_compliance(setup, settings, folds, fits, chosen, candidates)
+        screened.update({",".join(chosen + (j,)): v for j, v in guess.items()})
+        best_guess = min(guess.values())
+        tries = [j for j in candidates if guess[j] <= SCREEN_MARGIN * best_guess and guess[j] < (1 - MIN_GAIN) * current]
+        trials = {}
+        for j in sorted(tries, key=guess.get):
+            f = fold_fits(setup, settings, folds, chosen + (j,))
+            c = cross_validate(setup, settings, chosen + (j,), folds=folds, fits=f)
+            trials[j] = (float(c["heldout_mm_calibrated"].mean()), f, c)
+            full[",".join(chosen + (j,))] = trials[j][0]
+        if not trials:
+            break
+        best = min(trials, key=lambda j: trials[j][0])
+        if trials[best][0] >= (1 - MIN_GAIN) * current:
+            break
+        current, fits, cv = trials[best]
+        chosen += (best,)
+        candidates.remove(best)
+        say(f"compliance of {best}: cross-validated error {current:.3f} mm")
+    return ComplianceChoice(chosen, cv, full, screened)
 
 
 #: A nominal chain whose best tracker frame and marker body still leave the measurements this far off (RMS

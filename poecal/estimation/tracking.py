@@ -185,6 +185,14 @@ class TrackerProblem:
     def workspace(self) -> Workspace:
         return Workspace()
 
+    def with_compliant(self, compliant: tuple[str, ...]) -> "TrackerProblem":
+        """The same problem (the frames' starting values included) with the compliances of ``compliant``."""
+        L = self.layout
+        layout = Layout.make(self.model, L.kind, L.markers, compliant)
+        if compliant and self.torque is None:
+            raise InputError("compliance needs the joints' gravity torques")
+        return replace(self, layout=layout, nominal=np.r_[self.nominal[:L.compliance.start], np.zeros(len(compliant))])
+
     def with_robust_weights(self, w) -> "TrackerProblem":
         return replace(self, robust_w=None if w is None else dict(w))
 

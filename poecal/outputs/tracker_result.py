@@ -26,8 +26,8 @@ def tracker_summary(inputs: TrackerInputs, cal: TrackerCalibration, settings: so
     """The summary of a tracker result: the fit, the cross-validation, the worst postures, the compliance, the
     robot and the inputs, and the verdict (:func:`tracker_verdict`)."""
     setup, result, prob, cv = cal.setup, cal.result, cal.problem, cal.cross_validation
-    train_cal, train_nom, compliant, comp, scores = (cal.train_calibrated_mm, cal.train_nominal_mm, cal.compliant,
-                                                     cal.compliance, cal.scores)
+    train_cal, train_nom, compliant, comp = cal.train_calibrated_mm, cal.train_nominal_mm, cal.compliant, cal.compliance
+    choice = cal.choice
     meas = setup.measurements
     chain = chain_result(result, prob)
     summ = {"kind": "tracker", "postures": meas.count,
@@ -56,7 +56,9 @@ def tracker_summary(inputs: TrackerInputs, cal: TrackerCalibration, settings: so
                             "heldout_mm": float(held[k]), "robust_weight": float(result.pair_weights["arm"][k])}
                            for k in worst],
         "compliance": {"mode": inputs.compliance, "joints": list(compliant),
-                       "values_rad_per_Nm": comp, "cross_validated_mm": scores,
+                       "values_rad_per_Nm": comp,
+                       "cross_validated_mm": choice.cross_validated_mm if choice else None,
+                       "screened_mm": choice.screened_mm if choice else None,
                        "note": "not in calibrated.urdf (a URDF has no compliance); apply q + c * tau(q)"
                        if compliant else None},
         "robot": {"urdf": results.NOMINAL_URDF, "source_urdf": str(inputs.urdf), "base": inputs.base,
