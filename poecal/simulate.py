@@ -27,7 +27,7 @@ import casadi as cs
 import numpy as np
 
 from . import files
-from .errors import InputError
+from .errors import InputError, option
 from .estimation import compiled
 from .geometry import lie, urdf
 from .geometry.chain import COMPONENT_UNITS, COMPONENTS, Chain, Model
@@ -375,6 +375,8 @@ def simulate(robot: Robot, gait: Gait = Gait(), noise: Noise = Noise(), seed: in
     actual = robot.actual_parameters() if actual is None else np.asarray(actual, float)
     legs = robot.legs
     left_leg, right_leg = legs.chains["left"], legs.chains["right"]
+    robot.check_no_mimic(robot.leg_joint_names, "the gait's inverse kinematics moves each leg joint on its own; "
+                         f"simulate a motion that keeps the coupling ({option('motion', 'motion.csv')}) instead")
     # standing reference from the nominal zero pose: hip spacing and straight-leg height
     T0l, T0r = left_leg.fk(np.zeros(left_leg.n_joints)), right_leg.fk(np.zeros(right_leg.n_joints))
     # the gait walks the soles' frame (x forward, z up); a pelvis link turned from it (iCub's root_link faces
@@ -411,6 +413,7 @@ def simulate(robot: Robot, gait: Gait = Gait(), noise: Noise = Noise(), seed: in
         for i, j in enumerate(chain.joint_names):
             q_all[:, names.index(j)] = q[:, i]
     _upper_body(robot, gait, t_all, q_all)
+    q_all = robot.couple_mimic(names, q_all)
     nj = t_joint.size
     q_joint, q_cam = q_all[:nj], q_all[nj:]
     stance = stance_all[nj:]
@@ -500,7 +503,8 @@ def simulate_motion(robot: Robot, motion, noise: Noise = Noise(), seed: int = 1,
     stays the reference (the left one before any)."""
     rng = np.random.default_rng(seed)
     actual = robot.actual_parameters() if actual is None else np.asarray(actual, float)
-    q_motion = motion.select(robot.joint_names)
+    expansion = robot.model.expansion(robot.joint_names)
+    q_motion = expansion.apply(motion.select(expansion.inputs))  # mimic joints follow their leaders
     t_joint = np.asarray(motion.time_s, float)
     t_cam = np.arange(t_joint[0], t_joint[-1] + 1e-12, 1.0 / camera_rate_hz)
     q_cam = np.column_stack([np.interp(t_cam, t_joint, q_motion[:, j]) for j in range(q_motion.shape[1])])

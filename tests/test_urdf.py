@@ -253,7 +253,6 @@ def test_unknown_link_lists_close_names():
 @pytest.mark.parametrize("t1,extra,match", [
     ("floating", "", "is floating"),
     ("planar", "", "is planar"),
-    ("revolute", '<mimic joint="j2"/>', "mimic joint; freeze it"),
 ])
 def test_unsupported_joint_on_path(tmp_path, t1, extra, match):
     robot = urdf.load(write(tmp_path, MINI.format(t1=t1, extra=extra)))

@@ -113,10 +113,11 @@ def read_logs(inputs: Inputs, robot: Robot) -> tuple[data.JointLog, data.PoseLog
     if inputs.bag is not None:
         if keep:
             raise InputError(f"{inputs.bag.path}: {option('contacts')} are read from a joint log, not a bag")
-        walk = rosbag.read(inputs.bag, names, frozen=robot.spec.freeze, angular=robot.angular_joints)
+        walk = rosbag.read(inputs.bag, names, frozen=robot.spec.freeze, angular=robot.angular_joints,
+                           mimic=robot.mimic)
         return walk.joints, walk.poses, walk.report
     joints = data.read_joints(inputs.joints, names, frozen=robot.spec.freeze, angular=robot.angular_joints,
-                              keep=keep, time_unit=inputs.time_unit)
+                              keep=keep, time_unit=inputs.time_unit, mimic=robot.mimic)
     poses = data.read_poses(inputs.poses, time_unit=inputs.time_unit)
     return joints, poses, {"joints": str(inputs.joints), "poses": str(inputs.poses)}
 

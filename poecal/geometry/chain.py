@@ -28,8 +28,8 @@ import numpy as np
 
 from . import lie
 
-__all__ = ["COMPONENTS", "COMPONENT_UNITS", "block_param_names", "is_rotation", "Chain", "Model", "rigid_inverse",
-           "screw_motion"]
+__all__ = ["COMPONENTS", "COMPONENT_UNITS", "block_param_names", "is_rotation", "Chain", "Mimic", "Expansion",
+           "resolve_mimic", "mimic_expansion", "Model", "rigid_inverse", "screw_motion"]
 
 COMPONENTS = ("wx", "wy", "wz", "vx", "vy", "vz")
 COMPONENT_UNITS = ("rad", "rad", "rad", "m", "m", "m")
@@ -241,17 +241,98 @@ class Chain:
         return replace(self, nominal=self.pack(params))
 
 
+@dataclass(frozen=True)
+class Mimic:
+    """A joint that follows another (URDF ``<mimic>``): ``q = multiplier * q_leader + offset``."""
+
+    leader: str
+    multiplier: float = 1.0
+    offset: float = 0.0
+
+
+@dataclass(frozen=True, eq=False)
+class Expansion:
+    """The chain's joint values from the values that are logged: ``q = matrix @ q_inputs + offset``, with
+    ``inputs`` the leading joints and the joints no one leads (each mimic joint replaced by its leader)."""
+
+    inputs: tuple[str, ...]
+    matrix: np.ndarray  # (n, len(inputs))
+    offset: np.ndarray  # (n,)
+
+    @property
+    def trivial(self) -> bool:
+        return self.matrix.shape[0] == self.matrix.shape[1] and not self.offset.any() and \
+            np.array_equal(self.matrix, np.eye(self.matrix.shape[0]))
+
+    def apply(self, q_inputs) -> np.ndarray:
+        """The joint values (..., n) of input values (..., len(inputs)); SX/MX column vectors too."""
+        if isinstance(q_inputs, (cs.SX, cs.MX)):
+            return cs.DM(self.matrix) @ q_inputs + cs.DM(self.offset)
+        return np.asarray(q_inputs, float) @ self.matrix.T + self.offset
+
+
+def resolve_mimic(follows: Mapping[str, Mimic], name: str, frozen: Mapping[str, float]
+                  ) -> tuple[Mimic | None, float | None, set[str]]:
+    """Mimic joint ``name`` as a function of the joint that finally leads it (one that follows no other, or a
+    frozen one), given every mimic joint's own ``follows``: ``(Mimic, None, joints followed)``, or ``(None,
+    value, joints followed)`` when that leader is frozen (then so is ``name``).
+
+    >>> follows = {"lower": Mimic("middle", 2.0, -0.005), "middle": Mimic("top", 0.5, 0.01)}
+    >>> m, _, seen = resolve_mimic(follows, "lower", {})
+    >>> m.leader, m.multiplier, round(m.offset, 12), sorted(seen)
+    ('top', 1.0, 0.015, ['middle', 'top'])
+    >>> _, value, _ = resolve_mimic(follows, "lower", {"top": 0.2})
+    >>> round(value, 12)
+    0.215
+    """
+    mult, off, cur, seen = 1.0, 0.0, name, set()
+    while cur in follows and (cur == name or cur not in frozen):
+        m = follows[cur]
+        mult, off, cur = mult * m.multiplier, mult * m.offset + off, m.leader
+        seen.add(cur)
+    if cur in frozen:
+        return None, mult * frozen[cur] + off, seen
+    return Mimic(cur, mult, off), None, seen
+
+
+def mimic_expansion(joint_names: Sequence[str], mimic: Mapping[str, Mimic]) -> Expansion:
+    """How the joints ``joint_names`` follow from the joints that are logged (:class:`Expansion`).
+
+    >>> e = mimic_expansion(["top", "middle", "elbow"], {"middle": Mimic("top", 0.5, 0.01)})
+    >>> e.inputs, e.apply([0.2, 1.0]).round(12).tolist()
+    (('top', 'elbow'), [0.2, 0.11, 1.0])
+    """
+    inputs = tuple(dict.fromkeys(mimic[j].leader if j in mimic else j for j in joint_names))
+    matrix = np.zeros((len(joint_names), len(inputs)))
+    offset = np.zeros(len(joint_names))
+    for k, j in enumerate(joint_names):
+        m = mimic.get(j)
+        if m is None:
+            matrix[k, inputs.index(j)] = 1.0
+        else:
+            matrix[k, inputs.index(m.leader)] = m.multiplier
+            offset[k] = m.offset
+    return Expansion(inputs, matrix, offset)
+
+
 @dataclass(frozen=True, eq=False)
 class Model:
     """Chains of one robot over one shared parameter vector (e.g. ``{"left": ..., "right": ...}``).
 
     ``source`` carries what an importer needs to write the parameters back (see :mod:`poecal.geometry.urdf`).
+    ``mimic``: the chains' joints that follow another joint (URDF ``<mimic>``, resolved to a leader no one
+    leads); their values come from their leader's (:meth:`expansion`), never from a log of their own.
     """
 
     blocks: tuple[str, ...]
     nominal: np.ndarray
     chains: Mapping[str, Chain]
     source: object = field(default=None, repr=False)
+    mimic: Mapping[str, Mimic] = field(default_factory=dict)
+
+    def expansion(self, joint_names: Sequence[str]) -> Expansion:
+        """:func:`mimic_expansion` of ``joint_names`` with the model's mimic joints."""
+        return mimic_expansion(joint_names, self.mimic)
 
     def __post_init__(self):
         nominal = np.asarray(self.nominal, float).reshape(-1)

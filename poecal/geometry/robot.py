@@ -27,7 +27,7 @@ import numpy as np
 from .. import files
 from ..errors import InputError, option
 from . import urdf
-from .chain import Model
+from .chain import Model, mimic_expansion
 
 __all__ = ["SIDES", "SPEC_KEYS", "PACKAGED", "packaged_urdf", "FixedLink", "RobotSpec", "Robot"]
 
@@ -201,6 +201,29 @@ class Robot:
         for c in self.model.chains.values():
             out += [j for j in c.joint_names if j not in out]
         return tuple(out)
+
+    @property
+    def mimic(self) -> dict:
+        """The mimic joints of the calibration chains and the legs (:class:`poecal.geometry.chain.Mimic`)."""
+        return {**self.legs.mimic, **self.model.mimic}
+
+    def check_no_mimic(self, names, why: str) -> None:
+        """One line when a joint of ``names`` is a mimic joint, with ``why`` that is a problem."""
+        found = sorted(j for j in self.mimic if j in names)
+        if found:
+            raise InputError(f"{self.description.path}: joint {found[0]!r} follows {self.mimic[found[0]].leader!r} "
+                             f"(a mimic joint): {why}")
+
+    def couple_mimic(self, names, q: np.ndarray) -> np.ndarray:
+        """``q`` (N, len(names)) with each mimic joint's column set from its leader's, which must be among
+        ``names`` (a log of a simulation then has every column a calibration reads)."""
+        mimic = {j: m for j, m in self.mimic.items() if j in names}
+        off = sorted(m.leader for m in mimic.values() if m.leader not in names)
+        if off:
+            raise InputError(f"{self.description.path}: joint {off[0]!r} leads a mimic joint of the chains but is "
+                             "on none of them: a simulation does not move it; pick chains through it")
+        expansion = mimic_expansion(names, mimic)
+        return expansion.apply(q[:, [list(names).index(j) for j in expansion.inputs]])
 
     @property
     def leg_joint_names(self) -> tuple[str, ...]:

@@ -28,7 +28,7 @@ import numpy as np
 from .. import files
 from ..errors import InputError, option
 from . import lie
-from .chain import Chain, Model
+from .chain import Chain, Mimic, Model, resolve_mimic
 
 __all__ = ["MAX_URDF_BYTES", "MOVING", "KNOWN_TYPES", "Joint", "Description", "BlockSource", "UrdfSource",
            "rpy_matrix", "rpy_from_matrix", "origin_matrix", "with_links", "load", "path_joints", "common_ancestor",
@@ -50,7 +50,7 @@ class Joint:
     axis: np.ndarray  # unit 3-vector in the joint frame
     lower: float
     upper: float
-    mimic: bool
+    mimic: Mimic | None  # <mimic joint multiplier offset>: this joint follows another
     velocity: float = math.nan  # <limit velocity> (rad/s, m/s prismatic); NaN where the URDF gives none
 
     @property
@@ -294,8 +294,9 @@ def load(path: str | os.PathLike) -> Description:
                 velocity = math.nan
         if jtype == "continuous":
             lower, upper = -math.pi, math.pi
-        rows.append((name, jtype, parent, child, xyz, rpy, axis, lower, upper, el.find("mimic") is not None,
-                     velocity))
+        # a <mimic> on a joint that does not move (some URDFs have them on fixed gripper links) says nothing
+        mimic = _mimic(el.find("mimic"), where) if jtype in MOVING else None
+        rows.append((name, jtype, parent, child, xyz, rpy, axis, lower, upper, mimic, velocity))
         parent_joint[child] = name
     roots = [link for link in links if link not in parent_joint]
     if len(roots) != 1:
@@ -305,6 +306,36 @@ def load(path: str | os.PathLike) -> Description:
     _check_tree(path, links, parent_joint, joints)
     return Description(path, root.get("name", path.stem), text, joints, tuple(links), parent_joint, frozenset(link_set),
                        inertials)
+
+
+def _mimic(el, where: str) -> Mimic | None:
+    if el is None:
+        return None
+    leader = el.get("joint")
+    if not leader:
+        raise InputError(f"{where} <mimic>: no joint attribute; name the joint it follows")
+    multiplier = float(_floats(el.get("multiplier"), 1, f"{where} <mimic multiplier>", (1.0,))[0])
+    offset = float(_floats(el.get("offset"), 1, f"{where} <mimic offset>", (0.0,))[0])
+    return Mimic(leader, multiplier, offset)
+
+
+def _check_mimic(path: Path, joints: Mapping[str, Joint], name: str) -> None:
+    """The mimic joint ``name`` (on a chain) follows a moving joint of the URDF, and no joint follows itself."""
+    j = joints[name]
+    where = f"{path}: joint {name!r} <mimic joint={j.mimic.leader!r}>"
+    seen, cur = {name}, j.mimic.leader
+    while True:
+        if cur not in joints:
+            raise InputError(f"{where}: no such joint{_suggest(cur, list(joints))}")
+        if joints[cur].type not in MOVING:
+            raise InputError(f"{where}: {cur!r} is {joints[cur].type}; a mimic joint follows a moving joint")
+        if joints[cur].mimic is None:
+            return
+        if cur in seen:
+            raise InputError(f"{where}: the mimic joints follow each other in a cycle through {cur!r}; let one of "
+                             "them lead")
+        seen.add(cur)
+        cur = joints[cur].mimic.leader
 
 
 def _check_tree(path: Path, links, parent_joint, joints) -> None:
@@ -379,9 +410,6 @@ def _branch_blocks(robot: Description, joints_top_down: list[str], end_link: str
         if j.type in ("floating", "planar"):
             raise InputError(f"{robot.path}: joint {name!r} on the chain is {j.type}; poecal supports revolute, "
                              "continuous, prismatic and fixed joints (freeze it or pick other links)")
-        if j.mimic and name not in frozen:
-            raise InputError(f"{robot.path}: joint {name!r} on the chain is a mimic joint; freeze it with "
-                             f"{option('freeze', name + '=VALUE')} or pick other links")
         if _is_moving(robot, name, frozen):
             prefix = np.eye(4)
             for f in pending:
@@ -415,6 +443,20 @@ def build_model(
             raise InputError(f"{robot.path}: cannot freeze unknown joint {name!r}{_suggest(name, list(robot.joints))}")
         if robot.joints[name].type not in MOVING:
             raise InputError(f"{robot.path}: cannot freeze joint {name!r}: it is {robot.joints[name].type}, not moving")
+    given = dict(freeze)
+    mimic, leaders = {}, set()
+    follows = {n: j.mimic for n, j in robot.joints.items() if j.mimic is not None}
+    for cname, (start, end) in chains.items():  # mimic joints on the chains: follow their leader, or are frozen
+        for name in sum(path_joints(robot, start, end), []):
+            if robot.joints[name].mimic is None or name in given:
+                continue
+            _check_mimic(robot.path, robot.joints, name)
+            m, value, followed = resolve_mimic(follows, name, given)
+            leaders |= followed
+            if m is None:
+                freeze[name] = value
+            else:
+                mimic[name] = m
     blocks: dict[str, BlockSource] = {}
     layouts = {}
     on_paths = set()
@@ -436,7 +478,7 @@ def build_model(
                                      f"chains ({prev.joints} vs {item.joints}); use chains with the same common link")
                 blocks.setdefault(item.block, item)
         layouts[cname] = seq
-    unused = sorted(set(freeze) - on_paths)
+    unused = sorted(set(given) - on_paths - leaders)
     if unused:
         raise InputError(f"{robot.path}: frozen joints {unused} are on none of the chains; remove them from "
                          f"{option('freeze')}")
@@ -460,7 +502,7 @@ def build_model(
         links.append(tuple(current))
         out[cname] = Chain(cname, tuple(joint_names), np.asarray(screws).reshape(-1, 6), tuple(links), names,
                            nominal.reshape(-1))
-    return Model(names, nominal.reshape(-1), out, source=UrdfSource(robot, blocks, freeze, dict(chains)))
+    return Model(names, nominal.reshape(-1), out, source=UrdfSource(robot, blocks, freeze, dict(chains)), mimic=mimic)
 
 
 def build_chain(robot: Description, start: str, end: str, freeze: Mapping[str, float] | None = None,

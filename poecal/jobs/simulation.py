@@ -88,12 +88,12 @@ def run(robot_name: str | os.PathLike, gait: sim_mod.Gait, noise: sim_mod.Noise,
         actual = "table" if robot.spec.actual_parameters is not None else "random"
     params = robot.actual_parameters() if actual == "table" else sim_mod.random_actual(robot.model, seed)
     if physics is not None:
-        planned = motion_mod.read_motion(motion, robot.joint_names) if motion is not None else None
+        planned = motion_mod.read_motion(motion, robot.model.expansion(robot.joint_names).inputs) if motion is not None else None
         sim = physics_walk.simulate_physics(robot, None if planned is not None else gait, noise, seed, params,
                                             physics, motion=planned, camera_rate_hz=gait.camera_rate_hz,
                                             progress=progress)
     elif motion is not None:
-        planned = motion_mod.read_motion(motion, robot.joint_names)
+        planned = motion_mod.read_motion(motion, robot.model.expansion(robot.joint_names).inputs)
         sim = sim_mod.simulate_motion(robot, planned, noise, seed, params, camera_rate_hz=gait.camera_rate_hz)
     else:
         after = None

@@ -82,7 +82,7 @@ def validate_tracker(res: results.ResultFolder, measurements: Path, say, dest=No
     summ = res.summary
     nominal, calibrated, robot, nom_desc = stored.tracker_models(res)
     chain = nominal.chains["arm"]
-    meas = data.read_measurements(measurements, chain.joint_names, robot.get("freeze") or {})
+    meas = data.read_measurements(measurements, chain.joint_names, robot.get("freeze") or {}, nominal.mimic)
     kind = "points" if meas.points is not None else "pose"
     if kind != summ["measured"]:
         raise InputError(f"{measurements}: measures {'marker points' if kind == 'points' else 'a pose'}, the result "

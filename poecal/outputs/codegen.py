@@ -24,7 +24,7 @@ import numpy as np
 from .. import files
 from ..estimation import residual, streaming
 from ..estimation.identify import parameter_scale
-from ..geometry.chain import Chain, Model
+from ..geometry.chain import Chain, Expansion, Model
 from . import results
 
 __all__ = ["C_KEYWORDS", "c_identifier", "c_string", "generate"]
@@ -76,29 +76,29 @@ def c_string(text: str) -> str:
     return '"' + "".join(out) + '"'
 
 
-def _fk_function(chain: Chain, name: str) -> cs.Function:
-    q = cs.SX.sym("q", chain.n_joints)
-    T = chain.fk_sym(q, cs.DM(chain.nominal))
+def _fk_function(chain: Chain, name: str, expansion: Expansion) -> cs.Function:
+    q = cs.SX.sym("q", len(expansion.inputs))
+    T = chain.fk_sym(expansion.apply(q), cs.DM(chain.nominal))
     # vec of T^T is row-major T; densify: generated code writes only the nonzeros of a sparse output
     return cs.Function(name, [q], [cs.densify(cs.vec(T.T))], ["q"], ["T"])
 
 
-def _residual_function(chain: Chain, name: str) -> cs.Function:
-    n, P = chain.n_joints, chain.n_params
+def _residual_function(chain: Chain, name: str, expansion: Expansion) -> cs.Function:
+    n, P = len(expansion.inputs), chain.n_params
     qa, qb, p = cs.SX.sym("q_a", n), cs.SX.sym("q_b", n), cs.SX.sym("p", P)
     dg_rm = cs.SX.sym("dg", 16)
     dg = cs.reshape(dg_rm, 4, 4).T  # row-major input
-    r = residual.relative_residual(chain, qa, qb, dg, p)
+    r = residual.relative_residual(chain, expansion.apply(qa), expansion.apply(qb), dg, p)
     J = cs.jacobian(r, p)
     return cs.Function(name, [qa, qb, dg_rm, p], [cs.densify(r), cs.densify(cs.vec(J.T))],
                        ["q_a", "q_b", "dg", "p"], ["r", "J"])
 
 
-def _anchored_function(chain: Chain, name: str) -> cs.Function:
-    n, P = chain.n_joints, chain.n_params
+def _anchored_function(chain: Chain, name: str, expansion: Expansion) -> cs.Function:
+    n, P = len(expansion.inputs), chain.n_params
     q, p = cs.SX.sym("q", n), cs.SX.sym("p", P)
     T_rm, A_rm, d = cs.SX.sym("T", 16), cs.SX.sym("A", 16), cs.SX.sym("delta", 6)
-    r_d = residual.anchored_residual(chain, q, cs.reshape(T_rm, 4, 4).T, cs.reshape(A_rm, 4, 4).T, d, p)
+    r_d = residual.anchored_residual(chain, expansion.apply(q), cs.reshape(T_rm, 4, 4).T, cs.reshape(A_rm, 4, 4).T, d, p)
     r, J_A, J = cs.substitute([r_d, cs.jacobian(r_d, d), cs.jacobian(r_d, p)], [d], [cs.SX.zeros(6)])
     return cs.Function(name, [q, T_rm, A_rm, p], [cs.densify(r), cs.densify(cs.vec(J_A.T)), cs.densify(cs.vec(J.T))],
                        ["q", "T", "A", "p"], ["r", "J_A", "J"])
@@ -108,16 +108,18 @@ def generate(model: Model, out: str | os.PathLike, prefix: str = "poecal",
              monitor: streaming.Monitor | None = None) -> list[Path]:
     """Write the C sources for ``model`` (its nominal = the calibrated parameters) into the folder ``out``,
     replaced as a whole (all-or-nothing, like a result folder); with ``monitor`` (of the same model) also the
-    on-board monitor."""
+    on-board monitor. A chain with mimic joints takes the values of the joints that lead them (the
+    ``<CHAIN>_JOINT_NAMES``), as a log has them."""
     if monitor is not None and monitor.model.param_names != model.param_names:
         raise ValueError("the monitor's model is not the model generated")
     pre = c_identifier(prefix)
     funcs = []
     for cname, chain in model.chains.items():
         cid = c_identifier(cname)
-        funcs.append(("fk", cid, chain, _fk_function(chain, f"{pre}_fk_{cid}_kernel")))
-        funcs.append(("residual", cid, chain, _residual_function(chain, f"{pre}_residual_{cid}_kernel")))
-        funcs.append(("anchored", cid, chain, _anchored_function(chain, f"{pre}_anchored_residual_{cid}_kernel")))
+        e = model.expansion(chain.joint_names)
+        funcs.append(("fk", cid, e, _fk_function(chain, f"{pre}_fk_{cid}_kernel", e)))
+        funcs.append(("residual", cid, e, _residual_function(chain, f"{pre}_residual_{cid}_kernel", e)))
+        funcs.append(("anchored", cid, e, _anchored_function(chain, f"{pre}_anchored_residual_{cid}_kernel", e)))
     model_c = f"{pre}_model.c"
     cg = cs.CodeGenerator(model_c, {"with_header": True, "casadi_real": "double", "casadi_int": "long long int"})
     for *_, f in funcs:
@@ -184,7 +186,7 @@ def _monitor_sources(monitor: streaming.Monitor, funcs, pre: str) -> dict[str, s
         "                              const double p[N], double r[6], double J[6 * N]) {",
         "    switch (chain) {", dispatch, "    default: return 2;", "    }", "}"])
     fill["@CONSTANTS@"] = constants
-    fill["@MAX_JOINTS@"] = str(max(chain.n_joints for _, chain in chains))
+    fill["@MAX_JOINTS@"] = str(max(len(expansion.inputs) for _, expansion in chains))
     fill["@CHAINS_TEXT@"] = ", ".join(cid for cid, _ in chains)
     fill["@CHAIN_PARSE@"] = "\n".join(
         f'        if (strcmp(word, "{cid}") == 0) {{ chain = {i}; n = {up}_{cid.upper()}_N_JOINTS; }}'
@@ -220,11 +222,11 @@ def _wrapper(model: Model, funcs, pre: str) -> tuple[str, str]:
     c = [f'#include "{pre}_robot.h"', f'#include "{pre}_model.h"', "",
          f"const char* const {pre}_param_names[{up}_N_PARAMS] = {{\n    {names}\n}};", "",
          f"const double {pre}_params_calibrated[{up}_N_PARAMS] = {{\n    {values}\n}};", ""]
-    for kind, cid, chain, f in funcs:
-        n = chain.n_joints
+    for kind, cid, expansion, f in funcs:
+        n = len(expansion.inputs)
         CID = cid.upper()
         if kind == "fk":
-            jn = ", ".join(c_string(j) for j in chain.joint_names)
+            jn = ", ".join(c_string(j) for j in expansion.inputs)
             h += [f"#define {up}_{CID}_N_JOINTS {n}",
                   f"extern const char* const {pre}_{cid}_joint_names[{up}_{CID}_N_JOINTS];",
                   f"/* Pose of the camera link in the {cid} sole frame: T = g(q), 16 values row-major. */",

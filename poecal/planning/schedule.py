@@ -86,10 +86,13 @@ class Plan:
 def check_robot(robot: Robot, options: PlanOptions) -> None:
     """One-line errors for a robot the planner cannot plan for as given, before any work: a chain joint without
     a range (a plan would assume +-pi, far beyond a real hip or knee), a range the limit margin leaves empty,
-    or a camera on a leg (the planner moves the legs under a camera it assumes on the upper body)."""
+    or a camera on a leg (the planner moves the legs under a camera it assumes on the upper body), or a mimic
+    joint (the planner moves every chain joint on its own)."""
     names = tuple(dict.fromkeys(j for c in robot.model.chains.values() for j in c.joint_names))
     lim = robot.limits(names)
     where = robot.spec.urdf
+    robot.check_no_mimic(names, "the planner moves every chain joint on its own and cannot plan for it; "
+                                "calibrate from a walk")
     missing = [j for j, (lo, hi) in zip(names, lim) if not (np.isfinite(lo) and np.isfinite(hi))]
     if missing:
         raise InputError(f"{where}: joint {missing[0]!r}{f' (and {len(missing) - 1} more)' if len(missing) > 1 else ''}"

@@ -15,7 +15,7 @@ from __future__ import annotations
 import csv
 import difflib
 import os
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Iterable, Mapping, Sequence
 
@@ -24,6 +24,7 @@ import numpy as np
 from .. import files
 from ..errors import InputError, option
 from ..geometry import lie
+from ..geometry.chain import Mimic, mimic_expansion
 from ..options import TIME_UNITS
 
 __all__ = ["WrenchLog", "WRENCH_PREFIXES", "read_wrenches", "TUM_COLUMNS", "MIN_JOINT_SAMPLES", "MIN_CAMERA_FRAMES", "QUAT_NORM_TOLERANCE", "FROZEN_TOLERANCE",
@@ -269,27 +270,44 @@ def read_joints(
     angular: Iterable[str] | None = None,
     keep: Iterable[str] = (),
     time_unit: str = "s",
+    mimic: Mapping[str, Mimic] | None = None,
 ) -> JointLog:
     """Read a joint log with the columns ``time`` and ``joint_names``.
 
     ``frozen`` joints may be missing (their value is used; a logged column that moves is an error);
     ``angular`` (default: all) are checked for values that look like degrees; ``keep`` names extra columns to
-    keep as signals (e.g. contact flags).
+    keep as signals (e.g. contact flags); ``mimic`` joints (:class:`poecal.geometry.chain.Mimic`) take their
+    value from their leader's column (a column of their own is not read).
     """
     path = Path(path)
     frozen = dict(frozen or {})
     keep = list(keep)
-    wanted = ["time"] + list(dict.fromkeys(list(joint_names) + list(frozen) + keep))
+    logged = mimic_expansion(joint_names, _mimic_of(joint_names, frozen, mimic)).inputs
+    wanted = ["time"] + list(dict.fromkeys(list(logged) + list(frozen) + keep))
     cols, names, first_row = read_columns(path, "joint log", wanted, required=["time"])
-    return joints_from_columns(path, cols, names, joint_names, frozen, angular, keep, time_unit, first_row)
+    return joints_from_columns(path, cols, names, joint_names, frozen, angular, keep, time_unit, first_row, mimic)
+
+
+def _mimic_of(joint_names: Sequence[str], frozen: Mapping[str, float], mimic: Mapping[str, Mimic] | None) -> dict:
+    return {j: m for j, m in (mimic or {}).items() if j in joint_names and j not in frozen}
 
 
 def joints_from_columns(path: Path, cols: Mapping[str, np.ndarray], all_names: Sequence[str],
                         joint_names: Sequence[str], frozen: Mapping[str, float] | None = None,
                         angular: Iterable[str] | None = None, keep: Iterable[str] = (), time_unit: str = "s",
-                        first_row: int = 2) -> JointLog:
-    """Validate joint columns read from ``path`` (``all_names``: every column the source has)."""
+                        first_row: int = 2, mimic: Mapping[str, Mimic] | None = None) -> JointLog:
+    """Validate joint columns read from ``path`` (``all_names``: every column the source has); mimic joints
+    from their leaders' columns."""
     frozen = dict(frozen or {})
+    mimic = _mimic_of(joint_names, frozen, mimic)
+    if mimic:
+        expansion = mimic_expansion(joint_names, mimic)
+        inputs = expansion.inputs
+        log = joints_from_columns(path, cols, all_names, inputs, frozen,
+                                  None if angular is None else [j for j in angular if j in inputs], keep, time_unit,
+                                  first_row)
+        return replace(log, joint_names=tuple(joint_names), q=expansion.apply(log.q),
+                       ignored_columns=tuple(c for c in log.ignored_columns if c not in mimic))
     if "time" not in cols:
         raise InputError(f"{path}: no 'time' column; columns are {list(all_names)[:8]}; "
                          "rename the time column to 'time'")
@@ -457,14 +475,20 @@ class Measurements:
 
 
 def read_measurements(path: str | os.PathLike, joint_names: Sequence[str],
-                      frozen: Mapping[str, float] | None = None) -> Measurements:
+                      frozen: Mapping[str, float] | None = None, mimic: Mapping[str, Mimic] | None = None
+                      ) -> Measurements:
     """A tracker calibration file: one row per posture, a column per chain joint (URDF names) and either
     marker points ``x1,y1,z1, x2,y2,z2, ...`` (metres, tracker frame; FIGAROH's layout) or a tracked body's
-    pose ``x,y,z,qx,qy,qz,qw``."""
+    pose ``x,y,z,qx,qy,qz,qw``; ``mimic`` joints take their value from their leader's column."""
+    frozen = dict(frozen or {})
+    mimic = _mimic_of(joint_names, frozen, mimic)
+    if mimic:
+        expansion = mimic_expansion(joint_names, mimic)
+        meas = read_measurements(path, expansion.inputs, frozen)
+        return replace(meas, joint_names=tuple(joint_names), q=expansion.apply(meas.q))
     import re
 
     path = Path(path)
-    frozen = dict(frozen or {})
     _exists(path, "measurement")
     probe, names, first_row = read_columns(path, "measurement", [], required=[])
     point_cols: dict[int, dict[str, str]] = {}

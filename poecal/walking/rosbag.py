@@ -25,6 +25,7 @@ import numpy as np
 from .. import files
 from ..errors import InputError, option
 from ..geometry import lie
+from ..geometry.chain import Mimic, mimic_expansion
 from .data import JointLog, PoseLog, joints_from_columns, poses_from_array
 
 __all__ = ["JOINT_STATE", "POSE_TYPES", "STORAGES", "BagSource", "BagWalk", "read", "write"]
@@ -77,8 +78,9 @@ def _short(msgtype: str) -> str:
 
 
 def read(source: BagSource, joint_names: Sequence[str], frozen: Mapping[str, float] | None = None,
-         angular=None) -> BagWalk:
-    """The joint log (columns ``joint_names``) and camera poses of a bag; see the module docstring."""
+         angular=None, mimic: Mapping[str, Mimic] | None = None) -> BagWalk:
+    """The joint log (columns ``joint_names``; ``mimic`` joints from their leaders) and camera poses of a bag;
+    see the module docstring."""
     AnyReader = _rosbags()
     path = source.path
     files.check_regular(path, "bag")
@@ -88,6 +90,8 @@ def read(source: BagSource, joint_names: Sequence[str], frozen: Mapping[str, flo
         raise InputError(f"{path}: a ROS 2 bag folder whose name ends in .bag reads as a ROS 1 bag; rename the "
                          "folder (or give its .mcap/.db3 file)")
     frozen = dict(frozen or {})
+    chain_joints = tuple(joint_names)
+    joint_names = mimic_expansion(chain_joints, {j: m for j, m in (mimic or {}).items() if j not in frozen}).inputs
     needed = [j for j in joint_names if j not in frozen]
     joint_rows, pose_rows = [], []
     seen_names: set[str] = set()
@@ -158,7 +162,7 @@ def read(source: BagSource, joint_names: Sequence[str], frozen: Mapping[str, flo
     J, dup_j = _increasing(path, source.joint_topic, np.asarray(joint_rows, float))
     P, dup_p = _increasing(path, source.pose_topic, np.asarray(pose_rows, float))
     cols = {"time": J[:, 0], **{j: J[:, k + 1] for k, j in enumerate(joint_names)}}
-    joints = joints_from_columns(path, cols, ["time", *joint_names], joint_names, frozen, angular)
+    joints = joints_from_columns(path, cols, ["time", *joint_names], chain_joints, frozen, angular, mimic=mimic)
     poses = poses_from_array(path, P)
     report = {
         "bag": str(path),
