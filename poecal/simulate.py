@@ -593,8 +593,8 @@ def write_joint_csv(path: Path, time_s: np.ndarray, joint_names, q: np.ndarray, 
             pcsv.write_csv(table, f, pcsv.WriteOptions(include_header=False, quoting_style="none"))
 
 
-def write(sim: Simulation, out: str | os.PathLike) -> dict:
-    """Write joints.csv, camera.tum, nominal.urdf, actual.urdf, true_parameters.parquet and meta.json."""
+def write(sim: Simulation, out: str | os.PathLike, extra: dict | None = None) -> None:
+    """Write joints.csv, camera.tum, nominal.urdf, actual.urdf, true_parameters.parquet and meta.json (+ extra)."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     robot = sim.robot
@@ -638,8 +638,8 @@ def write(sim: Simulation, out: str | os.PathLike) -> dict:
             "pose_noise_xi": sim.pose_xi.tolist(),
         },
     }
+    meta.update(extra or {})
     files.write_text(out / "meta.json", json.dumps(meta, indent=1))
-    return meta
 
 
 # ----------------------------------------------------------------------------------------------------------------

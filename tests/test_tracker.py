@@ -248,9 +248,10 @@ def test_validate_tracker_result_from_its_urdf_matches_yourdfpy(tmp_path):
     tracker.run(inputs, solve.Settings(sigma_trans_m=2e-4), out, report=False)
     chain = model.chains["arm"]
     new = data.write_measurements(tmp_path / "new.csv", chain.joint_names, truth.q, truth.points)
-    v = validate.run(out, new)
+    v = validate.run(out, new)  # each chain's frames fitted again on the new postures, the training's beside
     table = pd.read_parquet(out / "validation.parquet")
     assert len(table) == 200 * 3 and set(table.point) == {1, 2, 3}
+    assert v["frames"] == "re-registered" and v["tracker_moved"]["calibrated"]["trans_mm"] < 0.5
     assert v["err_pos_mm"]["calibrated"]["mean"] < 0.3 < 2.0 < v["err_pos_mm"]["nominal"]["mean"]
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
@@ -265,7 +266,7 @@ def test_validate_tracker_result_from_its_urdf_matches_yourdfpy(tmp_path):
         errs.append(np.linalg.norm(pred - pk, axis=1) * 1e3)
     # 1e-5 mm: yourdfpy's FK is itself ~5e-10 m off on this file (against a numpy product of the origins it
     # parsed; poecal's FK agrees with that product to 1e-15)
-    np.testing.assert_allclose(table.err_pos_mm_calibrated.to_numpy(), np.concatenate(errs), atol=1e-5)
+    np.testing.assert_allclose(table.err_pos_mm_calibrated_training_frames.to_numpy(), np.concatenate(errs), atol=1e-5)
     # the manifest records the table as derived; the folder still reads
     manifest = json.loads((out / "manifest.json").read_text())
     assert "validation.parquet" in manifest["derived"]
@@ -518,3 +519,150 @@ def test_compliance_auto_on_the_real_tiago_file_keeps_the_joints_full_cross_vali
     assert choice.joints == ("arm_6_joint", "arm_5_joint")
     assert float(choice.cv["heldout_mm_calibrated"].mean()) == pytest.approx(2.6974, rel=0.02)
     assert len(choice.cross_validated_mm) <= 5, choice.cross_validated_mm
+
+
+# ------------------------------------------------------------------------------------------------------------
+# another session: the tracker set up again, the misfit check, position-only data, one marker
+
+
+def _moved_tracker(points: np.ndarray, trans_m, rot_rad) -> tuple[np.ndarray, np.ndarray]:
+    """Points seen by a tracker moved by the rigid transform ``D`` (its frame X -> X D): ``D^-1 p``."""
+    D = np.asarray(lie.exp(np.r_[rot_rad, trans_m]))
+    Di = np.linalg.inv(D)
+    return points @ Di[:3, :3].T + Di[:3, 3], D
+
+
+def test_validate_on_a_session_with_the_tracker_moved_measures_the_arm_not_the_tracker(tmp_path):
+    """Calibrated on one session, validated on a second whose tracker was set up 7 mm / 5.2 mrad elsewhere
+    (truth known): with the frames fitted again (the default) both chains' errors are those of an unmoved second
+    session, to rounding; with the training's frames they are the tracker's move; the move is reported."""
+    inputs, sim, truth, model = simulated(tmp_path, "jvrc1_camera_hand", sigma_m=2e-4)
+    out = tmp_path / "res"
+    tracker.run(inputs, solve.Settings(sigma_trans_m=2e-4), out, report=False)
+    chain = model.chains["arm"]
+    rng = np.random.default_rng(5)
+    seen = truth.points + rng.normal(0.0, 2e-4, truth.points.shape)
+    moved, D = _moved_tracker(seen, [0.004, -0.005, 0.0033], [0.003, 0.0, -0.00424])
+    same = validate.run(out, data.write_measurements(tmp_path / "same.csv", chain.joint_names, truth.q, seen),
+                        out=tmp_path / "v1")
+    r = run_cli("validate", "--result", out, "--measurements",
+                data.write_measurements(tmp_path / "moved.csv", chain.joint_names, truth.q, moved), "--out", tmp_path / "v2")
+    assert r.returncode == 0, r.stderr
+    assert "fitted again" in r.stdout and "training's frames" in r.stdout and "tracker          moved" in r.stdout
+    other = json.loads((tmp_path / "v2" / "validation.json").read_text())
+    for k in ("nominal", "calibrated"):
+        assert other["err_pos_mm"][k]["mean"] == pytest.approx(same["err_pos_mm"][k]["mean"], rel=1e-6)
+        assert other["training_frames"]["err_pos_mm"][k]["mean"] > same["training_frames"]["err_pos_mm"][k]["mean"]
+    assert other["training_frames"]["err_pos_mm"]["calibrated"]["mean"] > 10 * same["err_pos_mm"]["calibrated"]["mean"]
+    assert other["verdict"]["kind"] == same["verdict"]["kind"] == "better"
+    m = other["tracker_moved"]["calibrated"]
+    assert m["trans_mm"] == pytest.approx(np.linalg.norm(D[:3, 3]) * 1e3, abs=0.3)
+    assert m["rot_mrad"] == pytest.approx(np.linalg.norm(np.asarray(lie.log(D))[:3]) * 1e3, abs=0.3)
+    kept = validate.run(out, tmp_path / "moved.csv", out=tmp_path / "v3", reregister=False)
+    assert kept["frames"] == "training" and "training_frames" not in kept
+    assert kept["err_pos_mm"]["calibrated"]["mean"] == pytest.approx(
+        other["training_frames"]["err_pos_mm"]["calibrated"]["mean"], rel=1e-9)
+
+
+def test_the_real_tiago_file_split_into_two_sessions_with_the_tracker_moved(tmp_path):
+    """The shipped TIAGo file as two sessions (rows 1-17 calibrate, 18-34 validate), the second seen by a tracker
+    moved 7 mm and 0.3 degrees: re-registered, the errors are those of the unmoved second half (to rounding);
+    with the training's frames the move swamps the arm's error."""
+    df = pd.read_csv(TIAGO_CSV)
+    first, second = tmp_path / "first.csv", tmp_path / "second.csv"
+    df.iloc[:17].to_csv(first, index=False)
+    df.iloc[17:].to_csv(second, index=False)
+    pts = np.stack([df.iloc[17:][[f"{a}{k}" for a in "xyz"]].to_numpy() for k in (1, 2, 3, 4)], axis=1)
+    moved, _ = _moved_tracker(pts, [0.005, 0.004, -0.003], [0.0, 0.0052, 0.0])
+    mv = df.iloc[17:].copy()
+    for i, k in enumerate((1, 2, 3, 4)):
+        mv[[f"{a}{k}" for a in "xyz"]] = moved[:, i]
+    mv.to_csv(tmp_path / "moved.csv", index=False)
+    out = tmp_path / "res"
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", PoecalWarning)
+        tracker.run(tracker_fit.TrackerInputs(TIAGO_URDF, "base_footprint", "wrist_ft_tool_link", first),
+                    tracker_fit.TRACKER_SETTINGS, out, report=False)
+    same = validate.run(out, second, out=tmp_path / "v1")
+    other = validate.run(out, tmp_path / "moved.csv", out=tmp_path / "v2")
+    for k in ("nominal", "calibrated"):
+        assert other["err_pos_mm"][k]["mean"] == pytest.approx(same["err_pos_mm"][k]["mean"], rel=1e-6)
+        assert same["training_frames"]["err_pos_mm"][k]["mean"] < other["training_frames"]["err_pos_mm"][k]["mean"]
+    assert other["tracker_moved"]["calibrated"]["trans_mm"] > 4
+    assert other["err_pos_mm"]["calibrated"]["mean"] < other["err_pos_mm"]["nominal"]["mean"]
+
+
+def test_a_strongly_bent_arm_is_calibrated_with_a_warning_beyond_what_a_bend_leaves(tmp_path):
+    """The misfit check scales with the chain and the postures: an arm bent 3.5 and 7 times the prior's size (its
+    nominal chain 23 and 47 mm off, beyond the old fixed 20 mm; a bend of the prior's size leaves 15 mm at these
+    postures) calibrates, with a warning beyond 2.5x that; the marker on another link, which the check names,
+    stays an error (test_marker_on_another_link_is_a_misfit_naming_the_link)."""
+    path, desc, model, base, tool = chain_setup("talos_arm")
+    chain = model.chains["arm"]
+    q = S.random_postures(chain, urdf.joint_limits(desc, chain.joint_names), 60, 4)
+    from dataclasses import replace
+
+    for scale, warns in ((3.5, False), (7.0, True)):
+        actual = S.random_actual(model, 8, trans_m=0.005 * scale, rot_rad=0.010 * scale)
+        sim = S.simulate_tracker(model, q, actual, X_TRUE, markers=MARKERS, sigma_m=2e-4, seed=1)
+        csv = data.write_measurements(tmp_path / f"bent{scale}.csv", chain.joint_names, q, sim.points)
+        inputs = tracker_fit.TrackerInputs(path, base, tool, csv)
+        setup = tracker_fit.load(inputs)
+        rms, bend = tracker_fit.nominal_rms_mm(setup.model, setup.measurements), \
+            tracker_fit.bend_rms_mm(setup.model, setup.measurements)
+        assert rms > 20.0, rms
+        assert (rms > tracker_fit.MISFIT_FACTOR * bend) == warns, (rms, bend)
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            cal = tracker_fit.calibrate_tracker(inputs, replace(tracker_fit.TRACKER_SETTINGS, sigma_trans_m=2e-4))
+        said = [str(w.message) for w in caught if "strongly bent arm" in str(w.message)]
+        assert bool(said) == warns, said
+        cv = cal.cross_validation
+        assert cv["heldout_mm_calibrated"].mean() < 0.2 * cv["heldout_mm_nominal"].mean()
+
+
+def test_the_misfit_is_judged_after_a_least_squares_fit_of_the_frames(tmp_path):
+    """On poses (the rotations noisy at 5 mrad) the least-squares tracker frame and marker body leave the nominal
+    chain less off than the closed-form averages they start from."""
+    inputs, sim, truth, model = simulated(tmp_path, "talos_arm", kind="pose", sigma_m=2e-3)
+    setup = tracker_fit.load(inputs)
+    frames = tracking.fitted_frames(model, setup.measurements)
+    pred = tracking.predict(model, model.nominal, frames, setup.measurements.q)
+    closed = float(np.sqrt(np.mean(tracker_fit.point_errors(pred, setup.measurements) ** 2)))
+    assert tracker_fit.nominal_rms_mm(model, setup.measurements) < closed
+
+
+def test_a_pose_result_validates_on_the_body_positions_alone(tmp_path):
+    """Trained on a marker body's poses, validated on its positions (x1,y1,z1, the body's origin): accepted;
+    with the training's frames the errors are the pose validation's position errors exactly."""
+    inputs, sim, truth, model = simulated(tmp_path, "jvrc1_camera_hand", kind="pose", sigma_m=2e-4, n=30)
+    out = tmp_path / "res"
+    tracker.run(inputs, solve.Settings(sigma_trans_m=2e-4), out, report=False)
+    chain = model.chains["arm"]
+    poses = data.write_measurements(tmp_path / "poses.csv", chain.joint_names, truth.q, poses=truth.poses)
+    points = data.write_measurements(tmp_path / "points.csv", chain.joint_names, truth.q,
+                                     truth.poses[:, None, :3, 3])
+    a = validate.run(out, poses, out=tmp_path / "a", reregister=False)
+    b = validate.run(out, points, out=tmp_path / "b", reregister=False)
+    for k in ("nominal", "calibrated"):
+        assert b["err_pos_mm"][k]["mean"] == pytest.approx(a["err_pos_mm"][k]["mean"], rel=1e-9)
+    c = validate.run(out, points, out=tmp_path / "c")
+    assert c["err_pos_mm"]["calibrated"]["mean"] < 0.5 * c["err_pos_mm"]["nominal"]["mean"]
+    two = data.write_measurements(tmp_path / "two.csv", chain.joint_names, truth.q,
+                                  np.stack([truth.poses[:, :3, 3], truth.poses[:, :3, 3] + 0.01], axis=1))
+    with pytest.raises(InputError, match="body's position alone"):
+        validate.run(out, two, out=tmp_path / "d")
+
+
+def test_the_pair_check_with_one_marker_is_free_of_the_trackers_rotation():
+    """One marker point: a 10 mrad rotation and a 5 cm shift of the tracker change nothing in the pair check
+    (the distances between the postures' points are compared); comparing the displacement vectors, which a
+    single point's "body frame" amounts to, shows the rotation as millimetres."""
+    rng = np.random.default_rng(2)
+    P = rng.uniform(-0.5, 0.5, (40, 1, 3))
+    turned, _ = _moved_tracker(P, [0.05, 0.0, 0.0], [0.0, 0.0, 0.01])
+    np.testing.assert_allclose(tracker_fit.relative_point_errors(turned, P), 0.0, atol=1e-9)
+    vectors = np.linalg.norm((P[:, None] - P[None]) - (turned[:, None] - turned[None]), axis=-1).mean() * 1e3
+    assert vectors > 3.0, vectors
+    bent = P + rng.normal(0.0, 1e-3, P.shape)
+    assert tracker_fit.relative_point_errors(bent, P).mean() > 0.5

@@ -8,7 +8,7 @@ import warnings
 
 import pyarrow.parquet as pq
 import pytest
-from helpers import run_cli
+from helpers import one_line_error, run_cli
 
 from poecal import simulate as S
 from poecal.estimation import solve
@@ -50,3 +50,32 @@ def test_the_verdict_is_right_where_calibration_helps_hurts_and_changes_nothing(
                 test / "camera.tum", "--out", tmp_path / "v cli")
     assert r.returncode == 0
     assert "verdict          no change beyond the noise: the calibrated model's errors" in r.stdout
+
+
+def test_the_same_deformed_robot_walks_twice_and_validate_scores_against_its_truth(tmp_path):
+    """``--deform-seed`` fixes the deformation apart from the noise's ``--seed``: two walks of one deformed robot
+    (the same actual.urdf, other noise), the first calibrated, the second validated with ``--truth``: against the
+    simulated robot (no odometry noise) the calibrated model is better, and its errors are below the odometry's."""
+    for seed in (1, 2):
+        r = run_cli("simulate", "--robot", "dyros_jet", "--actual", "random", "--deform-seed", "5", "--seed", seed,
+                    "--duration", "10", "--noise", "paper", "--out", tmp_path / f"w{seed}")
+        assert r.returncode == 0, r.stderr
+    assert (tmp_path / "w1" / "actual.urdf").read_bytes() == (tmp_path / "w2" / "actual.urdf").read_bytes()
+    assert (tmp_path / "w1" / "camera.tum").read_bytes() != (tmp_path / "w2" / "camera.tum").read_bytes()
+    assert json.loads((tmp_path / "w2" / "meta.json").read_text())["deform_seed"] == 5
+    r = run_cli("calibrate", "--robot", "dyros_jet", "--joints", tmp_path / "w1" / "joints.csv", "--poses",
+                tmp_path / "w1" / "camera.tum", "--out", tmp_path / "cal", "--no-report")
+    assert r.returncode == 0, r.stderr
+    r = run_cli("validate", "--result", tmp_path / "cal", "--joints", tmp_path / "w2" / "joints.csv", "--poses",
+                tmp_path / "w2" / "camera.tum", "--truth", tmp_path / "w2", "--out", tmp_path / "v")
+    assert r.returncode == 0, r.stderr
+    assert "vs truth, position" in r.stdout and "against truth    better" in r.stdout
+    v = json.loads((tmp_path / "v" / "validation.json").read_text())
+    t = v["truth"]["err_pos_mm"]
+    assert t["calibrated"]["mean"] < 0.5 * t["nominal"]["mean"]
+    assert t["calibrated"]["mean"] < v["err_pos_mm"]["calibrated"]["mean"]
+    r = run_cli("simulate", "--robot", "dyros_jet", "--deform-seed", "5", "--duration", "2", "--out", tmp_path / "x")
+    assert one_line_error(r) and "--actual random" in r.stderr
+    r = run_cli("validate", "--result", tmp_path / "cal", "--joints", tmp_path / "w2" / "joints.csv", "--poses",
+                tmp_path / "w2" / "camera.tum", "--truth", tmp_path / "cal", "--out", tmp_path / "v2")
+    assert one_line_error(r) and "not a poecal simulate folder" in r.stderr

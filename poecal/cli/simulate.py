@@ -41,7 +41,11 @@ def register(parser) -> None:
     parser.add_argument("--epsilon", type=common.positive, default=options.PairOptions().epsilon_m,
                         help="support threshold for the printed pair count [m]")
     parser.add_argument("--seed", type=common.count, default=simulation.DEFAULT_SEED,
-                        help="random seed of the deformation and the noise (>= 0)")
+                        help="random seed of the walk's noise (and of the random deformation unless --deform-seed "
+                             "is given) (>= 0)")
+    parser.add_argument("--deform-seed", type=common.count, default=None,
+                        help="random seed of the deformation alone (--actual random): walks with the same "
+                             "--deform-seed and other --seed values are walks of the same deformed robot")
     parser.add_argument("--format", default="files", choices=["files", "bag"],
                         help="files: joints.csv and camera.tum; bag: also bag/, a ROS 2 bag of both")
     parser.add_argument("--bag-storage", default=b.storage, choices=["mcap", "sqlite3"])
@@ -116,7 +120,7 @@ def run(args) -> int:
     done = simulation.run(args.robot, gait_, noise_, args.seed, args.actual, args.out,
                           options.PairOptions(epsilon_m=args.epsilon, clock_offset_s=args.clock_offset), bag=bag,
                           motion=args.motion, change=common.parse_change(args.change_at, args.change),
-                          physics=physics_, progress=common.say)
+                          physics=physics_, progress=common.say, deform_seed=args.deform_seed)
     sim = done.simulation
     print(f"wrote {args.out}: {sim.joint_time_s.size} joint samples at {sim.joint_rate_hz:g} Hz, "
           f"{sim.camera_time_s.size} camera frames at {sim.camera_rate_hz:g} Hz")

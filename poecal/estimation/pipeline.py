@@ -22,7 +22,7 @@ from . import evaluate, solve
 from .problem import Observations, Problem
 
 __all__ = ["MIN_PAIRS", "PAIRS_NOTES", "Inputs", "Prepared", "WalkSource", "read_logs", "prepare_logs", "prepare",
-           "read_walk", "pair_errors", "anchored_pairs", "phase_motions", "nominal_noise_scale"]
+           "read_walk", "pair_errors", "truth_errors", "anchored_pairs", "phase_motions", "nominal_noise_scale"]
 
 MIN_PAIRS = 12  # below this a 90-parameter fit is not worth attempting
 
@@ -176,6 +176,19 @@ def pair_errors(prep: Prepared, params) -> tuple[np.ndarray, np.ndarray]:
         m = t.foot == foot
         qa, qb, dg = t.select(m).arrays(chain.joint_names)
         pos[m], rot[m] = evaluate.pair_errors(chain, qa, qb, dg, params)
+    return pos, rot
+
+
+def truth_errors(prep: Prepared, params, true_params) -> tuple[np.ndarray, np.ndarray]:
+    """(position mm, orientation mrad) errors of ``params`` against the true model ``true_params`` (a
+    simulation's actual robot) on every pair's configurations, in table order: no odometry noise in them."""
+    t = prep.walking.pairs
+    pos, rot = np.zeros(len(t)), np.zeros(len(t))
+    for foot, chain in prep.model.chains.items():
+        m = t.foot == foot
+        qa, qb, _ = t.select(m).arrays(chain.joint_names)
+        if len(qa):
+            pos[m], rot[m] = evaluate.model_errors(chain, qa, qb, params, true_params)
     return pos, rot
 
 

@@ -19,14 +19,14 @@ from typing import Callable, Mapping
 import numpy as np
 
 from .. import options as options_mod
-from ..errors import InputError, MisfitError, PoecalWarning, option
+from ..errors import InputError, MisfitError, PoecalWarning, SolveError, option
 from ..geometry import inertia, lie, urdf
-from ..geometry.chain import Model
+from ..geometry.chain import Model, is_rotation
 from ..walking import data
 from . import evaluate, identify, solve, tracking
 from . import prior as prior_mod
 
-__all__ = ['TrackerCalibration', 'calibrate_tracker', 'COMPLIANCE', 'TRACKER_SETTINGS', 'TrackerInputs', 'Setup', 'load', 'check_size', 'problem', 'fit', 'nominal_frames', 'frames_of', 'compliance_of', 'point_errors', 'rotation_errors', 'ALL_PAIRS_UP_TO', 'PAIR_PARTNERS', 'pair_partners', 'relative_point_errors', 'relative_pose_errors', 'pair_errors', 'Folds', 'fold_fits', 'cross_validate', 'SCREEN_STEPS', 'SCREEN_MARGIN', 'MIN_GAIN', 'screen_compliance', 'ComplianceChoice', 'choose_compliance', 'MAX_NOMINAL_RMS_MM', 'nominal_rms_mm', 'diagnose', 'check_nominal', 'loaded_joints', 'chain_result', 'result_information', 'frames_table', 'frames_from_table']
+__all__ = ['TrackerCalibration', 'calibrate_tracker', 'COMPLIANCE', 'TRACKER_SETTINGS', 'TrackerInputs', 'Setup', 'load', 'check_size', 'problem', 'fit', 'nominal_frames', 'frames_of', 'compliance_of', 'point_errors', 'rotation_errors', 'ALL_PAIRS_UP_TO', 'PAIR_PARTNERS', 'pair_partners', 'relative_point_errors', 'relative_pose_errors', 'pair_errors', 'Folds', 'fold_fits', 'cross_validate', 'SCREEN_STEPS', 'SCREEN_MARGIN', 'MIN_GAIN', 'screen_compliance', 'ComplianceChoice', 'choose_compliance', 'frames_fit', 'MISFIT_FACTOR', 'GROSS_FACTOR', 'nominal_rms_mm', 'bend_rms_mm', 'diagnose', 'check_nominal', 'loaded_joints', 'chain_result', 'result_information', 'frames_table', 'frames_from_table']
 
 
 @dataclass(frozen=True, eq=False)
@@ -64,7 +64,7 @@ def calibrate_tracker(inputs: TrackerInputs, settings: solve.Settings, progress:
     for note in meas.notes:
         say(f"note: {note}")
     check_size(setup, (), inputs.folds)
-    misfit = check_nominal(setup, inputs, accept_misfit)
+    misfit = check_nominal(setup, inputs, accept_misfit, settings)
     compliant: tuple[str, ...] = ()
     choice = None
     folds = Folds.make(setup, settings, inputs.folds)
@@ -210,12 +210,22 @@ def _groups(prob: tracking.TrackerProblem) -> tuple[prior_mod.Groups, dict]:
     return groups, {1: tracking.FLAT_STD}
 
 
+def frames_fit(model: Model, meas: data.Measurements, settings: solve.Settings,
+               prob: tracking.TrackerProblem | None = None) -> dict:
+    """The tracker frame and marker body that fit ``meas`` best with the chain held at ``model``'s nominal: least
+    squares under the stated noise (points, or poses' positions and rotations), from the closed-form start."""
+    fixed = replace(settings, prior=(1e-12, 1e-12), solver="gn", bounds=None, loss="l2")
+    prob = prob if prob is not None else tracking.TrackerProblem.build(model, meas, settings.sigma_trans_m,
+                                                                       settings.sigma_rot_rad)
+    groups, fixed_groups = _groups(prob)
+    return prob.frames(solve.fit_problem(prob, fixed, lambda _m: None, groups, fixed_groups).params)
+
+
 def nominal_frames(setup: Setup, settings: solve.Settings, meas: data.Measurements | None = None,
                    prob: tracking.TrackerProblem | None = None) -> dict:
     """The baseline: the nominal chain, only the tracker frame and the marker body fitted."""
-    fixed = replace(settings, prior=(1e-12, 1e-12), solver="gn", bounds=None, loss="l2")
-    res, prob = fit(setup, fixed, meas, prob=prob)
-    return prob.frames(res.params)
+    meas = meas if meas is not None else setup.measurements
+    return frames_fit(setup.model, meas, settings, prob if prob is not None else problem(setup, settings, meas))
 
 
 def frames_of(setup: Setup, result: solve.Result, prob: tracking.TrackerProblem) -> dict:
@@ -274,12 +284,20 @@ def relative_point_errors(pred: np.ndarray, measured: np.ndarray) -> np.ndarray:
     """The tracker-frame-free check of predicted marker points (N, M, 3) against measured ones: for ordered
     pairs of postures (a, b) (:func:`pair_partners`), b's points in a's marker-body frame, measured against
     predicted (each body frame the rigid fit of a's own points onto a's measured layout), mean over the points
-    (mm); one value per pair. A rigid error of the predictions' tracker frame cancels exactly.
+    (mm); one value per pair. With fewer than three points, which fix no body frame, each point's distance
+    from a to b, measured against predicted. Either way a rigid error of the predictions' tracker frame
+    cancels exactly.
 
     >>> P = np.random.default_rng(0).normal(size=(4, 3, 3))
     >>> bool(np.allclose(relative_point_errors(P @ np.diag([1.0, -1, -1]) + 2.0, P), 0.0))
     True
+    >>> bool(np.allclose(relative_point_errors(P[:, :1] @ np.diag([1.0, -1, -1]) + 2.0, P[:, :1]), 0.0))
+    True
     """
+    if measured.shape[1] < 3:
+        return np.concatenate([np.abs(np.linalg.norm(measured[b] - measured[a], axis=2)
+                                      - np.linalg.norm(pred[b] - pred[a], axis=2)).mean(1) * 1e3
+                               for a, b in enumerate(pair_partners(measured.shape[0]))] or [np.zeros(0)])
     centred = measured - measured.mean(1, keepdims=True)  # each posture's layout, the body frame's reference
     err = []
     for a, b in enumerate(pair_partners(measured.shape[0])):
@@ -462,24 +480,48 @@ def choose_compliance(setup: Setup, settings: solve.Settings, k: int = 5, say=No
     return ComplianceChoice(chosen, cv, full, screened)
 
 
-#: A nominal chain whose best tracker frame and marker body still leave the measurements this far off (RMS
-#: position, mm) is not a bent arm (a bent arm is millimetres off): an input is wrong.
-MAX_NOMINAL_RMS_MM = 20.0
+#: A nominal chain off the measurements by more than this factor times what a bend of the prior's starting size
+#: (:data:`poecal.estimation.prior.START_STD` per joint origin) leaves at the measured postures is suspect: the
+#: input mistakes poecal can test are tried, and one that explains it is an error.
+MISFIT_FACTOR = 2.5
+#: Beyond this factor times that size no bend explains the misfit, whether or not a tested mistake does.
+GROSS_FACTOR = 6.0
 
 
-def nominal_rms_mm(model: Model, meas: data.Measurements) -> float:
-    """The RMS position error (mm) of the nominal chain with its best-fitting tracker frame and marker body."""
-    frames = tracking.fitted_frames(model, meas)
+def nominal_rms_mm(model: Model, meas: data.Measurements, settings: solve.Settings | None = None) -> float:
+    """The RMS position error (mm) of the nominal chain with its least-squares tracker frame and marker body."""
+    frames = frames_fit(model, meas, settings or TRACKER_SETTINGS)
     pred = tracking.predict(model, model.nominal, frames, meas.q)
     return float(np.sqrt(np.mean(point_errors(pred, meas) ** 2)))
 
 
-def diagnose(setup: Setup, inputs: TrackerInputs) -> list[str]:
+def bend_rms_mm(model: Model, meas: data.Measurements, settings: solve.Settings | None = None) -> float:
+    """The RMS position error (mm) that a bend of the chain leaves at the measured postures, on average over
+    bends of :data:`poecal.estimation.prior.START_STD` per joint-origin component (independent), after the best
+    tracker frame and marker body took up what they can, with the stated noise: what "a bent arm" means for
+    this chain's size and these postures."""
+    settings = settings or TRACKER_SETTINGS
+    prob = tracking.TrackerProblem.build(model, meas, settings.sigma_trans_m, settings.sigma_rot_rad)
+    L = prob.layout
+    P = len(L.names)
+    G = np.zeros((P, P))
+    for sl in prob.chunks():  # the positions' Gauss-Newton matrix, chunk by chunk
+        J = prob.raw(prob.nominal, rows=sl)[1]
+        J = (J[:, 3:, :] if L.kind == "pose" else J).reshape(-1, P)
+        G += J.T @ J
+    c, f = np.arange(L.chain.stop), np.arange(L.chain.stop, L.marker.stop)
+    schur = G[np.ix_(c, c)] - G[np.ix_(c, f)] @ np.linalg.pinv(G[np.ix_(f, f)]) @ G[np.ix_(f, c)]
+    tau = np.where(is_rotation(L.names[L.chain]), prior_mod.START_STD[1], prior_mod.START_STD[0])
+    points = meas.count * (meas.points.shape[1] if meas.points is not None else 1)
+    return float(np.sqrt(np.sum(np.diag(schur) * tau**2) / points + 3 * settings.sigma_trans_m**2) * 1e3)
+
+
+def diagnose(setup: Setup, inputs: TrackerInputs, settings: solve.Settings | None = None) -> tuple[list[str], list[str]]:
     """Likely causes of a nominal misfit, each tried on the data: joint angles in degrees, positions in
-    millimetres, (poses) quaternions w x y z, or the marker on an earlier link of the chain; the variants that
-    at least halve the error are named first, then the causes the data cannot test."""
+    millimetres, (poses) quaternions w x y z, or the marker on an earlier link of the chain: (the variants that
+    at least halve the error, best first; the causes the data cannot test)."""
     meas, model = setup.measurements, setup.model
-    base = nominal_rms_mm(model, meas)
+    base = nominal_rms_mm(model, meas, settings)
     chain = setup.chain
     angular = np.array([setup.description.joints[j].type != "prismatic" for j in chain.joint_names])
     deg = np.array(meas.q, float)
@@ -509,24 +551,35 @@ def diagnose(setup: Setup, inputs: TrackerInputs) -> list[str]:
     tried = []
     for why, mv, mdl in candidates:
         try:
-            tried.append((why, nominal_rms_mm(mdl, mv)))
-        except (InputError, np.linalg.LinAlgError):
+            tried.append((why, nominal_rms_mm(mdl, mv, settings)))
+        except (InputError, SolveError, np.linalg.LinAlgError):
             continue
     found = [f"{why} (read so, the nominal fit is {e:.3g} mm RMS off instead of {base:.3g} mm)"
              for why, e in sorted(tried, key=lambda x: x[1]) if e < base / 2]
-    return found + ["joint columns in another order or of another robot", "a wrong base or tool link",
-                    "rows of the joints and of the tracker that are not the same posture"]
+    return found, ["joint columns in another order or of another robot", "a wrong base or tool link",
+                   "rows of the joints and of the tracker that are not the same posture"]
 
 
-def check_nominal(setup: Setup, inputs: TrackerInputs, accept: bool = False) -> str | None:
-    """A one-line error when no tracker frame and marker body make the nominal chain come within
-    :data:`MAX_NOMINAL_RMS_MM` of the measurements (with ``accept``: the text, to warn and record)."""
-    rms = nominal_rms_mm(setup.model, setup.measurements)
-    if rms <= MAX_NOMINAL_RMS_MM:
+def check_nominal(setup: Setup, inputs: TrackerInputs, accept: bool = False, settings: solve.Settings | None = None
+                  ) -> str | None:
+    """Whether the nominal chain, with its least-squares tracker frame and marker body, is as far off the
+    measurements as a bent arm can be (:func:`bend_rms_mm`): within :data:`MISFIT_FACTOR` times that, nothing;
+    beyond it, a one-line error when a tested input mistake explains the misfit (:func:`diagnose`) or it is
+    beyond :data:`GROSS_FACTOR` times that, else a warning's text (so also with ``accept``)."""
+    meas = setup.measurements
+    rms = nominal_rms_mm(setup.model, meas, settings)
+    bend = bend_rms_mm(setup.model, meas, settings)
+    if rms <= MISFIT_FACTOR * bend:
         return None
-    text = (f"{setup.measurements.path}: the data contradict the model: with the best tracker frame and marker "
-            f"body the nominal chain is {rms:.3g} mm RMS off (a bent arm is millimetres off); likely causes: "
-            f"{'; '.join(diagnose(setup, inputs))}")
+    found, untested = diagnose(setup, inputs, settings)
+    size = (f"with its best tracker frame and marker body the nominal chain is {rms:.3g} mm RMS off, "
+            f"{rms / bend:.2g}x what a bend of {prior_mod.START_STD[0] * 1e3:g} mm / "
+            f"{prior_mod.START_STD[1] * 1e3:g} mrad per joint origin leaves at these postures ({bend:.3g} mm)")
+    if not found and rms <= GROSS_FACTOR * bend:
+        return (f"{meas.path}: {size}; none of the input mistakes poecal can test explains it (degrees, "
+                "millimetres, the marker on another link), so it is calibrated as a strongly bent arm; if it is "
+                f"not one, check: {'; '.join(untested)}")
+    text = (f"{meas.path}: the data contradict the model: {size}; likely causes: {'; '.join(found + untested)}")
     if accept:
         return text
     raise MisfitError(f"{text}; fix the input, or keep this result with {option('accept_misfit')}")

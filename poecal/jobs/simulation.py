@@ -9,7 +9,7 @@ from typing import TYPE_CHECKING, Callable
 
 from .. import datasets
 from .. import simulate as sim_mod
-from ..errors import InputError
+from ..errors import InputError, option
 from ..geometry.robot import Robot
 from ..outputs import results
 from ..walking import motion as motion_mod
@@ -64,7 +64,7 @@ def run(robot_name: str | os.PathLike, gait: sim_mod.Gait, noise: sim_mod.Noise,
         out: str | os.PathLike, options: pairs.PairOptions = pairs.PairOptions(),
         bag: BagFormat | None = None, motion: str | os.PathLike | None = None,
         change: tuple[float, dict[str, float]] | None = None, physics: "PhysicsOptions | None" = None,
-        progress: Callable[[str], None] | None = None) -> SimulationSummary:
+        progress: Callable[[str], None] | None = None, deform_seed: int | None = None) -> SimulationSummary:
     """Simulate ``robot_name`` (a shipped robot or a folder with robot.json) and write the logs into ``out``
     (replaced as a whole), and a ROS 2 bag of them with ``bag``. ``actual``: ``table`` (the robot's
     actual_parameters), ``random`` or ``auto`` (the table where the setup has one, else random). With ``motion`` (a ``motion.csv`` of ``poecal plan``) the robot executes
@@ -73,7 +73,7 @@ def run(robot_name: str | os.PathLike, gait: sim_mod.Gait, noise: sim_mod.Noise,
     ``JOINT.vx``) at ``t_s``, as after a knock (``changed.urdf``, the ``changed`` column of the truth). With
     ``physics`` (:class:`poecal.physics.engine.PhysicsOptions`) the robot walks or executes the motion under
     MuJoCo's contact physics instead (``foot_wrenches.csv``, ``physics_phases.parquet``; ``progress`` is told of
-    the simulated time)."""
+    the simulated time). ``deform_seed`` draws the random deformation apart from the noise's ``seed``."""
     results.check_destination(out, [motion] if motion is not None else [], "simulation")
     if physics is not None:
         if change:
@@ -86,7 +86,11 @@ def run(robot_name: str | os.PathLike, gait: sim_mod.Gait, noise: sim_mod.Noise,
     robot = Robot.load(datasets.robot_spec(robot_name))
     if actual == "auto":
         actual = "table" if robot.spec.actual_parameters is not None else "random"
-    params = robot.actual_parameters() if actual == "table" else sim_mod.random_actual(robot.model, seed)
+    if deform_seed is not None and actual != "random":
+        raise InputError(f"{option('deform_seed')} draws a random deformation; give {option('actual', 'random')} "
+                         "with it (this setup's actual robot is its actual_parameters table)")
+    params = robot.actual_parameters() if actual == "table" else \
+        sim_mod.random_actual(robot.model, seed if deform_seed is None else deform_seed)
     if physics is not None:
         planned = motion_mod.read_motion(motion, robot.model.expansion(robot.joint_names).inputs) if motion is not None else None
         sim = physics_walk.simulate_physics(robot, None if planned is not None else gait, noise, seed, params,
@@ -102,7 +106,9 @@ def run(robot_name: str | os.PathLike, gait: sim_mod.Gait, noise: sim_mod.Noise,
         sim = sim_mod.simulate(robot, gait, noise, seed, params, change=after)
     wd = pairs.walking_pairs(sim.joint_log(), sim.pose_log(), robot.support, options)
     with results.writing(out, "simulation") as w:
-        sim_mod.write(sim, w.folder)
+        sim_mod.write(sim, w.folder, {"actual": actual,
+                                      "deform_seed": (seed if deform_seed is None else deform_seed)
+                                      if actual == "random" else None})
         if bag is not None:
             rosbag.write(w.folder / "bag", sim.joint_log(), sim.pose_log(), pose_type=bag.pose_type,
                          storage=bag.storage, stamp_offset_s=bag.stamp_start_s)
