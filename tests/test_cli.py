@@ -213,3 +213,18 @@ def test_the_command_line_loads_only_the_chosen_command(tmp_path):
     assert r.stdout.split() == ["False", "False"], r.stderr
     r = run_cli("chain", "--urdf", DYROS, "--from", "L_Sole", "--to", "Camera")
     assert r.returncode == 0 and "joints" in r.stdout, r.stderr
+
+
+def test_every_option_has_help_and_the_help_shows_the_defaults():
+    """Each command's options say what they are, and the help names the defaults (not None or False)."""
+    import argparse
+
+    from poecal.cli import build_parser
+
+    sub = next(a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction))
+    for name, parser in sub.choices.items():
+        for action in parser._actions:
+            if action.option_strings and action.option_strings[0] != "-h":
+                assert action.help, (name, action.option_strings)
+    text = sub.choices["simulate"].format_help()
+    assert "(default: circle)" in text and "(default: None)" not in text and "talos" in text

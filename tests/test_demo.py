@@ -120,3 +120,16 @@ def test_a_long_walks_distribution_is_drawn_through_few_quantiles():
     np.testing.assert_allclose(ys, exact, atol=0, rtol=0)  # every drawn point lies on the exact distribution
     gaps = np.diff(ys)
     assert gaps.max() <= 1.0 / (report.CDF_POINTS - 1) + 1.0 / x.size
+
+
+def test_the_report_of_a_walk_without_truth_describes_only_the_training_panel(tmp_path, walk_files):
+    """A calibration from logs alone (no truth to compare with): one error panel, and a caption that says so,
+    not the held-out and random panels of a simulation's report; direction labels end on whole terms."""
+    from helpers import run_cli
+
+    r = run_cli("calibrate", "--robot", "dyros_jet", "--joints", walk_files / "joints.csv", "--poses",
+                walk_files / "camera.tum", "--out", tmp_path / "cal")
+    assert r.returncode == 0, r.stderr
+    text = (tmp_path / "cal" / "report.html").read_text()
+    assert report.TRAINING_ONLY_CAPTION in text and "random configurations are against" not in text
+    assert report.short_label("+0.5*a.wx " * 20).endswith(" ...")

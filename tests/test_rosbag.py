@@ -191,3 +191,14 @@ def test_a_joint_named_twice_and_stamps_that_go_backwards_are_errors_as_in_a_csv
     _joint_bag(tmp_path / "fine", stamps, lambda k: ["hip", "knee"])  # the same bag in order reads
     walk = rosbag.read(BagSource(tmp_path / "fine"), ["hip", "knee"])
     np.testing.assert_allclose(walk.joints.time_s, stamps, atol=1e-9)
+
+
+def test_wrong_pose_frames_name_the_transforms_the_bag_has(dyros, tmp_path):
+    """A /tf bag read with frames it does not carry: the one-line error lists the frame pairs it does carry."""
+    from poecal import simulate as S
+
+    sim = S.simulate(dyros, S.Gait(duration_s=2.0), S.Noise.preset("paper"), seed=2)
+    rosbag.write(tmp_path / "b", sim.joint_log(), sim.pose_log(), pose_type="TFMessage")
+    with pytest.raises(InputError, match=r"no transform map -> camera .the bag has (--pose-frames|pose_frames) odom camera") as e:
+        rosbag.read(BagSource(tmp_path / "b", pose_frames=("map", "camera")), dyros.joint_names)
+    assert "\n" not in str(e.value)

@@ -666,3 +666,14 @@ def test_the_pair_check_with_one_marker_is_free_of_the_trackers_rotation():
     assert vectors > 3.0, vectors
     bent = P + rng.normal(0.0, 1e-3, P.shape)
     assert tracker_fit.relative_point_errors(bent, P).mean() > 0.5
+
+
+def test_validate_names_what_to_do_about_a_missing_joint_column_without_freeze(tmp_path):
+    """validate has no --freeze: its missing-column error says to add the column, not to freeze it."""
+    inputs, sim, truth, model = simulated(tmp_path, "jvrc1_camera_hand", sigma_m=2e-4, n=30)
+    out = tmp_path / "res"
+    tracker.run(inputs, solve.Settings(sigma_trans_m=2e-4), out, report=False)
+    df = pd.read_csv(inputs.measurements)
+    df.drop(columns=[model.chains["arm"].joint_names[0]]).to_csv(tmp_path / "less.csv", index=False)
+    r = run_cli("validate", "--result", out, "--measurements", tmp_path / "less.csv", "--out", tmp_path / "v")
+    assert one_line_error(r) and "missing joint column" in r.stderr and "--freeze" not in r.stderr, r.stderr

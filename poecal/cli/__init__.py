@@ -37,8 +37,22 @@ COMMANDS = {
 }
 
 
+class _DefaultsShown(argparse.ArgumentDefaultsHelpFormatter):
+    """Help that names each option's default, where it has one worth naming (not None, False or empty)."""
+
+    def _get_help_string(self, action):
+        if action.default in (None, False, [], (), argparse.SUPPRESS) or "%(default)" in (action.help or ""):
+            return action.help
+        return super()._get_help_string(action)
+
+
 class Parser(argparse.ArgumentParser):
-    """argparse with one-line errors: ``poecal calibrate: error: ...; see poecal calibrate --help``."""
+    """argparse with one-line errors: ``poecal calibrate: error: ...; see poecal calibrate --help``; the help shows
+    each option's default."""
+
+    def __init__(self, *args, **kwargs):
+        kwargs.setdefault("formatter_class", _DefaultsShown)
+        super().__init__(*args, **kwargs)
 
     def error(self, message):
         self.exit(2, f"{self.prog}: error: {message}; see {self.prog} --help\n")

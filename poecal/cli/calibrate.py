@@ -40,12 +40,14 @@ def add_pair_arguments(parser) -> None:
                         help="anchored pairs: the support sole turns within each phase as a polynomial of this degree "
                              "in time (0: it stays put, the paper's model); costs about half of what a walk "
                              "determines, pays where the sole rolls steadily (README)")
-    parser.add_argument("--interpolation", default=defaults.interpolation, choices=options.INTERPOLATIONS)
+    parser.add_argument("--interpolation", default=defaults.interpolation, choices=options.INTERPOLATIONS,
+                        help="how the joint log is read between its samples at the camera's stamps")
     parser.add_argument("--bandwidth", type=common.positive, default=defaults.bandwidth_s,
                         help="kernel smoothing bandwidth [s]")
     parser.add_argument("--contacts", nargs=2, metavar=("LEFT", "RIGHT"), default=defaults.contacts,
                         help="joint-log columns with contact flags or forces; override eq. 1")
-    parser.add_argument("--contact-threshold", type=common.number, default=defaults.contact_threshold)
+    parser.add_argument("--contact-threshold", type=common.number, default=defaults.contact_threshold,
+                        help="with --contacts: a foot is on the ground above this value of its column (e.g. N)")
     parser.add_argument("--min-phase", type=common.non_negative, default=defaults.min_phase_s,
                         help="drop single-support phases shorter than this [s]")
     parser.add_argument("--margin", type=common.non_negative, default=defaults.margin_s,
@@ -69,7 +71,7 @@ def register(parser) -> None:
                         help="the floor's wrench on each sole in the sole's frame (CSV/Parquet: time, "
                              "left_fx_n .. left_tz_nm, right_...; or l_foot_/r_foot_ with _mx_nm): the torques the "
                              "joints hold; without it, quasi-static from the URDF's masses")
-    parser.add_argument("--out", required=True)
+    parser.add_argument("--out", required=True, help="result folder (replaced as a whole when the run succeeds)")
     parser.add_argument("--time-unit", default=Inputs.__dataclass_fields__["time_unit"].default,
                         choices=list(options.TIME_UNITS), help="unit of both logs' stamps")
     add_pair_arguments(parser)

@@ -12,7 +12,7 @@ __all__ = ["register", "run"]
 
 
 def register(parser) -> None:
-    parser.add_argument("--urdf", required=True)
+    parser.add_argument("--urdf", required=True, help="the robot's URDF")
     parser.add_argument("--from", dest="start", required=True, help="start link (e.g. the sole)")
     parser.add_argument("--to", dest="end", required=True, help="end link (e.g. the camera)")
     parser.add_argument("--freeze", nargs="*", metavar="JOINT=VALUE", help="hold joints at a value")

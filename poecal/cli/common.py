@@ -184,7 +184,7 @@ def add_robot_arguments(parser, freeze_help: str = "joints held at a value (tors
     parser.add_argument("--robot", default=None, metavar="NAME|DIR",
                         help="a shipped robot setup (poecal robots: dyros_jet, talos, g1, jvrc1, icub) or a folder "
                              "with robot.json; instead of --urdf --left-foot --right-foot --camera")
-    parser.add_argument("--urdf", default=None)
+    parser.add_argument("--urdf", default=None, help="the robot's URDF (or --robot NAME|DIR)")
     parser.add_argument("--left-foot", default=None, help="left sole link")
     parser.add_argument("--right-foot", default=None, help="right sole link")
     parser.add_argument("--camera", default=None, help="camera link whose poses the odometry gives")
@@ -219,7 +219,8 @@ def add_solver_arguments(parser, defaults, noise_help: str, prior_example: str =
     """How a fit is solved (a :class:`poecal.options.Settings`; ``defaults`` the command's own)."""
     from .. import options
 
-    parser.add_argument("--solver", default=defaults.solver, choices=options.SOLVERS)
+    parser.add_argument("--solver", default=defaults.solver, choices=options.SOLVERS,
+                        help="gn: Gauss-Newton; lm: Levenberg-Marquardt; ipopt: IPOPT (with --bounds)")
     parser.add_argument("--bounds", default=None, help="box around nominal, e.g. 10mm,20mrad (ipopt)")
     parser.add_argument("--prior", default="auto",
                         help="Gaussian prior on the deviations from nominal: auto (its scale chosen by the data) or "
@@ -227,7 +228,8 @@ def add_solver_arguments(parser, defaults, noise_help: str, prior_example: str =
     parser.add_argument("--prior-groups", default=defaults.prior_groups, choices=options.PRIOR_GROUPS,
                         help="auto prior: one scale (rotations at a "
                              f"{options.LEVER_M:g} m lever), translations and rotations apart, or one per joint")
-    parser.add_argument("--loss", default=defaults.loss, choices=options.LOSSES, help=loss_help)
+    parser.add_argument("--loss", default=defaults.loss, choices=options.LOSSES,
+                        help=loss_help or "l2: least squares; huber, cauchy: robust to outlying pairs")
     stated = format_tolerance(defaults.sigma_trans_m, defaults.sigma_rot_rad)
     parser.add_argument("--noise-std", default=None if noise_from_data else stated,
                         help=noise_help + (f" (default {stated}, its ratio of rotation to translation the walk's "
@@ -315,7 +317,7 @@ def print_summary(summ, out) -> None:
         print(f"clock offset     camera lags {c['offset_s'] * 1e3:.2f} +- {c['std_s'] * 1e3:.2f} ms "
               "(estimated; profile in clock_offset.parquet)")
     print(f"solver           {summ.fit.solver}: {summ.fit.solver_status} after {summ.fit.iterations} iterations, "
-          f"{summ.fit.solve_time_s:.2f} s (the whole job {summ.wall_time_s:.2f} s)")
+          f"{summ.fit.solve_time_s:.2f} s (the whole job {summ.wall_time_s:.2f} s, after start-up)")
     print(f"wrote            {out}/calibrated.urdf and the result tables")
 
 
@@ -343,4 +345,4 @@ def directions_lines(fit, kind: str = "walking") -> list[str]:
     return [f"determined       {k} of {P} directions by the data (posterior std below half the prior's); the "
             f"prior holds {weak} {seen} weakly; {invisible} are invisible to {blind} (names in "
             "summary.json)",
-            f"prior            {how}: {scale}; noise {est.noise_scale:.3g} x the stated"]
+            f"prior            {how}: {scale}; {est.noise_text()}"]

@@ -18,7 +18,8 @@ def register(parser) -> None:
     parser.add_argument("--duration", type=common.positive, default=defaults["duration_s"], help="walk duration [s]")
     parser.add_argument("--seed", type=common.count, default=defaults["seed"],
                         help="the simulation's random seed (a whole number >= 0)")
-    parser.add_argument("--solver", default=defaults["solver"], choices=options.SOLVERS)
+    parser.add_argument("--solver", default=defaults["solver"], choices=options.SOLVERS,
+                        help="gn: Gauss-Newton; lm: Levenberg-Marquardt; ipopt: IPOPT")
     parser.add_argument("--plan", action="store_true",
                         help="also plan a calibration motion of the same duration and calibrate from it (side by side)")
 

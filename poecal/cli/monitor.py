@@ -19,7 +19,7 @@ def register(parser) -> None:
     parser.add_argument("--time-unit", default=WalkSource.__dataclass_fields__["time_unit"].default,
                         choices=list(options.TIME_UNITS), help="unit of the stamps")
     common.add_monitor_arguments(parser)
-    parser.add_argument("--out", required=True)
+    parser.add_argument("--out", required=True, help="folder for the monitor's tables and figure")
 
 
 def run(args) -> int:

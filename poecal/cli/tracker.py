@@ -15,13 +15,13 @@ __all__ = ["register", "inputs", "run"]
 
 def register(parser) -> None:
     defaults = TrackerInputs.__dataclass_fields__
-    parser.add_argument("--urdf", required=True)
+    parser.add_argument("--urdf", required=True, help="the robot's URDF")
     parser.add_argument("--base", required=True, help="the chain's base link (the tracker frame is fitted in it)")
     parser.add_argument("--tool", required=True, help="the link that carries the marker (its offset is fitted)")
     parser.add_argument("--measurements", required=True,
                         help="CSV or Parquet, one row per posture: a column per chain joint and marker points "
                              "x1,y1,z1[,x2,...] or a pose x,y,z,qx,qy,qz,qw (metres, tracker frame)")
-    parser.add_argument("--out", required=True)
+    parser.add_argument("--out", required=True, help="result folder (replaced as a whole when the run succeeds)")
     common.add_solver_arguments(parser, TRACKER_SETTINGS,
                                 "tracker noise std per coordinate (and per rotation component, poses)", "5mm,10mrad",
                                 "huber by default: real postures include a few that disagree with the rest")
@@ -67,5 +67,5 @@ def run(args) -> int:
                                               summ["compliance"]["values_rad_per_Nm"].items()))
     print(f"verdict          {summ['verdict']}")
     print(f"wrote            {args.out}/calibrated.urdf, frames_fitted.parquet and the result tables "
-          f"(the whole job {summ['wall_time_s']:.1f} s)")
+          f"(the whole job {summ['wall_time_s']:.1f} s, after start-up)")
     return 0

@@ -47,7 +47,7 @@ def run(args) -> int:
     out = validate.run(args.result, Path(args.measurements) if args.measurements else None, walk, progress=common.say,
                        out=args.out, reregister=not args.same_tracker, truth=args.truth)
     what = f"{out['postures']} postures" if out["kind"] == "tracker" else \
-        f"{out['pairs']['left'] + out['pairs']['right']} pairs of the new walk"
+        f"{out['pairs']['left'] + out['pairs']['right']} pairs of the {'training' if out.get('note') else 'new'} walk"
     print(f"validated        {what}")
     if out.get("frames") == "re-registered":
         print("frames           each chain's tracker frame and marker fitted again on these postures (the arm's "

@@ -88,7 +88,9 @@ def validate_tracker(res: results.ResultFolder, measurements: Path, say, dest=No
     summ = res.summary
     nominal, calibrated, robot, nom_desc = stored.tracker_models(res)
     chain = nominal.chains["arm"]
-    meas = data.read_measurements(measurements, chain.joint_names, robot.get("freeze") or {}, nominal.mimic)
+    meas = data.read_measurements(measurements, chain.joint_names, robot.get("freeze") or {}, nominal.mimic,
+                                  "add them: the result's chain moves these joints (the joints it was calibrated "
+                                  "with frozen need no column)")
     kind = "points" if meas.points is not None else "pose"
     cols = res.columns("frames_fitted")
     kept = {"calibrated": tracker_fit.frames_from_table(cols, "calibrated"),

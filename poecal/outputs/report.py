@@ -21,11 +21,12 @@ import numpy as np
 from .. import files
 from ..errors import render as render_message
 from . import results
+from .summary import Estimator
 
-__all__ = ["COLORS", "pyplot", "plain", "save_png", "CDF_POINTS", "draw_cdf", "fig_errors", "fig_postures",
+__all__ = ["COLORS", "pyplot", "plain", "short_label", "save_png", "CDF_POINTS", "draw_cdf", "fig_errors", "fig_postures",
            "fig_directions", "fig_information", "fig_convergence", "fig_support", "fig_clock_offset", "FIGURES",
            "MOTIONS", "verdict", "plan_figure", "monitor_figure", "labelled", "saved", "render", "CAPTIONS",
-           "TRACKER_CAPTIONS", "render_into"]
+           "TRAINING_ONLY_CAPTION", "TRACKER_CAPTIONS", "render_into"]
 
 COLORS = {"left": "#1f77b4", "right": "#d62728", "nominal": "#7f7f7f", "calibrated": "#2ca02c", "actual": "#ff7f0e",
           "prior": "#9467bd"}
@@ -149,6 +150,21 @@ def fig_postures(d, plt):
     return fig
 
 
+
+def short_label(label: str, width: int = 60) -> str:
+    """A direction's label cut to whole terms within ``width`` characters, ``...`` where terms were left out
+    (the full label is in directions.parquet).
+
+    >>> short_label("+0.58*R_KneePitch.wz +0.49*R_AnklePitch.wz -0.40*R_AnklePitch.wx", 45)
+    '+0.58*R_KneePitch.wz +0.49*R_AnklePitch.wz ...'
+    """
+    terms, out = label.split(), []
+    for t in terms:
+        if out and len(" ".join(out + [t])) > width:
+            return " ".join(out) + " ..."
+        out.append(t)
+    return " ".join(out)
+
 def fig_directions(d, plt):
     """The combinations the data determine: estimate +- 2 std, the prior's 2 std, and the truth when known."""
     dr = d["directions"]
@@ -164,7 +180,7 @@ def fig_directions(d, plt):
     if np.isfinite(dr.actual_mm).any():
         ax.plot(dr.actual_mm, y, "x", color=COLORS["actual"], ms=7, mew=2, label="actual (simulation)")
     ax.axvline(0, color="k", lw=0.6)
-    ax.set_yticks(y, [f"{k + 1}: {lbl[:60]}" for k, lbl in enumerate(dr.label)], fontsize=8)
+    ax.set_yticks(y, [f"{k + 1}: {short_label(lbl)}" for k, lbl in enumerate(dr.label)], fontsize=8)
     plain(ax.get_yticklabels())
     ax.set_xlabel("deviation from nominal [mm-equivalent; rotations at 0.5 m]")
     ax.set_title(f"The {n} combinations the data determine, best determined first")
@@ -312,7 +328,7 @@ def _rows(summ: dict) -> list[tuple[str, str]]:
                  if "metre_equivalent" in std else ", ".join(f"{k} {v * 1e3:.3g}" for k, v in std.items()))
         rows.append(("estimator", f"Gaussian prior on the origins' deviations, {scale} "
                                   f"({'chosen by the data' if est['kind'] == 'evidence' else 'fixed'}); "
-                                  f"noise {est['noise_scale']:.3g}x the stated"))
+                                  f"{Estimator.from_json(est).noise_text()}"))
     rot = [("rms orientation error, training",
             f"{summ['rms_err_rot_mrad_before']:.4g} -> {summ['rms_err_rot_mrad_after']:.4g} mrad")] \
         if "rms_err_rot_mrad_after" in summ else []
@@ -517,6 +533,11 @@ CAPTIONS = {
 }
 
 
+#: The errors' caption of a walk without a truth to compare with (a real robot's).
+TRAINING_ONLY_CAPTION = ("Relative position errors of the training pairs before (grey) and after (green) "
+                         "calibration, measured (odometry noise included): how well each model fits this walk. How "
+                         "the calibration predicts other motions, poecal validate on another walk says.")
+
 #: Captions that differ for a tracker's postures.
 TRACKER_CAPTIONS = {
     "errors": "Marker position errors before (grey: the nominal chain with its tracker frame and marker fitted) "
@@ -559,6 +580,8 @@ def render_into(folder: Path, summary: dict) -> list[str]:
         params[c] = params[c].astype(float)
 
     captions = {**CAPTIONS, **(TRACKER_CAPTIONS if summ.get("kind") == "tracker" else {})}
+    if summ.get("kind") != "tracker" and (d["evaluation"] is None or not len(d["evaluation"])):
+        captions["errors"] = TRAINING_ONLY_CAPTION
 
     def img(name):
         b64 = base64.b64encode(images[name]).decode("ascii")

@@ -31,6 +31,7 @@ class Estimator:
     log_evidence: float | None = None
     max_std_m_equivalent: float | None = None
     frames_prior_std: float | None = None  # a tracker's frames: a prior so wide it is flat
+    noise_std: dict | None = None  # the noise the fit assumed: {"trans_m", "rot_rad"} (stated or the default)
 
     @classmethod
     def of(cls, result: solve.Result, settings: Settings) -> "Estimator":
@@ -38,7 +39,8 @@ class Estimator:
         kind = x.get("estimator", settings.estimator)
         prior = "prior_std" in x
         return cls(kind, result.sigma_scale, x["prior_std"] if prior else None, x.get("prior_groups") if prior else None,
-                   x.get("log_evidence") if prior else None, settings.max_std if kind == "truncate" else None)
+                   x.get("log_evidence") if prior else None, settings.max_std if kind == "truncate" else None,
+                   noise_std={"trans_m": settings.sigma_trans_m, "rot_rad": settings.sigma_rot_rad})
 
     def to_json(self) -> dict:
         out = {"kind": self.kind, "noise_scale": self.noise_scale}
@@ -48,7 +50,15 @@ class Estimator:
             out["max_std_m_equivalent"] = self.max_std_m_equivalent
         if self.frames_prior_std is not None:
             out["frames_prior_std"] = self.frames_prior_std
+        if self.noise_std is not None:
+            out["noise_std"] = self.noise_std
         return out
+
+    def noise_text(self) -> str:
+        """The noise scale as a ratio to the noise the fit assumed, with that noise (stated or the default)."""
+        n = self.noise_std
+        assumed = f" ({n['trans_m'] * 1e3:.3g} mm, {n['rot_rad'] * 1e3:.3g} mrad)" if n else ""
+        return f"the residuals {self.noise_scale:.3g}x the noise assumed{assumed}"
 
     @classmethod
     def from_json(cls, d: dict | None) -> "Estimator":

@@ -475,16 +475,17 @@ class Measurements:
 
 
 def read_measurements(path: str | os.PathLike, joint_names: Sequence[str],
-                      frozen: Mapping[str, float] | None = None, mimic: Mapping[str, Mimic] | None = None
-                      ) -> Measurements:
+                      frozen: Mapping[str, float] | None = None, mimic: Mapping[str, Mimic] | None = None,
+                      missing_fix: str | None = None) -> Measurements:
     """A tracker calibration file: one row per posture, a column per chain joint (URDF names) and either
     marker points ``x1,y1,z1, x2,y2,z2, ...`` (metres, tracker frame; FIGAROH's layout) or a tracked body's
-    pose ``x,y,z,qx,qy,qz,qw``; ``mimic`` joints take their value from their leader's column."""
+    pose ``x,y,z,qx,qy,qz,qw``; ``mimic`` joints take their value from their leader's column. ``missing_fix``:
+    what the error of a missing joint column tells to do (default: add it or hold it with ``--freeze``)."""
     frozen = dict(frozen or {})
     mimic = _mimic_of(joint_names, frozen, mimic)
     if mimic:
         expansion = mimic_expansion(joint_names, mimic)
-        meas = read_measurements(path, expansion.inputs, frozen)
+        meas = read_measurements(path, expansion.inputs, frozen, missing_fix=missing_fix)
         return replace(meas, joint_names=tuple(joint_names), q=expansion.apply(meas.q))
     import re
 
@@ -517,7 +518,7 @@ def read_measurements(path: str | os.PathLike, joint_names: Sequence[str],
     if missing:
         close = difflib.get_close_matches(missing[0], names, n=2, cutoff=0.6)
         raise InputError(f"{path}: missing joint column(s) {missing[:6]}{f' (close: {close})' if close else ''}; "
-                         f"add them or hold them with {option('freeze', 'JOINT=VALUE')}")
+                         + (missing_fix or f"add them or hold them with {option('freeze', 'JOINT=VALUE')}"))
     n = len(cols[measured[0]]) if measured[0] in cols else 0
     if n == 0:
         raise InputError(f"{path}: no postures; one row per posture")

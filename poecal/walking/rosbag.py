@@ -96,7 +96,7 @@ def read(source: BagSource, joint_names: Sequence[str], frozen: Mapping[str, flo
     joint_rows, pose_rows = [], []
     seen_names: set[str] = set()
     skipped_missing = 0
-    tf_other = 0
+    tf_other, tf_pairs = 0, set()
     try:
         with AnyReader([path]) as reader:
             topics = {c.topic: c.msgtype for c in reader.connections}
@@ -132,9 +132,10 @@ def read(source: BagSource, joint_names: Sequence[str], frozen: Mapping[str, flo
                     joint_rows.append([_stamp(msg, bag_ns)] + [pos.get(j, frozen.get(j, np.nan)) for j in joint_names])
                 elif is_tf:
                     for tr in msg.transforms:
-                        if (tr.header.frame_id.lstrip("/"), tr.child_frame_id.lstrip("/")) != \
-                                tuple(f.lstrip("/") for f in source.pose_frames):
+                        pair = (tr.header.frame_id.lstrip("/"), tr.child_frame_id.lstrip("/"))
+                        if pair != tuple(f.lstrip("/") for f in source.pose_frames):
                             tf_other += 1
+                            tf_pairs.add(pair)
                             continue
                         p, o = tr.transform.translation, tr.transform.rotation
                         pose_rows.append([_stamp(tr, bag_ns), p.x, p.y, p.z, o.x, o.y, o.z, o.w])
@@ -158,6 +159,8 @@ def read(source: BagSource, joint_names: Sequence[str], frozen: Mapping[str, flo
     if not pose_rows:
         what = f"no transform {source.pose_frames[0]} -> {source.pose_frames[1]}" if source.pose_frames and \
             topics[source.pose_topic] == POSE_TYPES["TFMessage"] else "no message"
+        if tf_pairs:  # the transforms the bag does have, for the right --pose-frames
+            what += f" (the bag has {option('pose_frames')} {', '.join(f'{a} {b}' for a, b in sorted(tf_pairs)[:8])})"
         raise InputError(f"{path}: {what} on {source.pose_topic!r}; check the topic and frames")
     J, dup_j = _increasing(path, source.joint_topic, np.asarray(joint_rows, float))
     P, dup_p = _increasing(path, source.pose_topic, np.asarray(pose_rows, float))
