@@ -133,3 +133,9 @@ def test_the_report_of_a_walk_without_truth_describes_only_the_training_panel(tm
     text = (tmp_path / "cal" / "report.html").read_text()
     assert report.TRAINING_ONLY_CAPTION in text and "random configurations are against" not in text
     assert report.short_label("+0.5*a.wx " * 20).endswith(" ...")
+    # a validation into the result folder reaches its report
+    r = run_cli("validate", "--result", tmp_path / "cal", "--joints", walk_files / "joints.csv", "--poses",
+                walk_files / "camera.tum")
+    assert r.returncode == 0, r.stderr
+    text = (tmp_path / "cal" / "report.html").read_text()
+    assert "validation note" in text and "training check" in text and "validation verdict" in text

@@ -200,6 +200,8 @@ def replay_in_c_and_python(replay, mon, robot, table):
         expected.append((streaming.update(mon, state, {foot: qa}, {foot: qb}, {foot: dg}), state.p.copy()))
     out = subprocess.run([replay], input="\n".join(lines) + "\n", capture_output=True, text=True, check=True)
     got = out.stdout.splitlines()
+    silent = subprocess.run([replay], input="", capture_output=True, text=True)  # no input is not a success
+    assert silent.returncode == 2 and "no input" in silent.stderr and silent.stderr.count("\n") == 1
     assert len(got) == 2 * len(expected)
     worst_stat = worst_p = 0.0
     for k, (rep, p) in enumerate(expected):

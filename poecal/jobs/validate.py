@@ -27,7 +27,7 @@ from ..estimation import evaluate, pipeline, tracker_fit, tracking
 from ..estimation.pipeline import WalkSource
 from ..geometry import inertia, lie
 from ..geometry.robot import Robot
-from ..outputs import results, stored
+from ..outputs import report, results, stored
 from ..walking import data
 
 __all__ = ["stats", "VALIDATION_JSON", "check_output", "validate_tracker", "validate_walking", "run"]
@@ -56,7 +56,7 @@ def _write(res: results.ResultFolder, columns: dict, out: str | os.PathLike | No
     """The validation's rows: into ``out`` (a folder of its own, with the summary), or into the result folder
     (recorded there as derived: the next calibration into the folder replaces it)."""
     name = results.TABLES["validation"]
-    meta = {"verdict": summary["verdict"]} if "verdict" in summary else None
+    meta = {k: summary[k] for k in ("verdict", "note", "measurements", "source") if k in summary} or None
     if out is not None:
         with results.writing(out, "validation", [res.folder]) as w:
             w.table("validation", columns, meta)
@@ -65,6 +65,8 @@ def _write(res: results.ResultFolder, columns: dict, out: str | os.PathLike | No
     path = res.folder / name
     files.write_table(path, columns, meta)
     results.register_derived(res.folder, [path.name])
+    if (res.folder / results.REPORT).is_file():  # the result's report shows its validation
+        report.render(res.folder)
     return path
 
 

@@ -23,7 +23,7 @@ from ..errors import render as render_message
 from . import results
 from .summary import Estimator
 
-__all__ = ["COLORS", "pyplot", "plain", "short_label", "save_png", "CDF_POINTS", "draw_cdf", "fig_errors", "fig_postures",
+__all__ = ["COLORS", "pyplot", "plain", "short_label", "save_png", "CDF_POINTS", "draw_cdf", "fig_errors", "fig_postures", "validation_rows",
            "fig_directions", "fig_information", "fig_convergence", "fig_support", "fig_clock_offset", "FIGURES",
            "MOTIONS", "verdict", "plan_figure", "monitor_figure", "labelled", "saved", "render", "CAPTIONS",
            "TRAINING_ONLY_CAPTION", "TRACKER_CAPTIONS", "render_into"]
@@ -62,7 +62,36 @@ def _load(res: results.ResultFolder) -> dict:
         "evaluation": res.table("evaluation") if res.has("evaluation") else None,
         "clock_offset": res.table("clock_offset") if res.has("clock_offset") else None,
         "measurements": res.table("measurements") if res.has("measurements") else None,
+        "validation": validation_rows(res),
     }
+
+
+def validation_rows(res: results.ResultFolder) -> list[tuple[str, str]]:
+    """The report's rows of the validation written into the result folder (``poecal validate``), if any: the
+    new data's mean errors before and after, and the verdict."""
+    if not res.has("validation"):
+        return []
+    import json
+
+    import pyarrow.parquet as pq
+
+    from ..estimation.evaluate import Verdict
+
+    path = res.folder / results.TABLES["validation"]
+    t = res.columns("validation")
+    meta = pq.read_schema(path).metadata or {}
+    keep = t["frame_a"] != t["frame_b"] if "frame_a" in t else np.ones(len(t["err_pos_mm_nominal"]), bool)
+    nom, cal = (float(np.mean(t[f"err_pos_mm_{k}"][keep])) for k in ("nominal", "calibrated"))
+    units = "phases" if "frame_a" in t else "postures"
+    got = {k.decode()[len("poecal."):]: json.loads(v) for k, v in meta.items() if k.startswith(b"poecal.")}
+    source = got.get("measurements") or (got.get("source") or {}).get("joints") or "new data"
+    rows = [("validation", f"{source}: mean position error {nom:.4g} -> {cal:.4g} mm (poecal validate, "
+                           f"{results.TABLES['validation']})")]
+    if "note" in got:
+        rows.append(("validation note", got["note"]))
+    if "verdict" in got:
+        rows.append(("validation verdict", Verdict(**got["verdict"]).describe(units)))
+    return rows
 
 
 def save_png(fig, path: Path) -> bytes:
@@ -573,7 +602,7 @@ def render_into(folder: Path, summary: dict) -> list[str]:
     summ = d["summary"]
     # messages recorded with the library's option marks read as its keywords here
     summary_html = "".join(f"<tr><th>{html.escape(a)}</th><td>{html.escape(render_message(b))}</td></tr>"
-                           for a, b in _rows(summ))
+                           for a, b in _rows(summ) + d["validation"])
     nulls = "".join(f"<li><code>{html.escape(n)}</code></li>" for n in summ["unidentifiable_directions"])
     params = d["parameters"].copy()
     for c in ("nominal", "calibrated", "std") + (("actual",) if "actual" in params.columns else ()):
