@@ -79,3 +79,26 @@ def test_the_same_deformed_robot_walks_twice_and_validate_scores_against_its_tru
     r = run_cli("validate", "--result", tmp_path / "cal", "--joints", tmp_path / "w2" / "joints.csv", "--poses",
                 tmp_path / "w2" / "camera.tum", "--truth", tmp_path / "cal", "--out", tmp_path / "v2")
     assert one_line_error(r) and "not a poecal simulate folder" in r.stderr
+
+
+def test_a_calibration_on_one_pattern_predicts_the_other_patterns_better_than_nominal(dyros):
+    """Trained on 15 s of each pattern, DYROS-JET deformed at random (+-5 mm / +-10 mrad): the other two
+    patterns' walks (other noise) and random configurations, against the truth, are all predicted better than by
+    the nominal model (studies/generalisation.py measures three robots, three seeds, and Table I's deformation,
+    where a circle's calibration does not carry to turning walks)."""
+    from poecal.estimation import evaluate, pipeline
+
+    actual = S.random_actual(dyros.model, 101)
+    patterns = ("circle", "straight", "turn")
+    tests = {p: S.simulate(dyros, S.Gait(duration_s=15, pattern=p), S.Noise.preset("paper"), seed=51, actual=actual)
+             for p in patterns}
+    r0 = evaluate.random_configuration_errors(dyros, dyros.model.nominal, actual, n=200).mean()
+    for train in patterns:
+        sim = S.simulate(dyros, S.Gait(duration_s=15, pattern=train), S.Noise.preset("paper"), seed=1, actual=actual)
+        prep = pipeline.prepare_logs(dyros, sim.joint_log(), sim.pose_log())
+        p = solve.fit(prep.model, prep.observations, solve.Settings()).params
+        for test, tsim in tests.items():
+            if test != train:
+                ratio = evaluate.walk_errors(tsim, p)[0].mean() / evaluate.walk_errors(tsim, dyros.model.nominal)[0].mean()
+                assert ratio < 0.8, (train, test, ratio)
+        assert evaluate.random_configuration_errors(dyros, p, actual, n=200).mean() < 0.8 * r0, train
