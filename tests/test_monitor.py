@@ -293,3 +293,25 @@ def test_a_walk_no_kinematic_change_explains_keeps_the_last_good_model(calibrate
     r, table = monitor(root, joints, poses, "mon-frozen-exact")
     assert "camera poses frozen from 30.00" in r.stderr and not table.alarm.any()
     assert table.t_end_s.max() < 30.5
+
+
+def test_monitor_figure_rings_phases_above_the_threshold_inside_an_alarms_hold_off(tmp_path, monkeypatch):
+    """A phase above the threshold without an alarm (the hold-off after one) is drawn as such, not as a point
+    that should have raised an alarm and did not."""
+    from poecal.outputs import report
+
+    seen = {}
+
+    def keep(plt, fig, folder, name):
+        seen["legend"] = [t.get_text() for t in fig.axes[0].get_legend().get_texts()]
+        plt.close(fig)
+        return [name]
+
+    monkeypatch.setattr(report, "saved", keep)
+    cols = {"t_start_s": np.arange(6.0), "statistic": np.array([0.5, 3.0, 2.0, 1.5, 0.4, 0.3]),
+            "threshold": np.ones(6), "foot": np.array(["left", "right"] * 3), "alarm": np.array([0, 1, 0, 0, 0, 0], bool)}
+    report.monitor_figure(tmp_path, cols, [{"t_s": 1.0, "joints": ["L_KneePitch"]}])
+    assert any("hold-off" in t for t in seen["legend"]), seen
+    cols["statistic"] = np.array([0.5, 3.0, 0.2, 0.2, 0.4, 0.3])
+    report.monitor_figure(tmp_path, cols, [{"t_s": 1.0, "joints": ["L_KneePitch"]}])
+    assert not any("hold-off" in t for t in seen["legend"]), seen

@@ -497,15 +497,21 @@ def plan_figure(folder: str | os.PathLike, motion, summary: dict, chains: dict[s
 
 def monitor_figure(folder: str | os.PathLike, columns: dict, alarms: list[dict]) -> list[str]:
     """``monitor.png``: the test statistic of each single-support phase over its threshold (1: the alarm
-    level), alarms marked with the joints they named. Returns the names written."""
+    level), alarms marked with the joints they named, phases above the level inside an alarm's hold-off ringed.
+    Returns the names written."""
     plt = pyplot()
-    fig, ax = plt.subplots(figsize=(10, 3.6))
+    fig, ax = plt.subplots(figsize=(12, 3.6))
     t = np.asarray(columns["t_start_s"], float)
     ratio = np.asarray(columns["statistic"], float) / np.asarray(columns["threshold"], float)
     for foot in ("left", "right"):
         m = np.asarray(columns["foot"]) == foot
         ax.plot(t[m], ratio[m], ".", ms=3, color=COLORS[foot], label=f"{foot} support phases")
     ax.axhline(1.0, color="k", lw=1, ls="--", label="alarm threshold")
+    if "alarm" in columns:  # above the threshold but no alarm: the hold-off while the re-estimate settles
+        quiet = (ratio > 1.0) & ~np.asarray(columns["alarm"], bool)
+        if quiet.any():
+            ax.plot(t[quiet], ratio[quiet], "o", ms=6, mfc="none", color=COLORS["actual"],
+                    label="above, in the hold-off after an alarm (no new alarm)")
     for a in alarms:
         ax.axvline(a["t_s"], color=COLORS["actual"], lw=1.5)
         txt = ax.text(a["t_s"], ax.get_ylim()[1] * 0.95, " " + (", ".join(a["joints"]) or "alarm"), fontsize=7,
@@ -513,6 +519,7 @@ def monitor_figure(folder: str | os.PathLike, columns: dict, alarms: list[dict])
         plain([txt])
     labelled(ax, "time [s]", "statistic / threshold",
              "Kinematic consistency per single-support phase (score test against the current model)", "upper left")
+    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))  # beside the axes: clear of the alarms' names
     return saved(plt, fig, folder, "monitor.png")
 
 
