@@ -101,6 +101,11 @@ def test_a_knock_is_detected_named_and_re_estimated(calibrated, knock):
     assert first.changed_joints.split(",")[0] == "R_AnklePitch"
     summary = json.loads((root / "mon-knock" / "monitor.json").read_text())
     assert summary["recalibrated"] and summary["alarms"][0]["joints"][0] == "R_AnklePitch"
+    # the 20 mrad knock reads as a rotation of that joint's origin (mrad), not as a mm-equivalent size; at the
+    # alarm the window has seen part of it (measured: 4.5 mrad, 0.28 mm, the knee's origin sharing the rest)
+    a = summary["alarms"][0]
+    rot, trans = a["change_rot_mrad"]["R_AnklePitch"], a["change_trans_mm"]["R_AnklePitch"]
+    assert rot > 2.0 and rot > 5 * trans, (rot, trans)
     # the re-estimated URDF against the calibration it started from, on a held-out walk of the changed robot
     held = S.simulate(robot, S.Gait(), S.Noise(), seed=99, actual=changed)
     err_recal = held_errors(robot, held, root / "mon-knock" / "recalibrated.urdf")

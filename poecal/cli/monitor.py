@@ -30,7 +30,7 @@ def run(args) -> int:
     print(f"phases           {summ.phases} single-support phases, {summ.per_phase_ms:.1f} ms each")
     if summ.alarms:
         for a in summ.alarms:
-            print(f"alarm            t = {a.t_s:.1f} s: {', '.join(a.joints) or 'no single joint named'}")
+            print(f"alarm            t = {a.t_s:.1f} s: {a.describe()}")
         if summ.refused:
             print(f"poecal: warning: {summ.refused}", file=sys.stderr)
             print(f"wrote            {args.out}/recalibrated.urdf (the result's model: the re-estimate was refused), "

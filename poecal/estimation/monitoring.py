@@ -112,9 +112,18 @@ class Alarm:
     statistic: float
     threshold: float
     window: int
+    change_rot_mrad: dict[str, float] = field(default_factory=dict)  # per joint, the rotation of its change
+    change_trans_mm: dict[str, float] = field(default_factory=dict)  # and its translation
 
     def to_json(self) -> dict:
         return {**asdict(self), "joints": list(self.joints)}
+
+    def describe(self) -> str:
+        """The joints named, each with the change of its origin the alarm's window saw (a part of a knock, the
+        re-estimate that follows finds the rest) as a rotation and a translation."""
+        seen = ", ".join(f"{j} {self.change_rot_mrad.get(j, 0.0):.3g} mrad / {self.change_trans_mm.get(j, 0.0):.3g} mm"
+                         for j in self.joints)
+        return f"{', '.join(self.joints)} (seen so far: {seen})" if self.joints else "no single joint named"
 
 
 #: The per-phase columns of a replay (``monitor.parquet``).
@@ -157,7 +166,8 @@ def replay(mon: streaming.Monitor, walked: list, progress: Callable[[str], None]
             rows[k].append(v)
         if rep.alarm:
             alarms.append(Alarm(rows["t_start_s"][-1], tuple(rep.changed_joints), rep.change, rep.statistic,
-                                rep.threshold, rep.window))
+                                rep.threshold, rep.window, {j: r for j, (r, _) in rep.change_parts.items()},
+                                {j: t for j, (_, t) in rep.change_parts.items()}))
             say(f"alarm at t = {rows['t_start_s'][-1]:.1f} s: statistic {rep.statistic:.1f} > {rep.threshold:.1f} "
                 f"({rep.dof} directions, {rep.window} phases); changed: {', '.join(rep.changed_joints) or 'no single joint'}")
     per_phase_ms = (time.perf_counter() - t0) / max(len(walked), 1) * 1e3

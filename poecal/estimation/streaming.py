@@ -34,7 +34,7 @@ import numpy as np
 from ..geometry.chain import Model
 from . import residual
 
-__all__ = ["NAME_SIGMA", "Monitor", "MonitorState", "PhaseReport", "chi2_threshold", "phase_terms", "score_test",
+__all__ = ["NAME_SIGMA", "Monitor", "MonitorState", "PhaseReport", "chi2_threshold", "change_parts", "phase_terms", "score_test",
            "joint_blocks", "noise_scale", "update"]
 
 #: Joint-origin blocks whose estimated change is at least this many std are named on an alarm.
@@ -135,6 +135,7 @@ class PhaseReport:
     changed_joints: tuple[str, ...] = ()
     change: dict = field(default_factory=dict)  # joint -> estimated change (mm-equivalent norm of its block)
     window: int = 0  # phases of the test reported
+    change_parts: dict = field(default_factory=dict)  # joint -> (rotation mrad, translation mm) of its change
 
 
 def chi2_threshold(dof: int, false_alarm: float) -> float:
@@ -221,6 +222,21 @@ def _named_changes(monitor: Monitor, F: np.ndarray, delta: np.ndarray) -> tuple[
     return named[:3], {b: size[b] for b in named[:3]}
 
 
+def change_parts(monitor: Monitor, delta: np.ndarray, joints) -> dict[str, tuple[float, float]]:
+    """Per joint of ``joints``, its origin's estimated change ``delta`` as (rotation mrad, translation mm): a
+    knock is a rotation or a shift, which the mm-equivalent size mixes."""
+    from ..geometry.chain import is_rotation
+
+    names = monitor.model.param_names
+    rot = is_rotation(names)
+    order, block_of = joint_blocks(names)
+    out = {}
+    for j in joints:
+        idx = np.flatnonzero(block_of == order.index(j))
+        out[j] = (float(np.linalg.norm(delta[idx][rot[idx]]) * 1e3), float(np.linalg.norm(delta[idx][~rot[idx]]) * 1e3))
+    return out
+
+
 def noise_scale(monitor: Monitor, phases, p: np.ndarray) -> float:
     """The RMS of the whitened residuals of ``phases`` (``(chain, q_a, q_b, dg)`` each) at ``p``, per component:
     about 1 where the model explains them to the calibration's noise, as a calibration's ``sigma_scale``."""
@@ -258,7 +274,8 @@ def update(monitor: Monitor, state: MonitorState, q_a: dict, q_b: dict, dg: dict
     report = PhaseReport(stat, threshold, dof, alarm, window=n)
     if alarm:
         joints, change = _named_changes(monitor, F_w, delta)
-        report = replace(report, changed_joints=joints, change=change)
+        report = replace(report, changed_joints=joints, change=change,
+                         change_parts=change_parts(monitor, delta, joints))
         state.alarms += 1
         state.since_alarm = 0
         state.p_prior = state.p.copy()
