@@ -331,6 +331,19 @@ def test_demo_shows_nominal_walk_and_plan_side_by_side(tmp_path):
 
     res = results.read(out)  # the plan's files are part of the verified result folder
     assert (res.folder / "plan" / "motion.csv").is_file() and (res.folder / "plan" / "plan.png").is_file()
+    # the plan's calibration is kept as a URDF beside its plan, and it is the model the evaluation scored
+    from poecal.geometry.robot import Robot, RobotSpec
+
+    robot = Robot.load(res.robot_spec("nominal"))
+    kept = Robot.load(RobotSpec.from_json({**robot.spec.to_json(), "urdf": str(res.folder / "plan" / "calibrated.urdf")},
+                                          "plan"))
+    actual = Robot.load(RobotSpec.from_json({**robot.spec.to_json(), "urdf": str(res.folder / "inputs" / "actual.urdf")},
+                                            "actual"))
+    from poecal.estimation import evaluate
+
+    again = evaluate.random_configuration_errors(robot, kept.model.nominal, actual.model.nominal, n=500).mean()
+    assert again == pytest.approx(res.summary["evaluation"]["random configurations"]["calibrated_from_plan_mm"],
+                                  rel=1e-9)
     assert res.summary["evaluation"]["random configurations"]["calibrated_from_plan_mm"] == pytest.approx(planned,
                                                                                                           abs=1e-3)
 

@@ -301,8 +301,9 @@ def test_validate_walking_result_on_a_new_walk(tmp_path, walk_files):
 # the real TIAGo file
 
 
-@pytest.mark.skipif(not SHARED_TIAGO.is_dir(), reason=f"the shared datasets are not here ({SHARED_TIAGO}); the "
-                    "shipped copy cannot be compared with its source")
+@pytest.mark.skipif(not SHARED_TIAGO.is_dir(), reason="compares the shipped TIAGo file with the source it was copied "
+                    f"from ({SHARED_TIAGO}), which only a source checkout beside it has; the shipped file is tested "
+                    "on its own elsewhere")
 def test_shipped_tiago_files_are_the_shared_ones():
     for name in ("qualysis_base_hand_calibration.csv", "tiago_48_schunk.urdf"):
         assert (TIAGO / name).read_bytes() == (SHARED_TIAGO / name).read_bytes(), name

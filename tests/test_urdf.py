@@ -87,7 +87,8 @@ def test_dyros_dataset_chains_match_yourdfpy(side):
                                   random_configs(robot, chain.joint_names, 50))
 
 
-@pytest.mark.skipif(not SHARED_DYROS.exists(), reason="../shared not present")
+@pytest.mark.skipif(not SHARED_DYROS.exists(), reason="the real DYROS-JET URDF is not shipped (reference only); "
+                    f"this test reads it from {SHARED_DYROS} where it exists, the shipped setup is tested elsewhere")
 def test_shared_dyros_urdf_matches_yourdfpy_and_the_project_model():
     """The real DYROS-JET URDF: its floating 'virtual' joint is off the path and ignored."""
     real = urdf.load(SHARED_DYROS)

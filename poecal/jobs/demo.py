@@ -18,6 +18,7 @@ from .. import simulate as sim_mod
 from ..estimation import evaluate, solve
 from ..estimation.calibration import check_result
 from ..estimation.pipeline import pair_errors, prepare_logs
+from ..geometry import urdf
 from ..geometry.robot import Robot
 from ..options import PAPER_NOISE_STD_ROT_RAD, PAPER_NOISE_STD_TRANS_M
 from ..outputs import plans, results, tables
@@ -73,6 +74,7 @@ def run(out: str | os.PathLike = "poecal-demo", duration_s: float = 15.0, seed: 
         if planned is None:
             return ["inputs"]
         plans.write_files(stage / "plan", robot, planned["plan"], planned["summary"])
+        urdf.export(robot.model, planned["params"], stage / "plan" / "calibrated.urdf")  # the plan's calibration
         return ["inputs", "plan"]
 
     say("writing the result and the report")
@@ -95,7 +97,7 @@ def _from_plan(robot: Robot, duration_s: float, seed: int, settings: solve.Setti
     result = solve.fit(prep.model, prep.observations, settings)
     check_result(result)
     table = evaluate.truth_table(robot, result.params, result.covariance, held, actual, n_random=500)
-    return {"plan": planned, "summary": summary, "table": table}
+    return {"plan": planned, "summary": summary, "table": table, "params": result.params}
 
 
 def same_command(duration_s: float, seed: int, solver: str) -> str:
