@@ -49,7 +49,7 @@ def test_report_embeds_every_figure_and_answers_the_questions(demo_dir):
     assert "http://" not in page and "https://" not in page  # nothing fetched from outside
     # the verdict, the determined combinations (with the truth in simulation), the error distributions
     s = json.loads((demo_dir / "summary.json").read_text())
-    assert f"This walk determines {s['rank']} of the 90" in page and "poecal plan" in page
+    assert f"This motion determines {s['rank']} of the 90" in page and "poecal plan" in page
     assert "directions not determined, by name" in page and "L_Sole_joint" in page
     import pandas as pd
 

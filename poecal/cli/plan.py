@@ -57,8 +57,9 @@ def run(args) -> int:
     summ = plan.run(spec, opts, args.out, progress=common.say)
     pred = summ["predicted"]
     print(f"wrote {args.out}: motion.csv ({summ['duration_s']:.1f} s at {summ['rate_hz']:g} Hz), plan.json, plan.png")
-    print("predicted random-configuration error (RMS): nominal {:.2f} mm, a walk of the same duration {:.2f} mm "
-          "({} directions determined), the plan {:.2f} mm ({} directions)".format(
+    print("predicted random-configuration error (RMS; of motion.csv as a calibration will pair it, on fresh random "
+          "configurations: not the planner's running estimate above): nominal {:.2f} mm, a walk of the same duration "
+          "{:.2f} mm ({} directions determined), the plan {:.2f} mm ({} directions)".format(
               pred["nominal"]["random_rms_mm"], pred["walk"]["random_rms_mm"], pred["walk"]["determined"],
               pred["plan"]["random_rms_mm"], pred["plan"]["determined"]))
     print(f"simulate it: poecal simulate --robot {args.out} --motion {Path(args.out) / 'motion.csv'} --actual random "

@@ -441,7 +441,7 @@ def verdict(d) -> str:
         if any(key in j for j in weak_joints) and motion not in advice:
             advice.append(motion)
     held = "held by the prior" if (summ.get("estimator") or {}).get("kind") != "truncate" else "kept at nominal"
-    text = (f"This walk determines {summ['rank']} of the {summ['parameters']} parameter directions, led by "
+    text = (f"This motion determines {summ['rank']} of the {summ['parameters']} parameter directions, led by "
             f"{top}. It sees {summ['unidentifiable_weak']} more too weakly to determine them ({held}), and "
             f"{summ['unidentifiable_structural']} are invisible to relative poses (the soles, rotation about and "
             "translation along each joint axis).")
@@ -571,7 +571,7 @@ CAPTIONS = {
 
 #: The errors' caption of a walk without a truth to compare with (a real robot's).
 TRAINING_ONLY_CAPTION = ("Relative position errors of the training pairs before (grey) and after (green) "
-                         "calibration, measured (odometry noise included): how well each model fits this walk. How "
+                         "calibration, measured (odometry noise included): how well each model fits these pairs. How "
                          "the calibration predicts other motions, poecal validate on another walk says.")
 
 #: Captions that differ for a tracker's postures.
