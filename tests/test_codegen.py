@@ -327,3 +327,60 @@ def test_generated_headers_link_from_cpp(small_sources, tmp_path):
     out = subprocess.run([str(tmp_path / "user")], capture_output=True, text=True, check=True).stdout
     T = np.array([float(v) for v in out.split()]).reshape(4, 4)
     np.testing.assert_allclose(T, model.chains["left"].fk(np.array([[0.1, 0.4, -0.2]]))[0], atol=1e-12, rtol=0)
+
+
+DEFLECTED = r"""
+#include <stdio.h>
+#include "leg_robot.h"
+/* reads: q(n) tau(n) per line; prints T (16) of the deflected FK */
+int main(void) {
+    double q[LEG_LEG_N_JOINTS], tau[LEG_LEG_N_JOINTS], T[16];
+    for (;;) {
+        for (int i = 0; i < LEG_LEG_N_JOINTS; ++i) if (scanf("%lf", &q[i]) != 1) return 0;
+        for (int i = 0; i < LEG_LEG_N_JOINTS; ++i) if (scanf("%lf", &tau[i]) != 1) return 1;
+        if (leg_fk_leg_deflected(q, tau, T)) return 1;
+        for (int i = 0; i < 16; ++i) printf("%.17g ", T[i]);
+        printf("\n");
+    }
+}
+"""
+
+
+def test_the_generated_fk_with_joint_deflection_matches_python(tmp_path):
+    """With a calibration's compliances the generated C also has each chain's FK from joint values and torques
+    (link angle q + c tau): compiled and run, it equals the Python chain's FK at those link angles to 1e-12, and
+    the compliances are in the header's order."""
+    model = urdf.build_model(urdf.load(DYROS / "nominal.urdf"), {"leg": ("L_Sole", "base_link")})
+    chain = model.chains["leg"]
+    factor = {"L_KneePitch": 2e-3, "L_HipRoll": -1e-3}
+    codegen.generate(model, tmp_path / "c", "leg", deflection=codegen.Deflection(factor, "a test torque (N m)"))
+    src = tmp_path / "c"
+    header = (src / "leg_robot.h").read_text()
+    assert "leg_fk_leg_deflected" in header and "a test torque (N m)" in header
+    (src / "deflected.c").write_text(DEFLECTED)
+    subprocess.run([CC, "-O0", "-std=c99", *STRICT, "-o", str(src / "deflected"), str(src / "deflected.c"),
+                    str(src / "leg_robot.c"), str(src / "leg_model.c"), "-lm"], check=True)
+    rng = np.random.default_rng(4)
+    q = rng.uniform(-0.5, 0.5, (6, chain.n_joints))
+    tau = rng.uniform(-80.0, 80.0, (6, chain.n_joints))
+    text = "".join(" ".join(repr(float(v)) for v in np.r_[a, b]) + "\n" for a, b in zip(q, tau))
+    out = subprocess.run([str(src / "deflected")], input=text, capture_output=True, text=True, check=True).stdout
+    got = np.array([line.split() for line in out.splitlines()], float).reshape(-1, 4, 4)
+    c = np.array([factor.get(j, 0.0) for j in chain.joint_names])
+    np.testing.assert_allclose(got, chain.fk(q + c * tau), atol=1e-12, rtol=0)
+    assert not np.allclose(got, chain.fk(q), atol=1e-4)  # the deflection matters at these torques
+
+
+def test_a_results_compliance_reaches_the_generated_fk_with_its_sign():
+    """A tracker result's compliances deflect as q + c tau (gravity torque), a walk's as the encoders less c tau
+    (the torque the joint holds): the generated factor is c and -c."""
+    from poecal.jobs import deploy
+    from poecal.outputs import results
+
+    comp = {"compliance": {"values_rad_per_Nm": {"knee": 0.002}}}
+    walk = deploy.deflection_of(results.ResultFolder(Path("w"), comp, {"kind": "walking"}))
+    arm = deploy.deflection_of(results.ResultFolder(Path("a"), comp, {"kind": "tracker"}))
+    assert walk.factor == {"knee": -0.002} and "holds" in walk.torque
+    assert arm.factor == {"knee": 0.002} and "gravity" in arm.torque
+    assert deploy.deflection_of(results.ResultFolder(Path("r"), {"compliance": {"values_rad_per_Nm": {}}},
+                                                     {"kind": "walking"})) is None

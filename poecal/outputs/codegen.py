@@ -16,18 +16,23 @@ from __future__ import annotations
 import keyword
 import os
 import re
+import textwrap
 from pathlib import Path
+
+from dataclasses import dataclass
+from typing import Mapping
 
 import casadi as cs
 import numpy as np
 
 from .. import files
+from ..errors import InputError
 from ..estimation import residual, streaming
 from ..estimation.identify import parameter_scale
 from ..geometry.chain import Chain, Expansion, Model
 from . import results
 
-__all__ = ["C_KEYWORDS", "c_identifier", "c_string", "generate"]
+__all__ = ["C_KEYWORDS", "c_identifier", "c_string", "Deflection", "generate"]
 
 C_KEYWORDS = {
     "auto", "break", "case", "char", "const", "continue", "default", "do", "double", "else", "enum", "extern",
@@ -104,12 +109,28 @@ def _anchored_function(chain: Chain, name: str, expansion: Expansion) -> cs.Func
                        ["q", "T", "A", "p"], ["r", "J_A", "J"])
 
 
+@dataclass(frozen=True)
+class Deflection:
+    """Joint compliance for the generated FK: the link angle is ``q + factor[j] * tau[j]`` (rad, factor rad per
+    N m), with ``torque`` saying which torque ``tau`` is (it goes into the header)."""
+
+    factor: Mapping[str, float]
+    torque: str
+
+
+def _fk_deflected_function(chain: Chain, name: str, expansion: Expansion, factor: np.ndarray) -> cs.Function:
+    q, tau = cs.SX.sym("q", len(expansion.inputs)), cs.SX.sym("tau", len(expansion.inputs))
+    T = chain.fk_sym(expansion.apply(q + cs.DM(factor) * tau), cs.DM(chain.nominal))
+    return cs.Function(name, [q, tau], [cs.densify(cs.vec(T.T))], ["q", "tau"], ["T"])
+
+
 def generate(model: Model, out: str | os.PathLike, prefix: str = "poecal",
-             monitor: streaming.Monitor | None = None) -> list[Path]:
+             monitor: streaming.Monitor | None = None, deflection: Deflection | None = None) -> list[Path]:
     """Write the C sources for ``model`` (its nominal = the calibrated parameters) into the folder ``out``,
     replaced as a whole (all-or-nothing, like a result folder); with ``monitor`` (of the same model) also the
-    on-board monitor. A chain with mimic joints takes the values of the joints that lead them (the
-    ``<CHAIN>_JOINT_NAMES``), as a log has them."""
+    on-board monitor; with ``deflection`` (a calibration's joint compliances) also each chain's FK from joint
+    values and torques, ``<prefix>_fk_<chain>_deflected``. A chain with mimic joints takes the values of the joints
+    that lead them (the ``<CHAIN>_JOINT_NAMES``), as a log has them."""
     if monitor is not None and monitor.model.param_names != model.param_names:
         raise ValueError("the monitor's model is not the model generated")
     pre = c_identifier(prefix)
@@ -118,6 +139,14 @@ def generate(model: Model, out: str | os.PathLike, prefix: str = "poecal",
         cid = c_identifier(cname)
         e = model.expansion(chain.joint_names)
         funcs.append(("fk", cid, e, _fk_function(chain, f"{pre}_fk_{cid}_kernel", e)))
+        if deflection is not None:
+            followers = sorted(j for j in deflection.factor if j in chain.joint_names and j not in e.inputs)
+            if followers:
+                raise InputError(f"joint {followers[0]!r} is a mimic joint with a compliance: the generated C takes "
+                                 "the leaders' values and torques only; calibrate with its compliance off")
+            factor = np.array([deflection.factor.get(j, 0.0) for j in e.inputs])
+            funcs.append(("deflected", cid, (e, factor, deflection.torque),
+                          _fk_deflected_function(chain, f"{pre}_fk_{cid}_deflected_kernel", e, factor)))
         funcs.append(("residual", cid, e, _residual_function(chain, f"{pre}_residual_{cid}_kernel", e)))
         funcs.append(("anchored", cid, e, _anchored_function(chain, f"{pre}_anchored_residual_{cid}_kernel", e)))
     model_c = f"{pre}_model.c"
@@ -223,6 +252,23 @@ def _wrapper(model: Model, funcs, pre: str) -> tuple[str, str]:
          f"const char* const {pre}_param_names[{up}_N_PARAMS] = {{\n    {names}\n}};", "",
          f"const double {pre}_params_calibrated[{up}_N_PARAMS] = {{\n    {values}\n}};", ""]
     for kind, cid, expansion, f in funcs:
+        if kind == "deflected":
+            expansion, factor, torque = expansion
+            CID = cid.upper()
+            text = (f"Joint compliance of the {cid} chain (rad per N m, in {pre}_{cid}_joint_names order): the link "
+                    f"angle is q + {pre}_{cid}_compliance * tau, with tau {torque}.")
+            lines = textwrap.wrap(text, 110)
+            h += ["/* " + lines[0], *(" * " + ln for ln in lines[1:])]
+            h[-1] += " */"
+            h += [f"extern const double {pre}_{cid}_compliance[{up}_{CID}_N_JOINTS];",
+                  "/* The pose of the chain's end with the joints deflected: T = g(q + compliance * tau). */",
+                  f"int {pre}_fk_{cid}_deflected(const double q[{up}_{CID}_N_JOINTS], "
+                  f"const double tau[{up}_{CID}_N_JOINTS], double T[16]);", ""]
+            c += [f"const double {pre}_{cid}_compliance[{up}_{CID}_N_JOINTS] = {{{_c_array(factor)}}};", "",
+                  f"int {pre}_fk_{cid}_deflected(const double q[{up}_{CID}_N_JOINTS], "
+                  f"const double tau[{up}_{CID}_N_JOINTS], double T[16]) {{",
+                  *_call(f, ["q", "tau"], ["T"]), "}", ""]
+            continue
         n = len(expansion.inputs)
         CID = cid.upper()
         if kind == "fk":
