@@ -444,38 +444,38 @@ def load_kernel(build: Callable[[], cs.Function], function: str, key: str) -> tu
     return ext, True
 
 
+def _loaded(build: Callable[[Chain], cs.Function], name: str, kind: str, chain: Chain, compile: bool
+            ) -> tuple[cs.Function, bool]:
+    """``build(chain)`` compiled and cached as ``name`` (:func:`load_kernel`), or on CasADi's virtual machine
+    when ``compile`` is off: (function, is_compiled)."""
+    if not compile:
+        return build(chain), False
+    return load_kernel(lambda: build(chain), name, structure_key(chain, kind))
+
+
 @functools.lru_cache(maxsize=128)
 def kernel(chain: Chain, compile: bool = True) -> tuple[cs.Function, bool]:
     """The hoisted kernel for ``chain``: (function, is_compiled); the virtual machine when ``compile`` is off
     or no compiler works."""
-    if not compile:
-        return hoisted_kernel(chain), False
-    return load_kernel(lambda: hoisted_kernel(chain), "poecal_hoisted", structure_key(chain, "hoisted"))
+    return _loaded(hoisted_kernel, "poecal_hoisted", "hoisted", chain, compile)
 
 
 @functools.lru_cache(maxsize=128)
 def anchored(chain: Chain, compile: bool = True) -> tuple[cs.Function, bool]:
     """The anchored-frame kernel for ``chain``: (function, is_compiled)."""
-    if not compile:
-        return anchored_kernel(chain), False
-    return load_kernel(lambda: anchored_kernel(chain), "poecal_anchored", structure_key(chain, "anchored"))
+    return _loaded(anchored_kernel, "poecal_anchored", "anchored", chain, compile)
 
 
 @functools.lru_cache(maxsize=128)
 def joints(chain: Chain, compile: bool = True) -> tuple[cs.Function, bool]:
     """The joint-angle derivative kernel for ``chain`` (:func:`joint_kernel`): (function, is_compiled)."""
-    if not compile:
-        return joint_kernel(chain), False
-    return load_kernel(lambda: joint_kernel(chain), "poecal_joints", structure_key(chain, "joints"))
+    return _loaded(joint_kernel, "poecal_joints", "joints", chain, compile)
 
 
 @functools.lru_cache(maxsize=128)
 def anchored_joints(chain: Chain, compile: bool = True) -> tuple[cs.Function, bool]:
     """The anchored joint-angle derivative kernel for ``chain`` (:func:`anchored_joint_kernel`)."""
-    if not compile:
-        return anchored_joint_kernel(chain), False
-    return load_kernel(lambda: anchored_joint_kernel(chain), "poecal_anchored_joints",
-                       structure_key(chain, "anchored_joints"))
+    return _loaded(anchored_joint_kernel, "poecal_anchored_joints", "anchored_joints", chain, compile)
 
 
 def factors_at(chain: Chain, p) -> tuple[np.ndarray, np.ndarray]:

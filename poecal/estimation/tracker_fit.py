@@ -416,7 +416,7 @@ def screen_compliance(setup: Setup, settings: solve.Settings, folds: Folds, fits
     meas = setup.measurements
     quick = replace(settings, max_iterations=SCREEN_STEPS, solver="gn", bounds=None)
     errors = {j: np.zeros(meas.count) for j in candidates}
-    for test, train, (res, prob) in zip(folds.tests, folds.trains, fits):
+    for test, (res, prob) in zip(folds.tests, fits):
         m_test = meas.select(test)
         for j in candidates:
             trial = prob.with_compliant(chosen + (j,))
