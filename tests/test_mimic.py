@@ -126,6 +126,18 @@ def test_a_column_with_two_mimic_stages_follows_its_leader_as_yourdfpy_says(tmp_
     csv = data.write_measurements(tmp_path / "m.csv", LEADERS, q, _marker_points(ref, q))
     meas = data.read_measurements(csv, chain.joint_names, {}, model.mimic)
     np.testing.assert_allclose(meas.q, expansion.apply(q), atol=1e-15)
+    # a log that also has a mimic joint's column must agree with the URDF's <mimic>, else one line says so
+    import pandas as pd
+
+    df = pd.read_csv(csv)
+    df["column_middle_joint"] = 0.5 * df["column_top_joint"] + 0.01
+    df.to_csv(tmp_path / "agree.csv", index=False)
+    data.read_measurements(tmp_path / "agree.csv", chain.joint_names, {}, model.mimic)
+    df["column_middle_joint"] = 0.7 * df["column_top_joint"]
+    df.to_csv(tmp_path / "disagree.csv", index=False)
+    with pytest.raises(InputError, match=r"column 'column_middle_joint' is up to .* <mimic>; fix") as e:
+        data.read_measurements(tmp_path / "disagree.csv", chain.joint_names, {}, model.mimic)
+    assert "\n" not in str(e.value)
     # a mimic of a mimic (which yourdfpy does not follow) is the composition: the lower stage at twice the
     # middle's travel minus 5 mm is the lower stage above
     chained = tmp_path / "chained.urdf"

@@ -79,6 +79,9 @@ def test_the_same_deformed_robot_walks_twice_and_validate_scores_against_its_tru
     r = run_cli("validate", "--result", tmp_path / "cal", "--joints", tmp_path / "w2" / "joints.csv", "--poses",
                 tmp_path / "w2" / "camera.tum", "--truth", tmp_path / "cal", "--out", tmp_path / "v2")
     assert one_line_error(r) and "not a poecal simulate folder" in r.stderr
+    r = run_cli("validate", "--result", tmp_path / "cal", "--joints", tmp_path / "w2" / "joints.csv", "--poses",
+                tmp_path / "w2" / "camera.tum", "--same-tracker", "--out", tmp_path / "v3")
+    assert one_line_error(r) and "--same-tracker" in r.stderr and "walking result" in r.stderr
 
 
 def test_a_calibration_on_one_pattern_predicts_the_other_patterns_better_than_nominal(dyros):

@@ -258,4 +258,7 @@ def run(result: str | Path, measurements: Path | None = None, walk: WalkSource |
     if walk is None:
         raise InputError(f"{result}: is a walking result; validate it on a new walk (its joint log and camera poses, "
                          "or a bag)")
+    if not reregister:
+        raise InputError(f"{option('same_tracker')} keeps a tracker result's frames; {result} is a walking result: "
+                         "leave it out")
     return validate_walking(res, walk, say, out, Path(truth) if truth is not None else None)

@@ -29,7 +29,7 @@ from ..options import TIME_UNITS
 
 __all__ = ["WrenchLog", "WRENCH_PREFIXES", "read_wrenches", "TUM_COLUMNS", "MIN_JOINT_SAMPLES", "MIN_CAMERA_FRAMES", "QUAT_NORM_TOLERANCE", "FROZEN_TOLERANCE",
            "JOINT_SPACING_S", "CAMERA_SPACING_S", "JointLog", "PoseLog", "read_columns", "to_seconds", "read_joints",
-           "joints_from_columns", "read_poses", "poses_from_array", "write_tum", "POSE_COLUMNS", "Measurements",
+           "check_mimic_columns", "joints_from_columns", "read_poses", "poses_from_array", "write_tum", "POSE_COLUMNS", "Measurements",
            "read_measurements", "write_measurements"]
 
 TUM_COLUMNS = ("timestamp", "tx", "ty", "tz", "qx", "qy", "qz", "qw")
@@ -292,6 +292,23 @@ def _mimic_of(joint_names: Sequence[str], frozen: Mapping[str, float], mimic: Ma
     return {j: m for j, m in (mimic or {}).items() if j in joint_names and j not in frozen}
 
 
+def check_mimic_columns(path: Path, cols: Mapping[str, np.ndarray], joint_names: Sequence[str], q: np.ndarray,
+                        mimic: Mapping[str, Mimic]) -> None:
+    """A mimic joint's own column, where the log has one, must agree with what its leader's gives (within
+    :data:`FROZEN_TOLERANCE`): a different multiplier or offset in the URDF would otherwise calibrate silently
+    on the wrong joint values."""
+    for j, m in mimic.items():
+        if j not in cols:
+            continue
+        logged = np.asarray(cols[j], float)
+        dev = np.abs(logged - q[:, list(joint_names).index(j)])
+        dev = dev[np.isfinite(dev)]
+        if dev.size and dev.max() > FROZEN_TOLERANCE:
+            raise InputError(f"{path}: column {j!r} is up to {dev.max():.4g} off {m.multiplier:g} * {m.leader!r} + "
+                             f"{m.offset:g}, its URDF <mimic>; fix the <mimic> multiplier or offset, or drop the "
+                             "column (the leader's is used)")
+
+
 def joints_from_columns(path: Path, cols: Mapping[str, np.ndarray], all_names: Sequence[str],
                         joint_names: Sequence[str], frozen: Mapping[str, float] | None = None,
                         angular: Iterable[str] | None = None, keep: Iterable[str] = (), time_unit: str = "s",
@@ -306,7 +323,9 @@ def joints_from_columns(path: Path, cols: Mapping[str, np.ndarray], all_names: S
         log = joints_from_columns(path, cols, all_names, inputs, frozen,
                                   None if angular is None else [j for j in angular if j in inputs], keep, time_unit,
                                   first_row)
-        return replace(log, joint_names=tuple(joint_names), q=expansion.apply(log.q),
+        q = expansion.apply(log.q)
+        check_mimic_columns(path, cols, joint_names, q, mimic)
+        return replace(log, joint_names=tuple(joint_names), q=q,
                        ignored_columns=tuple(c for c in log.ignored_columns if c not in mimic))
     if "time" not in cols:
         raise InputError(f"{path}: no 'time' column; columns are {list(all_names)[:8]}; "
@@ -486,7 +505,10 @@ def read_measurements(path: str | os.PathLike, joint_names: Sequence[str],
     if mimic:
         expansion = mimic_expansion(joint_names, mimic)
         meas = read_measurements(path, expansion.inputs, frozen, missing_fix=missing_fix)
-        return replace(meas, joint_names=tuple(joint_names), q=expansion.apply(meas.q))
+        q = expansion.apply(meas.q)
+        cols, _, _ = read_columns(Path(path), "measurement", list(mimic), required=[])
+        check_mimic_columns(Path(path), cols, joint_names, q, mimic)  # one row per posture, as read
+        return replace(meas, joint_names=tuple(joint_names), q=q)
     import re
 
     path = Path(path)
