@@ -223,6 +223,10 @@ def test_simulate_under_physics_writes_what_poecal_reads_and_what_physics_did(ph
     phases = pd.read_parquet(out / "physics_phases.parquet")
     assert len(phases) >= 5 and set(phases.foot) == {"left", "right"}
     assert "support sole slip median" in r.stdout
+    # an elliptic cone, its friction harder than the normal contact: a loaded sole does not creep (MuJoCo's
+    # default pyramidal cone: 15 mrad of yaw and 2.6 mm per stance of a deformed TALOS's circle)
+    assert np.median(phases.yaw_mrad) < 4.0 and np.median(phases.slip_mm) < 2.0
+    assert meta["physics"]["contact_friction_cone"] == "elliptic"
 
 
 def test_calibrate_on_a_physics_walk_says_the_soles_moved_beyond_the_model(physics_walk, tmp_path):

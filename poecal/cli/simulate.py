@@ -134,6 +134,7 @@ def run(args) -> int:
         p = sim.physics
         print(f"physics: {p['phases']} single-support phases; support sole slip median {p['slip_mm_median']:.1f} "
               f"mm (max {p['slip_mm_max']:.1f}), tilt median {p['tilt_mrad_median']:.1f} mrad (max "
-              f"{p['tilt_mrad_max']:.1f}); per phase in physics_phases.parquet")
+              f"{p['tilt_mrad_max']:.1f}; of it about the vertical, median {p['yaw_mrad_median']:.1f}); per phase in "
+              "physics_phases.parquet")
     print("joint range [rad]: " + ", ".join(f"{k} {v:.3f}" for k, v in sim.joint_ranges().items()))
     return 0

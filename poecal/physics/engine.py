@@ -37,6 +37,9 @@ class PhysicsOptions:
     armature_kgm2: float = 0.1  # rotor inertia per joint of a 90 kg robot, scaled with the mass
     timestep_s: float = 0.001
     friction: float = 1.0  # sole-floor
+    # the friction cone elliptic and this much harder than the normal contact (MuJoCo's impratio): MuJoCo's
+    # default soft pyramidal friction lets a loaded sole creep (about 15 mrad of yaw and 2.6 mm per TALOS stance)
+    friction_hardness: float = 10.0
     feet: Feet = field(default_factory=Feet)  # the soles' contact boxes
     stiffness: Mapping[str, float] | float | None = None  # transmission stiffness [N m/rad]: one, per joint, None rigid
     settle_s: float = 1.0  # standing still on both feet before the motion starts (not recorded)
@@ -60,8 +63,8 @@ class PhysicsOptions:
     min_height_share: float = 0.6  # ... or sinks below this share of its starting height
 
     def __post_init__(self):
-        for name in ("servo_stiffness", "servo_damping_s", "timestep_s", "friction", "max_tilt_rad",
-                     "min_height_share"):
+        for name in ("servo_stiffness", "servo_damping_s", "timestep_s", "friction", "friction_hardness",
+                     "max_tilt_rad", "min_height_share"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise InputError(f"physics option {name} is {v!r}; give a positive number")
@@ -320,6 +323,8 @@ def build(robot: Robot, actual: np.ndarray, options: PhysicsOptions = PhysicsOpt
             raise InputError(f"{option('stiffness')} {unknown[0]}=...: no such joint in {robot.spec.urdf}; "
                              f"give joints of the robot ({', '.join(names[:4])}, ...)")
     spec.option.timestep = options.timestep_s
+    spec.option.cone = mujoco.mjtCone.mjCONE_ELLIPTIC
+    spec.option.impratio = options.friction_hardness
     try:
         m = spec.compile()
     except Exception as e:  # noqa: BLE001

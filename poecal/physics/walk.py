@@ -140,9 +140,10 @@ def _rotation_angle(R: np.ndarray) -> np.ndarray:
 
 def phase_table(pm: engine.PhysicsModel, traj: engine.Trajectory, stance: np.ndarray, names) -> dict:
     """Per single-support phase of the planned ``stance`` (at the trajectory's samples): its foot and times, the
-    support sole's largest slip [mm] and tilt [mrad] from its pose at the phase's start, and each joint of
+    support sole's largest slip [mm] and tilt [mrad] from its pose at the phase's start (and the part of that
+    turn about the floor's normal, its creep in yaw [mrad]), and each joint of
     ``names``'s largest deflection ``tau / k`` [mrad] (0 for a rigid transmission)."""
-    rows = {"phase": [], "foot": [], "t_start_s": [], "t_end_s": [], "slip_mm": [], "tilt_mrad": []}
+    rows = {"phase": [], "foot": [], "t_start_s": [], "t_end_s": [], "slip_mm": [], "tilt_mrad": [], "yaw_mrad": []}
     k = pm.k_transmission
     idx = [pm.joints.index(j) for j in names]
     deflection = np.where(np.isfinite(k), traj.torque / np.where(np.isfinite(k), k, 1.0), 0.0)[:, idx] * 1e3
@@ -160,6 +161,8 @@ def phase_table(pm: engine.PhysicsModel, traj: engine.Trajectory, stance: np.nda
         rows["t_end_s"].append(float(traj.time_s[b - 1]))
         rows["slip_mm"].append(float(np.linalg.norm(T[:, :3, 3] - T[0, :3, 3], axis=1).max() * 1e3))
         rows["tilt_mrad"].append(float(_rotation_angle(rel[:, :3, :3]).max() * 1e3))
+        yaw = np.unwrap(np.arctan2(T[:, 1, 0], T[:, 0, 0]))
+        rows["yaw_mrad"].append(float(np.abs(yaw - yaw[0]).max() * 1e3))
         for c, j in enumerate(names):
             defl[f"deflection_mrad_{j}"].append(float(np.abs(deflection[a:b, c]).max()))
     out = {k: np.array(v) for k, v in rows.items()}
@@ -223,7 +226,9 @@ def simulate_physics(robot: Robot, gait: sim_mod.Gait | None, noise: sim_mod.Noi
                "slip_mm_max": float(phases["slip_mm"].max(initial=0.0)),
                "tilt_mrad_max": float(phases["tilt_mrad"].max(initial=0.0)),
                "slip_mm_median": float(np.median(phases["slip_mm"])) if phases["slip_mm"].size else 0.0,
-               "tilt_mrad_median": float(np.median(phases["tilt_mrad"])) if phases["tilt_mrad"].size else 0.0}
+               "tilt_mrad_median": float(np.median(phases["tilt_mrad"])) if phases["tilt_mrad"].size else 0.0,
+               "yaw_mrad_median": float(np.median(phases["yaw_mrad"])) if phases["yaw_mrad"].size else 0.0,
+               "contact_friction_cone": "elliptic", "contact_impratio": float(pm.mj.opt.impratio)}
     return sim_mod.Simulation(robot, ref.gait if gait is not None else None, noise, seed, actual,
                               traj.time_s[j_idx], q_log, traj.time_s[c_idx] - noise.clock_offset_s, T_meas,
                               traj.q_link[c_idx][:, in_names], T_true, reference, stance_cam, xi_inc, xi_pose,
