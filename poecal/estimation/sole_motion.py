@@ -6,7 +6,8 @@ the identity while the sole stays put and the chain is right. A phase whose sole
 :data:`TURN_RAD` or shifts by more than :data:`SHIFT_M` (and by more than the odometry's own noise could make it)
 rolled or slipped: it is named, with its size, in the summary and in a warning. Through the nominal chain of a
 robot bent by millimetres the sole seems to move by a fraction of a millimetre; rolling feet move it by
-tens of mrad (the real iCub walk: 20-57 mrad per stance; a deformed TALOS under MuJoCo: 16-26 mrad, its foot landing tilted on an edge and settling flat under the load).
+tens of mrad (the real iCub walk: 20-57 mrad per stance; a deformed TALOS under MuJoCo: 16-26 mrad, its foot
+landing tilted on an edge and settling flat under the load).
 
 >>> import numpy as np
 >>> from poecal.geometry import lie
