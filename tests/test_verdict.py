@@ -105,3 +105,27 @@ def test_a_calibration_on_one_pattern_predicts_the_other_patterns_better_than_no
                 ratio = evaluate.walk_errors(tsim, p)[0].mean() / evaluate.walk_errors(tsim, dyros.model.nominal)[0].mean()
                 assert ratio < 0.8, (train, test, ratio)
         assert evaluate.random_configuration_errors(dyros, p, actual, n=200).mean() < 0.8 * r0, train
+
+
+def test_two_robots_the_circle_cannot_tell_apart_need_opposite_turn_corrections():
+    """The measured proof behind "never worse than nominal on the next motion" being unattainable
+    (studies/generalisation_bound.py): twins of DYROS-JET's Table I robot, no more bent than it, whose circle
+    odometry no 5 % test tells apart with probability above 0.3 (Neyman-Pearson, Gaussian noise); one model for
+    both, any step from nominal along the circle calibration, makes one twin's turn worse and the other's better."""
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parent.parent / "studies" / "generalisation_bound.py"
+    spec = importlib.util.spec_from_file_location("generalisation_bound", path)
+    study = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(study)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        r = study.run(1)
+    assert r["A"]["turn_ratio"] > 1.1  # the case: the circle calibration hurts this robot's turn
+    assert r["pair"]["power_bound"] < 0.3
+    for name in ("bad twin", "good twin"):
+        assert r[name]["bend_max"] <= r["A"]["bend_max"]
+    for alpha, (bad, good) in r["pair"]["shrunk"].items():
+        assert bad > 1.0 and good < 1.0, alpha
+    assert r["bad twin"]["turn_ratio"] > 1.3 and r["good twin"]["turn_ratio"] < 0.5

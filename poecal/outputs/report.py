@@ -448,7 +448,7 @@ def verdict(d) -> str:
     if advice:
         text += (f" The weak directions involve {', '.join(sorted(weak_joints, key=lambda j: -weak_joints[j])[:4])}: "
                  f"motions with more {', '.join(advice[:3])} would determine them; poecal plan designs such a "
-                 "motion.")
+                 "motion (if this one was planned already, plan a longer one: the same duration found no more).")
     if summ.get("misfit"):
         text += " Warning: " + summ["misfit"]
     return text
