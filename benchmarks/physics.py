@@ -2,7 +2,7 @@
 TALOS and Unitree G1, each deformed as ``--actual random`` deforms them (seed 1, 5 mm / 10 mrad per joint
 origin), walking each pattern for 60 s, rigid and with a compliant (harmonic-drive) transmission: each walk's wall
 time against the simulated time (the budget: 60 s of physics in at most 60 s, so ``sim/wall >= 1``), the median
-phase's sole slip and tilt, and where it falls.
+phase's sole slip, tilt and (of the tilt) turn about the vertical, and where it falls.
 
 Run by hand: ``python benchmarks/physics.py [--duration 60] [--robots talos g1]`` (needs the ``[physics]``
 extra). Prints a table; asserts nothing.
@@ -43,7 +43,7 @@ def main() -> None:
     ap.add_argument("--robots", nargs="+", default=["talos", "g1"])
     args = ap.parse_args()
     print(f"{'robot':6s} {'walk':34s} {'simulated':>9s} {'wall':>7s} {'sim/wall':>8s} {'slip mm':>8s} "
-          f"{'tilt mrad':>9s}  outcome")
+          f"{'tilt mrad':>9s} {'yaw mrad':>8s}  outcome")
     for name in args.robots:
         robot = Robot.load(datasets.robot_spec(name))
         print(f"{name:6s} standing 2 s: the soles carry {standing_load(robot):.4f} x the weight")
@@ -57,11 +57,12 @@ def main() -> None:
                                             actual, engine.PhysicsOptions(stiffness=k))
                 wall, p = time.perf_counter() - t0, sim.physics
                 print(f"{name:6s} {label:34s} {args.duration:8.1f}s {wall:6.1f}s {args.duration / wall:8.2f} "
-                      f"{p['slip_mm_median']:8.2f} {p['tilt_mrad_median']:9.1f}  kept its feet", flush=True)
+                      f"{p['slip_mm_median']:8.2f} {p['tilt_mrad_median']:9.1f} {p['yaw_mrad_median']:8.1f}  kept its "
+                      "feet", flush=True)
             except engine.FallError as e:
                 fell = float(str(e).split("t = ")[1].split(" s")[0])
                 wall = time.perf_counter() - t0
-                print(f"{name:6s} {label:34s} {fell:8.1f}s {wall:6.1f}s {fell / wall:8.2f} {'':>8s} {'':>9s}  "
+                print(f"{name:6s} {label:34s} {fell:8.1f}s {wall:6.1f}s {fell / wall:8.2f} {'':>8s} {'':>9s} {'':>8s}  "
                       f"fell at {fell:.2f} s", flush=True)
 
 

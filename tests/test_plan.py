@@ -294,6 +294,35 @@ def test_pair_information_matches_a_finite_difference_jacobian_of_the_residual(d
     np.testing.assert_allclose(F, ref, rtol=1e-5, atol=1e-6 * np.abs(ref).max())
 
 
+def test_the_planners_symbolic_information_and_criterion_match_numpy_and_their_gradient(dyros):
+    """The objective's information of a phase's consecutive samples (the pairs' Jacobians side by side, one
+    product) equals the numeric information of the same pairs; the A-optimal criterion by LAPACK's LU equals
+    numpy's inverse; its gradient is the central difference along a random direction."""
+    chain = dyros.model.chains["left"]
+    rng = np.random.default_rng(4)
+    lim = dyros.limits(chain.joint_names)
+    Qn = rng.uniform(lim[:, 0], lim[:, 1], (1, chain.n_joints)) + np.cumsum(rng.normal(0, 0.03, (21, chain.n_joints)),
+                                                                            axis=0)
+    w = np.r_[np.full(3, 1 / 5.8e-5), np.full(3, 1 / 1.15e-4)]
+    Q = cs.MX.sym("Q", *Qn.shape)
+    F = design.symbolic_information(chain, Q, w)
+    ref = design.information(chain, Qn[:-1], Qn[1:], w)
+    np.testing.assert_allclose(np.asarray(cs.Function("F", [Q], [F])(Qn)), ref, rtol=1e-9,
+                               atol=1e-9 * np.abs(ref).max())
+    P = chain.n_params
+    A = rng.normal(size=(P, P))
+    A = A @ A.T
+    prior = np.diag(1 / np.full(P, 0.005**2))
+    crit = design.a_optimal(A, cs.DM(prior) + F)
+    f = cs.Function("f", [Q], [crit])
+    assert float(f(Qn)) == pytest.approx(design.a_optimal(A, prior + ref), rel=1e-9)
+    grad = np.asarray(cs.Function("g", [Q], [cs.gradient(crit, Q)])(Qn))
+    d = rng.normal(size=Qn.shape)
+    h = 1e-6
+    fd = (float(f(Qn + h * d)) - float(f(Qn - h * d))) / (2 * h)
+    assert float(np.sum(grad * d)) == pytest.approx(fd, rel=1e-5)
+
+
 def test_zero_moment_point_of_a_constant_acceleration():
     t = np.arange(200) / 100.0
     a, h = 0.5, 0.8

@@ -34,7 +34,7 @@ from ..geometry.chain import Chain, Model, is_rotation
 from . import residual
 from .identify import DETERMINED
 
-__all__ = ["CHUNK", "pair_jacobian_function", "pair_information_function", "information", "symbolic_information",
+__all__ = ["CHUNK", "pair_jacobian_function", "pair_jacobian_transposed", "pair_information_function", "information", "symbolic_information",
            "sensitivity", "random_sensitivity", "prior_variance", "predicted_error", "determined", "a_optimal",
            "Design"]
 
@@ -79,12 +79,23 @@ def information(chain: Chain, q_a: np.ndarray, q_b: np.ndarray, w) -> np.ndarray
     return F
 
 
+@functools.lru_cache(maxsize=16)
+def pair_jacobian_transposed(chain: Chain, w: tuple[float, ...]) -> cs.Function:
+    """``(q_a, q_b) -> (diag(w) J)^T`` (P x 6) of :func:`pair_jacobian_function`: what a planner's objective
+    evaluates for every pair."""
+    qa, qb = cs.SX.sym("q_a", chain.n_joints), cs.SX.sym("q_b", chain.n_joints)
+    return cs.Function(f"whitened_jacobian_t_{chain.name}", [qa, qb], [pair_jacobian_function(chain, w)(qa, qb).T],
+                       ["q_a", "q_b"], ["Jt"])
+
+
 def symbolic_information(chain: Chain, Q, w):
-    """The information of the consecutive rows of ``Q`` (an (N + 1) x n CasADi matrix of joint values)."""
-    f = pair_information_function(chain, tuple(float(x) for x in w))
+    """The information of the consecutive rows of ``Q`` (an (N + 1) x n CasADi matrix of joint values): the
+    pairs' whitened Jacobians side by side, ``[J_1^T ... J_N^T]`` (P x 6N, :func:`pair_jacobian_transposed`),
+    times their transpose, one dense product (its derivative two more)."""
     N = Q.shape[0] - 1
-    summed = f.map(f"sum_{chain.name}_{N}", "serial", N, [], [0])
-    return summed(Q[:-1, :].T, Q[1:, :].T)
+    Jt = pair_jacobian_transposed(chain, tuple(float(x) for x in w)).map(
+        f"jacobians_{chain.name}_{N}", "serial", N, [], [])(Q[:-1, :].T, Q[1:, :].T)
+    return cs.mtimes(Jt, Jt.T)
 
 
 @functools.lru_cache(maxsize=16)
@@ -151,8 +162,8 @@ def a_optimal(A, precision):
     >>> round(a_optimal(np.eye(2), np.diag([13.0, 2.0])), 4)  # 1/13 + 1/2
     0.5769
     """
-    if isinstance(precision, (cs.SX, cs.MX)):
-        return cs.trace(cs.mtimes(cs.DM(A), cs.inv(precision)))
+    if isinstance(precision, (cs.SX, cs.MX)):  # tr(X^-1 A) by LAPACK's LU: 2-3x faster than inv, and its derivative
+        return cs.trace(cs.solve(precision, cs.DM(A), "lapacklu"))
     return float(np.trace(A @ np.linalg.inv(precision)))
 
 

@@ -122,7 +122,7 @@ def excite(robot: Robot, stance: Stance, dsg: Design, options: PlanOptions, rng:
         viol = float(np.max(np.r_[lbg - gval, gval - ubg, 0.0]))
         if viol < 1e-6 and (best is None or float(sol["f"]) < best[1]):
             best = (np.asarray(sol["x"]).ravel(), float(sol["f"]), stats["return_status"], int(stats["iter_count"]))
-        if best is not None and stats["success"]:
+        if best is not None:  # a feasible phase: another start costs as much again for little (measured)
             break
     if best is None and moving:
         # IPOPT can leave even a feasible start; the move alone (no Fourier terms) is a phase that keeps the bounds
