@@ -1,6 +1,10 @@
 """Cost of ``poecal plan``'s excitation constraints: their Jacobian by the chain rule of the samples'
 Jacobians (:func:`poecal.planning.constraints.phase_constraints`, the default) against CasADi's own AD of the same constraints
-(``chain_rule=False``) in the same run: per Jacobian evaluation of one phase, and for a whole plan.
+(``chain_rule=False``) in the same run: per Jacobian evaluation of one phase, and for a whole plan. Then the
+objective: one phase's A-optimal criterion and its gradient as the planner builds it (the pairs' whitened
+Jacobians side by side, one product, LAPACK's LU: :func:`poecal.estimation.design.symbolic_information`,
+:func:`~poecal.estimation.design.a_optimal`) against the earlier form (each pair's ``J^T J`` summed, an MX
+inverse), the same values.
 
 Run by hand: ``python benchmarks/plan.py [--robot dyros_jet] [--duration 15]``. Prints a table; asserts nothing.
 The whole plan is timed once each way; the predicted errors printed show that both plans are the same.
@@ -37,6 +41,35 @@ def best_of(f, repeat: int = 20) -> float:
     return min(times)
 
 
+def objective_costs(robot: Robot, opts: options.PlanOptions) -> list[tuple[str, float, float, float]]:
+    """(label, criterion ms, gradient ms, value) of one left-support phase's objective, each form."""
+    from poecal.estimation import design
+
+    chain = robot.model.chains["left"]
+    n = max(2, int(round(opts.excite_s * opts.design_rate_hz)))
+    rng = np.random.default_rng(2)
+    lim = robot.limits(chain.joint_names)
+    lim = np.where(np.isfinite(lim), lim, [-1.0, 1.0])
+    Qn = rng.uniform(lim[:, 0], lim[:, 1], (1, chain.n_joints)) + np.cumsum(
+        rng.normal(0.0, 0.02, (n + 1, chain.n_joints)), axis=0)
+    w = np.r_[np.full(3, 1 / opts.noise[0]), np.full(3, 1 / opts.noise[1])]
+    P = chain.n_params
+    A = rng.normal(size=(P, P))
+    A = A @ A.T
+    X0 = cs.DM(np.diag(np.full(P, 1 / 0.005**2)))
+    Q = cs.MX.sym("Q", n + 1, chain.n_joints)
+    info = design.pair_information_function(chain, tuple(float(x) for x in w))
+    F_pairs = info.map("sum_pairs", "serial", n, [], [0])(Q[:-1, :].T, Q[1:, :].T)
+    forms = [("each pair's J^T J, MX inverse", cs.trace(cs.mtimes(cs.DM(A), cs.inv(X0 + F_pairs)))),
+             ("Jacobians side by side, LAPACK LU", design.a_optimal(A, X0 + design.symbolic_information(chain, Q, w)))]
+    out = []
+    for label, expr in forms:
+        f = cs.Function("f", [Q], [expr])
+        g = cs.Function("g", [Q], [cs.gradient(expr, Q)])
+        out.append((label, best_of(lambda: f(Qn)) * 1e3, best_of(lambda: g(Qn)) * 1e3, float(f(Qn))))
+    return out
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--robot", default="dyros_jet")
@@ -59,6 +92,11 @@ def main(argv=None) -> int:
           "coefficients), best of 20")
     for label, ms, _ in rows:
         print(f"  {label:12s} {ms:8.2f} ms   {rows[0][1] / ms:5.1f}x")
+    objective_rows = objective_costs(robot, opts)
+    print(f"{args.robot}: one {args.excite:g} s phase's criterion and its gradient at the design rate, best of 20")
+    for label, f_ms, g_ms, value in objective_rows:
+        print(f"  {label:34s} f {f_ms:6.2f} ms  gradient {g_ms:6.2f} ms  {objective_rows[0][2] / g_ms:5.1f}x   "
+              f"{value:.10g}")
     real = constraints.phase_constraints
     plans = []
     for label, chain_rule in (("CasADi AD", False), ("chain rule", True)):

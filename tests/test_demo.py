@@ -50,6 +50,7 @@ def test_report_embeds_every_figure_and_answers_the_questions(demo_dir):
     # the verdict, the determined combinations (with the truth in simulation), the error distributions
     s = json.loads((demo_dir / "summary.json").read_text())
     assert f"This motion determines {s['rank']} of the 90" in page and "poecal plan" in page
+    assert "if this one was planned already, plan a longer one" in page  # the advice holds for a planned motion too
     assert "directions not determined, by name" in page and "L_Sole_joint" in page
     import pandas as pd
 
