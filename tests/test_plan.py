@@ -516,6 +516,9 @@ def test_a_phase_never_asks_a_joint_for_more_speed_than_its_urdf_declares(tmp_pa
     assert any(m.endswith("below --velocity 1: L_KneePitch 0.3, L_HipPitch 0.3") for m in said), said
     with pytest.raises(InputError, match="refine_passes is True; give 0 or more passes"):
         options.PlanOptions(refine_passes=True)
+    for bad in (0, 2.5, True):
+        with pytest.raises(InputError, match=f"draft_iterations is {bad!r}; give a positive number of iterations"):
+            options.PlanOptions(draft_iterations=bad)
     st, cons, dsg, target, rng = left_phase_ends(robot, opts, seed=2)
     q, _ = excitation.excite(robot, st, dsg, opts, rng, cons, st.up, target)
     q = np.vstack([q, target])

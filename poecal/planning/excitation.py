@@ -67,12 +67,14 @@ def seen_by(chain, limits: np.ndarray, n: int = 40, seed: int = 0) -> np.ndarray
 
 def excite(robot: Robot, stance: Stance, dsg: Design, options: PlanOptions, rng: np.random.Generator,
            constraints: Constraints, q_from: np.ndarray | None = None, q_to: np.ndarray | None = None,
-           start: np.ndarray | None = None, wide: bool = False) -> tuple[np.ndarray, dict]:
+           start: np.ndarray | None = None, wide: bool = False, max_iterations: int | None = None
+           ) -> tuple[np.ndarray, dict]:
     """The excite phase from ``q_from`` to ``q_to`` (both at rest; default ``stance.up``): the minimum-jerk move
     between them plus the Fourier terms IPOPT chooses (from ``start``, an earlier phase's ``coefficients``, if
     given); its joint trajectory at ``rate_hz`` and IPOPT's report, with the ``coefficients`` (an array) and the
     ``margins`` its linear constraints kept (``fine``; ``wide`` when the fine ones broke a bound between samples,
-    :func:`phase_constraints`)."""
+    :func:`phase_constraints`). ``max_iterations``: IPOPT's cap for the first start (the options' for the
+    others, and by default)."""
     q_from = stance.up if q_from is None else q_from
     q_to = stance.up if q_to is None else q_to
     names = robot.joint_names
@@ -103,12 +105,20 @@ def excite(robot: Robot, stance: Stance, dsg: Design, options: PlanOptions, rng:
     objective = (dsg.criterion(F_phase) - floor) / max(now - floor, 1e-12 * now)
     g_fun, lbg, ubg = phase_constraints(robot, side, options, constraints, q_from, q_to, wide)
     x = cs.vec(C)
-    solver = cs.nlpsol("plan_excite", "ipopt", {"x": x, "f": objective, "g": g_fun(x)},
-                       {"ipopt.hessian_approximation": "limited-memory", "ipopt.print_level": 0, "print_time": 0,
-                        "ipopt.max_iter": options.max_iterations, "ipopt.tol": 1e-6,
-                        "ipopt.acceptable_tol": 1e-4, "ipopt.sb": "yes"})
+    solvers: dict[int, cs.Function] = {}
+
+    def solver_for(cap: int) -> cs.Function:
+        if cap not in solvers:
+            solvers[cap] = cs.nlpsol(
+                "plan_excite", "ipopt", {"x": x, "f": objective, "g": g_fun(x)},
+                {"ipopt.hessian_approximation": "limited-memory", "ipopt.print_level": 0, "print_time": 0,
+                 "ipopt.max_iter": cap, "ipopt.tol": 1e-6, "ipopt.acceptable_tol": 1e-4, "ipopt.sb": "yes"})
+        return solvers[cap]
+
     best = None
     for attempt in range(3):
+        # a start that found no feasible point within a lower cap is followed by starts with the full one
+        solver = solver_for(max_iterations if attempt == 0 and max_iterations else options.max_iterations)
         # a seeded start away from the static posture (where the gradient vanishes); a moving base path starts
         # from its own (checked) path first
         moving = not np.array_equal(q_from, q_to)
@@ -138,7 +148,8 @@ def excite(robot: Robot, stance: Stance, dsg: Design, options: PlanOptions, rng:
     q = minimum_jerk_move(q_from, q_to, T, t)[0]
     q[:, iv] += basis(t / T, K) @ coef
     if not wide and linear_excess(robot, q, options) > 0:
-        return excite(robot, stance, dsg, options, rng, constraints, q_from, q_to, start, wide=True)
+        return excite(robot, stance, dsg, options, rng, constraints, q_from, q_to, start, wide=True,
+                      max_iterations=max_iterations)
     return q, ExciteReport(side, best[2], best[3], best[0], "wide" if wide else "fine")
 
 

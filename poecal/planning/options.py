@@ -73,6 +73,10 @@ class PlanOptions:
     prior: tuple[float, float] = DESIGN_PRIOR  # m, rad
     max_iterations: int = 150
     refine_passes: int = 1  # after the sequential design: passes re-optimising each phase knowing all the others
+    # the sequential design's IPOPT iterations for a phase the refinement re-optimises from where it stopped (all
+    # but the last, with refine_passes): the first stance's phases are judged while the other leg's unknowns
+    # dominate the criterion, and gain their share only when refined knowing the rest
+    draft_iterations: int = 50
     candidates: int = 40  # postures tried for each excitation phase's destination
     pool: int = 1000  # feasible postures drawn per foot
     walk_weight: float = 1.0  # the criterion: random configurations, plus this much of walking (both vs nominal)
@@ -84,6 +88,10 @@ class PlanOptions:
             v = getattr(self, name)
             if not (np.isfinite(v) and v > 0):
                 raise InputError(f"plan option {name} is {v!r}; give a positive number")
+        for name in ("max_iterations", "draft_iterations"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not (isinstance(v, int) and v >= 1):
+                raise InputError(f"plan option {name} is {v!r}; give a positive number of iterations")
         if isinstance(self.refine_passes, bool) or not (isinstance(self.refine_passes, int)
                                                           and self.refine_passes >= 0):
             raise InputError(f"plan option refine_passes is {self.refine_passes!r}; give 0 or more passes")

@@ -159,7 +159,9 @@ def plan(robot: Robot, options: PlanOptions = PlanOptions(), progress: Callable[
                     pools[side] = posture_pool(robot, st, opts, cons[side], rng, opts.pool)
                 target = next_posture(robot, st, dsg, opts, rng, cons[side], here, pools[side])
             F_before = dsg.F.copy()
-            q_ex, rep = excite(robot, st, dsg, opts, rng, cons[side], here, target)
+            last = k == n_stances - 1 and e == n_excite - 1
+            draft = opts.draft_iterations if opts.refine_passes and not last else None
+            q_ex, rep = excite(robot, st, dsg, opts, rng, cons[side], here, target, max_iterations=draft)
             segments.append((q_ex, side, "excite"))
             add_segment(dsg, robot, q_ex, side, opts)
             phases.append(DesignedPhase(len(segments) - 1, st, here, target, dsg.F - F_before, len(times), rep))
