@@ -521,6 +521,19 @@ def test_fuzz_tum(tmp_path_factory, content):
     only_input_errors(data.read_poses, tmp_path_factory.getbasetemp() / "f.tum", content)
 
 
+def test_a_huge_quaternion_component_is_one_line_without_a_numpy_warning(tmp_path):
+    # what the fuzzing found: a component of 1e200 overflowed in the norm's square (a RuntimeWarning before
+    # the right error)
+    path = tmp_path / "huge.tum"
+    path.write_bytes(GOOD_TUM.replace(b"0.1 0.995", b"1e200 0.995"))
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        with pytest.raises(InputError, match=r"row 3 quaternion norm is inf, not 1"):
+            data.read_poses(path)
+
+
 @FUZZ
 @given(mutated(GOOD_CSV))
 def test_fuzz_joint_csv(tmp_path_factory, content):

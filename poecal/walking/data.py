@@ -436,7 +436,8 @@ def poses_from_array(path: Path, vals: np.ndarray, row_of: np.ndarray | None = N
     t = to_seconds(path, vals[:, 0], "timestamp", time_unit, CAMERA_SPACING_S, "camera pose log")
     _check_times(path, t, "timestamp", int(row_of[0]) if row_of.size else 1)
     quat = vals[:, 4:8]
-    norms = np.linalg.norm(quat, axis=1)
+    with np.errstate(over="ignore"):  # a component of 1e200 squares to inf: its norm is reported as such
+        norms = np.linalg.norm(quat, axis=1)
     bad_q = np.flatnonzero(np.abs(norms - 1) > QUAT_NORM_TOLERANCE)
     if bad_q.size:
         i = bad_q[0]
