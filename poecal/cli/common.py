@@ -9,7 +9,7 @@ import sys
 
 from ..errors import PoecalError, render
 
-__all__ = ["FLAGS", "number", "positive", "non_negative", "count", "parse_joint_values", "parse_freeze", "parse_change",
+__all__ = ["FLAGS", "SOLVER_HELP", "number", "positive", "non_negative", "count", "parse_joint_values", "parse_freeze", "parse_change",
            "parse_stiffness",
            "parse_clock_offset", "parse_odometry_scale", "parse_tolerance", "format_tolerance", "say",
            "add_robot_arguments", "robot_spec", "add_solver_arguments", "settings", "add_walk_arguments",
@@ -215,13 +215,17 @@ def robot_spec(args):
     return RobotSpec(given["urdf"], given["left_foot"], given["right_foot"], given["camera"], given["pelvis"], freeze)
 
 
+#: The help of every command's ``--solver``.
+SOLVER_HELP = "gn: Gauss-Newton; lm: Levenberg-Marquardt; ipopt: IPOPT"
+
+
 def add_solver_arguments(parser, defaults, noise_help: str, prior_example: str = "2mm,5mrad",
                          loss_help: str | None = None, noise_from_data: bool = False) -> None:
     """How a fit is solved (a :class:`poecal.options.Settings`; ``defaults`` the command's own)."""
     from .. import options
 
     parser.add_argument("--solver", default=defaults.solver, choices=options.SOLVERS,
-                        help="gn: Gauss-Newton; lm: Levenberg-Marquardt; ipopt: IPOPT (with --bounds)")
+                        help=SOLVER_HELP + " (with --bounds)")
     parser.add_argument("--bounds", default=None, help="box around nominal, e.g. 10mm,20mrad (ipopt)")
     parser.add_argument("--prior", default="auto",
                         help="Gaussian prior on the deviations from nominal: auto (its scale chosen by the data) or "

@@ -19,7 +19,7 @@ def register(parser) -> None:
     parser.add_argument("--seed", type=common.count, default=defaults["seed"],
                         help="the simulation's random seed (a whole number >= 0)")
     parser.add_argument("--solver", default=defaults["solver"], choices=options.SOLVERS,
-                        help="gn: Gauss-Newton; lm: Levenberg-Marquardt; ipopt: IPOPT")
+                        help=common.SOLVER_HELP)
     parser.add_argument("--plan", action="store_true",
                         help="also plan a calibration motion of the same duration and calibrate from it (side by side)")
 

@@ -34,7 +34,8 @@ from ..geometry.chain import Chain, Model, is_rotation
 from . import residual
 from .identify import DETERMINED
 
-__all__ = ["CHUNK", "pair_jacobian_function", "pair_jacobian_transposed", "pair_information_function", "information", "symbolic_information",
+__all__ = ["CHUNK", "pair_jacobian_function", "pair_jacobian_transposed", "pair_information_function", "information",
+           "symbolic_information",
            "sensitivity", "random_sensitivity", "prior_variance", "predicted_error", "determined", "a_optimal",
            "Design"]
 

@@ -31,10 +31,11 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from ..geometry.chain import Model
+from ..geometry.chain import Model, is_rotation
 from . import residual
 
-__all__ = ["NAME_SIGMA", "Monitor", "MonitorState", "PhaseReport", "chi2_threshold", "change_parts", "phase_terms", "score_test",
+__all__ = ["NAME_SIGMA", "Monitor", "MonitorState", "PhaseReport", "chi2_threshold", "change_parts", "phase_terms",
+           "score_test",
            "joint_blocks", "noise_scale", "update"]
 
 #: Joint-origin blocks whose estimated change is at least this many std are named on an alarm.
@@ -225,8 +226,6 @@ def _named_changes(monitor: Monitor, F: np.ndarray, delta: np.ndarray) -> tuple[
 def change_parts(monitor: Monitor, delta: np.ndarray, joints) -> dict[str, tuple[float, float]]:
     """Per joint of ``joints``, its origin's estimated change ``delta`` as (rotation mrad, translation mm): a
     knock is a rotation or a shift, which the mm-equivalent size mixes."""
-    from ..geometry.chain import is_rotation
-
     names = monitor.model.param_names
     rot = is_rotation(names)
     order, block_of = joint_blocks(names)

@@ -23,7 +23,8 @@ from ..errors import render as render_message
 from . import results
 from .summary import Estimator
 
-__all__ = ["COLORS", "pyplot", "plain", "short_label", "save_png", "CDF_POINTS", "draw_cdf", "fig_errors", "fig_postures", "validation_rows",
+__all__ = ["COLORS", "pyplot", "plain", "short_label", "save_png", "CDF_POINTS", "draw_cdf", "fig_errors", "fig_postures",
+           "validation_rows",
            "fig_directions", "fig_information", "fig_convergence", "fig_support", "fig_clock_offset", "FIGURES",
            "MOTIONS", "verdict", "plan_figure", "monitor_figure", "labelled", "saved", "render", "CAPTIONS",
            "TRAINING_ONLY_CAPTION", "TRACKER_CAPTIONS", "render_into"]

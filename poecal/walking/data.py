@@ -29,8 +29,8 @@ from ..options import TIME_UNITS
 
 __all__ = ["WrenchLog", "WRENCH_PREFIXES", "read_wrenches", "TUM_COLUMNS", "MIN_JOINT_SAMPLES", "MIN_CAMERA_FRAMES", "QUAT_NORM_TOLERANCE", "FROZEN_TOLERANCE",
            "JOINT_SPACING_S", "CAMERA_SPACING_S", "JointLog", "PoseLog", "read_columns", "to_seconds", "read_joints",
-           "check_mimic_columns", "joints_from_columns", "read_poses", "poses_from_array", "write_tum", "POSE_COLUMNS", "Measurements",
-           "read_measurements", "write_measurements"]
+           "check_mimic_columns", "joints_from_columns", "read_poses", "poses_from_array", "write_tum", "POSE_COLUMNS",
+           "Measurements", "read_measurements", "write_measurements"]
 
 TUM_COLUMNS = ("timestamp", "tx", "ty", "tz", "qx", "qy", "qz", "qw")
 MIN_JOINT_SAMPLES = 4  # a cubic interpolation needs four
