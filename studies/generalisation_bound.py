@@ -157,6 +157,9 @@ def run(seed: int) -> dict:
 
 def main(argv: list[str]) -> int:
     warnings.simplefilter("ignore", PoecalWarning)
+    if not all(a.isdigit() for a in argv):
+        print(f"generalisation_bound: seeds are whole numbers >= 0, got {' '.join(argv)}", file=sys.stderr)
+        return 2
     seeds = [int(a) for a in argv] or [1, 2, 3]
     print("DYROS-JET, Table I deformation, calibrated on a 15 s circle (Gaussian noise 0.1 mrad / 0.2 mm), "
           "tested on a 15 s turn; error / nominal")
