@@ -84,13 +84,15 @@ def main():
         S.write(sim, d / "walk")
         w = d / "walk"
         poecal = [sys.executable, "-m", "poecal.cli"]
-        cal = poecal + ["calibrate", "--urdf", str(w / "nominal.urdf"), "--joints", str(w / "joints.csv"), "--poses",
-                        str(w / "camera.tum"), "--left-foot", "L_Sole", "--right-foot", "R_Sole", "--camera", "Camera",
-                        "--noise-std", "0.115mm,0.058mrad", "--no-report", "--out", str(d / "poecal_out")]
+        default = poecal + ["calibrate", "--urdf", str(w / "nominal.urdf"), "--joints", str(w / "joints.csv"),
+                            "--poses", str(w / "camera.tum"), "--left-foot", "L_Sole", "--right-foot", "R_Sole",
+                            "--camera", "Camera", "--noise-std", "0.115mm,0.058mrad", "--out", str(d / "poecal_report")]
+        cal = default[:-2] + ["--no-report", "--out", str(d / "poecal_out")]
         base = [sys.executable, str(HERE / "scipy_baseline.py"), str(w / "nominal.urdf"), str(w / "joints.csv"),
                 str(w / "camera.tum"), "L_Sole", "R_Sole", "Camera", str(d / "baseline.json")]
         t_help, _ = median_of(poecal + ["--help"], d)
         t_cal, m_cal = median_of(cal, d)
+        t_def, m_def = median_of(default, d)
         t_base, m_base = median_of(base, d)
         summ = json.loads((d / "poecal_out" / "summary.json").read_text())
         import pandas as pd
@@ -102,16 +104,19 @@ def main():
         print(f"{'process (median of 3, warm cache)':44s} {'wall [s]':>9s} {'peak RSS [MB]':>14s} {'held-out [mm]':>14s}")
         print(f"{'scipy least_squares, analytic Jacobian':44s} {t_base:9.2f} {m_base:14.0f} "
               f"{held_out_error(robot, p_base, actual, seed):14.3f}")
+        print(f"{'poecal calibrate (the default: with its report)':44s} {t_def:9.2f} {m_def:14.0f} "
+              f"{held_out_error(robot, p_cal, actual, seed):14.3f}")
         print(f"{'poecal calibrate --no-report':44s} {t_cal:9.2f} {m_cal:14.0f} "
               f"{held_out_error(robot, p_cal, actual, seed):14.3f}")
         print(f"{'poecal --help':44s} {t_help:9.3f}")
-        print(f"poecal / scipy: {t_cal / t_base:.2f}x the time (solve {summ['solve_time_s']:.2f} s of the job's "
-              f"{summ['wall_time_s']:.2f} s)")
+        print(f"poecal / scipy: {t_def / t_base:.2f}x the time with the report, {t_cal / t_base:.2f}x without (solve "
+              f"{summ['solve_time_s']:.2f} s of the job's {summ['wall_time_s']:.2f} s)")
         if hour:
             sim = S.simulate(robot, S.Gait(duration_s=3600.0), S.Noise.preset("paper"), seed=seed, actual=actual)
             S.write(sim, d / "hour")
             h = d / "hour"
             cmd = [a.replace(str(w), str(h)) for a in cal[:-1]] + [str(d / "hour_result")]
+            cmd_report = [a.replace(str(w), str(h)) for a in default[:-1]] + [str(d / "hour_report")]
             t_h, m_h = median_of(cmd, d, warm=False)
             s = json.loads((d / "hour_result" / "summary.json").read_text())
             n = s["pairs"]["left"] + s["pairs"]["right"]

@@ -24,7 +24,7 @@ from typing import Iterator
 
 from .errors import InputError
 
-__all__ = ["STAGING", "atomic_path", "check_regular", "umask", "write_text", "write_bytes", "write_table",
+__all__ = ["STAGING", "numpy_values", "atomic_path", "check_regular", "umask", "write_text", "write_bytes", "write_table",
            "arrow_array", "numpy_column", "fsync_tree", "fsync_dir", "exchange", "staging_folders", "staged_folder"]
 
 STAGING = ".poecal-"  # marker in the names of staging folders: .NAME.poecal-PID-RANDOM
@@ -155,6 +155,28 @@ def numpy_column(column):
             v[~valid[c.offset: c.offset + len(c)].astype(bool)] = np.nan
         out.append(v)
     return np.concatenate(out) if out else np.zeros(0)
+
+
+def numpy_values(column):
+    """An Arrow column (chunked or not) as numpy without pandas (pyarrow's ``to_numpy`` imports it): integers
+    as int64 (float64 with NaN where null), floats as float64, booleans as bool, anything else (strings) as an
+    object array of Python values."""
+    import numpy as np
+    import pyarrow as pa
+
+    t = column.type
+    if pa.types.is_integer(t) and not column.null_count:
+        chunks = column.chunks if hasattr(column, "chunks") else [column]
+        parts = [np.frombuffer(c.cast(pa.int64()).buffers()[1], np.int64)[c.offset: c.offset + len(c)] for c in chunks]
+        return np.concatenate(parts).copy() if parts else np.zeros(0, np.int64)
+    if pa.types.is_integer(t) or pa.types.is_floating(t):
+        return numpy_column(column)
+    values = column.to_pylist()
+    if pa.types.is_boolean(t) and not column.null_count:
+        return np.array(values, dtype=bool)
+    out = np.empty(len(values), dtype=object)
+    out[:] = values
+    return out
 
 
 def fsync_tree(folder: Path) -> None:

@@ -69,7 +69,8 @@ def test_calibrate_command_options(walk_files, tmp_path):
     assert (tmp_path / "c" / "clock_offset.parquet").exists()
     r = run_cli("report", tmp_path / "c")
     assert r.returncode == 0, r.stderr
-    assert (tmp_path / "c" / "clock_offset.png").stat().st_size > 10000
+    svg = (tmp_path / "c" / "clock_offset.svg").read_text()  # both panels, each with its estimate's band
+    assert svg.count("clip-path=") == 2 and svg.count('fill-opacity="0.25"') >= 2
     assert "<h2>Clock offset</h2>" in (tmp_path / "c" / "report.html").read_text()
     r = run_cli(*calibrate_args(walk_files, tmp_path / "b", "--pairs", "anchored", "--odometry", "pose"))
     assert r.returncode == 0, r.stderr

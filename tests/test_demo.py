@@ -1,10 +1,10 @@
 """The demo on a shortened walk, and the report it writes."""
 
-import base64
 import json
 import re
 import subprocess
 import sys
+import xml.etree.ElementTree as ET
 
 import numpy as np
 import pytest
@@ -13,7 +13,6 @@ from poecal.jobs import demo
 from poecal.outputs import report
 from poecal.errors import InputError
 
-PNG = b"\x89PNG\r\n\x1a\n"
 
 
 @pytest.fixture(scope="module")
@@ -40,13 +39,14 @@ def test_demo_beats_nominal_on_the_held_out_walk(demo_dir):
 
 def test_report_embeds_every_figure_and_answers_the_questions(demo_dir):
     page = (demo_dir / "report.html").read_text()
-    images = re.findall(r'src="data:image/png;base64,([A-Za-z0-9+/=]+)"', page)
-    assert len(images) == len(report.FIGURES) == 5
-    for b64 in images:
-        assert base64.b64decode(b64).startswith(PNG)
-    for name in report.FIGURES:
-        assert (demo_dir / f"{name}.png").read_bytes().startswith(PNG)
-    assert "http://" not in page and "https://" not in page  # nothing fetched from outside
+    images = dict(re.findall(r'<figure id="fig-([a-z_]+)">(<svg .*?</svg>)', page, flags=re.S))
+    assert list(images) == list(report.FIGURES) and len(images) == 5
+    for name, svg in images.items():  # each figure drawn inline, and the same as its file, well-formed XML
+        assert ET.fromstring(svg).tag == "{http://www.w3.org/2000/svg}svg"
+        assert (demo_dir / f"{name}.svg").read_text() == svg
+        assert svg.count("<path") > 3, name
+    bare = page.replace('xmlns="http://www.w3.org/2000/svg"', "")  # the SVG namespace's name is not fetched
+    assert "http://" not in bare and "https://" not in bare  # nothing fetched from outside
     # the verdict, the determined combinations (with the truth in simulation), the error distributions
     s = json.loads((demo_dir / "summary.json").read_text())
     assert f"This motion determines {s['rank']} of the 90" in page and "poecal plan" in page
@@ -64,11 +64,11 @@ def test_report_embeds_every_figure_and_answers_the_questions(demo_dir):
 
 
 def test_report_command_regenerates(demo_dir):
-    (demo_dir / "support.png").unlink()
+    (demo_dir / "support.svg").unlink()
     (demo_dir / "report.html").unlink()
     r = subprocess.run([sys.executable, "-m", "poecal.cli", "report", str(demo_dir)], capture_output=True, text=True)
     assert r.returncode == 0, r.stderr
-    assert (demo_dir / "support.png").exists() and (demo_dir / "report.html").exists()
+    assert (demo_dir / "support.svg").exists() and (demo_dir / "report.html").exists()
 
 
 def test_report_of_a_non_result_folder(tmp_path):
@@ -110,12 +110,8 @@ def test_a_long_walks_distribution_is_drawn_through_few_quantiles():
     one quantile step) for the 3600 pairs of a 120 s walk, a ninth of the drawing."""
     from poecal.outputs import report
 
-    plt = report.pyplot()
     x = np.random.default_rng(0).lognormal(size=3600)
-    fig, ax = plt.subplots()
-    report.draw_cdf(ax, x)
-    xs, ys = ax.lines[0].get_data()
-    plt.close(fig)
+    xs, ys = report.cdf_points(x)
     assert len(xs) <= report.CDF_POINTS and xs[0] == x.min() and xs[-1] == x.max() and ys[-1] == 1.0
     exact = np.searchsorted(np.sort(x), xs, side="right") / x.size
     np.testing.assert_allclose(ys, exact, atol=0, rtol=0)  # every drawn point lies on the exact distribution

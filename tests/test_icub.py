@@ -73,4 +73,4 @@ def test_the_documented_command_says_the_model_does_not_fit(tmp_path):
     for words in ("Did the support sole stay put?", "support sole</th><td>moved in", "the walk&#x27;s noise",
                   "odometry&#x27;s frame", "the data contradict the model"):
         assert words in page, words
-    assert "\u27e8" not in page and (out / "sole_motion.png").is_file()
+    assert "\u27e8" not in page and (out / "sole_motion.svg").is_file()

@@ -157,3 +157,33 @@ def test_odometry_frame_names_a_free_link(dyros):
     spec = dyros.spec
     assert odometry_frame.link_name(spec) == "Camera_odometry"
     assert odometry_frame.link_name(spec, {"Camera_odometry"}) == "Camera_odometry2"
+
+
+def test_the_turn_scan_equals_a_least_squares_fit_at_every_angle():
+    """turn_from_translations scores every angle of its scan by one quadratic form (Rodrigues makes the
+    equations affine in sin and cos); it finds the angle and variance of a brute-force scan that solves the
+    translation equations by numpy's lstsq at each turned rotation, to 1e-9."""
+    rng = np.random.default_rng(4)
+    X = np.asarray(lie.exp(rng.normal(0, 1, 6) * np.r_[1, 1, 1, 0.1, 0.1, 0.1]))
+    A = motions(40, 5, axes=(0.05, 0.05, 1.0))
+    B = X @ A @ np.linalg.inv(X)
+    B[:, :3, 3] += rng.normal(0, 1e-4, (40, 3))
+    R0 = np.asarray(lie.exp_so3(rng.normal(0, 1, 3))).reshape(3, 3)
+    u = np.array([0.2, -0.3, 0.9]) / np.linalg.norm([0.2, -0.3, 0.9])
+    R, var = hand_eye.turn_from_translations(R0, u, A, B)
+
+    def brute(phi):
+        Rp = np.asarray(lie.exp_so3(u * phi)).reshape(3, 3) @ R0
+        M, y = hand_eye.translation_equations(Rp, A, B)
+        return float(np.sum((y - M @ np.linalg.lstsq(M, y, rcond=None)[0]) ** 2)), Rp
+
+    grid = np.linspace(-np.pi, np.pi, 720, endpoint=False)
+    c = np.array([brute(p)[0] for p in grid])
+    k = int(np.argmin(c))
+    h = grid[1] - grid[0]
+    cm, c0, cp = c[k - 1], c[k], c[(k + 1) % 720]
+    phi = grid[k] + 0.5 * h * (cm - cp) / (cp - 2 * c0 + cm)
+    c_min, R_ref = brute(phi)
+    var_ref = 2 * (c_min / (3 * 40 - 4)) / ((cp - 2 * c0 + cm) / h**2)
+    np.testing.assert_allclose(R, R_ref, atol=1e-9)
+    assert var == pytest.approx(var_ref, rel=1e-6)

@@ -422,7 +422,7 @@ def test_cli_calibrate_tracker_and_validate_end_to_end(tmp_path):
                 "--measurements", inputs.measurements, "--out", out, "--noise-std", "0.2mm,0.4mrad")
     assert r.returncode == 0, r.stderr
     assert "5-fold held out" in r.stdout and "verdict" in r.stdout
-    for name in ("calibrated.urdf", "report.html", "postures.png", "frames_fitted.parquet", "measurements.parquet"):
+    for name in ("calibrated.urdf", "report.html", "postures.svg", "frames_fitted.parquet", "measurements.parquet"):
         assert (out / name).is_file(), name
     new = data.write_measurements(tmp_path / "new.csv", model.chains["arm"].joint_names, truth.q, truth.points)
     r = run_cli("validate", "--result", out, "--measurements", new)

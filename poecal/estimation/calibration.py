@@ -6,8 +6,9 @@ causes tried on the data by :func:`diagnose`).
 
 from __future__ import annotations
 
+import time
 import warnings
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from typing import Callable
 
 import numpy as np
@@ -47,6 +48,9 @@ class Calibration:
     sole_through: str = "calibrated"  # the chain the sole was tested through (nominal where the fit is a misfit)
     compliance: compliance_mod.Compliance | None = None  # the joints' compliances (None: off)
     rigid: solve.Result | None = None  # the rigid fit, where compliance replaced it
+    #: seconds per stage: reading and pairing, the odometry's frame and noise, the clock and scale, the fit, the
+    #: compliance, and the checks (misfit, fixed sole, clock lag)
+    timings_s: dict = field(default_factory=dict)
 
     def compliance_summary(self) -> dict:
         if self.compliance is None:
@@ -83,6 +87,13 @@ def calibrate(inputs: Inputs, settings: solve.Settings, progress: Callable[[str]
     the fixed sole per phase, and check the fit against the stated noise (a :class:`MisfitError`, or with
     ``accept_misfit`` a warning)."""
     say = progress or (lambda _msg: None)
+    timings, t_last = {}, [time.perf_counter()]
+
+    def lap(stage: str) -> None:
+        now = time.perf_counter()
+        timings[stage] = timings.get(stage, 0.0) + now - t_last[0]
+        t_last[0] = now
+
     if inputs.estimate_odometry_scale and settings.estimator == "truncate":
         raise InputError(f"{option('odometry_scale', 'auto')} is estimated through the prior on the link lengths; "
                          f"not with {option('max_std')} (truncation): drop it, or give the scale")
@@ -95,6 +106,7 @@ def calibrate(inputs: Inputs, settings: solve.Settings, progress: Callable[[str]
     if inputs.wrenches is not None:  # read and checked before any fit: a wrong file is said at once
         wrenches = data_mod.read_wrenches(inputs.wrenches, inputs.time_unit)
         compliance_mod.check_wrenches(prep, wrenches)
+    lap("read_and_pair")
     c = prep.walking.summary["pairs"]
     say(f"{c['left']} left / {c['right']} right pairs; building the residual functions (first run of a robot "
         "takes a few seconds)")
@@ -111,6 +123,7 @@ def calibrate(inputs: Inputs, settings: solve.Settings, progress: Callable[[str]
         frame = frame_mod.refine(prep, first.params, frame, spec)
         say(f"found again through the legs calibrated on it: {frame.describe()}")
         prep = on_frame(prep, frame, spec)
+    lap("frame_and_noise")
     clock = None
     if inputs.clock_offset_search_s is not None:
         clock = clock_mod.estimate_clock_offset(prep, settings, inputs.clock_offset_search_s, say)
@@ -125,6 +138,7 @@ def calibrate(inputs: Inputs, settings: solve.Settings, progress: Callable[[str]
         prep = prepare_logs(prep.robot, prep.joints, prep.poses,
                             replace(prep.options, odometry_scale=scale_found.scale), inputs,
                             prep.walking.summary.get("source"))
+    lap("clock_and_scale")
     try:
         result = solve.fit(prep.model, prep.observations, settings, progress=say)
     except SolveError as e:  # nothing determined: a misfit far above the noise is the likelier story
@@ -135,9 +149,11 @@ def calibrate(inputs: Inputs, settings: solve.Settings, progress: Callable[[str]
                               ) from None
         raise e from None
     check_result(result)
+    lap("fit")
     comp, rigid = None, None
     if inputs.compliance != "off":
         prep, result, comp, rigid = fit_compliance(prep, result, settings, inputs.compliance, wrenches, say)
+    lap("compliance")
     misfit = check_misfit(prep, result, settings, accept=True, stated=stated, as_read=as_read)
     # the fixed sole tested through the calibrated chain, unless that chain is itself a misfit (it may have
     # swallowed the sole's motion into the kinematics): then through the nominal one
@@ -155,8 +171,9 @@ def calibrate(inputs: Inputs, settings: solve.Settings, progress: Callable[[str]
         raise MisfitError(refusal(misfit))
     if misfit:
         warnings.warn(misfit, PoecalWarning, stacklevel=2)
+    lap("checks")
     return Calibration(prep, result, clock, scale_found, misfit, hint, frame, settings, noise, changed,
-                       tuple(motion), through, comp, rigid)
+                       tuple(motion), through, comp, rigid, timings)
 
 
 def fit_compliance(prep: Prepared, result: solve.Result, settings: solve.Settings, mode: str,

@@ -16,12 +16,11 @@ odometry's frame. A smaller rotation is left to the local fit (the paper's cases
 
 from __future__ import annotations
 
-import warnings
 from dataclasses import dataclass, replace
 
 import numpy as np
 
-from ..geometry import hand_eye, lie
+from ..geometry import hand_eye, lie, urdf
 from ..geometry.robot import FixedLink, RobotSpec
 from .pipeline import Prepared, phase_motions
 
@@ -63,11 +62,7 @@ class OdometryFrame:
     @property
     def rpy(self) -> tuple[float, float, float]:
         """URDF roll, pitch, yaw of the rotation (R = Rz(yaw) Ry(pitch) Rx(roll))."""
-        from scipy.spatial.transform import Rotation
-
-        with warnings.catch_warnings():  # at pitch +-90 deg scipy warns of gimbal lock; the angles still compose R
-            warnings.simplefilter("ignore", UserWarning)
-            return tuple(float(v) for v in Rotation.from_matrix(self.T_camera_odometry[:3, :3]).as_euler("xyz"))
+        return tuple(float(v) for v in urdf.rpy_from_matrix(self.T_camera_odometry[:3, :3]))
 
     def describe(self) -> str:
         axis = np.asarray(lie.log_so3(self.T_camera_odometry[:3, :3])).reshape(3)

@@ -24,6 +24,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..geometry import lie
+from ..geometry.chain import rigid_inverse
 from ..walking import pairs as pairs_mod
 from .pipeline import Prepared, anchored_pairs
 
@@ -74,13 +75,17 @@ def sole_poses(table: pairs_mod.PairTable, model, params: np.ndarray | None = No
     """Per single-support phase of anchored pairs ``table``: ``(phase, foot, pairs, S)``, ``S`` (N, 4, 4) the
     support sole's pose at each frame relative to the phase's first, ``g(q_0) dg_k g(q_k)^-1`` through the
     ``model``'s chain at ``params`` (default nominal)."""
+    S_all = np.empty((len(table.foot), 4, 4))
+    for foot in np.unique(table.foot):  # one batched FK per foot: the link factors once, not per phase
+        rows = np.flatnonzero(table.foot == foot)
+        chain = model.chains[str(foot)]
+        qa, qb, dg = table.select(rows).arrays(chain.joint_names)
+        Ga, Gb = (chain.fk(q, params).reshape(-1, 4, 4) for q in (qa, qb))
+        S_all[rows] = Ga @ dg @ rigid_inverse(Gb)
     for ph in np.unique(table.phase):
-        sel = table.select(table.phase == ph)
-        foot = str(sel.foot[0])
-        chain = model.chains[foot]
-        qa, qb, dg = sel.arrays(chain.joint_names)
-        S = chain.fk(qa, params).reshape(-1, 4, 4) @ dg @ np.linalg.inv(chain.fk(qb, params).reshape(-1, 4, 4))
-        yield int(ph), foot, sel, S
+        mask = table.phase == ph
+        sel = table.select(mask)
+        yield int(ph), str(sel.foot[0]), sel, S_all[mask]
 
 
 def phases(prep: Prepared, params: np.ndarray | None = None, noise_rot_rad: float = 0.0,
@@ -90,14 +95,21 @@ def phases(prep: Prepared, params: np.ndarray | None = None, noise_rot_rad: floa
     component (what a still sole's excursion can reach)."""
     shift_limit = shift_limit_m("nominal" if params is None else "calibrated")
     out, t0 = [], float(prep.poses.time_s[0])
-    for ph, foot, sel, S in sole_poses(anchored_pairs(prep), prep.model, params):
+    stances = list(sole_poses(anchored_pairs(prep), prep.model, params))
+    # the lever from the camera to the sole at each stance's first frame, one batched FK per foot
+    lever = {}
+    for foot in {f for _, f, _, _ in stances}:
+        chain = prep.model.chains[foot]
+        mine = [(ph, sel) for ph, f, sel, _ in stances if f == foot]
+        q0 = np.stack([sel.arrays(chain.joint_names)[0][0] for _, sel in mine])
+        reach = np.linalg.norm(chain.fk(q0, params).reshape(-1, 4, 4)[:, :3, 3], axis=1)
+        lever.update({ph: float(r) for (ph, _), r in zip(mine, reach)})
+    for ph, foot, sel, S in stances:
         turn, shift = sole_excursion(S)
         # a still sole's excursion from two poses' noise (sqrt 2 x sqrt 3 components), at NOISE_FACTOR std (the
         # largest of tens of frames'): the camera's rotation noise reaches the sole through the chain's lever
-        chain = prep.model.chains[foot]
-        lever = float(np.linalg.norm(chain.fk(sel.arrays(chain.joint_names)[0][:1], params).reshape(4, 4)[:3, 3]))
         noise_turn = NOISE_FACTOR * np.sqrt(6.0) * noise_rot_rad
-        noise_shift = NOISE_FACTOR * np.sqrt(6.0) * (noise_trans_m + noise_rot_rad * lever)
+        noise_shift = NOISE_FACTOR * np.sqrt(6.0) * (noise_trans_m + noise_rot_rad * lever[ph])
         moved = (turn > max(TURN_RAD, noise_turn)) or (shift > max(shift_limit, noise_shift))
         out.append(PhaseMotion(ph, foot, float(sel.t_a_s[0]) - t0, float(sel.t_b_s.max()) - t0, len(sel),
                                turn * 1e3, shift * 1e3, bool(moved)))

@@ -79,20 +79,28 @@ def turn_from_translations(R: np.ndarray, u: np.ndarray, A: np.ndarray, B: np.nd
 
     M, _ = translation_equations(R, A, B)
     Q, _ = np.linalg.qr(M)  # residual of the best t: y minus its projection on M's columns
+    # Rodrigues: R_u(phi) = I + sin(phi) K + (1 - cos(phi)) K^2, so the equations' right side is affine in
+    # (1, sin, 1 - cos) and the residual's square a quadratic form in them: every angle of the scan at once
+    K = np.array([[0.0, -u[2], u[1]], [u[2], 0.0, -u[0]], [-u[1], u[0], 0.0]])
+    t_A = A[:, :3, 3]
+    Y = np.stack([translation_equations(R, A, B)[1], (t_A @ (K @ R).T).reshape(-1),
+                  (t_A @ (K @ K @ R).T).reshape(-1)])
+    P = Y - (Y @ Q) @ Q.T
+    G = P @ P.T
 
     def cost(phi):
-        y = translation_equations(turned(phi), A, B)[1]
-        r = y - Q @ (Q.T @ y)
-        return float(r @ r)
+        phi = np.asarray(phi, float)
+        v = np.stack([np.ones_like(phi), np.sin(phi), 1.0 - np.cos(phi)])
+        return np.einsum("i...,ij,j...->...", v, G, v)
 
     grid = np.linspace(-np.pi, np.pi, steps, endpoint=False)
-    c = np.array([cost(p) for p in grid])
+    c = cost(grid)
     k = int(np.argmin(c))
     h = grid[1] - grid[0]
     c0, cm, cp = c[k], c[k - 1], c[(k + 1) % steps]
     curv = (cp - 2 * c0 + cm) / h ** 2
     phi = grid[k] + (0.5 * h * (cm - cp) / (cp - 2 * c0 + cm) if cp - 2 * c0 + cm > 0 else 0.0)
-    c_min = cost(phi)
+    c_min = float(cost(phi))
     st2 = c_min / max(M.shape[0] - 4, 1)
     var = 2 * st2 / curv if curv > 0 else np.inf
     return turned(phi), float(var)

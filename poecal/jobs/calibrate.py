@@ -36,4 +36,5 @@ def run(inputs: Inputs, settings: solve.Settings, out: str | os.PathLike,
                                                                                        "mode": "urdf"},
                                                "noise_shape": cal.noise_summary(),
                                                "sole_motion": cal.sole_summary(),
-                                               "compliance": cal.compliance_summary()})
+                                               "compliance": cal.compliance_summary(),
+                                               "timings_s": cal.timings_s})

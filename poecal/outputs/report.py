@@ -10,7 +10,6 @@ nothing is fetched; every name from the URDF is escaped (and drawn as plain text
 
 from __future__ import annotations
 
-import base64
 import html
 import io
 import os
@@ -20,10 +19,10 @@ import numpy as np
 
 from .. import files
 from ..errors import render as render_message
-from . import results
+from . import charts, results
 from .summary import Estimator
 
-__all__ = ["COLORS", "pyplot", "plain", "short_label", "save_png", "CDF_POINTS", "draw_cdf", "fig_errors", "fig_postures",
+__all__ = ["COLORS", "pyplot", "plain", "short_label", "save_png", "CDF_POINTS", "cdf_points", "draw_cdf", "fig_errors", "fig_postures",
            "validation_rows",
            "fig_directions", "fig_information", "fig_convergence", "fig_support", "fig_clock_offset", "FIGURES",
            "MOTIONS", "verdict", "plan_figure", "monitor_figure", "labelled", "saved", "render", "CAPTIONS",
@@ -51,18 +50,39 @@ def plain(texts) -> None:
         t.set_parse_math(False)
 
 
+class Table(dict):
+    """A result table as numpy columns by name (``t.col`` or ``t["col"]``); the report reads its tables this
+    way, without pandas (whose import alone cost the report a third of a second)."""
+
+    def __getattr__(self, name: str) -> np.ndarray:
+        try:
+            return self[name]
+        except KeyError:
+            raise AttributeError(name) from None
+
+    def __len__(self) -> int:
+        return len(next(iter(self.values()))) if dict.__len__(self) else 0
+
+    def where(self, rows) -> "Table":
+        """The rows at ``rows`` (a boolean mask or indices)."""
+        return Table({k: v[rows] for k, v in self.items()})
+
+
 def _load(res: results.ResultFolder) -> dict:
+    def table(name):
+        return Table(res.columns(name)) if res.has(name) else None
+
     return {
         "summary": res.summary,
-        "history": res.table("history"),
-        "parameters": res.table("parameters"),
-        "pairs": res.table("pairs") if res.has("pairs") else None,
-        "frames": res.table("frames") if res.has("frames") else None,
-        "singular_values": res.table("singular_values"),
-        "directions": res.table("directions") if res.has("directions") else None,
-        "evaluation": res.table("evaluation") if res.has("evaluation") else None,
-        "clock_offset": res.table("clock_offset") if res.has("clock_offset") else None,
-        "measurements": res.table("measurements") if res.has("measurements") else None,
+        "history": table("history"),
+        "parameters": table("parameters"),
+        "pairs": table("pairs"),
+        "frames": table("frames"),
+        "singular_values": table("singular_values"),
+        "directions": table("directions"),
+        "evaluation": table("evaluation"),
+        "clock_offset": table("clock_offset"),
+        "measurements": table("measurements"),
         "validation": validation_rows(res),
     }
 
@@ -112,17 +132,23 @@ def save_png(fig, path: Path) -> bytes:
 CDF_POINTS = 400
 
 
-def draw_cdf(ax, x, **kw):
+def cdf_points(x) -> tuple[np.ndarray, np.ndarray]:
+    """``(x, share)``: the empirical cumulative distribution of ``x`` through at most :data:`CDF_POINTS` of its
+    points (always the smallest and the largest), each on the exact distribution."""
     x = np.sort(np.asarray(x, float))
-    if x.size:
-        share = np.arange(1, x.size + 1) / x.size
-        if x.size > CDF_POINTS:
-            keep = np.unique(np.linspace(0, x.size - 1, CDF_POINTS).round().astype(int))
-            x, share = x[keep], share[keep]
-        ax.plot(x, share, **kw)
+    share = np.arange(1, x.size + 1) / max(x.size, 1)
+    if x.size > CDF_POINTS:
+        keep = np.unique(np.linspace(0, x.size - 1, CDF_POINTS).round().astype(int))
+        x, share = x[keep], share[keep]
+    return x, share
 
 
-def fig_errors(d, plt):
+def draw_cdf(ax: charts.Axes, x, **kw) -> None:
+    if np.asarray(x).size:
+        ax.line(*cdf_points(x), **kw)
+
+
+def fig_errors(d) -> charts.Figure:
     """Error distributions before and after: the training pairs (or postures), and held-out / random
     configurations when the truth is known (simulation, validation), or held-out postures (cross-validation)."""
     ms = d["measurements"]
@@ -138,47 +164,43 @@ def fig_errors(d, plt):
     ev = d["evaluation"]
     if ev is not None:
         for kind in dict.fromkeys(ev.kind):
-            panels.append((str(kind), ev[ev.kind == kind], "err_pos_mm_nominal", "err_pos_mm_calibrated"))
+            panels.append((str(kind), ev.where(ev.kind == kind), "err_pos_mm_nominal", "err_pos_mm_calibrated"))
     panels = [pn for pn in panels if pn[1] is not None and len(pn[1])]
-    fig, axes = plt.subplots(1, len(panels), figsize=(4.2 * len(panels), 3.4), squeeze=False)
-    for ax, (title, df, nom, cal) in zip(axes[0], panels):
-        if "frame_a" in df.columns:
-            df = df[df.frame_a != df.frame_b]  # not an anchored phase's first frame with itself
-        draw_cdf(ax, df[nom], color=COLORS["nominal"], lw=2, label=f"nominal (mean {df[nom].mean():.3g} mm)")
-        draw_cdf(ax, df[cal], color=COLORS["calibrated"], lw=2, label=f"calibrated (mean {df[cal].mean():.3g} mm)")
-        if "pred_std_pos_mm" in df.columns:
-            draw_cdf(ax, 2 * df["pred_std_pos_mm"], color=COLORS["prior"], ls="--", lw=1.2, label="2 x predicted std")
-        ax.set_xscale("log")
-        ax.xaxis.set_minor_formatter(plt.NullFormatter())
-        ax.set_xlabel(xlabel)
-        ax.set_ylabel(f"share of {unit}")
-        ax.set_title(title)
-        ax.legend(fontsize=8, loc="lower right")
     # one panel is narrower than the title: the figure's width decides its wording
-    fig.suptitle("Errors before and after calibration (cumulative distributions)" if len(panels) > 1
-                 else "Errors before and after calibration\n(cumulative distributions)", fontsize=11)
-    return fig  # laid out as it is drawn (save_png)
+    title = ("Errors before and after calibration (cumulative distributions)" if len(panels) > 1
+             else "Errors before and after calibration\n(cumulative distributions)")
+    fig = charts.Figure(max(360 * len(panels), 470), 360, ncols=len(panels), title=title)
+    for ax, (name, df, nom, cal) in zip(fig.axes, panels):
+        if "frame_a" in df:
+            df = df.where(df.frame_a != df.frame_b)  # not an anchored phase's first frame with itself
+        draw_cdf(ax, df[nom], color=COLORS["nominal"], width=2, label=f"nominal (mean {df[nom].mean():.3g} mm)")
+        draw_cdf(ax, df[cal], color=COLORS["calibrated"], width=2, label=f"calibrated (mean {df[cal].mean():.3g} mm)")
+        if "pred_std_pos_mm" in df:
+            draw_cdf(ax, 2 * df["pred_std_pos_mm"], color=COLORS["prior"], dash="--", width=1.2,
+                     label="2 x predicted std")
+        ax.set(log_x=True, ylim=(0.0, 1.03), xlabel=xlabel, ylabel=f"share of {unit}", title=name,
+               legend_loc="lower right")
+    return fig
 
 
-def fig_postures(d, plt):
+def fig_postures(d) -> charts.Figure:
     """Per posture (file row), the held-out error of the nominal and the calibrated chain, and the robust
     weight the fit gave it: the postures that disagree with the rest stand out."""
     ms = d["measurements"]
     x = np.arange(len(ms))
-    fig, (ax, wax) = plt.subplots(2, 1, figsize=(10, 4.4), sharex=True, gridspec_kw={"height_ratios": [3, 1]})
-    ax.bar(x - 0.2, ms.heldout_pos_mm_nominal, 0.4, color=COLORS["nominal"], label="nominal")
-    ax.bar(x + 0.2, ms.heldout_pos_mm_calibrated, 0.4, color=COLORS["calibrated"], label="calibrated")
-    ax.set_ylabel("held-out error [mm]")
-    ax.set_title("Each posture predicted by a calibration that did not see it (cross-validation)")
-    ax.legend(fontsize=8)
-    wax.plot(x, ms.robust_weight, "o", color="k", ms=3)
-    wax.set_ylim(0, 1.05)
-    wax.set_ylabel("robust weight")
-    wax.set_xticks(x, [str(r) for r in ms.row], fontsize=7, rotation=90)
-    wax.set_xlabel("posture (row of the measurement file)")
-    fig.tight_layout()
+    fig = charts.Figure(1000, 460, nrows=2, height_ratios=[3, 1.4])
+    ax, wax = fig.axes
+    ax.vbars(x - 0.2, ms.heldout_pos_mm_nominal, 0.4, color=COLORS["nominal"])
+    ax.vbars(x + 0.2, ms.heldout_pos_mm_calibrated, 0.4, color=COLORS["calibrated"])
+    ax.patch_label("nominal", COLORS["nominal"])
+    ax.patch_label("calibrated", COLORS["calibrated"])
+    xlim = (-0.7, len(ms) - 0.3)
+    ax.set(xlim=xlim, ylabel="held-out error [mm]", legend_loc="upper right", xticks=(x, [""] * len(x)),
+           title="Each posture predicted by a calibration that did not see it (cross-validation)")
+    wax.markers(x, ms.robust_weight, color="black", size_px=4)
+    wax.set(xlim=xlim, ylim=(0.0, 1.05), ylabel="robust weight", xlabel="posture (row of the measurement file)",
+            xticks=(x, [str(r) for r in ms.row]), rotate_xticks=True, tick_font_px=8)
     return fig
-
 
 
 def short_label(label: str, width: int = 60) -> str:
@@ -195,139 +217,130 @@ def short_label(label: str, width: int = 60) -> str:
         out.append(t)
     return " ".join(out)
 
-def fig_directions(d, plt):
+
+def fig_directions(d) -> charts.Figure:
     """The combinations the data determine: estimate +- 2 std, the prior's 2 std, and the truth when known."""
     dr = d["directions"]
     n = len(dr)
-    fig, ax = plt.subplots(figsize=(10, max(2.5, 0.32 * n + 1.2)))
-    y = np.arange(n)[::-1]
-    est, sd = dr.estimate_mm.to_numpy(), dr.std_mm.to_numpy()
-    if np.isfinite(dr.prior_std_mm).any():
-        ax.barh(y, 4 * dr.prior_std_mm, left=-2 * dr.prior_std_mm, height=0.6, color=COLORS["prior"], alpha=0.15,
-                label="prior, 2 std")
-    ax.errorbar(est, y, xerr=2 * sd, fmt="o", color=COLORS["calibrated"], ms=4, capsize=2,
-                label="calibrated, 2 std")
-    if np.isfinite(dr.actual_mm).any():
-        ax.plot(dr.actual_mm, y, "x", color=COLORS["actual"], ms=7, mew=2, label="actual (simulation)")
-    ax.axvline(0, color="k", lw=0.6)
-    ax.set_yticks(y, [f"{k + 1}: {short_label(lbl)}" for k, lbl in enumerate(dr.label)], fontsize=8)
-    plain(ax.get_yticklabels())
-    ax.set_xlabel("deviation from nominal [mm-equivalent; rotations at 0.5 m]")
-    ax.set_title(f"The {n} combinations the data determine, best determined first")
-    ax.legend(fontsize=8, loc="lower right")
+    fig = charts.Figure(1000, max(260, 26 * n + 110))
+    ax = fig.axes[0]
+    y = np.arange(n)[::-1].astype(float)
+    est, sd = np.asarray(dr.estimate_mm, float), np.asarray(dr.std_mm, float)
+    prior = np.asarray(dr.prior_std_mm, float)
+    if np.isfinite(prior).any():
+        ax.hbars(y, -2 * prior, 4 * prior, height=0.6, color=COLORS["prior"], opacity=0.15, label="prior, 2 std")
+    ax.xerrorbars(est, y, 2 * sd, color=COLORS["calibrated"], label="calibrated, 2 std")
+    if np.isfinite(np.asarray(dr.actual_mm, float)).any():
+        ax.markers(dr.actual_mm, y, color=COLORS["actual"], marker="x", size_px=7, label="actual (simulation)")
+    ax.vline(0.0, color="black", width=0.6)
+    ax.set(yticks=(y, [f"{k + 1}: {short_label(lbl)}" for k, lbl in enumerate(dr.label)]), ylim=(-0.7, n - 0.3),
+           tick_font_px=9, xlabel="deviation from nominal [mm-equivalent; rotations at 0.5 m]",
+           title=f"The {n} combinations the data determine, best determined first", legend_loc="lower right")
     return fig
 
 
-def fig_information(d, plt):
+def fig_information(d) -> charts.Figure:
     """Per direction, the data's information relative to the prior's (or the std, when truncating)."""
-    s = d["singular_values"].singular_value.to_numpy()
+    s = np.asarray(d["singular_values"].singular_value, float)
     summ = d["summary"]
     rank, structural = summ["rank"], summ["structural_rank"]
     truncate = (summ.get("estimator") or {}).get("kind") == "truncate"
-    fig, ax = plt.subplots(figsize=(9, 3.4))
+    fig = charts.Figure(900, 350)
+    ax = fig.axes[0]
     idx = np.arange(1, s.size + 1)
     v = np.maximum(s / (s.max() if truncate and s.size else 1.0), 1e-18)
-    ax.semilogy(idx[:rank], v[:rank], "o", color=COLORS["calibrated"], label=f"determined by the data ({rank})")
-    ax.semilogy(idx[rank:structural], v[rank:structural], "o", color=COLORS["prior"],
-                label=f"seen weakly, {'kept at nominal' if truncate else 'held by the prior'} ({structural - rank})")
-    ax.semilogy(idx[structural:], v[structural:], "o", color=COLORS["nominal"],
-                label=f"invisible to {'the tracker' if summ.get('kind') == 'tracker' else 'relative poses'} "
-                      f"({s.size - structural})")
+    ax.markers(idx[:rank], v[:rank], color=COLORS["calibrated"], size_px=6, label=f"determined by the data ({rank})")
+    ax.markers(idx[rank:structural], v[rank:structural], color=COLORS["prior"], size_px=6,
+               label=f"seen weakly, {'kept at nominal' if truncate else 'held by the prior'} ({structural - rank})")
+    ax.markers(idx[structural:], v[structural:], color=COLORS["nominal"], size_px=6,
+               label=f"invisible to {'the tracker' if summ.get('kind') == 'tracker' else 'relative poses'} "
+                     f"({s.size - structural})")
     if not truncate:
-        ax.axhline(np.sqrt(3.0), color="k", ls="--", lw=1)
-        ax.text(s.size * 0.55, np.sqrt(3.0) * 1.3, "posterior std = prior std / 2", fontsize=8)
-        ax.set_ylabel("data / prior information (sigma / s)")
+        ax.hline(np.sqrt(3.0), color="black", dash="--")
+        ax.text(s.size * 0.55, np.sqrt(3.0) * 1.6, "posterior std = prior std / 2", size_px=10)
+        ylabel = "data / prior information (sigma / s)"
     else:
-        ax.axvline(rank + 0.5, color="k", ls="--", lw=1)
-        ax.set_ylabel("singular value / largest")
-    ax.set_xlabel("direction")
-    ax.set_title(f"What the {'postures' if summ.get('kind') == 'tracker' else 'walk'} can tell apart")
-    ax.legend(fontsize=8, loc="lower left")
+        ax.vline(rank + 0.5, color="black", dash="--")
+        ylabel = "singular value / largest"
+    ax.set(log_y=True, ylabel=ylabel, xlabel="direction", integer_x=True, legend_loc="lower left",
+           title=f"What the {'postures' if summ.get('kind') == 'tracker' else 'walk'} can tell apart")
     return fig
 
 
-def fig_convergence(d, plt):
+def fig_convergence(d) -> charts.Figure:
     h = d["history"]
     tracker = d["measurements"] is not None
     what = "" if tracker else "relative "
     panels = [("mean_err_pos_mm", f"mean {what}position error [mm]")]
     if not tracker or np.any(h["mean_err_rot_mrad"] > 0):
         panels.append(("mean_err_rot_mrad", f"mean {what}orientation error [mrad]"))
-    fig, axes = plt.subplots(1, len(panels), figsize=(4.5 * len(panels), 3.2), squeeze=False)
-    for ax, (col, label) in zip(axes[0], panels):
-        ax.plot(h.iteration, h[col], "o-", color=COLORS["calibrated"])
-        ax.set_xlabel("iteration")
-        ax.set_ylabel(label)
-        ax.set_ylim(bottom=0)
-    fig.suptitle(f"Convergence on the training {'postures' if tracker else 'pairs (paper Fig. 5)'}")
+    fig = charts.Figure(460 * len(panels), 330, ncols=len(panels),
+                        title=f"Convergence on the training {'postures' if tracker else 'pairs (paper Fig. 5)'}")
+    for ax, (col, label) in zip(fig.axes, panels):
+        ax.line(h.iteration, h[col], color=COLORS["calibrated"], marker="o")
+        ax.set(xlabel="iteration", ylabel=label, ylim=(0.0, None), integer_x=True)
     return fig
 
 
-def fig_support(d, plt):
+def fig_support(d) -> charts.Figure:
     fr = d["frames"]
     eps = d["summary"]["pair_options"]["epsilon_m"]
-    fig, ax = plt.subplots(figsize=(10, 3.2))
-    dz = (fr.z_left_m - fr.z_right_m).to_numpy()
-    ax.plot(fr.t_s, dz, color="k", lw=1, label="Z_left - Z_right")
+    fig = charts.Figure(1000, 330)
+    ax = fig.axes[0]
+    dz = np.asarray(fr.z_left_m - fr.z_right_m, float)
+    t = np.asarray(fr.t_s, float)
+    ax.line(t, dz, color="black", width=1, label="Z_left - Z_right")
     for foot in ("left", "right"):
-        used = (fr.foot == foot).to_numpy() & (fr.phase >= 0).to_numpy()
-        ax.scatter(fr.t_s[used], dz[used], s=6, color=COLORS[foot], label=f"{foot} support, used", zorder=3)
-    ax.axhline(eps, color="grey", ls="--", lw=1)
-    ax.axhline(-eps, color="grey", ls="--", lw=1, label=f"+-eps = {eps:g} m")
-    ax.set_xlabel("time [s]")
-    ax.set_ylabel("[m]")
-    ax.set_title("Support foot detection (paper eq. 1, Fig. 1c)")
-    ax.legend(fontsize=7, ncol=4, loc="upper right")
+        used = (fr.foot == foot) & (fr.phase >= 0)
+        ax.markers(t[used], dz[used], color=COLORS[foot], size_px=3.5, label=f"{foot} support, used")
+    ax.hline(eps, color="grey", dash="--")
+    ax.hline(-eps, color="grey", dash="--", label=f"+-eps = {eps:g} m")
+    ax.set(xlabel="time [s]", ylabel="[m]", title="Support foot detection (paper eq. 1, Fig. 1c)",
+           legend_loc="upper right", legend_cols=4)
     return fig
 
 
-def fig_clock_offset(d, plt):
+def fig_clock_offset(d) -> charts.Figure:
     """The calibrated cost over the camera clock offsets tried, with the estimate and its std."""
     prof, clock = d["clock_offset"], d["summary"]["clock_offset"]
-    fig, (ax, zoom) = plt.subplots(1, 2, figsize=(10, 3.2))
-    ms, best, std = prof.offset_s * 1e3, clock["offset_s"] * 1e3, clock["std_s"] * 1e3
-    near = (ms - best).abs() <= max(10 * std, 5.0)
-    for a, m in ((ax, slice(None)), (zoom, near.to_numpy())):
-        a.plot(ms[m], prof.cost[m], "o-", ms=3, color="k", lw=1)
-        a.axvspan(best - std, best + std, color=COLORS["calibrated"], alpha=0.25, label="estimate +- std")
-        a.axvline(best, color=COLORS["calibrated"], lw=1.5)
-        a.set_xlabel("camera clock lag behind the joints [ms]")
-    ax.set_ylabel("calibrated cost")
-    ax.set_title("Clock offset: the calibration's cost at each offset")
-    zoom.set_title(f"near the estimate: {best:.2f} +- {std:.2f} ms")
-    zoom.legend(fontsize=7)
+    fig = charts.Figure(1000, 330, ncols=2)
+    ms, best, std = np.asarray(prof.offset_s, float) * 1e3, clock["offset_s"] * 1e3, clock["std_s"] * 1e3
+    cost = np.asarray(prof.cost, float)
+    near = np.abs(ms - best) <= max(10 * std, 5.0)
+    for a, m in ((fig.axes[0], slice(None)), (fig.axes[1], near)):
+        a.line(ms[m], cost[m], color="black", width=1, marker="o", marker_px=4)
+        a.vspan(best - std, best + std, color=COLORS["calibrated"], opacity=0.25, label="estimate +- std")
+        a.vline(best, color=COLORS["calibrated"], width=1.5)
+        a.set(xlabel="camera clock lag behind the joints [ms]")
+    fig.axes[0].set(ylabel="calibrated cost", title="Clock offset: the calibration's cost at each offset")
+    fig.axes[1].set(title=f"near the estimate: {best:.2f} +- {std:.2f} ms", legend_loc="upper right")
     return fig
 
 
-def fig_sole_motion(d, plt):
+def fig_sole_motion(d) -> charts.Figure:
     """Per single-support phase, how far the support sole turned and shifted within it, against the limits."""
-    from matplotlib.patches import Patch
-
     motion = d["summary"]["sole_motion"]
     per = motion["per_phase"]
-    fig, (ax, bx) = plt.subplots(1, 2, figsize=(10, 3.4))
+    fig = charts.Figure(1000, 350, ncols=2)
     x = np.arange(len(per))
-    for a, key, limit, unit in ((ax, "turn_mrad", motion["turn_rad_limit"] * 1e3, "mrad"),
-                                (bx, "shift_mm", motion["shift_m_limit"] * 1e3, "mm")):
-        vals = np.array([p[key] for p in per])
-        a.bar(x, vals, color=[COLORS[p["foot"]] for p in per],
-              edgecolor=["k" if p["moved"] else "none" for p in per], linewidth=1.2)
-        a.axhline(limit, color="grey", ls="--", lw=1)
-        a.set_ylim(0, 1.3 * max(float(vals.max()), limit))
-        a.xaxis.set_major_locator(plt.MaxNLocator(integer=True))
-        a.set_xlabel("single-support phase (outlined: named as rolled or slipped)")
-        a.set_ylabel(f"[{unit}]")
-        a.legend(handles=[Patch(color=COLORS["left"], label="left support"),
-                          Patch(color=COLORS["right"], label="right support"),
-                          plt.Line2D([], [], color="grey", ls="--", label=f"limit {limit:g} {unit}")],
-                 fontsize=7, loc="upper left", ncol=3)
     through = motion.get("through", "calibrated")
-    ax.set_title(f"Support sole's largest turn in the phase ({through} chain)", fontsize=10)
-    bx.set_title("... and its origin's largest shift", fontsize=10)
-    return fig  # laid out as it is drawn (save_png)
+    for a, key, limit, unit, title in (
+            (fig.axes[0], "turn_mrad", motion["turn_rad_limit"] * 1e3, "mrad",
+             f"Support sole's largest turn in the phase ({through} chain)"),
+            (fig.axes[1], "shift_mm", motion["shift_m_limit"] * 1e3, "mm", "... and its origin's largest shift")):
+        vals = np.array([p[key] for p in per], float)
+        a.vbars(x, vals, colors=[COLORS[p["foot"]] for p in per],
+                outlines=["black" if p["moved"] else None for p in per])
+        a.patch_label("left support", COLORS["left"])
+        a.patch_label("right support", COLORS["right"])
+        a.hline(limit, color="grey", dash="--", label=f"limit {limit:g} {unit}")
+        a.set(ylim=(0.0, 1.3 * max(float(np.nanmax(vals)) if vals.size else 0.0, limit)), integer_x=True,
+              xlabel="single-support phase (outlined: named as rolled or slipped)", ylabel=f"[{unit}]",
+              title=title, legend_loc="upper left", legend_cols=3)
+    return fig
 
 
-#: The report's figures, in page order: name -> function(data, pyplot) -> figure (None: not drawn).
+#: The report's figures, in page order: name -> function(data) -> chart.
 FIGURES = {
     "errors": fig_errors,
     "directions": fig_directions,
@@ -337,8 +350,18 @@ FIGURES = {
 }
 
 
-def _table(df) -> str:
-    return df.to_html(index=False, float_format=lambda v: f"{v:.6g}", border=0, classes="t", na_rep="-")
+def _cell(v) -> str:
+    if isinstance(v, (float, np.floating)):
+        return "-" if np.isnan(v) else f"{v:.6g}"
+    return "-" if v is None else html.escape(str(v))
+
+
+def _table(t: Table, columns=None) -> str:
+    """An HTML table of ``t``'s ``columns`` (default all): numbers to 6 digits, missing ones as ``-``."""
+    cols = list(t) if columns is None else list(columns)
+    head = "".join(f"<th>{html.escape(c)}</th>" for c in cols)
+    body = "".join("<tr>" + "".join(f"<td>{_cell(t[c][i])}</td>" for c in cols) + "</tr>" for i in range(len(t)))
+    return f'<table class="t"><thead><tr>{head}</tr></thead><tbody>{body}</tbody></table>'
 
 
 def _rows(summ: dict) -> list[tuple[str, str]]:
@@ -590,7 +613,6 @@ def render_into(folder: Path, summary: dict) -> list[str]:
     tables and ``summary``; returns the names written."""
     res = results.ResultFolder(Path(folder), summary, {})
     d = _load(res)
-    plt = pyplot()
     figures = dict(FIGURES)
     if d["directions"] is None or not len(d["directions"]):
         figures.pop("directions")
@@ -604,25 +626,25 @@ def render_into(folder: Path, summary: dict) -> list[str]:
         figures["sole_motion"] = fig_sole_motion
     images = {}
     for name, draw in figures.items():
-        fig = draw(d, plt)
-        images[name] = save_png(fig, folder / f"{name}.png")
-        plt.close(fig)
+        fig = draw(d)
+        fig.id = f"fig-{name}-"
+        images[name] = fig.to_svg()
+        files.write_text(folder / f"{name}.svg", images[name])
     summ = d["summary"]
     # messages recorded with the library's option marks read as its keywords here
     summary_html = "".join(f"<tr><th>{html.escape(a)}</th><td>{html.escape(render_message(b))}</td></tr>"
                            for a, b in _rows(summ) + d["validation"])
     nulls = "".join(f"<li><code>{html.escape(n)}</code></li>" for n in summ["unidentifiable_directions"])
-    params = d["parameters"].copy()
-    for c in ("nominal", "calibrated", "std") + (("actual",) if "actual" in params.columns else ()):
-        params[c] = params[c].astype(float)
+    params = Table(d["parameters"])
+    for c in ("nominal", "calibrated", "std") + (("actual",) if "actual" in params else ()):
+        params[c] = np.asarray(params[c], float)
 
     captions = {**CAPTIONS, **(TRACKER_CAPTIONS if summ.get("kind") == "tracker" else {})}
     if summ.get("kind") != "tracker" and (d["evaluation"] is None or not len(d["evaluation"])):
         captions["errors"] = TRAINING_ONLY_CAPTION
 
     def img(name):
-        b64 = base64.b64encode(images[name]).decode("ascii")
-        return (f'<figure><img src="data:image/png;base64,{b64}" alt="{html.escape(name)}">'
+        return (f'<figure id="fig-{html.escape(name)}">{images[name]}'
                 f"<figcaption>{html.escape(captions[name])}</figcaption></figure>")
 
     sections = [("Errors", "errors"), ("Postures", "postures"), ("What the data determine", "directions"), ("Information", "information"),
@@ -633,7 +655,7 @@ def render_into(folder: Path, summary: dict) -> list[str]:
     if d["directions"] is not None and len(d["directions"]):
         cols = [c for c in ("label", "estimate_mm", "std_mm", "prior_std_mm", "actual_mm") if c in d["directions"]]
         directions_html = (f"<details><summary>The {len(d['directions'])} determined combinations (mm-equivalent)"
-                           f"</summary>{_table(d['directions'][cols])}</details>")
+                           f"</summary>{_table(d['directions'], cols)}</details>")
     page = f"""<!DOCTYPE html>
 <html lang="en"><head><meta charset="utf-8"><title>poecal calibration report</title>
 <style>
@@ -642,7 +664,7 @@ table.t, table.s {{ border-collapse: collapse; font-size: 13px; }}
 table.t td, table.t th, table.s td, table.s th {{ padding: 3px 8px; border-bottom: 1px solid #ddd; text-align: right; }}
 table.s th {{ text-align: left; }} table.s td {{ text-align: left; }}
 p.verdict {{ font-size: 15px; background: #f3f7f3; padding: 0.8em 1em; border-left: 4px solid #2ca02c; }}
-figure {{ margin: 1.2em 0; }} img {{ max-width: 100%; }} figcaption {{ font-size: 13px; color: #555; }}
+figure {{ margin: 1.2em 0; }} img, svg {{ max-width: 100%; height: auto; }} figcaption {{ font-size: 13px; color: #555; }}
 details {{ margin: 1em 0; }} code {{ font-size: 12px; }}
 </style></head><body>
 <h1>poecal calibration report</h1>
@@ -656,4 +678,4 @@ details {{ margin: 1em 0; }} code {{ font-size: 12px; }}
 </body></html>
 """
     files.write_text(folder / results.REPORT, page)
-    return [f"{name}.png" for name in images] + [results.REPORT]
+    return [f"{name}.svg" for name in images] + [results.REPORT]

@@ -241,8 +241,8 @@ class ResultFolder:
         p = self.folder / TABLES[name]
         if not p.is_file():
             raise InputError(f"{self.folder}: has no {p.name}; it was written by another kind of run")
-        t = pq.read_table(p)
-        return {c: t.column(c).to_numpy(zero_copy_only=False) for c in t.column_names}
+        t = pq.ParquetFile(p).read()  # read_table's dataset layer imports pandas (0.3-0.5 s); the file does not
+        return {c: files.numpy_values(t.column(c)) for c in t.column_names}
 
     def robot_spec(self, which: str = "calibrated"):
         """The robot setup of the run on the calibrated (or the nominal) URDF of the folder."""
