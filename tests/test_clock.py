@@ -83,3 +83,17 @@ def test_an_ignored_lag_is_named_and_a_right_clock_is_not(dyros, tmp_path, walk_
     r = run_cli("calibrate", "--urdf", walk_files / "nominal.urdf", "--joints", walk_files / "joints.csv",
                 "--poses", walk_files / "camera.tum", "--out", tmp_path / "b", *args)
     assert r.returncode == 0 and "warning" not in r.stderr, r.stderr
+
+
+@pytest.mark.parametrize("lag_s, found", [(0.045, "about +"), (-0.06, "about -"), (0.2, "up to +160 ms tried")])
+def test_a_lag_beyond_the_checks_step_is_followed_and_named(dyros, tmp_path, lag_s, found):
+    """The check's parabola through +-10 ms cannot place a 45 or 60 ms lag (the cost still falls at 10 ms; it
+    used to say nothing then): the check follows the falling cost outward until it rises and names the lag
+    within 5 ms; a lag beyond its reach is named as a cost still falling where the check stopped."""
+    sim = S.simulate(dyros, S.Gait(), replace(S.Noise.preset("paper"), clock_offset_s=lag_s), seed=4)
+    S.write(sim, tmp_path)
+    prep = pipeline.prepare(inputs_of(tmp_path))
+    hint = clock.lag_hint(prep, solve.Settings(**PAPER_SIGMA))
+    assert hint is not None and found in hint, hint
+    if "about" in hint:
+        assert abs(float(hint.split("about")[1].split("ms")[0]) - lag_s * 1e3) <= 5.0

@@ -13,7 +13,7 @@ from . import solve
 from .pipeline import MIN_PAIRS, Prepared
 from .problem import Observations
 
-__all__ = ["DEFAULT_SEARCH_S", "ClockOffset", "resynchronised", "estimate_clock_offset", "HINT_PAIRS", "lag_hint"]
+__all__ = ["DEFAULT_SEARCH_S", "ClockOffset", "resynchronised", "estimate_clock_offset", "HINT_PAIRS", "HINT_REACH_S", "parabola_vertex", "lag_hint"]
 
 #: How far from the given lag the camera's lag is searched by default [s].
 DEFAULT_SEARCH_S = 0.2
@@ -94,30 +94,75 @@ def estimate_clock_offset(prep: Prepared, settings: solve.Settings, search_s: fl
 #: At most this many pairs (evenly spaced) for the lag check of every calibration: it must stay cheap.
 HINT_PAIRS = 2000
 
+#: How far the lag check follows a cost that keeps falling away from the given lag [s].
+HINT_REACH_S = 0.16
 
-def lag_hint(prep: Prepared, settings: solve.Settings, step_s: float = 0.01) -> str | None:
+
+def parabola_vertex(x: np.ndarray, c: np.ndarray) -> tuple[float, float]:
+    """``(x_min, c'')``: the vertex and the second derivative of the parabola through three points.
+
+    >>> parabola_vertex(np.array([-1.0, 0.5, 2.0]), np.array([9.0, 2.25, 0.0]))  # (x - 2)^2
+    (2.0, 2.0)
+    """
+    x1, x2, x3 = (float(v) for v in x)
+    c1, c2, c3 = (float(v) for v in c)
+    a = ((c3 - c2) / (x3 - x2) - (c2 - c1) / (x2 - x1)) / (x3 - x1)
+    b = (c2 - c1) / (x2 - x1) - a * (x1 + x2)
+    return (-b / (2 * a) if a != 0 else float("nan")), 2 * a
+
+
+def lag_hint(prep: Prepared, settings: solve.Settings, step_s: float = 0.01, reach_s: float = HINT_REACH_S
+             ) -> str | None:
     """A warning when the walk says the camera clock is off: the calibrated cost at the given offset and
     +-``step_s`` around it (truncated Gauss-Newton on at most :data:`HINT_PAIRS` pairs), a parabola through
-    the three, and its minimum if it lies more than 5 ms and 3 std away. An ignored lag of 20 ms makes a
-    calibration worse than nominal while its residuals still look like noise; this is what catches it."""
+    the three, and its minimum if it lies more than 5 ms and 3 std away. Where the cost still falls beyond a
+    step, the check follows it outward (2, 4, 8 ... steps, up to ``reach_s``) until it rises and fits the
+    parabola there; a cost falling all the way is named too. An ignored lag of 20 ms makes a calibration worse
+    than nominal while its residuals still look like noise; this is what catches it."""
     base = prep.options.clock_offset_s
     t = prep.joints.time_s
     pt = prep.walking.pairs
-    rows = np.flatnonzero((pt.t_a_s + base - step_s >= t[0]) & (pt.t_b_s + base + step_s <= t[-1]))
+
+    def within(margin):
+        return np.flatnonzero((pt.t_a_s + base - margin >= t[0]) & (pt.t_b_s + base + margin <= t[-1]))
+
+    rows = within(reach_s)  # the same pairs at every lag tried, so that their costs compare
+    if rows.size < MIN_PAIRS:
+        rows, reach_s = within(step_s), step_s
     if rows.size < MIN_PAIRS:
         return None
     rows = rows[np.linspace(0, rows.size - 1, min(rows.size, HINT_PAIRS)).astype(int)]
     fit = replace(settings, solver="gn", bounds=None, adaptive_noise=False, prior=None, loss="l2",
                   max_std=settings.max_std if settings.max_std is not None else DEFAULT_MAX_STD)
+    res = {}
+
+    def cost(d: float) -> float:
+        res[d] = solve.fit(prep.model, resynchronised(prep, base + d, rows), fit)
+        return res[d].cost_final
+
     try:
-        res = {d: solve.fit(prep.model, resynchronised(prep, base + d, rows), fit) for d in (-step_s, 0.0, step_s)}
+        xs = [-step_s, 0.0, step_s]
+        cs = [cost(d) for d in xs]
+        d_best, curvature = parabola_vertex(np.array(xs), np.array(cs))
+        if not (curvature > 0 and abs(d_best) <= step_s):  # falling beyond a step: follow it until it rises
+            side = -1.0 if cs[0] < cs[2] else 1.0
+            pts = [(-side * step_s, cs[1 - int(side)]), (0.0, cs[1]), (side * step_s, cs[1 + int(side)])]
+            d = 2 * step_s
+            while pts[-1][1] < pts[-2][1] and d <= reach_s + 1e-12:
+                pts.append((side * d, cost(side * d)))
+                d *= 2
+            if pts[-1][1] < pts[-2][1]:
+                return (f"the walk fits better the further the camera clock lag goes, up to "
+                        f"{(base + pts[-1][0]) * 1e3:+.0f} ms tried (the cost still falling there), than with the "
+                        f"{base * 1e3:+.0f} ms given: an ignored lag bends the calibration; check the clocks and give "
+                        f"{option('clock_offset_s', 'auto')} with a search that reaches further")
+            xs, cs = [x for x, _ in pts[-3:]], [c for _, c in pts[-3:]]
     except PoecalError:
         return None
-    c_minus, c0, c_plus = (res[d].cost_final for d in (-step_s, 0.0, step_s))
-    curvature = (c_plus + c_minus - 2 * c0) / step_s**2
+    d_best, curvature = parabola_vertex(np.array(xs), np.array(cs))
     if not curvature > 0:
         return None
-    d_best = -(c_plus - c_minus) / (2 * step_s * curvature)
+    c0 = min(cs)
     dof = max(6 * rows.size - res[0.0].identifiability.rank - 1, 1)
     std = float(np.sqrt(2 * c0 / dof)) / float(np.sqrt(curvature))
     if abs(d_best) <= max(0.005, 3 * std):
