@@ -354,3 +354,15 @@ def test_frozen_odometry_and_a_stuck_encoder_are_named_and_dropped(dyros, deform
     # measured: nominal 0.80, intact 0.252, frozen 0.286 (3 of its 15 s dropped), stuck 0.258 mm
     assert err["clean"] < 0.5 * nominal
     assert err["frozen"] < 1.2 * err["clean"] and err["stuck"] < 1.2 * err["clean"], (err, nominal)
+
+
+def test_a_stray_quote_in_the_header_and_a_bad_cell_are_one_line(tmp_path):
+    """Found by the fuzz test: a header whose last name opens a quote, and a cell that is not a number, named
+    by its line and column (the search for the bad line read the header as a quoted field running on)."""
+    from poecal.errors import InputError
+    from poecal.walking import data
+
+    path = tmp_path / "j.csv"
+    path.write_bytes(b'time,a,"b\n0,0.1,\x00.2\n0.005,0.11,0.21\n0.01,0.12,0.22\n')
+    with pytest.raises(InputError, match=r"j.csv: column 'b' line 2 is '\\x00.2', not a number"):
+        data.read_columns(path, "joint", ["time", "a", "b"], required=["time"])

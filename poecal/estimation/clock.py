@@ -114,8 +114,10 @@ def parabola_vertex(x: np.ndarray, c: np.ndarray) -> tuple[float, float]:
 def lag_hint(prep: Prepared, settings: solve.Settings, step_s: float = 0.01, reach_s: float = HINT_REACH_S
              ) -> str | None:
     """A warning when the walk says the camera clock is off: the calibrated cost at the given offset and
-    +-``step_s`` around it (truncated Gauss-Newton on at most :data:`HINT_PAIRS` pairs), a parabola through
-    the three, and its minimum if it lies more than 5 ms and 3 std away. Where the cost still falls beyond a
+    +-``step_s`` around it (on at most :data:`HINT_PAIRS` pairs: a truncated Gauss-Newton fit at the given
+    offset, and at each offset the cost one Gauss-Newton step from it reaches,
+    :func:`~poecal.estimation.solve.one_step_cost`), a parabola through the three, and its minimum if it lies
+    more than 5 ms and 3 std away. Where the cost still falls beyond a
     step, the check follows it outward (2, 4, 8 ... steps, up to ``reach_s``) until it rises and fits the
     parabola there; a cost falling all the way is named too. An ignored lag of 20 ms makes a calibration worse
     than nominal while its residuals still look like noise; this is what catches it."""
@@ -134,13 +136,16 @@ def lag_hint(prep: Prepared, settings: solve.Settings, step_s: float = 0.01, rea
     rows = rows[np.linspace(0, rows.size - 1, min(rows.size, HINT_PAIRS)).astype(int)]
     fit = replace(settings, solver="gn", bounds=None, adaptive_noise=False, prior=None, loss="l2",
                   max_std=settings.max_std if settings.max_std is not None else DEFAULT_MAX_STD)
-    res = {}
+    ranks = {}
 
     def cost(d: float) -> float:
-        res[d] = solve.fit(prep.model, resynchronised(prep, base + d, rows), fit)
-        return res[d].cost_final
+        c, ranks[d] = solve.one_step_cost(prep.model, resynchronised(prep, base + d, rows), fit, at)
+        return c
 
     try:
+        # from the truncated fit, not the calibration's own estimate: that one has taken up some of the lag in
+        # its weakly determined directions, and one step from it misplaces a 30 ms lag by 6 ms
+        at = solve.fit(prep.model, resynchronised(prep, base, rows), fit).params
         xs = [-step_s, 0.0, step_s]
         cs = [cost(d) for d in xs]
         d_best, curvature = parabola_vertex(np.array(xs), np.array(cs))
@@ -156,14 +161,16 @@ def lag_hint(prep: Prepared, settings: solve.Settings, step_s: float = 0.01, rea
                         f"{(base + pts[-1][0]) * 1e3:+.0f} ms tried (the cost still falling there), than with the "
                         f"{base * 1e3:+.0f} ms given: an ignored lag bends the calibration; check the clocks and give "
                         f"{option('clock_offset_s', 'auto')} with a search that reaches further")
-            xs, cs = [x for x, _ in pts[-3:]], [c for _, c in pts[-3:]]
+            # one step from the given lag's fit misplaces a far minimum by several ms: the bracket's three by fits
+            xs = [x for x, _ in pts[-3:]]
+            cs = [solve.fit(prep.model, resynchronised(prep, base + x, rows), fit).cost_final for x in xs]
     except PoecalError:
         return None
     d_best, curvature = parabola_vertex(np.array(xs), np.array(cs))
     if not curvature > 0:
         return None
     c0 = min(cs)
-    dof = max(6 * rows.size - res[0.0].identifiability.rank - 1, 1)
+    dof = max(6 * rows.size - ranks[0.0] - 1, 1)
     std = float(np.sqrt(2 * c0 / dof)) / float(np.sqrt(curvature))
     if abs(d_best) <= max(0.005, 3 * std):
         return None

@@ -7,6 +7,8 @@ pipeline with a calibration's recorded pair options (validation, monitoring).
 
 from __future__ import annotations
 
+import functools
+
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Callable
@@ -14,7 +16,7 @@ from typing import Callable
 import numpy as np
 
 from ..errors import InputError, option
-from ..geometry.chain import Model
+from ..geometry.chain import Model, rigid_inverse
 from ..geometry.robot import Robot, RobotSpec
 from ..options import COMPLIANCE, NOISE_RATIOS, ODOMETRY_FRAMES
 from ..walking import data, pairs, rosbag
@@ -103,6 +105,13 @@ class Prepared:
     @property
     def options(self) -> pairs.PairOptions:
         return self.walking.options
+
+    @functools.cached_property
+    def anchored(self) -> pairs.PairTable:
+        """The walk paired anew as anchored pairs (:func:`anchored_pairs`), once: the odometry's frame, the noise
+        and the fixed-sole test all read them. Its support phases and dropped frames are the walk's."""
+        return pairs.paired_again(self.walking, self.joints, self.poses,
+                                  replace(self.options, strategy="anchored", odometry="pose"))
 
 
 def read_logs(inputs: Inputs, robot: Robot) -> tuple[data.JointLog, data.PoseLog, dict]:
@@ -195,14 +204,7 @@ def truth_errors(prep: Prepared, params, true_params) -> tuple[np.ndarray, np.nd
 def anchored_pairs(prep: Prepared) -> pairs.PairTable:
     """``prep``'s walk paired anew as anchored pairs: every used frame of each single-support phase against the
     phase's first (in frame order within each phase), whatever pairs ``prep`` itself holds."""
-    import warnings
-
-    from ..errors import PoecalWarning
-
-    with warnings.catch_warnings():  # the walk's warnings were said when it was paired
-        warnings.simplefilter("ignore", PoecalWarning)
-        return pairs.walking_pairs(prep.joints, prep.poses, prep.robot.support,
-                                   replace(prep.options, strategy="anchored", odometry="pose")).pairs
+    return prep.anchored
 
 
 def phase_motions(prep: Prepared, params: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -216,7 +218,9 @@ def phase_motions(prep: Prepared, params: np.ndarray | None = None) -> tuple[np.
         if len(sel):
             qa, qb, dg = sel.arrays(chain.joint_names)
             A.append(dg)
-            B.append(chain.relative_pose(qa, qb, params).reshape(-1, 4, 4))
+            first, pick = np.unique(sel.frame_a, return_index=True)  # a phase's pairs share their first frame
+            Ga = chain.fk(qa[pick], params).reshape(-1, 4, 4)[np.searchsorted(first, sel.frame_a)]
+            B.append(rigid_inverse(Ga) @ chain.fk(qb, params).reshape(-1, 4, 4))
             phase.append(sel.phase)
     if not A:
         return np.zeros((0, 4, 4)), np.zeros((0, 4, 4)), np.zeros(0, np.int64)

@@ -80,12 +80,15 @@ def sole_poses(table: pairs_mod.PairTable, model, params: np.ndarray | None = No
         rows = np.flatnonzero(table.foot == foot)
         chain = model.chains[str(foot)]
         qa, qb, dg = table.select(rows).arrays(chain.joint_names)
-        Ga, Gb = (chain.fk(q, params).reshape(-1, 4, 4) for q in (qa, qb))
-        S_all[rows] = Ga @ dg @ rigid_inverse(Gb)
-    for ph in np.unique(table.phase):
-        mask = table.phase == ph
-        sel = table.select(mask)
-        yield int(ph), str(sel.foot[0]), sel, S_all[mask]
+        # anchored pairs: many share a first frame, whose pose is computed once
+        first, pick = np.unique(table.frame_a[rows], return_index=True)
+        Ga = chain.fk(qa[pick], params).reshape(-1, 4, 4)[np.searchsorted(first, table.frame_a[rows])]
+        S_all[rows] = Ga @ dg @ rigid_inverse(chain.fk(qb, params).reshape(-1, 4, 4))
+    order = np.argsort(table.phase, kind="stable")  # each phase's rows in their order, found once (not per phase)
+    phases, starts = np.unique(table.phase[order], return_index=True)
+    for ph, rows in zip(phases, np.split(order, starts[1:])):
+        sel = table.select(rows)
+        yield int(ph), str(sel.foot[0]), sel, S_all[rows]
 
 
 def phases(prep: Prepared, params: np.ndarray | None = None, noise_rot_rad: float = 0.0,
@@ -104,8 +107,13 @@ def phases(prep: Prepared, params: np.ndarray | None = None, noise_rot_rad: floa
         q0 = np.stack([sel.arrays(chain.joint_names)[0][0] for _, sel in mine])
         reach = np.linalg.norm(chain.fk(q0, params).reshape(-1, 4, 4)[:, :3, 3], axis=1)
         lever.update({ph: float(r) for (ph, _), r in zip(mine, reach)})
-    for ph, foot, sel, S in stances:
-        turn, shift = sole_excursion(S)
+    # every frame's pose relative to its stance's first, turned and shifted, in one batch (as sole_excursion)
+    rel = np.concatenate([np.linalg.inv(S[0]) @ S for *_, S in stances]) if stances else np.zeros((0, 4, 4))
+    turns = np.linalg.norm(np.asarray(lie.log_so3(rel[:, :3, :3])).reshape(-1, 3), axis=1)
+    shifts = np.linalg.norm(rel[:, :3, 3], axis=1)
+    ends = np.cumsum([len(S) for *_, S in stances])
+    for (ph, foot, sel, S), end in zip(stances, ends):
+        turn, shift = float(turns[end - len(S): end].max()), float(shifts[end - len(S): end].max())
         # a still sole's excursion from two poses' noise (sqrt 2 x sqrt 3 components), at NOISE_FACTOR std (the
         # largest of tens of frames'): the camera's rotation noise reaches the sole through the chain's lever
         noise_turn = NOISE_FACTOR * np.sqrt(6.0) * noise_rot_rad

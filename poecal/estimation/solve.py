@@ -33,7 +33,7 @@ from . import identify
 from . import prior as prior_mod
 from .problem import Linearisation, Observations, Problem, Workspace
 
-__all__ = ["SOLVERS", "LOSSES", "Settings", "Observations", "Result", "fit", "walking_groups", "EVIDENCE_STEPS", "fit_problem", "restrict"]
+__all__ = ["SOLVERS", "LOSSES", "Settings", "Observations", "Result", "fit", "one_step_cost", "walking_groups", "EVIDENCE_STEPS", "fit_problem", "restrict"]
 
 HUBER_K, CAUCHY_K = 1.345, 2.3849  # 95 % efficiency at the normal distribution
 MEDIAN_CHI6 = 0.94418  # median of sqrt(chi2_6 / 6): per-component RMS of a 6-vector of unit normals
@@ -423,6 +423,21 @@ def fit(model: Model, obs: Observations, settings: Settings = Settings(),
     if settings.estimator == "truncate":
         return _fit_truncated(model, obs, settings, progress or (lambda _m: None))
     return _fit_evidence(model, obs, settings, progress or (lambda _m: None))
+
+
+def one_step_cost(model: Model, obs: Observations, settings: Settings, at: np.ndarray) -> tuple[float, int]:
+    """``(cost, rank)``: the cost ``0.5 |r|^2`` after one undamped Gauss-Newton step from ``at`` in the directions
+    the observations determine there (truncation at ``settings.max_std``, at the stated noise), and how many.
+
+    For data that a fit at ``at`` nearly solved (the same walk with its joints read a few milliseconds apart)
+    this is the calibrated cost without a whole fit: the step is small, so the Gauss-Newton model is exact to
+    second order, and ``0.5 |P z|^2`` (``P`` the projection off the determined columns) is its minimum."""
+    prob = Problem.build(model, obs, settings.sigma_rot_rad, settings.sigma_trans_m, None, settings.compiled)
+    lin = prob.linearise(np.asarray(at, float), prob.workspace())
+    ident = identify.analyse(lin.A, prob.names, settings.max_std, details=False)
+    AB = (lin.A / ident.scale[None, :]) @ (ident.basis * ident.scale[:, None])
+    zeta = np.linalg.lstsq(AB, lin.z, rcond=None)[0]
+    return float(lin.cost - 0.5 * float(zeta @ (AB.T @ lin.z))), int(ident.rank)
 
 
 def _fit_truncated(model: Model, obs: Observations, settings: Settings, say) -> Result:

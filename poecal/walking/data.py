@@ -14,7 +14,9 @@ from __future__ import annotations
 
 import csv
 import difflib
+import io
 import os
+import warnings
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Iterable, Mapping, Sequence
@@ -142,14 +144,13 @@ def _leading_comments(path: Path) -> int:
     return n
 
 
-def _first_bad_row(path: Path, column: str, skip: int) -> tuple[int, str]:
-    """(file line, raw text) of the first value of ``column`` that is not a number (slow path, errors only)."""
+def _first_bad_row(path: Path, k: int, skip: int) -> tuple[int, str]:
+    """(file line, raw text) of the first value of the ``k``-th column that is not a number (slow path, errors
+    only). The header is one line, as :func:`read_columns` reads it (a stray quote in it opens no field)."""
     with open(path, encoding="utf-8-sig", errors="replace", newline="") as f:
-        for _ in range(skip):
+        for _ in range(skip + 1):
             f.readline()
         reader = csv.reader(f, skipinitialspace=True)
-        header = [c.strip() for c in next(reader, [])]
-        k = header.index(column)
         for lineno, row in enumerate(reader, skip + 2):
             raw = row[k] if k < len(row) else ""
             try:
@@ -210,7 +211,7 @@ def read_columns(path: Path, what: str, wanted: Sequence[str], required: Sequenc
             # pyarrow numbers the file's columns, not the ones read
             col = names[int(col_no)] if col_no.isdigit() and int(col_no) < len(names) else None
             if col is not None:
-                line, raw = _first_bad_row(path, col, skip)
+                line, raw = _first_bad_row(path, int(col_no), skip)
                 bad = msg.split("invalid value", 1)[1].strip() if "invalid value" in msg else "a value"
                 where = f"line {line} is {raw!r}" if line > 0 else f"holds {bad}"
                 raise InputError(f"{path}: column {col!r} {where}, not a number; repair or drop that row") from None
@@ -386,6 +387,17 @@ def _read_tum_text(path: Path) -> tuple[np.ndarray, np.ndarray]:
     except UnicodeDecodeError as e:
         raise InputError(f"{path}: not UTF-8 text at byte {e.start}; save the poses as UTF-8") from None
     lines = text.splitlines()
+    try:  # numpy's C reader (twice as fast on an hour of poses); any doubt goes to the line-by-line read below
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")  # an empty file warns: it is read below, to be named there
+            vals = np.loadtxt(io.StringIO(text.replace(",", " ")), comments="#", ndmin=2, dtype=float)
+        if vals.shape[1] == 8:
+            rows = np.array([k for k, ln in enumerate(lines, 1) if ln.split("#", 1)[0].replace(",", " ").strip()],
+                            dtype=np.int64)
+            if rows.size == len(vals):
+                return vals, rows
+    except (ValueError, UserWarning):
+        pass
     body = [(k, ln.split("#", 1)[0].replace(",", " ").split()) for k, ln in enumerate(lines, 1)]
     body = [(k, parts) for k, parts in body if parts]
     for lineno, parts in body:

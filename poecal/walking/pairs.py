@@ -33,7 +33,7 @@ from . import sync as sync_mod
 from .data import JointLog, PoseLog
 
 __all__ = ["DG_COLUMNS", "FEET", "frame_pairs", "relative_poses", "PairTable", "span_weights", "WalkingData",
-           "dropped_frames", "walking_pairs"]
+           "dropped_frames", "pair_table", "paired_again", "walking_pairs"]
 
 DG_COLUMNS = tuple(f"dg_r{i}{j}" for i in range(3) for j in range(3)) + ("dg_x_m", "dg_y_m", "dg_z_m")
 FEET = (support_mod.LEFT, support_mod.RIGHT)
@@ -238,6 +238,31 @@ def dropped_frames(joints: JointLog, poses: PoseLog, synced, o: PairOptions, q_s
     return frozen, stuck, found
 
 
+def pair_table(names: tuple[str, ...], synced, foot: np.ndarray, phase: np.ndarray, poses: PoseLog,
+               o: PairOptions) -> PairTable:
+    """The pairs of ``o.strategy`` between the synchronised frames ``synced`` of each single-support ``phase``."""
+    idx = frame_pairs(phase, synced.frame, synced.time_s, o.strategy, o.max_span_s)
+    a, b = idx[:, 0], idx[:, 1]
+    T = poses.T_world_camera[synced.frame]
+    dg = relative_poses(T[a], T[b])
+    if o.odometry_scale != 1.0:  # translations in the robot's metres (scaling them is exact: an automorphism)
+        dg[:, :3, 3] /= o.odometry_scale
+    return PairTable(names, foot[a].astype(str), phase[a].astype(np.int64), synced.frame[a].astype(np.int64),
+                     synced.frame[b].astype(np.int64), synced.time_s[a], synced.time_s[b], synced.q[a], synced.q[b],
+                     dg)
+
+
+def paired_again(walking: WalkingData, joints: JointLog, poses: PoseLog, options: PairOptions) -> PairTable:
+    """``walking``'s frames paired again under ``options`` (another strategy or odometry), keeping the support
+    phases and the dropped frames it found: the logs synchronised again, the support not detected again."""
+    o = options
+    synced = sync_mod.synchronise(joints, poses.time_s, o.interpolation, o.bandwidth_s, o.clock_offset_s)
+    fr = walking.frames
+    if not np.array_equal(synced.frame, fr["frame"]):
+        raise ValueError("paired_again: these logs and options synchronise other frames than the walk's")
+    return pair_table(tuple(joints.joint_names), synced, np.asarray(fr["foot"]), np.asarray(fr["phase"]), poses, o)
+
+
 def walking_pairs(joints: JointLog, poses: PoseLog, support: Model, options: PairOptions = PairOptions()
                   ) -> WalkingData:
     """Logs -> synchronised frames -> support phases -> pairs (paper sections II-A, II-B).
@@ -287,15 +312,7 @@ def walking_pairs(joints: JointLog, poses: PoseLog, support: Model, options: Pai
     phase = dropouts.split_phases(sup.phase, frozen | stuck)
     if phase is not sup.phase:
         sup = replace(sup, phase=phase)
-    idx = frame_pairs(sup.phase, synced.frame, synced.time_s, o.strategy, o.max_span_s)
-    a, b = idx[:, 0], idx[:, 1]
-    T = poses.T_world_camera[synced.frame]
-    dg = relative_poses(T[a], T[b])
-    if o.odometry_scale != 1.0:  # translations in the robot's metres (scaling them is exact: an automorphism)
-        dg[:, :3, 3] /= o.odometry_scale
-    table = PairTable(tuple(names), sup.foot[a].astype(str), sup.phase[a].astype(np.int64),
-                      synced.frame[a].astype(np.int64), synced.frame[b].astype(np.int64), synced.time_s[a],
-                      synced.time_s[b], synced.q[a], synced.q[b], dg)
+    table = pair_table(tuple(names), synced, sup.foot, sup.phase, poses, o)
     frames = {"frame": synced.frame.astype(np.int64), "t_s": synced.time_s, "foot": sup.foot.astype(str),
               "phase": sup.phase.astype(np.int64), "z_left_m": sup.z_left_m, "z_right_m": sup.z_right_m}
     used = sup.phase >= 0
