@@ -126,6 +126,9 @@ class Workspace:
 
     anchors: dict = field(default_factory=dict)  # chain name -> (G, 4, 4)
     drifts: dict = field(default_factory=dict)  # chain name -> (G, d, 3): the group frame's turn's coefficients
+    #: (observations, p, residuals) of the last evaluation: a fit's history reads the errors at the point its
+    #: line search just evaluated (on an hour of walking that second evaluation was a quarter of the fit)
+    last: tuple | None = None
 
 
 @dataclass(frozen=True, eq=False)
@@ -371,7 +374,12 @@ class Problem:
         return r, np.concatenate([J_base, J_move.reshape(r.shape[0], 6, -1)], axis=2), J_d
 
     def residuals(self, p, ws: Workspace) -> dict[str, np.ndarray]:
-        """Unwhitened residuals (N, 6) per chain (anchored chains at their best anchors)."""
+        """Unwhitened residuals (N, 6) per chain (anchored chains at their best anchors); read-only arrays, the
+        last ones kept in ``ws`` for the same ``p``."""
+        p = np.asarray(p, float)
+        if ws.last is not None and ws.last[0] is self.obs and ws.last[1].shape == p.shape \
+                and np.array_equal(ws.last[1], p):
+            return ws.last[2]
         out = {}
         for name in self.chains:
             chain = self.model.chains[name]
@@ -382,6 +390,9 @@ class Problem:
                 n = self.obs.pairs[name][0].shape[0]
                 out[name] = np.concatenate([self._relative(name, p, E, slice(i, i + CHUNK))[0]
                                             for i in range(0, n, CHUNK)])
+        for r in out.values():
+            r.flags.writeable = False
+        ws.last = (self.obs, p.copy(), out)
         return out
 
     def cost(self, p, ws: Workspace) -> float:
@@ -493,8 +504,9 @@ def group_sum(X: np.ndarray, Y: np.ndarray, index: np.ndarray, G: int) -> np.nda
     return out
 
 
-#: Rows folded per QR: a block that stays in cache (LAPACK's QR of one tall 6N-row block is ~4x slower).
-FOLD_ROWS = 512
+#: Rows folded per QR: a block that stays in cache (LAPACK's QR of one tall 6N-row block is ~4x slower; of
+#: a chain's 49 columns, 108 000 rows folded 2048 at a time took 0.088 s, 512 at a time 0.112 s).
+FOLD_ROWS = 2048
 
 
 def _fold(R: np.ndarray, J: np.ndarray, r: np.ndarray) -> np.ndarray:
