@@ -118,10 +118,43 @@ def main():
             cmd = [a.replace(str(w), str(h)) for a in cal[:-1]] + [str(d / "hour_result")]
             cmd_report = [a.replace(str(w), str(h)) for a in default[:-1]] + [str(d / "hour_report")]
             t_h, m_h = median_of(cmd, d, warm=False)
+            t_hr, m_hr = median_of(cmd_report, d, warm=False)
             s = json.loads((d / "hour_result" / "summary.json").read_text())
             n = s["pairs"]["left"] + s["pairs"]["right"]
             print(f"an hour of walking: {n} pairs, {sim.joint_time_s.size} joint samples: {t_h:.1f} s, peak RSS "
-                  f"{m_h:.0f} MB (solve {s['solve_time_s']:.1f} s)")
+                  f"{m_h:.0f} MB (solve {s['solve_time_s']:.1f} s); with the report {t_hr:.1f} s, {m_hr:.0f} MB")
+            hour_stages(h, s, robot)
+
+
+def hour_stages(h: Path, s: dict, robot) -> None:
+    """The hour's stages (summary.json timings_s) against their floors measured here: the log files' bytes read
+    (from the page cache: the machine's best case), and one residual-and-Jacobian evaluation of every pair per
+    Gauss-Newton iteration (the kernel, nothing else)."""
+    from poecal.estimation import compiled, pipeline
+    from poecal.geometry.robot import RobotSpec
+
+    t = time.perf_counter()
+    size = sum(len((h / f).read_bytes()) for f in ("joints.csv", "camera.tum"))
+    t_bytes = time.perf_counter() - t
+    spec = RobotSpec(h / "nominal.urdf", "L_Sole", "R_Sole", "Camera")
+    prep = pipeline.prepare(pipeline.Inputs(robot=spec, joints=h / "joints.csv", poses=h / "camera.tum"))
+    def evaluate_all():
+        for name, chain in prep.model.chains.items():
+            qa, qb, dg = prep.observations.pairs[name]
+            compiled.evaluate_kernel(chain, qa, qb, dg, compiled.factors_at(chain, chain.nominal)[0])
+
+    evaluate_all()  # the kernels loaded and mapped
+    t = time.perf_counter()
+    evaluate_all()
+    t_eval = time.perf_counter() - t
+    floor = {"read_and_pair": (t_bytes, f"the {size / 1e6:.0f} MB of logs read"),
+             "fit": (t_eval * (s["iterations"] + 1), f"{s['iterations'] + 1} kernel evaluations of {t_eval:.2f} s")}
+    print(f"{'stage':18s} {'time [s]':>9s}  floor")
+    for stage, sec in s["timings_s"].items():
+        f, what = floor.get(stage, (None, ""))
+        print(f"{stage:18s} {sec:9.2f}  " + (f"{f:.2f} s ({what}): {sec / f:.1f}x" if f else ""))
+    rest = s["wall_time_s"] - sum(s["timings_s"].values())
+    print(f"{'write':18s} {rest:9.2f}")
 
 
 if __name__ == "__main__":

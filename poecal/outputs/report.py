@@ -1,4 +1,5 @@
-"""The calibration report: PNG figures and one self-contained HTML page, from a result folder's files.
+"""The calibration report: SVG figures (:mod:`poecal.outputs.charts`) and one self-contained HTML page, from a
+result folder's files; the plan's and the monitor's PNG figures (matplotlib).
 
 What a calibration engineer asks, in that order: a verdict in plain words (what the walk determines, what it
 cannot, which motions would), the numbers (errors before and after; in simulation or validation against the
@@ -562,7 +563,7 @@ def saved(plt, fig, folder, name: str) -> list[str]:
 
 
 def render(folder: str | os.PathLike) -> Path:
-    """(Re)write the report of a result folder: its PNG figures and ``report.html`` (images embedded)."""
+    """(Re)write the report of a result folder: its SVG figures and ``report.html`` (figures inline)."""
     res = results.read(folder)
     names = render_into(res.folder, res.summary)
     results.register_derived(res.folder, names)
