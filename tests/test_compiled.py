@@ -130,3 +130,24 @@ def test_cache_on_disk_and_fallback(tmp_path):
     b = subprocess.run([sys.executable, "-c", run], env={**env, "POECAL_NO_COMPILE": "1"}, capture_output=True,
                        text=True, check=True).stdout
     np.testing.assert_allclose(float(a), float(b), rtol=1e-12)
+
+
+def test_two_processes_needing_one_new_kernel_build_it_once(tmp_path):
+    """Two processes that need the same kernel from an empty cache (parallel test workers, two jobs on a robot
+    cell): the second waits for the first's build and loads it; neither sees half a build (the second used to
+    find the library before its record and rebuild it, warning of a digest mismatch)."""
+    import os
+
+    code = (
+        "import os, time\nfrom poecal import datasets\nfrom poecal.estimation import compiled\n"
+        "calls = []\nreal = compiled._build\n"
+        "compiled._build = lambda *a: calls.append(1) or real(*a)\n"
+        "f, ok = compiled.kernel(datasets.paper_left_chain())\nprint(ok, len(calls))\n"
+    )
+    env = {**os.environ, "POECAL_CACHE": str(tmp_path)}
+    procs = [subprocess.Popen([sys.executable, "-c", code], env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                              text=True) for _ in range(2)]
+    outs = [p.communicate(timeout=300) for p in procs]
+    assert all(p.returncode == 0 for p in procs), outs
+    assert sorted(o.split()[1] for o, _ in outs) == ["0", "1"], outs  # one built it, the other loaded it
+    assert all(o.split()[0] == "True" and "does not match" not in e for o, e in outs), outs

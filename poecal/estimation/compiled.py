@@ -420,6 +420,34 @@ def load_kernel(build: Callable[[], cs.Function], function: str, key: str) -> tu
     d, writable = _usable_cache()
     name = f"{function}_{key}"
     so, record = d / f"{name}.so", d / f"{name}.json"
+    with _building(d, name, writable):  # another process building this kernel finishes first: no second build
+        return _load_or_build(build, function, d, writable, name, so, record)
+
+
+@contextlib.contextmanager
+def _building(d: Path, name: str, writable: bool):
+    """An exclusive advisory lock on ``name`` in the cache folder ``d`` (none where it cannot be taken)."""
+    try:
+        import fcntl
+    except ImportError:  # not a POSIX system
+        fcntl = None
+    if fcntl is None or not writable:
+        yield
+        return
+    try:
+        fd = os.open(d / f".{name}.lock", os.O_RDWR | os.O_CREAT, 0o600)
+    except OSError:
+        yield
+        return
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX)
+        yield
+    finally:
+        os.close(fd)  # releases the lock
+
+
+def _load_or_build(build, function: str, d: Path, writable: bool, name: str, so: Path, record: Path
+                   ) -> tuple[cs.Function, bool]:
     if not _verified(so, record):
         f = build()
         if so.exists() or record.exists():
