@@ -92,7 +92,7 @@ def estimate_clock_offset(prep: Prepared, settings: solve.Settings, search_s: fl
 
 
 #: At most this many pairs (evenly spaced) for the lag check of every calibration: it must stay cheap.
-HINT_PAIRS = 2000
+HINT_PAIRS = 600
 
 #: How far the lag check follows a cost that keeps falling away from the given lag [s].
 HINT_REACH_S = 0.16
