@@ -159,6 +159,23 @@ def test_the_preview_controlled_path_keeps_the_zmp_on_the_reference(talos):
     assert np.abs(np.diff(ref.com, axis=0)).max() < 0.01  # a smooth path (5 ms samples)
 
 
+def test_the_centre_of_mass_keeps_pace_with_a_reference_that_moves_on():
+    """A ZMP reference moving at a walk's 0.2 m/s for 60 s: the preview-controlled centre of mass follows it at
+    the same speed (its preview gains sum to the feedback's position gain to 1e-5). Cut at 1.6 s they summed to
+    0.990 of it: the path fell 1 % behind, 96 mm in a 60 s straight TALOS walk, and the robot fell at 42 s."""
+    dt = 0.005
+    t = np.arange(0.0, 60.0, dt)
+    ref = np.c_[0.2 * t, 0.05 * np.sign(np.sin(np.pi * t / 0.8))]  # forward, and side to side each step
+    g = preview.preview_gains(dt, 0.87)
+    assert abs(g.f.sum() / g.K[0] - 1.0) < 1e-5
+    com, zmp = preview.com_path(ref, dt, 0.87)
+    late = slice(int(50 / dt), int(58 / dt))
+    assert abs(np.mean(com[late, 0] - ref[late, 0])) < 1e-3  # no lag growing with the distance walked
+    assert abs(np.mean(zmp[late, 0] - ref[late, 0])) < 1e-3
+    cut = preview.com_path(ref, dt, 0.87, horizon_s=1.6)[0]
+    assert np.mean(ref[late, 0] - cut[late, 0]) > 0.05  # the fixed 1.6 s horizon lags by more than 5 cm
+
+
 def _soles_xy(robot, ref):
     legs = robot.legs.chains
     T0l, T0r = (legs[s].fk(np.zeros(legs[s].n_joints)) for s in ("left", "right"))

@@ -23,7 +23,7 @@ import numpy as np
 
 from ..walking.motion import GRAVITY_M_S2
 
-__all__ = ["PreviewGains", "preview_gains", "com_path", "support_share", "zmp_reference"]
+__all__ = ["PREVIEW_TAIL", "PreviewGains", "preview_gains", "com_path", "support_share", "zmp_reference"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -37,10 +37,18 @@ class PreviewGains:
     f: np.ndarray  # preview gains (N,)
 
 
-def preview_gains(dt_s: float, z_c_m: float, horizon_s: float = 1.6, q: float = 1.0, r: float = 1e-6
+#: The preview looks ahead until its gains have decayed to this share of the first: cut at a fixed 1.6 s, they
+#: summed to 0.990 of the feedback's, so the centre of mass walked 1 % slower than the steps (on a 60 s straight
+#: TALOS walk it fell 96 mm behind the feet, the legs straightening until the robot fell).
+PREVIEW_TAIL = 1e-7
+
+
+def preview_gains(dt_s: float, z_c_m: float, horizon_s: float | None = None, q: float = 1.0, r: float = 1e-6
                   ) -> PreviewGains:
     """The preview controller of the cart-table model (module docstring) at sample time ``dt_s`` and height
-    ``z_c_m``, looking ``horizon_s`` ahead."""
+    ``z_c_m``, looking ``horizon_s`` ahead (default: until the gains fall below :data:`PREVIEW_TAIL` of the first,
+    at most 20 s; then they sum to the state feedback's position gain, and a reference moving at a constant
+    speed is followed at that speed)."""
     import scipy.linalg
 
     A = np.array([[1.0, dt_s, dt_s**2 / 2], [0.0, 1.0, dt_s], [0.0, 0.0, 1.0]])
@@ -51,14 +59,17 @@ def preview_gains(dt_s: float, z_c_m: float, horizon_s: float = 1.6, q: float = 
     K = (B.T @ P @ A)[0] / s
     Ac = A - B @ K[None, :]
     f, X = [], C.T * q
-    for _ in range(max(1, int(round(horizon_s / dt_s)))):
+    n_max = max(1, int(round((20.0 if horizon_s is None else horizon_s) / dt_s)))
+    for _ in range(n_max):
         f.append(float((B.T @ X)[0, 0]) / s)
         X = Ac.T @ X
+        if horizon_s is None and len(f) > 1 and abs(f[-1]) < PREVIEW_TAIL * abs(f[0]):
+            break
     return PreviewGains(A, B, C, K, np.array(f))
 
 
 def com_path(zmp_ref: np.ndarray, dt_s: float, z_c_m: float, start: np.ndarray | None = None,
-             horizon_s: float = 1.6) -> tuple[np.ndarray, np.ndarray]:
+             horizon_s: float | None = None) -> tuple[np.ndarray, np.ndarray]:
     """``(com, zmp)`` (N, k): the preview-controlled centre of mass (each of the k horizontal axes apart) for the
     ZMP reference ``zmp_ref`` (N, k) sampled every ``dt_s``, starting at rest over ``start`` (default: the
     reference's first sample), and the ZMP it produces; the reference is held at its last value beyond its
