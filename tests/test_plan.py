@@ -210,6 +210,43 @@ def test_simulated_plan_calibrates_random_configurations_far_better_than_a_walk(
     assert plan_held < 1.2 * walk_held
 
 
+def test_the_planners_zero_moment_point_is_every_links_against_yourdfpy():
+    """The plan's ZMP constraint is the zero-moment point of every body's mass, each with its own acceleration
+    (a point mass at the centre of mass missed a swinging leg's share: a TALOS plan it called 22 mm inside the
+    sole had its links' ZMP 22 mm outside, and fell under physics). Checked against the ZMP of every URDF
+    link's mass, positioned by yourdfpy and accelerated by central differences along q + qd t + qdd t^2 / 2,
+    in a fast swing of the free leg."""
+    robot = talos()
+    opts = options.PlanOptions()
+    cons = constraints.constraint_functions(robot, "left", opts)
+    names = robot.joint_names
+    rng = np.random.default_rng(3)
+    q0 = np.zeros(len(names))
+    for j in names:
+        if j.startswith("leg_"):
+            q0[names.index(j)] = rng.uniform(-0.2, 0.2)
+    qd = np.array([rng.uniform(-1.0, 1.0) if j.startswith("leg_right") else 0.0 for j in names])
+    qdd = np.array([rng.uniform(-4.0, 4.0) if j.startswith("leg_right") else 0.0 for j in names])
+    got = np.asarray(cons.zmp(q0, qd, qdd)).ravel()
+    ref, sole, h, g = ydf(robot.spec.urdf), robot.spec.left_foot, 1e-3, motion.GRAVITY_M_S2
+    pos = []
+    for t in (-h, 0.0, h):
+        ref.update_cfg({**robot.spec.freeze, **dict(zip(names, q0 + qd * t + qdd * t**2 / 2))})
+        pos.append([(link.inertial.mass, (ref.get_transform(name, sole) @ (link.inertial.origin
+                     if link.inertial.origin is not None else np.eye(4)))[:3, 3])
+                    for name, link in ref.link_map.items() if link.inertial is not None and link.inertial.mass > 0])
+    m = np.array([a for a, _ in pos[1]])
+    P = np.array([[b for _, b in row] for row in pos])  # (3 times, links, 3)
+    a = (P[2] - 2 * P[1] + P[0]) / h**2
+    w = m * (g + a[:, 2])
+    want = (w @ P[1][:, :2] - (m * P[1][:, 2]) @ a[:, :2]) / w.sum()
+    np.testing.assert_allclose(got, want, atol=2e-6)
+    c = (m @ P[1]) / m.sum()
+    c_acc = (m @ a) / m.sum()
+    point = c[:2] - c[2] * c_acc[:2] / (g + c_acc[2])
+    assert np.abs(point - want).max() > 0.005  # the point-mass model is centimetres off in such a swing
+
+
 @same_worker
 def test_talos_plan_balances_its_centre_of_mass_from_the_urdf_inertials(talos_plan):
     robot, p, opts = talos_plan

@@ -18,7 +18,7 @@ import numpy as np
 from ..errors import InputError
 from . import lie
 
-__all__ = ["GRAVITY", "total_mass", "link_poses", "centre_of_mass", "rigid_bodies", "centre_of_mass_function",
+__all__ = ["GRAVITY", "total_mass", "link_poses", "centre_of_mass", "rigid_bodies", "centre_of_mass_function", "body_positions_function",
            "subtrees", "gravity_torques", "link_poses_batch", "support_torques"]
 
 GRAVITY = 9.80665  # m/s^2
@@ -144,6 +144,24 @@ def centre_of_mass_function(robot, base: str, joint_names: tuple[str, ...],
         T = frames[link]
         c = c + m * (T[0:3, 0:3] @ cs.DM(com) + T[0:3, 3])
     return cs.Function("centre_of_mass", [q], [c / total], ["q"], ["c"])
+
+
+@functools.lru_cache(maxsize=32)
+def body_positions_function(robot, base: str, joint_names: tuple[str, ...],
+                            frozen: tuple[tuple[str, float], ...] = ()) -> tuple[cs.Function, np.ndarray]:
+    """``(q -> P (3, B), masses (B,))``: the centre of mass of each rigid body (:func:`rigid_bodies`) in link
+    ``base``'s frame as a CasADi function of the joints ``joint_names`` (the others held at ``frozen``, else 0),
+    and the bodies' masses; built once per robot (by identity) and joints. What the multi-body zero-moment point
+    (:func:`poecal.walking.motion.bodies_zero_moment_point`) is computed from."""
+    if not any(m > 0 for m, _ in robot.inertials.values()):
+        raise InputError(f"{robot.path}: the URDF has no <inertial> masses")
+    q = cs.SX.sym("q", len(joint_names))
+    values = {**dict(frozen), **{j: q[k] for k, j in enumerate(joint_names)}}
+    bodies = rigid_bodies(robot, base, joint_names, dict(frozen))
+    frames = link_poses(robot, base, values, symbolic=True)
+    cols = [frames[link][0:3, 0:3] @ cs.DM(com) + frames[link][0:3, 3] for link, (_, com) in bodies.items()]
+    return (cs.Function("body_positions", [q], [cs.horzcat(*cols)], ["q"], ["P"]),
+            np.array([m for m, _ in bodies.values()]))
 
 
 def subtrees(robot) -> dict[str, list[str]]:

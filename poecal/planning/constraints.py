@@ -79,12 +79,26 @@ def constraint_functions(robot: Robot, side: str, options: PlanOptions) -> Const
     hi += [f.length_m / 2 - m, f.width_m / 2 - m]
     g = cs.vertcat(*g)
     static = cs.Function(f"plan_constraints_{side}", [q], [g])
-    # the zero-moment point of the point-mass model, z = c_xy - c_z c''_xy / (g + c''_z), over the sole:
-    # c'' = J_c q'' + (dJ_c/dt) q', as directional derivatives (forward mode: a few evaluations of c, not n)
+    # the zero-moment point over the sole, of the rigid bodies' masses where the URDF has them
+    # (motion.bodies_zero_moment_point: a point mass at the centre of mass missed a fast swinging leg's share,
+    # 4-5 cm on a TALOS plan, which fell under physics), else of the point-mass model,
+    # z = c_xy - c_z c''_xy / (g + c''_z); p'' = J_p q'' + (dJ_p/dt) q' as directional derivatives (forward
+    # mode: a few evaluations of p, not n)
     qd, qdd = cs.SX.sym("qd", len(names)), cs.SX.sym("qdd", len(names))
-    c_vel = cs.jtimes(com, q, qd)
-    c_acc = cs.jtimes(com, q, qdd) + cs.jtimes(c_vel, q, qd)
-    zmp = com[0:2] - com[2] * c_acc[0:2] / (motion_mod.GRAVITY_M_S2 + c_acc[2])
+    g0 = motion_mod.GRAVITY_M_S2
+    if motion_mod.has_inertials(desc):
+        body_fn, masses = inertia.body_positions_function(desc, base, tuple(names),
+                                                          tuple(sorted(robot.spec.freeze.items())))
+        P = body_fn(q)  # (3, B)
+        P_vel = cs.jtimes(cs.vec(P), q, qd)
+        P_acc = cs.reshape(cs.jtimes(cs.vec(P), q, qdd) + cs.jtimes(P_vel, q, qd), 3, masses.size)
+        w = cs.DM(masses).T * (g0 + P_acc[2, :])  # (1, B)
+        zmp = (cs.mtimes(P[0:2, :], w.T) - cs.mtimes(P_acc[0:2, :] * cs.repmat(P[2, :], 2, 1), cs.DM(masses))) \
+            / cs.sum2(w)
+    else:
+        c_vel = cs.jtimes(com, q, qd)
+        c_acc = cs.jtimes(com, q, qdd) + cs.jtimes(c_vel, q, qd)
+        zmp = com[0:2] - com[2] * c_acc[0:2] / (g0 + c_acc[2])
     return Constraints(
         static, np.array(lo), np.array(hi), cs.Function(f"plan_zmp_{side}", [q, qd, qdd], [zmp]),
         np.array([-f.length_m / 2 + m, -f.width_m / 2 + m]), np.array([f.length_m / 2 - m, f.width_m / 2 - m]),

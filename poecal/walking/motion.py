@@ -26,7 +26,7 @@ from .data import read_columns
 
 __all__ = ["SUPPORTS", "GRAVITY_M_S2", "Motion", "write_motion", "read_motion", "minimum_jerk", "minimum_jerk_move",
            "Feet", "centre_of_mass", "has_inertials", "pelvis_function", "signed_distance_inside", "convex_hull",
-           "zero_moment_point", "check"]
+           "zero_moment_point", "bodies_zero_moment_point", "body_positions", "check"]
 
 SUPPORTS = ("left", "right", "double")
 GRAVITY_M_S2 = 9.81
@@ -212,6 +212,33 @@ def zero_moment_point(com: np.ndarray, rate_hz: float) -> np.ndarray:
     return com[:, :2] - com[:, 2:3] * acc[:, :2] / (GRAVITY_M_S2 + acc[:, 2:3])
 
 
+def bodies_zero_moment_point(P: np.ndarray, masses: np.ndarray, rate_hz: float) -> np.ndarray:
+    """(N, 2) the zero-moment point on the plane z = 0 of point masses ``masses`` (B,) following ``P`` (N, B, 3)
+    (m, z up, sampled at ``rate_hz``): ``sum m_i (p_i,xy (g + p''_i,z) - p_i,z p''_i,xy) / sum m_i (g + p''_i,z)``.
+    Each body's own motion counts (a fast swinging leg moves it by centimetres where one point mass at the
+    centre of mass would not); the bodies' rotational inertia about their own centres is neglected.
+
+    >>> P = np.zeros((5, 2, 3)); P[:, :, 2] = 0.8; P[:, 1, 0] = 0.1  # two masses at rest, 1 and 3 kg
+    >>> bodies_zero_moment_point(P, np.array([1.0, 3.0]), 100.0).tolist()[0]
+    [0.075, 0.0]
+    """
+    dt = 1.0 / rate_hz
+    acc = np.gradient(np.gradient(P, dt, axis=0), dt, axis=0)
+    w = masses[None, :] * (GRAVITY_M_S2 + acc[:, :, 2])  # (N, B)
+    num = np.einsum("nb,nbk->nk", w, P[:, :, :2]) - np.einsum("b,nb,nbk->nk", masses, P[:, :, 2], acc[:, :, :2])
+    return num / w.sum(axis=1)[:, None]
+
+
+def body_positions(robot, motion: Motion, base: str) -> tuple[np.ndarray, np.ndarray]:
+    """``(P (N, B, 3), masses (B,))``: each rigid body's centre of mass in link ``base``'s frame at each sample
+    (frozen joints at their value); the URDF must have inertials."""
+    f, masses = inertia.body_positions_function(robot.description, base, tuple(motion.joint_names),
+                                                tuple(sorted(robot.spec.freeze.items())))
+    n, B = motion.q.shape[0], masses.size
+    P = np.asarray(batch.mapped(f, n)(motion.q.T))  # (3, B n): sample after sample
+    return P.reshape(3, n, B).transpose(1, 2, 0), masses
+
+
 def check(robot, motion: Motion, feet: Feet = Feet()) -> dict:
     """What a planned motion asks of the robot, measured on the nominal kinematics (see the module docstring):
 
@@ -226,8 +253,9 @@ def check(robot, motion: Motion, feet: Feet = Feet()) -> dict:
       in the other's frame (0: flat on one plane);
     - ``com_margin_min_m``: the smallest distance of the centre of mass inside the support polygon (the support
       sole's rectangle, both soles' hull in double support), ``feet.com_margin_m`` subtracted is what a plan keeps;
-    - ``zmp_margin_min_m``: the same for the zero-moment point of :func:`zero_moment_point` (balance under the
-      motion's own accelerations);
+    - ``zmp_margin_min_m``: the same for the zero-moment point of the rigid bodies' masses,
+      :func:`bodies_zero_moment_point` (of :func:`zero_moment_point` where the URDF has no inertials): balance
+      under the motion's own accelerations;
     - ``pelvis_height_diff_min_m``: in single support, the smallest ``Z_support - Z_swing`` of paper eq. 1.
     """
     sup = robot.support.chains
@@ -252,7 +280,10 @@ def check(robot, motion: Motion, feet: Feet = Feet()) -> dict:
     com, zmp = {}, {}
     for side in ("left", "right"):  # over the whole motion (the ZMP differentiates across phase boundaries)
         com[side] = centre_of_mass(robot, motion, feet_of[side])
-        zmp[side] = zero_moment_point(com[side], motion.rate_hz)
+        if has_inertials(robot.description):  # every body's own acceleration, not only the centre of mass's
+            zmp[side] = bodies_zero_moment_point(*body_positions(robot, motion, feet_of[side]), motion.rate_hz)
+        else:
+            zmp[side] = zero_moment_point(com[side], motion.rate_hz)
     for side, other in (("left", "right"), ("right", "left")):
         m = support == side
         if not m.any():
