@@ -135,6 +135,29 @@ def test_a_compliant_transmission_reads_the_link_plus_tau_over_k(talos):
     assert q0[knee] - traj.q_link[-1, knee] == pytest.approx(tau / kp + tau / k, rel=0.05)
 
 
+def test_a_fall_is_a_tilt_from_the_planned_base_not_from_the_vertical(talos):
+    """A plan may tilt the base on purpose (an excitation turns the support leg's hip: a 15 s TALOS plan tilts
+    it by 29.5 degrees, beyond the 0.5 rad that read as a fall, and it kept its feet to the end once the
+    fall was measured from the plan). The planned up axis is the support sole's planned pose times the nominal
+    chain; checked against yourdfpy's transform of the same joints."""
+    yourdfpy = pytest.importorskip("yourdfpy")
+    from poecal.walking import motion as motion_mod
+
+    names = talos.joint_names
+    t = np.arange(0.0, 1.0, 0.01)
+    q = np.zeros((t.size, len(names)))
+    q[:, names.index("leg_left_3_joint")] = np.linspace(0.0, -0.6, t.size)  # the support hip pitches
+    q[:, names.index("leg_left_1_joint")] = 0.2
+    mot = motion_mod.Motion(t, names, q, np.array(["left"] * t.size))
+    up = walk.motion_reference(talos, mot).base_up(talos)
+    urdf = yourdfpy.URDF.load(str(talos.spec.urdf), load_meshes=False, build_scene_graph=True)
+    for k in (0, 50, 99):
+        urdf.update_cfg({**talos.spec.freeze, **dict(zip(names, q[k]))})
+        T = urdf.get_transform(talos.spec.pelvis, talos.spec.left_foot)  # the left sole is the world (flat at 0)
+        np.testing.assert_allclose(up[k], T[:3, 2], atol=1e-9)
+    assert math.degrees(math.acos(up[-1, 2])) > 30.0  # tilted by plan beyond the old vertical limit
+
+
 def test_a_motion_the_robot_cannot_follow_is_a_fall_naming_its_time(talos):
     pm = engine.build(talos, talos.model.nominal)
     ref = walk.walk_reference(talos, replace_duration(SLOW, 1.0), 1)

@@ -414,12 +414,13 @@ def place(pm: PhysicsModel, d, q0: np.ndarray, T_world_left_sole: np.ndarray) ->
 
 def run(pm: PhysicsModel, time_s: np.ndarray, q_ref: np.ndarray, T_world_left_sole: np.ndarray,
         record_every_s: float, progress: Callable[[str], None] | None = None,
-        balance_plan: BalancePlan | None = None) -> Trajectory:
+        balance_plan: BalancePlan | None = None, base_up_plan: np.ndarray | None = None) -> Trajectory:
     """Execute the joint references ``q_ref`` (N, len(pm.joints)) given at ``time_s`` (linear between samples),
     starting at rest at the first one with the left sole at ``T_world_left_sole``; record every
     ``record_every_s``. With a :class:`BalancePlan` the balance controller runs.
-    A fall (the base tilting beyond ``max_tilt_rad`` or sinking below ``min_height_share`` of its height) is a
-    :class:`FallError` naming the time."""
+    A fall (the base tilting beyond ``max_tilt_rad`` from its planned up axis ``base_up_plan`` (N, 3; default
+    the vertical), or sinking below ``min_height_share`` of its height) is a :class:`FallError` naming the
+    time."""
     import mujoco
 
     m, o = pm.mj, pm.options
@@ -444,6 +445,10 @@ def run(pm: PhysicsModel, time_s: np.ndarray, q_ref: np.ndarray, T_world_left_so
     every = max(1, int(round(record_every_s / dt)))
     rec = np.arange(0, n_steps + 1, every)
     z0 = float(d.xpos[pm.base_body][2])
+    up_plan = None
+    if base_up_plan is not None:  # the planned up axis at each step (the reference's sample before it)
+        up_plan = np.asarray(base_up_plan, float)[np.clip(np.searchsorted(time_s, t_steps + 1e-12) - 1, 0,
+                                                          time_s.size - 1)]
     bodies = np.array([pm.sole_bodies[0], pm.sole_bodies[1], pm.camera_body, pm.base_body])
     wrench_at = wrench_indices(pm)
     n_rec = rec.size
@@ -459,11 +464,12 @@ def run(pm: PhysicsModel, time_s: np.ndarray, q_ref: np.ndarray, T_world_left_so
             out["wrench"][r] = d.sensordata[wrench_at]
             out["pos"][r] = d.xpos[bodies]
             out["mat"][r] = d.xmat[bodies]
-            zz = float(d.xmat[pm.base_body][8])
+            up = d.xmat[pm.base_body][2::3]  # the base's z axis in the world (xmat is row-major)
+            zz = float(up[2]) if up_plan is None else float(np.dot(up, up_plan[i]))
             tilt = math.acos(max(-1.0, min(1.0, zz)))
             z = float(d.xpos[pm.base_body][2])
             if tilt > o.max_tilt_rad or z < o.min_height_share * z0:
-                raise FallError(f"the robot fell at t = {t_steps[i]:.2f} s (base tilted {tilt:.2f} rad, at "
+                raise FallError(f"the robot fell at t = {t_steps[i]:.2f} s (base tilted {tilt:.2f} rad from its plan, at "
                                 f"{z:.2f} m of {z0:.2f} m): the motion is not one it can execute on its "
                                 "feet; slow it down, or check the sole size and the robot's inertials")
         if i == n_steps:

@@ -50,6 +50,23 @@ class WalkReference:
     T_left: np.ndarray | None = None  # the planned soles (N, 4, 4)
     T_right: np.ndarray | None = None
 
+    def base_up(self, robot: Robot) -> np.ndarray:
+        """(N, 3) the base's planned up axis in the world: the planned support sole's pose (the left one in double
+        support) times the nominal chain sole -> pelvis. A plan may tilt the base on purpose (an excitation
+        turns the support leg's joints); a fall is a tilt away from this, not from the vertical."""
+        legs = robot.support.chains
+        names = robot.joint_names
+        T_l, T_r = (self.T_left, self.T_right) if self.T_left is not None else planned_soles(robot, self.q,
+                                                                                             self.stance)
+        up = np.empty((self.time_s.size, 3))
+        for side, T_sole in (("left", T_l), ("right", T_r)):
+            on = (self.stance == side) | ((self.stance != "right") & (side == "left"))
+            if on.any():
+                chain = legs[side]
+                T = T_sole[on] @ chain.fk(self.q[on][:, [names.index(j) for j in chain.joint_names]])
+                up[on] = T[:, :3, 2]
+        return up
+
     def balance_plan(self) -> engine.BalancePlan | None:
         """What the balance controller follows (None: a planned motion, executed as written)."""
         if self.com is None:
@@ -183,7 +200,8 @@ def simulate_physics(robot: Robot, gait: sim_mod.Gait | None, noise: sim_mod.Noi
     cols = [names.index(j) if j in names else -1 for j in pm.joints]
     q_pm = np.column_stack([ref.q[:, c] if c >= 0 else np.full(ref.time_s.size, pm.hold[i])
                             for i, c in enumerate(cols)])
-    traj = engine.run(pm, ref.time_s, q_pm, ref.T_left0, options.timestep_s, progress, ref.balance_plan())
+    traj = engine.run(pm, ref.time_s, q_pm, ref.T_left0, options.timestep_s, progress, ref.balance_plan(),
+                      ref.base_up(robot))
     joint_rate = gait.joint_rate_hz if gait is not None else motion.rate_hz
     cam_rate = camera_rate_hz or (gait.camera_rate_hz if gait is not None else 30.0)
     step = options.timestep_s
