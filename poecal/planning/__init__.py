@@ -21,8 +21,8 @@ two lifts, time the support chains cannot see):
   own support chain can lower, not by the other leg's), then re-optimised knowing all the other phases
   (``refine_passes``), under the constraints of
   :func:`poecal.walking.motion.check` at dense samples: joint limits with a margin, joint speeds and accelerations,
-  the zero-moment point of the point-mass model over the support sole (so that the motion's own
-  accelerations do not tip the robot), the swing sole above the ground with a clearance, the pelvis height
+  the zero-moment point of the rigid bodies' masses, each with its own acceleration, over the support sole (so
+  that the motion's own accelerations do not tip the robot; of one point mass where the URDF has no inertials), the swing sole above the ground with a clearance, the pelvis height
   difference of paper eq. 1 above its threshold (so that ``poecal calibrate`` detects the support without
   contact signals), the swing foot beside the support foot, and the centre of mass over the support sole with
   a margin (quasi-static balance; the pelvis where the URDF has no inertials).
