@@ -610,3 +610,12 @@ def test_a_phase_on_one_foot_is_judged_by_what_that_chain_can_lower(dyros):
         gain = before - np.array(after)
         # measured: gains 0.5359 and 0.5340 under either objective (0.35 % apart)
         assert gain.min() > 0 and abs(gain[0] - gain[1]) < 0.02 * gain.max(), (before, after)
+
+
+def test_a_robot_whose_stance_the_planner_cannot_pose_is_one_line_naming_the_joint(tmp_path):
+    """Unitree G1's ankle roll (+-0.262 rad) cannot carry its upright pelvis over one sole: the planner says so
+    in one line, naming the joint and its limits, and nothing is written (it used to pass on the walking
+    simulator's advice to "change the gait", which poecal plan has no option for)."""
+    r = run_cli("plan", "--robot", "g1", "--duration", "15", "--out", tmp_path / "p")
+    assert one_line_error(r) and "stance on the left sole" in r.stderr and "'right_ankle_roll_joint'" in r.stderr
+    assert "[-0.262, 0.262]" in r.stderr and "gait" not in r.stderr and not (tmp_path / "p").exists()

@@ -96,7 +96,13 @@ def stance_postures(robot: Robot, options: PlanOptions) -> tuple[dict[str, Stanc
         lifted[2, 3] = options.lift
         q0 = {s: q_n[s][0] for s in q_n}
         for _ in range(8):  # the pelvis moved until the centre of mass is over the support sole
-            qu = ik_legs(robot, T_p[None], {side: feet[side][None], other: lifted[None]}, q0)
+            try:
+                qu = ik_legs(robot, T_p[None], {side: feet[side][None], other: lifted[None]}, q0)
+            except InputError as e:  # the walking simulator's advice ("change the gait") names no plan option
+                what = str(e).split(";")[0].removeprefix("the gait ")  # which joint, how far, its limits
+                raise InputError(f"the planner's stance on the {side} sole (the pelvis upright over it) is beyond "
+                                 f"this robot's joint limits (it {what}); poecal plan cannot plan this robot yet"
+                                 ) from None
             up = full_vector(robot, {s: qu[s][0] for s in qu})
             com = com_world(robot, up, side, feet[side])
             err = com[:2] - feet[side][:2, 3]
