@@ -131,19 +131,12 @@ def rigid_bodies(robot, base: str, moving: Sequence[str], values: Mapping[str, f
 def centre_of_mass_function(robot, base: str, joint_names: tuple[str, ...],
                             frozen: tuple[tuple[str, float], ...] = ()) -> cs.Function:
     """``q -> c``: the centre of mass (3,) in link ``base``'s frame as a CasADi function of the joints
-    ``joint_names`` (the others held at ``frozen``, else 0), built once per robot (by identity) and joints."""
-    if not any(m > 0 for m, _ in robot.inertials.values()):
-        raise InputError(f"{robot.path}: the URDF has no <inertial> masses")
+    ``joint_names`` (the others held at ``frozen``, else 0), built once per robot (by identity) and joints: the
+    bodies' centres of :func:`body_positions_function`, weighted by their masses."""
+    f, masses = body_positions_function(robot, base, joint_names, frozen)
     q = cs.SX.sym("q", len(joint_names))
-    values = {**dict(frozen), **{j: q[k] for k, j in enumerate(joint_names)}}
-    bodies = rigid_bodies(robot, base, joint_names, dict(frozen))
-    frames = link_poses(robot, base, values, symbolic=True)
-    total = sum(m for m, _ in bodies.values())
-    c = cs.DM.zeros(3)
-    for link, (m, com) in bodies.items():
-        T = frames[link]
-        c = c + m * (T[0:3, 0:3] @ cs.DM(com) + T[0:3, 3])
-    return cs.Function("centre_of_mass", [q], [c / total], ["q"], ["c"])
+    return cs.Function("centre_of_mass", [q], [cs.mtimes(f(q), cs.DM(masses)) / float(masses.sum())], ["q"],
+                       ["c"])
 
 
 @functools.lru_cache(maxsize=32)
