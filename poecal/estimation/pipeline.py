@@ -24,7 +24,7 @@ from . import evaluate, solve
 from .problem import Observations, Problem
 
 __all__ = ["MIN_PAIRS", "PAIRS_NOTES", "Inputs", "Prepared", "WalkSource", "read_logs", "prepare_logs", "prepare",
-           "read_walk", "pair_errors", "truth_errors", "anchored_pairs", "phase_motions", "nominal_noise_scale"]
+           "read_walk", "pair_errors", "truth_errors", "anchored_pairs", "first_frame_poses", "phase_motions", "nominal_noise_scale"]
 
 MIN_PAIRS = 12  # below this a 90-parameter fit is not worth attempting
 
@@ -207,6 +207,13 @@ def anchored_pairs(prep: Prepared) -> pairs.PairTable:
     return prep.anchored
 
 
+def first_frame_poses(chain, frame_a: np.ndarray, q_a: np.ndarray, params: np.ndarray | None = None) -> np.ndarray:
+    """(N, 4, 4) ``g(q_a)`` of anchored pairs through ``chain`` at ``params``, once per distinct first frame (a
+    phase's pairs all share theirs)."""
+    first, pick = np.unique(frame_a, return_index=True)
+    return chain.fk(q_a[pick], params).reshape(-1, 4, 4)[np.searchsorted(first, frame_a)]
+
+
 def phase_motions(prep: Prepared, params: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``(A, B, phase)``: every used frame of each single-support phase against the phase's first
     (:func:`anchored_pairs`), as the odometry measured its motion (``A``) and as the chain with ``params``
@@ -218,8 +225,7 @@ def phase_motions(prep: Prepared, params: np.ndarray | None = None) -> tuple[np.
         if len(sel):
             qa, qb, dg = sel.arrays(chain.joint_names)
             A.append(dg)
-            first, pick = np.unique(sel.frame_a, return_index=True)  # a phase's pairs share their first frame
-            Ga = chain.fk(qa[pick], params).reshape(-1, 4, 4)[np.searchsorted(first, sel.frame_a)]
+            Ga = first_frame_poses(chain, sel.frame_a, qa, params)
             B.append(rigid_inverse(Ga) @ chain.fk(qb, params).reshape(-1, 4, 4))
             phase.append(sel.phase)
     if not A:

@@ -26,7 +26,7 @@ import numpy as np
 from ..geometry import lie
 from ..geometry.chain import rigid_inverse
 from ..walking import pairs as pairs_mod
-from .pipeline import Prepared, anchored_pairs
+from .pipeline import Prepared, anchored_pairs, first_frame_poses
 
 __all__ = ["TURN_RAD", "SHIFT_M", "SHIFT_NOMINAL_M", "NOISE_FACTOR", "PhaseMotion", "sole_excursion", "sole_poses",
            "shift_limit_m", "phases", "moved_phases", "describe"]
@@ -80,9 +80,7 @@ def sole_poses(table: pairs_mod.PairTable, model, params: np.ndarray | None = No
         rows = np.flatnonzero(table.foot == foot)
         chain = model.chains[str(foot)]
         qa, qb, dg = table.select(rows).arrays(chain.joint_names)
-        # anchored pairs: many share a first frame, whose pose is computed once
-        first, pick = np.unique(table.frame_a[rows], return_index=True)
-        Ga = chain.fk(qa[pick], params).reshape(-1, 4, 4)[np.searchsorted(first, table.frame_a[rows])]
+        Ga = first_frame_poses(chain, table.frame_a[rows], qa, params)
         S_all[rows] = Ga @ dg @ rigid_inverse(chain.fk(qb, params).reshape(-1, 4, 4))
     order = np.argsort(table.phase, kind="stable")  # each phase's rows in their order, found once (not per phase)
     phases, starts = np.unique(table.phase[order], return_index=True)
