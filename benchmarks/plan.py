@@ -1,21 +1,29 @@
-"""Cost of ``poecal plan``'s excitation constraints: their Jacobian by the chain rule of the samples'
-Jacobians (:func:`poecal.planning.constraints.phase_constraints`, the default) against CasADi's own AD of the same constraints
-(``chain_rule=False``) in the same run: per Jacobian evaluation of one phase, and for a whole plan. Then the
-objective: one phase's A-optimal criterion and its gradient as the planner builds it (the pairs' whitened
-Jacobians side by side, one product, LAPACK's LU: :func:`poecal.estimation.design.symbolic_information`,
-:func:`~poecal.estimation.design.a_optimal`) against the earlier form (each pair's ``J^T J`` summed, an MX
-inverse), the same values.
+"""Cost of ``poecal plan`` against the planner before its compiled kernels, in the same run.
 
-Run by hand: ``python benchmarks/plan.py [--robot dyros_jet] [--duration 15]``. Prints a table; asserts nothing.
-The whole plan is timed once each way; the predicted errors printed show that both plans are the same.
+1. One phase's constraint Jacobian: CasADi's own AD of the constraints (``chain_rule=False``) on its virtual
+   machine, the chain rule of the samples' Jacobians (:func:`poecal.planning.constraints.phase_constraints`) on
+   the virtual machine, and the same with the constraints compiled (the default).
+2. One phase's A-optimal criterion and its gradient (:func:`poecal.estimation.design.symbolic_information`,
+   :func:`~poecal.estimation.design.a_optimal`), the whitened Jacobians on the virtual machine and compiled.
+3. A whole plan, each in a fresh process: the earlier planner (every function on CasADi's virtual machine,
+   ``POECAL_NO_COMPILE=1``, and IPOPT's quasi-Newton update by Sherman-Morrison with MUMPS's default workspace)
+   against the current one (compiled kernels, loaded from the cache: they are compiled once per robot, and
+   :data:`poecal.planning.excitation.IPOPT_OPTIONS`), with the predicted random-configuration error of both
+   (the plan's quality).
+
+Run by hand: ``python benchmarks/plan.py [--robot talos] [--duration 60]``. Prints a table; asserts nothing.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import os
+import subprocess
 import sys
+import tempfile
 import time
+from pathlib import Path
 
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 os.environ.setdefault("OMP_NUM_THREADS", "1")
@@ -28,7 +36,7 @@ from poecal.geometry.robot import Robot  # noqa: E402
 from poecal.planning import constraints
 from poecal.planning import options
 from poecal.planning import postures
-from poecal.planning import schedule
+
 
 
 def best_of(f, repeat: int = 20) -> float:
@@ -58,10 +66,10 @@ def objective_costs(robot: Robot, opts: options.PlanOptions) -> list[tuple[str, 
     A = A @ A.T
     X0 = cs.DM(np.diag(np.full(P, 1 / 0.005**2)))
     Q = cs.MX.sym("Q", n + 1, chain.n_joints)
-    info = design.pair_information_function(chain, tuple(float(x) for x in w))
-    F_pairs = info.map("sum_pairs", "serial", n, [], [0])(Q[:-1, :].T, Q[1:, :].T)
-    forms = [("each pair's J^T J, MX inverse", cs.trace(cs.mtimes(cs.DM(A), cs.inv(X0 + F_pairs)))),
-             ("Jacobians side by side, LAPACK LU", design.a_optimal(A, X0 + design.symbolic_information(chain, Q, w)))]
+    symbolic = design.pair_jacobian_transposed(chain, tuple(float(x) for x in w))
+    Jt_vm = symbolic.map("vm_jacobians", "serial", n, [], [])(Q[:-1, :].T, Q[1:, :].T)
+    forms = [("whitened Jacobians on the VM", design.a_optimal(A, X0 + cs.mtimes(Jt_vm, Jt_vm.T))),
+             ("compiled whitened Jacobians", design.a_optimal(A, X0 + design.symbolic_information(chain, Q, w)))]
     out = []
     for label, expr in forms:
         f = cs.Function("f", [Q], [expr])
@@ -75,7 +83,11 @@ def main(argv=None) -> int:
     ap.add_argument("--robot", default="dyros_jet")
     ap.add_argument("--duration", type=float, default=15.0, help="the whole plan's duration (s)")
     ap.add_argument("--excite", type=float, default=6.45, help="one phase's duration (s), for the Jacobian")
+    ap.add_argument("--one", choices=["earlier", "current"], help=argparse.SUPPRESS)  # a whole plan, this process
+    ap.add_argument("--out", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
+    if args.one:
+        return one_plan(args)
     robot = Robot.load(datasets.robot_spec(args.robot))
     opts = options.PlanOptions(excite_s=args.excite)
     st = postures.stance_postures(robot, opts)[0]["left"]
@@ -84,31 +96,47 @@ def main(argv=None) -> int:
     x = np.random.default_rng(1).normal(0.0, 0.05, opts.bases * len(constraints.phase_variables(robot, "left")))
     xs = cs.MX.sym("x", x.size)
     rows = []
-    for label, chain_rule in (("CasADi AD", False), ("chain rule", True)):
-        g = constraints.phase_constraints(robot, "left", opts, cons, st.up, target, chain_rule=chain_rule)[0]
+    symbolic = constraints.constraint_functions(robot, "left", opts, compile=False)
+    for label, chain_rule, c in (("CasADi AD, VM", False, symbolic), ("chain rule, VM", True, symbolic),
+                                 ("chain rule, compiled", True, cons)):
+        g = constraints.phase_constraints(robot, "left", opts, c, st.up, target, chain_rule=chain_rule)[0]
         jac = cs.Function("phase_jacobian", [xs], [cs.jacobian(g(xs), xs)])
         rows.append((label, best_of(lambda: jac(x)) * 1e3, g.size1_out(0)))
     print(f"{args.robot}: the Jacobian of one {args.excite:g} s phase's constraints ({rows[0][2]} rows, {x.size} "
           "coefficients), best of 20")
     for label, ms, _ in rows:
-        print(f"  {label:12s} {ms:8.2f} ms   {rows[0][1] / ms:5.1f}x")
+        print(f"  {label:22s} {ms:8.2f} ms   {rows[0][1] / ms:5.1f}x")
     objective_rows = objective_costs(robot, opts)
     print(f"{args.robot}: one {args.excite:g} s phase's criterion and its gradient at the design rate, best of 20")
     for label, f_ms, g_ms, value in objective_rows:
         print(f"  {label:34s} f {f_ms:6.2f} ms  gradient {g_ms:6.2f} ms  {objective_rows[0][2] / g_ms:5.1f}x   "
               f"{value:.10g}")
-    real = constraints.phase_constraints
+    print(f"{args.robot}: a whole {args.duration:g} s plan, each in a fresh process (plan time; the criterion; "
+          "the predicted random-configuration error of motion.csv)")
     plans = []
-    for label, chain_rule in (("CasADi AD", False), ("chain rule", True)):
-        constraints.phase_constraints = lambda *a, _c=chain_rule, **k: real(*a, **{**k, "chain_rule": _c})
-        t0 = time.perf_counter()
-        p = schedule.plan(robot, options.PlanOptions(duration_s=args.duration))
-        plans.append((label, time.perf_counter() - t0, p.history.random_rms_mm[-1]))
-    constraints.phase_constraints = real
-    print(f"{args.robot}: a whole {args.duration:g} s plan (predicted random-configuration error)")
-    for label, s, mm in plans:
-        print(f"  {label:12s} {s:8.1f} s    {plans[0][1] / s:5.1f}x   {mm:.3f} mm")
+    for which in ("earlier", "current"):
+        with tempfile.TemporaryDirectory() as tmp:
+            env = {**os.environ, **({"POECAL_NO_COMPILE": "1"} if which == "earlier" else {})}
+            subprocess.run([sys.executable, __file__, "--one", which, "--robot", args.robot, "--duration",
+                            str(args.duration), "--out", tmp + "/plan"], env=env, check=True)
+            d = json.loads(Path(tmp, "plan", "plan.json").read_text())
+        plans.append((which, d["plan_time_s"], d["history"]["random_rms_mm"][-1], d["predicted"]["plan"]["random_rms_mm"]))
+    for which, s, running, mm in plans:
+        print(f"  {which:8s} {s:8.1f} s   {plans[0][1] / s:5.1f}x   running estimate {running:.3f} mm, "
+              f"predicted {mm:.3f} mm ({mm / plans[0][3]:.3f}x the earlier)")
     return 0
+
+
+def one_plan(args) -> int:
+    """``poecal plan`` in this process, as the earlier planner (IPOPT's defaults for the quasi-Newton update and
+    MUMPS's workspace; the caller sets POECAL_NO_COMPILE) or the current one."""
+    from poecal.cli import main as cli
+    from poecal.planning import excitation
+
+    if args.one == "earlier":
+        for k in ("ipopt.limited_memory_aug_solver", "ipopt.mumps_mem_percent"):
+            excitation.IPOPT_OPTIONS.pop(k)
+    return cli(["plan", "--robot", args.robot, "--duration", str(args.duration), "--out", args.out])
 
 
 if __name__ == "__main__":

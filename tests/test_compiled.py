@@ -151,3 +151,32 @@ def test_two_processes_needing_one_new_kernel_build_it_once(tmp_path):
     assert all(p.returncode == 0 for p in procs), outs
     assert sorted(o.split()[1] for o, _ in outs) == ["0", "1"], outs  # one built it, the other loaded it
     assert all(o.split()[0] == "True" and "does not match" not in e for o, e in outs), outs
+
+
+def test_a_compiled_function_equals_the_virtual_machine_and_its_reverse_derivative(tmp_path, monkeypatch):
+    """compiled_function: any CasADi function as C through the cache, keyed by what it computes (a changed
+    function is a new library, the same one is loaded), its reverse derivative built in on request (CasADi
+    differentiates the loaded library once: the gradient of an MX expression through it equals the VM's)."""
+    import casadi as cs
+
+    monkeypatch.setenv("POECAL_CACHE", str(tmp_path))
+    x, y = cs.SX.sym("x", 3), cs.SX.sym("y", 2)
+    f = cs.Function("fn_test", [x, y], [cs.vertcat(cs.sin(x[0]) * y[1], x[1] * x[2] / (1 + y[0] ** 2)),
+                                        cs.exp(x[2]) * y])
+    g = compiled.compiled_function(f, reverse=True)
+    assert g.class_name() == "External" and len(list(tmp_path.glob("fn_test_*.so"))) == 1
+    rng = np.random.default_rng(0)
+    a, b = rng.normal(size=3), rng.normal(size=2)
+    for u, v in zip(f(a, b), g(a, b)):
+        np.testing.assert_allclose(np.asarray(v), np.asarray(u), rtol=1e-14, atol=1e-15)
+    X = cs.MX.sym("X", 3)
+    grads = [np.asarray(cs.Function("d", [X], [cs.gradient(cs.sumsqr(h(X, b)[0]) + cs.sum1(h(X, b)[1]), X)])(a))
+             for h in (f, g)]
+    np.testing.assert_allclose(grads[1], grads[0], rtol=1e-13)
+    assert compiled.compiled_function(f, reverse=True).class_name() == "External"
+    assert len(list(tmp_path.glob("fn_test_*.so"))) == 1  # loaded, not built again
+    f2 = cs.Function("fn_test", [x, y], [2 * x, y])  # the same name, another function: another library
+    np.testing.assert_allclose(np.asarray(compiled.compiled_function(f2)(a, b)[0]).ravel(), 2 * a)
+    assert len(list(tmp_path.glob("fn_test_*.so"))) == 2
+    monkeypatch.setenv("POECAL_NO_COMPILE", "1")
+    assert compiled.compiled_function(f) is f  # no compiler: the VM

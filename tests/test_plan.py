@@ -305,13 +305,40 @@ def test_lumped_centre_of_mass_matches_every_link_summed():
     assert sum(m for m, _ in bodies.values()) == pytest.approx(inertia.total_mass(robot.description))
 
 
+@pytest.mark.parametrize("name", ["dyros_jet", "talos"])
+def test_the_planners_compiled_constraints_equal_the_symbolic_ones(name, dyros):
+    """The planner evaluates its constraints and their Jacobians as compiled C (the kernel cache): the same
+    numbers as CasADi's virtual machine of the symbolic functions, at random postures, speeds and accelerations;
+    so does the objective's whitened Jacobian."""
+    robot = dyros if name == "dyros_jet" else talos()
+    opts = options.PlanOptions()
+    fast = constraints.constraint_functions(robot, "left", opts)
+    ref = constraints.constraint_functions(robot, "left", opts, compile=False)
+    assert fast.zmp_jac.class_name() == "External" and ref.zmp_jac.class_name() == "SXFunction"
+    rng = np.random.default_rng(7)
+    n = len(robot.joint_names)
+    q, qd, qdd = rng.uniform(-0.5, 0.5, n), rng.normal(0, 1, n), rng.normal(0, 4, n)
+    for f, g, args in ((fast.static, ref.static, (q,)), (fast.static_jac, ref.static_jac, (q,)),
+                       (fast.zmp, ref.zmp, (q, qd, qdd)), (fast.zmp_jac, ref.zmp_jac, (q, qd, qdd))):
+        for a, b in zip(f(*args) if f.n_out() > 1 else [f(*args)], g(*args) if g.n_out() > 1 else [g(*args)]):
+            b = np.asarray(b)
+            assert np.abs(b).max() > 0
+            np.testing.assert_allclose(np.asarray(a), b, rtol=1e-12, atol=1e-12 * np.abs(b).max())
+    chain = robot.model.chains["left"]
+    w = tuple(residual.weights(*opts.noise))
+    qa, qb = rng.uniform(-0.5, 0.5, (2, chain.n_joints))
+    b = np.asarray(design.pair_jacobian_transposed(chain, w)(qa, qb))
+    np.testing.assert_allclose(np.asarray(design.compiled_jacobian_transposed(chain, w)(qa, qb)), b, rtol=1e-12,
+                               atol=1e-12 * np.abs(b).max())
+
+
 def test_pair_information_matches_a_finite_difference_jacobian_of_the_residual(dyros):
     chain = dyros.model.chains["left"]
     rng = np.random.default_rng(3)
     lim = dyros.limits(chain.joint_names)
     qa = rng.uniform(lim[:, 0], lim[:, 1], (4, chain.n_joints))
     qb = qa + rng.normal(0, 0.05, qa.shape)
-    w = np.r_[np.full(3, 1 / 5.8e-5), np.full(3, 1 / 1.15e-4)]
+    w = residual.weights(*options.PAPER_NOISE)  # the plan's (one compiled kernel)
     F = design.information(chain, qa, qb, w)
     import casadi as cs
 
@@ -340,7 +367,7 @@ def test_the_planners_symbolic_information_and_criterion_match_numpy_and_their_g
     lim = dyros.limits(chain.joint_names)
     Qn = rng.uniform(lim[:, 0], lim[:, 1], (1, chain.n_joints)) + np.cumsum(rng.normal(0, 0.03, (21, chain.n_joints)),
                                                                             axis=0)
-    w = np.r_[np.full(3, 1 / 5.8e-5), np.full(3, 1 / 1.15e-4)]
+    w = residual.weights(*options.PAPER_NOISE)  # the plan's (one compiled kernel)
     Q = cs.MX.sym("Q", *Qn.shape)
     F = design.symbolic_information(chain, Q, w)
     ref = design.information(chain, Qn[:-1], Qn[1:], w)
@@ -479,7 +506,8 @@ def test_phase_constraint_jacobian_is_the_finite_difference_of_the_constraints(n
                           for e in np.eye(x.size)])
     assert np.abs(J).max() > 1.0  # (not a vacuous comparison)
     np.testing.assert_allclose(J, fd, atol=1e-6 * np.abs(J).max(), rtol=1e-5)
-    g_ad = constraints.phase_constraints(robot, "left", opts, cons, st.up, target, chain_rule=False)[0]  # CasADi's AD
+    symbolic = constraints.constraint_functions(robot, "left", opts, compile=False)  # what CasADi can differentiate
+    g_ad = constraints.phase_constraints(robot, "left", opts, symbolic, st.up, target, chain_rule=False)[0]  # its AD
     J_ad = np.asarray(cs.Function("phase_jacobian_ad", [xs], [cs.jacobian(g_ad(xs), xs)])(x))
     np.testing.assert_allclose(J, J_ad, atol=1e-12 * np.abs(J).max(), rtol=1e-12)
 
@@ -574,7 +602,7 @@ def test_a_phase_on_one_foot_is_judged_by_what_that_chain_can_lower(dyros):
     same phase whether the right leg is unknown or known (only the shared camera mount couples them)."""
     chain = dyros.model.chains["left"]
     names = np.array(dyros.model.param_names)
-    seen = excitation.seen_by(chain, dyros.limits(chain.joint_names))
+    seen = excitation.seen_by(chain, dyros.limits(chain.joint_names), residual.weights(*options.PAPER_NOISE))
     assert {n.split(".")[0] for n in names[seen]} == {"camera_mount", *chain.joint_names}
     # every parameter of the camera mount and of the links after the ankle pitch; of the ankle roll's, not the
     # two a rotation about or a translation along its own axis (x) would change: the first link's

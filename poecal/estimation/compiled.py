@@ -46,7 +46,7 @@ from ..geometry.chain import Chain
 
 __all__ = ["CFLAGS", "cache_dir", "compiler", "factors", "cpu_identity", "structure_key", "hoisted_kernel",
            "anchored_kernel", "joint_kernel", "anchored_joint_kernel", "factor_function", "CacheRefused", "signature", "load_kernel", "kernel", "anchored",
-           "factors_at", "MAP_BLOCK", "run_mapped", "poses_column_major", "evaluate_kernel", "evaluate_anchored", "residuals",
+           "factors_at", "LARGE_CFLAGS", "function_key", "compiled_function", "compiled_functions", "MAP_BLOCK", "run_mapped", "poses_column_major", "evaluate_kernel", "evaluate_anchored", "residuals",
            "joints", "anchored_joints", "evaluate_joints", "evaluate_anchored_joints"]
 
 # -O3 compiles 10x slower and runs no faster; -march=native runs 18 % faster than a portable build, so the
@@ -367,9 +367,11 @@ def _fallback(d: Path, why: str) -> bool:
     return False
 
 
-def _build(f: cs.Function, d: Path, so: Path, record: Path) -> bool:
-    """Generate and compile ``f`` into ``so`` with its digest in ``record``; False when no compiler works (or the
-    cache cannot take the library: a full disk), said once."""
+def _build(f: cs.Function, d: Path, so: Path, record: Path, cflags: tuple[str, ...] = CFLAGS,
+           reverse: bool = False) -> bool:
+    """Generate and compile ``f`` (with its reverse derivative ``adj1_<name>``, which CasADi's external function
+    finds by that name, if ``reverse``) into ``so`` with its digest in ``record``; False when no compiler works (or
+    the cache cannot take the library: a full disk), said once."""
     cc = compiler()
     if cc is None:
         return False
@@ -378,10 +380,12 @@ def _build(f: cs.Function, d: Path, so: Path, record: Path) -> bool:
             src = Path(tmp) / f"{f.name()}.c"
             cg = cs.CodeGenerator(src.name, {"casadi_real": "double"})
             cg.add(f)
+            if reverse:
+                cg.add(f.reverse(1))
             cg.generate(tmp + os.sep)
             out = Path(tmp) / so.name
             try:
-                subprocess.run([cc, *CFLAGS, str(src), "-o", str(out), "-lm"], check=True, capture_output=True,
+                subprocess.run([cc, *cflags, str(src), "-o", str(out), "-lm"], check=True, capture_output=True,
                                timeout=600)
             except subprocess.CalledProcessError as e:
                 first = (e.stderr or b"").decode(errors="replace").strip().splitlines()[-1:] or ["no output"]
@@ -392,7 +396,7 @@ def _build(f: cs.Function, d: Path, so: Path, record: Path) -> bool:
         # the library first, then its record: a reader that finds a record finds the library it describes
         _write_durably(so, data)
         _write_durably(record, json.dumps({"sha256": hashlib.sha256(data).hexdigest(), "function": f.name(),
-                                           "signature": signature(f), "cflags": list(CFLAGS),
+                                           "signature": signature(f), "cflags": list(cflags),
                                            "compiler": cc}).encode())
     except (OSError, RuntimeError) as e:  # a full or failing disk (CasADi's generator raises RuntimeError)
         for p in (so, record):
@@ -410,18 +414,20 @@ def signature(f: cs.Function) -> str:
                  [f.sparsity_out(i).serialize() for i in range(f.n_out())]])
 
 
-def load_kernel(build: Callable[[], cs.Function], function: str, key: str) -> tuple[cs.Function, bool]:
+def load_kernel(build: Callable[[], cs.Function], function: str, key: str, cflags: tuple[str, ...] = CFLAGS,
+                reverse: bool = False) -> tuple[cs.Function, bool]:
     """The function ``build()`` makes (named ``function``) from the kernel cache (compiled on first use; the
     symbolic function is built only then), or the symbolic function itself (the virtual machine) when no
     compiler works. A cached library is loaded only when it is private to this user and its content matches
-    the digest recorded when it was built; a corrupt one is rebuilt."""
+    the digest recorded when it was built; a corrupt one is rebuilt. ``reverse``: the library also holds the
+    reverse derivative, so that CasADi can differentiate the loaded function once."""
     if compiler() is None:
         return build(), False
     d, writable = _usable_cache()
     name = f"{function}_{key}"
     so, record = d / f"{name}.so", d / f"{name}.json"
     with _building(d, name, writable):  # another process building this kernel finishes first: no second build
-        return _load_or_build(build, function, d, writable, name, so, record)
+        return _load_or_build(build, function, d, writable, name, so, record, cflags, reverse)
 
 
 @contextlib.contextmanager
@@ -446,8 +452,8 @@ def _building(d: Path, name: str, writable: bool):
         os.close(fd)  # releases the lock
 
 
-def _load_or_build(build, function: str, d: Path, writable: bool, name: str, so: Path, record: Path
-                   ) -> tuple[cs.Function, bool]:
+def _load_or_build(build, function: str, d: Path, writable: bool, name: str, so: Path, record: Path,
+                   cflags: tuple[str, ...] = CFLAGS, reverse: bool = False) -> tuple[cs.Function, bool]:
     if not _verified(so, record):
         f = build()
         if so.exists() or record.exists():
@@ -456,7 +462,7 @@ def _load_or_build(build, function: str, d: Path, writable: bool, name: str, so:
             d = _temporary_cache()
             so, record = d / f"{name}.so", d / f"{name}.json"
             _note(f"kernel cache {cache_dir()} is read-only; compiling {f.name()} into a temporary folder")
-        if not _build(f, d, so, record):
+        if not _build(f, d, so, record, cflags, reverse):
             return f, False
         if not _verified(so, record):
             raise SolveError(f"{so}: the kernel just built does not match its digest; the cache folder is being "
@@ -479,6 +485,40 @@ def _loaded(build: Callable[[Chain], cs.Function], name: str, kind: str, chain: 
     if not compile:
         return build(chain), False
     return load_kernel(lambda: build(chain), name, structure_key(chain, kind))
+
+
+#: Flags for :func:`compiled_function`'s large generated functions (tens of thousands of operations): gcc's
+#: -O2 takes four times as long as -O1 on them (15 s against 4 s for a TALOS balance Jacobian) and runs no faster.
+LARGE_CFLAGS = ("-O1",) + CFLAGS[1:]
+
+
+def function_key(f: cs.Function, reverse: bool, cflags: tuple[str, ...]) -> str:
+    """The cache key of :func:`compiled_function`: the function itself (CasADi's serialisation of it: any change
+    of what it computes is a new key), whether its reverse derivative is built in, CasADi's version, and how it
+    is compiled (compiler, flags, machine)."""
+    h = hashlib.sha256(f.serialize().encode())
+    h.update(f"{reverse} {cs.__version__} {platform.machine()} {cpu_identity()} {compiler() or ''} "
+             f"{' '.join(cflags)}".encode())
+    return h.hexdigest()[:24]
+
+
+def compiled_function(f: cs.Function, reverse: bool = False) -> cs.Function:
+    """``f`` (a CasADi function of numbers, such as a planner's constraint Jacobian) compiled through the kernel
+    cache (:func:`load_kernel`, keyed by :func:`function_key`), so that it runs as C (10-20x faster than CasADi's
+    virtual machine on large expressions); ``f`` itself when no compiler works. ``reverse``: the compiled
+    function can be differentiated once in reverse mode (an objective's gradient)."""
+    return load_kernel(lambda: f, f.name(), function_key(f, reverse, LARGE_CFLAGS), LARGE_CFLAGS, reverse)[0]
+
+
+def compiled_functions(fs, reverse=()) -> list[cs.Function]:
+    """:func:`compiled_function` of each of ``fs`` (``reverse``: the indices to build with their reverse
+    derivative), the compilations two at a time when the machine has the cores (the compiler runs in its own
+    process)."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    fs = list(fs)
+    with ThreadPoolExecutor(max_workers=max(1, min(len(fs), os.cpu_count() or 1, 2))) as pool:
+        return list(pool.map(lambda i: compiled_function(fs[i], i in reverse), range(len(fs))))
 
 
 @functools.lru_cache(maxsize=128)

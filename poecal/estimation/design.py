@@ -31,17 +31,13 @@ from dataclasses import dataclass
 
 from ..geometry import batch
 from ..geometry.chain import Chain, Model, is_rotation
-from . import residual
+from . import compiled, residual
 from .identify import DETERMINED
 
-__all__ = ["CHUNK", "pair_jacobian_function", "pair_jacobian_transposed", "pair_information_function", "information",
-           "symbolic_information",
+__all__ = ["pair_jacobian_function", "pair_jacobian_transposed", "compiled_jacobian_transposed", "compile_for",
+           "information", "symbolic_information",
            "sensitivity", "random_sensitivity", "prior_variance", "predicted_error", "determined", "a_optimal",
            "Design"]
-
-#: Pairs per mapped evaluation: a map is built once per size.
-CHUNK = 1024
-
 
 @functools.lru_cache(maxsize=16)
 def pair_jacobian_function(chain: Chain, w: tuple[float, ...]) -> cs.Function:
@@ -60,27 +56,6 @@ def pair_jacobian_function(chain: Chain, w: tuple[float, ...]) -> cs.Function:
 
 
 @functools.lru_cache(maxsize=16)
-def pair_information_function(chain: Chain, w: tuple[float, ...]) -> cs.Function:
-    """``(q_a, q_b) -> J^T W J`` (P x P), ``W = diag(w)^2``, from :func:`pair_jacobian_function`; symbolic in the
-    joint values, so that a planner can differentiate it."""
-    qa, qb = cs.SX.sym("q_a", chain.n_joints), cs.SX.sym("q_b", chain.n_joints)
-    Jw = pair_jacobian_function(chain, w)(qa, qb)
-    return cs.Function(f"info_{chain.name}", [qa, qb], [Jw.T @ Jw], ["q_a", "q_b"], ["F"])
-
-
-def information(chain: Chain, q_a: np.ndarray, q_b: np.ndarray, w) -> np.ndarray:
-    """The Fisher information (P x P) of the pairs ``(q_a[k], q_b[k])`` of one chain."""
-    f = pair_information_function(chain, tuple(float(x) for x in w))
-    P = chain.n_params
-    F = np.zeros((P, P))
-    for i in range(0, q_a.shape[0], CHUNK):
-        a, b = q_a[i:i + CHUNK], q_b[i:i + CHUNK]
-        m = a.shape[0]
-        F += np.asarray(batch.mapped(f, m)(a.T, b.T)).reshape(P, m, P).sum(axis=1)
-    return F
-
-
-@functools.lru_cache(maxsize=16)
 def pair_jacobian_transposed(chain: Chain, w: tuple[float, ...]) -> cs.Function:
     """``(q_a, q_b) -> (diag(w) J)^T`` (P x 6) of :func:`pair_jacobian_function`: what a planner's objective
     evaluates for every pair."""
@@ -89,12 +64,43 @@ def pair_jacobian_transposed(chain: Chain, w: tuple[float, ...]) -> cs.Function:
                        ["q_a", "q_b"], ["Jt"])
 
 
+@functools.lru_cache(maxsize=16)
+def compiled_jacobian_transposed(chain: Chain, w: tuple[float, ...]) -> cs.Function:
+    """:func:`pair_jacobian_transposed` compiled with its reverse derivative
+    (:func:`poecal.estimation.compiled.compiled_function`: a TALOS leg's runs 3x faster in a planner's
+    objective and its gradient than on CasADi's virtual machine)."""
+    return compiled.compiled_function(pair_jacobian_transposed(chain, w), reverse=True)
+
+
+def compile_for(chains, w) -> None:
+    """Compile :func:`compiled_jacobian_transposed` of several chains side by side (a planner's two legs: 6 s each
+    the first time, on two cores at once), so that later calls load them."""
+    w = tuple(float(x) for x in w)
+    compiled.compiled_functions([pair_jacobian_transposed(c, w) for c in chains], reverse=range(len(chains)))
+
+
+def information(chain: Chain, q_a: np.ndarray, q_b: np.ndarray, w) -> np.ndarray:
+    """The Fisher information (P x P) of the pairs ``(q_a[k], q_b[k])`` of one chain: ``sum_k J_k^T W J_k`` as one
+    BLAS product of the whitened Jacobians (:func:`compiled_jacobian_transposed`, evaluated into numpy memory)."""
+    f = compiled_jacobian_transposed(chain, tuple(float(x) for x in w))
+    n, P = q_a.shape[0], chain.n_params
+    if n == 0:
+        return np.zeros((P, P))
+    rows, cols = f.sparsity_out(0).get_triplet()  # (J^T's structural nonzeros: a joint moves only its links)
+    nz = np.empty((n, len(rows)))
+    compiled.run_mapped(f, n, (np.ascontiguousarray(q_a, float), np.ascontiguousarray(q_b, float)), [nz], shared=())
+    Jw = np.zeros((n, 6, P))
+    Jw[:, cols, rows] = nz
+    Jw = Jw.reshape(-1, P)
+    return Jw.T @ Jw
+
+
 def symbolic_information(chain: Chain, Q, w):
     """The information of the consecutive rows of ``Q`` (an (N + 1) x n CasADi matrix of joint values): the
-    pairs' whitened Jacobians side by side, ``[J_1^T ... J_N^T]`` (P x 6N, :func:`pair_jacobian_transposed`),
+    pairs' whitened Jacobians side by side, ``[J_1^T ... J_N^T]`` (P x 6N, :func:`compiled_jacobian_transposed`),
     times their transpose, one dense product (its derivative two more)."""
     N = Q.shape[0] - 1
-    Jt = pair_jacobian_transposed(chain, tuple(float(x) for x in w)).map(
+    Jt = compiled_jacobian_transposed(chain, tuple(float(x) for x in w)).map(
         f"jacobians_{chain.name}_{N}", "serial", N, [], [])(Q[:-1, :].T, Q[1:, :].T)
     return cs.mtimes(Jt, Jt.T)
 

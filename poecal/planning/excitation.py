@@ -20,7 +20,7 @@ from .options import PlanOptions
 from .postures import Stance, feasible_move
 from .trajectory import basis, linear_excess, move_duration, sample_times, speed_bounds
 
-__all__ = ['ExciteReport', 'walk_sensitivity', 'seen_by', 'excite', 'next_posture', 'add_segment']
+__all__ = ['IPOPT_OPTIONS', 'ExciteReport', 'walk_sensitivity', 'seen_by', 'excite', 'next_posture', 'add_segment']
 
 
 @dataclass(frozen=True, eq=False)
@@ -41,6 +41,15 @@ class ExciteReport:
         return {**out, "refined": self.refined} if self.refined else out
 
 
+#: IPOPT's options for an excitation phase (its iteration cap added): a quasi-Newton Hessian (the criterion's
+#: exact one costs more than the iterations it saves), its update inside the factorised system rather than by
+#: Sherman-Morrison (a dozen more solves an iteration), and MUMPS's workspace 100 % above its estimate rather
+#: than 1000 % (memory cleared at every factorisation): the same iterates, a 6.4 s TALOS phase 17 -> 8 s.
+IPOPT_OPTIONS = {"ipopt.hessian_approximation": "limited-memory", "ipopt.limited_memory_aug_solver": "extended",
+                 "ipopt.mumps_mem_percent": 100, "ipopt.print_level": 0, "print_time": 0, "ipopt.tol": 1e-6,
+                 "ipopt.acceptable_tol": 1e-4, "ipopt.sb": "yes"}
+
+
 def walk_sensitivity(robot: Robot, seed: int = 0, n: int = 300) -> np.ndarray:
     """The sensitivity (:func:`poecal.estimation.design.sensitivity`) of a nominal 15 s circle walk's frame pairs within
     its single-support phases (``n`` per foot): what the held-out walk error measures."""
@@ -55,13 +64,13 @@ def walk_sensitivity(robot: Robot, seed: int = 0, n: int = 300) -> np.ndarray:
     return design.sensitivity(robot.model, pairs)
 
 
-def seen_by(chain, limits: np.ndarray, n: int = 40, seed: int = 0) -> np.ndarray:
+def seen_by(chain, limits: np.ndarray, w, n: int = 40, seed: int = 0) -> np.ndarray:
     """(P,) True for the parameters the relative poses of ``chain`` depend on (in ``n`` random pairs of
-    configurations within ``limits``, unbounded joints +-pi)."""
+    configurations within ``limits``, unbounded joints +-pi; ``w`` the whitening, 1/std, of the design)."""
     rng = np.random.default_rng(seed)
     lim = np.where(np.isfinite(limits), limits, [-np.pi, np.pi])
     qa, qb = (rng.uniform(lim[:, 0], lim[:, 1], (n, chain.n_joints)) for _ in range(2))
-    d = np.diag(design.information(chain, qa, qb, np.ones(6)))
+    d = np.diag(design.information(chain, qa, qb, w))
     return d > 1e-12 * d.max()  # (the first link's parameters cancel to rounding)
 
 
@@ -101,7 +110,7 @@ def excite(robot: Robot, stance: Stance, dsg: Design, options: PlanOptions, rng:
     # what no motion of this chain can lower (the other leg's parameters): the criterion with every parameter
     # the chain sees known; the objective runs from 1 (now) to 0 (that floor), so that a phase on one foot is
     # not judged by the other leg's error, which would leave IPOPT a nearly flat objective
-    floor = dsg.criterion(np.diag(1e8 * seen_by(chain, robot.limits(chain.joint_names)) / dsg.prior_var))
+    floor = dsg.criterion(np.diag(1e8 * seen_by(chain, robot.limits(chain.joint_names), dsg.w) / dsg.prior_var))
     objective = (dsg.criterion(F_phase) - floor) / max(now - floor, 1e-12 * now)
     g_fun, lbg, ubg = phase_constraints(robot, side, options, constraints, q_from, q_to, wide)
     x = cs.vec(C)
@@ -110,9 +119,7 @@ def excite(robot: Robot, stance: Stance, dsg: Design, options: PlanOptions, rng:
     def solver_for(cap: int) -> cs.Function:
         if cap not in solvers:
             solvers[cap] = cs.nlpsol(
-                "plan_excite", "ipopt", {"x": x, "f": objective, "g": g_fun(x)},
-                {"ipopt.hessian_approximation": "limited-memory", "ipopt.print_level": 0, "print_time": 0,
-                 "ipopt.max_iter": cap, "ipopt.tol": 1e-6, "ipopt.acceptable_tol": 1e-4, "ipopt.sb": "yes"})
+                "plan_excite", "ipopt", {"x": x, "f": objective, "g": g_fun(x)}, {**IPOPT_OPTIONS, "ipopt.max_iter": cap})
         return solvers[cap]
 
     best = None

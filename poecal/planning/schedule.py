@@ -127,6 +127,7 @@ def plan(robot: Robot, options: PlanOptions = PlanOptions(), progress: Callable[
     w = residual.weights(*options.noise)
     dsg = Design(S, prior_var, w, np.zeros((robot.model.n_params,) * 2), walk_sensitivity(robot, options.seed),
                  options.walk_weight)
+    design.compile_for(robot.model.chains.values(), w)  # both legs' objective kernels at once (cached after)
     cons = {s: constraint_functions(robot, s, options) for s in ("left", "right")}
     segments: list[tuple[np.ndarray, str, str]] = []  # (q, support label, kind)
     T_neutral = np.eye(4)
