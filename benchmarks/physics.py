@@ -4,8 +4,8 @@ origin), walking each pattern for 60 s, rigid and with a compliant (harmonic-dri
 time against the simulated time (the budget: 60 s of physics in at most 60 s, so ``sim/wall >= 1``), the median
 phase's sole slip, tilt and (of the tilt) turn about the vertical, and where it falls.
 
-Run by hand: ``python benchmarks/physics.py [--duration 60] [--robots talos g1]`` (needs the ``[physics]``
-extra). Prints a table; asserts nothing.
+Run by hand: ``python benchmarks/physics.py [--duration 60] [--robots talos g1] [--seeds 1 2 3]`` (needs the
+``[physics]`` extra; ``--seeds``: the deformations and walks drawn). Prints a table; asserts nothing.
 """
 
 from __future__ import annotations
@@ -41,19 +41,21 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--duration", type=float, default=60.0)
     ap.add_argument("--robots", nargs="+", default=["talos", "g1"])
+    ap.add_argument("--seeds", nargs="+", type=int, default=[1])
     args = ap.parse_args()
     print(f"{'robot':6s} {'walk':34s} {'simulated':>9s} {'wall':>7s} {'sim/wall':>8s} {'slip mm':>8s} "
           f"{'tilt mrad':>9s} {'yaw mrad':>8s}  outcome")
     for name in args.robots:
         robot = Robot.load(datasets.robot_spec(name))
         print(f"{name:6s} standing 2 s: the soles carry {standing_load(robot):.4f} x the weight")
-        actual = S.random_actual(robot.model, 1)
         cases = [(f"{p}, deformed, rigid", p, None) for p in ("circle", "straight", "turn")]
         cases.append((f"circle, deformed, k = {HARMONIC_DRIVE:g} N m/rad", "circle", HARMONIC_DRIVE))
-        for label, pattern, k in cases:
+        for seed, (label, pattern, k) in ((s, c) for s in args.seeds for c in cases):
+            actual = S.random_actual(robot.model, seed)
+            label = label if args.seeds == [1] else f"{label}, seed {seed}"
             t0 = time.perf_counter()
             try:
-                sim = walk.simulate_physics(robot, S.Gait(duration_s=args.duration, pattern=pattern), S.Noise(), 1,
+                sim = walk.simulate_physics(robot, S.Gait(duration_s=args.duration, pattern=pattern), S.Noise(), seed,
                                             actual, engine.PhysicsOptions(stiffness=k))
                 wall, p = time.perf_counter() - t0, sim.physics
                 print(f"{name:6s} {label:34s} {args.duration:8.1f}s {wall:6.1f}s {args.duration / wall:8.2f} "

@@ -117,8 +117,10 @@ def main(argv=None) -> int:
     for which in ("earlier", "current"):
         with tempfile.TemporaryDirectory() as tmp:
             env = {**os.environ, **({"POECAL_NO_COMPILE": "1"} if which == "earlier" else {})}
-            subprocess.run([sys.executable, __file__, "--one", which, "--robot", args.robot, "--duration",
-                            str(args.duration), "--out", tmp + "/plan"], env=env, check=True)
+            r = subprocess.run([sys.executable, __file__, "--one", which, "--robot", args.robot, "--duration",
+                                str(args.duration), "--out", tmp + "/plan"], env=env, capture_output=True, text=True)
+            if r.returncode:
+                sys.exit(f"the {which} planner failed: {r.stderr.strip().splitlines()[-1:]}")
             d = json.loads(Path(tmp, "plan", "plan.json").read_text())
         plans.append((which, d["plan_time_s"], d["history"]["random_rms_mm"][-1], d["predicted"]["plan"]["random_rms_mm"]))
     for which, s, running, mm in plans:

@@ -149,13 +149,91 @@ def test_a_fall_is_a_tilt_from_the_planned_base_not_from_the_vertical(talos):
     q[:, names.index("leg_left_3_joint")] = np.linspace(0.0, -0.6, t.size)  # the support hip pitches
     q[:, names.index("leg_left_1_joint")] = 0.2
     mot = motion_mod.Motion(t, names, q, np.array(["left"] * t.size))
-    up = walk.motion_reference(talos, mot).base_up(talos)
+    up = walk.motion_reference(talos, mot).base_pose(talos)[:, :3, 2]
     urdf = yourdfpy.URDF.load(str(talos.spec.urdf), load_meshes=False, build_scene_graph=True)
     for k in (0, 50, 99):
         urdf.update_cfg({**talos.spec.freeze, **dict(zip(names, q[k]))})
         T = urdf.get_transform(talos.spec.pelvis, talos.spec.left_foot)  # the left sole is the world (flat at 0)
         np.testing.assert_allclose(up[k], T[:3, 2], atol=1e-9)
     assert math.degrees(math.acos(up[-1, 2])) > 30.0  # tilted by plan beyond the old vertical limit
+
+
+def planned_motion(talos, *pelvis_heights_and_durations):
+    """A double-support motion of TALOS through the planner's transfers: the pelvis from the planner's standing
+    height to each height in turn (m) over its duration (s), both soles on their footprints."""
+    from poecal.planning import options as plan_options, postures
+    from poecal.walking.motion import Motion
+
+    opts = plan_options.PlanOptions()
+    _, neutral, feet = postures.stance_postures(talos, opts)
+    T = np.eye(4)
+    T[2, 3] = opts.crouch * postures.footprints(talos)[1]
+    q, parts = neutral, []
+    for z, seconds in pelvis_heights_and_durations:
+        T_to = T.copy()
+        T_to[2, 3] = z
+        parts.append(postures.transfer(talos, feet, q, q, T, T_to, seconds, 100.0))
+        q, T = parts[-1][-1], T_to
+    q = np.vstack(parts)
+    return walk.motion_reference(talos, Motion(np.arange(q.shape[0]) / 100.0, talos.joint_names, q,
+                                               np.full(q.shape[0], "double")))
+
+
+def references(pm, robot, ref):
+    names = robot.joint_names
+    return np.column_stack([ref.q[:, names.index(j)] if j in names else np.full(ref.time_s.size, pm.hold[i])
+                            for i, j in enumerate(pm.joints)])
+
+
+def test_a_planned_crouch_is_not_a_fall_but_sinking_below_the_plan_is(talos):
+    """A fall is the base sinking below its planned height (a plan may lower the pelvis on purpose: a 60 s
+    TALOS plan crouches from 0.99 to 0.64 m), not below its starting height: a 25 cm crouch in 3 s with a fall
+    threshold of 10 % of the height stands; the same run judged against the starting height falls."""
+    ref = planned_motion(talos, (0.75, 3.0))
+    assert ref.base_pose(talos)[-1, 2, 3] == pytest.approx(0.75, abs=1e-3)
+    pm = engine.build(talos, talos.model.nominal, engine.PhysicsOptions(min_height_share=0.9))
+    q = references(pm, talos, ref)
+    traj = engine.run(pm, ref.time_s, q, ref.T_left0, 0.01, None, ref.balance_plan(), ref.base_pose(talos))
+    assert traj.T_base[-1, 2, 3] == pytest.approx(0.75, abs=0.01)  # crouched as planned
+    with pytest.raises(engine.FallError, match=r"where the plan has 0\.99 m"):
+        engine.run(pm, ref.time_s, q, ref.T_left0, 0.01, None, ref.balance_plan(), None)
+
+
+def test_the_servo_targets_stay_inside_the_joint_ranges(talos):
+    """Each servo's target is kept inside its joint's range by TARGET_MARGIN_RAD (a balance correction once
+    drove a plan's swing hip into the URDF limit), and a joint held at 0 is held inside its range (0 is an end
+    of TALOS's arm_right_2_joint's range: held there, gravity kept the joint against its limit)."""
+    pm = engine.build(talos, talos.model.nominal)
+    m = pm.mj
+    jids = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, n) for n in pm.joints]
+    lo, hi = m.jnt_range[jids].T
+    limited = m.jnt_limited[jids].astype(bool)
+    assert limited.sum() >= 12 and np.all(m.actuator_ctrllimited[limited])
+    np.testing.assert_allclose(m.actuator_ctrlrange[limited], np.c_[lo, hi][limited]
+                               + [engine.TARGET_MARGIN_RAD, -engine.TARGET_MARGIN_RAD])
+    arm = pm.joints.index("arm_right_2_joint")
+    assert hi[arm] == 0.0 and pm.hold[arm] == pytest.approx(-engine.TARGET_MARGIN_RAD)
+    assert np.all((pm.hold >= lo) & (pm.hold <= hi) | ~limited)
+
+
+def test_the_balance_controller_does_not_chatter_at_its_control_rate(talos):
+    """The servos follow the reference at every physics step with the balance correction low-passed
+    (``balance_filter_s``): unfiltered, the correction's loop gain at the 5 ms control period (the servos carry
+    a shift out within it) alternated its sign every period, a 100 Hz ripple of the centre of pressure. On a
+    fast double-support transfer of TALOS: the ripple (the centre of pressure minus its 10 ms mean, 1 ms
+    samples) below 5 mm and below 0.75x the unfiltered controller's."""
+    from scipy.ndimage import uniform_filter1d
+
+    ref = planned_motion(talos, (0.85, 0.6), (0.91, 0.6))
+    ripple = []
+    for f in (engine.PhysicsOptions().balance_filter_s, 0.0):
+        pm = engine.build(talos, talos.model.nominal, engine.PhysicsOptions(balance_filter_s=f))
+        traj = engine.run(pm, ref.time_s, references(pm, talos, ref), ref.T_left0, pm.options.timestep_s, None,
+                          ref.balance_plan(), ref.base_pose(talos))
+        w = traj.wrench["left"]
+        cop = -w[:, 4] / w[:, 2]
+        ripple.append(float(np.sqrt(np.mean((cop - uniform_filter1d(cop, 10)) ** 2))))
+    assert ripple[0] < 0.005 and ripple[0] < 0.75 * ripple[1], ripple
 
 
 def test_a_motion_the_robot_cannot_follow_is_a_fall_naming_its_time(talos):

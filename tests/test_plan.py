@@ -401,6 +401,11 @@ def test_a_bad_plan_or_motion_is_named_in_one_line(tmp_path, dyros_plan):
     r = run_cli("plan", "--urdf", DYROS_DIR / "nominal.urdf", "--left-foot", "L_Sole", "--right-foot", "R_Sole",
                 "--camera", "Camera", "--duration", 5, "--out", tmp_path / "p")
     assert one_line_error(r) and "--duration" in r.stderr and not (tmp_path / "p").exists()
+    # a balance margin that, widened at the samples, leaves the sole no area (it left IPOPT "overconstrained")
+    r = run_cli("plan", "--urdf", DYROS_DIR / "nominal.urdf", "--left-foot", "L_Sole", "--right-foot", "R_Sole",
+                "--camera", "Camera", "--balance-margin", 0.04, "--out", tmp_path / "p")
+    assert one_line_error(r) and "--balance-margin 0.04" in r.stderr and "--sole" in r.stderr, r.stderr
+    assert not (tmp_path / "p").exists()
     text = (out / "motion.csv").read_text().splitlines()
     for name, lines, says in (
             ("label", [text[0], text[1], text[2].rsplit(",", 1)[0] + ",walking"], "support 'walking'"),

@@ -49,6 +49,7 @@ class PhysicsOptions:
     balance_gain: float = 2.0
     balance_damping_s: float = 0.4
     balance_integral_s: float = 2.0  # ... and per m of error integrated over this time; 0: no integral action
+    balance_filter_s: float = 0.02  # ... the shift low-passed with this time constant; 0: not filtered
     # ... and in double support the legs lengthen or shorten with the error of the force difference between the
     # soles against the share the centre of mass asks of each (m/s per the robot's weight), returning to the
     # reference with a time constant: a deformed robot's legs are not the lengths the nominal model says
@@ -68,8 +69,10 @@ class PhysicsOptions:
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise InputError(f"physics option {name} is {v!r}; give a positive number")
-        if not (math.isfinite(self.armature_kgm2) and self.armature_kgm2 >= 0):
-            raise InputError(f"physics option armature_kgm2 is {self.armature_kgm2!r}; give 0 or more")
+        for name in ("armature_kgm2", "balance_filter_s"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
+                raise InputError(f"physics option {name} is {v!r}; give 0 or more")
         values = self.stiffness.values() if isinstance(self.stiffness, Mapping) else \
             [] if self.stiffness is None else [self.stiffness]
         for v in values:
@@ -89,6 +92,10 @@ class PhysicsOptions:
         d = asdict(self)
         d["stiffness"] = dict(self.stiffness) if isinstance(self.stiffness, Mapping) else self.stiffness
         return d
+
+
+#: How far inside its joint's range a servo's target stays [rad].
+TARGET_MARGIN_RAD = 0.01
 
 
 #: How fast a swing foot turns to its steered heading [s].
@@ -141,6 +148,9 @@ class BalancePlan:
     share_left: np.ndarray
     T_left: np.ndarray
     T_right: np.ndarray
+    # the swing leg corrected with the pelvis's shift, so that a walk's swing foot lands where planned; a planned
+    # motion's swing leg keeps its joints (they are part of its designed balance and excitation)
+    correct_swing: bool = True
 
 
 class Balance:
@@ -156,6 +166,7 @@ class Balance:
         n = self.chains["left"].n_joints
         self._T, self._e, self._Jt = np.empty((4, 4)), np.empty(6), np.empty((n, 6))  # numpy buffers of the calls
         self.last = None
+        self.shift = None  # the filtered shift of the pelvis (x y) [m]
         self.length = 0.0
         self.integral = np.zeros(2)  # the centre of mass's error, integrated over balance_integral_s [m]
         self.heading_error = 0.0  # the support sole's heading from its planned one [rad]
@@ -177,7 +188,8 @@ class Balance:
                     self.heading_error = _wrap(math.atan2(T[1, 0], T[0, 0]) - math.atan2(T_plan[1, 0], T_plan[0, 0]))
         return out
 
-    def command(self, d, q: np.ndarray, com_ref: np.ndarray, vel_ref: np.ndarray, dt: float) -> np.ndarray:
+    def command(self, d, q: np.ndarray, com_ref: np.ndarray, vel_ref: np.ndarray, dt: float,
+                plan: "BalancePlan") -> np.ndarray:
         """The servo targets for the reference ``q`` (``pm.joints`` order) at the centre of mass ``com_ref``
         (world, x y) and its planned velocity."""
         o = self.pm.options
@@ -189,6 +201,12 @@ class Balance:
         if o.balance_integral_s > 0:  # a steady error (a deformed robot's centre of mass is not the URDF's) goes
             self.integral = np.clip(self.integral + dt / o.balance_integral_s * err, -0.03, 0.03)
         shift[:2] = np.clip(o.balance_gain * (err + self.integral) + o.balance_damping_s * (vel_ref - v), -0.05, 0.05)
+        if o.balance_filter_s > 0:  # low-passed: the servos carry a shift out within one control period, so
+            # the loop's gain there (2 x 0.8 of the mass moved) alternated its sign every 5 ms (a 100 Hz chatter of
+            # the centre of pressure, 8-15 mm RMS on a TALOS plan; 1.8 mm filtered over 20 ms)
+            a = min(1.0, dt / o.balance_filter_s)
+            self.shift = shift[:2].copy() if self.shift is None else self.shift + a * (shift[:2] - self.shift)
+            shift[:2] = self.shift
         fl, fr = (float(ground_wrench(self.pm, d, s)[2]) for s in ("left", "right"))
         if min(fl, fr) > 0.05 * self.weight:  # double support: the force difference against the share asked
             pl, pr = (np.array(d.xpos[b][:2]) for b in self.pm.sole_bodies)
@@ -208,6 +226,8 @@ class Balance:
         move = R.T @ -shift  # the soles, seen from the pelvis, move against the pelvis's shift
         out = q.copy()
         for s, chain in self.chains.items():
+            if not plan.correct_swing and (self.share_left == 0 if s == "left" else self.share_left == 1):
+                continue  # a plan's swing leg keeps its planned joints: its motion is part of the planned balance
             acts = self.pm.legs[s]
             qs = np.ascontiguousarray(q[acts])
             compiled.run_mapped(self.fk[s], 1, (qs, chain.nominal), (self._T,), shared=(1,))
@@ -336,7 +356,18 @@ def build(robot: Robot, actual: np.ndarray, options: PhysicsOptions = PhysicsOpt
     def bid(n):
         return mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, n)
 
+    # each servo's target kept inside its joint's range, by TARGET_MARGIN_RAD, as a robot's joint controller keeps
+    # it: a balance correction added to a plan's swing leg drove its hip 12 mrad into the URDF limit, whose
+    # impulsive stop twisted the support sole (TALOS fell); and an off-chain joint is held at 0 only if 0 is in
+    # its range (TALOS's arm_right_2 is not)
+    acts = np.array([mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_ACTUATOR, n) for n in names])
+    jids = np.array([jid(n) for n in names])
+    limited = m.jnt_limited[jids].astype(bool) & (np.diff(m.jnt_range[jids], axis=1)[:, 0] > 2 * TARGET_MARGIN_RAD)
+    m.actuator_ctrllimited[acts] = limited
+    m.actuator_ctrlrange[acts] = np.where(limited[:, None], m.jnt_range[jids] + [TARGET_MARGIN_RAD, -TARGET_MARGIN_RAD],
+                                          m.actuator_ctrlrange[acts])
     hold = np.array([robot.spec.freeze.get(n, 0.0) for n in names])
+    hold = np.where(limited, np.clip(hold, *m.actuator_ctrlrange[acts].T), hold)
     adr = {}
     for side in ("left", "right"):
         for what in ("force", "torque"):
@@ -414,13 +445,13 @@ def place(pm: PhysicsModel, d, q0: np.ndarray, T_world_left_sole: np.ndarray) ->
 
 def run(pm: PhysicsModel, time_s: np.ndarray, q_ref: np.ndarray, T_world_left_sole: np.ndarray,
         record_every_s: float, progress: Callable[[str], None] | None = None,
-        balance_plan: BalancePlan | None = None, base_up_plan: np.ndarray | None = None) -> Trajectory:
+        balance_plan: BalancePlan | None = None, base_plan: np.ndarray | None = None) -> Trajectory:
     """Execute the joint references ``q_ref`` (N, len(pm.joints)) given at ``time_s`` (linear between samples),
     starting at rest at the first one with the left sole at ``T_world_left_sole``; record every
     ``record_every_s``. With a :class:`BalancePlan` the balance controller runs.
-    A fall (the base tilting beyond ``max_tilt_rad`` from its planned up axis ``base_up_plan`` (N, 3; default
-    the vertical), or sinking below ``min_height_share`` of its height) is a :class:`FallError` naming the
-    time."""
+    A fall (the base tilting beyond ``max_tilt_rad`` from its planned pose's up axis ``base_plan`` (N, 4, 4;
+    default the vertical), or sinking below its planned height (default its starting height) by more than
+    ``1 - min_height_share`` of its starting height) is a :class:`FallError` naming the time."""
     import mujoco
 
     m, o = pm.mj, pm.options
@@ -433,7 +464,7 @@ def run(pm: PhysicsModel, time_s: np.ndarray, q_ref: np.ndarray, T_world_left_so
     for i in range(int(round(o.settle_s / dt))):  # at rest on the floor, on both feet, before the motion
         if balance is not None and i % control_every == 0:
             ctrl = balance.command(d, q_ref[0], balance.target(d, balance_plan, 0), np.zeros(2),
-                                   control_every * dt)
+                                   control_every * dt, balance_plan)
         d.ctrl[:] = ctrl
         mujoco.mj_step(m, d)
     n_steps = int(round((time_s[-1] - time_s[0]) / dt))
@@ -446,9 +477,13 @@ def run(pm: PhysicsModel, time_s: np.ndarray, q_ref: np.ndarray, T_world_left_so
     rec = np.arange(0, n_steps + 1, every)
     z0 = float(d.xpos[pm.base_body][2])
     up_plan = None
-    if base_up_plan is not None:  # the planned up axis at each step (the reference's sample before it)
-        up_plan = np.asarray(base_up_plan, float)[np.clip(np.searchsorted(time_s, t_steps + 1e-12) - 1, 0,
-                                                          time_s.size - 1)]
+    drop = (1.0 - o.min_height_share) * z0  # how far below its plan the base may sink
+    z_plan = np.full(t_steps.size, z0)
+    if base_plan is not None:  # the planned pose at each step (the reference's sample before it), as placed
+        planned = np.asarray(base_plan, float)[np.clip(np.searchsorted(time_s, t_steps + 1e-12) - 1, 0,
+                                                       time_s.size - 1)]
+        up_plan = planned[:, :3, 2]
+        z_plan = planned[:, 2, 3] + (z0 - float(base_plan[0][2, 3]))  # (place() lifts a deformed robot's soles)
     bodies = np.array([pm.sole_bodies[0], pm.sole_bodies[1], pm.camera_body, pm.base_body])
     wrench_at = wrench_indices(pm)
     n_rec = rec.size
@@ -468,16 +503,20 @@ def run(pm: PhysicsModel, time_s: np.ndarray, q_ref: np.ndarray, T_world_left_so
             zz = float(up[2]) if up_plan is None else float(np.dot(up, up_plan[i]))
             tilt = math.acos(max(-1.0, min(1.0, zz)))
             z = float(d.xpos[pm.base_body][2])
-            if tilt > o.max_tilt_rad or z < o.min_height_share * z0:
+            if tilt > o.max_tilt_rad or z < z_plan[i] - drop:
                 raise FallError(f"the robot fell at t = {t_steps[i]:.2f} s (base tilted {tilt:.2f} rad from its plan, at "
-                                f"{z:.2f} m of {z0:.2f} m): the motion is not one it can execute on its "
-                                "feet; slow it down, or check the sole size and the robot's inertials")
+                                f"{z:.2f} m where the plan has {z_plan[i]:.2f} m): the motion is not one it can "
+                                "execute on its feet; slow it down, or check the sole size and the robot's "
+                                "inertials")
         if i == n_steps:
             break
-        if i % control_every == 0:
-            ctrl = refs[i] if balance is None else balance.command(
-                d, refs[i], balance.target(d, balance_plan, k_plan[i]), vel_plan[k_plan[i]], control_every * dt)
-        d.ctrl[:] = ctrl
+        # the reference at every physics step and the balance controller's correction of it held between its
+        # updates: a reference held for a control period is a staircase whose steps (5 mrad at 1 rad/s) the stiff
+        # servos answer with torque pulses (47 N m on TALOS: the centre of pressure chattered by 15 mm RMS)
+        if balance is not None and i % control_every == 0:
+            correction = balance.command(d, refs[i], balance.target(d, balance_plan, k_plan[i]), vel_plan[k_plan[i]],
+                                         control_every * dt, balance_plan) - refs[i]
+        d.ctrl[:] = refs[i] if balance is None else refs[i] + correction
         mujoco.mj_step(m, d)
         if t_steps[i] >= next_say:
             say(f"physics: {t_steps[i]:.0f} of {t_steps[-1]:.0f} s")

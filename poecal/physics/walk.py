@@ -50,28 +50,29 @@ class WalkReference:
     T_left: np.ndarray | None = None  # the planned soles (N, 4, 4)
     T_right: np.ndarray | None = None
 
-    def base_up(self, robot: Robot) -> np.ndarray:
-        """(N, 3) the base's planned up axis in the world: the planned support sole's pose (the left one in double
-        support) times the nominal chain sole -> pelvis. A plan may tilt the base on purpose (an excitation
-        turns the support leg's joints); a fall is a tilt away from this, not from the vertical."""
+    def base_pose(self, robot: Robot) -> np.ndarray:
+        """(N, 4, 4) the base's planned pose in the world: the planned support sole's pose (the left one in
+        double support) times the nominal chain sole -> pelvis. A plan may tilt and lower the base on purpose (an
+        excitation turns the support leg's joints); a fall is a tilt or a drop away from this, not from the
+        vertical and the starting height."""
         legs = robot.support.chains
         names = robot.joint_names
         T_l, T_r = (self.T_left, self.T_right) if self.T_left is not None else planned_soles(robot, self.q,
                                                                                              self.stance)
-        up = np.empty((self.time_s.size, 3))
+        out = np.empty((self.time_s.size, 4, 4))
         for side, T_sole in (("left", T_l), ("right", T_r)):
             on = (self.stance == side) | ((self.stance != "right") & (side == "left"))
             if on.any():
                 chain = legs[side]
-                T = T_sole[on] @ chain.fk(self.q[on][:, [names.index(j) for j in chain.joint_names]])
-                up[on] = T[:, :3, 2]
-        return up
+                out[on] = T_sole[on] @ chain.fk(self.q[on][:, [names.index(j) for j in chain.joint_names]])
+        return out
 
     def balance_plan(self) -> engine.BalancePlan | None:
         """What the balance controller follows (None: a planned motion, executed as written)."""
         if self.com is None:
             return None
-        return engine.BalancePlan(self.com, preview.support_share(self.stance), self.T_left, self.T_right)
+        return engine.BalancePlan(self.com, preview.support_share(self.stance), self.T_left, self.T_right,
+                                  correct_swing=self.gait is not None)
 
 
 def _legs_ik(robot: Robot, T_pelvis, T_left, T_right) -> np.ndarray:
@@ -201,7 +202,7 @@ def simulate_physics(robot: Robot, gait: sim_mod.Gait | None, noise: sim_mod.Noi
     q_pm = np.column_stack([ref.q[:, c] if c >= 0 else np.full(ref.time_s.size, pm.hold[i])
                             for i, c in enumerate(cols)])
     traj = engine.run(pm, ref.time_s, q_pm, ref.T_left0, options.timestep_s, progress, ref.balance_plan(),
-                      ref.base_up(robot))
+                      ref.base_pose(robot))
     joint_rate = gait.joint_rate_hz if gait is not None else motion.rate_hz
     cam_rate = camera_rate_hz or (gait.camera_rate_hz if gait is not None else 30.0)
     step = options.timestep_s

@@ -106,6 +106,12 @@ class PlanOptions:
                                                                       "pairs are added")):
             if getattr(self, name) > top:
                 raise InputError(f"plan option {name} is {getattr(self, name):g}; at most {top:g} ({why})")
+        room = min(self.feet.length_m, self.feet.width_m) / 2  # the balance margin, widened at the samples, must
+        if SAMPLED_MARGIN * self.feet.com_margin_m >= room:  # leave the sole some area (else IPOPT is infeasible)
+            raise InputError(f"plan option --balance-margin {self.feet.com_margin_m:g} m ({SAMPLED_MARGIN:g}x at the "
+                             f"constraint samples) leaves no room on a sole {self.feet.length_m:g} x "
+                             f"{self.feet.width_m:g} m (--sole); give a balance margin below "
+                             f"{room / SAMPLED_MARGIN:.3g} m or a larger --sole")
         if not (0 <= self.limit_margin_rad < MAX_LIMIT_MARGIN_RAD):
             raise InputError(f"plan option limit_margin_rad is {self.limit_margin_rad:g} rad; give a margin from 0 "
                              f"to {MAX_LIMIT_MARGIN_RAD:g} rad inside each joint limit")
