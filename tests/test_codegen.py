@@ -81,9 +81,11 @@ def dyros_model(path=DYROS / "nominal.urdf"):
 
 def build(src: Path, harness: bool = True) -> Path:
     objs = []
-    for name in ("poecal_model.c", "poecal_robot.c"):
+    # the generated model (3.3 MB of straight-line C for DYROS-JET) at -O0: 12 s against 22 s at -O1 (no
+    # fast-math at either level: what the tests compare to 1e-12 does not depend on it)
+    for name, level in (("poecal_model.c", "-O0"), ("poecal_robot.c", "-O1")):
         obj = src / (name[:-2] + ".o")
-        subprocess.run([CC, "-O1", "-std=c99", *STRICT, "-c", str(src / name), "-o", str(obj)], check=True)
+        subprocess.run([CC, level, "-std=c99", *STRICT, "-c", str(src / name), "-o", str(obj)], check=True)
         objs.append(str(obj))
     subprocess.run([CC, "-O1", "-std=c99", *STRICT, "-o", str(src / "example"), str(src / "example.c"), *objs, "-lm"],
                    check=True)
@@ -104,6 +106,10 @@ def calibrated(tmp_path_factory):
     return model.with_nominal(p)
 
 
+#: The tests of one compiled example run on one test worker: the build (14 s) is made once.
+one_build = pytest.mark.xdist_group("codegen_example")
+
+
 @pytest.fixture(scope="module")
 def compiled(tmp_path_factory, calibrated):
     out = tmp_path_factory.mktemp("c")
@@ -111,6 +117,7 @@ def compiled(tmp_path_factory, calibrated):
     return build(out)
 
 
+@one_build
 def test_example_program_matches_python_fk(compiled, calibrated):
     rng = np.random.default_rng(0)
     lines, expected = [], []
@@ -128,6 +135,7 @@ def test_example_program_matches_python_fk(compiled, calibrated):
     assert "left residual of a still pair: 0 0 0 0 0 0" in default
 
 
+@one_build
 def test_residual_and_jacobian_match_python(compiled, calibrated):
     rng = np.random.default_rng(1)
     lines, expected = [], []
@@ -148,6 +156,7 @@ def test_residual_and_jacobian_match_python(compiled, calibrated):
     assert out.stderr.splitlines() == list(calibrated.param_names)
 
 
+@one_build
 def test_anchored_residual_matches_python(compiled, calibrated):
     from poecal.geometry import lie
 
