@@ -42,7 +42,7 @@ def one_robot(name: str, durations: list[float], seeds: int) -> list[dict]:
         planned = schedule.plan(robot, options.PlanOptions(duration_s=duration))
         plan_s = time.perf_counter() - t0
         print(f"{name} {duration:g} s: planned in {plan_s:.0f} s, predicted "
-              f"{planned.history['random_rms_mm'][-1]:.2f} mm RMS", flush=True)
+              f"{planned.history.random_rms_mm[-1]:.2f} mm RMS", flush=True)
         for seed in range(1, seeds + 1):
             actual = S.random_actual(robot.model, seed)
             held = S.simulate(robot, S.Gait(), S.Noise(), seed=seed + 100, actual=actual)
