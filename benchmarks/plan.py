@@ -51,7 +51,7 @@ def best_of(f, repeat: int = 20) -> float:
 
 def objective_costs(robot: Robot, opts: options.PlanOptions) -> list[tuple[str, float, float, float]]:
     """(label, criterion ms, gradient ms, value) of one left-support phase's objective, each form."""
-    from poecal.estimation import design
+    from poecal.estimation import design, residual
 
     chain = robot.model.chains["left"]
     n = max(2, int(round(opts.excite_s * opts.design_rate_hz)))
@@ -60,7 +60,7 @@ def objective_costs(robot: Robot, opts: options.PlanOptions) -> list[tuple[str, 
     lim = np.where(np.isfinite(lim), lim, [-1.0, 1.0])
     Qn = rng.uniform(lim[:, 0], lim[:, 1], (1, chain.n_joints)) + np.cumsum(
         rng.normal(0.0, 0.02, (n + 1, chain.n_joints)), axis=0)
-    w = np.r_[np.full(3, 1 / opts.noise[0]), np.full(3, 1 / opts.noise[1])]
+    w = residual.weights(*opts.noise)
     P = chain.n_params
     A = rng.normal(size=(P, P))
     A = A @ A.T

@@ -99,6 +99,9 @@ def test_a_robot_without_inertials_or_with_a_bad_stiffness_is_one_line():
             engine.PhysicsOptions(stiffness=bad)
     with pytest.raises(InputError, match="servo_stiffness"):
         engine.PhysicsOptions(servo_stiffness=-1.0)
+    for bad in (-0.01, math.nan, "0.02"):
+        with pytest.raises(InputError, match="balance_filter_s .* give 0 or more"):
+            engine.PhysicsOptions(balance_filter_s=bad)
 
 
 def test_without_mujoco_the_error_names_the_extra(monkeypatch):

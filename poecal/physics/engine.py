@@ -156,7 +156,7 @@ class BalancePlan:
 class Balance:
     """The balance controller of :class:`PhysicsOptions` (working data of one run: the last centre of mass)."""
 
-    def __init__(self, pm: "PhysicsModel"):
+    def __init__(self, pm: "PhysicsModel", correct_swing: bool = True):
         from .. import simulate as sim_mod
 
         self.pm = pm
@@ -167,6 +167,7 @@ class Balance:
         self._T, self._e, self._Jt = np.empty((4, 4)), np.empty(6), np.empty((n, 6))  # numpy buffers of the calls
         self.last = None
         self.shift = None  # the filtered shift of the pelvis (x y) [m]
+        self.correct_swing = correct_swing  # (BalancePlan.correct_swing)
         self.length = 0.0
         self.integral = np.zeros(2)  # the centre of mass's error, integrated over balance_integral_s [m]
         self.heading_error = 0.0  # the support sole's heading from its planned one [rad]
@@ -188,8 +189,7 @@ class Balance:
                     self.heading_error = _wrap(math.atan2(T[1, 0], T[0, 0]) - math.atan2(T_plan[1, 0], T_plan[0, 0]))
         return out
 
-    def command(self, d, q: np.ndarray, com_ref: np.ndarray, vel_ref: np.ndarray, dt: float,
-                plan: "BalancePlan") -> np.ndarray:
+    def command(self, d, q: np.ndarray, com_ref: np.ndarray, vel_ref: np.ndarray, dt: float) -> np.ndarray:
         """The servo targets for the reference ``q`` (``pm.joints`` order) at the centre of mass ``com_ref``
         (world, x y) and its planned velocity."""
         o = self.pm.options
@@ -226,7 +226,7 @@ class Balance:
         move = R.T @ -shift  # the soles, seen from the pelvis, move against the pelvis's shift
         out = q.copy()
         for s, chain in self.chains.items():
-            if not plan.correct_swing and (self.share_left == 0 if s == "left" else self.share_left == 1):
+            if not self.correct_swing and (self.share_left == 0 if s == "left" else self.share_left == 1):
                 continue  # a plan's swing leg keeps its planned joints: its motion is part of the planned balance
             acts = self.pm.legs[s]
             qs = np.ascontiguousarray(q[acts])
@@ -358,8 +358,8 @@ def build(robot: Robot, actual: np.ndarray, options: PhysicsOptions = PhysicsOpt
 
     # each servo's target kept inside its joint's range, by TARGET_MARGIN_RAD, as a robot's joint controller keeps
     # it: a balance correction added to a plan's swing leg drove its hip 12 mrad into the URDF limit, whose
-    # impulsive stop twisted the support sole (TALOS fell); and an off-chain joint is held at 0 only if 0 is in
-    # its range (TALOS's arm_right_2 is not)
+    # impulsive stop twisted the support sole (TALOS fell); and a joint held at 0 is held inside its range (0 is an
+    # end of TALOS's arm_right_2's range: gravity kept it against the limit)
     acts = np.array([mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_ACTUATOR, n) for n in names])
     jids = np.array([jid(n) for n in names])
     limited = m.jnt_limited[jids].astype(bool) & (np.diff(m.jnt_range[jids], axis=1)[:, 0] > 2 * TARGET_MARGIN_RAD)
@@ -458,13 +458,13 @@ def run(pm: PhysicsModel, time_s: np.ndarray, q_ref: np.ndarray, T_world_left_so
     d = mujoco.MjData(m)
     place(pm, d, q_ref[0], T_world_left_sole)
     dt = m.opt.timestep
-    balance = Balance(pm) if balance_plan is not None and o.balance_gain > 0 else None
+    balance = Balance(pm, balance_plan.correct_swing) if balance_plan is not None and o.balance_gain > 0 else None
     control_every = max(1, int(round(o.control_dt_s / dt)))
     ctrl = q_ref[0]
     for i in range(int(round(o.settle_s / dt))):  # at rest on the floor, on both feet, before the motion
         if balance is not None and i % control_every == 0:
             ctrl = balance.command(d, q_ref[0], balance.target(d, balance_plan, 0), np.zeros(2),
-                                   control_every * dt, balance_plan)
+                                   control_every * dt)
         d.ctrl[:] = ctrl
         mujoco.mj_step(m, d)
     n_steps = int(round((time_s[-1] - time_s[0]) / dt))
@@ -515,7 +515,7 @@ def run(pm: PhysicsModel, time_s: np.ndarray, q_ref: np.ndarray, T_world_left_so
         # servos answer with torque pulses (47 N m on TALOS: the centre of pressure chattered by 15 mm RMS)
         if balance is not None and i % control_every == 0:
             correction = balance.command(d, refs[i], balance.target(d, balance_plan, k_plan[i]), vel_plan[k_plan[i]],
-                                         control_every * dt, balance_plan) - refs[i]
+                                         control_every * dt) - refs[i]
         d.ctrl[:] = refs[i] if balance is None else refs[i] + correction
         mujoco.mj_step(m, d)
         if t_steps[i] >= next_say:
