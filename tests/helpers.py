@@ -2,8 +2,16 @@
 
 from __future__ import annotations
 
+import functools
+import importlib
+import io
+import os
+import pkgutil
 import subprocess
 import sys
+import tempfile
+import traceback
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -37,8 +45,73 @@ def held_out_errors(robot, params, seed=2, gait=None):
 
 
 def run_cli(*args, cwd=None, env=None):
-    return subprocess.run([sys.executable, "-m", "poecal.cli", *map(str, args)], capture_output=True, text=True,
-                          cwd=cwd, env=env)
+    """``poecal ARGS`` as its own process: the exit code, stdout and stderr as ``subprocess.run`` gives them.
+    A forked copy of this test process (its poecal modules loaded once: a fresh interpreter spends 0.3-0.5 s
+    importing them for every command), or, with ``env`` (what a module may read when it loads) or where there is
+    no fork, ``python -m poecal.cli`` itself."""
+    argv = [str(a) for a in args]
+    if env is not None or not hasattr(os, "fork"):
+        return subprocess.run([sys.executable, "-m", "poecal.cli", *argv], capture_output=True, text=True,
+                              cwd=cwd, env=env)
+    return forked_cli(argv, cwd)
+
+
+@functools.cache
+def preload_commands() -> None:
+    """Import every command's modules (they load lazily, by the command named)."""
+    for package in ("poecal.cli", "poecal.jobs"):
+        for info in pkgutil.iter_modules(importlib.import_module(package).__path__):
+            if info.name != "__main__":
+                importlib.import_module(f"{package}.{info.name}")
+
+
+def forked_cli(argv: list[str], cwd=None) -> subprocess.CompletedProcess:
+    """``poecal.cli.main(argv)`` in a child process forked from this one, its file descriptors 1 and 2 (the
+    C libraries' output included) captured, Python's default warning filters (not pytest's) and exit codes as
+    the interpreter sets them (an uncaught exception: its traceback and 1)."""
+    import poecal.cli
+
+    preload_commands()
+    with tempfile.TemporaryFile() as out, tempfile.TemporaryFile() as err:
+        sys.stdout.flush()
+        sys.stderr.flush()
+        pid = os.fork()
+        if pid == 0:  # the child: never returns into pytest
+            code = 1
+            try:
+                os.dup2(out.fileno(), 1)
+                os.dup2(err.fileno(), 2)
+                sys.stdout = open(1, "w", encoding="utf-8", closefd=False)
+                sys.stderr = open(2, "w", encoding="utf-8", closefd=False)
+                sys.stdin = open(os.devnull)
+                sys.argv = ["poecal", *argv]
+                warnings.resetwarnings()
+                for category in (DeprecationWarning, PendingDeprecationWarning, ImportWarning, ResourceWarning):
+                    warnings.simplefilter("ignore", category)
+                if cwd is not None:
+                    os.chdir(cwd)
+                try:
+                    code = poecal.cli.main(argv)
+                except SystemExit as e:
+                    code = e.code if isinstance(e.code, int) else (0 if e.code is None else 1)
+                    if isinstance(e.code, str):
+                        print(e.code, file=sys.stderr)
+                code = code if isinstance(code, int) else 0
+            except BaseException:
+                traceback.print_exc()
+                code = 1
+            finally:
+                try:
+                    sys.stdout.flush()
+                    sys.stderr.flush()
+                finally:
+                    os._exit(code)
+        _, status = os.waitpid(pid, 0)
+        out.seek(0)
+        err.seek(0)
+        # text as subprocess.run(text=True) gives it: universal newlines ("\r" and "\r\n" read as "\n")
+        text = [io.TextIOWrapper(f, encoding="utf-8", errors="replace", newline=None).read() for f in (out, err)]
+        return subprocess.CompletedProcess(["poecal", *argv], os.waitstatus_to_exitcode(status), *text)
 
 
 def one_line_error(r) -> bool:

@@ -201,9 +201,9 @@ def regenerate_golden():
 
 def test_hostile_names_compile_and_stay_strings(tmp_path):
     evil = 'J1"; } int x = system("rm -rf /"); /* ??= */ const char* y = {"'
-    text = (DYROS / "nominal.urdf").read_text().replace('"L_KneePitch"', '"' + evil.replace('"', "&quot;") + '"')
-    (tmp_path / "evil.urdf").write_text(text)
-    model = dyros_model(tmp_path / "evil.urdf")
+    # the small robot: what is tested is the names, in every generated file (the model compiles in 7 s, not 12)
+    (tmp_path / "evil.urdf").write_text(SMALL_URDF.replace('"l_knee"', '"' + evil.replace('"', "&quot;") + '"'))
+    model = small_model(tmp_path / "evil.urdf")
     assert f"{evil}.wx" in model.param_names
     out = tmp_path / "c"
     P = model.n_params
@@ -270,6 +270,12 @@ SMALL_URDF = """<robot name="small">
     <origin xyz="0 0 -0.3"/><axis xyz="1 0 0"/><limit lower="-1" upper="1" effort="1" velocity="1"/></joint>
 """ for s, y in (("l", 0.1), ("r", -0.1))) + "</robot>"
 
+
+
+def small_model(path):
+    return urdf.build_model(urdf.load(path), {"left": ("l_sole", "camera"), "right": ("r_sole", "camera")})
+
+
 C_MODES = [("gcc", ["-std=c99"]), ("gcc", ["-std=gnu17"]), ("gcc", ["-std=c11"]),
            ("g++", ["-x", "c++", "-std=c++17"]), ("clang", ["-std=c99"]), ("clang", ["-std=gnu17"]),
            ("clang++", ["-x", "c++", "-std=c++17"])]
@@ -293,8 +299,7 @@ int main() {
 def small_sources(tmp_path_factory):
     folder = tmp_path_factory.mktemp("small")
     (folder / "small.urdf").write_text(SMALL_URDF)
-    model = urdf.build_model(urdf.load(folder / "small.urdf"), {"left": ("l_sole", "camera"),
-                                                                 "right": ("r_sole", "camera")})
+    model = small_model(folder / "small.urdf")
     P = model.n_params
     mon = streaming.Monitor(model, model.nominal.copy(), np.eye(P) * 1e-8, np.full(6, 1e4), np.full(P, 0.005))
     codegen.generate(model, folder / "c", prefix="small", monitor=mon)
@@ -314,9 +319,11 @@ def test_every_generated_file_compiles_strictly(small_sources, compiler, flags, 
     assert {p.name for p in sources} == {"small_model.c", "small_robot.c", "small_monitor.c", "example.c",
                                          "monitor_replay.c"}
     for path in sources:
-        # -O0: these are front-end checks (the optimiser's warnings are checked at -O1 by build() above)
-        r = subprocess.run([exe, *flags, *STRICT, "-O0", "-c", str(path), "-o", str(tmp_path / (path.stem + ".o"))],
-                           capture_output=True, text=True)
+        # CasADi's model file (1.7 MB) through the front end only (its declarations and warnings: 2 s against 7 s
+        # for code at -O0); gcc warns of an unused static function only when it generates code, so poecal's own
+        # files are compiled, and the DYROS-JET model is compiled with these warnings by build() above
+        out = ["-fsyntax-only"] if path.name == "small_model.c" else ["-O0", "-c", "-o", str(tmp_path / (path.stem + ".o"))]
+        r = subprocess.run([exe, *flags, *STRICT, *out, str(path)], capture_output=True, text=True)
         assert r.returncode == 0, f"{compiler} {' '.join(flags)} {path.name}:\n{r.stderr[:2000]}"
 
 

@@ -47,6 +47,7 @@ def test_wheel_installs_and_runs_outside_the_source_tree(tmp_path):
                 cwd=elsewhere).stdout.split()
     assert all(Path(p).resolve().is_relative_to(venv.resolve()) for p in where), where  # the wheel, not the sources
     assert run(exe, "--version", cwd=elsewhere).stdout.strip() == f"poecal {__version__}"
+    assert run(py, "-m", "poecal", "--version", cwd=elsewhere).stdout.strip() == f"poecal {__version__}"
     run(exe, "demo", "--out", "demo", cwd=elsewhere)
     summ = json.loads((elsewhere / "demo" / "summary.json").read_text())
     assert summ["rank"] > 0 and (elsewhere / "demo" / "report.html").is_file()
