@@ -10,8 +10,12 @@
    against the current one (compiled kernels, loaded from the cache: they are compiled once per robot, and
    :data:`poecal.planning.excitation.IPOPT_OPTIONS`), with the predicted random-configuration error of both
    (the plan's quality).
+4. ``--cold``: instead, the current planner's first run for a robot (an empty kernel cache: every kernel compiled,
+   in the background from the plan's start, :func:`poecal.planning.schedule.build_kernels_ahead`) against its
+   second (the same cache, now full), ``--repeat`` times in turn, each in a fresh process timed whole.
 
-Run by hand: ``python benchmarks/plan.py [--robot talos] [--duration 60]``. Prints a table; asserts nothing.
+Run by hand: ``python benchmarks/plan.py [--robot talos] [--duration 60] [--cold [--repeat 2]]``. Prints a table;
+asserts nothing.
 """
 
 from __future__ import annotations
@@ -83,11 +87,15 @@ def main(argv=None) -> int:
     ap.add_argument("--robot", default="dyros_jet")
     ap.add_argument("--duration", type=float, default=15.0, help="the whole plan's duration (s)")
     ap.add_argument("--excite", type=float, default=6.45, help="one phase's duration (s), for the Jacobian")
+    ap.add_argument("--cold", action="store_true", help="the first plan (empty kernel cache) against the second")
+    ap.add_argument("--repeat", type=int, default=1, help="with --cold: pairs of runs")
     ap.add_argument("--one", choices=["earlier", "current"], help=argparse.SUPPRESS)  # a whole plan, this process
     ap.add_argument("--out", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.one:
         return one_plan(args)
+    if args.cold:
+        return cold_and_warm(args)
     robot = Robot.load(datasets.robot_spec(args.robot))
     opts = options.PlanOptions(excite_s=args.excite)
     st = postures.stance_postures(robot, opts)[0]["left"]
@@ -126,6 +134,31 @@ def main(argv=None) -> int:
     for which, s, running, mm in plans:
         print(f"  {which:8s} {s:8.1f} s   {plans[0][1] / s:5.1f}x   running estimate {running:.3f} mm, "
               f"predicted {mm:.3f} mm ({mm / plans[0][3]:.3f}x the earlier)")
+    return 0
+
+
+def cold_and_warm(args) -> int:
+    """The current planner with an empty kernel cache, then with the one it filled, ``args.repeat`` times."""
+    print(f"{args.robot}: a whole {args.duration:g} s plan, the first (empty kernel cache) and the second run, each "
+          "a fresh process (whole process; the planner's own time; the predicted random-configuration error)")
+    for rep in range(args.repeat):
+        with tempfile.TemporaryDirectory() as tmp:
+            cache = Path(tmp, "cache")
+            cache.mkdir(mode=0o700)
+            times = {}
+            for which in ("cold", "warm"):
+                t0 = time.perf_counter()
+                r = subprocess.run([sys.executable, __file__, "--one", "current", "--robot", args.robot,
+                                    "--duration", str(args.duration), "--out", f"{tmp}/{which}"],
+                                   env={**os.environ, "POECAL_CACHE": str(cache)}, capture_output=True, text=True)
+                wall = time.perf_counter() - t0
+                if r.returncode:
+                    sys.exit(f"the {which} plan failed: {r.stderr.strip().splitlines()[-1:]}")
+                d = json.loads(Path(tmp, which, "plan.json").read_text())
+                times[which] = wall
+                print(f"  {rep + 1} {which:5s} {wall:8.1f} s whole  {d['plan_time_s']:8.1f} s planning   "
+                      f"predicted {d['predicted']['plan']['random_rms_mm']:.3f} mm"
+                      + (f"   {wall / times['cold']:.2f}x the first" if which == "warm" else ""))
     return 0
 
 

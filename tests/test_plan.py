@@ -332,6 +332,40 @@ def test_the_planners_compiled_constraints_equal_the_symbolic_ones(name, dyros):
                                atol=1e-12 * np.abs(b).max())
 
 
+def test_the_kernels_built_ahead_are_the_ones_the_planner_loads(dyros, monkeypatch):
+    """A plan builds its kernels in the background from its start (:func:`schedule.build_kernels_ahead`): the
+    same libraries (by cache key) as the planner's own calls then load, each compiled, none missed and none
+    extra; the first side's before the second's."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    from poecal.estimation import compiled
+
+    robot = talos()
+    opts = options.PlanOptions()
+    w = residual.weights(*opts.noise)
+    seen: list[tuple[str, bool]] = []
+    real = compiled.load_kernel
+
+    def recording(build, function, key, *args, **kwargs):
+        f, is_compiled = real(build, function, key, *args, **kwargs)
+        seen.append((f"{function}_{key}", is_compiled))
+        return f, is_compiled
+
+    monkeypatch.setattr(compiled, "load_kernel", recording)
+    with ThreadPoolExecutor(max_workers=1) as pool:  # one worker: the order of the builds is the order asked
+        schedule.build_kernels_ahead(robot, opts, w, pool)
+    ahead, seen[:] = list(seen), []
+    for side in ("left", "right"):
+        S.ik_function(robot.legs.chains[side])
+        design.compiled_jacobian_transposed.cache_clear()  # (a loaded kernel is kept: load it again)
+        design.compiled_jacobian_transposed(robot.model.chains[side], tuple(float(x) for x in w))
+        constraints.constraint_functions(robot, side, opts)
+    assert all(c for _, c in ahead + seen)
+    assert sorted(k for k, _ in ahead) == sorted(k for k, _ in seen) and len(seen) == 2 + 2 * 5
+    names = [k for k, _ in ahead]
+    assert max(i for i, k in enumerate(names) if "left" in k) < min(i for i, k in enumerate(names) if "right" in k)
+
+
 def test_pair_information_matches_a_finite_difference_jacobian_of_the_residual(dyros):
     chain = dyros.model.chains["left"]
     rng = np.random.default_rng(3)

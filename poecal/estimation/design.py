@@ -34,7 +34,7 @@ from ..geometry.chain import Chain, Model, is_rotation
 from . import compiled, residual
 from .identify import DETERMINED
 
-__all__ = ["pair_jacobian_function", "pair_jacobian_transposed", "compiled_jacobian_transposed", "compile_for",
+__all__ = ["pair_jacobian_function", "pair_jacobian_transposed", "compiled_jacobian_transposed",
            "information", "symbolic_information",
            "sensitivity", "random_sensitivity", "prior_variance", "predicted_error", "determined", "a_optimal",
            "Design"]
@@ -70,13 +70,6 @@ def compiled_jacobian_transposed(chain: Chain, w: tuple[float, ...]) -> cs.Funct
     (:func:`poecal.estimation.compiled.compiled_function`: a TALOS leg's runs 3x faster in a planner's
     objective and its gradient than on CasADi's virtual machine)."""
     return compiled.compiled_function(pair_jacobian_transposed(chain, w), reverse=True)
-
-
-def compile_for(chains, w) -> None:
-    """Compile :func:`compiled_jacobian_transposed` of several chains side by side (a planner's two legs: 6 s each
-    the first time, on two cores at once), so that later calls load them."""
-    w = tuple(float(x) for x in w)
-    compiled.compiled_functions([pair_jacobian_transposed(c, w) for c in chains], reverse=range(len(chains)))
 
 
 def information(chain: Chain, q_a: np.ndarray, q_b: np.ndarray, w) -> np.ndarray:

@@ -5,7 +5,9 @@ lowering, designed in sequence and refined; its checks and what it is predicted 
 from __future__ import annotations
 
 import math
+import os
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, replace
 from typing import Callable
 
@@ -13,7 +15,7 @@ import numpy as np
 
 from .. import simulate as sim_mod
 from ..errors import InputError
-from ..estimation import design, identify, residual
+from ..estimation import compiled, design, identify, residual
 from ..estimation.design import Design
 from ..estimation.pipeline import prepare_logs
 from ..geometry.robot import Robot
@@ -119,16 +121,57 @@ def plan(robot: Robot, options: PlanOptions = PlanOptions(), progress: Callable[
     say = progress or (lambda _m: None)
     t0 = time.perf_counter()
     check_robot(robot, options)
+    w = residual.weights(*options.noise)
+    background = ThreadPoolExecutor(max_workers=max(1, min(os.cpu_count() or 1, 2)))
+    try:
+        build_kernels_ahead(robot, options, w, background)
+        return planned(robot, options, say, t0, w)
+    finally:  # (a failed plan does not wait for kernels it will not use)
+        background.shutdown(wait=True, cancel_futures=True)
+
+
+class Lazy(dict):
+    """A dict whose missing entries are ``make(key)``, made when first asked for."""
+
+    def __init__(self, make: Callable):
+        super().__init__()
+        self.make = make
+
+    def __missing__(self, key):
+        self[key] = value = self.make(key)
+        return value
+
+
+def build_kernels_ahead(robot: Robot, options: PlanOptions, w: np.ndarray, pool: ThreadPoolExecutor) -> None:
+    """Start building, on ``pool`` and in the order :func:`plan` needs them, the compiled kernels a plan runs: both
+    legs' inverse kinematics, then per support side (the first planned first) its objective's pair Jacobians and
+    its four constraint functions. The compiler runs in its own process, so the first side's kernels build
+    while the postures are found and the second side's while the first stance is planned (IPOPT leaves a core
+    free): a TALOS plan's first run waited 23 s for its kernels one after the other. The planner's own calls
+    wait for a kernel being built (the cache's lock) and load it; a cached kernel just loads; a build that fails
+    here is left to them to report."""
+    wt = tuple(float(x) for x in w)
+    for side in ("left", "right"):
+        pool.submit(sim_mod.ik_function, robot.legs.chains[side])
+    for side in ("left", "right"):
+        pool.submit(design.compiled_jacobian_transposed, robot.model.chains[side], wt)
+        c = constraint_functions(robot, side, options, compile=False)  # (symbolic: 0.3 s for TALOS)
+        for f in (c.zmp_jac, c.static_jac, c.zmp, c.static):  # the longest builds first
+            pool.submit(compiled.compiled_function, f)
+
+
+def planned(robot: Robot, options: PlanOptions, say: Callable[[str], None], t0: float, w: np.ndarray) -> Plan:
+    """:func:`plan` once its kernels are being built: the postures, the design, the stances, their phases and the
+    refinement."""
     rng = np.random.default_rng(options.seed)
     stances, neutral, feet = stance_postures(robot, options)
     limits = {k: robot.limits(c.joint_names) for k, c in robot.model.chains.items()}
     S = design.random_sensitivity(robot.model, limits, n=200, seed=options.seed)
     prior_var = design.prior_variance(robot.model.param_names, options.prior[0], options.prior[1])
-    w = residual.weights(*options.noise)
     dsg = Design(S, prior_var, w, np.zeros((robot.model.n_params,) * 2), walk_sensitivity(robot, options.seed),
                  options.walk_weight)
-    design.compile_for(robot.model.chains.values(), w)  # both legs' objective kernels at once (cached after)
-    cons = {s: constraint_functions(robot, s, options) for s in ("left", "right")}
+    # each side's constraints when its first stance is planned (their kernels built, or being built, ahead)
+    cons = Lazy(lambda side: constraint_functions(robot, side, options))
     segments: list[tuple[np.ndarray, str, str]] = []  # (q, support label, kind)
     T_neutral = np.eye(4)
     T_neutral[2, 3] = options.crouch * footprints(robot)[1]
