@@ -25,7 +25,7 @@ from typing import Iterator
 from .errors import InputError
 
 __all__ = ["STAGING", "numpy_values", "atomic_path", "check_regular", "umask", "write_text", "write_bytes", "write_table",
-           "arrow_array", "numpy_column", "fsync_tree", "fsync_dir", "exchange", "staging_folders", "staged_folder"]
+           "arrow_array", "integers", "numpy_column", "fsync_tree", "fsync_dir", "exchange", "staging_folders", "staged_folder"]
 
 STAGING = ".poecal-"  # marker in the names of staging folders: .NAME.poecal-PID-RANDOM
 
@@ -129,13 +129,26 @@ def arrow_array(v):
         encoded = [b"" if x is None else str(x).encode("utf-8") for x in a.tolist()]
         offsets = np.zeros(n + 1, np.int64)
         offsets[1:] = np.cumsum([len(x) for x in encoded])
-        return pa.Array.from_buffers(pa.large_string(), n, [None, pa.py_buffer(offsets),
-                                                            pa.py_buffer(b"".join(encoded))]).cast(pa.string())
+        # Arrow's string has 32-bit offsets, large_string 64-bit (built directly: a cast loads pyarrow.compute,
+        # 40-80 ms)
+        small = offsets[-1] < 2**31
+        return pa.Array.from_buffers(pa.string() if small else pa.large_string(), n,
+                                     [None, pa.py_buffer(offsets.astype(np.int32) if small else offsets),
+                                      pa.py_buffer(b"".join(encoded))])
     if a.dtype.kind in ("i", "u"):
         a = np.ascontiguousarray(a, np.int64)
         return pa.Array.from_buffers(pa.int64(), n, [None, pa.py_buffer(a)])
     a = np.ascontiguousarray(a, np.float64)
     return pa.Array.from_buffers(pa.float64(), n, [None, pa.py_buffer(a)])
+
+
+def integers(chunk):
+    """An Arrow integer array's values (nulls as whatever their slots hold) as a numpy array of its own integer
+    type, from its buffer (Arrow's cast would load pyarrow.compute: 40-80 ms of a command's start)."""
+    import numpy as np
+
+    dtype = np.dtype(str(chunk.type))  # int8 ... uint64: the same names in both
+    return np.frombuffer(chunk.buffers()[1], dtype)[chunk.offset: chunk.offset + len(chunk)].copy()
 
 
 def numpy_column(column):
@@ -146,10 +159,13 @@ def numpy_column(column):
     chunks = column.chunks if hasattr(column, "chunks") else [column]
     out = []
     for c in chunks:
-        if not pa.types.is_floating(c.type):
-            # unsafe: int64 nanosecond stamps (1.7e18) exceed float64's exact integers; 256 ns resolution is kept
-            c = c.cast(pa.float64(), safe=False)
-        v = np.frombuffer(c.buffers()[1], dtype=np.float64)[c.offset: c.offset + len(c)].copy()
+        if pa.types.is_integer(c.type):
+            # (int64 nanosecond stamps, 1.7e18, exceed float64's exact integers: rounded, 256 ns resolution kept)
+            v = integers(c).astype(np.float64)
+        else:
+            if not pa.types.is_float64(c.type):
+                c = c.cast(pa.float64(), safe=False)
+            v = np.frombuffer(c.buffers()[1], dtype=np.float64)[c.offset: c.offset + len(c)].copy()
         if c.null_count:
             valid = np.unpackbits(np.frombuffer(c.buffers()[0], np.uint8), bitorder="little")
             v[~valid[c.offset: c.offset + len(c)].astype(bool)] = np.nan
@@ -167,8 +183,8 @@ def numpy_values(column):
     t = column.type
     if pa.types.is_integer(t) and not column.null_count:
         chunks = column.chunks if hasattr(column, "chunks") else [column]
-        parts = [np.frombuffer(c.cast(pa.int64()).buffers()[1], np.int64)[c.offset: c.offset + len(c)] for c in chunks]
-        return np.concatenate(parts).copy() if parts else np.zeros(0, np.int64)
+        parts = [integers(c).astype(np.int64) for c in chunks]
+        return np.concatenate(parts) if parts else np.zeros(0, np.int64)
     if pa.types.is_integer(t) or pa.types.is_floating(t):
         return numpy_column(column)
     values = column.to_pylist()

@@ -76,6 +76,23 @@ def test_anchored_fit_is_the_same_compiled_or_not(dyros):
     assert fits[0].identifiability.rank == fits[1].identifiability.rank
 
 
+@pytest.mark.parametrize("name", ["left", "right"])
+def test_factors_at_computes_what_the_factor_function_does(name):
+    """The link factors and their chain rule, batched in numpy, are the symbolic factor function's numbers
+    (bit for bit: the same operations), at the nominal, at random parameters and at a zero twist (a link with
+    no rotation: the series branch)."""
+    chain = dyros_model().chains[name]
+    rng = np.random.default_rng(8)
+    p_zero = chain.nominal.copy()
+    p_zero[:6] = 0.0
+    for p in (chain.nominal, chain.nominal + rng.normal(0, 0.05, chain.n_params), p_zero):
+        E, B = compiled.factors_at(chain, p)
+        E_ref, B_ref = (np.asarray(x) for x in compiled.factor_function(chain)(p))
+        assert E.shape == E_ref.shape and B.shape == B_ref.shape
+        np.testing.assert_array_equal(E, E_ref)
+        np.testing.assert_array_equal(B, B_ref)
+
+
 def test_closed_form_and_ad_kernels_agree():
     import casadi as cs
 

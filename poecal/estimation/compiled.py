@@ -547,9 +547,19 @@ def anchored_joints(chain: Chain, compile: bool = True) -> tuple[cs.Function, bo
 
 
 def factors_at(chain: Chain, p) -> tuple[np.ndarray, np.ndarray]:
-    """(E (4, 4F), B (6F, P)): the link factors at ``p`` and the chain rule to the twists."""
-    E, B = factor_function(chain)(np.asarray(p, float))
-    return np.asarray(E), np.asarray(B)
+    """(E (4, 4F), B (6F, P)): the link factors at ``p`` and the chain rule to the twists, as
+    :func:`factor_function` computes them (the same numbers: the same operations, batched over the factors), without
+    building its symbolic function (50 ms per chain in every process; 0.3 ms to evaluate, not 3)."""
+    fs = factors(chain)
+    blocks = np.array([b for b, _ in fs], dtype=np.int64)
+    signs = np.array([s for _, s in fs], dtype=float)
+    xi = signs[:, None] * np.asarray(p, float).reshape(-1, 6)[blocks]
+    E = np.asarray(lie.exp(xi)).reshape(-1, 4, 4)
+    J = np.asarray(lie.jac_right(xi)).reshape(-1, 6, 6) * signs[:, None, None]
+    B = np.zeros((6 * len(fs), chain.n_params))
+    for f, b in enumerate(blocks):
+        B[6 * f:6 * f + 6, 6 * b:6 * b + 6] = J[f]
+    return np.concatenate(list(E), axis=1), B
 
 
 @functools.lru_cache(maxsize=256)
