@@ -29,7 +29,7 @@ import numpy as np
 from . import files
 from .errors import InputError, option
 from .estimation import compiled
-from .geometry import lie, urdf
+from .geometry import batch, lie, urdf
 from .geometry.chain import COMPONENT_UNITS, COMPONENTS, Chain, Model
 from .geometry.robot import Robot
 from .options import NOISE_PRESETS, PAPER_NOISE_HALF_WIDTH_ROT_RAD, PAPER_NOISE_HALF_WIDTH_TRANS_M, PATTERNS
@@ -230,7 +230,7 @@ def solve_ik(chain: Chain, T_goal: np.ndarray, q0: np.ndarray, limits: np.ndarra
     e, Jt = np.empty((n, 6)), np.empty((n, nj, 6))  # column-major 6 x n per sample == (n, 6) C order
 
     def evaluate(q):  # pose errors (N, 6) and their Jacobians (N, 6, n), straight into numpy memory
-        compiled.run_mapped(f, n, (np.ascontiguousarray(q), Tg, p), (e, Jt), shared=(2,))
+        batch.run_mapped(f, n, (np.ascontiguousarray(q), Tg, p), (e, Jt), shared=(2,))
         return e, np.transpose(Jt, (0, 2, 1))
 
     for _ in range(iterations):

@@ -321,3 +321,26 @@ def test_right_perturbation_of_log_is_inverse_right_jacobian():
             [(lie.log(T @ lie.exp(h * e)) - lie.log(T @ lie.exp(-h * e))) / (2 * h) for e in np.eye(6)]
         )
         np.testing.assert_allclose(lie.jac_right_inv(xi), fd, atol=1e-8)
+
+
+@pytest.mark.parametrize("n", [0, 1, 7, 512, 513, 1300])
+def test_numeric_batches_are_the_symbolic_functions_numbers(n):
+    """The group operations on numbers are evaluated straight into numpy memory, in blocks of
+    :data:`poecal.geometry.batch.MAP_BLOCK`: each item of a batch of any size (empty, one, a block and one more,
+    several with a padded last block) is the symbolic function's value at that item (CasADi's own DM
+    evaluation), bit for bit, and an unbatched argument gives that item's shape."""
+    rng = np.random.default_rng(n)
+    xi = rng.normal(0.0, 1.0, (n, 6))
+    xi[: n // 3] *= 1e-5  # some near zero: the series branch
+    T = np.asarray(lie.exp(xi)).reshape(n, 4, 4)
+    for op, args in ((lie.exp, xi), (lie.log, T), (lie.adjoint, T), (lie.jac_right, xi), (lie.hat, xi)):
+        got = np.asarray(op(args))
+        assert got.shape[0] == n
+        sym = cs.Function("f", [x := cs.SX.sym("x", *((6, 1) if args.ndim == 2 else (4, 4)))], [op(x)])
+        for k in range(0, n, max(1, n // 9)):
+            ref = np.asarray(sym(args[k].reshape(sym.size_in(0)) if args.ndim == 2 else args[k]))
+            ref = ref[:, 0] if ref.shape[1] == 1 else ref
+            np.testing.assert_array_equal(got[k], ref)
+            np.testing.assert_array_equal(np.asarray(op(args[k])), ref)
+    with pytest.raises(ValueError, match="expected shape"):
+        lie.exp(np.zeros((3, 5)))

@@ -81,7 +81,7 @@ def information(chain: Chain, q_a: np.ndarray, q_b: np.ndarray, w) -> np.ndarray
         return np.zeros((P, P))
     rows, cols = f.sparsity_out(0).get_triplet()  # (J^T's structural nonzeros: a joint moves only its links)
     nz = np.empty((n, len(rows)))
-    compiled.run_mapped(f, n, (np.ascontiguousarray(q_a, float), np.ascontiguousarray(q_b, float)), [nz], shared=())
+    batch.run_mapped(f, n, (np.ascontiguousarray(q_a, float), np.ascontiguousarray(q_b, float)), [nz], shared=())
     Jw = np.zeros((n, 6, P))
     Jw[:, cols, rows] = nz
     Jw = Jw.reshape(-1, P)

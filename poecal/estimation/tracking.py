@@ -24,7 +24,7 @@ import casadi as cs
 import numpy as np
 
 from ..errors import InputError
-from ..geometry import lie
+from ..geometry import batch, lie
 from ..geometry.chain import COMPONENTS, Model
 from ..walking.data import Measurements
 from . import compiled, residual
@@ -240,7 +240,7 @@ class TrackerProblem:
         r = np.empty((n, R))
         Jt = np.empty((n, P_full, R))  # column-major R x P per posture == (P, R) C order
         if n:
-            compiled.run_mapped(f, n, (q, meas, tau, np.ascontiguousarray(theta_full)), (r, Jt))
+            batch.run_mapped(f, n, (q, meas, tau, np.ascontiguousarray(theta_full)), (r, Jt))
         if not jacobian:
             return r, None
         used = np.flatnonzero(full >= 0)

@@ -77,33 +77,44 @@ def _is_symbolic(x) -> bool:
 @functools.lru_cache(maxsize=None)
 def _function(name: str, fn: Callable, shapes: tuple) -> cs.Function:
     args = [cs.SX.sym(f"x{i}", *s) for i, s in enumerate(shapes)]
-    return cs.Function(name, args, [fn(*args)])
+    return cs.Function(name, args, [cs.densify(fn(*args))])  # dense: numpy memory holds every entry
 
 
-def _to_casadi_batch(x: np.ndarray, shape: tuple) -> tuple[np.ndarray, int | None]:
-    """Return (matrix, N) for one input: N is None for an unbatched input."""
+def _column_major(x: np.ndarray, shape: tuple) -> tuple[np.ndarray, int | None]:
+    """(memory, N) of one input: its values in the column-major layout a mapped function reads (per item for a
+    batch of N), N None for an unbatched input."""
     rows, cols = shape
     if cols == 1:
         if x.shape == (rows,) or x.shape == (rows, 1):
-            return x.reshape(rows, 1), None
+            return np.ascontiguousarray(x.reshape(rows)), None
         if x.ndim == 2 and x.shape[1] == rows:
-            return x.T, x.shape[0]
+            return np.ascontiguousarray(x), x.shape[0]
     else:
         if x.shape == (rows, cols):
-            return x, None
+            return np.ascontiguousarray(x.T), None
         if x.ndim == 3 and x.shape[1:] == (rows, cols):
-            return x.transpose(1, 0, 2).reshape(rows, cols * x.shape[0]), x.shape[0]
+            return np.ascontiguousarray(x.transpose(0, 2, 1)), x.shape[0]
     raise ValueError(f"expected shape {(rows,) if cols == 1 else (rows, cols)} or a batch of them, got {x.shape}")
 
 
-def _from_casadi(y: np.ndarray, n: int | None) -> np.ndarray:
-    rows, total = y.shape
+def _evaluate(f: cs.Function, args) -> np.ndarray:
+    """``f`` (one output) at numpy ``args`` in its input shapes or batches of them, evaluated straight from and
+    into numpy memory (:func:`poecal.geometry.batch.run_mapped`: a DM -> numpy conversion cost more than the
+    operation)."""
+    mems, ns = zip(*[_column_major(np.asarray(a, float), f.size_in(i)) for i, a in enumerate(args)])
+    sizes = {n for n in ns if n is not None}
+    if len(sizes) > 1:
+        raise ValueError(f"{f.name()}: inconsistent batch sizes {sorted(sizes)}")
+    n = sizes.pop() if sizes else None
+    rows, cols = f.size_out(0)
+    if n == 0:
+        return np.zeros((0, rows) if cols == 1 else (0, rows, cols))
+    out = np.empty((n or 1, cols, rows))
+    batch.run_mapped(f, n or 1, list(mems), [out], shared=tuple(i for i, k in enumerate(ns) if k is None and n))
+    y = out.transpose(0, 2, 1)  # (N, rows, cols)
     if n is None:
-        return y[:, 0] if total == 1 else y
-    cols = total // n
-    if cols == 1:
-        return y.T.copy()
-    return y.reshape(rows, n, cols).transpose(1, 0, 2).copy()
+        return y[0, :, 0].copy() if cols == 1 else y[0].copy()
+    return out[:, 0, :] if cols == 1 else y.copy()
 
 
 def _op(*shapes: tuple) -> Callable:
@@ -114,14 +125,7 @@ def _op(*shapes: tuple) -> Callable:
         def wrapper(*args):
             if any(_is_symbolic(a) for a in args):
                 return fn(*[a if _is_symbolic(a) else cs.DM(np.asarray(a, float)) for a in args])
-            f = _function(fn.__name__, fn, shapes)
-            mats, ns = zip(*[_to_casadi_batch(np.asarray(a, float), s) for a, s in zip(args, shapes)])
-            sizes = {n for n in ns if n is not None}
-            if len(sizes) > 1:
-                raise ValueError(f"{fn.__name__}: inconsistent batch sizes {sorted(sizes)}")
-            n = sizes.pop() if sizes else None
-            fm = f if n is None else batch.mapped(f, n)
-            return _from_casadi(np.asarray(fm(*mats)), n)
+            return _evaluate(_function(fn.__name__, fn, shapes), args)
 
         wrapper.symbolic = fn
         return wrapper

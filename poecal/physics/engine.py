@@ -20,7 +20,7 @@ import numpy as np
 
 from ..errors import InputError, PoecalError, option
 from ..estimation import compiled
-from ..geometry import lie, urdf
+from ..geometry import batch, lie, urdf
 from ..geometry.robot import Robot
 from ..walking.motion import GRAVITY_M_S2, Feet
 
@@ -230,14 +230,14 @@ class Balance:
                 continue  # a plan's swing leg keeps its planned joints: its motion is part of the planned balance
             acts = self.pm.legs[s]
             qs = np.ascontiguousarray(q[acts])
-            compiled.run_mapped(self.fk[s], 1, (qs, chain.nominal), (self._T,), shared=(1,))
+            batch.run_mapped(self.fk[s], 1, (qs, chain.nominal), (self._T,), shared=(1,))
             goal = self._T.T.copy()  # column-major 4 x 4
             # the sole carrying more than its share rises toward the pelvis (its leg shortens)
             goal[:3, 3] += move + R.T @ np.array([0.0, 0.0, (0.5 if s == "left" else -0.5) * self.length])
             if self.turn[s] != 0.0:  # about the vertical through the pelvis
                 Rz = R.T @ _yaw_rotation(self.turn[s]) @ R
                 goal[:3, :3], goal[:3, 3] = Rz @ goal[:3, :3], Rz @ goal[:3, 3]
-            compiled.run_mapped(self.ik[s], 1, (qs, compiled.poses_column_major(goal), chain.nominal),
+            batch.run_mapped(self.ik[s], 1, (qs, compiled.poses_column_major(goal), chain.nominal),
                                 (self._e, self._Jt), shared=(2,))
             out[acts] = qs - np.linalg.solve(self._Jt.T, self._e)
         return out
