@@ -11,12 +11,12 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import time  # noqa: E402
 
-import casadi as cs  # noqa: E402
 import numpy as np  # noqa: E402
 
 from poecal import datasets  # noqa: E402
 from poecal.estimation import compiled, residual
 from poecal.geometry import urdf
+from poecal.geometry.batch import run_block
 from poecal.estimation.problem import Observations, Problem  # noqa: E402
 
 
@@ -26,20 +26,6 @@ def per_pair_us(fn, n, repeat=5):
     for _ in range(repeat):
         fn()
     return (time.perf_counter() - t) / repeat / n * 1e6
-
-
-def buffered(f: cs.Function, n: int, shared: list[int]):
-    fm = f.map(f"{f.name()}_b", "serial", n, shared, [])
-    return fm.buffer()
-
-
-def run_buffer(buf_run, args, outs):
-    buf, run = buf_run
-    for i, a in enumerate(args):
-        buf.set_arg(i, memoryview(a))
-    for i, o in enumerate(outs):
-        buf.set_res(i, memoryview(o))
-    run()
 
 
 def main():
@@ -74,15 +60,15 @@ def main():
     rows.append(("CasADi VM, AD, Function.map (DM in/out)", per_pair_us(
         lambda: residual.relative_residuals(chain, qa, qb, dg, p), n), "-"))
     if ad_ok:
-        br = buffered(ad_ext, n, [3])
+        br = (ad_ext, n)
         r, J = np.empty((n, 6)), np.empty((n, P, 6))
         rows.append(("generated C, AD, external + map", per_pair_us(
-            lambda: run_buffer(br, (qa, qb, dgc, p), (r, J)), n), f"{t_ad:.1f} s"))
+            lambda: run_block(*br, (qa, qb, dgc, p), (r, J), (3,)), n), f"{t_ad:.1f} s"))
     if had_ok:
-        br = buffered(had_ext, n, [3])
+        br = (had_ext, n)
         r, Jd = np.empty((n, 6)), np.empty((n, F6, 6))
         rows.append(("generated C, hoisted, AD in delta", per_pair_us(
-            lambda: run_buffer(br, (qa, qb, dgc, Ec), (r, Jd)), n), f"{t_had:.1f} s"))
+            lambda: run_block(*br, (qa, qb, dgc, Ec), (r, Jd), (3,)), n), f"{t_had:.1f} s"))
     rows.append(("generated C, hoisted closed form (kernel)", per_pair_us(
         lambda: compiled.evaluate_kernel(chain, qa, qb, dg, E), n), f"{t_h:.1f} s"))
     rows.append(("  + J = J_delta B (BLAS), the full 6 x 90 J", per_pair_us(
@@ -98,10 +84,10 @@ def main():
     rows.append(("generated C, anchored frame closed form", per_pair_us(
         lambda: compiled.evaluate_anchored(chain, qb, T, A, E), n), f"{t_a:.1f} s (cached)"))
     vm = compiled.hoisted_kernel(chain)
-    bv = buffered(vm, n, [3])
+    bv = (vm, n)
     r, Jd = np.empty((n, 6)), np.empty((n, F6, 6))
     rows.append(("CasADi VM, hoisted closed form (no compiler)", per_pair_us(
-        lambda: run_buffer(bv, (qa, qb, dgc, Ec), (r, Jd)), n), "-"))
+        lambda: run_block(*bv, (qa, qb, dgc, Ec), (r, Jd), (3,)), n), "-"))
     print()
     print(f"{'residual + Jacobian per pair':48s} {'us/pair':>9s} {'build':>18s}")
     for name, us, build in rows:

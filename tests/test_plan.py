@@ -353,7 +353,8 @@ def test_the_kernels_built_ahead_are_the_ones_the_planner_loads(dyros, monkeypat
 
     monkeypatch.setattr(compiled, "load_kernel", recording)
     with ThreadPoolExecutor(max_workers=1) as pool:  # one worker: the order of the builds is the order asked
-        schedule.build_kernels_ahead(robot, opts, w, pool)
+        schedule.build_kernels_ahead(robot, {s: constraints.constraint_functions(robot, s, opts, compile=False)
+                                             for s in ("left", "right")}, w, pool)
     ahead, seen[:] = list(seen), []
     for side in ("left", "right"):
         S.ik_function(robot.legs.chains[side])

@@ -5,7 +5,7 @@ over the support sole, the joint limits, speeds and accelerations.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import casadi as cs
 import numpy as np
@@ -20,7 +20,7 @@ from .options import SAMPLED_MARGIN, PlanOptions
 from .postures import footprints
 from .trajectory import basis, sampled_rate_margin, speed_bounds
 
-__all__ = ['Constraints', 'constraint_functions', 'phase_variables', 'phase_constraints']
+__all__ = ['Constraints', 'constraint_functions', 'compiled_constraints', 'kernel_functions', 'phase_variables', 'phase_constraints']
 
 
 @dataclass(frozen=True, eq=False)
@@ -105,12 +105,22 @@ def constraint_functions(robot: Robot, side: str, options: PlanOptions, compile:
     fs = [static, cs.Function(f"plan_zmp_{side}", [q, qd, qdd], [zmp]),
           cs.Function(f"plan_constraints_jac_{side}", [q], [cs.jacobian(g, q)]),
           cs.Function(f"plan_zmp_jac_{side}", [q, qd, qdd], [cs.jacobian(zmp, v) for v in (q, qd, qdd)])]
-    if compile:
-        fs = compiled.compiled_functions(fs)
-    return Constraints(
+    symbolic = Constraints(
         fs[0], np.array(lo), np.array(hi), fs[1],
         np.array([-f.length_m / 2 + m, -f.width_m / 2 + m]), np.array([f.length_m / 2 - m, f.width_m / 2 - m]),
         fs[2], fs[3])
+    return compiled_constraints(symbolic) if compile else symbolic
+
+
+def compiled_constraints(c: Constraints) -> Constraints:
+    """``c`` (symbolic) with its four functions compiled through the kernel cache (loaded when cached)."""
+    static, zmp, static_jac, zmp_jac = compiled.compiled_functions(kernel_functions(c))
+    return replace(c, static=static, zmp=zmp, static_jac=static_jac, zmp_jac=zmp_jac)
+
+
+def kernel_functions(c: Constraints) -> tuple[cs.Function, ...]:
+    """The functions of ``c`` that are compiled, in :func:`compiled_constraints`' order."""
+    return c.static, c.zmp, c.static_jac, c.zmp_jac
 
 
 def phase_variables(robot: Robot, side: str) -> list[str]:

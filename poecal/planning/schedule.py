@@ -21,7 +21,7 @@ from ..estimation.pipeline import prepare_logs
 from ..geometry.robot import Robot
 from ..walking import motion as motion_mod
 from ..walking.motion import Motion
-from .constraints import constraint_functions
+from .constraints import compiled_constraints, constraint_functions, kernel_functions
 from .excitation import ExciteReport, add_segment, excite, next_posture, walk_sensitivity
 from .options import MIN_EXCITE_S, SAMPLED_MARGIN, PlanOptions
 from .postures import Stance, footprints, lift, posture_pool, slowed, stance_postures, transfer
@@ -122,10 +122,12 @@ def plan(robot: Robot, options: PlanOptions = PlanOptions(), progress: Callable[
     t0 = time.perf_counter()
     check_robot(robot, options)
     w = residual.weights(*options.noise)
+    symbolic = {s: constraint_functions(robot, s, options, compile=False) for s in ("left", "right")}
     background = ThreadPoolExecutor(max_workers=max(1, min(os.cpu_count() or 1, 2)))
     try:
-        build_kernels_ahead(robot, options, w, background)
-        return planned(robot, options, say, t0, w)
+        build_kernels_ahead(robot, symbolic, w, background)
+        # each side's constraints compiled when its first stance is planned (built, or being built, ahead)
+        return planned(robot, options, say, t0, w, Lazy(lambda side: compiled_constraints(symbolic[side])))
     finally:  # (a failed plan does not wait for kernels it will not use)
         background.shutdown(wait=True, cancel_futures=True)
 
@@ -142,10 +144,10 @@ class Lazy(dict):
         return value
 
 
-def build_kernels_ahead(robot: Robot, options: PlanOptions, w: np.ndarray, pool: ThreadPoolExecutor) -> None:
+def build_kernels_ahead(robot: Robot, symbolic: dict, w: np.ndarray, pool: ThreadPoolExecutor) -> None:
     """Start building, on ``pool`` and in the order :func:`plan` needs them, the compiled kernels a plan runs: both
     legs' inverse kinematics, then per support side (the first planned first) its objective's pair Jacobians and
-    its four constraint functions. The compiler runs in its own process, so the first side's kernels build
+    the four functions of its constraints ``symbolic[side]`` (:func:`constraint_functions`). The compiler runs in its own process, so the first side's kernels build
     while the postures are found and the second side's while the first stance is planned (IPOPT leaves a core
     free): a TALOS plan's first run waited 23 s for its kernels one after the other. The planner's own calls
     wait for a kernel being built (the cache's lock) and load it; a cached kernel just loads; a build that fails
@@ -155,14 +157,14 @@ def build_kernels_ahead(robot: Robot, options: PlanOptions, w: np.ndarray, pool:
         pool.submit(sim_mod.ik_function, robot.legs.chains[side])
     for side in ("left", "right"):
         pool.submit(design.compiled_jacobian_transposed, robot.model.chains[side], wt)
-        c = constraint_functions(robot, side, options, compile=False)  # (symbolic: 0.3 s for TALOS)
-        for f in (c.zmp_jac, c.static_jac, c.zmp, c.static):  # the longest builds first
+        for f in reversed(kernel_functions(symbolic[side])):  # the longest builds (the Jacobians) first
             pool.submit(compiled.compiled_function, f)
 
 
-def planned(robot: Robot, options: PlanOptions, say: Callable[[str], None], t0: float, w: np.ndarray) -> Plan:
+def planned(robot: Robot, options: PlanOptions, say: Callable[[str], None], t0: float, w: np.ndarray,
+            cons: dict) -> Plan:
     """:func:`plan` once its kernels are being built: the postures, the design, the stances, their phases and the
-    refinement."""
+    refinement (``cons``: each side's compiled constraints)."""
     rng = np.random.default_rng(options.seed)
     stances, neutral, feet = stance_postures(robot, options)
     limits = {k: robot.limits(c.joint_names) for k, c in robot.model.chains.items()}
@@ -170,8 +172,6 @@ def planned(robot: Robot, options: PlanOptions, say: Callable[[str], None], t0: 
     prior_var = design.prior_variance(robot.model.param_names, options.prior[0], options.prior[1])
     dsg = Design(S, prior_var, w, np.zeros((robot.model.n_params,) * 2), walk_sensitivity(robot, options.seed),
                  options.walk_weight)
-    # each side's constraints when its first stance is planned (their kernels built, or being built, ahead)
-    cons = Lazy(lambda side: constraint_functions(robot, side, options))
     segments: list[tuple[np.ndarray, str, str]] = []  # (q, support label, kind)
     T_neutral = np.eye(4)
     T_neutral[2, 3] = options.crouch * footprints(robot)[1]
