@@ -14,7 +14,7 @@ import time  # noqa: E402
 import numpy as np  # noqa: E402
 
 from poecal import datasets  # noqa: E402
-from poecal.estimation import compiled, residual
+from poecal.estimation import compiled, kernel_cache, residual
 from poecal.geometry import urdf
 from poecal.geometry.batch import run_block
 from poecal.estimation.problem import Observations, Problem  # noqa: E402
@@ -43,11 +43,11 @@ def main():
     print(f"DYROS-JET left chain: {chain.n_joints} joints, {P} parameters, {F6 // 6} link factors; {n} pairs")
 
     t = time.perf_counter()
-    ad_ext, ad_ok = compiled.load_kernel(lambda: residual.relative_function(chain), "relative_residual",
+    ad_ext, ad_ok = kernel_cache.load_kernel(lambda: residual.relative_function(chain), "relative_residual",
                                          compiled.structure_key(chain, "ad"))
     t_ad = time.perf_counter() - t
     t = time.perf_counter()
-    had_ext, had_ok = compiled.load_kernel(lambda: compiled.hoisted_kernel(chain, False), "poecal_hoisted_ad",
+    had_ext, had_ok = kernel_cache.load_kernel(lambda: compiled.hoisted_kernel(chain, False), "poecal_hoisted_ad",
                                            compiled.structure_key(chain, "had"))
     t_had = time.perf_counter() - t
     t = time.perf_counter()

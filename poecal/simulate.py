@@ -23,21 +23,20 @@ import os
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
-import casadi as cs
 import numpy as np
 
 from . import files
 from .errors import InputError, option
-from .estimation import compiled
-from .geometry import batch, lie, urdf
+from .inverse_kinematics import solve_ik
+from .geometry import lie, urdf
 from .geometry.chain import COMPONENT_UNITS, COMPONENTS, Chain, Model
 from .geometry.robot import Robot
 from .options import NOISE_PRESETS, PAPER_NOISE_HALF_WIDTH_ROT_RAD, PAPER_NOISE_HALF_WIDTH_TRANS_M, PATTERNS
 from .walking import data
 from .walking.motion import minimum_jerk
 
-__all__ = ["REFERENCE_LEG_HEIGHT_M", "random_actual", "Gait", "step_factors", "gait_poses", "solve_ik", "Noise",
-           "increment_noise", "Simulation", "simulate", "ik_function", "ik_walk", "measure", "camera_noise", "encoders", "simulate_motion",
+__all__ = ["REFERENCE_LEG_HEIGHT_M", "random_actual", "Gait", "step_factors", "gait_poses", "Noise",
+           "increment_noise", "Simulation", "simulate", "ik_walk", "measure", "camera_noise", "encoders", "simulate_motion",
            "true_parameter_table", "write_joint_csv", "write", "TrackerSimulation", "random_postures",
            "simulate_tracker"]
 
@@ -198,62 +197,6 @@ def gait_poses(gait: Gait, t: np.ndarray, pelvis_height_m: float, foot_spacing_m
         T_pelvis[:, :3, :3] = T_pelvis[:, :3, :3] @ np.asarray(lie.exp_so3(np.c_[roll, pitch, 0 * roll]))
     stance = np.where(~swinging, "double", np.where(right_swings, "left", "right"))
     return T_pelvis, T_left, T_right, stance, k, within
-
-
-# ----------------------------------------------------------------------------------------------------------------
-# inverse kinematics (batched Newton on the nominal model)
-
-
-def _ik_symbolic(chain: Chain) -> cs.Function:
-    q = cs.SX.sym("q", chain.n_joints)
-    p = cs.SX.sym("p", chain.n_params)
-    Tgoal = cs.SX.sym("T", 4, 4)
-    T = chain.fk_sym(q, p)
-    e = lie.log(lie.inverse(T) @ Tgoal)  # body-frame pose error
-    return cs.Function("poecal_ik", [q, Tgoal, p], [e, cs.jacobian(e, q)])
-
-
-def ik_function(chain: Chain) -> cs.Function:
-    """The pose error of ``chain`` and its Jacobian in the joints, compiled (the kernel cache) when a compiler
-    works: a walk's inverse kinematics evaluates it some ten times per sample."""
-    return compiled.load_kernel(lambda: _ik_symbolic(chain), "poecal_ik", compiled.structure_key(chain, "ik"))[0]
-
-
-def solve_ik(chain: Chain, T_goal: np.ndarray, q0: np.ndarray, limits: np.ndarray | None = None,
-             iterations: int = 30, tol: float = 1e-12) -> np.ndarray:
-    """Joint angles (N, n) with ``chain.fk(q) == T_goal`` (N, 4, 4), Newton steps for all N at once."""
-    n, nj = T_goal.shape[0], chain.n_joints
-    f = ik_function(chain)
-    q = np.tile(np.asarray(q0, float), (n, 1)) if np.ndim(q0) == 1 else np.array(q0, float)
-    Tg = compiled.poses_column_major(T_goal)
-    p = np.ascontiguousarray(chain.nominal, dtype=float)
-    e, Jt = np.empty((n, 6)), np.empty((n, nj, 6))  # column-major 6 x n per sample == (n, 6) C order
-
-    def evaluate(q):  # pose errors (N, 6) and their Jacobians (N, 6, n), straight into numpy memory
-        batch.run_mapped(f, n, (np.ascontiguousarray(q), Tg, p), (e, Jt), shared=(2,))
-        return e, np.transpose(Jt, (0, 2, 1))
-
-    for _ in range(iterations):
-        e, J = evaluate(q)
-        if np.abs(e).max() < tol:
-            break
-        # damped Newton: e(q + dq) ~ e + J dq = 0
-        JT = np.transpose(J, (0, 2, 1))
-        H = JT @ J + 1e-12 * np.eye(chain.n_joints)
-        dq = -np.linalg.solve(H, (JT @ e[:, :, None]))[:, :, 0]
-        q = q + np.clip(dq, -0.5, 0.5)
-    err = np.abs(evaluate(q)[0]).max()
-    if err > 1e-9:
-        raise InputError(f"inverse kinematics of chain {chain.name!r} did not converge (pose error {err:.2g}); "
-                         "the gait asks for an unreachable foot placement (lower the pelvis or shorten steps)")
-    if limits is not None:
-        lo, hi = limits[:, 0], limits[:, 1]
-        bad = np.argwhere((q < lo - 1e-9) | (q > hi + 1e-9))
-        if bad.size:
-            i, j = bad[0]
-            raise InputError(f"the gait drives joint {chain.joint_names[j]!r} to {q[i, j]:.3f} rad, outside its "
-                             f"limits [{lo[j]:.3f}, {hi[j]:.3f}]; change the gait (step length, height, radius)")
-    return q
 
 
 # ----------------------------------------------------------------------------------------------------------------

@@ -14,7 +14,7 @@ ROOT = Path(poecal.__file__).resolve().parent
 TESTS = Path(__file__).resolve().parent
 #: Lower layers first; a module may import its own layer and those below it.
 LAYERS = {"errors": 0, "files": 0, "options": 0, "linalg": 0, "__version__": 0, "geometry": 1, "walking": 2,
-          "datasets": 2, "estimation": 3, "simulate": 3, "physics": 3, "planning": 3.5, "outputs": 4, "jobs": 5,
+          "datasets": 2, "estimation": 3, "simulate": 3, "inverse_kinematics": 3, "physics": 3, "planning": 3.5, "outputs": 4, "jobs": 5,
           "cli": 6, "__main__": 7}  # (``python -m poecal``: the command itself)
 
 

@@ -7,11 +7,11 @@ import numpy as np
 import pytest
 
 from poecal import datasets
-from poecal.estimation import compiled, residual
+from poecal.estimation import compiled, kernel_cache, residual
 from poecal.geometry import urdf
 from poecal.geometry.chain import Chain
 
-pytestmark = pytest.mark.skipif(compiled.compiler() is None, reason="no C compiler")  # gcc ships here
+pytestmark = pytest.mark.skipif(kernel_cache.compiler() is None, reason="no C compiler")  # gcc ships here
 
 
 def dyros_model():
@@ -120,10 +120,10 @@ def test_cache_on_disk_and_fallback(tmp_path):
     """A fresh process reuses the cached library (no recompile); without a compiler the VM serves."""
     code = (
         "import time, numpy as np\n"
-        "from poecal import datasets\nfrom poecal.estimation import compiled\n"
+        "from poecal import datasets\nfrom poecal.estimation import compiled, kernel_cache\n"
         "c = datasets.paper_left_chain()\n"
         "t = time.perf_counter(); f, ok = compiled.kernel(c); dt = time.perf_counter() - t\n"
-        "print(ok, type(f).__name__, round(dt, 3), len(list(compiled.cache_dir().glob('*.so'))))\n"
+        "print(ok, type(f).__name__, round(dt, 3), len(list(kernel_cache.cache_dir().glob('*.so'))))\n"
     )
     env = {"POECAL_CACHE": str(tmp_path), "PATH": "/usr/bin:/bin:/usr/local/bin"}
     import os
@@ -139,7 +139,7 @@ def test_cache_on_disk_and_fallback(tmp_path):
                          text=True, check=True)
     assert off.stdout.split()[0] == "False"
     # and the fallback computes the same numbers
-    run = ("import numpy as np\nfrom poecal import datasets\nfrom poecal.estimation import compiled\nc = datasets.paper_left_chain()\n"
+    run = ("import numpy as np\nfrom poecal import datasets\nfrom poecal.estimation import compiled, kernel_cache\nc = datasets.paper_left_chain()\n"
            "rng = np.random.default_rng(0); qa = rng.uniform(-1, 1, (3, 6)); qb = qa + 0.05\n"
            "dg = c.relative_pose(qa, qb); r, J = compiled.residuals(c, qa, qb, dg, c.nominal + 0.01)\n"
            "print(repr(float(np.abs(J).sum())))\n")
@@ -156,9 +156,9 @@ def test_two_processes_needing_one_new_kernel_build_it_once(tmp_path):
     import os
 
     code = (
-        "import os, time\nfrom poecal import datasets\nfrom poecal.estimation import compiled\n"
-        "calls = []\nreal = compiled._build\n"
-        "compiled._build = lambda *a: calls.append(1) or real(*a)\n"
+        "import os, time\nfrom poecal import datasets\nfrom poecal.estimation import compiled, kernel_cache\n"
+        "calls = []\nreal = kernel_cache._build\n"
+        "kernel_cache._build = lambda *a: calls.append(1) or real(*a)\n"
         "f, ok = compiled.kernel(datasets.paper_left_chain())\nprint(ok, len(calls))\n"
     )
     env = {**os.environ, "POECAL_CACHE": str(tmp_path)}
@@ -180,7 +180,7 @@ def test_a_compiled_function_equals_the_virtual_machine_and_its_reverse_derivati
     x, y = cs.SX.sym("x", 3), cs.SX.sym("y", 2)
     f = cs.Function("fn_test", [x, y], [cs.vertcat(cs.sin(x[0]) * y[1], x[1] * x[2] / (1 + y[0] ** 2)),
                                         cs.exp(x[2]) * y])
-    g = compiled.compiled_function(f, reverse=True)
+    g = kernel_cache.compiled_function(f, reverse=True)
     assert g.class_name() == "External" and len(list(tmp_path.glob("fn_test_*.so"))) == 1
     rng = np.random.default_rng(0)
     a, b = rng.normal(size=3), rng.normal(size=2)
@@ -190,10 +190,63 @@ def test_a_compiled_function_equals_the_virtual_machine_and_its_reverse_derivati
     grads = [np.asarray(cs.Function("d", [X], [cs.gradient(cs.sumsqr(h(X, b)[0]) + cs.sum1(h(X, b)[1]), X)])(a))
              for h in (f, g)]
     np.testing.assert_allclose(grads[1], grads[0], rtol=1e-13)
-    assert compiled.compiled_function(f, reverse=True).class_name() == "External"
+    assert kernel_cache.compiled_function(f, reverse=True).class_name() == "External"
     assert len(list(tmp_path.glob("fn_test_*.so"))) == 1  # loaded, not built again
     f2 = cs.Function("fn_test", [x, y], [2 * x, y])  # the same name, another function: another library
-    np.testing.assert_allclose(np.asarray(compiled.compiled_function(f2)(a, b)[0]).ravel(), 2 * a)
+    np.testing.assert_allclose(np.asarray(kernel_cache.compiled_function(f2)(a, b)[0]).ravel(), 2 * a)
     assert len(list(tmp_path.glob("fn_test_*.so"))) == 2
     monkeypatch.setenv("POECAL_NO_COMPILE", "1")
-    assert compiled.compiled_function(f) is f  # no compiler: the VM
+    assert kernel_cache.compiled_function(f) is f  # no compiler: the VM
+
+
+def test_compiling_ahead_makes_the_code_in_the_calling_thread_and_only_compiles_on_the_worker(tmp_path,
+                                                                                             monkeypatch):
+    """CasADi's symbolic objects are not thread-safe (and CasADi releases Python's lock while it works), so
+    compile_ahead builds the symbolic function and its C code in the calling thread and runs only the compiler on
+    the pool; load_kernel waits for it (one library, loaded, not built again); a kernel the cache has is not
+    compiled again, and one whose compilation was cancelled is built when it is loaded."""
+    import threading
+    from concurrent.futures import ThreadPoolExecutor
+
+    import casadi as cs
+
+    monkeypatch.setenv("POECAL_CACHE", str(tmp_path))
+    main = threading.current_thread()
+    where: dict[str, list] = {"build": [], "generate": [], "compile": []}
+    real_generate, real_compile = kernel_cache.generate_source, kernel_cache.compile_source
+
+    def generate(*a, **k):
+        where["generate"].append(threading.current_thread())
+        return real_generate(*a, **k)
+
+    def compile_(*a, **k):
+        where["compile"].append(threading.current_thread())
+        return real_compile(*a, **k)
+
+    monkeypatch.setattr(kernel_cache, "generate_source", generate)
+    monkeypatch.setattr(kernel_cache, "compile_source", compile_)
+    x = cs.SX.sym("x", 2)
+
+    def build(scale):
+        where["build"].append(threading.current_thread())
+        return cs.Function("ahead_test", [x], [scale * cs.sin(x)])
+
+    kernels = [kernel_cache.Kernel(lambda s=s: build(s), "ahead_test", f"k{s}") for s in (1.0, 2.0)]
+    with ThreadPoolExecutor(max_workers=1) as pool:
+        assert all(kernel_cache.compile_ahead(k, pool) for k in kernels)
+        loaded = [k.load() for k in kernels]
+    assert all(c and f.class_name() == "External" for f, c in loaded)
+    np.testing.assert_allclose(np.asarray(loaded[1][0]([0.3, -1.0])).ravel(), 2 * np.sin([0.3, -1.0]), rtol=1e-15)
+    assert where["build"] == [main, main] and where["generate"] == [main, main]
+    assert len(where["compile"]) == 2 and all(t is not main for t in where["compile"])
+    assert len(list(tmp_path.glob("ahead_test_*.so"))) == 2
+    with ThreadPoolExecutor(max_workers=1) as pool:  # cached: nothing to do
+        assert not kernel_cache.compile_ahead(kernels[0], pool)
+    late = kernel_cache.Kernel(lambda: build(3.0), "ahead_test", "k3")
+    pool = ThreadPoolExecutor(max_workers=1)
+    pool.submit(threading.Event().wait, 0.5)  # the worker busy: the compilation below waits in the queue
+    assert kernel_cache.compile_ahead(late, pool)
+    pool.shutdown(wait=False, cancel_futures=True)
+    f, c = late.load()
+    assert c and np.allclose(np.asarray(f([0.3, -1.0])).ravel(), 3 * np.sin([0.3, -1.0]))
+    assert where["compile"][-1] is main  # built by the load, in the calling thread

@@ -19,18 +19,18 @@ import pytest
 from helpers import DYROS_DIR, one_line_error, run_cli
 
 from poecal import datasets
-from poecal.estimation import compiled
+from poecal.estimation import compiled, kernel_cache
 from poecal.geometry import urdf
 from poecal.jobs import study
 from poecal.walking import data
 from poecal.errors import InputError
 
-NEEDS_CC = pytest.mark.skipif(compiled.compiler() is None, reason="no C compiler")  # gcc ships here
+NEEDS_CC = pytest.mark.skipif(kernel_cache.compiler() is None, reason="no C compiler")  # gcc ships here
 
 
 def kernel_in(cache: Path, extra_env=None, code=None) -> subprocess.CompletedProcess:
     """Load the paper chain's kernel in a fresh process with ``cache`` as POECAL_CACHE."""
-    code = code or ("import warnings\nwarnings.simplefilter('always')\nfrom poecal import datasets\nfrom poecal.estimation import compiled\n"
+    code = code or ("import warnings\nwarnings.simplefilter('always')\nfrom poecal import datasets\nfrom poecal.estimation import compiled, kernel_cache\n"
                     "f, ok = compiled.kernel(datasets.paper_left_chain())\nprint('compiled' if ok else 'vm')\n")
     env = {**os.environ, "POECAL_CACHE": str(cache), **(extra_env or {})}
     return subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
@@ -80,7 +80,7 @@ def test_a_planted_library_never_runs(warm_cache, tmp_path):
     evil.write_text(f'#include <stdio.h>\n__attribute__((constructor)) static void x(void) {{\n'
                     f'  FILE* f = fopen("{marker}", "w"); if (f) fclose(f); }}\n')
     so = next(cache.glob("poecal_hoisted_*.so"))
-    subprocess.run([compiled.compiler(), "-shared", "-fPIC", str(evil), "-o", str(so)], check=True)
+    subprocess.run([kernel_cache.compiler(), "-shared", "-fPIC", str(evil), "-o", str(so)], check=True)
     os.chmod(so, 0o600)
     r = kernel_in(cache)
     assert r.returncode == 0 and r.stdout.strip() == "compiled", r.stderr
@@ -129,9 +129,9 @@ def test_a_read_only_cache_serves_its_kernels(warm_cache, tmp_path):
 @NEEDS_CC
 def test_a_full_cache_disk_says_once_that_the_kernels_run_slower(tmp_path):
     """Compiled, but the library cannot be written (ENOSPC): the virtual machine serves, said once per run."""
-    code = ("import errno, warnings\nwarnings.simplefilter('always')\nfrom poecal import datasets\nfrom poecal.estimation import compiled\nfrom poecal.geometry import urdf\n"
+    code = ("import errno, warnings\nwarnings.simplefilter('always')\nfrom poecal import datasets\nfrom poecal.estimation import compiled, kernel_cache\nfrom poecal.geometry import urdf\n"
             "def full(path, data):\n    raise OSError(errno.ENOSPC, 'No space left on device', str(path))\n"
-            "compiled._write_durably = full\n"
+            "kernel_cache._write_durably = full\n"
             "ok1 = compiled.kernel(datasets.paper_left_chain())[1]\n"
             f"m = urdf.build_model(urdf.load({str(DYROS_DIR / 'nominal.urdf')!r}), {{'right': ('R_Sole', 'Camera')}})\n"
             "ok2 = compiled.kernel(m.chains['right'])[1]\nprint(ok1, ok2)\n")
@@ -145,14 +145,14 @@ def test_kernel_keys_name_the_cpu():
     """-march=native code is keyed by the CPU: another machine sharing the folder builds its own."""
     chain = datasets.paper_left_chain()
     key = compiled.structure_key(chain, "hoisted")
-    assert "-march=native" in compiled.CFLAGS and compiled.cpu_identity()
-    compiled.cpu_identity.cache_clear()
-    real = compiled.cpu_identity
+    assert "-march=native" in kernel_cache.CFLAGS and kernel_cache.cpu_identity()
+    kernel_cache.cpu_identity.cache_clear()
+    real = kernel_cache.cpu_identity
     try:
-        compiled.cpu_identity = lambda: "another cpu"
+        kernel_cache.cpu_identity = lambda: "another cpu"
         assert compiled.structure_key(chain, "hoisted") != key
     finally:
-        compiled.cpu_identity = real
+        kernel_cache.cpu_identity = real
 
 
 # ------------------------------------------------------------------------------------------------------------

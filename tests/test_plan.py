@@ -15,7 +15,7 @@ import pandas as pd
 import pytest
 from helpers import DYROS_DIR, one_line_error, run_cli
 
-from poecal import datasets
+from poecal import datasets, inverse_kinematics
 from poecal.estimation import evaluate
 from poecal import simulate as S
 from poecal.errors import InputError, SolveError
@@ -333,38 +333,45 @@ def test_the_planners_compiled_constraints_equal_the_symbolic_ones(name, dyros):
 
 
 def test_the_kernels_built_ahead_are_the_ones_the_planner_loads(dyros, monkeypatch):
-    """A plan builds its kernels in the background from its start (:func:`schedule.build_kernels_ahead`): the
-    same libraries (by cache key) as the planner's own calls then load, each compiled, none missed and none
-    extra; the first side's before the second's."""
+    """A plan starts compiling its kernels from its start (:func:`schedule.build_kernels_ahead`): the same
+    libraries (by cache key) as the planner's own calls then load, each compiled, none missed and none extra;
+    the first side's before the second's."""
     from concurrent.futures import ThreadPoolExecutor
 
-    from poecal.estimation import compiled
+    from poecal.estimation import kernel_cache
 
     robot = talos()
     opts = options.PlanOptions()
     w = residual.weights(*opts.noise)
+    ahead: list[str] = []
     seen: list[tuple[str, bool]] = []
-    real = compiled.load_kernel
+    real_ahead, real_load = kernel_cache.compile_ahead, kernel_cache.load_kernel
+
+    def asked(kernel, pool):
+        ahead.append(kernel.library)
+        return real_ahead(kernel, pool)
 
     def recording(build, function, key, *args, **kwargs):
-        f, is_compiled = real(build, function, key, *args, **kwargs)
+        f, is_compiled = real_load(build, function, key, *args, **kwargs)
         seen.append((f"{function}_{key}", is_compiled))
         return f, is_compiled
 
-    monkeypatch.setattr(compiled, "load_kernel", recording)
-    with ThreadPoolExecutor(max_workers=1) as pool:  # one worker: the order of the builds is the order asked
+    monkeypatch.setattr(kernel_cache, "compile_ahead", asked)
+    monkeypatch.setattr(kernel_cache, "load_kernel", recording)
+    with ThreadPoolExecutor(max_workers=1) as pool:
         schedule.build_kernels_ahead(robot, {s: constraints.constraint_functions(robot, s, opts, compile=False)
                                              for s in ("left", "right")}, w, pool)
-    ahead, seen[:] = list(seen), []
+    assert not seen  # nothing loaded while building ahead
+    built_ahead = list(ahead)  # (the planner's compiled constraints then compile their functions ahead too)
     for side in ("left", "right"):
-        S.ik_function(robot.legs.chains[side])
+        inverse_kinematics.ik_function(robot.legs.chains[side])
         design.compiled_jacobian_transposed.cache_clear()  # (a loaded kernel is kept: load it again)
         design.compiled_jacobian_transposed(robot.model.chains[side], tuple(float(x) for x in w))
         constraints.constraint_functions(robot, side, opts)
-    assert all(c for _, c in ahead + seen)
-    assert sorted(k for k, _ in ahead) == sorted(k for k, _ in seen) and len(seen) == 2 + 2 * 5
-    names = [k for k, _ in ahead]
-    assert max(i for i, k in enumerate(names) if "left" in k) < min(i for i, k in enumerate(names) if "right" in k)
+    assert all(c for _, c in seen)
+    assert sorted(built_ahead) == sorted(k for k, _ in seen) and len(seen) == 2 + 2 * 5
+    assert (max(i for i, k in enumerate(built_ahead) if "left" in k)
+            < min(i for i, k in enumerate(built_ahead) if "right" in k))
 
 
 def test_pair_information_matches_a_finite_difference_jacobian_of_the_residual(dyros):

@@ -31,10 +31,10 @@ from dataclasses import dataclass
 
 from ..geometry import batch
 from ..geometry.chain import Chain, Model, is_rotation
-from . import compiled, residual
+from . import kernel_cache, residual
 from .identify import DETERMINED
 
-__all__ = ["pair_jacobian_function", "pair_jacobian_transposed", "compiled_jacobian_transposed",
+__all__ = ["pair_jacobian_function", "pair_jacobian_transposed", "compiled_jacobian_transposed", "jacobian_kernel",
            "information", "symbolic_information",
            "sensitivity", "random_sensitivity", "prior_variance", "predicted_error", "determined", "a_optimal",
            "Design"]
@@ -67,9 +67,14 @@ def pair_jacobian_transposed(chain: Chain, w: tuple[float, ...]) -> cs.Function:
 @functools.lru_cache(maxsize=16)
 def compiled_jacobian_transposed(chain: Chain, w: tuple[float, ...]) -> cs.Function:
     """:func:`pair_jacobian_transposed` compiled with its reverse derivative
-    (:func:`poecal.estimation.compiled.compiled_function`: a TALOS leg's runs 3x faster in a planner's
+    (:func:`poecal.estimation.kernel_cache.compiled_function`: a TALOS leg's runs 3x faster in a planner's
     objective and its gradient than on CasADi's virtual machine)."""
-    return compiled.compiled_function(pair_jacobian_transposed(chain, w), reverse=True)
+    return jacobian_kernel(chain, w).load()[0]
+
+
+def jacobian_kernel(chain: Chain, w: tuple[float, ...]) -> kernel_cache.Kernel:
+    """:func:`compiled_jacobian_transposed`'s kernel (:func:`poecal.estimation.kernel_cache.function_kernel`)."""
+    return kernel_cache.function_kernel(pair_jacobian_transposed(chain, w), reverse=True)
 
 
 def information(chain: Chain, q_a: np.ndarray, q_b: np.ndarray, w) -> np.ndarray:

@@ -27,7 +27,7 @@ from ..errors import InputError
 from ..geometry import batch, lie
 from ..geometry.chain import COMPONENTS, Model
 from ..walking.data import Measurements
-from . import compiled, residual
+from . import compiled, kernel_cache, residual
 from .problem import Linearisation, Workspace
 
 __all__ = ["FLAT_STD", "Layout", "kabsch", "initial_frames", "frames_dict", "fitted_frames", "TrackerProblem",
@@ -345,7 +345,7 @@ def tracker_kernel(chain, kind: str, markers: int, compliant: tuple[str, ...], c
     if not compile:
         return build(), False
     key = compiled.structure_key(chain, f"tracker:{kind}:{markers}:{','.join(compliant)}:{_source_version()}")
-    return compiled.load_kernel(build, "poecal_tracker", key)
+    return kernel_cache.load_kernel(build, "poecal_tracker", key)
 
 
 @functools.lru_cache(maxsize=32)

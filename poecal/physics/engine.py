@@ -18,6 +18,7 @@ from typing import Callable, Mapping
 
 import numpy as np
 
+from .. import inverse_kinematics
 from ..errors import InputError, PoecalError, option
 from ..estimation import compiled
 from ..geometry import batch, lie, urdf
@@ -157,11 +158,9 @@ class Balance:
     """The balance controller of :class:`PhysicsOptions` (working data of one run: the last centre of mass)."""
 
     def __init__(self, pm: "PhysicsModel", correct_swing: bool = True):
-        from .. import simulate as sim_mod
-
         self.pm = pm
         self.chains = {s: pm.robot.legs.chains[s] for s in ("left", "right")}
-        self.ik = {s: sim_mod.ik_function(c) for s, c in self.chains.items()}
+        self.ik = {s: inverse_kinematics.ik_function(c) for s, c in self.chains.items()}
         self.fk = {s: c.fk_function for s, c in self.chains.items()}  # one CasADi call per control step
         n = self.chains["left"].n_joints
         self._T, self._e, self._Jt = np.empty((4, 4)), np.empty(6), np.empty((n, 6))  # numpy buffers of the calls

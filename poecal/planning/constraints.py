@@ -11,7 +11,7 @@ import casadi as cs
 import numpy as np
 from scipy import sparse
 
-from ..estimation import compiled
+from ..estimation import kernel_cache
 from ..geometry import inertia, lie
 from ..geometry.robot import Robot
 from ..walking import motion as motion_mod
@@ -114,7 +114,7 @@ def constraint_functions(robot: Robot, side: str, options: PlanOptions, compile:
 
 def compiled_constraints(c: Constraints) -> Constraints:
     """``c`` (symbolic) with its four functions compiled through the kernel cache (loaded when cached)."""
-    static, zmp, static_jac, zmp_jac = compiled.compiled_functions(kernel_functions(c))
+    static, zmp, static_jac, zmp_jac = kernel_cache.compiled_functions(kernel_functions(c))
     return replace(c, static=static, zmp=zmp, static_jac=static_jac, zmp_jac=zmp_jac)
 
 

@@ -9,7 +9,7 @@ from typing import Callable
 
 import numpy as np
 
-from .. import simulate as sim_mod
+from .. import inverse_kinematics
 from ..errors import InputError, SolveError
 from ..geometry import batch, lie
 from ..geometry.robot import Robot
@@ -66,7 +66,7 @@ def ik_legs(robot: Robot, T_world_pelvis: np.ndarray, soles: dict[str, np.ndarra
         chain = robot.legs.chains[side]
         lim = robot.limits(chain.joint_names)
         lim = np.where(np.isfinite(lim), lim, [-np.inf, np.inf])
-        out[side] = sim_mod.solve_ik(chain, inv_p @ T_sole, q0[side], lim, iterations=60)
+        out[side] = inverse_kinematics.solve_ik(chain, inv_p @ T_sole, q0[side], lim, iterations=60)
     return out
 
 

@@ -13,9 +13,10 @@ from typing import Callable
 
 import numpy as np
 
+from .. import inverse_kinematics
 from .. import simulate as sim_mod
 from ..errors import InputError
-from ..estimation import compiled, design, identify, residual
+from ..estimation import design, identify, kernel_cache, residual
 from ..estimation.design import Design
 from ..estimation.pipeline import prepare_logs
 from ..geometry.robot import Robot
@@ -145,20 +146,22 @@ class Lazy(dict):
 
 
 def build_kernels_ahead(robot: Robot, symbolic: dict, w: np.ndarray, pool: ThreadPoolExecutor) -> None:
-    """Start building, on ``pool`` and in the order :func:`plan` needs them, the compiled kernels a plan runs: both
-    legs' inverse kinematics, then per support side (the first planned first) its objective's pair Jacobians and
-    the four functions of its constraints ``symbolic[side]`` (:func:`constraint_functions`). The compiler runs in its own process, so the first side's kernels build
-    while the postures are found and the second side's while the first stance is planned (IPOPT leaves a core
-    free): a TALOS plan's first run waited 23 s for its kernels one after the other. The planner's own calls
-    wait for a kernel being built (the cache's lock) and load it; a cached kernel just loads; a build that fails
-    here is left to them to report."""
+    """Start compiling, on ``pool`` and in the order :func:`plan` needs them, the kernels a plan runs that the
+    cache does not have: both legs' inverse kinematics, then per support side (the first planned first) its
+    objective's pair Jacobians and the four functions of its constraints ``symbolic[side]``
+    (:func:`constraint_functions`). Their C code is generated here, in the calling thread (CasADi's symbolic
+    objects are not thread-safe: :func:`poecal.estimation.kernel_cache.compile_ahead`); the compilers run on the
+    pool's threads while the postures are found and the first stance is planned (IPOPT leaves a core free): a
+    TALOS plan's first run waited 23 s for its kernels one after the other. The planner's own calls wait for a
+    kernel being compiled and load it; a cached kernel just loads; a build that fails here is left to them to
+    report."""
     wt = tuple(float(x) for x in w)
     for side in ("left", "right"):
-        pool.submit(sim_mod.ik_function, robot.legs.chains[side])
+        kernel_cache.compile_ahead(inverse_kinematics.ik_kernel(robot.legs.chains[side]), pool)
     for side in ("left", "right"):
-        pool.submit(design.compiled_jacobian_transposed, robot.model.chains[side], wt)
+        kernel_cache.compile_ahead(design.jacobian_kernel(robot.model.chains[side], wt), pool)
         for f in reversed(kernel_functions(symbolic[side])):  # the longest builds (the Jacobians) first
-            pool.submit(compiled.compiled_function, f)
+            kernel_cache.compile_ahead(kernel_cache.function_kernel(f), pool)
 
 
 def planned(robot: Robot, options: PlanOptions, say: Callable[[str], None], t0: float, w: np.ndarray,
