@@ -250,3 +250,19 @@ def test_compiling_ahead_makes_the_code_in_the_calling_thread_and_only_compiles_
     f, c = late.load()
     assert c and np.allclose(np.asarray(f([0.3, -1.0])).ravel(), 3 * np.sin([0.3, -1.0]))
     assert where["compile"][-1] is main  # built by the load, in the calling thread
+
+
+@pytest.mark.parametrize("compile", [True, False])
+def test_the_residual_only_kernel_is_the_hoisted_kernels_residual_bit_for_bit(compile):
+    """A line search evaluates residuals alone; the residual-only kernel computes exactly the hoisted kernel's
+    (the same operations: every bit), compiled and on CasADi's virtual machine, for 0, 1 and 1300 pairs."""
+    chain = datasets.paper_left_chain()
+    rng = np.random.default_rng(4)
+    for n in (0, 1, 1300):
+        qa, qb = rng.uniform(-1, 1, (n, chain.n_joints)), rng.uniform(-1, 1, (n, chain.n_joints))
+        dg = chain.relative_pose(qa, qb, chain.nominal + rng.normal(0, 0.01, chain.n_params)).reshape(-1, 4, 4)
+        E, _ = compiled.factors_at(chain, chain.nominal + rng.normal(0, 0.01, chain.n_params))
+        r_full, _ = compiled.evaluate_kernel(chain, qa, qb, dg, E, compile)
+        r = compiled.evaluate_residuals(chain, qa, qb, dg, E, compile)
+        assert r.shape == (n, 6) and np.array_equal(r, r_full)
+    assert compiled.residual_only(chain, compile)[1] == (compile and kernel_cache.compiler() is not None)

@@ -421,3 +421,4 @@ def test_the_planned_soles_of_a_motion_are_the_gaits_own(talos):
     origin = np.linalg.inv(ref.T_left[0])
     for mine, planned in ((Tl, ref.T_left), (Tr, ref.T_right)):
         np.testing.assert_allclose(mine, origin @ planned, atol=1e-6)
+

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 from dataclasses import replace
+from pathlib import Path
 import re
 import warnings
 
@@ -507,6 +508,7 @@ def test_a_phase_travels_to_a_far_feasible_posture_and_keeps_every_constraint(na
     assert c["limit_margin_min"] >= opts.limit_margin_rad
     assert c["com_margin_min_m"] >= opts.feet.com_margin_m
     assert c["swing_clearance_min_m"] >= opts.clearance_m
+    assert c["swing_height_max_m"] <= opts.swing_height_m  # a swing leg kept low, not kicked
     assert c["pelvis_height_diff_min_m"] >= opts.epsilon_m
     # far apart: each support-chain joint spread over twice the range a whole walk uses (measured: 2.5-4x on
     # DYROS-JET's ankle roll and knee, 10x on its hip roll)
@@ -524,6 +526,7 @@ def test_a_phase_travels_to_a_far_feasible_posture_and_keeps_every_constraint(na
     assert c["velocity_max"] <= opts.velocity_rad_s and c["acceleration_max"] <= opts.acceleration_rad_s2
     assert c["com_margin_min_m"] >= opts.feet.com_margin_m and c["zmp_margin_min_m"] >= opts.feet.com_margin_m
     assert c["swing_clearance_min_m"] > 0.0  # (the clearance is kept at the optimiser's samples)
+    assert c["swing_height_max_m"] <= opts.swing_height_m + 0.01  # (and the height, between them within 1 cm)
     np.testing.assert_allclose(q[0], st.up, atol=1e-12)
     assert np.abs(np.diff(q[-3:], axis=0)).max() * opts.rate_hz < 0.01  # at rest at the destination (rad/s)
     before = design.predicted_error(dsg.S, dsg.F, dsg.prior_var)
@@ -687,10 +690,77 @@ def test_a_phase_on_one_foot_is_judged_by_what_that_chain_can_lower(dyros):
         assert gain.min() > 0 and abs(gain[0] - gain[1]) < 0.02 * gain.max(), (before, after)
 
 
+def g1_with_ankle_roll_limit(tmp_path, limit_rad: float) -> Path:
+    """A folder with Unitree G1's robot setup whose URDF has both ankle rolls limited to +-``limit_rad``."""
+    spec_dir = datasets.root() / "g1"
+    meta = json.loads((spec_dir / "robot.json").read_text())
+    text = datasets.robot_spec("g1").urdf.read_text()
+    for side in ("left", "right"):
+        head = f'<joint name="{side}_ankle_roll_joint"'
+        i = text.index(head)
+        j = text.index("/>", text.index("<limit", i))
+        text = text[:i] + re.sub(r'lower="[^"]*" upper="[^"]*"', f'lower="{-limit_rad}" upper="{limit_rad}"',
+                                 text[i:j]) + text[j:]
+    folder = tmp_path / "g1_stiff_ankles"
+    folder.mkdir()
+    (folder / "g1.urdf").write_text(text)
+    (folder / "robot.json").write_text(json.dumps({**meta, "urdf": "g1.urdf"}))
+    return folder
+
+
+def test_a_stance_rolls_the_pelvis_where_an_upright_one_is_beyond_the_joint_limits():
+    """The planner's stance puts the centre of mass over the support sole. Unitree G1's hips sit 0.12 m out on
+    0.73 m legs: upright, the lifted foot held flat asks 0.271 rad of its swing ankle roll (limits +-0.262), so
+    its pelvis rolls toward the support sole (0.25 rad) until every joint keeps the phases' wide margin; robots
+    whose upright stance keeps it (DYROS-JET, TALOS, JVRC-1) stand upright as before."""
+    from poecal.planning.options import SAMPLED_MARGIN
+
+    opts = options.PlanOptions(duration_s=15)
+    for name in ("g1", "dyros_jet", "talos", "jvrc1"):
+        robot = Robot.load(datasets.robot_spec(name))
+        stances, _, feet = postures.stance_postures(robot, opts)
+        lim = robot.limits(robot.joint_names)
+        for side, st in stances.items():
+            R = st.T_world_pelvis[:3, :3]
+            roll = np.arctan2(R[2, 1], R[2, 2])
+            margin = min(float(np.min(np.minimum(q - lim[:, 0], lim[:, 1] - q))) for q in (st.up, st.down))
+            assert margin >= SAMPLED_MARGIN * opts.limit_margin_rad, (name, side, margin)
+            com = postures.com_world(robot, st.up, side, feet[side])
+            np.testing.assert_allclose(com[:2], feet[side][:2, 3], atol=2e-5)  # over the support sole
+            if name == "g1":  # rolled toward the support sole: its side of the pelvis down
+                assert roll == pytest.approx(-0.25 if side == "left" else 0.25, abs=1e-12), roll
+            else:
+                assert roll == 0.0 and np.allclose(R, np.eye(3)), (name, side)
+    g1 = Robot.load(datasets.robot_spec("g1"))
+    _, neutral, feet = postures.stance_postures(g1, opts)
+    q0 = {s: neutral[[g1.joint_names.index(j) for j in g1.legs.chains[s].joint_names]] for s in feet}
+    with pytest.raises(InputError, match="right_ankle_roll_joint' to 0.271 rad"):  # upright
+        postures.stance_at(g1, opts, "left", feet, opts.crouch * postures.footprints(g1)[1], q0, 0.0)
+
+
+def test_unitree_g1_is_planned_within_its_limits_its_balance_and_the_swing_height():
+    """Unitree G1 (its pelvis rolled on one foot: its upright stance is beyond its ankle rolls' limits) gets a
+    15 s plan whose own checks keep every bound: the joint limits' margin, the bodies' ZMP and the centre of mass
+    inside the sole by the balance margin, the swing sole above the ground and at most ``swing_height_m`` up
+    (the unbounded planner swung G1's free foot 1.2 m up in a 60 s plan), and what it determines beats a walk's."""
+    g1 = Robot.load(datasets.robot_spec("g1"))
+    opts = options.PlanOptions(duration_s=15.0)
+    p = schedule.plan(g1, opts)
+    c = p.summary.to_json()["checks"]
+    assert c["limit_margin_min"] >= opts.limit_margin_rad - 1e-6
+    assert c["zmp_margin_min_m"] >= opts.feet.com_margin_m - 1e-6 and c["com_margin_min_m"] >= opts.feet.com_margin_m
+    assert c["swing_clearance_min_m"] >= -1e-9 and c["swing_height_max_m"] <= opts.swing_height_m + 0.01
+    assert c["velocity_max"] <= opts.velocity_rad_s + 1e-6
+    assert set(p.motion.support) == {"double", "left", "right"}
+
+
 def test_a_robot_whose_stance_the_planner_cannot_pose_is_one_line_naming_the_joint(tmp_path):
-    """Unitree G1's ankle roll (+-0.262 rad) cannot carry its upright pelvis over one sole: the planner says so
-    in one line, naming the joint and its limits, and nothing is written (it used to pass on the walking
-    simulator's advice to "change the gait", which poecal plan has no option for)."""
-    r = run_cli("plan", "--robot", "g1", "--duration", "15", "--out", tmp_path / "p")
-    assert one_line_error(r) and "stance on the left sole" in r.stderr and "'right_ankle_roll_joint'" in r.stderr
-    assert "[-0.262, 0.262]" in r.stderr and "gait" not in r.stderr and not (tmp_path / "p").exists()
+    """Unitree G1 with its ankle rolls limited to +-0.1 rad: no pelvis roll the planner tries carries it over one
+    sole; it says so in one line, naming the joint and its limits, and nothing is written (it used to pass on
+    the walking simulator's advice to "change the gait", which poecal plan has no option for)."""
+    robot = g1_with_ankle_roll_limit(tmp_path, 0.1)
+    r = run_cli("plan", "--robot", robot, "--duration", "15", "--out", tmp_path / "p")
+    assert one_line_error(r) and "stance on the left sole" in r.stderr and "rolled by up to 0.40 rad" in r.stderr
+    assert re.search(r"joint '(left|right)_ankle_roll_joint' to -?0\.\d+ rad, outside its limits \[-0\.100, 0\.100\]",
+                     r.stderr), r.stderr
+    assert "gait" not in r.stderr and not (tmp_path / "p").exists()

@@ -33,8 +33,8 @@ from ..geometry.chain import Chain
 from . import kernel_cache
 
 __all__ = ["factors", "structure_key", "hoisted_kernel", "anchored_kernel", "joint_kernel",
-           "anchored_joint_kernel", "factor_function", "kernel", "anchored", "joints", "anchored_joints", "factors_at",
-           "poses_column_major", "evaluate_kernel", "evaluate_anchored", "evaluate_joints",
+           "anchored_joint_kernel", "residual_kernel", "factor_function", "kernel", "residual_only", "anchored", "joints", "anchored_joints", "factors_at",
+           "poses_column_major", "evaluate_kernel", "evaluate_residuals", "evaluate_anchored", "evaluate_joints",
            "evaluate_anchored_joints", "residuals"]
 
 def factors(chain: Chain) -> list[tuple[int, int]]:
@@ -138,6 +138,19 @@ def hoisted_kernel(chain: Chain, closed_form: bool = True) -> cs.Function:
         r, J = cs.substitute([r_d, cs.jacobian(r_d, delta)], [delta], [cs.DM.zeros(6 * F)])
     name = "poecal_hoisted" if closed_form else "poecal_hoisted_ad"
     return cs.Function(name, [qa, qb, dg, E], [r, J], ["q_a", "q_b", "dg", "E"], ["r", "J_delta"])
+
+
+def residual_kernel(chain: Chain) -> cs.Function:
+    """``(q_a, q_b, dg, E[4 x 4F]) -> r[6]``: :func:`hoisted_kernel`'s residual alone (CasADi keeps only the
+    operations it needs, the same ones in the same order: the same numbers), what a line search evaluates.
+
+    >>> from poecal import datasets
+    >>> residual_kernel(datasets.paper_left_chain()).name_out()
+    ['r']
+    """
+    f = hoisted_kernel(chain)
+    ins = [cs.SX.sym(f.name_in(i), f.sparsity_in(i)) for i in range(f.n_in())]
+    return cs.Function("poecal_residual", ins, [f(*ins)[0]], [f.name_in(i) for i in range(f.n_in())], ["r"])
 
 
 def anchored_kernel(chain: Chain) -> cs.Function:
@@ -248,6 +261,12 @@ def kernel(chain: Chain, compile: bool = True) -> tuple[cs.Function, bool]:
 
 
 @functools.lru_cache(maxsize=128)
+def residual_only(chain: Chain, compile: bool = True) -> tuple[cs.Function, bool]:
+    """The residual-only kernel for ``chain`` (:func:`residual_kernel`): (function, is_compiled)."""
+    return _loaded(residual_kernel, "poecal_residual", "residual", chain, compile)
+
+
+@functools.lru_cache(maxsize=128)
 def anchored(chain: Chain, compile: bool = True) -> tuple[cs.Function, bool]:
     """The anchored-frame kernel for ``chain``: (function, is_compiled)."""
     return _loaded(anchored_kernel, "poecal_anchored", "anchored", chain, compile)
@@ -308,6 +327,14 @@ def evaluate_kernel(chain: Chain, q_a, q_b, dg, E: np.ndarray, compile: bool = T
     r, J = _evaluate(kernel(chain, compile)[0], q_a.shape[0], (q_a, q_b, poses_column_major(dg)), E,
                      [(6,), (6, F6)])
     return r, J
+
+
+def evaluate_residuals(chain: Chain, q_a, q_b, dg, E: np.ndarray, compile: bool = True) -> np.ndarray:
+    """r (N, 6) of N pairs for the link factors E (4, 4F): :func:`evaluate_kernel`'s residuals, bit for bit,
+    at a third of its cost (no Jacobian)."""
+    q_a, q_b = _rows(q_a), _rows(q_b)
+    return _evaluate(residual_only(chain, compile)[0], q_a.shape[0], (q_a, q_b, poses_column_major(dg)), E,
+                     [(6,)])[0]
 
 
 def evaluate_anchored(chain: Chain, q, T, A, E: np.ndarray, compile: bool = True):

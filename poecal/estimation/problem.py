@@ -332,6 +332,12 @@ class Problem:
         dg = self.obs.pairs[name][2]
         return compiled.evaluate_kernel(self.model.chains[name], qa[rows], qb[rows], dg[rows], E, self.compile)
 
+    def _relative_residuals(self, name, p, E) -> np.ndarray:
+        """The pairs' residuals (N, 6) alone (a line search's cost): the residual-only kernel."""
+        qa, qb = self.joint_values(name, p)
+        dg = self.obs.pairs[name][2]
+        return compiled.evaluate_residuals(self.model.chains[name], qa, qb, dg, E, self.compile)
+
     def _factors(self, chain, p):
         return compiled.factors_at(chain, np.asarray(p, float)[:self.model.n_params])
 
@@ -387,9 +393,7 @@ class Problem:
             if name in self.anchored:
                 out[name] = self._anchored_fit(name, E, ws, p)[0]
             else:
-                n = self.obs.pairs[name][0].shape[0]
-                out[name] = np.concatenate([self._relative(name, p, E, slice(i, i + CHUNK))[0]
-                                            for i in range(0, n, CHUNK)])
+                out[name] = self._relative_residuals(name, p, E)
         for r in out.values():
             r.flags.writeable = False
         ws.last = (self.obs, p.copy(), out)
@@ -485,8 +489,7 @@ class Problem:
             qa, qb, dg = self.obs.pairs[name]
             keep = np.ones(r.shape[0], bool)
             if name in self.anchored:  # the pairs' own relative residuals, not the frames' anchored ones
-                r = np.concatenate([self._relative(name, p, self._factors(self.model.chains[name], p)[0],
-                                                   slice(i, i + CHUNK))[0] for i in range(0, qa.shape[0], CHUNK)])
+                r = self._relative_residuals(name, p, self._factors(self.model.chains[name], p)[0])
                 keep = np.any(qa != qb, axis=1)  # a group's first frame paired with itself says nothing
             dg_n = np.asarray(lie.exp(-r)).reshape(-1, 4, 4) @ dg
             pos.append((np.linalg.norm(dg[:, :3, 3] - dg_n[:, :3, 3], axis=1) * 1e3)[keep])

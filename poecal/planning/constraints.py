@@ -59,10 +59,10 @@ def constraint_functions(robot: Robot, side: str, options: PlanOptions, compile:
     g.append(T_s[2, 3] - T_o[2, 3])
     lo.append(options.epsilon_m + 0.02)
     hi.append(np.inf)
-    for c in options.feet.corners():  # the swing sole's corners above the ground
+    for c in options.feet.corners():  # the swing sole's corners above the ground, and not kicked high
         g.append((T_so @ cs.DM(np.r_[c, 1.0]))[2])
         lo.append(options.clearance_m)
-        hi.append(np.inf)
+        hi.append(options.swing_height_m)
     _, _, spacing = footprints(robot)
     sign = -1.0 if side == "left" else 1.0  # the swing foot stays on its own side
     g.append(sign * T_so[1, 3])

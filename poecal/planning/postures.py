@@ -18,7 +18,7 @@ from ..walking.motion import Motion, minimum_jerk, minimum_jerk_move
 from .options import MAX_SEGMENT_S, SAMPLED_MARGIN, PlanOptions
 from .trajectory import sample_times, speed_bounds
 
-__all__ = ['Stance', 'footprints', 'full_vector', 'ik_legs', 'com_world', 'stance_postures', 'transfer', 'lift', 'slowed', 'posture_pool', 'feasible_move']
+__all__ = ['Stance', 'footprints', 'full_vector', 'ik_legs', 'com_world', 'stance_postures', 'stance_at', 'PELVIS_ROLLS_RAD', 'transfer', 'lift', 'slowed', 'posture_pool', 'feasible_move']
 
 
 @dataclass(frozen=True, eq=False)
@@ -77,8 +77,18 @@ def com_world(robot: Robot, q: np.ndarray, base_side: str, T_world_base: np.ndar
     return T_world_base[:3, :3] @ c + T_world_base[:3, 3]
 
 
+#: Pelvis rolls tried toward the support sole [rad]; the first that keeps every joint inside its range by the wide
+#: phase margin (``SAMPLED_MARGIN`` times ``limit_margin_rad``: an excitation phase starts and ends there) wins. An
+#: upright pelvis carried over one sole tilts the support leg by the hip's offset over the leg's length and the
+#: lifted foot, held flat, asks as much of the swing ankle (Unitree G1: 0.27 rad of its +-0.262 rad ankle roll); a
+#: rolled pelvis carries the upper body's mass over the sole with less of that tilt, as people stand on one foot.
+PELVIS_ROLLS_RAD = np.linspace(0.0, 0.4, 17)
+
+
 def stance_postures(robot: Robot, options: PlanOptions) -> tuple[dict[str, Stance], np.ndarray, dict]:
-    """The two stances and the neutral standing posture (weight between the feet), and the footprints."""
+    """The two stances and the neutral standing posture (weight between the feet), and the footprints: per side
+    the pelvis upright over the support sole, or rolled toward it (:data:`PELVIS_ROLLS_RAD`) where upright
+    leaves a joint nearer to its limit than an excitation phase's margins allow."""
     feet, leg_height, _ = footprints(robot)
     h = options.crouch * leg_height
     legs = robot.legs.chains
@@ -88,32 +98,50 @@ def stance_postures(robot: Robot, options: PlanOptions) -> tuple[dict[str, Stanc
     T_p[2, 3] = h
     q_n = ik_legs(robot, T_p[None], {s: feet[s][None] for s in feet}, mid)
     neutral = full_vector(robot, {s: q_n[s][0] for s in q_n})
+    lim = robot.limits(robot.joint_names)
     stances = {}
-    for side, other in (("left", "right"), ("right", "left")):
-        T_p = np.eye(4)
-        T_p[:3, 3] = [0.0, feet[side][1, 3], h]
-        lifted = feet[other].copy()
-        lifted[2, 3] = options.lift
-        q0 = {s: q_n[s][0] for s in q_n}
-        for _ in range(8):  # the pelvis moved until the centre of mass is over the support sole
+    for side in ("left", "right"):
+        best, why = None, ""
+        for roll in PELVIS_ROLLS_RAD:
             try:
-                qu = ik_legs(robot, T_p[None], {side: feet[side][None], other: lifted[None]}, q0)
+                st = stance_at(robot, options, side, feet, h, {s: q_n[s][0] for s in q_n}, roll)
             except InputError as e:  # the walking simulator's advice ("change the gait") names no plan option
-                what = str(e).split(";")[0].removeprefix("the gait ")  # which joint, how far, its limits
-                raise InputError(f"the planner's stance on the {side} sole (the pelvis upright over it) is beyond "
-                                 f"this robot's joint limits (it {what}); poecal plan cannot plan this robot yet"
-                                 ) from None
-            up = full_vector(robot, {s: qu[s][0] for s in qu})
-            com = com_world(robot, up, side, feet[side])
-            err = com[:2] - feet[side][:2, 3]
-            if np.abs(err).max() < 1e-5:
+                why = why or str(e).split(";")[0].removeprefix("the gait ")  # which joint, how far, its limits
+                continue
+            margin = min(float(np.min(np.minimum(q - lim[:, 0], lim[:, 1] - q))) for q in (st.up, st.down))
+            if best is None or margin > best[0]:
+                best = (margin, st)
+            if margin >= SAMPLED_MARGIN * options.limit_margin_rad:
                 break
-            T_p[:2, 3] -= err
-            q0 = {s: qu[s][0] for s in qu}
-        qd = ik_legs(robot, T_p[None], {side: feet[side][None], other: feet[other][None]}, q0)
-        down = full_vector(robot, {s: qd[s][0] for s in qd})
-        stances[side] = Stance(side, down, up, T_p.copy())
+        if best is None:
+            raise InputError(f"the planner's stance on the {side} sole (the pelvis over it, upright or rolled by "
+                             f"up to {PELVIS_ROLLS_RAD[-1]:.2f} rad) is beyond this robot's joint limits (it {why}); "
+                             "poecal plan cannot plan this robot yet")
+        stances[side] = best[1]
     return stances, neutral, feet
+
+
+def stance_at(robot: Robot, options: PlanOptions, side: str, feet: dict, height_m: float, q0: dict,
+              roll_rad: float) -> Stance:
+    """The stance on ``side`` with the pelvis rolled by ``roll_rad`` toward that sole (0: upright), its position
+    moved until the centre of mass is over the sole (both with the swing sole lifted and with it down)."""
+    other = "right" if side == "left" else "left"
+    T_p = np.eye(4)
+    T_p[:3, :3] = np.asarray(lie.exp(np.r_[(-roll_rad if side == "left" else roll_rad), 0.0, 0.0, 0, 0, 0])
+                             ).reshape(4, 4)[:3, :3]
+    T_p[:3, 3] = [0.0, feet[side][1, 3], height_m]
+    lifted = feet[other].copy()
+    lifted[2, 3] = options.lift
+    for _ in range(8):  # the pelvis moved until the centre of mass is over the support sole
+        qu = ik_legs(robot, T_p[None], {side: feet[side][None], other: lifted[None]}, q0)
+        up = full_vector(robot, {s: qu[s][0] for s in qu})
+        err = com_world(robot, up, side, feet[side])[:2] - feet[side][:2, 3]
+        if np.abs(err).max() < 1e-5:
+            break
+        T_p[:2, 3] -= err
+        q0 = {s: qu[s][0] for s in qu}
+    qd = ik_legs(robot, T_p[None], {side: feet[side][None], other: feet[other][None]}, q0)
+    return Stance(side, full_vector(robot, {s: qd[s][0] for s in qd}), up, T_p.copy())
 
 
 def transfer(robot: Robot, feet: dict, q_from: np.ndarray, q_to: np.ndarray, T_from: np.ndarray,

@@ -386,6 +386,9 @@ def _read_tum_text(path: Path) -> tuple[np.ndarray, np.ndarray]:
             text = f.read()
     except UnicodeDecodeError as e:
         raise InputError(f"{path}: not UTF-8 text at byte {e.start}; save the poses as UTF-8") from None
+    fast = _read_tum_plain(path, text)
+    if fast is not None:
+        return fast
     lines = text.splitlines()
     try:  # numpy's C reader (twice as fast on an hour of poses); any doubt goes to the line-by-line read below
         with warnings.catch_warnings():
@@ -415,6 +418,35 @@ def _read_tum_text(path: Path) -> tuple[np.ndarray, np.ndarray]:
                                  f"{' '.join(parts)[:60]!r}") from None
         raise
     return vals, np.array([k for k, _ in body], dtype=np.int64)
+
+
+def _read_tum_plain(path: Path, text: str) -> tuple[np.ndarray, np.ndarray] | None:
+    """:func:`_read_tum_text` by pyarrow's CSV reader for the layout poses are written in (leading comment lines,
+    then rows of eight numbers, one space apart: an hour of poses in a quarter of numpy's time, the same
+    numbers); None for any other layout (comments or blank lines among the rows, commas, tabs, double spaces),
+    which the general reader takes."""
+    lines = text.split("\n", 64)
+    skip = 0
+    while skip < len(lines) - 1 and (lines[skip].startswith("#") or not lines[skip].strip()):
+        skip += 1
+    body_at = sum(len(ln) + 1 for ln in lines[:skip])
+    body = text[body_at:]
+    if not body or any(c in body for c in ("#", ",", "\t", "  ", "\n\n", "\r\n\r\n")) or text.startswith("\ufeff"):
+        return None
+    import pyarrow as pa
+    import pyarrow.csv as pcsv
+
+    names = [f"c{i}" for i in range(8)]
+    try:
+        table = pcsv.read_csv(pa.py_buffer(body.encode()), read_options=pcsv.ReadOptions(column_names=names),
+                              parse_options=pcsv.ParseOptions(delimiter=" "),
+                              convert_options=pcsv.ConvertOptions(column_types={n: pa.float64() for n in names}))
+    except (pa.ArrowInvalid, pa.ArrowTypeError, pa.ArrowNotImplementedError):
+        return None
+    if table.num_rows == 0 or any(table.column(n).null_count for n in names):
+        return None
+    vals = np.column_stack([table.column(n).to_numpy() for n in names])
+    return vals, np.arange(1, len(vals) + 1, dtype=np.int64) + skip
 
 
 def read_poses(path: str | os.PathLike, time_unit: str = "s") -> PoseLog:

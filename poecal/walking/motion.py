@@ -248,7 +248,7 @@ def check(robot, motion: Motion, feet: Feet = Feet()) -> dict:
     - ``velocity_urdf_share_max``: the largest joint speed as a share of its URDF ``<limit velocity>`` (0 where
       the URDF gives none; above 1: faster than the URDF allows);
     - ``swing_clearance_min_m``: in single support, the lowest corner of the swing sole above the support sole's
-      ground plane;
+      ground plane; ``swing_height_max_m`` the highest;
     - ``double_support_offplane_max``: in double support, the largest height (m), roll or pitch (rad) of one sole
       in the other's frame (0: flat on one plane);
     - ``com_margin_min_m``: the smallest distance of the centre of mass inside the support polygon (the support
@@ -272,7 +272,7 @@ def check(robot, motion: Motion, feet: Feet = Feet()) -> dict:
     T = {}  # sole -> pelvis of each leg
     for side in ("left", "right"):
         T[side] = sup[side].fk(motion.select(sup[side].joint_names))
-    clearance, height_diff, offplane = np.inf, np.inf, 0.0
+    clearance, height_diff, offplane, swing_top = np.inf, np.inf, 0.0, -np.inf
     com_margin = zmp_margin = np.inf
     support = motion.support
     corners = np.c_[feet.corners(), np.ones(4)]
@@ -291,6 +291,7 @@ def check(robot, motion: Motion, feet: Feet = Feet()) -> dict:
         T_so = T[side][m] @ np.linalg.inv(T[other][m])  # the other sole in the support sole's frame
         z = np.einsum("nij,kj->nki", T_so, corners)[:, :, 2]
         clearance = min(clearance, float(z.min()))
+        swing_top = max(swing_top, float(z.max()))
         height_diff = min(height_diff, float(np.min(T[side][m][:, 2, 3] - T[other][m][:, 2, 3])))
         com_margin = min(com_margin, float(signed_distance_inside(com[side][m, :2], rect).min()))
         zmp_margin = min(zmp_margin, float(signed_distance_inside(zmp[side][m], rect).min()))
@@ -310,6 +311,7 @@ def check(robot, motion: Motion, feet: Feet = Feet()) -> dict:
     return {"limit_margin_min": margin, "velocity_max": float(np.abs(v).max()),
             "velocity_urdf_share_max": float(share.max(initial=0.0)),
             "acceleration_max": float(np.abs(a).max()) if a.size else 0.0,
-            "swing_clearance_min_m": clearance, "double_support_offplane_max": offplane,
+            "swing_clearance_min_m": clearance, "swing_height_max_m": swing_top,
+            "double_support_offplane_max": offplane,
             "com_margin_min_m": com_margin, "zmp_margin_min_m": zmp_margin,
             "pelvis_height_diff_min_m": height_diff}
