@@ -449,6 +449,11 @@ def test_a_bad_plan_or_motion_is_named_in_one_line(tmp_path, dyros_plan):
                 "--camera", "Camera", "--balance-margin", 0.04, "--out", tmp_path / "p")
     assert one_line_error(r) and "--balance-margin 0.04" in r.stderr and "--sole" in r.stderr, r.stderr
     assert not (tmp_path / "p").exists()
+    # a swing height the lifted sole already exceeds
+    r = run_cli("plan", "--urdf", DYROS_DIR / "nominal.urdf", "--left-foot", "L_Sole", "--right-foot", "R_Sole",
+                "--camera", "Camera", "--swing-height", 0.05, "--out", tmp_path / "p")
+    assert one_line_error(r) and "--swing-height 0.05 m is not above the lifted sole's 0.08 m" in r.stderr, r.stderr
+    assert not (tmp_path / "p").exists()
     text = (out / "motion.csv").read_text().splitlines()
     for name, lines, says in (
             ("label", [text[0], text[1], text[2].rsplit(",", 1)[0] + ",walking"], "support 'walking'"),

@@ -366,3 +366,41 @@ def test_a_stray_quote_in_the_header_and_a_bad_cell_are_one_line(tmp_path):
     path.write_bytes(b'time,a,"b\n0,0.1,\x00.2\n0.005,0.11,0.21\n0.01,0.12,0.22\n')
     with pytest.raises(InputError, match=r"j.csv: column 'b' line 2 is '\\x00.2', not a number"):
         data.read_columns(path, "joint", ["time", "a", "b"], required=["time"])
+
+
+def test_camera_poses_read_the_same_in_every_layout_and_rows_are_named_by_their_line(tmp_path):
+    """TUM poses as poecal writes them (comment lines, then rows one space apart) go through pyarrow's CSV
+    reader; comments or blank lines among the rows, commas, tabs and double spaces through the general reader:
+    the same numbers (compared with numpy's reader) in every layout, and a bad row named by its file line."""
+    from poecal.walking import data as data_mod
+
+    rng = np.random.default_rng(8)
+    n = 50
+    quat = rng.normal(size=(n, 4))
+    quat /= np.linalg.norm(quat, axis=1, keepdims=True)
+    vals = np.c_[np.arange(n) * 0.033 + 1.0, rng.normal(size=(n, 3)), quat]
+    rows = [" ".join(repr(float(x)) for x in r) for r in vals]
+    layouts = {
+        "plain": "# header\n# timestamp tx ty tz qx qy qz qw\n" + "\n".join(rows) + "\n",
+        "no_header": "\n".join(rows),
+        "comment_among_rows": "\n".join(rows[:10]) + "\n# a note\n" + "\n".join(rows[10:]) + "\n",
+        "blank_line": "\n".join(rows[:10]) + "\n\n" + "\n".join(rows[10:]) + "\n",
+        "commas": "\n".join(r.replace(" ", ",") for r in rows),
+        "tabs": "\n".join(r.replace(" ", "\t") for r in rows),
+        "double_spaces": "\n".join(r.replace(" ", "  ") for r in rows),
+        "crlf": "# header\r\n" + "\r\n".join(rows) + "\r\n",
+    }
+    expected = data_mod.poses_from_array(tmp_path / "x.tum", vals)
+    for name, text in layouts.items():
+        path = tmp_path / f"{name}.tum"
+        path.write_text(text, newline="")
+        got = data_mod.read_poses(path)
+        np.testing.assert_array_equal(got.time_s, expected.time_s, err_msg=name)
+        np.testing.assert_array_equal(got.T_world_camera, expected.T_world_camera, err_msg=name)
+    bad = vals.copy()
+    bad[7, 4:] *= 2.0  # a quaternion of norm 2 on data row 8, file line 10 after the two comment lines
+    path = tmp_path / "bad.tum"
+    path.write_text("# header\n# timestamp tx ty tz qx qy qz qw\n" +
+                    "\n".join(" ".join(repr(float(x)) for x in r) for r in bad) + "\n")
+    with pytest.raises(InputError, match=r"bad\.tum: row 10 quaternion norm is 2"):
+        data_mod.read_poses(path)

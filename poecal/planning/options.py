@@ -116,8 +116,8 @@ class PlanOptions:
                              f"{self.feet.width_m:g} m (--sole); give a balance margin below "
                              f"{room / SAMPLED_MARGIN:.3g} m or a larger --sole")
         if not (np.isfinite(self.swing_height_m) and self.swing_height_m > self.lift + self.clearance_m):
-            raise InputError(f"plan option swing_height_m is {self.swing_height_m!r} m; give a height above the lifted "
-                             f"sole's {self.lift:g} m plus the clearance {self.clearance_m:g} m")
+            raise InputError(f"plan option --swing-height {self.swing_height_m!r} m is not above the lifted sole's "
+                             f"{self.lift:g} m plus the clearance {self.clearance_m:g} m; give a larger height")
         if not (0 <= self.limit_margin_rad < MAX_LIMIT_MARGIN_RAD):
             raise InputError(f"plan option limit_margin_rad is {self.limit_margin_rad:g} rad; give a margin from 0 "
                              f"to {MAX_LIMIT_MARGIN_RAD:g} rad inside each joint limit")
