@@ -404,3 +404,10 @@ def test_camera_poses_read_the_same_in_every_layout_and_rows_are_named_by_their_
                     "\n".join(" ".join(repr(float(x)) for x in r) for r in bad) + "\n")
     with pytest.raises(InputError, match=r"bad\.tum: row 10 quaternion norm is 2"):
         data_mod.read_poses(path)
+    import subprocess
+    import sys
+
+    code = ("import sys; from poecal.walking import data; "
+            f"p = data.read_poses({str(tmp_path / 'plain.tum')!r}); print(len(p.time_s), 'pandas' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.split() == [str(n), "False"]  # (pyarrow's ChunkedArray.to_numpy loads pandas: 0.3 s)

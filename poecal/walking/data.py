@@ -431,7 +431,7 @@ def _read_tum_plain(path: Path, text: str) -> tuple[np.ndarray, np.ndarray] | No
         skip += 1
     body_at = sum(len(ln) + 1 for ln in lines[:skip])
     body = text[body_at:]
-    if not body or any(c in body for c in ("#", ",", "\t", "  ", "\n\n", "\r\n\r\n")) or text.startswith("\ufeff"):
+    if not body or any(c in body for c in ("#", ",", "\t", "  ", "\n\n", "\r\n\r\n")):
         return None
     import pyarrow as pa
     import pyarrow.csv as pcsv
@@ -445,7 +445,7 @@ def _read_tum_plain(path: Path, text: str) -> tuple[np.ndarray, np.ndarray] | No
         return None
     if table.num_rows == 0 or any(table.column(n).null_count for n in names):
         return None
-    vals = np.column_stack([table.column(n).to_numpy() for n in names])
+    vals = np.column_stack([files.numpy_column(table.column(n)) for n in names])  # (no pandas: 0.3 s to load)
     return vals, np.arange(1, len(vals) + 1, dtype=np.int64) + skip
 
 
