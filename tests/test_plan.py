@@ -452,7 +452,8 @@ def test_a_bad_plan_or_motion_is_named_in_one_line(tmp_path, dyros_plan):
     # a swing height the lifted sole already exceeds
     r = run_cli("plan", "--urdf", DYROS_DIR / "nominal.urdf", "--left-foot", "L_Sole", "--right-foot", "R_Sole",
                 "--camera", "Camera", "--swing-height", 0.05, "--out", tmp_path / "p")
-    assert one_line_error(r) and "--swing-height 0.05 m is not above the lifted sole's 0.08 m" in r.stderr, r.stderr
+    assert one_line_error(r) and "--swing-height 0.05 (0.0447 m of this robot's 0.894 m legs) is not above the " \
+        "lifted sole's 0.08 m" in r.stderr, r.stderr
     assert not (tmp_path / "p").exists()
     text = (out / "motion.csv").read_text().splitlines()
     for name, lines, says in (
@@ -513,7 +514,7 @@ def test_a_phase_travels_to_a_far_feasible_posture_and_keeps_every_constraint(na
     assert c["limit_margin_min"] >= opts.limit_margin_rad
     assert c["com_margin_min_m"] >= opts.feet.com_margin_m
     assert c["swing_clearance_min_m"] >= opts.clearance_m
-    assert c["swing_height_max_m"] <= opts.swing_height_m  # a swing leg kept low, not kicked
+    assert c["swing_height_max_m"] <= opts.swing_height * postures.footprints(robot)[1]  # a swing leg not kicked
     assert c["pelvis_height_diff_min_m"] >= opts.epsilon_m
     # far apart: each support-chain joint spread over twice the range a whole walk uses (measured: 2.5-4x on
     # DYROS-JET's ankle roll and knee, 10x on its hip roll)
@@ -531,7 +532,7 @@ def test_a_phase_travels_to_a_far_feasible_posture_and_keeps_every_constraint(na
     assert c["velocity_max"] <= opts.velocity_rad_s and c["acceleration_max"] <= opts.acceleration_rad_s2
     assert c["com_margin_min_m"] >= opts.feet.com_margin_m and c["zmp_margin_min_m"] >= opts.feet.com_margin_m
     assert c["swing_clearance_min_m"] > 0.0  # (the clearance is kept at the optimiser's samples)
-    assert c["swing_height_max_m"] <= opts.swing_height_m + 0.01  # (and the height, between them within 1 cm)
+    assert c["swing_height_max_m"] <= opts.swing_height * postures.footprints(robot)[1] + 0.01  # (and the height)
     np.testing.assert_allclose(q[0], st.up, atol=1e-12)
     assert np.abs(np.diff(q[-3:], axis=0)).max() * opts.rate_hz < 0.01  # at rest at the destination (rad/s)
     before = design.predicted_error(dsg.S, dsg.F, dsg.prior_var)
@@ -746,15 +747,16 @@ def test_a_stance_rolls_the_pelvis_where_an_upright_one_is_beyond_the_joint_limi
 def test_unitree_g1_is_planned_within_its_limits_its_balance_and_the_swing_height():
     """Unitree G1 (its pelvis rolled on one foot: its upright stance is beyond its ankle rolls' limits) gets a
     15 s plan whose own checks keep every bound: the joint limits' margin, the bodies' ZMP and the centre of mass
-    inside the sole by the balance margin, the swing sole above the ground and at most ``swing_height_m`` up
-    (the unbounded planner swung G1's free foot 1.2 m up in a 60 s plan), and what it determines beats a walk's."""
+    inside the sole by the balance margin, the swing sole above the ground and at most ``swing_height`` of the
+    leg's height up (the unbounded planner swung G1's free foot 1.2 m up in a 60 s plan)."""
     g1 = Robot.load(datasets.robot_spec("g1"))
     opts = options.PlanOptions(duration_s=15.0)
     p = schedule.plan(g1, opts)
     c = p.summary.to_json()["checks"]
     assert c["limit_margin_min"] >= opts.limit_margin_rad - 1e-6
     assert c["zmp_margin_min_m"] >= opts.feet.com_margin_m - 1e-6 and c["com_margin_min_m"] >= opts.feet.com_margin_m
-    assert c["swing_clearance_min_m"] >= -1e-9 and c["swing_height_max_m"] <= opts.swing_height_m + 0.01
+    top = opts.swing_height * postures.footprints(g1)[1]
+    assert c["swing_clearance_min_m"] >= -1e-9 and c["swing_height_max_m"] <= top + 0.01
     assert c["velocity_max"] <= opts.velocity_rad_s + 1e-6
     assert set(p.motion.support) == {"double", "left", "right"}
 

@@ -37,8 +37,9 @@ def register(parser) -> None:
                         help="the sole's rectangle about the foot link's origin [m]")
     parser.add_argument("--balance-margin", type=common.non_negative, default=d.feet.com_margin_m,
                         help="centre of mass and ZMP kept inside the support polygon by [m]")
-    parser.add_argument("--swing-height", type=common.positive, default=d.swing_height_m,
-                        help="the swing sole kept at most this high over the support sole's plane [m]")
+    parser.add_argument("--swing-height", type=common.positive, default=d.swing_height,
+                        help="the swing sole kept at most this share of the straight-leg height over the support "
+                             "sole's plane")
     parser.add_argument("--camera-rate", type=common.positive, default=d.camera_rate_hz,
                         help="the odometry's rate the design assumes [Hz]")
     parser.add_argument("--rate", type=common.positive, default=d.rate_hz, help="motion.csv rate [Hz] (>= 100)")
@@ -51,7 +52,7 @@ def plan_options(args) -> PlanOptions:
                    acceleration_rad_s2=args.acceleration, limit_margin_rad=args.limit_margin,
                    feet=Feet(args.sole[0], args.sole[1], args.balance_margin), camera_rate_hz=args.camera_rate,
                    rate_hz=args.rate, epsilon_m=args.epsilon, stance_s=args.stance, refine_passes=args.refine,
-                   swing_height_m=args.swing_height)
+                   swing_height=args.swing_height)
 
 
 def run(args) -> int:

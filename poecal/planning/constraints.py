@@ -11,6 +11,7 @@ import casadi as cs
 import numpy as np
 from scipy import sparse
 
+from ..errors import InputError
 from ..estimation import kernel_cache
 from ..geometry import inertia, lie
 from ..geometry.robot import Robot
@@ -59,11 +60,16 @@ def constraint_functions(robot: Robot, side: str, options: PlanOptions, compile:
     g.append(T_s[2, 3] - T_o[2, 3])
     lo.append(options.epsilon_m + 0.02)
     hi.append(np.inf)
+    _, leg_height, spacing = footprints(robot)
+    top = options.swing_height * leg_height
+    if top <= options.lift + options.clearance_m:
+        raise InputError(f"plan option --swing-height {options.swing_height:g} ({top:.3g} m of this robot's "
+                         f"{leg_height:.3g} m legs) is not above the lifted sole's {options.lift:g} m plus the "
+                         f"clearance {options.clearance_m:g} m; give a larger share")
     for c in options.feet.corners():  # the swing sole's corners above the ground, and not kicked high
         g.append((T_so @ cs.DM(np.r_[c, 1.0]))[2])
         lo.append(options.clearance_m)
-        hi.append(options.swing_height_m)
-    _, _, spacing = footprints(robot)
+        hi.append(top)
     sign = -1.0 if side == "left" else 1.0  # the swing foot stays on its own side
     g.append(sign * T_so[1, 3])
     lo.append(0.6 * spacing)

@@ -64,9 +64,9 @@ class PlanOptions:
     acceleration_rad_s2: float = 4.0
     limit_margin_rad: float = 0.05
     clearance_m: float = 0.02
-    # the swing sole's corners at most this high over the support sole's plane: a swing leg the optimiser is free
-    # to raise kicks (G1's 60 s plan lifted its foot 1.2 m, above the pelvis, and fell at 4.9 s under physics)
-    swing_height_m: float = 0.25
+    # the swing sole's corners at most this share of the straight-leg height over the support sole's plane: a
+    # swing leg the optimiser is free to raise kicks (60 s plans lifted the foot 1.2 m on G1, 1.6 m on TALOS)
+    swing_height: float = 0.4
     epsilon_m: float = DEFAULT_EPSILON_M  # the support detection the motion must satisfy (paper eq. 1)
     feet: Feet = field(default_factory=Feet)
     crouch: float = 0.92  # pelvis height over the soles, as a share of the straight-leg height
@@ -115,9 +115,9 @@ class PlanOptions:
                              f"constraint samples) leaves no room on a sole {self.feet.length_m:g} x "
                              f"{self.feet.width_m:g} m (--sole); give a balance margin below "
                              f"{room / SAMPLED_MARGIN:.3g} m or a larger --sole")
-        if not (np.isfinite(self.swing_height_m) and self.swing_height_m > self.lift + self.clearance_m):
-            raise InputError(f"plan option --swing-height {self.swing_height_m!r} m is not above the lifted sole's "
-                             f"{self.lift:g} m plus the clearance {self.clearance_m:g} m; give a larger height")
+        if not (np.isfinite(self.swing_height) and 0 < self.swing_height <= 2):
+            raise InputError(f"plan option --swing-height {self.swing_height!r}: give a share of the straight-leg "
+                             "height above 0 and at most 2")
         if not (0 <= self.limit_margin_rad < MAX_LIMIT_MARGIN_RAD):
             raise InputError(f"plan option limit_margin_rad is {self.limit_margin_rad:g} rad; give a margin from 0 "
                              f"to {MAX_LIMIT_MARGIN_RAD:g} rad inside each joint limit")
