@@ -58,8 +58,10 @@ def test_the_documented_command_says_the_model_does_not_fit(tmp_path):
     assert "likely causes: the support sole moved within" in r.stderr
     r = run_cli(*COMMAND, "--out", out, "--no-report", "--accept-misfit")
     assert r.returncode == 0, r.stderr
-    summary = json.loads((out / "summary.json").read_text())
+    text = (out / "summary.json").read_text()
+    summary = json.loads(text)
     assert 2 < summary["sigma_scale"] < 6 and "contradict the model" in summary["misfit"]
+    assert "\u27e8" not in text and "with sigma_trans_m" in summary["misfit"]  # option marks rendered as keywords
     noise = summary["noise_shape"]
     assert noise["changed"] and 4 < noise["ratio_mrad_per_mm"] < 5.5
     motion = summary["sole_motion"]  # the long stances' soles rolled and twisted far beyond the noise

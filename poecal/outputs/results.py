@@ -24,10 +24,11 @@ from typing import Iterable, Iterator, Mapping
 import numpy as np
 
 from .. import __version__, files
+from ..errors import render
 from ..errors import InputError
 
 __all__ = ["MANIFEST", "SUMMARY", "CALIBRATED_URDF", "NOMINAL_URDF", "REPORT", "TABLES", "REQUIRED", "KINDS",
-           "check_destination", "Writer", "writing", "json_default", "register_derived", "ResultFolder", "read"]
+           "check_destination", "Writer", "writing", "json_default", "rendered", "register_derived", "ResultFolder", "read"]
 
 MANIFEST = "manifest.json"
 SUMMARY = "summary.json"
@@ -145,8 +146,10 @@ class Writer:
         return p
 
     def json(self, name: str, data: Mapping) -> Path:
+        """``data`` as JSON, its messages' option marks written as keywords (``sigma_trans_m``, not a mark only
+        poecal's own renderers read)."""
         p = self.path(name)
-        files.write_text(p, json.dumps(data, indent=1, default=json_default, allow_nan=True))
+        files.write_text(p, json.dumps(rendered(data), indent=1, default=json_default, allow_nan=True))
         return p
 
     def text(self, name: str, text: str) -> Path:
@@ -179,6 +182,18 @@ def writing(out: str | os.PathLike, kind: str, inputs: Iterable = ()) -> Iterato
         w = Writer(stage, kind)
         yield w
         w.finish()
+
+
+def rendered(data):
+    """``data`` (dicts, lists, tuples, strings, numbers) with every string's option marks rendered
+    (:func:`poecal.errors.render`)."""
+    if isinstance(data, str):
+        return render(data)
+    if isinstance(data, Mapping):
+        return {k: rendered(v) for k, v in data.items()}
+    if isinstance(data, (list, tuple)):
+        return [rendered(v) for v in data]
+    return data
 
 
 def json_default(o):
