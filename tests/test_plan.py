@@ -640,6 +640,11 @@ def test_a_phase_never_asks_a_joint_for_more_speed_than_its_urdf_declares(tmp_pa
     for bad in (0, 2.5, True):
         with pytest.raises(InputError, match=f"draft_iterations is {bad!r}; give a positive number of iterations"):
             options.PlanOptions(draft_iterations=bad)
+    for name, bad, says in (("swing_height", "a", "give a finite number"), ("swing_height", None, "give a finite"),
+                            ("limit_margin_rad", "0.05", "give a finite number"), ("duration_s", "60", "positive"),
+                            ("duration_s", True, "positive"), ("swing_height", 3.0, "at most 2")):
+        with pytest.raises(InputError, match=says):  # an API argument of the wrong kind: InputError, not TypeError
+            options.PlanOptions(**{name: bad})
     st, cons, dsg, target, rng = left_phase_ends(robot, opts, seed=2)
     q, _ = excitation.excite(robot, st, dsg, opts, rng, cons, st.up, target)
     q = np.vstack([q, target])

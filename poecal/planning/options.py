@@ -86,10 +86,15 @@ class PlanOptions:
     seed: int = 0
 
     def __post_init__(self):
+        for name in ("swing_height", "limit_margin_rad", "clearance_m", "epsilon_m"):  # numbers before any comparison
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)) or not np.isfinite(v):
+                raise InputError(f"plan option {name} is {v!r}; give a finite number")
         for name in ("duration_s", "rate_hz", "camera_rate_hz", "design_rate_hz", "excite_s", "stance_s", "transfer_s",
                      "lift_s", "velocity_rad_s", "acceleration_rad_s2"):
             v = getattr(self, name)
-            if not (np.isfinite(v) and v > 0):
+            if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)) or not (
+                    np.isfinite(v) and v > 0):
                 raise InputError(f"plan option {name} is {v!r}; give a positive number")
         for name in ("max_iterations", "draft_iterations"):
             v = getattr(self, name)
@@ -115,7 +120,7 @@ class PlanOptions:
                              f"constraint samples) leaves no room on a sole {self.feet.length_m:g} x "
                              f"{self.feet.width_m:g} m (--sole); give a balance margin below "
                              f"{room / SAMPLED_MARGIN:.3g} m or a larger --sole")
-        if not (np.isfinite(self.swing_height) and 0 < self.swing_height <= 2):
+        if not 0 < self.swing_height <= 2:
             raise InputError(f"plan option --swing-height {self.swing_height!r}: give a share of the straight-leg "
                              "height above 0 and at most 2")
         if not (0 <= self.limit_margin_rad < MAX_LIMIT_MARGIN_RAD):
