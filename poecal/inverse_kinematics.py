@@ -23,7 +23,6 @@ from .geometry.chain import Chain
 __all__ = ["ik_kernel", "ik_function", "solve_ik"]
 
 
-
 def _ik_symbolic(chain: Chain) -> cs.Function:
     q = cs.SX.sym("q", chain.n_joints)
     p = cs.SX.sym("p", chain.n_params)

@@ -133,14 +133,14 @@ def _exists(path: Path, what: str) -> None:
         raise InputError(f"{path}: is a folder; give the {what} file")
 
 
-def _leading_comments(path: Path) -> int:
-    """Number of lines starting with ``#`` before a CSV's header."""
+def _leading_comments(lines: Iterable[str], blank: bool = False) -> int:
+    """Number of leading ``lines`` that start with ``#`` (a CSV's before its header; with ``blank``, blank lines
+    among them count too)."""
     n = 0
-    with open(path, encoding="utf-8-sig", errors="replace") as f:
-        for line in f:
-            if not line.lstrip().startswith("#"):
-                break
-            n += 1
+    for line in lines:
+        if not (line.lstrip().startswith("#") or (blank and not line.strip())):
+            break
+        n += 1
     return n
 
 
@@ -181,7 +181,8 @@ def read_columns(path: Path, what: str, wanted: Sequence[str], required: Sequenc
             import pyarrow as pa
             import pyarrow.csv as pcsv
 
-            skip = _leading_comments(path)
+            with open(path, encoding="utf-8-sig", errors="replace") as f:
+                skip = _leading_comments(f)
             with open(path, encoding="utf-8-sig", errors="replace") as f:
                 for _ in range(skip):
                     f.readline()
@@ -425,12 +426,9 @@ def _read_tum_plain(path: Path, text: str) -> tuple[np.ndarray, np.ndarray] | No
     then rows of eight numbers, one space apart: an hour of poses in a quarter of numpy's time, the same
     numbers); None for any other layout (comments or blank lines among the rows, commas, tabs, double spaces),
     which the general reader takes."""
-    lines = text.split("\n", 64)
-    skip = 0
-    while skip < len(lines) - 1 and (lines[skip].startswith("#") or not lines[skip].strip()):
-        skip += 1
-    body_at = sum(len(ln) + 1 for ln in lines[:skip])
-    body = text[body_at:]
+    head = text.split("\n", 64)[:-1]  # (a longer header has comments in what follows: the general reader's)
+    skip = _leading_comments(head, blank=True)
+    body = text[sum(len(ln) + 1 for ln in head[:skip]):]
     if not body or any(c in body for c in ("#", ",", "\t", "  ", "\n\n", "\r\n\r\n")):
         return None
     import pyarrow as pa
