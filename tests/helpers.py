@@ -7,6 +7,7 @@ import importlib
 import io
 import os
 import pkgutil
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -24,6 +25,10 @@ from poecal.options import PairOptions
 REPO = Path(__file__).resolve().parent.parent
 DYROS_DIR = REPO / "datasets" / "dyros_jet"
 SHARED = REPO.parent / "shared"
+#: The compiler of the generated model file (megabytes of straight-line C) where a test builds a program from it:
+#: clang when the machine has it (TALOS's 3.3 MB at -O0: 3.2 s against gcc's 9-13 s), else cc. Every generated
+#: file is also compiled by gcc, g++ and clang in test_codegen's strict builds.
+MODEL_CC = shutil.which("clang") or shutil.which("cc") or shutil.which("gcc")
 #: The paper's uniform increment noise (+-0.1 mrad, +-0.2 mm) as per-component std.
 PAPER_SIGMA = dict(sigma_rot_rad=1e-4 / np.sqrt(3), sigma_trans_m=2e-4 / np.sqrt(3))
 

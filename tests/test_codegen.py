@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from helpers import run_cli
+from helpers import MODEL_CC, run_cli
 
 from poecal.estimation import residual, streaming
 from poecal.geometry import lie, urdf
@@ -81,11 +81,12 @@ def dyros_model(path=DYROS / "nominal.urdf"):
 
 def build(src: Path, harness: bool = True) -> Path:
     objs = []
-    # the generated model (3.3 MB of straight-line C for DYROS-JET) at -O0: 12 s against 22 s at -O1 (no
+    # the generated model (3.3 MB of straight-line C for DYROS-JET) at -O0: gcc 12 s against 22 s at -O1 (no
     # fast-math at either level: what the tests compare to 1e-12 does not depend on it)
     for name, level in (("poecal_model.c", "-O0"), ("poecal_robot.c", "-O1")):
         obj = src / (name[:-2] + ".o")
-        subprocess.run([CC, level, "-std=c99", *STRICT, "-c", str(src / name), "-o", str(obj)], check=True)
+        cc = MODEL_CC if name == "poecal_model.c" else CC
+        subprocess.run([cc, level, "-std=c99", *STRICT, "-c", str(src / name), "-o", str(obj)], check=True)
         objs.append(str(obj))
     subprocess.run([CC, "-O1", "-std=c99", *STRICT, "-o", str(src / "example"), str(src / "example.c"), *objs, "-lm"],
                    check=True)
@@ -201,7 +202,7 @@ def regenerate_golden():
 
 def test_hostile_names_compile_and_stay_strings(tmp_path):
     evil = 'J1"; } int x = system("rm -rf /"); /* ??= */ const char* y = {"'
-    # the small robot: what is tested is the names, in every generated file (the model compiles in 7 s, not 12)
+    # the small robot: what is tested is the names, in every generated file (its model compiles in a third of the time)
     (tmp_path / "evil.urdf").write_text(SMALL_URDF.replace('"l_knee"', '"' + evil.replace('"', "&quot;") + '"'))
     model = small_model(tmp_path / "evil.urdf")
     assert f"{evil}.wx" in model.param_names
@@ -219,7 +220,8 @@ def test_hostile_names_compile_and_stay_strings(tmp_path):
         assert "system" not in code and "rm -rf" not in code
     objs = []
     for name in ("robot_evil_model.c", "robot_evil_robot.c", "robot_evil_monitor.c"):
-        subprocess.run([CC, "-O0", "-std=c99", "-Wall", "-Werror=implicit-function-declaration", "-c",
+        cc = MODEL_CC if name.endswith("_model.c") else CC
+        subprocess.run([cc, "-O0", "-std=c99", "-Wall", "-Werror=implicit-function-declaration", "-c",
                         str(out / name), "-o", str(out / (name + ".o"))], check=True, capture_output=True)
         objs.append(str(out / (name + ".o")))
     prog = out / "names.c"
@@ -335,7 +337,8 @@ def test_generated_headers_link_from_cpp(small_sources, tmp_path):
     objs = []
     for name in ("small_model.c", "small_robot.c", "small_monitor.c"):
         obj = tmp_path / (name[:-2] + ".o")
-        subprocess.run([CC, "-std=gnu17", "-O0", "-c", str(src / name), "-o", str(obj)], check=True)
+        cc = MODEL_CC if name.endswith("_model.c") else CC
+        subprocess.run([cc, "-std=gnu17", "-O0", "-c", str(src / name), "-o", str(obj)], check=True)
         objs.append(str(obj))
     (tmp_path / "user.cpp").write_text(CPP_USER)
     subprocess.run([gxx, "-std=c++17", *STRICT, "-I", str(src), "-o", str(tmp_path / "user"),
@@ -374,7 +377,7 @@ def test_the_generated_fk_with_joint_deflection_matches_python(tmp_path):
     header = (src / "leg_robot.h").read_text()
     assert "leg_fk_leg_deflected" in header and "a test torque (N m)" in header
     (src / "deflected.c").write_text(DEFLECTED)
-    subprocess.run([CC, "-O0", "-std=c99", *STRICT, "-o", str(src / "deflected"), str(src / "deflected.c"),
+    subprocess.run([MODEL_CC, "-O0", "-std=c99", *STRICT, "-o", str(src / "deflected"), str(src / "deflected.c"),
                     str(src / "leg_robot.c"), str(src / "leg_model.c"), "-lm"], check=True)
     rng = np.random.default_rng(4)
     q = rng.uniform(-0.5, 0.5, (6, chain.n_joints))

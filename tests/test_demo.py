@@ -13,6 +13,7 @@ from poecal.jobs import demo
 from poecal.outputs import report
 from poecal.errors import InputError
 
+from helpers import run_cli
 
 
 @pytest.fixture(scope="module")
@@ -66,7 +67,7 @@ def test_report_embeds_every_figure_and_answers_the_questions(demo_dir):
 def test_report_command_regenerates(demo_dir):
     (demo_dir / "support.svg").unlink()
     (demo_dir / "report.html").unlink()
-    r = subprocess.run([sys.executable, "-m", "poecal.cli", "report", str(demo_dir)], capture_output=True, text=True)
+    r = run_cli("report", demo_dir)
     assert r.returncode == 0, r.stderr
     assert (demo_dir / "support.svg").exists() and (demo_dir / "report.html").exists()
 
@@ -74,7 +75,7 @@ def test_report_command_regenerates(demo_dir):
 def test_report_of_a_non_result_folder(tmp_path):
     with pytest.raises(InputError, match="not a poecal result folder"):
         report.render(tmp_path)
-    r = subprocess.run([sys.executable, "-m", "poecal.cli", "report", str(tmp_path)], capture_output=True, text=True)
+    r = run_cli("report", tmp_path)
     assert r.returncode == 2 and "not a poecal result folder" in r.stderr and "Traceback" not in r.stderr
 
 
@@ -93,7 +94,7 @@ def test_the_demo_command_it_names_gives_the_same_calibration(demo_dir, tmp_path
 
     s = json.loads((demo_dir / "summary.json").read_text())
     args = shlex.split(s["demo"]["same_as"].replace("OUT", str(tmp_path / "again")))[1:]
-    r = subprocess.run([sys.executable, "-m", "poecal.cli", *args], capture_output=True, text=True, cwd=demo_dir)
+    r = run_cli(*args, cwd=demo_dir)
     assert r.returncode == 0, r.stderr
     again = json.loads((tmp_path / "again" / "summary.json").read_text())
     assert (again["iterations"], again["rank"], again["solver_status"]) == (s["iterations"], s["rank"],
@@ -122,7 +123,6 @@ def test_a_long_walks_distribution_is_drawn_through_few_quantiles():
 def test_the_report_of_a_walk_without_truth_describes_only_the_training_panel(tmp_path, walk_files):
     """A calibration from logs alone (no truth to compare with): one error panel, and a caption that says so,
     not the held-out and random panels of a simulation's report; direction labels end on whole terms."""
-    from helpers import run_cli
 
     r = run_cli("calibrate", "--robot", "dyros_jet", "--joints", walk_files / "joints.csv", "--poses",
                 walk_files / "camera.tum", "--out", tmp_path / "cal")

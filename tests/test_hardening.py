@@ -10,13 +10,12 @@ import os
 import signal
 import subprocess
 import sys
-import textwrap
 import time
 from pathlib import Path
 
 import numpy as np
 import pytest
-from helpers import DYROS_DIR, one_line_error, run_cli
+from helpers import DYROS_DIR, one_line_error, preload_commands, run_cli
 
 from poecal import datasets
 from poecal.estimation import compiled, kernel_cache
@@ -200,17 +199,33 @@ def assert_complete(folder: Path) -> str:
     return str(res.summary["wall_time_s"])
 
 
-SLOW_WRITER = textwrap.dedent("""
-    import sys, time
+def killed_while_writing(args: list[str], delay_s: float) -> None:
+    """``poecal ARGS`` in a child forked from this process (its modules loaded: the delay counts from the
+    command's start, not the interpreter's), every file it writes 0.15 s slower, killed with SIGKILL after
+    ``delay_s``."""
+    import poecal.cli
     from poecal import files
-    real = files.write_text
-    def slow(target, text):
-        time.sleep(0.15)
-        real(target, text)
-    files.write_text = slow
-    from poecal import cli
-    sys.exit(cli.main(sys.argv[1:]))
-""")
+
+    preload_commands()
+    pid = os.fork()
+    if pid == 0:  # the child: never returns into pytest
+        try:
+            null = os.open(os.devnull, os.O_WRONLY)
+            os.dup2(null, 1)
+            os.dup2(null, 2)
+            real = files.write_text
+
+            def slow(target, text):
+                time.sleep(0.15)
+                real(target, text)
+
+            files.write_text = slow
+            poecal.cli.main(args)
+        finally:
+            os._exit(0)
+    time.sleep(delay_s)
+    os.kill(pid, signal.SIGKILL)
+    os.waitpid(pid, 0)
 
 
 def test_a_run_killed_while_writing_leaves_the_old_or_the_new_result(walk_files, tmp_path):
@@ -220,12 +235,8 @@ def test_a_run_killed_while_writing_leaves_the_old_or_the_new_result(walk_files,
     old = assert_complete(out)
     seen = {"old": 0, "new": 0}
     args = [str(a) for a in calibrate_args(walk_files, out)]
-    for delay in (0.2, 0.5, 0.8, 1.1, 1.4, 1.7, 2.0, 2.6, 3.5):
-        p = subprocess.Popen([sys.executable, "-c", SLOW_WRITER, *args], stdout=subprocess.DEVNULL,
-                             stderr=subprocess.DEVNULL)
-        time.sleep(delay)
-        p.send_signal(signal.SIGKILL)
-        p.wait()
+    for delay in (0.05, 0.2, 0.4, 0.6, 0.8, 1.0, 1.3, 1.9, 2.8):
+        killed_while_writing(args, delay)
         now = assert_complete(out)
         seen["old" if now == old else "new"] += 1
         old = now
@@ -620,8 +631,7 @@ def test_devices_and_named_pipes_are_refused_not_read(walk_files, tmp_path):
                              ("--poses", fifo, "a named pipe")):
         a = list(args)
         a[a.index(flag) + 1] = path
-        r = subprocess.run([sys.executable, "-m", "poecal.cli", *map(str, a)], capture_output=True, text=True,
-                           timeout=60)
+        r = run_cli(*a)
         assert one_line_error(r) and f"not a regular file ({what})" in r.stderr, r.stderr
     for reader, what in ((lambda: urdf.load(fifo), "URDF"), (lambda: data.read_poses(fifo), "camera pose"),
                          (lambda: study.load(fifo), "study (TOML)")):
@@ -662,8 +672,7 @@ def test_plan_options_beyond_the_robot_or_the_machine_are_refused_at_once(tmp_pa
     cases.append((args, "the camera link 'L_KneePitch_Link' is on a leg"))
     for a, says in cases:
         t = time.perf_counter()
-        r = subprocess.run([sys.executable, "-m", "poecal.cli", *map(str, a)], capture_output=True, text=True,
-                           timeout=120)
+        r = run_cli(*a)
         assert one_line_error(r) and says in r.stderr, (a, r.stderr)
         assert time.perf_counter() - t < 30, a  # before the work, not after it
     assert not (tmp_path / "p").exists() and not (tmp_path / "s").exists()

@@ -11,7 +11,7 @@ import subprocess
 import numpy as np
 import pandas as pd
 import pytest
-from helpers import one_line_error, run_cli
+from helpers import MODEL_CC, one_line_error, run_cli
 
 from poecal import datasets
 from poecal.estimation import evaluate, streaming
@@ -242,7 +242,8 @@ def build_replay(src, build):
     for name, flags in ((f"{pre}_model.c", ["-O0"]), (f"{pre}_robot.c", ["-O1"]),
                         (f"{pre}_monitor.c", ["-O1", *checked])):
         objs.append(build / name.replace(".c", ".o"))
-        subprocess.run([CC, *flags, "-std=c99", "-Wall", "-Werror", "-c", src / name, "-o", objs[-1]], check=True)
+        cc = MODEL_CC if name.endswith("_model.c") else CC
+        subprocess.run([cc, *flags, "-std=c99", "-Wall", "-Werror", "-c", src / name, "-o", objs[-1]], check=True)
     replay = build / "monitor_replay"
     subprocess.run([CC, "-O1", *checked, "-std=c99", "-Wall", "-Werror", "-I", src, "-o", replay,
                     src / "monitor_replay.c", *objs, "-lm"], check=True)
