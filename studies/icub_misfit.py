@@ -12,7 +12,9 @@ This script measures, on the 9 single-support phases of the walk:
    calibration (``poecal calibrate --pairs anchored --odometry pose``, the data-chosen prior); a compliance per
    support-leg joint driven by the measured wrench (deflection ``tau_j / k_j``, ``tau_j`` the wrench's torque
    about the joint); a "motion gain" per joint (a share of the joint's motion that does not reach the link, as
-   backlash, a twisting foot or a stretched transmission would); and both.
+   backlash, a twisting foot or a stretched transmission would); both; and a sole whose motion is linear in the
+   change of its measured wrench (a compliant contact: its turn by the moment alone, or its whole twist by the
+   whole wrench, a free matrix per foot so that the sensor's frame need not be known).
 
     python studies/icub_misfit.py [--out results/icub_misfit]
 
@@ -83,9 +85,22 @@ def sole_motion(prep, params=None):
         compliance -= compliance[:1]  # anchored: relative to the phase's first frame
         gain = J * (qb - qa)[:, None, :]
         rows.append(dict(phase=int(ph), foot=foot, t_s=sel.t_b_s - sel.t_b_s[0], y=y, compliance=compliance,
-                         gain=gain, fz_n=f[:, 2], cop_x_mm=-m[:, 1] / f[:, 2] * 1e3, dq=qb - qa,
-                         joints=chain.joint_names))
+                         gain=gain, sole_moment=sole_regressors(m - m[:1], rows=3),
+                         sole_wrench=sole_regressors(np.c_[m, f] - np.c_[m, f][:1], rows=6),
+                         fz_n=f[:, 2], cop_x_mm=-m[:, 1] / f[:, 2] * 1e3, dq=qb - qa, joints=chain.joint_names))
     return rows
+
+
+def sole_regressors(dw: np.ndarray, rows: int) -> np.ndarray:
+    """(N, 6, rows k) the regressors of a sole whose motion is linear in the change ``dw`` (N, k) of its measured
+    wrench since the phase's first frame: each of the sole motion's first ``rows`` components (the turn: 3; the
+    whole twist: 6) its own k coefficients. A compliant contact (a soft sole, a rubber pad) turns the sole by its
+    moment; the matrix is free, so the sensor's frame need not be known."""
+    n, k = dw.shape
+    out = np.zeros((n, 6, rows * k))
+    for i in range(rows):
+        out[:, i, i * k:(i + 1) * k] = dw
+    return out
 
 
 def noise_floor(rows) -> np.ndarray:
@@ -104,7 +119,9 @@ def regression_cv(rows, kind, weights):
     phases = np.array([r["phase"] for r in rows])
 
     def design(r):
-        blocks = {"compliance": [r["compliance"]], "gain": [r["gain"]], "both": [r["compliance"], r["gain"]]}[kind]
+        blocks = {"compliance": [r["compliance"]], "gain": [r["gain"]], "both": [r["compliance"], r["gain"]],
+                  "sole_moment": [r["sole_moment"]], "sole_wrench": [r["sole_wrench"]],
+                  "compliance_sole_wrench": [r["compliance"], r["sole_wrench"]]}[kind]
         X = np.concatenate(blocks, axis=2)
         side = 0 if r["foot"] == "left" else 1
         full = np.zeros((X.shape[0], 6, 2 * X.shape[2]))
@@ -239,7 +256,10 @@ def main(argv=None):
     models.append(dict(model="rigid calibration (data-chosen prior)", params=prep.model.n_params,
                        **{c: float(v) for c, v in zip(COMPONENTS, rig * 1e3)}))
     for kind, label in (("compliance", "compliance per joint, measured wrench"),
-                        ("gain", "motion gain per joint"), ("both", "compliance and motion gain")):
+                        ("gain", "motion gain per joint"), ("both", "compliance and motion gain"),
+                        ("sole_moment", "sole turn linear in its measured moment, per foot"),
+                        ("sole_wrench", "sole motion linear in its measured wrench, per foot"),
+                        ("compliance_sole_wrench", "compliance per joint and sole motion by the wrench")):
         r, c = regression_cv(rows, kind, weights)
         models.append(dict(model=label, params=int(c.size), **{cc: float(v) for cc, v in zip(COMPONENTS, r * 1e3)}))
         if kind == "compliance":
