@@ -13,7 +13,7 @@ from .errors import InputError, option
 __all__ = ["DEFAULT_EPSILON_M", "PAPER_NOISE_HALF_WIDTH_ROT_RAD", "PAPER_NOISE_HALF_WIDTH_TRANS_M",
            "PAPER_NOISE_STD_ROT_RAD", "PAPER_NOISE_STD_TRANS_M", "STRATEGIES", "ODOMETRY", "INTERPOLATIONS",
            "TIME_UNITS", "SOLVERS", "LOSSES", "DAMPING", "DEFAULT_MAX_STD", "PRIOR_GROUPS", "ESTIMATORS", "PATTERNS",
-           "NOISE_PRESETS", "ODOMETRY_SCALE_RANGE", "ODOMETRY_FRAMES", "NOISE_RATIOS", "MAX_SOLE_DRIFT", "COMPLIANCE", "PairOptions", "Settings"]
+           "NOISE_PRESETS", "ODOMETRY_SCALE_RANGE", "ODOMETRY_FRAMES", "NOISE_RATIOS", "MAX_SOLE_DRIFT", "COMPLIANCE", "CONTACT", "PairOptions", "Settings"]
 
 #: Support threshold of paper eq. 1 [m].
 DEFAULT_EPSILON_M = 0.05
@@ -43,6 +43,8 @@ NOISE_PRESETS = ("none", "paper", "gaussian", "keyframe")
 DEFAULT_NOISE_PRESET = "paper"
 #: Joint compliance: off (rigid joints), on (every loaded joint), auto (the joints cross-validation keeps).
 COMPLIANCE = ("off", "on", "auto")
+#: A support sole moving with its measured wrench (:mod:`poecal.estimation.contact`): off, on, auto.
+CONTACT = ("off", "on", "auto")
 
 
 def _is_positive(v) -> bool:

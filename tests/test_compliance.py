@@ -180,9 +180,13 @@ def test_wrenches_without_compliance_or_masses_are_one_line(tmp_path):
     from poecal.estimation.pipeline import Inputs
 
     walk = datasets.root() / "icub_walking"
-    with pytest.raises(InputError, match=r"compliance='off' turns off: give compliance='auto' or on, or drop wrenches"):
+    with pytest.raises(InputError, match=r"which compliance='off' and contact='off' turn off: give either auto or "
+                                         r"on, or drop wrenches"):
         Inputs(robot=datasets.robot_spec("icub"), joints=walk / "joints.csv", poses=walk / "base.tum",
-               compliance="off", wrenches=walk / "foot_wrenches.csv")
+               compliance="off", contact="off", wrenches=walk / "foot_wrenches.csv")
+    # the wrenches still move the soles (contact auto) with the joints rigid
+    assert Inputs(robot=datasets.robot_spec("icub"), joints=walk / "joints.csv", poses=walk / "base.tum",
+                  compliance="off", wrenches=walk / "foot_wrenches.csv").contact == "auto"
     from helpers import one_line_error, run_cli
 
     sim = tmp_path / "sim"

@@ -67,6 +67,11 @@ def register(parser) -> None:
                         help="joint compliance of the support chain (encoder = link + tau / k): auto keeps a "
                              "joint's where cross-validation over whole phases predicts better, looked for when the "
                              "rigid fit leaves residuals above the noise; on: every loaded joint's; off: rigid")
+    parser.add_argument("--contact", default=Inputs.__dataclass_fields__["contact"].default, choices=options.CONTACT,
+                        help="a support sole that moves with its measured wrench (--wrenches: a soft sole or "
+                             "floor; a free 6x6 matrix per foot): auto keeps it where cross-validation over whole "
+                             "phases predicts better, looked for when the rigid fit leaves residuals above the "
+                             "noise; on: always; off: the paper's fixed sole")
     parser.add_argument("--wrenches", default=None, metavar="FILE",
                         help="the floor's wrench on each sole in the sole's frame (CSV/Parquet: time, "
                              "left_fx_n .. left_tz_nm, right_...; or l_foot_/r_foot_ with _mx_nm): the torques the "
@@ -100,7 +105,7 @@ def inputs(args) -> Inputs:
                   time_unit=args.time_unit, clock_offset_search_s=args.clock_offset_search if estimate else None,
                   estimate_odometry_scale=common.parse_odometry_scale(args)[1], odometry_frame=args.odometry_frame,
                   noise_ratio="auto" if args.noise_std is None else "stated", compliance=args.compliance,
-                  wrenches=Path(args.wrenches) if args.wrenches else None)
+                  wrenches=Path(args.wrenches) if args.wrenches else None, contact=args.contact)
 
 
 def run(args) -> int:

@@ -25,7 +25,7 @@ FLAGS = {
     "prior": "--prior", "prior_groups": "--prior-groups", "loss": "--loss", "max_std": "--max-std", "sigma_rot_rad": "--noise-std",
     "sigma_trans_m": "--noise-std", "damping_matrix": "--damping", "accept_misfit": "--accept-misfit",
     "prefix": "--prefix", "pose_frames": "--pose-frames", "tool": "--tool", "base": "--base",
-    "compliance": "--compliance", "same_tracker": "--same-tracker", "truth": "--truth",
+    "compliance": "--compliance", "contact": "--contact", "same_tracker": "--same-tracker", "truth": "--truth",
     "deform_seed": "--deform-seed", "folds": "--folds", "out": "--out", "fresh": "--fresh",
     "odometry_scale": "--odometry-scale", "stiffness": "--stiffness", "odometry_frame": "--odometry-frame",
     "sole_drift": "--sole-drift", "actual": "--actual", "wrenches": "--wrenches",

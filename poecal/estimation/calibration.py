@@ -19,6 +19,7 @@ from ..geometry.robot import Robot
 from ..walking import data as data_mod
 from . import clock as clock_mod
 from . import compliance as compliance_mod
+from . import contact as contact_mod
 from . import evaluate, solve
 from . import noise_shape as noise_mod
 from . import odometry_frame as frame_mod
@@ -48,8 +49,10 @@ class Calibration:
     sole_through: str = "calibrated"  # the chain the sole was tested through (nominal where the fit is a misfit)
     compliance: compliance_mod.Compliance | None = None  # the joints' compliances (None: off)
     rigid: solve.Result | None = None  # the rigid fit, where compliance replaced it
+    contact: contact_mod.Contact | None = None  # the moving soles' model (None: off)
+    contact_rigid: solve.Result | None = None  # the fixed-sole fit, where the moving soles replaced it
     #: seconds per stage: reading and pairing, the odometry's frame and noise, the clock and scale, the fit, the
-    #: compliance, and the checks (misfit, fixed sole, clock lag)
+    #: moving soles, the compliance, and the checks (misfit, fixed sole, clock lag)
     timings_s: dict = field(default_factory=dict)
 
     def compliance_summary(self) -> dict:
@@ -58,6 +61,14 @@ class Calibration:
         out = self.compliance.to_json()
         if self.rigid is not None:
             out["rigid_sigma_scale"] = self.rigid.sigma_scale
+        return out
+
+    def contact_summary(self) -> dict:
+        if self.contact is None:
+            return {"mode": "off"}
+        out = self.contact.to_json()
+        if self.contact_rigid is not None:
+            out["fixed_sole_sigma_scale"] = self.contact_rigid.sigma_scale
         return out
 
     def sole_summary(self) -> dict:
@@ -154,7 +165,13 @@ def calibrate(inputs: Inputs, settings: solve.Settings, progress: Callable[[str]
     if inputs.compliance != "off":
         prep, result, comp, rigid = fit_compliance(prep, result, settings, inputs.compliance, wrenches, say)
     lap("compliance")
+    moving, fixed = None, None
+    if inputs.contact != "off":  # on the link angles the compliances leave
+        prep, result, moving, fixed = contact_mod.fit(prep, result, settings, inputs.contact, wrenches, say=say)
+    lap("contact")
     misfit = check_misfit(prep, result, settings, accept=True, stated=stated, as_read=as_read)
+    if misfit and moving is not None and moving.kept:
+        misfit = contact_mod.in_misfit(misfit, result, fixed)
     # the fixed sole tested through the calibrated chain, unless that chain is itself a misfit (it may have
     # swallowed the sole's motion into the kinematics): then through the nominal one
     through = "nominal" if misfit else "calibrated"
@@ -173,7 +190,7 @@ def calibrate(inputs: Inputs, settings: solve.Settings, progress: Callable[[str]
         warnings.warn(misfit, PoecalWarning, stacklevel=2)
     lap("checks")
     return Calibration(prep, result, clock, scale_found, misfit, hint, frame, settings, noise, changed,
-                       tuple(motion), through, comp, rigid, timings)
+                       tuple(motion), through, comp, rigid, moving, fixed, timings)
 
 
 def fit_compliance(prep: Prepared, result: solve.Result, settings: solve.Settings, mode: str,

@@ -27,7 +27,7 @@ from .pipeline import Prepared
 from .problem import Observations, Problem
 
 __all__ = ["TRIGGER_SCALE", "MIN_TORQUE_NM", "MIN_SIGNIFICANCE", "MIN_GAIN", "FOLDS", "Compliance",
-           "pair_torques", "torques", "candidates", "observations", "corrected", "on_link_angles", "held_out_error", "choose",
+           "phase_folds", "pair_torques", "torques", "candidates", "observations", "corrected", "on_link_angles", "held_out_error", "choose",
            "link_result", "check_wrenches"]
 
 #: auto looks for compliance only when the rigid fit leaves residuals this many times the noise.
@@ -167,6 +167,14 @@ def _split(result: solve.Result, prep: Prepared, compliant: tuple[str, ...]) -> 
     return result.params[:P], dict(zip(compliant, map(float, result.params[P:])))
 
 
+def phase_folds(table, folds: int = FOLDS) -> list[np.ndarray]:
+    """Boolean masks of ``table``'s pairs, one per fold of whole single-support phases (every ``folds``-th phase),
+    the folds that would hold none or all of them left out."""
+    phases = np.unique(table.phase)
+    masks = [np.isin(table.phase, phases[k::folds]) for k in range(folds)]
+    return [m for m in masks if m.any() and not m.all()]
+
+
 def held_out_error(prep: Prepared, settings: solve.Settings, compliant: tuple[str, ...], tau: dict,
                    folds: int = FOLDS) -> float:
     """Mean position error (mm) of held-out pairs over ``folds`` folds of whole single-support phases (every
@@ -174,10 +182,7 @@ def held_out_error(prep: Prepared, settings: solve.Settings, compliant: tuple[st
     t = prep.walking.pairs
     phases = np.unique(t.phase)
     errors = []
-    for k in range(folds):
-        test = np.isin(t.phase, phases[k::folds])
-        if not test.any() or test.all():
-            continue
+    for test in phase_folds(t, folds):
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", PoecalWarning)
             res = solve.fit(prep.model, observations(prep, compliant, tau, ~test), settings)

@@ -18,7 +18,7 @@ import numpy as np
 from ..errors import InputError, option
 from ..geometry.chain import Model, rigid_inverse
 from ..geometry.robot import Robot, RobotSpec
-from ..options import COMPLIANCE, NOISE_RATIOS, ODOMETRY_FRAMES
+from ..options import COMPLIANCE, CONTACT, NOISE_RATIOS, ODOMETRY_FRAMES
 from ..walking import data, pairs, rosbag
 from . import evaluate, solve
 from .problem import Observations, Problem
@@ -55,7 +55,8 @@ class Inputs:
     odometry_frame: str = "auto"  # auto: find the odometry's frame on the camera link, apply it when large; urdf
     noise_ratio: str = "auto"  # auto: the rotation-to-translation noise ratio from the walk when far off; stated
     compliance: str = "auto"  # joint compliance: off, on (every loaded joint), auto (the joints cross-validation keeps)
-    wrenches: Path | None = None  # the floor's wrench on each sole (compliance torques; else quasi-static)
+    wrenches: Path | None = None  # the floor's wrench on each sole (compliance torques, else quasi-static; contact)
+    contact: str = "auto"  # a sole moving with its wrench: off, on, auto (kept where cross-validation says so)
 
     def __post_init__(self):
         if (self.bag is None) == (self.joints is None or self.poses is None):
@@ -66,9 +67,15 @@ class Inputs:
             raise InputError(f"noise_ratio {self.noise_ratio!r}: use {' or '.join(NOISE_RATIOS)}")
         if self.compliance not in COMPLIANCE:
             raise InputError(f"{option('compliance')} {self.compliance!r}: use {', '.join(COMPLIANCE)}")
-        if self.wrenches is not None and self.compliance == "off":
-            raise InputError(f"{option('wrenches')} loads the joints' compliance, which {option('compliance', 'off')} "
-                             f"turns off: give {option('compliance', 'auto')} or on, or drop {option('wrenches')}")
+        if self.contact not in CONTACT:
+            raise InputError(f"{option('contact')} {self.contact!r}: use {', '.join(CONTACT)}")
+        if self.wrenches is not None and self.compliance == "off" and self.contact == "off":
+            raise InputError(f"{option('wrenches')} loads the joints' compliance and moves the soles, which "
+                             f"{option('compliance', 'off')} and {option('contact', 'off')} turn off: give either "
+                             f"auto or on, or drop {option('wrenches')}")
+        if self.contact == "on" and self.wrenches is None:
+            raise InputError(f"{option('contact', 'on')} moves the soles with their measured wrenches: give "
+                             f"{option('wrenches')} FILE")
 
     def files(self) -> list[Path]:
         return [p for p in (self.robot.urdf, self.joints, self.poses, self.bag and self.bag.path, self.wrenches)
@@ -84,7 +91,7 @@ class Inputs:
                 "pairs": asdict(self.pairs), "time_unit": self.time_unit,
                 "clock_offset_search_s": self.clock_offset_search_s, "odometry_frame": self.odometry_frame,
                 "noise_ratio": self.noise_ratio, "compliance": self.compliance,
-                "wrenches": str(self.wrenches) if self.wrenches else None}
+                "wrenches": str(self.wrenches) if self.wrenches else None, "contact": self.contact}
 
 
 @dataclass(frozen=True, eq=False)

@@ -29,7 +29,22 @@ from ..geometry import lie
 from ..geometry.chain import Model, is_rotation
 from . import compiled, residual
 
-__all__ = ["CHUNK", "Observations", "Workspace", "Linearisation", "Problem", "group_sum", "FOLD_ROWS"]
+__all__ = ["CHUNK", "CONTACT_OUTPUTS", "CONTACT_INPUTS", "contact_names", "Observations", "Workspace",
+           "Linearisation", "Problem", "group_sum", "FOLD_ROWS"]
+
+#: A moving sole's twist components (turn, then shift, in the sole's frame) ...
+CONTACT_OUTPUTS = ("wx", "wy", "wz", "vx", "vy", "vz")
+#: ... each linear in these components of its load's regressor (force, then torque: a measured wrench's order).
+CONTACT_INPUTS = ("fx", "fy", "fz", "tx", "ty", "tz")
+
+
+def contact_names(chain: str) -> tuple[str, ...]:
+    """The names of chain ``chain``'s 36 contact parameters, ``<chain>_sole.<output>_<input>`` row by row.
+
+    >>> contact_names("left")[:2], len(contact_names("left"))
+    (('left_sole.wx_fx', 'left_sole.wx_fy'), 36)
+    """
+    return tuple(f"{chain}_sole.{o}_{i}" for o in CONTACT_OUTPUTS for i in CONTACT_INPUTS)
 
 #: Pairs evaluated per kernel call: bounded memory (a chunk's Jacobian is ~20 MB) at full kernel speed.
 CHUNK = 8192
@@ -54,6 +69,30 @@ class Observations:
     # actuator holds at either frame of each pair (chain joint order; 0 for a rigid one)
     compliant: tuple[str, ...] = ()
     torques: Mapping[str, tuple[np.ndarray, np.ndarray]] | None = None
+    # a support sole that moves with its load (contact compliance): {chain name: (dw (N, 6), M (N, 6, 6))}, the
+    # change of its load's regressor between the frames of each pair (:func:`poecal.estimation.contact.regressors`)
+    # and the map of a twist of the sole (its frame) to one of the camera at frame b (``Ad(g_b^-1)`` through the
+    # nominal chain: the links' small errors change it by ~1 %); the sole moves by ``K dw``, one 6 x 6 K per such
+    # chain appended to the parameters after the compliances (:data:`CONTACT_OUTPUTS` x :data:`CONTACT_INPUTS`)
+    contact: Mapping[str, tuple[np.ndarray, np.ndarray]] | None = None
+
+    def with_contact(self, regressors: Mapping[str, tuple[np.ndarray, np.ndarray]]) -> "Observations":
+        """The same observations with each chain of ``regressors`` standing on a sole that moves with its load."""
+        for name, (dw, M) in regressors.items():
+            if name not in self.pairs:
+                raise InputError(f"contact regressors for chain {name!r}, which has no pairs")
+            n = self.pairs[name][0].shape[0]
+            if np.shape(dw) != (n, 6) or np.shape(M) != (n, 6, 6):
+                raise InputError(f"chain {name!r}: contact regressors of shapes {np.shape(dw)}, {np.shape(M)} for "
+                                 f"{n} pairs")
+            if not (np.isfinite(dw).all() and np.isfinite(M).all()):
+                raise InputError(f"chain {name!r}: NaN or inf in the contact regressors")
+        return replace(self, contact=dict(regressors))
+
+    @property
+    def contact_chains(self) -> tuple[str, ...]:
+        """The chains with a moving sole, in ``pairs`` order (their K's order among the parameters)."""
+        return tuple(k for k in self.pairs if self.contact and k in self.contact)
 
     def with_compliance(self, compliant: tuple[str, ...], torques) -> "Observations":
         """The same observations with ``compliant`` joints loaded by ``torques`` (see the fields)."""
@@ -217,6 +256,9 @@ class Problem:
             if w.shape != (n,) or not np.all(w > 0):
                 raise InputError("pair weights must be positive, one per pair")
             base[name] = w
+        if obs.contact and obs.groups:
+            raise InputError("a moving sole (contact compliance) is modelled on relative pairs; use consecutive "
+                             "or span pairs")
         anchored = {}
         for name, g in (obs.groups or {}).items():
             if name not in obs.pairs:
@@ -246,9 +288,9 @@ class Problem:
         if prior is None:
             return replace(self, prior_w=None)
         std = np.asarray(prior, float)
-        if std.shape == (2,):  # compliances without a prior
+        if std.shape == (2,):  # compliances and contact without a prior
             std = np.r_[np.where(is_rotation(self.model.param_names), std[1], std[0]),
-                        np.full(len(self.obs.compliant), np.inf)]
+                        np.full(len(self.names) - self.model.n_params, np.inf)]
         return replace(self, prior_w=1.0 / std)
 
     def with_robust_weights(self, w: Mapping[str, np.ndarray] | None) -> "Problem":
@@ -262,11 +304,53 @@ class Problem:
     # what a solver needs of any problem (a tracker's too): its unknowns, its size, its robust weights
     @property
     def names(self) -> tuple[str, ...]:
-        return self.model.param_names + tuple(f"{j}.compliance" for j in self.obs.compliant)
+        return (self.model.param_names + tuple(f"{j}.compliance" for j in self.obs.compliant)
+                + tuple(n for c in self.obs.contact_chains for n in contact_names(c)))
 
     @property
     def nominal(self) -> np.ndarray:
-        return np.r_[self.model.nominal, np.zeros(len(self.obs.compliant))]
+        return np.r_[self.model.nominal, np.zeros(len(self.obs.compliant) + 36 * len(self.obs.contact_chains))]
+
+    def contact_matrix(self, name: str, p) -> np.ndarray | None:
+        """Chain ``name``'s 6 x 6 K at ``p`` (None: its sole stays put)."""
+        chains = self.obs.contact_chains
+        if name not in chains:
+            return None
+        at = self.model.n_params + len(self.obs.compliant) + 36 * chains.index(name)
+        return np.asarray(p, float)[at:at + 36].reshape(6, 6)
+
+    def sole_twists(self, name: str, p, rows: slice = slice(None)) -> np.ndarray | None:
+        """(N, 6) chain ``name``'s moving sole's motion between the frames of its pairs at ``rows``, as a twist of
+        the camera at frame b, ``u = M K dw`` (None: its sole stays put)."""
+        K = self.contact_matrix(name, p)
+        if K is None:
+            return None
+        dw, M = self.obs.contact[name]
+        return np.einsum("nij,nj->ni", M[rows], dw[rows] @ K.T)
+
+    def measured_motions(self, name: str, p, rows: slice = slice(None)) -> np.ndarray:
+        """Chain ``name``'s measured motions at ``rows`` with a moving sole's motion taken out, ``dg exp(-u)``
+        (:meth:`sole_twists`): the pair's motion is ``g_a^-1 exp(delta) g_b = dg_n exp(u)``, so that the kernels'
+        ``log(dg exp(-u) dg_n^-1)`` is the residual of the moving sole, exact in the links' parameters."""
+        dg = self.obs.pairs[name][2][rows]
+        u = self.sole_twists(name, p, rows)
+        return dg if u is None else dg @ np.asarray(lie.exp(-u)).reshape(-1, 4, 4)
+
+    def _contact_columns(self, name: str, p, r: np.ndarray, rows: slice) -> np.ndarray:
+        """(N, 6, 36 S) the residuals' derivatives with respect to every moving sole's K, this chain's block:
+        ``dr/dK_ij = -J_r^-1(r) Ad(dg_n) J_r(-u) M[:, i] dw_j``, ``dg_n = exp(-r) dg exp(-u)``."""
+        chains = self.obs.contact_chains
+        out = np.zeros(r.shape + (36 * len(chains),))
+        u = self.sole_twists(name, p, rows)
+        if u is None:
+            return out
+        dw, M = self.obs.contact[name]
+        dg_n = np.asarray(lie.exp(-r)).reshape(-1, 4, 4) @ self.measured_motions(name, p, rows)
+        G = -(np.asarray(lie.jac_right_inv(r)).reshape(-1, 6, 6) @ np.asarray(lie.adjoint(dg_n)).reshape(-1, 6, 6)
+              @ np.asarray(lie.jac_right(-u)).reshape(-1, 6, 6) @ M[rows])
+        k = chains.index(name)
+        out[:, :, 36 * k:36 * (k + 1)] = (G[:, :, :, None] * dw[rows][:, None, None, :]).reshape(r.shape + (36,))
+        return out
 
     def joint_values(self, name: str, p) -> tuple[np.ndarray, np.ndarray]:
         """(q_a, q_b) of chain ``name``'s pairs at ``p``: the encoders', less each compliant joint's deflection."""
@@ -329,14 +413,13 @@ class Problem:
 
     def _relative(self, name, p, E, rows: slice):
         qa, qb = self.joint_values(name, p)
-        dg = self.obs.pairs[name][2]
-        return compiled.evaluate_kernel(self.model.chains[name], qa[rows], qb[rows], dg[rows], E, self.compile)
+        return compiled.evaluate_kernel(self.model.chains[name], qa[rows], qb[rows], self.measured_motions(name, p, rows), E,
+                                        self.compile)
 
     def _relative_residuals(self, name, p, E) -> np.ndarray:
         """The pairs' residuals (N, 6) alone (a line search's cost): the residual-only kernel."""
         qa, qb = self.joint_values(name, p)
-        dg = self.obs.pairs[name][2]
-        return compiled.evaluate_residuals(self.model.chains[name], qa, qb, dg, E, self.compile)
+        return compiled.evaluate_residuals(self.model.chains[name], qa, qb, self.measured_motions(name, p), E, self.compile)
 
     def _factors(self, chain, p):
         return compiled.factors_at(chain, np.asarray(p, float)[:self.model.n_params])
@@ -419,8 +502,9 @@ class Problem:
             chain = self.model.chains[name]
             E, B = self._factors(chain, p)
             C = len(self.obs.compliant)
-            if C:  # the compliances' columns ride along the link factors' (an identity chain rule)
-                B = np.block([[B, np.zeros((B.shape[0], C))], [np.zeros((C, B.shape[1])), np.eye(C)]])
+            S = 36 * len(self.obs.contact_chains)
+            if C + S:  # the compliances' and soles' columns ride along the link factors' (an identity chain rule)
+                B = np.block([[B, np.zeros((B.shape[0], C + S))], [np.zeros((C + S, B.shape[1])), np.eye(C + S)]])
             qa, qb = self.joint_values(name, p)
             dg = self.obs.pairs[name][2]
             n = qa.shape[0]
@@ -447,8 +531,11 @@ class Problem:
                     sl = slice(i, i + CHUNK)
                     r, J_d = self._relative(name, p, E, sl)
                     if C:
-                        J_qa, J_qb = compiled.evaluate_joints(chain, qa[sl], qb[sl], dg[sl], E, self.compile)
+                        J_qa, J_qb = compiled.evaluate_joints(chain, qa[sl], qb[sl], self.measured_motions(name, p, sl), E,
+                                                              self.compile)
                         J_d = np.concatenate([J_d, self._compliance_columns(name, J_qa, J_qb)], axis=2)
+                    if S:
+                        J_d = np.concatenate([J_d, self._contact_columns(name, p, r, sl)], axis=2)
                     R = _fold(R, (J_d * sw[sl, :, None]).reshape(-1, F6), (r * sw[sl]).reshape(-1))
             k = min(R.shape[0], F6)
             blocks.append(R[:k, :F6] @ B)

@@ -493,7 +493,8 @@ def _fit_truncated(model: Model, obs: Observations, settings: Settings, say) -> 
 def _fit_evidence(model: Model, obs: Observations, settings: Settings, say) -> Result:
     """The MAP estimate under a Gaussian prior on the deviations from nominal (see :func:`fit_problem`)."""
     prob = Problem.build(model, obs, settings.sigma_rot_rad, settings.sigma_trans_m, None, settings.compiled)
-    return fit_problem(prob, settings, say, walking_groups(settings.prior_groups, model.param_names, obs.compliant))
+    return fit_problem(prob, settings, say, walking_groups(settings.prior_groups, model.param_names, obs.compliant,
+                                                           36 * len(obs.contact_chains)))
 
 
 def restrict(result: Result, A: np.ndarray, keep: np.ndarray, names) -> Result:
@@ -509,14 +510,17 @@ def restrict(result: Result, A: np.ndarray, keep: np.ndarray, names) -> Result:
                    prior_std=None if result.prior_std is None else result.prior_std[keep], bounds=bounds)
 
 
-def walking_groups(kind: str, param_names, compliant: tuple[str, ...] = ()) -> "prior_mod.Groups":
-    """The prior's groups of a walking fit: the link parameters' (``kind``, :meth:`Groups.make`), and the
-    compliances, if any, in a group of their own whose scale the data choose too (rad per N m)."""
+def walking_groups(kind: str, param_names, compliant: tuple[str, ...] = (), contact: int = 0
+                   ) -> "prior_mod.Groups":
+    """The prior's groups of a walking fit: the link parameters' (``kind``, :meth:`Groups.make`), the
+    compliances, if any, in a group of their own whose scale the data choose too (rad per N m), and the ``contact``
+    parameters of moving soles, if any, in another (sole motion per regressor unit)."""
     groups = prior_mod.Groups.make(kind, param_names)
-    if not compliant:
-        return groups
-    return prior_mod.Groups(np.r_[groups.index, np.full(len(compliant), len(groups.names))],
-                            groups.names + ("compliance",), np.r_[groups.factor, np.ones(len(compliant))])
+    index, names, factor = groups.index, groups.names, groups.factor
+    for label, n in (("compliance", len(compliant)), ("contact", contact)):
+        if n:
+            index, names, factor = np.r_[index, np.full(n, len(names))], names + (label,), np.r_[factor, np.ones(n)]
+    return groups if len(names) == len(groups.names) else prior_mod.Groups(index, names, factor)
 
 
 def _prior_groups(groups, names, settings: Settings, fixed_groups: dict):

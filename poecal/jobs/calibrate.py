@@ -37,4 +37,5 @@ def run(inputs: Inputs, settings: solve.Settings, out: str | os.PathLike,
                                                "noise_shape": cal.noise_summary(),
                                                "sole_motion": cal.sole_summary(),
                                                "compliance": cal.compliance_summary(),
+                                               "contact": cal.contact_summary(),
                                                "timings_s": cal.timings_s})

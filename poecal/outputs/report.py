@@ -428,6 +428,14 @@ def _walk_rows(summ: dict) -> list[tuple[str, str]]:
             for j in comp["joints"])))
     elif comp.get("note") and comp.get("mode") != "off":
         rows.append(("joint compliance", f"none kept: {comp['note']}"))
+    contact = summ.get("contact") or {}
+    if contact.get("kept"):
+        cv = contact.get("cross_validated_mm") or {}
+        rows.append(("moving soles", "each sole moves with its measured wrench (a 6 x 6 matrix per foot, summary.json "
+                     "contact)" + (f"; held out {cv['fixed']:.4g} mm on fixed soles, {cv['moving']:.4g} mm moving"
+                                   if cv else "")))
+    elif contact.get("cross_validated_mm"):  # looked for, not kept
+        rows.append(("moving soles", f"not kept: {contact['note']}"))
     sole = summ.get("sole_motion") or {}
     if sole.get("phases"):
         worst = max(sole["per_phase"], key=lambda p: p["turn_mrad"])
