@@ -195,6 +195,10 @@ def validate_walking(res: results.ResultFolder, walk: WalkSource, say, dest=None
         warnings.warn(f"{res.folder}: the calibration modelled the compliance of {', '.join(compliant)}, which "
                       "validation does not apply: the calibrated links predict from the encoders as read, not the "
                       "link angles they were fitted on", PoecalWarning, stacklevel=2)
+    if (summ.get("contact") or {}).get("kept"):
+        warnings.warn(f"{res.folder}: the calibration let the soles move with their measured wrenches, which "
+                      "validation does not apply: the calibrated links predict the walk on fixed soles",
+                      PoecalWarning, stacklevel=2)
     t = prep.walking.pairs
     columns = t.columns()
     for label, params in (("nominal", nominal.model.nominal), ("calibrated", calibrated.model.nominal)):
