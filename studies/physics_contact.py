@@ -1,6 +1,6 @@
-"""Soles that move with their load, on physics walks where the truth is known (MuJoCo, TALOS).
+"""Soles that move with their load, on physics walks where the truth is known (MuJoCo; TALOS, Unitree G1).
 
-For each seed: 30 s of the default circle walk of a deformed TALOS (``--actual random``) under MuJoCo with the
+For each robot and seed: 30 s of the default circle walk of the robot deformed (``--actual random``) under MuJoCo with the
 paper's odometry noise; the rigid fit (fixed soles) and the fit with each sole moving linearly with its measured
 wrench (:mod:`poecal.estimation.contact`, ``--contact on``), both scored against the truth on a held-out 30 s
 kinematic walk of the same robot. Then the question a better estimator could not get around: is the truth the
@@ -9,7 +9,7 @@ the cost at the fitted links and matrices. When the fitted links, millimetres of
 the true ones, no estimator can find the truth from this walk's data alone: the soles' motion and the legs'
 kinematics are not told apart.
 
-    python studies/physics_contact.py [--seeds 1 2 3] [--out results/physics_contact]
+    python studies/physics_contact.py [--robots talos g1] [--seeds 1 2 3] [--out results/physics_contact]
 
 writes ``physics_contact.parquet`` and prints the table quoted in the README (about 1 minute per seed).
 """
@@ -46,7 +46,7 @@ def best_contact_at(prob: Problem, links: np.ndarray) -> tuple[np.ndarray, float
     return p, prob.cost(p, ws)
 
 
-def one_seed(robot: Robot, seed: int, folder: Path) -> dict:
+def one_seed(name: str, robot: Robot, seed: int, folder: Path) -> dict:
     sim = simulate_physics(robot, S.Gait(duration_s=30.0), S.Noise.preset("paper"), seed=seed,
                            actual=S.random_actual(robot.model, seed))
     S.write(sim, folder)
@@ -71,7 +71,7 @@ def one_seed(robot: Robot, seed: int, folder: Path) -> dict:
     def held_out(p):
         return float(evaluate.walk_errors(held, p)[0].mean())
 
-    return dict(seed=seed, pairs=int(prep.observations.total), nominal_mm=held_out(robot.model.nominal),
+    return dict(robot=name, seed=seed, pairs=int(prep.observations.total), nominal_mm=held_out(robot.model.nominal),
                 rigid_mm=held_out(rigid.params), rigid_sigma=rigid.sigma_scale,
                 moving_mm=held_out(moving.params[:P]), moving_sigma=moving.sigma_scale,
                 rigid_cost_at_truth=fixed_prob.cost(sim.actual, fixed_prob.workspace()),
@@ -81,17 +81,19 @@ def one_seed(robot: Robot, seed: int, folder: Path) -> dict:
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--robots", nargs="+", default=["talos", "g1"])
     ap.add_argument("--seeds", type=int, nargs="+", default=[1, 2, 3])
     ap.add_argument("--out", default="results/physics_contact")
     args = ap.parse_args(argv)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    robot = Robot.load(datasets.robot_spec("talos"))
     rows = []
-    for seed in args.seeds:
-        with tempfile.TemporaryDirectory() as tmp:
-            rows.append(one_seed(robot, seed, Path(tmp) / "walk"))
-        print(f"seed {seed} done", flush=True)
+    for name in args.robots:
+        robot = Robot.load(datasets.robot_spec(name))
+        for seed in args.seeds:
+            with tempfile.TemporaryDirectory() as tmp:
+                rows.append(one_seed(name, robot, seed, Path(tmp) / "walk"))
+            print(f"{name} seed {seed} done", flush=True)
     table = pd.DataFrame(rows)
     table.to_parquet(out / "physics_contact.parquet")
     with pd.option_context("display.width", 220, "display.max_columns", 30, "display.precision", 4):
