@@ -422,3 +422,26 @@ def test_the_planned_soles_of_a_motion_are_the_gaits_own(talos):
     for mine, planned in ((Tl, ref.T_left), (Tr, ref.T_right)):
         np.testing.assert_allclose(mine, origin @ planned, atol=1e-6)
 
+
+
+def test_the_balance_controllers_step_is_damped_least_squares_and_bounded():
+    """Against the SVD form ``V diag(s / (s^2 + l^2)) U^T e`` on random legs' Jacobians, one nearly singular (a
+    straight knee): the Newton step where conditioned, bounded where not, and never beyond the per-step cap."""
+    from poecal.physics import engine
+
+    rng = np.random.default_rng(0)
+    for k in range(20):
+        J = rng.normal(0, 0.3, (6, 6))
+        if k % 2:  # a straight knee: one direction all but lost
+            U, s, Vt = np.linalg.svd(J)
+            s[-1] = 1e-7
+            J = U @ np.diag(s) @ Vt
+        e = rng.normal(0, 0.01, 6)
+        U, s, Vt = np.linalg.svd(J)
+        ref = Vt.T @ (s / (s ** 2 + engine.IK_DAMPING ** 2) * (U.T @ e))
+        top = np.abs(ref).max()
+        ref = ref * min(1.0, engine.IK_MAX_STEP_RAD / top)
+        np.testing.assert_allclose(engine.damped_step(J, e), ref, rtol=1e-9, atol=1e-15)
+        assert np.abs(engine.damped_step(J, e)).max() <= engine.IK_MAX_STEP_RAD + 1e-12
+    J = np.eye(6) * 0.5
+    np.testing.assert_allclose(engine.damped_step(J, np.full(6, 1e-3)), np.linalg.solve(J, np.full(6, 1e-3)), rtol=1e-3)

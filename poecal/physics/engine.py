@@ -25,7 +25,8 @@ from ..geometry import batch, lie, urdf
 from ..geometry.robot import Robot
 from ..walking.motion import GRAVITY_M_S2, Feet
 
-__all__ = ["PhysicsOptions", "FallError", "PhysicsModel", "BalancePlan", "Balance", "require_mujoco", "build",
+__all__ = ["PhysicsOptions", "FallError", "PhysicsModel", "BalancePlan", "Balance", "IK_DAMPING", "IK_MAX_STEP_RAD",
+           "damped_step", "require_mujoco", "build",
            "Trajectory", "wrench_indices", "ground_wrench", "place", "run"]
 
 
@@ -238,8 +239,35 @@ class Balance:
                 goal[:3, :3], goal[:3, 3] = Rz @ goal[:3, :3], Rz @ goal[:3, 3]
             batch.run_mapped(self.ik[s], 1, (qs, compiled.poses_column_major(goal), chain.nominal),
                                 (self._e, self._Jt), shared=(2,))
-            out[acts] = qs - np.linalg.solve(self._Jt.T, self._e)
+            out[acts] = qs - damped_step(self._Jt.T, self._e)
         return out
+
+
+#: The balance controller's inverse kinematics: damped least squares (rad and m: a leg's least singular value,
+#: the sole's motion along a straightening leg, is 0.3 m/rad bent and falls to 0 straight) ...
+IK_DAMPING = 0.01
+#: ... and no joint moved by more than this per control step [rad].
+IK_MAX_STEP_RAD = 0.2
+
+
+def damped_step(J: np.ndarray, e: np.ndarray, damping: float = IK_DAMPING,
+                max_step: float = IK_MAX_STEP_RAD) -> np.ndarray:
+    """The joint step ``(J^T J + damping^2 I)^-1 J^T e`` (Nakamura and Hanafusa's damped least squares), scaled
+    down to ``max_step`` at most per joint: the Newton step ``J^-1 e`` where the leg is well conditioned, and a
+    bounded one where a nearly straight knee makes it singular. (A plan's support knee straightened, the Newton
+    step of a 5 cm correction reached 3 rad, and the leg kicked Unitree G1 off the floor.)
+
+    A well-conditioned direction takes the Newton step (0.03 / 0.3 = 0.1 rad); a singular one (1e-6 m/rad) 1e-4 rad
+    where Newton's would be 1e4:
+
+    >>> J = np.diag([1.0, 1.0, 1.0, 0.3, 0.3, 1e-6])
+    >>> np.round(damped_step(J, np.array([0.0, 0.0, 0.0, 0.03, 0.0, 0.01])), 4)
+    array([0.    , 0.    , 0.    , 0.0999, 0.    , 0.0001])
+    """
+    n = J.shape[1]
+    dq = np.linalg.solve(J.T @ J + damping ** 2 * np.eye(n), J.T @ e)
+    top = float(np.abs(dq).max()) if dq.size else 0.0
+    return dq * (max_step / top) if top > max_step else dq
 
 
 def _wrap(a: float) -> float:
