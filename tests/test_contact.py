@@ -131,8 +131,7 @@ def test_on_a_physics_walk_the_soles_motion_is_explained_and_the_legs_still_refu
     are still far from a bent robot's: still a misfit, which names the moving soles."""
     out = physics_walk
     setup = ["--robot", "talos", "--joints", out / "joints.csv", "--poses", out / "camera.tum", "--contacts",
-             "left_sole_force_z_n", "right_sole_force_z_n", "--contact-threshold", 30, "--no-report",
-             "--compliance", "off"]
+             "left_sole_force_z_n", "right_sole_force_z_n", "--contact-threshold", 30, "--compliance", "off"]
     r = run_cli("calibrate", *setup, "--wrenches", out / "foot_wrenches.csv", "--out", tmp_path / "kept",
                 "--accept-misfit")
     assert r.returncode == 0, r.stderr
@@ -146,11 +145,13 @@ def test_on_a_physics_walk_the_soles_motion_is_explained_and_the_legs_still_refu
     assert c["cross_validated_mm"]["moving"] < 0.8 * c["cross_validated_mm"]["fixed"], c
     assert s["sigma_scale"] < 0.5 * c["fixed_sole_sigma_scale"], (s["sigma_scale"], c)
     assert np.shape(c["matrix"]["left"]) == (6, 6) and np.isfinite(np.array(c["std"]["left"])).all()
+    page = (tmp_path / "kept" / "report.html").read_text()
+    assert "<th>moving soles</th><td>each sole moves with its measured wrench" in page
     r = run_cli("validate", "--result", tmp_path / "kept", "--joints", out / "joints.csv", "--poses",
                 out / "camera.tum", "--out", tmp_path / "val")
     assert r.returncode == 0 and "validation does not apply: the calibrated links predict the walk on fixed soles" \
         in r.stderr, r.stderr
-    r = run_cli("calibrate", *setup, "--out", tmp_path / "none", "--accept-misfit")  # no wrenches: a fixed sole
+    r = run_cli("calibrate", *setup, "--out", tmp_path / "none", "--accept-misfit", "--no-report")  # a fixed sole
     assert r.returncode == 0, r.stderr
     assert json.loads((tmp_path / "none" / "summary.json").read_text())["contact"]["kept"] is False
 
