@@ -145,6 +145,10 @@ def test_on_a_physics_walk_the_soles_motion_is_explained_and_the_legs_still_refu
     assert c["cross_validated_mm"]["moving"] < 0.8 * c["cross_validated_mm"]["fixed"], c
     assert s["sigma_scale"] < 0.5 * c["fixed_sole_sigma_scale"], (s["sigma_scale"], c)
     assert np.shape(c["matrix"]["left"]) == (6, 6) and np.isfinite(np.array(c["std"]["left"])).all()
+    # what is left: MuJoCo's soles moved in every phase, so all of it is there; the walk's own noise level counts
+    # the soles' frame-to-frame rocking (measured 0.61 mm per increment against the paper's 0.115 mm)
+    left = s["remaining"]
+    assert left["by_cause"][0]["share"] > 0.9 and left["noise_trans_mm"] > 3 * 0.2 / np.sqrt(3), left
     page = (tmp_path / "kept" / "report.html").read_text()
     assert "<th>moving soles</th><td>each sole moves with its measured wrench" in page
     r = run_cli("validate", "--result", tmp_path / "kept", "--joints", out / "joints.csv", "--poses",

@@ -69,10 +69,16 @@ def test_the_documented_command_says_the_model_does_not_fit(tmp_path):
     assert max(p["turn_mrad"] for p in motion["per_phase"]) > 40
     frame = summary["odometry_frame"]
     assert not frame["applied"] and frame["angle_mrad"] < 100  # the Vicon body is near root_link's frame
+    # what is left, against the noise the walk itself shows (0.57 mm, 2.7 mrad per increment): measured 1.23x,
+    # 81 % of it in the 6 phases whose sole moved, 2 % steady within a phase (white noise alone: 2 %)
+    left = summary["remaining"]
+    assert 1.0 < left["over_noise"] < 1.5 and left["looks"] == "increment", left
+    assert left["by_cause"][0]["pairs"] > 300 and left["by_cause"][0]["share"] > 0.7, left
+    assert left["steady_share"] < 2 * left["noise_steady_share"] + 0.02, left
     # the report says what was found about the inputs, in words (no option marks), with the soles' figure
     assert run_cli("report", out).returncode == 0
     page = (out / "report.html").read_text()
     for words in ("Did the support sole stay put?", "support sole</th><td>moved in", "the walk&#x27;s noise",
-                  "odometry&#x27;s frame", "the data contradict the model"):
+                  "odometry&#x27;s frame", "the data contradict the model", "what is left</th><td>residuals"):
         assert words in page, words
     assert "\u27e8" not in page and (out / "sole_motion.svg").is_file()

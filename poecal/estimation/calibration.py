@@ -20,6 +20,7 @@ from ..walking import data as data_mod
 from . import clock as clock_mod
 from . import compliance as compliance_mod
 from . import contact as contact_mod
+from . import remaining as remaining_mod
 from . import evaluate, solve
 from . import noise_shape as noise_mod
 from . import odometry_frame as frame_mod
@@ -70,6 +71,11 @@ class Calibration:
         if self.contact_rigid is not None:
             out["fixed_sole_sigma_scale"] = self.contact_rigid.sigma_scale
         return out
+
+    def remaining(self) -> remaining_mod.Remaining | None:
+        """What the fit leaves, against the noise the walk shows, by cause (:mod:`poecal.estimation.remaining`)."""
+        moved = {m.phase for m in self.sole_motion if m.moved}
+        return remaining_mod.remaining(self.prepared, self.result.params, self.settings, moved, self.noise)
 
     def sole_summary(self) -> dict:
         moved = sole_mod.moved_phases(list(self.sole_motion))

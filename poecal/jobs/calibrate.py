@@ -26,6 +26,9 @@ def run(inputs: Inputs, settings: solve.Settings, out: str | os.PathLike,
     say = progress or (lambda _msg: None)
     results.check_destination(out, inputs.files(), "walking")
     cal = calibration.calibrate(inputs, settings, say, accept_misfit)
+    remaining = cal.remaining()
+    if remaining is not None:
+        say("what is left: " + remaining.describe())
     say("writing the result")
     return tables.write_results(out, cal.prepared, cal.result, cal.settings or settings, t0, clock=cal.clock,
                                 report=report,
@@ -38,4 +41,5 @@ def run(inputs: Inputs, settings: solve.Settings, out: str | os.PathLike,
                                                "sole_motion": cal.sole_summary(),
                                                "compliance": cal.compliance_summary(),
                                                "contact": cal.contact_summary(),
+                                               "remaining": remaining.to_json() if remaining else None,
                                                "timings_s": cal.timings_s})

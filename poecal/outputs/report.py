@@ -428,6 +428,14 @@ def _walk_rows(summ: dict) -> list[tuple[str, str]]:
             for j in comp["joints"])))
     elif comp.get("note") and comp.get("mode") != "off":
         rows.append(("joint compliance", f"none kept: {comp['note']}"))
+    left = summ.get("remaining") or {}
+    if left.get("by_cause"):
+        rows.append(("what is left", f"residuals {left['over_noise']:.3g}x the noise the walk shows "
+                     f"({left['noise_trans_mm']:.3g} mm, {left['noise_rot_mrad']:.3g} mrad per {left['looks']}); "
+                     + "; ".join(f"{c['cause']} ({c['pairs']} pairs): {c['share']:.0%} of it, {c['over_noise']:.2g}x "
+                                 "the noise there" for c in left["by_cause"] if c["pairs"])
+                     + f"; {left['steady_share']:.0%} of it steady within a phase (white noise alone: "
+                       f"{left['noise_steady_share']:.0%}; the rest a model error)"))
     contact = summ.get("contact") or {}
     if contact.get("kept"):
         cv = contact.get("cross_validated_mm") or {}
