@@ -27,7 +27,7 @@ def test_a_walk_the_model_explains_leaves_the_noise_and_a_misfit_its_steady_part
     settings = solve.Settings(**PAPER_SIGMA)
     fit = solve.fit(dyros.model, prep.observations, settings)
     left = remaining.remaining(prep, fit.params, settings, set())
-    # measured: 0.94x, 11 % steady where white noise gives 9 %; the walk's noise as the paper's uniform +-0.1 mrad,
+    # measured: 0.94x, 11 % steady where white noise gives 13 %; the walk's noise as the paper's uniform +-0.1 mrad,
     # +-0.2 mm (std 0.058, 0.115)
     assert 0.85 < left.over_noise < 1.15 and left.steady_share < 1.5 * left.noise_steady_share, left
     assert left.noise_rot_mrad == pytest.approx(0.1 / np.sqrt(3), rel=0.15)
