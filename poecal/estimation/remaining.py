@@ -52,7 +52,7 @@ class Remaining:
         return (f"residuals {self.over_noise:.3g}x the noise the walk shows ({self.noise_trans_mm:.3g} mm, "
                 f"{self.noise_rot_mrad:.3g} mrad per {self.looks}); " + "; ".join(parts)
                 + f"; {self.steady_share:.0%} of it steady within a phase (white noise alone: "
-                  f"{self.noise_steady_share:.0%}; the rest a model error)")
+                  f"{self.noise_steady_share:.0%}; the rest is what the model misses)")
 
 
 def pair_noise(shape: noise_mod.NoiseShape, span: np.ndarray) -> np.ndarray:

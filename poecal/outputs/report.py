@@ -435,7 +435,7 @@ def _walk_rows(summ: dict) -> list[tuple[str, str]]:
                      + "; ".join(f"{c['cause']} ({c['pairs']} pairs): {c['share']:.0%} of it, {c['over_noise']:.2g}x "
                                  "the noise there" for c in left["by_cause"] if c["pairs"])
                      + f"; {left['steady_share']:.0%} of it steady within a phase (white noise alone: "
-                       f"{left['noise_steady_share']:.0%}; the rest a model error)"))
+                       f"{left['noise_steady_share']:.0%}; the rest is what the model misses)"))
     contact = summ.get("contact") or {}
     if contact.get("kept"):
         cv = contact.get("cross_validated_mm") or {}
