@@ -71,7 +71,10 @@ def test_a_walk_noisier_in_rotation_calibrates_better_with_its_own_ratio(dyros, 
     heavy = NOISES["rotation-heavy"][0]
     auto = run(heavy, "auto", tmp_path / "a")
     stated = run(heavy, "stated", tmp_path / "s")
-    assert auto.noise_changed and not stated.noise_changed and stated.noise is None
+    assert auto.noise_changed and not stated.noise_changed
+    # the stated noise weights the fit; the walk's is measured all the same (what is left is told against it)
+    assert stated.settings.sigma_rot_rad == solve.Settings().sigma_rot_rad
+    assert stated.noise.ratio_rad_per_m == pytest.approx(auto.noise.ratio_rad_per_m)
     err_auto = evaluate.walk_errors(held, auto.result.params)[0].mean()
     err_stated = evaluate.walk_errors(held, stated.result.params)[0].mean()
     assert err_auto < 0.5 * err_stated, (err_auto, err_stated)

@@ -44,7 +44,7 @@ class Calibration:
     clock_hint: str | None = None  # the walk fits better at another camera lag than the given one: how much
     odometry_frame: frame_mod.OdometryFrame | None = None  # found (None: the URDF's camera link, as asked)
     settings: solve.Settings | None = None  # as fitted (the noise ratio the walk's where the stated was far off)
-    noise: noise_mod.NoiseShape | None = None  # the noise the walk shows (None: not looked at)
+    noise: noise_mod.NoiseShape | None = None  # the noise the walk shows (with the stated kept, measured all the same)
     noise_changed: bool = False  # the stated ratio of rotation to translation noise replaced by the walk's
     sole_motion: tuple = ()  # sole_motion.PhaseMotion per single-support phase
     sole_through: str = "calibrated"  # the chain the sole was tested through (nominal where the fit is a misfit)
@@ -171,9 +171,8 @@ def calibrate(inputs: Inputs, settings: solve.Settings, progress: Callable[[str]
     if inputs.compliance != "off":
         prep, result, comp, rigid = fit_compliance(prep, result, settings, inputs.compliance, wrenches, say)
     lap("compliance")
-    moving, fixed = None, None
-    if inputs.contact != "off":  # on the link angles the compliances leave
-        prep, result, moving, fixed = contact_mod.fit(prep, result, settings, inputs.contact, wrenches, say=say)
+    # the soles moving with their load, on the link angles the compliances leave
+    prep, result, moving, fixed = contact_mod.fit(prep, result, settings, inputs.contact, wrenches, say=say)
     lap("contact")
     misfit = check_misfit(prep, result, settings, accept=True, stated=stated, as_read=as_read)
     if misfit and moving is not None and moving.kept:
@@ -181,6 +180,7 @@ def calibrate(inputs: Inputs, settings: solve.Settings, progress: Callable[[str]
     # the fixed sole tested through the calibrated chain, unless that chain is itself a misfit (it may have
     # swallowed the sole's motion into the kinematics): then through the nominal one
     through = "nominal" if misfit else "calibrated"
+    noise = noise or noise_mod.estimate(*phase_motions(prep))  # once, for the sole's test and what is left
     motion = walk_sole_motion(prep, None if misfit else result.params, noise)
     hint = None
     if clock is None:  # a lag the user did not give and did not ask to estimate: is the clock plausible?

@@ -156,11 +156,13 @@ def on_moving_soles(prep: Prepared, prob: Problem, params: np.ndarray) -> Prepar
 
 def fit(prep: Prepared, result: solve.Result, settings: solve.Settings, mode: str, wrenches: WrenchLog | None,
         trigger_scale: float = compliance_mod.TRIGGER_SCALE, say: Callable[[str], None] = lambda _m: None
-        ) -> tuple[Prepared, solve.Result, Contact, solve.Result | None]:
+        ) -> tuple[Prepared, solve.Result, Contact | None, solve.Result | None]:
     """The moving-sole model after the rigid fit ``result``: ``on`` fits it, ``auto`` only when ``result``'s
     residuals are above ``trigger_scale`` times the noise and keeps it only if it predicts held-out phases
-    :data:`MIN_GAIN` better. Returns the pairs as a fixed sole would have given them, the links' result, the
-    :class:`Contact` and the rigid result it replaced (None if it did not)."""
+    :data:`MIN_GAIN` better, ``off`` leaves it. Returns the pairs as a fixed sole would have given them, the links'
+    result, the :class:`Contact` (None: off) and the rigid result it replaced (None if it did not)."""
+    if mode == "off":
+        return prep, result, None, None
     if wrenches is None:
         if mode == "on":
             raise InputError(f"{option('contact', 'on')} needs the soles' measured wrenches: give "
