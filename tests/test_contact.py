@@ -172,3 +172,8 @@ def test_contact_options_that_cannot_work_are_one_line(tmp_path):
 
         Inputs(robot_spec("dyros_jet"), sim / "joints.csv", sim / "camera.tum", contact="sideways")
     assert not (tmp_path / "a").exists()
+    wrenches = tmp_path / "w.csv"  # refused before the file is read or anything fitted
+    r = run_cli("calibrate", *base, "--contact", "on", "--wrenches", wrenches, "--pairs", "anchored", "--odometry",
+                "pose", "--out", tmp_path / "b")
+    assert one_line_error(r) and "models the sole's motion between the frames of relative pairs" in r.stderr, r.stderr
+    assert "gn:" not in r.stderr and not (tmp_path / "b").exists()

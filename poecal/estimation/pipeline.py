@@ -73,6 +73,9 @@ class Inputs:
             raise InputError(f"{option('wrenches')} loads the joints' compliance and moves the soles, which "
                              f"{option('compliance', 'off')} and {option('contact', 'off')} turn off: give either "
                              f"auto or on, or drop {option('wrenches')}")
+        if self.contact == "on" and self.pairs.strategy == "anchored":
+            raise InputError(f"{option('contact', 'on')} models the sole's motion between the frames of relative "
+                             f"pairs; use {option('strategy', 'consecutive')} or give {option('contact', 'off')}")
         if self.contact == "on" and self.wrenches is None:
             raise InputError(f"{option('contact', 'on')} moves the soles with their measured wrenches: give "
                              f"{option('wrenches')} FILE")
