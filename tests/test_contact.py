@@ -116,10 +116,10 @@ def test_a_moving_sole_needs_relative_pairs_and_its_chains_regressors(dyros):
 
 @pytest.fixture(scope="module")
 def physics_walk(tmp_path_factory):
-    """``poecal simulate --engine mujoco``: 8 s of the default circle walk of a deformed TALOS."""
+    """``poecal simulate --engine mujoco``: 6 s of the default circle walk of a deformed TALOS."""
     pytest.importorskip("mujoco")
     out = tmp_path_factory.mktemp("physics") / "walk"
-    r = run_cli("simulate", "--robot", "talos", "--engine", "mujoco", "--duration", 8, "--actual", "random",
+    r = run_cli("simulate", "--robot", "talos", "--engine", "mujoco", "--duration", 6, "--actual", "random",
                 "--out", out)
     assert r.returncode == 0, r.stderr
     return out
@@ -141,7 +141,7 @@ def test_on_a_physics_walk_the_soles_motion_is_explained_and_the_legs_still_refu
     s = json.loads((tmp_path / "kept" / "summary.json").read_text())
     c = s["contact"]
     assert c["mode"] == "auto" and c["kept"], c
-    # measured: held out 1.55 -> 0.54 mm, residuals 7.7x -> 1.7x the noise
+    # measured: held out 1.49 -> 0.62 mm, residuals 7.0x -> 1.7x the noise
     assert c["cross_validated_mm"]["moving"] < 0.8 * c["cross_validated_mm"]["fixed"], c
     assert s["sigma_scale"] < 0.5 * c["fixed_sole_sigma_scale"], (s["sigma_scale"], c)
     assert np.shape(c["matrix"]["left"]) == (6, 6) and np.isfinite(np.array(c["std"]["left"])).all()
@@ -155,9 +155,6 @@ def test_on_a_physics_walk_the_soles_motion_is_explained_and_the_legs_still_refu
                 out / "camera.tum", "--out", tmp_path / "val")
     assert r.returncode == 0 and "validation does not apply: the calibrated links predict the walk on fixed soles" \
         in r.stderr, r.stderr
-    r = run_cli("calibrate", *setup, "--out", tmp_path / "none", "--accept-misfit", "--no-report")  # a fixed sole
-    assert r.returncode == 0, r.stderr
-    assert json.loads((tmp_path / "none" / "summary.json").read_text())["contact"]["kept"] is False
 
 
 def test_contact_options_that_cannot_work_are_one_line(tmp_path):

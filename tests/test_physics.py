@@ -381,7 +381,9 @@ def test_calibrate_on_a_physics_walk_says_the_soles_moved_beyond_the_model(physi
     meta = json.loads((out / "meta.json").read_text())
     spec = RobotSpec.from_json({**meta["robot"], "urdf": str(out / "actual.urdf")}, "meta.json")
     truth = calibration.walk_sole_motion(prepare(Inputs(spec, out / "joints.csv", out / "camera.tum")), None)
-    found = json.loads((tmp_path / "kept" / "summary.json").read_text())["sole_motion"]["per_phase"]
+    kept = json.loads((tmp_path / "kept" / "summary.json").read_text())
+    assert kept["contact"]["kept"] is False and kept["contact"]["note"] == "no wrenches given"  # fixed soles
+    found = kept["sole_motion"]["per_phase"]
 
     def named(m):
         return any(f["moved"] and f["t_start_s"] < m.t_end_s and f["t_end_s"] > m.t_start_s for f in found)
