@@ -169,6 +169,10 @@ def test_contact_options_that_cannot_work_are_one_line(tmp_path):
 
         Inputs(robot_spec("dyros_jet"), sim / "joints.csv", sim / "camera.tum", contact="sideways")
     assert not (tmp_path / "a").exists()
+    from poecal.estimation import contact
+
+    with pytest.raises(InputError, match="contact 'sometimes': use off, on, auto"):
+        contact.fit(None, None, solve.Settings(), "sometimes", None)
     wrenches = tmp_path / "w.csv"  # refused before the file is read or anything fitted
     r = run_cli("calibrate", *base, "--contact", "on", "--wrenches", wrenches, "--pairs", "anchored", "--odometry",
                 "pose", "--out", tmp_path / "b")

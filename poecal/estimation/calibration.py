@@ -57,20 +57,10 @@ class Calibration:
     timings_s: dict = field(default_factory=dict)
 
     def compliance_summary(self) -> dict:
-        if self.compliance is None:
-            return {"mode": "off"}
-        out = self.compliance.to_json()
-        if self.rigid is not None:
-            out["rigid_sigma_scale"] = self.rigid.sigma_scale
-        return out
+        return _model_summary(self.compliance, self.rigid, "rigid_sigma_scale")
 
     def contact_summary(self) -> dict:
-        if self.contact is None:
-            return {"mode": "off"}
-        out = self.contact.to_json()
-        if self.contact_rigid is not None:
-            out["fixed_sole_sigma_scale"] = self.contact_rigid.sigma_scale
-        return out
+        return _model_summary(self.contact, self.contact_rigid, "fixed_sole_sigma_scale")
 
     def remaining(self) -> remaining_mod.Remaining | None:
         """What the fit leaves, against the noise the walk shows, by cause (:mod:`poecal.estimation.remaining`)."""
@@ -95,6 +85,17 @@ class Calibration:
         if self.scale is not None:
             out.update(self.scale.to_json())
         return out
+
+
+def _model_summary(model, replaced: solve.Result | None, key: str) -> dict:
+    """A model's summary beside the rigid fit's (compliance, moving soles): ``{"mode": "off"}`` when it was off,
+    with the residual scale of the fit it replaced under ``key``."""
+    if model is None:
+        return {"mode": "off"}
+    out = model.to_json()
+    if replaced is not None:
+        out[key] = replaced.sigma_scale
+    return out
 
 
 def calibrate(inputs: Inputs, settings: solve.Settings, progress: Callable[[str], None] | None = None,

@@ -24,12 +24,13 @@ from typing import Callable
 import numpy as np
 
 from ..errors import InputError, PoecalWarning, option
+from ..options import CONTACT
 from ..geometry import inertia, lie
 from ..walking.data import WrenchLog
 from . import compliance as compliance_mod
 from . import evaluate, solve
 from .pipeline import Prepared
-from .problem import CONTACT_INPUTS, CONTACT_OUTPUTS, Observations, Problem, contact_names
+from .problem import CONTACT_INPUTS, CONTACT_OUTPUTS, Observations, Problem
 
 __all__ = ["TORQUE_LEVER_M", "MIN_GAIN", "FOLDS", "Contact", "scale", "regressors", "observations",
            "predicted", "held_out_error", "on_moving_soles", "fit", "in_misfit"]
@@ -86,9 +87,6 @@ def regressors(prep: Prepared, table, foot: str, wrenches: WrenchLog) -> tuple[n
 def observations(prep: Prepared, wrenches: WrenchLog, rows: np.ndarray | None = None) -> Observations:
     """The solver's observations of ``prep``'s pairs (at boolean ``rows``, default all) on moving soles."""
     t = prep.walking.pairs
-    if prep.options.strategy == "anchored":
-        raise InputError(f"{option('contact')} models the sole's motion between the frames of relative pairs; "
-                         f"use {option('strategy', 'consecutive')} or give {option('contact', 'off')}")
     if rows is None:
         obs, sel = prep.observations, t
     else:
@@ -103,11 +101,6 @@ def predicted(chain, q_a, q_b, params, K, dw, M) -> np.ndarray:
     moving by ``K`` (6 x 6; :func:`regressors`)."""
     u = np.einsum("nij,nj->ni", np.asarray(M), np.asarray(dw) @ np.asarray(K).T)
     return chain.relative_pose(q_a, q_b, params).reshape(-1, 4, 4) @ np.asarray(lie.exp(u)).reshape(-1, 4, 4)
-
-
-def _matrices(result: solve.Result, prob: Problem, values) -> dict:
-    return {c: np.asarray(values)[prob.names.index(contact_names(c)[0]):][:36].reshape(6, 6)
-            for c in prob.obs.contact_chains}
 
 
 def held_out_error(prep: Prepared, settings: solve.Settings, wrenches: WrenchLog, moving: bool,
@@ -161,6 +154,8 @@ def fit(prep: Prepared, result: solve.Result, settings: solve.Settings, mode: st
     residuals are above ``trigger_scale`` times the noise and keeps it only if it predicts held-out phases
     :data:`MIN_GAIN` better, ``off`` leaves it. Returns the pairs as a fixed sole would have given them, the links'
     result, the :class:`Contact` (None: off) and the rigid result it replaced (None if it did not)."""
+    if mode not in CONTACT:
+        raise InputError(f"{option('contact')} {mode!r}: use {', '.join(CONTACT)}")
     if mode == "off":
         return prep, result, None, None
     if wrenches is None:
@@ -188,8 +183,8 @@ def fit(prep: Prepared, result: solve.Result, settings: solve.Settings, mode: st
     full = solve.fit(prep.model, obs, settings, progress=say)
     prob = Problem.build(prep.model, obs, settings.sigma_rot_rad, settings.sigma_trans_m, None, settings.compiled)
     s = scale(prep)
-    matrices = {f: K / s[None, :] for f, K in _matrices(full, prob, full.params).items()}
-    std = {f: K / s[None, :] for f, K in _matrices(full, prob, full.std).items()}
+    matrices = {f: prob.contact_matrix(f, full.params) / s[None, :] for f in prob.obs.contact_chains}
+    std = {f: prob.contact_matrix(f, full.std) / s[None, :] for f in prob.obs.contact_chains}
     moved = {}
     for f in matrices:  # the sole's motion between the frames of a pair, 95th percentile
         delta = obs.contact[f][0] @ prob.contact_matrix(f, full.params).T

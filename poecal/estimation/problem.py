@@ -336,16 +336,17 @@ class Problem:
         u = self.sole_twists(name, p, rows)
         return dg if u is None else dg @ np.asarray(lie.exp(-u)).reshape(-1, 4, 4)
 
-    def _contact_columns(self, name: str, p, r: np.ndarray, rows: slice) -> np.ndarray:
+    def _contact_columns(self, name: str, p, r: np.ndarray, measured: np.ndarray, rows: slice) -> np.ndarray:
         """(N, 6, 36 S) the residuals' derivatives with respect to every moving sole's K, this chain's block:
-        ``dr/dK_ij = -J_r^-1(r) Ad(dg_n) J_r(-u) M[:, i] dw_j``, ``dg_n = exp(-r) dg exp(-u)``."""
+        ``dr/dK_ij = -J_r^-1(r) Ad(dg_n) J_r(-u) M[:, i] dw_j``, ``dg_n = exp(-r) dg exp(-u)`` (``measured``:
+        :meth:`measured_motions` at ``rows``)."""
         chains = self.obs.contact_chains
         out = np.zeros(r.shape + (36 * len(chains),))
         u = self.sole_twists(name, p, rows)
         if u is None:
             return out
         dw, M = self.obs.contact[name]
-        dg_n = np.asarray(lie.exp(-r)).reshape(-1, 4, 4) @ self.measured_motions(name, p, rows)
+        dg_n = np.asarray(lie.exp(-r)).reshape(-1, 4, 4) @ measured
         G = -(np.asarray(lie.jac_right_inv(r)).reshape(-1, 6, 6) @ np.asarray(lie.adjoint(dg_n)).reshape(-1, 6, 6)
               @ np.asarray(lie.jac_right(-u)).reshape(-1, 6, 6) @ M[rows])
         k = chains.index(name)
@@ -410,11 +411,6 @@ class Problem:
 
     def _kernel(self, name):
         return compiled.kernel(self.model.chains[name], self.compile)[0]
-
-    def _relative(self, name, p, E, rows: slice):
-        qa, qb = self.joint_values(name, p)
-        return compiled.evaluate_kernel(self.model.chains[name], qa[rows], qb[rows], self.measured_motions(name, p, rows), E,
-                                        self.compile)
 
     def _relative_residuals(self, name, p, E) -> np.ndarray:
         """The pairs' residuals (N, 6) alone (a line search's cost): the residual-only kernel."""
@@ -529,13 +525,13 @@ class Problem:
             else:
                 for i in range(0, n, CHUNK):
                     sl = slice(i, i + CHUNK)
-                    r, J_d = self._relative(name, p, E, sl)
+                    dg_sl = self.measured_motions(name, p, sl)  # once per chunk: the kernels' and the soles'
+                    r, J_d = compiled.evaluate_kernel(chain, qa[sl], qb[sl], dg_sl, E, self.compile)
                     if C:
-                        J_qa, J_qb = compiled.evaluate_joints(chain, qa[sl], qb[sl], self.measured_motions(name, p, sl), E,
-                                                              self.compile)
+                        J_qa, J_qb = compiled.evaluate_joints(chain, qa[sl], qb[sl], dg_sl, E, self.compile)
                         J_d = np.concatenate([J_d, self._compliance_columns(name, J_qa, J_qb)], axis=2)
                     if S:
-                        J_d = np.concatenate([J_d, self._contact_columns(name, p, r, sl)], axis=2)
+                        J_d = np.concatenate([J_d, self._contact_columns(name, p, r, dg_sl, sl)], axis=2)
                     R = _fold(R, (J_d * sw[sl, :, None]).reshape(-1, F6), (r * sw[sl]).reshape(-1))
             k = min(R.shape[0], F6)
             blocks.append(R[:k, :F6] @ B)

@@ -26,7 +26,7 @@ from . import solve
 from .pipeline import Prepared, phase_motions
 from .problem import Problem
 
-__all__ = ["Remaining", "pair_noise", "steady_share", "remaining"]
+__all__ = ["Remaining", "unit_noise", "pair_noise", "steady_share", "remaining"]
 
 
 @dataclass(frozen=True)
@@ -55,14 +55,18 @@ class Remaining:
                   f"{self.noise_steady_share:.0%}; the rest is what the model misses)")
 
 
+def unit_noise(shape: noise_mod.NoiseShape) -> tuple[float, float]:
+    """``(rot_rad, trans_m)``: the std per component of one increment's noise, or of one pose's if it looks per
+    pose (the differences of white increments' residuals have twice their variance, of poses' six times)."""
+    if shape.kind == "pose":
+        return shape.per_pose()
+    return shape.rot_rad / np.sqrt(2.0), shape.trans_m / np.sqrt(2.0)
+
+
 def pair_noise(shape: noise_mod.NoiseShape, span: np.ndarray) -> np.ndarray:
     """(N, 6) the noise std of pairs spanning ``span`` frames, per component, as the walk shows it."""
-    if shape.kind == "pose":
-        rot, trans = shape.per_pose()
-        k = np.full(np.shape(span), 2.0)
-    else:  # the differences of white increments' residuals have twice their variance
-        rot, trans = shape.rot_rad / np.sqrt(2.0), shape.trans_m / np.sqrt(2.0)
-        k = np.maximum(np.asarray(span, float), 1.0)
+    rot, trans = unit_noise(shape)
+    k = np.full(np.shape(span), 2.0) if shape.kind == "pose" else np.maximum(np.asarray(span, float), 1.0)
     return np.sqrt(k)[:, None] * np.r_[[rot] * 3, [trans] * 3][None, :]
 
 
@@ -108,7 +112,6 @@ def remaining(prep: Prepared, params: np.ndarray, settings: solve.Settings, move
         n = int(m.sum())
         causes.append((label, n, float((u[m] ** 2).sum() / total) if total > 0 else 0.0,
                        float(np.sqrt((u[m] ** 2).mean())) if n else float("nan")))
-    return Remaining(shape.rot_rad * 1e3 / (np.sqrt(6.0) if shape.kind == "pose" else np.sqrt(2.0)),
-                     shape.trans_m * 1e3 / (np.sqrt(6.0) if shape.kind == "pose" else np.sqrt(2.0)), shape.kind,
-                     float(np.sqrt((u ** 2).mean())), steady_share(u, phase), np.unique(phase).size / len(u),
-                     tuple(causes))
+    rot, trans = unit_noise(shape)
+    return Remaining(rot * 1e3, trans * 1e3, shape.kind, float(np.sqrt((u ** 2).mean())), steady_share(u, phase),
+                     np.unique(phase).size / len(u), tuple(causes))
