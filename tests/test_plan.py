@@ -106,6 +106,10 @@ def assert_keeps_the_contract(robot, motion, opts, checks):
     assert checks["double_support_offplane_max"] <= 1e-9
     assert checks["com_margin_min_m"] >= opts.feet.com_margin_m - 1e-9
     assert checks["zmp_margin_min_m"] >= opts.feet.com_margin_m - 1e-9
+    # the joints' torques within their share of the URDF efforts (at the constraint samples; between them, and
+    # by the written motion's central differences, within 5 % of it); none where the URDF has no inertials
+    assert 0.0 <= checks["effort_share_max"] <= 1.05 * opts.effort_share
+    assert (checks["effort_share_max"] > 0.1) == M.has_inertials(robot.description)
     # C2: no jump in acceleration (a jerk this small at 100 Hz is a continuous acceleration)
     h = np.diff(motion.time_s)[0]
     jerk = np.diff(motion.q, 3, axis=0) / h**3
@@ -228,7 +232,7 @@ def test_the_planners_zero_moment_point_is_every_links_against_yourdfpy():
             q0[names.index(j)] = rng.uniform(-0.2, 0.2)
     qd = np.array([rng.uniform(-1.0, 1.0) if j.startswith("leg_right") else 0.0 for j in names])
     qdd = np.array([rng.uniform(-4.0, 4.0) if j.startswith("leg_right") else 0.0 for j in names])
-    got = np.asarray(cons.zmp(q0, qd, qdd)).ravel()
+    got = np.asarray(cons.dynamic(q0, qd, qdd)).ravel()[:2]
     ref, sole, h, g = ydf(robot.spec.urdf), robot.spec.left_foot, 1e-3, motion.GRAVITY_M_S2
     pos = []
     for t in (-h, 0.0, h):
@@ -276,6 +280,26 @@ def test_talos_plan_balances_its_centre_of_mass_from_the_urdf_inertials(talos_pl
         assert np.all(np.abs(acc[:2] / total) <= half + 1e-9)
 
 
+@same_worker
+def test_talos_plan_keeps_its_feet_under_physics_within_the_efforts_it_planned(talos_plan):
+    """The 15 s TALOS plan executed under MuJoCo by the robot deformed (``--actual random --seed 1``): no fall
+    (a 60 s plan that asked its knee for 1.15x its URDF effort fell at 4.3 s), the chain joints' applied torques
+    below their efforts (the plan kept 0.8 of them) and the support sole never unloaded while the plan has the
+    swing sole off the floor. The sole sensors' centre of pressure, 30 mm inside the sole by the plan's checks of
+    the nominal robot, touches an edge for 29 ms in the deformed robot's second stance (measured)."""
+    pytest.importorskip("mujoco")  # in the physics extra; .ci/run installs it
+    from poecal.physics.walk import simulate_physics
+
+    robot, p, opts = talos_plan
+    sim = simulate_physics(robot, None, S.Noise.preset("paper"), seed=1, actual=S.random_actual(robot.model, 1),
+                           motion=p.motion)
+    assert sim.physics["phases"] >= 2
+    assert p.summary.checks["effort_share_max"] <= 1.05 * opts.effort_share
+    assert sim.physics["effort_share_max"] < 1.0  # what the deformed robot needed, at most its effort
+    assert sim.physics["cop_margin_min_mm"] > -1.0  # on the sole, never lifted
+    assert sim.physics["swing_touched_phases"] == 0
+
+
 # ----------------------------------------------------------------------------------------------------------------
 # the pieces
 
@@ -315,12 +339,12 @@ def test_the_planners_compiled_constraints_equal_the_symbolic_ones(name, dyros):
     opts = options.PlanOptions()
     fast = constraints.constraint_functions(robot, "left", opts)
     ref = constraints.constraint_functions(robot, "left", opts, compile=False)
-    assert fast.zmp_jac.class_name() == "External" and ref.zmp_jac.class_name() == "SXFunction"
+    assert fast.dynamic_jac.class_name() == "External" and ref.dynamic_jac.class_name() == "SXFunction"
     rng = np.random.default_rng(7)
     n = len(robot.joint_names)
     q, qd, qdd = rng.uniform(-0.5, 0.5, n), rng.normal(0, 1, n), rng.normal(0, 4, n)
     for f, g, args in ((fast.static, ref.static, (q,)), (fast.static_jac, ref.static_jac, (q,)),
-                       (fast.zmp, ref.zmp, (q, qd, qdd)), (fast.zmp_jac, ref.zmp_jac, (q, qd, qdd))):
+                       (fast.dynamic, ref.dynamic, (q, qd, qdd)), (fast.dynamic_jac, ref.dynamic_jac, (q, qd, qdd))):
         for a, b in zip(f(*args) if f.n_out() > 1 else [f(*args)], g(*args) if g.n_out() > 1 else [g(*args)]):
             b = np.asarray(b)
             assert np.abs(b).max() > 0
@@ -448,6 +472,11 @@ def test_a_bad_plan_or_motion_is_named_in_one_line(tmp_path, dyros_plan):
     r = run_cli("plan", "--urdf", DYROS_DIR / "nominal.urdf", "--left-foot", "L_Sole", "--right-foot", "R_Sole",
                 "--camera", "Camera", "--balance-margin", 0.04, "--out", tmp_path / "p")
     assert one_line_error(r) and "--balance-margin 0.04" in r.stderr and "--sole" in r.stderr, r.stderr
+    assert not (tmp_path / "p").exists()
+    # an effort share beyond the motors' whole effort
+    r = run_cli("plan", "--urdf", DYROS_DIR / "nominal.urdf", "--left-foot", "L_Sole", "--right-foot", "R_Sole",
+                "--camera", "Camera", "--effort-share", 1.5, "--out", tmp_path / "p")
+    assert one_line_error(r) and "--effort-share 1.5" in r.stderr and "at most 1" in r.stderr, r.stderr
     assert not (tmp_path / "p").exists()
     # a swing height the lifted sole already exceeds
     r = run_cli("plan", "--urdf", DYROS_DIR / "nominal.urdf", "--left-foot", "L_Sole", "--right-foot", "R_Sole",
@@ -751,11 +780,12 @@ def test_a_stance_rolls_the_pelvis_where_an_upright_one_is_beyond_the_joint_limi
 
 def test_unitree_g1_is_planned_within_its_limits_its_balance_and_the_swing_height():
     """Unitree G1 (its pelvis rolled on one foot: its upright stance is beyond its ankle rolls' limits) gets a
-    15 s plan whose own checks keep every bound: the joint limits' margin, the bodies' ZMP and the centre of mass
+    16 s plan whose own checks keep every bound: the joint limits' margin, the bodies' ZMP and the centre of mass
     inside the sole by the balance margin, the swing sole above the ground and at most ``swing_height`` of the
-    leg's height up (the unbounded planner swung G1's free foot 1.2 m up in a 60 s plan)."""
+    leg's height up (the unbounded planner swung G1's free foot 1.2 m up in a 60 s plan), the joints' torques
+    within their share of the URDF efforts."""
     g1 = Robot.load(datasets.robot_spec("g1"))
-    opts = options.PlanOptions(duration_s=15.0)
+    opts = options.PlanOptions(duration_s=16.0)  # with the 3 cm balance margin its transfers take 3.2 s
     p = schedule.plan(g1, opts)
     c = p.summary.to_json()["checks"]
     assert c["limit_margin_min"] >= opts.limit_margin_rad - 1e-6
@@ -763,6 +793,7 @@ def test_unitree_g1_is_planned_within_its_limits_its_balance_and_the_swing_heigh
     top = opts.swing_height * postures.footprints(g1)[1]
     assert c["swing_clearance_min_m"] >= -1e-9 and c["swing_height_max_m"] <= top + 0.01
     assert c["velocity_max"] <= opts.velocity_rad_s + 1e-6
+    assert 0.1 < c["effort_share_max"] <= 1.05 * opts.effort_share  # its 35 N m ankles: a 60 s plan asked 1.01x
     assert set(p.motion.support) == {"double", "left", "right"}
 
 

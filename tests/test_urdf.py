@@ -399,3 +399,30 @@ def test_velocity_limits_match_yourdfpy_on_real_urdfs(tmp_path):
     (tmp_path / "r.urdf").write_text(text.replace('velocity="0"', 'velocity="-2"'))
     with pytest.raises(InputError, match=r"j0.* <limit velocity>: -2 is negative; give the joint's speed limit"):
         urdf.load(tmp_path / "r.urdf")
+
+
+def test_effort_limits_match_yourdfpy_on_real_urdfs(tmp_path):
+    """``<limit effort>`` as yourdfpy reads it on JVRC-1 and TALOS (what MuJoCo's import enforces and the planner
+    bounds); absent or 0: NaN, no limit; negative: one line naming the joint."""
+    paths = [JVRC]
+    try:
+        paths.append(datasets.robot_spec("talos").urdf)
+    except InputError:
+        pass  # example-robot-data is optional here; .ci/run installs it
+    for path in paths:
+        desc, reference = urdf.load(path), ydf(path)
+        names = [n for n, j in desc.joints.items() if j.type in urdf.MOVING]
+        expected = [reference.joint_map[n].limit.effort if reference.joint_map[n].limit is not None else np.nan
+                    for n in names]
+        got = np.array([desc.joints[n].effort for n in names])
+        np.testing.assert_array_equal(got, np.where(np.asarray(expected, float) > 0, expected, np.nan))
+        assert np.isfinite(got).sum() >= 12  # both legs at least
+    text = ('<robot name="r"><link name="a"/><link name="b"/><link name="c"/>'
+            '<joint name="j0" type="revolute"><parent link="a"/><child link="b"/><limit lower="-1" upper="1" '
+            'effort="0"/></joint><joint name="j1" type="revolute"><parent link="b"/><child link="c"/>'
+            '<limit lower="-1" upper="1"/></joint></robot>')
+    (tmp_path / "r.urdf").write_text(text)
+    assert all(np.isnan(j.effort) for j in urdf.load(tmp_path / "r.urdf").joints.values())
+    (tmp_path / "r.urdf").write_text(text.replace('effort="0"', 'effort="-5"'))
+    with pytest.raises(InputError, match=r"j0.* <limit effort>: -5 is negative; give the actuator's torque limit"):
+        urdf.load(tmp_path / "r.urdf")

@@ -32,11 +32,17 @@ def register(parser) -> None:
                         help="joint acceleration bound [rad/s^2]")
     parser.add_argument("--limit-margin", type=common.non_negative, default=d.limit_margin_rad,
                         help="distance kept from the joint limits [rad]")
+    parser.add_argument("--effort-share", type=common.positive, default=d.effort_share,
+                        help="each joint's torque kept within this share of its URDF <limit effort> (the rest is "
+                             "the balance controller's)")
     parser.add_argument("--sole", type=common.positive, nargs=2, metavar=("LENGTH", "WIDTH"),
                         default=(d.feet.length_m, d.feet.width_m),
                         help="the sole's rectangle about the foot link's origin [m]")
     parser.add_argument("--balance-margin", type=common.non_negative, default=d.feet.com_margin_m,
                         help="centre of mass and ZMP kept inside the support polygon by [m]")
+    parser.add_argument("--clearance", type=common.non_negative, default=d.clearance_m,
+                        help="the swing sole's corners kept this far above the support sole's ground plane in "
+                             "excitation [m]")
     parser.add_argument("--swing-height", type=common.positive, default=d.swing_height,
                         help="the swing sole kept at most this share of the straight-leg height over the support "
                              "sole's plane")
@@ -52,7 +58,8 @@ def plan_options(args) -> PlanOptions:
                    acceleration_rad_s2=args.acceleration, limit_margin_rad=args.limit_margin,
                    feet=Feet(args.sole[0], args.sole[1], args.balance_margin), camera_rate_hz=args.camera_rate,
                    rate_hz=args.rate, epsilon_m=args.epsilon, stance_s=args.stance, refine_passes=args.refine,
-                   swing_height=args.swing_height)
+                   swing_height=args.swing_height, effort_share=args.effort_share,
+                   clearance_m=args.clearance)
 
 
 def run(args) -> int:

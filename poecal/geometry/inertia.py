@@ -18,7 +18,7 @@ import numpy as np
 from ..errors import InputError
 from . import lie
 
-__all__ = ["GRAVITY", "total_mass", "link_poses", "centre_of_mass", "rigid_bodies", "centre_of_mass_function", "body_positions_function",
+__all__ = ["GRAVITY", "total_mass", "link_poses", "centre_of_mass", "rigid_bodies", "centre_of_mass_function", "body_positions_function", "joint_torques_function",
            "subtrees", "gravity_torques", "link_poses_batch", "support_torques"]
 
 GRAVITY = 9.80665  # m/s^2
@@ -155,6 +155,47 @@ def body_positions_function(robot, base: str, joint_names: tuple[str, ...],
     cols = [frames[link][0:3, 0:3] @ cs.DM(com) + frames[link][0:3, 3] for link, (_, com) in bodies.items()]
     return (cs.Function("body_positions", [q], [cs.horzcat(*cols)], ["q"], ["P"]),
             np.array([m for m, _ in bodies.values()]))
+
+
+@functools.lru_cache(maxsize=32)
+def joint_torques_function(robot, sole: str, joint_names: tuple[str, ...], torque_joints: tuple[str, ...],
+                           frozen: tuple[tuple[str, float], ...] = ()) -> cs.Function:
+    """``(q, q', q'') -> tau``: the torque (N m; prismatic: force, N) each actuator of ``torque_joints`` applies to
+    its child link while the robot stands on link ``sole`` (flat, gravity along its -z) and moves its joints
+    ``joint_names`` at speeds ``q'`` and accelerations ``q''`` (the others held at ``frozen``, else 0), as a
+    CasADi function built once per robot (by identity) and joints.
+
+    Each joint moves the side of the robot away from the sole: the moment about its axis of the rates of momentum
+    of that side's rigid bodies (:func:`rigid_bodies`, point masses at their centres: their rotational inertia is
+    neglected, as in the planner's zero-moment point) less gravity's, ``M = sum m (p - o) x (p'' - g)``, signed
+    as :func:`support_torques` signs it (``+a . M`` when the side away from the sole is the child's). At rest it
+    is :func:`support_torques` without a measured wrench."""
+    f, masses = body_positions_function(robot, sole, joint_names, frozen)
+    reps = list(rigid_bodies(robot, sole, joint_names, dict(frozen)))
+    q, qd, qdd = (cs.SX.sym(n, len(joint_names)) for n in ("q", "qd", "qdd"))
+    P = f(q)  # (3, B)
+    P_vel = cs.jtimes(cs.vec(P), q, qd)
+    P_acc = cs.reshape(cs.jtimes(cs.vec(P), q, qdd) + cs.jtimes(P_vel, q, qd), 3, masses.size)
+    load = (P_acc + cs.repmat(cs.DM([0.0, 0.0, GRAVITY]), 1, masses.size)) * cs.repmat(cs.DM(masses).T, 3, 1)
+    values = {**dict(frozen), **{j: q[k] for k, j in enumerate(joint_names)}}
+    frames = link_poses(robot, sole, values, symbolic=True)
+    below = subtrees(robot)
+    out = []
+    for jn in torque_joints:
+        j = robot.joints[jn]
+        F = frames[j.parent] @ cs.DM(j.origin)
+        axis, o = F[0:3, 0:3] @ cs.DM(j.axis), F[0:3, 3]
+        child_side = set(below[j.child])
+        sole_is_child = sole in child_side
+        far = [b for b, r in enumerate(reps) if (r in child_side) != sole_is_child]
+        if not far:
+            out.append(cs.SX(0.0))
+            continue
+        force = cs.sum2(load[:, far])
+        moment = cs.sum2(cs.cross(P[:, far] - cs.repmat(o, 1, len(far)), load[:, far]))
+        held = cs.dot(axis, force if j.type == "prismatic" else moment)
+        out.append(-held if sole_is_child else held)
+    return cs.Function("joint_torques", [q, qd, qdd], [cs.vertcat(*out)], ["q", "qd", "qdd"], ["tau"])
 
 
 def subtrees(robot) -> dict[str, list[str]]:

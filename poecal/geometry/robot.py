@@ -242,6 +242,12 @@ class Robot:
         """(n,) URDF speed limits of ``names`` (default: :attr:`joint_names`), NaN where the URDF gives none."""
         return urdf.joint_velocity_limits(self.description, self.joint_names if names is None else names)
 
+    def effort_limits(self, names=None) -> np.ndarray:
+        """(n,) URDF torque (force) limits of ``names`` (default: :attr:`joint_names`), NaN where the URDF gives
+        none."""
+        return np.array([self.description.joints[n].effort for n in (self.joint_names if names is None else names)],
+                        float)
+
     def actual_parameters(self) -> np.ndarray:
         """The actual parameter vector from ``spec.actual_parameters`` (a table with ``name`` and ``actual``)."""
         if self.spec.actual_parameters is None:

@@ -52,6 +52,7 @@ class Joint:
     upper: float
     mimic: Mimic | None  # <mimic joint multiplier offset>: this joint follows another
     velocity: float = math.nan  # <limit velocity> (rad/s, m/s prismatic); NaN where the URDF gives none
+    effort: float = math.nan  # <limit effort> (N m, N prismatic); NaN where the URDF gives none
 
     @property
     def screw(self) -> np.ndarray:
@@ -282,30 +283,34 @@ def load(path: str | os.PathLike) -> Description:
                 raise InputError(f"{where}: <axis xyz> is zero; give the joint axis")
             axis = axis / norm
         lim = el.find("limit")
-        lower = upper = velocity = math.nan
+        lower = upper = velocity = effort = math.nan
         if lim is not None:
             lower = float(_floats(lim.get("lower"), 1, f"{where} <limit lower>", (math.nan,))[0])
             upper = float(_floats(lim.get("upper"), 1, f"{where} <limit upper>", (math.nan,))[0])
-            velocity = float(_floats(lim.get("velocity"), 1, f"{where} <limit velocity>", (math.nan,))[0])
-            if velocity < 0:
-                raise InputError(f"{where} <limit velocity>: {velocity:g} is negative; give the joint's speed limit "
-                                 "(rad/s, m/s prismatic), or 0 or nothing for none")
-            if velocity == 0:  # many exporters write 0 for "unset"
-                velocity = math.nan
+            velocity = _limit_bound(lim, "velocity", where, "the joint's speed limit (rad/s, m/s prismatic)")
+            effort = _limit_bound(lim, "effort", where, "the actuator's torque limit (N m, N prismatic)")
         if jtype == "continuous":
             lower, upper = -math.pi, math.pi
         # a <mimic> on a joint that does not move (some URDFs have them on fixed gripper links) says nothing
         mimic = _mimic(el.find("mimic"), where) if jtype in MOVING else None
-        rows.append((name, jtype, parent, child, xyz, rpy, axis, lower, upper, mimic, velocity))
+        rows.append((name, jtype, parent, child, xyz, rpy, axis, lower, upper, mimic, velocity, effort))
         parent_joint[child] = name
     roots = [link for link in links if link not in parent_joint]
     if len(roots) != 1:
         raise InputError(f"{path}: the URDF must have exactly one root link, found {roots[:5]}; connect the tree")
     origins = origin_matrix(np.array([r[4] for r in rows]).reshape(-1, 3), np.array([r[5] for r in rows]).reshape(-1, 3))
-    joints = {r[0]: Joint(r[0], r[1], r[2], r[3], origins[k], r[6], r[7], r[8], r[9], r[10]) for k, r in enumerate(rows)}
+    joints = {r[0]: Joint(r[0], r[1], r[2], r[3], origins[k], r[6], r[7], r[8], r[9], r[10], r[11])
+              for k, r in enumerate(rows)}
     _check_tree(path, links, parent_joint, joints)
     return Description(path, root.get("name", path.stem), text, joints, tuple(links), parent_joint, frozenset(link_set),
                        inertials)
+
+
+def _limit_bound(lim, name: str, where: str, what: str) -> float:  # NaN where absent or 0 (exporters' "unset")
+    v = float(_floats(lim.get(name), 1, f"{where} <limit {name}>", (math.nan,))[0])
+    if v < 0:
+        raise InputError(f"{where} <limit {name}>: {v:g} is negative; give {what}, or 0 or nothing for none")
+    return math.nan if v == 0 else v
 
 
 def _mimic(el, where: str) -> Mimic | None:

@@ -1,6 +1,7 @@
 """The constraints of single support as CasADi functions of a posture (and of an excitation phase's
 coefficients): paper eq. 1, the swing sole's clearance and side, the centre of mass and the zero-moment point
-over the support sole, the joint limits, speeds and accelerations.
+over the support sole, the joints' torques within a share of their URDF efforts, the joint limits, speeds and
+accelerations.
 """
 
 from __future__ import annotations
@@ -33,11 +34,13 @@ class Constraints:
     static: cs.Function  # q -> g (paper eq. 1, the swing sole's corners and side, the centre of mass)
     lo: np.ndarray
     hi: np.ndarray
-    zmp: cs.Function  # q, q', q'' -> the zero-moment point (x, y) in the support sole's frame
-    zmp_lo: np.ndarray
-    zmp_hi: np.ndarray
+    # q, q', q'' -> the zero-moment point (x, y) in the support sole's frame, then each joint's torque as a share
+    # of its URDF effort (the joints that have one, where the URDF has inertials)
+    dynamic: cs.Function
+    dynamic_lo: np.ndarray
+    dynamic_hi: np.ndarray
     static_jac: cs.Function  # q -> dg/dq
-    zmp_jac: cs.Function  # q, q', q'' -> dz/dq, dz/dq', dz/dq''
+    dynamic_jac: cs.Function  # q, q', q'' -> dz/dq, dz/dq', dz/dq''
 
 
 def constraint_functions(robot: Robot, side: str, options: PlanOptions, compile: bool = True) -> Constraints:
@@ -108,25 +111,37 @@ def constraint_functions(robot: Robot, side: str, options: PlanOptions, compile:
         c_vel = cs.jtimes(com, q, qd)
         c_acc = cs.jtimes(com, q, qdd) + cs.jtimes(c_vel, q, qd)
         zmp = com[0:2] - com[2] * c_acc[0:2] / (g0 + c_acc[2])
-    fs = [static, cs.Function(f"plan_zmp_{side}", [q, qd, qdd], [zmp]),
+    # the joints' torques within a share of their URDF efforts (as MuJoCo's import enforces them): a plan's deep
+    # crouch on one leg asked TALOS's knee for 1.15x its 300 N m and G1's ankle for its whole 35 N m, and both fell
+    effort = robot.effort_limits(names)
+    held = [k for k in range(len(names)) if np.isfinite(effort[k])]
+    dyn_lo, dyn_hi = [-f.length_m / 2 + m, -f.width_m / 2 + m], [f.length_m / 2 - m, f.width_m / 2 - m]
+    dynamic = zmp
+    if held and motion_mod.has_inertials(desc):
+        tau = inertia.joint_torques_function(desc, base, tuple(names), tuple(names[k] for k in held),
+                                             tuple(sorted(robot.spec.freeze.items())))(q, qd, qdd)
+        dynamic = cs.vertcat(zmp, tau / cs.DM(effort[held]))
+        dyn_lo += [-options.effort_share] * len(held)
+        dyn_hi += [options.effort_share] * len(held)
+    cse = {"cse": True}  # the torques and the ZMP share the bodies' accelerations
+    fs = [static, cs.Function(f"plan_dynamic_{side}", [q, qd, qdd], [dynamic], cse),
           cs.Function(f"plan_constraints_jac_{side}", [q], [cs.jacobian(g, q)]),
-          cs.Function(f"plan_zmp_jac_{side}", [q, qd, qdd], [cs.jacobian(zmp, v) for v in (q, qd, qdd)])]
-    symbolic = Constraints(
-        fs[0], np.array(lo), np.array(hi), fs[1],
-        np.array([-f.length_m / 2 + m, -f.width_m / 2 + m]), np.array([f.length_m / 2 - m, f.width_m / 2 - m]),
-        fs[2], fs[3])
+          cs.Function(f"plan_dynamic_jac_{side}", [q, qd, qdd], [cs.jacobian(dynamic, v) for v in (q, qd, qdd)],
+                      cse)]
+    symbolic = Constraints(fs[0], np.array(lo), np.array(hi), fs[1], np.array(dyn_lo), np.array(dyn_hi), fs[2],
+                           fs[3])
     return compiled_constraints(symbolic) if compile else symbolic
 
 
 def compiled_constraints(c: Constraints) -> Constraints:
     """``c`` (symbolic) with its four functions compiled through the kernel cache (loaded when cached)."""
-    static, zmp, static_jac, zmp_jac = kernel_cache.compiled_functions(kernel_functions(c))
-    return replace(c, static=static, zmp=zmp, static_jac=static_jac, zmp_jac=zmp_jac)
+    static, dynamic, static_jac, dynamic_jac = kernel_cache.compiled_functions(kernel_functions(c))
+    return replace(c, static=static, dynamic=dynamic, static_jac=static_jac, dynamic_jac=dynamic_jac)
 
 
 def kernel_functions(c: Constraints) -> tuple[cs.Function, ...]:
     """The functions of ``c`` that are compiled, in :func:`compiled_constraints`' order."""
-    return c.static, c.zmp, c.static_jac, c.zmp_jac
+    return c.static, c.dynamic, c.static_jac, c.dynamic_jac
 
 
 def phase_variables(robot: Robot, side: str) -> list[str]:
@@ -183,9 +198,9 @@ def phase_constraints(robot: Robot, side: str, options: PlanOptions, constraints
         for k, col in enumerate(iv):
             Q_d[:, col] = Qv[:, k]
     args = [Q_d.T for Q_d in full]
-    g_nl = cs.vertcat(cs.vec(constraints.static.map(M)(args[0])), cs.vec(constraints.zmp.map(M)(*args)))
+    g_nl = cs.vertcat(cs.vec(constraints.static.map(M)(args[0])), cs.vec(constraints.dynamic.map(M)(*args)))
     J_static = constraints.static_jac.map(M)(args[0])  # (rows, n M): sample by sample
-    J_zmp = constraints.zmp_jac.map(M)(*args)
+    J_dyn = constraints.dynamic_jac.map(M)(*args)
     n = len(names)
     cols = np.add.outer(np.arange(M) * n, iv).ravel()  # each sample's chain and swing joints
 
@@ -194,12 +209,12 @@ def phase_constraints(robot: Robot, side: str, options: PlanOptions, constraints
                       for J, B in zip(Js, bases)) for i in range(M)]
         return cs.vertcat(*blocks)
 
-    jac_nl = cs.vertcat(by_sample([J_static]), by_sample(list(J_zmp)))
+    jac_nl = cs.vertcat(by_sample([J_static]), by_sample(list(J_dyn)))
     out = cs.MX.sym("out", g_nl.sparsity())
     f_nl = cs.Function("plan_excite_nl", [xs], [g_nl],
                        {"custom_jacobian": cs.Function("jac_plan_excite_nl", [xs, out], [jac_nl]),
                         "jac_penalty": 0, "never_inline": True} if chain_rule else {})
-    lbg += [np.tile(constraints.lo, M), np.tile(constraints.zmp_lo, M)]
-    ubg += [np.tile(constraints.hi, M), np.tile(constraints.zmp_hi, M)]
+    lbg += [np.tile(constraints.lo, M), np.tile(constraints.dynamic_lo, M)]
+    ubg += [np.tile(constraints.hi, M), np.tile(constraints.dynamic_hi, M)]
     return (cs.Function("plan_excite_g", [xs], [cs.vertcat(g_lin, f_nl(xs))]), np.concatenate(lbg),
             np.concatenate(ubg))

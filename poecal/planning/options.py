@@ -63,6 +63,9 @@ class PlanOptions:
     velocity_rad_s: float = 1.0
     acceleration_rad_s2: float = 4.0
     limit_margin_rad: float = 0.05
+    # each joint's torque (the bodies' masses with their accelerations) within this share of its URDF effort: the
+    # rest is the balance controller's and the servos' (plans that asked 1.0-1.5x fell under physics)
+    effort_share: float = 0.8
     clearance_m: float = 0.02
     # the swing sole's corners at most this share of the straight-leg height over the support sole's plane: a
     # swing leg the optimiser is free to raise kicks (60 s plans lifted the foot 1.2 m on G1, 1.6 m on TALOS)
@@ -123,6 +126,11 @@ class PlanOptions:
         if not 0 < self.swing_height <= 2:
             raise InputError(f"plan option --swing-height {self.swing_height!r}: give a share of the straight-leg "
                              "height above 0 and at most 2")
+        if isinstance(self.effort_share, bool) or not isinstance(self.effort_share, (int, float, np.integer,
+                                                                                      np.floating)) \
+                or not (np.isfinite(self.effort_share) and 0 < self.effort_share <= 1):
+            raise InputError(f"plan option --effort-share {self.effort_share!r}: give a share of each joint's URDF "
+                             "effort above 0 and at most 1")
         if not (0 <= self.limit_margin_rad < MAX_LIMIT_MARGIN_RAD):
             raise InputError(f"plan option limit_margin_rad is {self.limit_margin_rad:g} rad; give a margin from 0 "
                              f"to {MAX_LIMIT_MARGIN_RAD:g} rad inside each joint limit")

@@ -184,9 +184,10 @@ def lift(robot: Robot, feet: dict, stance: Stance, options: PlanOptions, down: b
 def slowed(robot: Robot, segment: Callable[[float], np.ndarray], duration_s: float, support: str,
            options: PlanOptions) -> float:
     """The shortest duration from ``duration_s`` up at which the minimum-jerk ``segment(T)`` (its joint
-    trajectory over T seconds, on ``support``) keeps the speed and acceleration bounds and its zero-moment point
-    inside the support polygon by the balance margin (speed scales with 1/T, acceleration and the ZMP's offset
-    from the centre of mass with 1/T^2)."""
+    trajectory over T seconds, on ``support``) keeps the speed and acceleration bounds, its zero-moment point
+    inside the support polygon by the balance margin and the joints' torques within their share of the URDF
+    efforts (speed scales with 1/T, acceleration, the ZMP's offset from the centre of mass and the torques'
+    inertial part with 1/T^2)."""
     T = duration_s
     for _ in range(20):
         q = segment(T)
@@ -195,7 +196,7 @@ def slowed(robot: Robot, segment: Callable[[float], np.ndarray], duration_s: flo
         v_share = np.abs(np.diff(q, axis=0)).max(axis=0) * options.rate_hz / speed_bounds(robot, robot.joint_names,
                                                                                            options)
         factor = max(1.0, float(v_share.max()), np.sqrt(c["acceleration_max"] / options.acceleration_rad_s2))
-        if c["zmp_margin_min_m"] < options.feet.com_margin_m:
+        if c["zmp_margin_min_m"] < options.feet.com_margin_m or c["effort_share_max"] > options.effort_share:
             factor = max(factor, 1.1)
         if factor == 1.0:
             return T
@@ -209,14 +210,17 @@ def slowed(robot: Robot, segment: Callable[[float], np.ndarray], duration_s: flo
                              f"{max(options.duration_s, MAX_SEGMENT_S):g} s: check the URDF's velocity limits (rad/s) "
                              "and --velocity")
     raise SolveError(f"no duration keeps the {support} support's transfer within the balance margin "
-                     f"({options.feet.com_margin_m} m): check the sole size (--sole) and the feet links")
+                     f"({options.feet.com_margin_m} m) and the joints within {options.effort_share:g} of their URDF "
+                     "efforts (--effort-share): check the sole size (--sole), the feet links and the URDF's "
+                     "<limit effort>")
 
 
 def posture_pool(robot: Robot, stance: Stance, options: PlanOptions, constraints, rng: np.random.Generator,
                  n: int) -> np.ndarray:
     """Up to ``n`` postures (full joint vectors) of single support on ``stance.side`` that keep every static
     constraint of :func:`constraint_functions` (joint limits with the widened margin, the centre of mass over
-    the sole, the swing sole above the ground and beside, paper eq. 1): the support chain's joints drawn
+    the sole, the swing sole above the ground and beside, paper eq. 1) and its dynamic ones at rest (the joints'
+    torques within their share of the URDF efforts): the support chain's joints drawn
     uniformly within their limits, the swing leg's half the time at the lifted posture and half the time
     uniformly too (so that it can balance the robot)."""
     names = robot.joint_names
@@ -237,7 +241,12 @@ def posture_pool(robot: Robot, stance: Stance, options: PlanOptions, constraints
         free = rng.random(batch_n) < 0.5
         Q[np.ix_(free, swing_j)] = rng.uniform(lo[swing_j], hi[swing_j], (int(free.sum()), len(swing_j)))
         G = np.asarray(f_batch(Q.T)).T
-        found.append(Q[np.all((G >= lo_c) & (G <= hi_c), axis=1)])
+        ok = Q[np.all((G >= lo_c) & (G <= hi_c), axis=1)]
+        if ok.shape[0]:  # ... and held at rest within the joints' efforts (the dynamic rows at rest)
+            rest = np.zeros_like(ok.T)
+            D = np.asarray(batch.mapped(constraints.dynamic, ok.shape[0])(ok.T, rest, rest)).T
+            ok = ok[np.all((D >= constraints.dynamic_lo) & (D <= constraints.dynamic_hi), axis=1)]
+        found.append(ok)
         drawn += batch_n
     return np.vstack(found)[:n]
 
@@ -247,11 +256,11 @@ def feasible_move(q_from: np.ndarray, q_to: np.ndarray, duration_s: float, optio
     """The minimum-jerk move's samples at ``rate_hz`` (without its end point) if every one keeps the static
     constraints and the zero-moment point over the sole, else None."""
     c = constraints
-    f_con, lo_c, hi_c, f_zmp, lo_z, hi_z = c.static, c.lo, c.hi, c.zmp, c.zmp_lo, c.zmp_hi
+    f_con, lo_c, hi_c, f_dyn, lo_d, hi_d = c.static, c.lo, c.hi, c.dynamic, c.dynamic_lo, c.dynamic_hi
     t = np.arange(int(round(duration_s * options.rate_hz))) / options.rate_hz
     q, qd, qdd = minimum_jerk_move(q_from, q_to, duration_s, t)
     G = np.asarray(batch.mapped(f_con, t.size)(q.T)).T  # every move of a phase has the same size: built once
     if not np.all((G >= lo_c) & (G <= hi_c)):
         return None
-    Z = np.asarray(batch.mapped(f_zmp, t.size)(q.T, qd.T, qdd.T)).T
-    return q if np.all((Z >= lo_z) & (Z <= hi_z)) else None
+    Z = np.asarray(batch.mapped(f_dyn, t.size)(q.T, qd.T, qdd.T)).T
+    return q if np.all((Z >= lo_d) & (Z <= hi_d)) else None

@@ -26,7 +26,7 @@ from .data import read_columns
 
 __all__ = ["SUPPORTS", "GRAVITY_M_S2", "Motion", "write_motion", "read_motion", "minimum_jerk", "minimum_jerk_move",
            "Feet", "centre_of_mass", "has_inertials", "pelvis_function", "signed_distance_inside", "convex_hull",
-           "zero_moment_point", "bodies_zero_moment_point", "body_positions", "check"]
+           "zero_moment_point", "bodies_zero_moment_point", "effort_shares", "body_positions", "check"]
 
 SUPPORTS = ("left", "right", "double")
 GRAVITY_M_S2 = 9.81
@@ -140,7 +140,10 @@ class Feet:
 
     length_m: float = 0.20
     width_m: float = 0.10
-    com_margin_m: float = 0.02
+    # a plan's centre of mass and ZMP this far inside: with 2 cm, deformed robots (+-5 mm, +-10 mrad per joint)
+    # rolled their soles on an edge and fell under physics in two of three 60 s TALOS plans; with 3 cm none of
+    # three on TALOS or Unitree G1 did
+    com_margin_m: float = 0.03
 
     def corners(self) -> np.ndarray:
         a, b = self.length_m / 2, self.width_m / 2
@@ -239,6 +242,30 @@ def body_positions(robot, motion: Motion, base: str) -> tuple[np.ndarray, np.nda
     return P.reshape(3, n, B).transpose(1, 2, 0), masses
 
 
+def effort_shares(robot, motion: Motion) -> np.ndarray:
+    """(N, n) each joint's torque as a share of its URDF ``<limit effort>`` in single support (0 in double
+    support, where the legs share the load as the controller makes them, and where the URDF gives no effort or no
+    inertials): the rigid bodies' masses with their accelerations by central differences at the motion's rate
+    (:func:`poecal.geometry.inertia.joint_torques_function`)."""
+    names = tuple(motion.joint_names)
+    effort = robot.effort_limits(list(names))
+    out = np.zeros(motion.q.shape)
+    held = np.flatnonzero(np.isfinite(effort))
+    if not held.size or not has_inertials(robot.description) or motion.q.shape[0] < 3:
+        return out
+    dt = 1.0 / motion.rate_hz
+    qd = np.gradient(motion.q, dt, axis=0)
+    qdd = np.gradient(qd, dt, axis=0)
+    frozen = tuple(sorted(robot.spec.freeze.items()))
+    for side, sole in (("left", robot.spec.left_foot), ("right", robot.spec.right_foot)):
+        m = np.flatnonzero(np.asarray(motion.support) == side)
+        if m.size:
+            f = inertia.joint_torques_function(robot.description, sole, names, tuple(names[k] for k in held), frozen)
+            tau = np.asarray(batch.mapped(f, m.size)(motion.q[m].T, qd[m].T, qdd[m].T)).T
+            out[np.ix_(m, held)] = np.abs(tau) / effort[held]
+    return out
+
+
 def check(robot, motion: Motion, feet: Feet = Feet()) -> dict:
     """What a planned motion asks of the robot, measured on the nominal kinematics (see the module docstring):
 
@@ -256,7 +283,10 @@ def check(robot, motion: Motion, feet: Feet = Feet()) -> dict:
     - ``zmp_margin_min_m``: the same for the zero-moment point of the rigid bodies' masses,
       :func:`bodies_zero_moment_point` (of :func:`zero_moment_point` where the URDF has no inertials): balance
       under the motion's own accelerations;
-    - ``pelvis_height_diff_min_m``: in single support, the smallest ``Z_support - Z_swing`` of paper eq. 1.
+    - ``pelvis_height_diff_min_m``: in single support, the smallest ``Z_support - Z_swing`` of paper eq. 1;
+    - ``effort_share_max``: in single support, the largest joint torque as a share of its URDF ``<limit effort>``,
+      the rigid bodies' masses with the motion's own accelerations
+      (:func:`poecal.geometry.inertia.joint_torques_function`; 0 where the URDF gives no efforts or no inertials).
     """
     sup = robot.support.chains
     q = motion.q
@@ -308,10 +338,11 @@ def check(robot, motion: Motion, feet: Feet = Feet()) -> dict:
             zmp_margin = min(zmp_margin, float(signed_distance_inside(zp[k:k + 1], hull)[0]))
     v_urdf = robot.velocity_limits(names)
     share = np.abs(v).max(axis=0, initial=0.0) / np.where(np.isfinite(v_urdf), v_urdf, np.inf)
+    effort_share = effort_shares(robot, motion).max(initial=0.0)
     return {"limit_margin_min": margin, "velocity_max": float(np.abs(v).max()),
             "velocity_urdf_share_max": float(share.max(initial=0.0)),
             "acceleration_max": float(np.abs(a).max()) if a.size else 0.0,
             "swing_clearance_min_m": clearance, "swing_height_max_m": swing_top,
             "double_support_offplane_max": offplane,
             "com_margin_min_m": com_margin, "zmp_margin_min_m": zmp_margin,
-            "pelvis_height_diff_min_m": height_diff}
+            "pelvis_height_diff_min_m": height_diff, "effort_share_max": float(effort_share)}
