@@ -447,3 +447,79 @@ def test_the_balance_controllers_step_is_damped_least_squares_and_bounded():
         assert np.abs(engine.damped_step(J, e)).max() <= engine.IK_MAX_STEP_RAD + 1e-12
     J = np.eye(6) * 0.5
     np.testing.assert_allclose(engine.damped_step(J, np.full(6, 1e-3)), np.linalg.solve(J, np.full(6, 1e-3)), rtol=1e-3)
+
+
+@pytest.mark.parametrize("name", ["talos", "g1"])
+def test_the_planners_joint_torques_are_mujocos_inverse_dynamics_of_the_support_leg(name):
+    """The torques the planner bounds (``inertia.joint_torques_function``: the rigid bodies' point masses with
+    their accelerations, the robot on its left sole) against MuJoCo's inverse dynamics of its own import with
+    the sole held still, at random postures within the middle of the ranges, speeds (1 rad/s) and accelerations
+    (4 rad/s^2, std): at rest equal to 0.1 % (MuJoCo's gravity is 9.81 m/s^2, poecal's 9.80665), moving within 10 % (the
+    bodies' own rotational inertia the planner leaves out; measured 2-9 %) where the inertial part is as large."""
+    from poecal.geometry import inertia
+
+    robot = Robot.load(datasets.robot_spec(name))
+    pm = engine.build(robot, robot.model.nominal, engine.PhysicsOptions(armature_kgm2=0.0))
+    m = pm.mj
+    m.opt.disableflags |= mujoco.mjtDisableBit.mjDSBL_CONTACT
+    m.dof_damping[:] = 0.0
+    m.dof_frictionloss[:] = 0.0
+    d = mujoco.MjData(m)
+    names = tuple(robot.joint_names)
+    legs = tuple(j for j in names if any(j in robot.legs.chains[s].joint_names for s in ("left", "right")))
+    f = inertia.joint_torques_function(robot.description, robot.spec.left_foot, names, legs,
+                                       tuple(sorted(robot.spec.freeze.items())))
+    lim = robot.limits(list(names))
+    rng = np.random.default_rng(1)
+    foot, nv = pm.sole_bodies[0], m.nv
+    jp, jr, jp2, jr2 = (np.zeros((3, nv)) for _ in range(4))
+    dof = {j: int(pm.dof[pm.joints.index(j)]) for j in names}
+
+    def support_torques(v, a):  # MuJoCo's joint torques with the floor's wrench on the sole, the sole still
+        d.qvel[:] = v
+        d.qacc[:] = a
+        mujoco.mj_inverse(m, d)
+        h = d.qfrc_inverse.copy()
+        w = np.linalg.solve(J[:, :6].T, h[:6])  # the wrench on the sole that holds the base
+        return np.array([(h - J.T @ w)[dof[j]] for j in legs])
+
+    for _ in range(3):
+        q = rng.uniform(0.7 * lim[:, 0] + 0.3 * lim[:, 1], 0.3 * lim[:, 0] + 0.7 * lim[:, 1])
+        qd, qdd = rng.normal(0.0, 1.0, len(names)), rng.normal(0.0, 4.0, len(names))
+        engine.place(pm, d, np.array([q[names.index(j)] if j in names else pm.hold[i]
+                                      for i, j in enumerate(pm.joints)]), np.eye(4))
+        v, a = np.zeros(nv), np.zeros(nv)
+        for j in names:
+            v[dof[j]], a[dof[j]] = qd[names.index(j)], qdd[names.index(j)]
+        mujoco.mj_forward(m, d)
+        mujoco.mj_jacBody(m, d, jp, jr, foot)
+        J = np.vstack([jp, jr])
+        v[:6] = np.linalg.solve(J[:, :6], -J[:, 6:] @ v[6:])  # the base moves so that the sole stays still
+        h_s = 1e-6  # ... and does not accelerate: J a + (dJ/dt) v = 0, dJ/dt by a step along v
+        d2 = mujoco.MjData(m)
+        d2.qpos[:] = d.qpos
+        mujoco.mj_integratePos(m, d2.qpos, v, h_s)
+        mujoco.mj_forward(m, d2)
+        mujoco.mj_jacBody(m, d2, jp2, jr2, foot)
+        a[:6] = np.linalg.solve(J[:, :6], -J[:, 6:] @ a[6:] - (np.vstack([jp2, jr2]) - J) @ v / h_s)
+        moving, rest = support_torques(v, a), support_torques(np.zeros(nv), np.zeros(nv))
+        got_moving = np.asarray(f(q, qd, qdd)).ravel()
+        got_rest = np.asarray(f(q, np.zeros_like(q), np.zeros_like(q))).ravel()
+        np.testing.assert_allclose(got_rest, rest * inertia.GRAVITY / 9.81, rtol=0, atol=1e-3 * np.abs(rest).max())
+        assert np.linalg.norm(got_moving - moving) < 0.1 * np.linalg.norm(moving)
+        assert np.linalg.norm(got_moving - moving) < 0.25 * np.linalg.norm(moving - rest)  # the inertial part seen
+
+
+def test_the_servos_torque_stops_at_the_urdf_effort_and_a_fall_names_the_joints(talos):
+    """MuJoCo's URDF import holds each joint's torque within its ``<limit effort>``; the trajectory records the
+    torque as applied, and a robot whose knees cannot carry it (their efforts cut to 30 N m) falls with the
+    knees named in the one line."""
+    pm = engine.build(talos, talos.model.nominal)
+    knees = [pm.joints.index(j) for j in ("leg_left_4_joint", "leg_right_4_joint")]
+    jnt = pm.mj.dof_jntid[pm.dof]
+    assert np.all(pm.mj.jnt_actfrclimited[jnt[knees]]) and np.all(pm.mj.jnt_actfrcrange[jnt[knees], 1] == 300.0)
+    pm.mj.jnt_actfrcrange[jnt[knees]] = [-30.0, 30.0]
+    with pytest.raises(engine.FallError, match=r"leg_left_4_joint \(30 N m\), .*leg_right_4_joint \(30 N m\) at "
+                                               r"their URDF effort") as e:
+        standing(pm, talos, 3.0)
+    assert "\n" not in str(e.value)

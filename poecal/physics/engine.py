@@ -27,7 +27,7 @@ from ..walking.motion import GRAVITY_M_S2, Feet
 
 __all__ = ["PhysicsOptions", "FallError", "PhysicsModel", "BalancePlan", "Balance", "IK_DAMPING", "IK_MAX_STEP_RAD",
            "damped_step", "require_mujoco", "build",
-           "Trajectory", "wrench_indices", "ground_wrench", "place", "run"]
+           "Trajectory", "wrench_indices", "ground_wrench", "place", "effort_limits", "run"]
 
 
 @dataclass(frozen=True)
@@ -102,6 +102,10 @@ TARGET_MARGIN_RAD = 0.01
 
 #: How fast a swing foot turns to its steered heading [s].
 STEER_S = 0.1
+
+
+#: A fall names the joints whose torque was at its URDF effort within this time before it [s].
+SATURATION_BEFORE_FALL_S = 1.0
 
 
 class FallError(PoecalError):
@@ -225,8 +229,9 @@ class Balance:
                     self.turn[s] -= dt / (3 * STEER_S) * self.turn[s]
         move = R.T @ -shift  # the soles, seen from the pelvis, move against the pelvis's shift
         out = q.copy()
+        swing = "left" if self.share_left == 0 else "right" if self.share_left == 1 else None
         for s, chain in self.chains.items():
-            if not self.correct_swing and (self.share_left == 0 if s == "left" else self.share_left == 1):
+            if not self.correct_swing and s == swing:
                 continue  # a plan's swing leg keeps its planned joints: its motion is part of the planned balance
             acts = self.pm.legs[s]
             qs = np.ascontiguousarray(q[acts])
@@ -370,6 +375,10 @@ def build(robot: Robot, actual: np.ndarray, options: PhysicsOptions = PhysicsOpt
             raise InputError(f"{option('stiffness')} {unknown[0]}=...: no such joint in {robot.spec.urdf}; "
                              f"give joints of the robot ({', '.join(names[:4])}, ...)")
     spec.option.timestep = options.timestep_s
+    # the servos' damping implicit: under MuJoCo's default Euler it is explicit, unstable where a joint's own
+    # inertia is small (kv / I dt = 2.3 at a swing foot's ankle roll: it chattered at its 100 N m effort at 500 Hz,
+    # shaking the robot; MuJoCo recommends implicitfast for velocity-dependent actuator forces)
+    spec.option.integrator = mujoco.mjtIntegrator.mjINT_IMPLICITFAST
     spec.option.cone = mujoco.mjtCone.mjCONE_ELLIPTIC
     spec.option.impratio = options.friction_hardness
     try:
@@ -413,9 +422,9 @@ def build(robot: Robot, actual: np.ndarray, options: PhysicsOptions = PhysicsOpt
 @dataclass(frozen=True, eq=False)
 class Trajectory:
     """What a physics run recorded at ``time_s``: the links' joint angles (``q_link``, the model's joints in
-    ``PhysicsModel.joints`` order), the servo torques, the encoders (motor side), the floor's wrench on each sole
-    in the sole's frame (force then torque, N and N m; :func:`ground_wrench`), the soles', camera's and base's
-    world poses."""
+    ``PhysicsModel.joints`` order), the torques the servos apply (MuJoCo clamps them at the URDF's
+    ``<limit effort>``), the encoders (motor side), the floor's wrench on each sole in the sole's frame (force
+    then torque, N and N m; :func:`ground_wrench`), the soles', camera's and base's world poses."""
 
     time_s: np.ndarray
     q_link: np.ndarray
@@ -470,6 +479,14 @@ def place(pm: PhysicsModel, d, q0: np.ndarray, T_world_left_sole: np.ndarray) ->
     mujoco.mj_forward(pm.mj, d)
 
 
+def effort_limits(pm: PhysicsModel) -> np.ndarray:
+    """(len(pm.joints),) the torque each joint's servo can apply [N m] (MuJoCo's import of the URDF's
+    ``<limit effort>``; inf where it gives none)."""
+    m = pm.mj
+    jnt = m.dof_jntid[pm.dof]
+    return np.where(m.jnt_actfrclimited[jnt].astype(bool), m.jnt_actfrcrange[jnt, 1], np.inf)
+
+
 def run(pm: PhysicsModel, time_s: np.ndarray, q_ref: np.ndarray, T_world_left_sole: np.ndarray,
         record_every_s: float, progress: Callable[[str], None] | None = None,
         balance_plan: BalancePlan | None = None, base_plan: np.ndarray | None = None) -> Trajectory:
@@ -518,11 +535,14 @@ def run(pm: PhysicsModel, time_s: np.ndarray, q_ref: np.ndarray, T_world_left_so
            "wrench": np.empty((n_rec, 12)), "pos": np.empty((n_rec, 4, 3)), "mat": np.empty((n_rec, 4, 9))}
     say = progress or (lambda _m: None)
     next_say = 10.0
+    effort = effort_limits(pm)
+    saturated = np.full(len(pm.joints), -np.inf)  # when each joint's torque was last at its effort [s]
     for i in range(n_steps + 1):
         if i % every == 0:  # raw copies here, poses after the run: the loop is the simulation's cost
             r = i // every
             out["q"][r] = d.qpos[pm.qpos]
-            out["tau"][r] = d.actuator_force
+            out["tau"][r] = d.qfrc_actuator[pm.dof]  # as applied: clamped at the URDF's <limit effort>
+            saturated[np.abs(out["tau"][r]) >= 0.999 * effort] = t_steps[i]
             out["wrench"][r] = d.sensordata[wrench_at]
             out["pos"][r] = d.xpos[bodies]
             out["mat"][r] = d.xmat[bodies]
@@ -531,10 +551,14 @@ def run(pm: PhysicsModel, time_s: np.ndarray, q_ref: np.ndarray, T_world_left_so
             tilt = math.acos(max(-1.0, min(1.0, zz)))
             z = float(d.xpos[pm.base_body][2])
             if tilt > o.max_tilt_rad or z < z_plan[i] - drop:
+                weak = [f"{pm.joints[k]} ({effort[k]:g} N m)" for k in
+                        np.flatnonzero(saturated > t_steps[i] - SATURATION_BEFORE_FALL_S)]
+                why = (f"; {', '.join(weak[:3])} at {'their' if len(weak) > 1 else 'its'} URDF effort before it: "
+                       "the motion asks more torque than the motors have" if weak else
+                       "; slow it down, or check the sole size and the robot's inertials")
                 raise FallError(f"the robot fell at t = {t_steps[i]:.2f} s (base tilted {tilt:.2f} rad from its plan, at "
                                 f"{z:.2f} m where the plan has {z_plan[i]:.2f} m): the motion is not one it can "
-                                "execute on its feet; slow it down, or check the sole size and the robot's "
-                                "inertials")
+                                f"execute on its feet{why}")
         if i == n_steps:
             break
         # the reference at every physics step and the balance controller's correction of it held between its

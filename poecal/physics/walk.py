@@ -25,11 +25,14 @@ from ..geometry.robot import Robot
 from ..walking import motion as motion_mod
 from . import engine, preview
 
-__all__ = ["CONTACT_COLUMNS", "WalkReference", "walk_reference", "planned_soles", "motion_reference", "phase_table",
-           "simulate_physics"]
+__all__ = ["CONTACT_COLUMNS", "WalkReference", "walk_reference", "planned_soles", "motion_reference",
+           "planned_clearance", "phase_table", "simulate_physics"]
 
 #: The joint-log columns of the vertical contact force on each sole [N] (``--contacts`` reads them).
 CONTACT_COLUMNS = ("left_sole_force_z_n", "right_sole_force_z_n")
+#: A swing sole carrying more than this share of the robot's weight touched the floor (a landing foot may touch a
+#: few ms before its planned double support).
+SWING_TOUCH_SHARE = 0.05
 #: How often the references are computed [s]; the servos interpolate between them.
 REFERENCE_DT_S = 0.005
 
@@ -156,12 +159,42 @@ def _rotation_angle(R: np.ndarray) -> np.ndarray:
     return np.arccos(np.clip((np.trace(R, axis1=-2, axis2=-1) - 1) / 2, -1.0, 1.0))
 
 
-def phase_table(pm: engine.PhysicsModel, traj: engine.Trajectory, stance: np.ndarray, names) -> dict:
+#: Where the planned swing sole is this far above the support sole's plane [m], a load on it or a joint at its
+#: effort is the motion's, not its lift-off or landing (a deformed robot's swing sole is a centimetre or two off
+#: its planned height: TALOS's still carried 263 N where its plan had lifted it 1-3 cm).
+PLANNED_CLEAR_M = 0.03
+
+
+def planned_clearance(ref: WalkReference, feet) -> np.ndarray:
+    """(N,) the planned swing sole's lowest corner over the planned support sole's plane [m] at each reference
+    sample (inf in double support)."""
+    T_l, T_r = ref.T_left, ref.T_right
+    out = np.full(ref.time_s.size, np.inf)
+    corners = np.c_[feet.corners(), np.ones(4)]
+    for side, T_s, T_o in (("left", T_l, T_r), ("right", T_r, T_l)):
+        on = ref.stance == side
+        if on.any():
+            rel = np.linalg.solve(T_s[on], T_o[on])  # the swing sole in the support sole's frame
+            out[on] = np.einsum("nij,kj->nki", rel, corners)[:, :, 2].min(axis=1)
+    return out
+
+
+def phase_table(pm: engine.PhysicsModel, traj: engine.Trajectory, stance: np.ndarray, names,
+                clear: np.ndarray | None = None) -> dict:
     """Per single-support phase of the planned ``stance`` (at the trajectory's samples): its foot and times, the
     support sole's largest slip [mm] and tilt [mrad] from its pose at the phase's start (and the part of that
-    turn about the floor's normal, its creep in yaw [mrad]), and each joint of
-    ``names``'s largest deflection ``tau / k`` [mrad] (0 for a rigid transmission)."""
-    rows = {"phase": [], "foot": [], "t_start_s": [], "t_end_s": [], "slip_mm": [], "tilt_mrad": [], "yaw_mrad": []}
+    turn about the floor's normal, its creep in yaw [mrad]), the centre of pressure's smallest distance inside
+    the sole's rectangle [mm] (the sensor's, negative: the sole carried on an edge, or unloaded), the largest
+    vertical force on the other sole [N] (above 0: the swing foot struck the floor) and the largest torque of a
+    joint of ``names`` as a share of its URDF effort, these three where ``clear`` (the samples whose planned swing
+    sole is off the floor, not its lift-off or landing; default all); each joint of ``names``'s largest
+    deflection ``tau / k`` [mrad] (0 for a rigid transmission)."""
+    rows = {"phase": [], "foot": [], "t_start_s": [], "t_end_s": [], "slip_mm": [], "tilt_mrad": [], "yaw_mrad": [],
+            "cop_margin_min_mm": [], "swing_load_max_n": [], "effort_share_max": []}
+    idx_names = [pm.joints.index(j) for j in names]
+    share = (np.abs(traj.torque) / engine.effort_limits(pm))[:, idx_names]
+    clear = np.ones(traj.time_s.size, bool) if clear is None else np.asarray(clear, bool)
+    half = np.array([pm.options.feet.length_m, pm.options.feet.width_m]) / 2
     k = pm.k_transmission
     idx = [pm.joints.index(j) for j in names]
     deflection = np.where(np.isfinite(k), traj.torque / np.where(np.isfinite(k), k, 1.0), 0.0)[:, idx] * 1e3
@@ -181,6 +214,14 @@ def phase_table(pm: engine.PhysicsModel, traj: engine.Trajectory, stance: np.nda
         rows["tilt_mrad"].append(float(_rotation_angle(rel[:, :3, :3]).max() * 1e3))
         yaw = np.unwrap(np.arctan2(T[:, 1, 0], T[:, 0, 0]))
         rows["yaw_mrad"].append(float(np.abs(yaw - yaw[0]).max() * 1e3))
+        up = clear[a:b]
+        w = traj.wrench[foot][a:b][up]
+        cop = np.c_[-w[:, 4], w[:, 3]] / np.maximum(w[:, 2:3], 1e-9)  # (x, y) in the sole's frame
+        inside = np.where(w[:, 2] > 0, np.min(half - np.abs(cop), axis=1), -np.inf)
+        rows["cop_margin_min_mm"].append(float(max(inside.min(initial=np.inf), -1.0) * 1e3))
+        swing_fz = traj.wrench["right" if foot == "left" else "left"][a:b, 2]
+        rows["swing_load_max_n"].append(float(swing_fz[up].max(initial=0.0)))
+        rows["effort_share_max"].append(float(share[a:b][up].max(initial=0.0)))
         for c, j in enumerate(names):
             defl[f"deflection_mrad_{j}"].append(float(np.abs(deflection[a:b, c]).max()))
     out = {k: np.array(v) for k, v in rows.items()}
@@ -232,7 +273,8 @@ def simulate_physics(robot: Robot, gait: sim_mod.Gait | None, noise: sim_mod.Noi
         for c, axis in enumerate(("fx_n", "fy_n", "fz_n", "tx_nm", "ty_nm", "tz_nm")):
             wrench_cols[f"{s}_{axis}"] = wr[s][:, c]
     chain_joints = list(dict.fromkeys(j for c in robot.model.chains.values() for j in c.joint_names))
-    phases = phase_table(pm, traj, stance_all, chain_joints)
+    clear = (planned_clearance(ref, options.feet) > PLANNED_CLEAR_M)[k_ref]
+    phases = phase_table(pm, traj, stance_all, chain_joints, clear)
     mujoco = engine.require_mujoco()
     box = mujoco.mj_name2id(pm.mj, mujoco.mjtObj.mjOBJ_GEOM, "poecal_left_sole_box")
     physics = {"engine": "mujoco", "mujoco_version": mujoco.__version__,
@@ -247,6 +289,13 @@ def simulate_physics(robot: Robot, gait: sim_mod.Gait | None, noise: sim_mod.Noi
                "slip_mm_median": float(np.median(phases["slip_mm"])) if phases["slip_mm"].size else 0.0,
                "tilt_mrad_median": float(np.median(phases["tilt_mrad"])) if phases["tilt_mrad"].size else 0.0,
                "yaw_mrad_median": float(np.median(phases["yaw_mrad"])) if phases["yaw_mrad"].size else 0.0,
+               "cop_margin_min_mm": float(phases["cop_margin_min_mm"].min(initial=np.inf))
+               if phases["cop_margin_min_mm"].size else 0.0,
+               "effort_share_max": float(phases["effort_share_max"].max(initial=0.0)),
+               "swing_load_max_n": float(phases["swing_load_max_n"].max(initial=0.0)),
+               "swing_touched_phases": int(np.sum(phases["swing_load_max_n"]
+                                                  > SWING_TOUCH_SHARE * pm.mass_kg * motion_mod.GRAVITY_M_S2)),
+               "effort_reached_phases": int(np.sum(phases["effort_share_max"] >= 0.999)),
                "contact_friction_cone": "elliptic", "contact_impratio": float(pm.mj.opt.impratio)}
     return sim_mod.Simulation(robot, ref.gait if gait is not None else None, noise, seed, actual,
                               traj.time_s[j_idx], q_log, traj.time_s[c_idx] - noise.clock_offset_s, T_meas,
