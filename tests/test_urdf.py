@@ -374,9 +374,12 @@ def test_rpy_from_matrix_is_exact_at_and_near_gimbal_lock(sign, offset):
         np.testing.assert_allclose(urdf.rpy_matrix(rpy), R, atol=1e-15)
 
 
-def test_velocity_limits_match_yourdfpy_on_real_urdfs(tmp_path):
-    """``<limit velocity>`` as yourdfpy reads it on JVRC-1 and TALOS; absent or 0 (some exporters' "unset"):
-    NaN, no limit."""
+@pytest.mark.parametrize("what, says", [("velocity", "give the joint's speed limit"),
+                                        ("effort", "give the actuator's torque limit")])
+def test_velocity_and_effort_limits_match_yourdfpy_on_real_urdfs(tmp_path, what, says):
+    """``<limit velocity>`` and ``<limit effort>`` (what MuJoCo's import enforces and the planner bounds) as
+    yourdfpy reads them on JVRC-1 and TALOS; absent or 0 (some exporters' "unset"): NaN, no limit; negative: one
+    line naming the joint."""
     paths = [JVRC]
     try:
         paths.append(datasets.robot_spec("talos").urdf)
@@ -385,44 +388,20 @@ def test_velocity_limits_match_yourdfpy_on_real_urdfs(tmp_path):
     for path in paths:
         desc, reference = urdf.load(path), ydf(path)
         names = [n for n, j in desc.joints.items() if j.type in urdf.MOVING]
-        expected = [reference.joint_map[n].limit.velocity if reference.joint_map[n].limit is not None else np.nan
-                    for n in names]
-        got = urdf.joint_velocity_limits(desc, names)
+        expected = [getattr(reference.joint_map[n].limit, what) if reference.joint_map[n].limit is not None
+                    else np.nan for n in names]
+        got = np.array([getattr(desc.joints[n], what) for n in names])
         np.testing.assert_array_equal(got, np.where(np.asarray(expected, float) > 0, expected, np.nan))
         assert np.isfinite(got).sum() >= 12  # both legs at least
+    if what == "velocity":
+        np.testing.assert_array_equal(urdf.joint_velocity_limits(desc, names), got)
     text = ('<robot name="r"><link name="a"/><link name="b"/><link name="c"/>'
-            '<joint name="j0" type="revolute"><parent link="a"/><child link="b"/><limit lower="-1" upper="1" '
-            'velocity="0"/></joint><joint name="j1" type="revolute"><parent link="b"/><child link="c"/>'
+            f'<joint name="j0" type="revolute"><parent link="a"/><child link="b"/><limit lower="-1" upper="1" '
+            f'{what}="0"/></joint><joint name="j1" type="revolute"><parent link="b"/><child link="c"/>'
             '<limit lower="-1" upper="1"/></joint></robot>')
     (tmp_path / "r.urdf").write_text(text)
-    assert np.isnan(urdf.joint_velocity_limits(urdf.load(tmp_path / "r.urdf"), ["j0", "j1"])).all()
-    (tmp_path / "r.urdf").write_text(text.replace('velocity="0"', 'velocity="-2"'))
-    with pytest.raises(InputError, match=r"j0.* <limit velocity>: -2 is negative; give the joint's speed limit"):
+    assert all(np.isnan(getattr(j, what)) for j in urdf.load(tmp_path / "r.urdf").joints.values())
+    (tmp_path / "r.urdf").write_text(text.replace(f'{what}="0"', f'{what}="-2"'))
+    with pytest.raises(InputError, match=rf"j0.* <limit {what}>: -2 is negative; {says}"):
         urdf.load(tmp_path / "r.urdf")
 
-
-def test_effort_limits_match_yourdfpy_on_real_urdfs(tmp_path):
-    """``<limit effort>`` as yourdfpy reads it on JVRC-1 and TALOS (what MuJoCo's import enforces and the planner
-    bounds); absent or 0: NaN, no limit; negative: one line naming the joint."""
-    paths = [JVRC]
-    try:
-        paths.append(datasets.robot_spec("talos").urdf)
-    except InputError:
-        pass  # example-robot-data is optional here; .ci/run installs it
-    for path in paths:
-        desc, reference = urdf.load(path), ydf(path)
-        names = [n for n, j in desc.joints.items() if j.type in urdf.MOVING]
-        expected = [reference.joint_map[n].limit.effort if reference.joint_map[n].limit is not None else np.nan
-                    for n in names]
-        got = np.array([desc.joints[n].effort for n in names])
-        np.testing.assert_array_equal(got, np.where(np.asarray(expected, float) > 0, expected, np.nan))
-        assert np.isfinite(got).sum() >= 12  # both legs at least
-    text = ('<robot name="r"><link name="a"/><link name="b"/><link name="c"/>'
-            '<joint name="j0" type="revolute"><parent link="a"/><child link="b"/><limit lower="-1" upper="1" '
-            'effort="0"/></joint><joint name="j1" type="revolute"><parent link="b"/><child link="c"/>'
-            '<limit lower="-1" upper="1"/></joint></robot>')
-    (tmp_path / "r.urdf").write_text(text)
-    assert all(np.isnan(j.effort) for j in urdf.load(tmp_path / "r.urdf").joints.values())
-    (tmp_path / "r.urdf").write_text(text.replace('effort="0"', 'effort="-5"'))
-    with pytest.raises(InputError, match=r"j0.* <limit effort>: -5 is negative; give the actuator's torque limit"):
-        urdf.load(tmp_path / "r.urdf")
