@@ -136,9 +136,11 @@ def run(args) -> int:
               f"mm (max {p['slip_mm_max']:.1f}), tilt median {p['tilt_mrad_median']:.1f} mrad (max "
               f"{p['tilt_mrad_max']:.1f}; of it about the vertical, median {p['yaw_mrad_median']:.1f}); per phase in "
               "physics_phases.parquet")
-        if p["swing_touched_phases"] or p["effort_reached_phases"]:
-            print(f"physics: the swing sole touched the floor in {p['swing_touched_phases']} phase(s) (up to "
-                  f"{p['swing_load_max_n']:.0f} N), a joint's torque reached its URDF effort in "
-                  f"{p['effort_reached_phases']}: the motion asks more of this robot than its plan assumed")
+        found = ([f"the swing sole struck the floor in {p['swing_touched_phases']} phase(s) (up to "
+                  f"{p['swing_load_max_n']:.0f} N)"] if p["swing_touched_phases"] else []) + \
+            ([f"a chain joint's torque reached its URDF effort in {p['effort_reached_phases']} phase(s)"]
+             if p["effort_reached_phases"] else [])
+        if found:
+            print(f"physics: {' and '.join(found)}: the motion asks more of this robot than its plan assumed")
     print("joint range [rad]: " + ", ".join(f"{k} {v:.3f}" for k, v in sim.joint_ranges().items()))
     return 0
