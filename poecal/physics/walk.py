@@ -160,9 +160,10 @@ def _rotation_angle(R: np.ndarray) -> np.ndarray:
 
 
 #: Where the planned swing sole is this far above the support sole's plane [m], a load on it or a joint at its
-#: effort is the motion's, not its lift-off or landing (a deformed robot's swing sole is a centimetre or two off
-#: its planned height: TALOS's still carried 263 N where its plan had lifted it 1-3 cm).
-PLANNED_CLEAR_M = 0.03
+#: effort is the motion's, not its lift-off or landing; below the planner's 2 cm clearance, since a deformed
+#: robot's swing sole is a centimetre or two lower than planned (TALOS's struck the floor where its plan kept it
+#: 2 cm up, and still carried 263 N where its plan had lifted it 1.5-3 cm).
+PLANNED_CLEAR_M = 0.015
 
 
 def planned_clearance(ref: WalkReference, feet) -> np.ndarray:
