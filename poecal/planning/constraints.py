@@ -68,7 +68,8 @@ def constraint_functions(robot: Robot, side: str, options: PlanOptions, compile:
     if top <= options.lift + options.clearance_m:
         raise InputError(f"plan option --swing-height {options.swing_height:g} ({top:.3g} m of this robot's "
                          f"{leg_height:.3g} m legs) is not above the lifted sole's {options.lift:g} m plus the "
-                         f"clearance {options.clearance_m:g} m; give a larger share")
+                         f"clearance {options.clearance_m:g} m (--clearance); give a larger share or a smaller "
+                         "clearance")
     for c in options.feet.corners():  # the swing sole's corners above the ground, and not kicked high
         g.append((T_so @ cs.DM(np.r_[c, 1.0]))[2])
         lo.append(options.clearance_m)

@@ -149,7 +149,8 @@ def excite(robot: Robot, stance: Stance, dsg: Design, options: PlanOptions, rng:
     if best is None:
         raise SolveError(f"no feasible excitation for the {side} support: the constraints (joint limits with "
                          f"{options.limit_margin_rad} rad margin, centre of mass over the sole, swing clearance, "
-                         "speed limits) leave no motion; relax them (a larger sole, a smaller margin)")
+                         f"speed limits, joint torques within {options.effort_share:g} of the URDF's <limit effort>, "
+                         "in N m) leave no motion; relax them (a larger sole, a smaller margin, --effort-share)")
     coef = best[0].reshape(nv, K).T  # vec is column-major
     t = sample_times(T, options.rate_hz)
     q = minimum_jerk_move(q_from, q_to, T, t)[0]

@@ -244,7 +244,7 @@ def posture_pool(robot: Robot, stance: Stance, options: PlanOptions, constraints
         ok = Q[np.all((G >= lo_c) & (G <= hi_c), axis=1)]
         if ok.shape[0]:  # ... and held at rest within the joints' efforts (the dynamic rows at rest)
             rest = np.zeros_like(ok.T)
-            D = np.asarray(batch.mapped(constraints.dynamic, ok.shape[0])(ok.T, rest, rest)).T
+            D = np.asarray(constraints.dynamic.map(ok.shape[0])(ok.T, rest, rest)).T  # a size per draw: not cached
             ok = ok[np.all((D >= constraints.dynamic_lo) & (D <= constraints.dynamic_hi), axis=1)]
         found.append(ok)
         drawn += batch_n
