@@ -17,7 +17,7 @@ from helpers import SHARED, one_line_error, run_cli
 from poecal import datasets
 from poecal import simulate as S
 from poecal.errors import InputError, MisfitError, PoecalWarning
-from poecal.estimation import solve, tracking
+from poecal.estimation import kernel_cache, solve, tracking
 from poecal.geometry import inertia, lie, urdf
 from poecal.jobs import tracker, validate
 from poecal.walking import data
@@ -464,6 +464,22 @@ def test_the_compiled_tracker_kernel_equals_casadis_own(tmp_path):
     # the same normal equations as the whole Jacobian's
     np.testing.assert_allclose(lin.A.T @ lin.A, Jw.T @ Jw, rtol=1e-9, atol=1e-9 * np.abs(Jw.T @ Jw).max())
     np.testing.assert_allclose(lin.A.T @ lin.z, Jw.T @ rw, rtol=1e-9, atol=1e-9 * np.abs(Jw.T @ rw).max())
+
+
+def test_the_tracker_kernel_is_compiled_as_a_large_kernel(tmp_path, monkeypatch):
+    """The tracker kernel's C code grows with the markers (0.4-1.6 MB for the tests' layouts): it is compiled with
+    the large kernels' flags (-O1: gcc's -O2 took 2-7x as long), into a cache keyed by them."""
+    monkeypatch.setenv("POECAL_CACHE", str(tmp_path / "cache"))
+    used = []
+    real = kernel_cache.compile_source
+    monkeypatch.setattr(kernel_cache, "compile_source", lambda *a: used.append((a[1], a[6])) or real(*a))
+    _, _, model, _, _ = chain_setup("talos_arm")
+    assert kernel_cache.compiler() is not None  # (.ci/run's machine has gcc)
+    f, compiled_ok = tracking.tracker_kernel.__wrapped__(model.chains["arm"], "points", 3, ())
+    assert compiled_ok and used == [("poecal_tracker", kernel_cache.LARGE_CFLAGS)]
+    assert kernel_cache.LARGE_CFLAGS[0] == "-O1" and kernel_cache.CFLAGS[0] == "-O2"
+    records = [json.loads(p.read_text()) for p in (tmp_path / "cache").glob("poecal_tracker_*.json")]
+    assert [r["cflags"] for r in records] == [list(kernel_cache.LARGE_CFLAGS)]
 
 
 def test_compliance_sets_in_any_order_share_one_kernel(tmp_path):

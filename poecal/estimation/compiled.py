@@ -51,10 +51,11 @@ def _code_version() -> bytes:
                                              geometry / "chain.py"))
 
 
-def structure_key(chain: Chain, kind: str, sources: tuple[str | os.PathLike, ...] = ()) -> str:
+def structure_key(chain: Chain, kind: str, sources: tuple[str | os.PathLike, ...] = (),
+                  cflags: tuple[str, ...] = kernel_cache.CFLAGS) -> str:
     """The cache key of a kernel: what it computes (the chain structure, the code that writes it, CasADi's
-    version) and how it is built (compiler, flags, machine). ``sources``: the files of the code that builds a
-    kernel outside this module (a change to them is a new kernel, as to this module's)."""
+    version) and how it is built (compiler, ``cflags``, machine). ``sources``: the files of the code that builds
+    a kernel outside this module (a change to them is a new kernel, as to this module's)."""
     h = hashlib.sha256()
     h.update(kind.encode())
     for source in sources:
@@ -65,7 +66,7 @@ def structure_key(chain: Chain, kind: str, sources: tuple[str | os.PathLike, ...
     h.update(_code_version())
     h.update(platform.machine().encode())
     h.update(kernel_cache.cpu_identity().encode())
-    h.update(" ".join((kernel_cache.compiler() or "",) + kernel_cache.CFLAGS).encode())
+    h.update(" ".join((kernel_cache.compiler() or "",) + tuple(cflags)).encode())
     return h.hexdigest()[:24]
 
 

@@ -344,8 +344,11 @@ def tracker_kernel(chain, kind: str, markers: int, compliant: tuple[str, ...], c
 
     if not compile:
         return build(), False
-    key = compiled.structure_key(chain, f"tracker:{kind}:{markers}:{','.join(compliant)}:{_source_version()}")
-    return kernel_cache.load_kernel(build, "poecal_tracker", key)
+    # -O1 (kernel_cache.LARGE_CFLAGS): its C code grows with the markers (0.4-1.6 MB), which gcc's -O2 compiles
+    # 2-7x slower (a 0.9 MB kernel 22.7 s against 3.3 s) for calls no faster beyond this machine's noise
+    key = compiled.structure_key(chain, f"tracker:{kind}:{markers}:{','.join(compliant)}:{_source_version()}",
+                                 cflags=kernel_cache.LARGE_CFLAGS)
+    return kernel_cache.load_kernel(build, "poecal_tracker", key, kernel_cache.LARGE_CFLAGS)
 
 
 @functools.lru_cache(maxsize=32)
