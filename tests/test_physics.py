@@ -454,7 +454,7 @@ def test_the_planners_joint_torques_are_mujocos_inverse_dynamics_of_the_support_
     """The torques the planner bounds (``inertia.joint_torques_function``: the rigid bodies' point masses with
     their accelerations, the robot on its left sole) against MuJoCo's inverse dynamics of its own import with
     the sole held still, at random postures within the middle of the ranges, speeds (1 rad/s) and accelerations
-    (4 rad/s^2, std): at rest equal to 0.1 % (MuJoCo's gravity is 9.81 m/s^2, poecal's 9.80665), moving within 10 % (the
+    (4 rad/s^2, std): at rest equal to 0.1 % (under the one gravity poecal sets in MuJoCo), moving within 10 % (the
     bodies' own rotational inertia the planner leaves out; measured 2-9 %) where the inertial part is as large."""
     from poecal.geometry import inertia
 
@@ -505,7 +505,8 @@ def test_the_planners_joint_torques_are_mujocos_inverse_dynamics_of_the_support_
         moving, rest = support_torques(v, a), support_torques(np.zeros(nv), np.zeros(nv))
         got_moving = np.asarray(f(q, qd, qdd)).ravel()
         got_rest = np.asarray(f(q, np.zeros_like(q), np.zeros_like(q))).ravel()
-        np.testing.assert_allclose(got_rest, rest * inertia.GRAVITY / 9.81, rtol=0, atol=1e-3 * np.abs(rest).max())
+        assert np.allclose(m.opt.gravity, [0.0, 0.0, -inertia.GRAVITY_M_S2], rtol=0, atol=0)  # one gravity for both
+        np.testing.assert_allclose(got_rest, rest, rtol=0, atol=1e-3 * np.abs(rest).max())
         assert np.linalg.norm(got_moving - moving) < 0.1 * np.linalg.norm(moving)
         assert np.linalg.norm(got_moving - moving) < 0.25 * np.linalg.norm(moving - rest)  # the inertial part seen
 

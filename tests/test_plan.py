@@ -233,7 +233,7 @@ def test_the_planners_zero_moment_point_is_every_links_against_yourdfpy():
     qd = np.array([rng.uniform(-1.0, 1.0) if j.startswith("leg_right") else 0.0 for j in names])
     qdd = np.array([rng.uniform(-4.0, 4.0) if j.startswith("leg_right") else 0.0 for j in names])
     got = np.asarray(cons.dynamic(q0, qd, qdd)).ravel()[:2]
-    ref, sole, h, g = ydf(robot.spec.urdf), robot.spec.left_foot, 1e-3, motion.GRAVITY_M_S2
+    ref, sole, h, g = ydf(robot.spec.urdf), robot.spec.left_foot, 1e-3, inertia.GRAVITY_M_S2
     pos = []
     for t in (-h, 0.0, h):
         ref.update_cfg({**robot.spec.freeze, **dict(zip(names, q0 + qd * t + qdd * t**2 / 2))})
@@ -461,7 +461,7 @@ def test_zero_moment_point_of_a_constant_acceleration():
     a, h = 0.5, 0.8
     com = np.c_[0.5 * a * t**2, np.zeros_like(t), np.full_like(t, h)]
     zmp = M.zero_moment_point(com, 100.0)
-    np.testing.assert_allclose(zmp[5:-5, 0], com[5:-5, 0] - h * a / M.GRAVITY_M_S2, atol=1e-9)
+    np.testing.assert_allclose(zmp[5:-5, 0], com[5:-5, 0] - h * a / inertia.GRAVITY_M_S2, atol=1e-9)
 
 
 @same_worker
@@ -597,6 +597,38 @@ def test_phase_constraint_jacobian_is_the_finite_difference_of_the_constraints(n
     g_ad = constraints.phase_constraints(robot, "left", opts, symbolic, st.up, target, chain_rule=False)[0]  # its AD
     J_ad = np.asarray(cs.Function("phase_jacobian_ad", [xs], [cs.jacobian(g_ad(xs), xs)])(x))
     np.testing.assert_allclose(J, J_ad, atol=1e-12 * np.abs(J).max(), rtol=1e-12)
+
+
+def test_each_destination_is_chosen_from_its_own_fresh_candidates(dyros, monkeypatch):
+    """A side's posture pool holds the candidates its phases try (``candidates`` for each destination, each set
+    drawn apart), not ``pool``: a 60 s DYROS-JET plan (its excitation the move alone here) draws that many,
+    and its destinations are chosen from consecutive blocks of them."""
+    pools, blocks = {}, []
+    real_pool, real_next = schedule.posture_pool, schedule.next_posture
+
+    def pool(robot, st, opts, cons, rng, n):
+        pools[st.side] = (n, real_pool(robot, st, opts, cons, rng, n))
+        return pools[st.side][1]
+
+    def move_alone(robot, st, dsg, opts, rng, cons, q_from, q_to, **kwargs):
+        t = trajectory.sample_times(opts.excite_s, opts.rate_hz)
+        return M.minimum_jerk_move(q_from, q_to, opts.excite_s, t)[0], excitation.ExciteReport(
+            st.side, "the move alone", 0, np.zeros(1), "fine")
+
+    monkeypatch.setattr(schedule, "posture_pool", pool)
+    monkeypatch.setattr(schedule, "next_posture", lambda *a: blocks.append((a[1].side, a[-1])) or real_next(*a))
+    monkeypatch.setattr(schedule, "excite", move_alone)
+    opts = options.PlanOptions(duration_s=60.0, refine_passes=0, candidates=10)
+    schedule.plan(dyros, opts)
+    for side in ("left", "right"):
+        mine = [b for s, b in blocks if s == side]
+        n, drawn = pools[side]
+        assert len(mine) >= 2 and n == opts.candidates * len(mine) < opts.pool
+        assert all(b.shape[0] == opts.candidates for b in mine)
+        np.testing.assert_array_equal(np.vstack(mine), drawn)  # consecutive, disjoint blocks of the pool
+    short = np.arange(15.0).reshape(5, 3)  # a pool short of feasible postures: the whole of it
+    np.testing.assert_array_equal(schedule.candidate_block(short, 0, 4), short[:4])
+    np.testing.assert_array_equal(schedule.candidate_block(short, 1, 4), short)
 
 
 def test_a_phase_that_breaks_a_bound_between_samples_is_planned_again_with_wide_margins(dyros, monkeypatch):

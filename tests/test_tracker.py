@@ -226,7 +226,7 @@ def test_gravity_torques_are_the_gradient_of_the_potential_energy():
                             T = ref.get_transform(link.name, root)
                             com = link.inertial.origin[:3, 3] if link.inertial.origin is not None else np.zeros(3)
                             c = T[:3, :3] @ com + T[:3, 3]
-                            total += link.inertial.mass * inertia.GRAVITY * g_root @ c
+                            total += link.inertial.mass * inertia.GRAVITY_M_S2 * g_root @ c
                     return total
 
                 e = np.eye(chain.n_joints)[k] * h

@@ -274,7 +274,7 @@ def check_wrenches(prep: Prepared, wrenches: WrenchLog) -> None:
         raise InputError(f"{wrenches.path}: its stamps span {w_t[0]:.3f} to {w_t[-1]:.3f} s, the walk's pairs "
                          f"{times.min():.3f} to {times.max():.3f} s (the joint log's clock): give this walk's "
                          f"wrenches, on the joint log's clock and in its {option('time_unit')}")
-    weight = inertia.total_mass(prep.robot.description) * inertia.GRAVITY
+    weight = inertia.total_mass(prep.robot.description) * inertia.GRAVITY_M_S2
     for foot, other in (("left", "right"), ("right", "left")):
         sel = t.of_foot(foot)
         if not len(sel):

@@ -68,7 +68,7 @@ class Contact:
 def scale(prep: Prepared) -> np.ndarray:
     """(6,) what each wrench component is divided by (N, N m): the robot's weight, and that times
     :data:`TORQUE_LEVER_M`."""
-    weight = inertia.total_mass(prep.robot.description) * inertia.GRAVITY
+    weight = inertia.total_mass(prep.robot.description) * inertia.GRAVITY_M_S2
     return np.r_[np.full(3, weight), np.full(3, weight * TORQUE_LEVER_M)]
 
 

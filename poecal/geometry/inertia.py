@@ -18,10 +18,12 @@ import numpy as np
 from ..errors import InputError
 from . import lie
 
-__all__ = ["GRAVITY", "total_mass", "link_poses", "centre_of_mass", "rigid_bodies", "centre_of_mass_function", "body_positions_function", "joint_torques_function",
+__all__ = ["GRAVITY_M_S2", "total_mass", "link_poses", "centre_of_mass", "rigid_bodies", "centre_of_mass_function", "body_positions_function", "joint_torques_function",
            "subtrees", "gravity_torques", "link_poses_batch", "support_torques"]
 
-GRAVITY = 9.80665  # m/s^2
+#: Gravity (m/s^2) for every model of poecal: its planner's torques and balance, the soles' loads and the
+#: joints' gravity torques of a fit, and the MuJoCo model (which it sets; MuJoCo's own default too).
+GRAVITY_M_S2 = 9.81
 
 
 def total_mass(robot) -> float:
@@ -176,7 +178,7 @@ def joint_torques_function(robot, sole: str, joint_names: tuple[str, ...], torqu
     P = f(q)  # (3, B)
     P_vel = cs.jtimes(cs.vec(P), q, qd)
     P_acc = cs.reshape(cs.jtimes(cs.vec(P), q, qdd) + cs.jtimes(P_vel, q, qd), 3, masses.size)
-    load = (P_acc + cs.repmat(cs.DM([0.0, 0.0, GRAVITY]), 1, masses.size)) * cs.repmat(cs.DM(masses).T, 3, 1)
+    load = (P_acc + cs.repmat(cs.DM([0.0, 0.0, GRAVITY_M_S2]), 1, masses.size)) * cs.repmat(cs.DM(masses).T, 3, 1)
     values = {**dict(frozen), **{j: q[k] for k, j in enumerate(joint_names)}}
     frames = link_poses(robot, sole, values, symbolic=True)
     below = subtrees(robot)
@@ -225,7 +227,7 @@ def gravity_torques(robot, joint_names: Sequence[str], q: np.ndarray, base: str,
     gdir = np.asarray(gravity, float)
     if not (gdir.shape == (3,) and np.all(np.isfinite(gdir)) and np.linalg.norm(gdir) > 0):
         raise InputError(f"gravity {tuple(gravity)} is not a direction; give three numbers, not all 0")
-    force_dir = GRAVITY * gdir / np.linalg.norm(gdir)
+    force_dir = GRAVITY_M_S2 * gdir / np.linalg.norm(gdir)
     below = subtrees(robot)
     masses = {link: (m, c) for link, (m, c) in robot.inertials.items() if m > 0}
     q = np.atleast_2d(np.asarray(q, float))
@@ -284,12 +286,12 @@ def support_torques(robot, joint_names: Sequence[str], values: Mapping[str, obje
     >>> # 10 kg 2 m up and 0.1 m in front of the ankle: gravity turns the body by +9.8 N m about +y, the ankle
     >>> # holds it with -9.8 N m on the body, so +9.8 on its child, the foot
     >>> round(float(support_torques(robot, ["ankle"], {"ankle": 0.0}, "foot", 1)[0, 0]), 3)
-    9.807
+    9.81
     """
     if not robot.inertials:
         raise InputError(f"{robot.path}: the URDF has no <inertial> masses; compliance needs them")
     gdir = np.asarray(gravity, float)
-    g = GRAVITY * gdir / np.linalg.norm(gdir)
+    g = GRAVITY_M_S2 * gdir / np.linalg.norm(gdir)
     below = subtrees(robot)
     links = [link for link, (m, _) in robot.inertials.items() if m > 0]
     mass = np.array([robot.inertials[x][0] for x in links])

@@ -23,7 +23,8 @@ from ..errors import InputError, PoecalError, option
 from ..estimation import compiled
 from ..geometry import batch, lie, urdf
 from ..geometry.robot import Robot
-from ..walking.motion import GRAVITY_M_S2, Feet
+from ..geometry.inertia import GRAVITY_M_S2
+from ..walking.motion import Feet
 
 __all__ = ["PhysicsOptions", "FallError", "PhysicsModel", "BalancePlan", "Balance", "IK_DAMPING", "IK_MAX_STEP_RAD",
            "damped_step", "require_mujoco", "build",
@@ -375,6 +376,7 @@ def build(robot: Robot, actual: np.ndarray, options: PhysicsOptions = PhysicsOpt
             raise InputError(f"{option('stiffness')} {unknown[0]}=...: no such joint in {robot.spec.urdf}; "
                              f"give joints of the robot ({', '.join(names[:4])}, ...)")
     spec.option.timestep = options.timestep_s
+    spec.option.gravity = [0.0, 0.0, -GRAVITY_M_S2]
     # the servos' damping implicit: under MuJoCo's default Euler it is explicit, unstable where a joint's own
     # inertia is small (kv / I dt = 2.3 at a swing foot's ankle roll: it chattered at its 100 N m effort at 500 Hz,
     # shaking the robot; MuJoCo recommends implicitfast for velocity-dependent actuator forces)

@@ -21,7 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..walking.motion import GRAVITY_M_S2
+from ..geometry.inertia import GRAVITY_M_S2
 
 __all__ = ["PREVIEW_TAIL", "PreviewGains", "preview_gains", "com_path", "support_share", "zmp_reference"]
 

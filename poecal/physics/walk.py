@@ -21,6 +21,7 @@ import numpy as np
 
 from .. import simulate as sim_mod
 from ..errors import InputError
+from ..geometry import inertia
 from ..geometry.robot import Robot
 from ..walking import motion as motion_mod
 from . import engine, preview
@@ -282,7 +283,7 @@ def simulate_physics(robot: Robot, gait: sim_mod.Gait | None, noise: sim_mod.Noi
                "options": options.to_json(), "mass_kg": pm.mass_kg,
                "contact_solref": [float(v) for v in pm.mj.geom_solref[box]],  # MuJoCo's defaults: a soft contact
                "contact_solimp": [float(v) for v in pm.mj.geom_solimp[box]],
-               "servo_kp_nm_per_rad": float(options.servo_stiffness * pm.mass_kg * motion_mod.GRAVITY_M_S2
+               "servo_kp_nm_per_rad": float(options.servo_stiffness * pm.mass_kg * inertia.GRAVITY_M_S2
                                             * pm.leg_height_m),
                "phases": int(phases["phase"].size),
                "slip_mm_max": float(phases["slip_mm"].max(initial=0.0)),
@@ -295,7 +296,7 @@ def simulate_physics(robot: Robot, gait: sim_mod.Gait | None, noise: sim_mod.Noi
                "effort_share_max": float(phases["effort_share_max"].max(initial=0.0)),
                "swing_load_max_n": float(phases["swing_load_max_n"].max(initial=0.0)),
                "swing_touched_phases": int(np.sum(phases["swing_load_max_n"]
-                                                  > SWING_TOUCH_SHARE * pm.mass_kg * motion_mod.GRAVITY_M_S2)),
+                                                  > SWING_TOUCH_SHARE * pm.mass_kg * inertia.GRAVITY_M_S2)),
                "effort_reached_phases": int(np.sum(phases["effort_share_max"] >= 0.999)),
                "contact_friction_cone": "elliptic", "contact_impratio": float(pm.mj.opt.impratio)}
     return sim_mod.Simulation(robot, ref.gait if gait is not None else None, noise, seed, actual,

@@ -98,7 +98,7 @@ def constraint_functions(robot: Robot, side: str, options: PlanOptions, compile:
     # z = c_xy - c_z c''_xy / (g + c''_z); p'' = J_p q'' + (dJ_p/dt) q' as directional derivatives (forward
     # mode: a few evaluations of p, not n)
     qd, qdd = cs.SX.sym("qd", len(names)), cs.SX.sym("qdd", len(names))
-    g0 = motion_mod.GRAVITY_M_S2
+    g0 = inertia.GRAVITY_M_S2
     if motion_mod.has_inertials(desc):
         body_fn, masses = inertia.body_positions_function(desc, base, tuple(names),
                                                           tuple(sorted(robot.spec.freeze.items())))

@@ -84,7 +84,7 @@ class PlanOptions:
     # dominate the criterion, and gain their share only when refined knowing the rest
     draft_iterations: int = 50
     candidates: int = 40  # postures tried for each excitation phase's destination
-    pool: int = 1000  # feasible postures drawn per foot
+    pool: int = 1000  # feasible postures drawn per foot at most (a plan draws ``candidates`` for each phase)
     walk_weight: float = 1.0  # the criterion: random configurations, plus this much of walking (both vs nominal)
     seed: int = 0
 

@@ -27,7 +27,7 @@ from .excitation import ExciteReport, add_segment, excite, next_posture, walk_se
 from .options import MIN_EXCITE_S, SAMPLED_MARGIN, PlanOptions
 from .postures import Stance, footprints, lift, posture_pool, slowed, stance_postures, transfer
 
-__all__ = ['DesignedPhase', 'PlanHistory', 'PlanSummary', 'Plan', 'check_robot', 'plan', 'scheduled_options', 'refine', 'design_history', 'plan_summary',
+__all__ = ['DesignedPhase', 'PlanHistory', 'PlanSummary', 'Plan', 'check_robot', 'plan', 'candidate_block', 'scheduled_options', 'refine', 'design_history', 'plan_summary',
            'options_json', 'predicted', 'describe']
 
 
@@ -188,6 +188,11 @@ def planned(robot: Robot, options: PlanOptions, say: Callable[[str], None], t0: 
     # what each point of the history adds (so that the refinement can replace a phase's share) and the phases
     times, increments, phases = [0.0], [np.zeros_like(dsg.F)], []
     pools: dict[str, np.ndarray] = {}
+    # each destination chosen from its own fresh candidates: a side's pool holds what its phases try (TALOS's 60 s
+    # plan: 120 postures), not options.pool, which at 0.04 % of draws accepted took 11 % of the plan's time
+    sides = [("left", "right")[k % 2] for k in range(n_stances)]
+    wanted = {s: min(opts.pool, opts.candidates * (n_excite - 1) * sides.count(s)) for s in ("left", "right")}
+    tried = {"left": 0, "right": 0}
     for k in range(n_stances):
         side = ("left", "right")[k % 2]
         st = stances[side]
@@ -203,8 +208,10 @@ def planned(robot: Robot, options: PlanOptions, say: Callable[[str], None], t0: 
             target = st.up
             if e < n_excite - 1:
                 if side not in pools:
-                    pools[side] = posture_pool(robot, st, opts, cons[side], rng, opts.pool)
-                target = next_posture(robot, st, dsg, opts, rng, cons[side], here, pools[side])
+                    pools[side] = posture_pool(robot, st, opts, cons[side], rng, wanted[side])
+                target = next_posture(robot, st, dsg, opts, rng, cons[side], here,
+                                      candidate_block(pools[side], tried[side], opts.candidates))
+                tried[side] += 1
             F_before = dsg.F.copy()
             last = k == n_stances - 1 and e == n_excite - 1
             draft = opts.draft_iterations if opts.refine_passes and not last else None
@@ -234,6 +241,13 @@ def planned(robot: Robot, options: PlanOptions, say: Callable[[str], None], t0: 
     support = np.concatenate([np.full(s[0].shape[0], s[1]) for s in segments])
     motion = Motion(np.arange(q.shape[0]) / opts.rate_hz, robot.joint_names, q, support)
     return Plan(motion, plan_summary(robot, motion, reports, opts, t0), history)
+
+
+def candidate_block(pool: np.ndarray, j: int, candidates: int) -> np.ndarray:
+    """The postures a side's ``j``-th destination is chosen from: the ``j``-th block of ``candidates`` of its
+    pool, or the whole pool where the pool (short of feasible postures) has no such block."""
+    block = pool[j * candidates:(j + 1) * candidates]
+    return block if block.shape[0] == candidates else pool
 
 
 def scheduled_options(robot: Robot, stances: dict, neutral: np.ndarray, feet: dict, T_neutral: np.ndarray,

@@ -24,12 +24,11 @@ from ..errors import InputError
 from ..geometry import batch, inertia
 from .data import read_columns
 
-__all__ = ["SUPPORTS", "GRAVITY_M_S2", "Motion", "write_motion", "read_motion", "minimum_jerk", "minimum_jerk_move",
+__all__ = ["SUPPORTS", "Motion", "write_motion", "read_motion", "minimum_jerk", "minimum_jerk_move",
            "Feet", "centre_of_mass", "has_inertials", "pelvis_function", "signed_distance_inside", "convex_hull",
            "zero_moment_point", "bodies_zero_moment_point", "effort_shares", "body_positions", "check"]
 
 SUPPORTS = ("left", "right", "double")
-GRAVITY_M_S2 = 9.81
 
 
 @dataclass(frozen=True, eq=False)
@@ -212,7 +211,7 @@ def zero_moment_point(com: np.ndarray, rate_hz: float) -> np.ndarray:
     """
     dt = 1.0 / rate_hz
     acc = np.gradient(np.gradient(com, dt, axis=0), dt, axis=0)
-    return com[:, :2] - com[:, 2:3] * acc[:, :2] / (GRAVITY_M_S2 + acc[:, 2:3])
+    return com[:, :2] - com[:, 2:3] * acc[:, :2] / (inertia.GRAVITY_M_S2 + acc[:, 2:3])
 
 
 def bodies_zero_moment_point(P: np.ndarray, masses: np.ndarray, rate_hz: float) -> np.ndarray:
@@ -227,7 +226,7 @@ def bodies_zero_moment_point(P: np.ndarray, masses: np.ndarray, rate_hz: float) 
     """
     dt = 1.0 / rate_hz
     acc = np.gradient(np.gradient(P, dt, axis=0), dt, axis=0)
-    w = masses[None, :] * (GRAVITY_M_S2 + acc[:, :, 2])  # (N, B)
+    w = masses[None, :] * (inertia.GRAVITY_M_S2 + acc[:, :, 2])  # (N, B)
     num = np.einsum("nb,nbk->nk", w, P[:, :, :2]) - np.einsum("b,nb,nbk->nk", masses, P[:, :, 2], acc[:, :, :2])
     return num / w.sum(axis=1)[:, None]
 
