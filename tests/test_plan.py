@@ -841,3 +841,27 @@ def test_a_robot_whose_stance_the_planner_cannot_pose_is_one_line_naming_the_joi
     assert re.search(r"joint '(left|right)_ankle_roll_joint' to -?0\.\d+ rad, outside its limits \[-0\.100, 0\.100\]",
                      r.stderr), r.stderr
     assert "gait" not in r.stderr and not (tmp_path / "p").exists()
+
+def test_the_best_feasible_iterate_is_the_lowest_objective_within_the_bounds():
+    """IPOPT's iterates can leave a constraint and come back; :class:`excitation.BestFeasible` keeps, of the
+    iterates it sees, the one of lowest objective that keeps every constraint within FEASIBLE_TOL: on
+    min (x - 2)^2 + (y - 1)^2 with x^2 + y^2 <= 1 from the origin (its fourth iterate outside the disc), against every iterate recorded."""
+    x = cs.MX.sym("x", 2)
+    lbg, ubg = np.array([-np.inf]), np.array([1.0])
+    best = excitation.BestFeasible(2, lbg, ubg)
+    seen = []
+
+    class Recorder(excitation.BestFeasible):
+        def eval(self, arg):
+            seen.append((float(arg[1]), np.array(arg[0].nonzeros()), float(arg[2])))
+            return best.eval(arg)
+
+    rec = Recorder(2, lbg, ubg)
+    solver = cs.nlpsol("toy", "ipopt", {"x": x, "f": (x[0] - 2) ** 2 + (x[1] - 1) ** 2, "g": cs.sumsqr(x)},
+                       {**excitation.IPOPT_OPTIONS, "ipopt.max_iter": 8, "iteration_callback": rec})
+    solver(x0=[0.0, 0.0], lbg=lbg, ubg=ubg)
+    feasible = [(f, xv) for f, xv, g in seen if g <= 1.0 + excitation.FEASIBLE_TOL]
+    assert len(seen) > len(feasible) > 0  # some iterates outside the disc, some inside
+    f_best, x_best = min(feasible, key=lambda t: t[0])
+    assert best.best[0] == f_best and np.array_equal(best.best[1], x_best)
+    assert np.sum(best.best[1] ** 2) <= 1.0 + excitation.FEASIBLE_TOL

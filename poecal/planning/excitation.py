@@ -20,7 +20,8 @@ from .options import PlanOptions
 from .postures import Stance, feasible_move
 from .trajectory import basis, linear_excess, move_duration, sample_times, speed_bounds
 
-__all__ = ['IPOPT_OPTIONS', 'ExciteReport', 'walk_sensitivity', 'seen_by', 'excite', 'next_posture', 'add_segment']
+__all__ = ['IPOPT_OPTIONS', 'FEASIBLE_TOL', 'ExciteReport', 'BestFeasible', 'walk_sensitivity', 'seen_by', 'excite',
+           'next_posture', 'add_segment']
 
 
 @dataclass(frozen=True, eq=False)
@@ -48,6 +49,49 @@ class ExciteReport:
 IPOPT_OPTIONS = {"ipopt.hessian_approximation": "limited-memory", "ipopt.limited_memory_aug_solver": "extended",
                  "ipopt.mumps_mem_percent": 100, "ipopt.print_level": 0, "print_time": 0, "ipopt.tol": 1e-6,
                  "ipopt.acceptable_tol": 1e-4, "ipopt.sb": "yes"}
+
+
+#: The largest constraint violation of a phase IPOPT's result (or one of its iterates) may have and be kept.
+FEASIBLE_TOL = 1e-6
+
+
+class BestFeasible(cs.Callback):
+    """IPOPT's iteration callback that keeps the iterate of lowest objective among those that keep every
+    constraint within :data:`FEASIBLE_TOL`. A phase at its iteration cap can end on an iterate that breaks a
+    constraint while iterates before it kept them all (a TALOS draft phase: 38 of its 51); :func:`excite` keeps the
+    best of those rather than solving the phase again from a random start with the full cap. TALOS's 60 s plan,
+    seeds 0-3 alone: 182-280 s -> 144-155 s, the predicted random-configuration error 1.420 against 1.433 mm."""
+
+    def __init__(self, nx: int, lbg: np.ndarray, ubg: np.ndarray):
+        cs.Callback.__init__(self)
+        self.nx, self.ng = nx, lbg.size
+        # the violation is measured in CasADi: converting a DM of thousands of rows to numpy costs milliseconds
+        self.lbg, self.ubg = cs.DM(lbg), cs.DM(ubg)
+        self.best: tuple[float, np.ndarray] | None = None  # (objective, coefficients)
+        self.construct("plan_excite_best_feasible", {})
+
+    def get_n_in(self):
+        return cs.nlpsol_n_out()
+
+    def get_n_out(self):
+        return 1
+
+    def get_name_in(self, i):
+        return cs.nlpsol_out(i)
+
+    def get_name_out(self, i):
+        return "ret"
+
+    def get_sparsity_in(self, i):
+        size = {"x": self.nx, "lam_x": self.nx, "f": 1, "g": self.ng, "lam_g": self.ng}.get(cs.nlpsol_out(i), 0)
+        return cs.Sparsity.dense(size) if size else cs.Sparsity(0, 0)
+
+    def eval(self, arg):
+        f, g = float(arg[1]), arg[2]
+        viol = float(cs.mmax(cs.fmax(cs.fmax(self.lbg - g, g - self.ubg), 0.0)))
+        if viol <= FEASIBLE_TOL and (self.best is None or f < self.best[0]):
+            self.best = (f, np.array(arg[0].nonzeros()))
+        return [0]
 
 
 def walk_sensitivity(robot: Robot, seed: int = 0, n: int = 300) -> np.ndarray:
@@ -115,11 +159,13 @@ def excite(robot: Robot, stance: Stance, dsg: Design, options: PlanOptions, rng:
     g_fun, lbg, ubg = phase_constraints(robot, side, options, constraints, q_from, q_to, wide)
     x = cs.vec(C)
     solvers: dict[int, cs.Function] = {}
+    tracker = BestFeasible(K * nv, lbg, ubg)
 
     def solver_for(cap: int) -> cs.Function:
         if cap not in solvers:
             solvers[cap] = cs.nlpsol(
-                "plan_excite", "ipopt", {"x": x, "f": objective, "g": g_fun(x)}, {**IPOPT_OPTIONS, "ipopt.max_iter": cap})
+                "plan_excite", "ipopt", {"x": x, "f": objective, "g": g_fun(x)},
+                {**IPOPT_OPTIONS, "ipopt.max_iter": cap, "iteration_callback": tracker})
         return solvers[cap]
 
     best = None
@@ -133,12 +179,16 @@ def excite(robot: Robot, stance: Stance, dsg: Design, options: PlanOptions, rng:
             x0 = np.asarray(start, float)
         else:
             x0 = np.zeros(K * nv) if attempt == 0 and moving else rng.normal(0.0, 0.05 / (attempt + 1), K * nv)
+        tracker.best = None
         sol = solver(x0=x0, lbg=lbg, ubg=ubg)
         stats = solver.stats()
         gval = np.asarray(sol["g"]).ravel()
         viol = float(np.max(np.r_[lbg - gval, gval - ubg, 0.0]))
-        if viol < 1e-6 and (best is None or float(sol["f"]) < best[1]):
+        if viol <= FEASIBLE_TOL and (best is None or float(sol["f"]) < best[1]):
             best = (np.asarray(sol["x"]).ravel(), float(sol["f"]), stats["return_status"], int(stats["iter_count"]))
+        elif tracker.best is not None and (best is None or tracker.best[0] < best[1]):
+            best = (tracker.best[1], tracker.best[0], f"{stats['return_status']} (its best feasible iterate kept)",
+                    int(stats["iter_count"]))
         if best is not None:  # a feasible phase: another start costs as much again for little (measured)
             break
     if best is None and moving:
