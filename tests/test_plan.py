@@ -626,6 +626,9 @@ def test_each_destination_is_chosen_from_its_own_fresh_candidates(dyros, monkeyp
         assert len(mine) >= 2 and n == opts.candidates * len(mine) < opts.pool
         assert all(b.shape[0] == opts.candidates for b in mine)
         np.testing.assert_array_equal(np.vstack(mine), drawn)  # consecutive, disjoint blocks of the pool
+    for name in ("candidates", "pool"):  # no posture to choose from: one line naming the option
+        with pytest.raises(InputError, match=f"plan option {name} is 0; give a positive number of postures"):
+            options.PlanOptions(**{name: 0})
     short = np.arange(15.0).reshape(5, 3)  # a pool short of feasible postures: the whole of it
     np.testing.assert_array_equal(schedule.candidate_block(short, 0, 4), short[:4])
     np.testing.assert_array_equal(schedule.candidate_block(short, 1, 4), short)

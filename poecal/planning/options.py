@@ -103,6 +103,10 @@ class PlanOptions:
             v = getattr(self, name)
             if isinstance(v, bool) or not (isinstance(v, int) and v >= 1):
                 raise InputError(f"plan option {name} is {v!r}; give a positive number of iterations")
+        for name in ("candidates", "pool"):  # a destination needs a posture to choose from
+            v = getattr(self, name)
+            if isinstance(v, bool) or not (isinstance(v, (int, np.integer)) and v >= 1):
+                raise InputError(f"plan option {name} is {v!r}; give a positive number of postures")
         if isinstance(self.refine_passes, bool) or not (isinstance(self.refine_passes, int)
                                                           and self.refine_passes >= 0):
             raise InputError(f"plan option refine_passes is {self.refine_passes!r}; give 0 or more passes")
