@@ -10,11 +10,15 @@
    against the current one (compiled kernels, loaded from the cache: they are compiled once per robot, and
    :data:`poecal.planning.excitation.IPOPT_OPTIONS`), with the predicted random-configuration error of both
    (the plan's quality).
-4. ``--cold``: instead, the current planner's first run for a robot (an empty kernel cache: every kernel compiled,
+4. ``--sides``: instead, the current planner three ways, each in a fresh process timed whole: both support sides
+   in this one process with glibc's own allocator settings (``--workers 1``, :func:`poecal.memory.keep_heap_top`
+   not called), the same with the heap's top kept, and the default (the two sides on two processes, the heap's
+   top kept); the plan is the same all three ways, the predicted error printed to show it.
+5. ``--cold``: instead, the current planner's first run for a robot (an empty kernel cache: every kernel compiled,
    in the background from the plan's start, :func:`poecal.planning.schedule.build_kernels_ahead`) against its
    second (the same cache, now full), ``--repeat`` times in turn, each in a fresh process timed whole.
 
-Run by hand: ``python benchmarks/plan.py [--robot talos] [--duration 60] [--cold [--repeat 2]]``. Prints a table;
+Run by hand: ``python benchmarks/plan.py [--robot talos] [--duration 60] [--sides | --cold [--repeat 2]]``. Prints a table;
 asserts nothing.
 """
 
@@ -89,13 +93,17 @@ def main(argv=None) -> int:
     ap.add_argument("--excite", type=float, default=6.45, help="one phase's duration (s), for the Jacobian")
     ap.add_argument("--cold", action="store_true", help="the first plan (empty kernel cache) against the second")
     ap.add_argument("--repeat", type=int, default=1, help="with --cold: pairs of runs")
-    ap.add_argument("--one", choices=["earlier", "current"], help=argparse.SUPPRESS)  # a whole plan, this process
+    ap.add_argument("--sides", action="store_true", help="one process (glibc's heap, then kept) against two")
+    ap.add_argument("--one", choices=["earlier", "current", "one-process-glibc", "one-process"],
+                    help=argparse.SUPPRESS)  # a whole plan, this process
     ap.add_argument("--out", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.one:
         return one_plan(args)
     if args.cold:
         return cold_and_warm(args)
+    if args.sides:
+        return one_or_two_processes(args)
     robot = Robot.load(datasets.robot_spec(args.robot))
     opts = options.PlanOptions(excite_s=args.excite)
     st = postures.stance_postures(robot, opts)[0]["left"]
@@ -162,16 +170,45 @@ def cold_and_warm(args) -> int:
     return 0
 
 
+def one_or_two_processes(args) -> int:
+    """The current planner on one process (glibc's allocator as it comes, then with the heap's top kept) and on
+    two, each a fresh process timed whole."""
+    print(f"{args.robot}: a whole {args.duration:g} s plan, each a fresh process (whole process; the planner's own "
+          "time; the predicted random-configuration error)")
+    first = None
+    for which in ("one-process-glibc", "one-process", "current"):
+        with tempfile.TemporaryDirectory() as tmp:
+            t0 = time.perf_counter()
+            r = subprocess.run([sys.executable, __file__, "--one", which, "--robot", args.robot, "--duration",
+                                str(args.duration), "--out", f"{tmp}/plan"], capture_output=True, text=True)
+            wall = time.perf_counter() - t0
+            if r.returncode:
+                sys.exit(f"the {which} plan failed: {r.stderr.strip().splitlines()[-1:]}")
+            d = json.loads(Path(tmp, "plan", "plan.json").read_text())
+        first = first or wall
+        label = {"one-process-glibc": "one process, glibc's heap", "one-process": "one process, heap top kept",
+                 "current": "two processes (default)"}[which]
+        print(f"  {label:28s} {wall:7.1f} s whole  {d['plan_time_s']:7.1f} s planning  {first / wall:5.2f}x   "
+              f"predicted {d['predicted']['plan']['random_rms_mm']:.6f} mm")
+    return 0
+
+
 def one_plan(args) -> int:
     """``poecal plan`` in this process, as the earlier planner (IPOPT's defaults for the quasi-Newton update and
-    MUMPS's workspace; the caller sets POECAL_NO_COMPILE) or the current one."""
+    MUMPS's workspace; the caller sets POECAL_NO_COMPILE), the current one, or the current one in one process
+    (with or without the heap's top kept)."""
     from poecal.cli import main as cli
     from poecal.planning import excitation
+
+    from poecal import memory
 
     if args.one == "earlier":
         for k in ("ipopt.limited_memory_aug_solver", "ipopt.mumps_mem_percent"):
             excitation.IPOPT_OPTIONS.pop(k)
-    return cli(["plan", "--robot", args.robot, "--duration", str(args.duration), "--out", args.out])
+    if args.one == "one-process-glibc":
+        memory.keep_heap_top = lambda *a: False  # (the planner asks through the module)
+    workers = ["--workers", "1"] if args.one.startswith("one-process") else []
+    return cli(["plan", "--robot", args.robot, "--duration", str(args.duration), "--out", args.out, *workers])
 
 
 if __name__ == "__main__":

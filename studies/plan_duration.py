@@ -34,12 +34,12 @@ from poecal.planning import schedule
 SIGMA = dict(sigma_trans_m=2e-4 / np.sqrt(3), sigma_rot_rad=1e-4 / np.sqrt(3))  # the paper's noise as std
 
 
-def one_robot(name: str, durations: list[float], seeds: int) -> list[dict]:
+def one_robot(name: str, durations: list[float], seeds: int, plan_workers: int | None = None) -> list[dict]:
     robot = Robot.load(datasets.robot_spec(name))
     rows = []
     for duration in durations:
         t0 = time.perf_counter()
-        planned = schedule.plan(robot, options.PlanOptions(duration_s=duration))
+        planned = schedule.plan(robot, options.PlanOptions(duration_s=duration), workers=plan_workers)
         plan_s = time.perf_counter() - t0
         print(f"{name} {duration:g} s: planned in {plan_s:.0f} s, predicted "
               f"{planned.history.random_rms_mm[-1]:.2f} mm RMS", flush=True)
@@ -109,8 +109,10 @@ def main(argv=None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     with ProcessPoolExecutor(max_workers=args.workers) as pool:
+        # robots planned side by side plan their own two feet in one process each (the cores are taken)
+        plan_workers = 1 if args.workers > 1 and len(args.robots) > 1 else None
         parts = list(pool.map(one_robot, args.robots, [args.durations] * len(args.robots),
-                              [args.seeds] * len(args.robots)))
+                              [args.seeds] * len(args.robots), [plan_workers] * len(args.robots)))
     df = pd.DataFrame([r for p in parts for r in p])
     df.to_parquet(out / "plan_duration.parquet")
     figure(df, out / "plan_duration.png")

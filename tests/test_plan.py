@@ -51,7 +51,8 @@ def dyros_plan(tmp_path_factory):
     """A 15 s DYROS-JET plan written by ``poecal plan`` (the URDF has no inertials)."""
     out = tmp_path_factory.mktemp("plan") / "plan"
     r = run_cli("plan", "--urdf", DYROS_DIR / "nominal.urdf", "--left-foot", "L_Sole", "--right-foot", "R_Sole",
-                "--camera", "Camera", "--pelvis", "base_link", "--duration", DURATION_S, "--seed", 0, "--out", out)
+                "--camera", "Camera", "--pelvis", "base_link", "--duration", DURATION_S, "--seed", 0, "--workers", 2,
+                "--out", out)
     assert r.returncode == 0, r.stderr
     assert "no inertials: the pelvis stands in for the centre of mass" in r.stderr
     return out, r
@@ -158,13 +159,13 @@ def test_dyros_plan_predicts_more_than_a_walk_and_draws_it(dyros_plan):
     assert "A-optimal" in summary["criterion"]
     hist = summary["history"]["random_rms_mm"]
     assert all(b <= a + 1e-9 for a, b in zip(hist, hist[1:]))  # each phase adds information
-    # the refinement pass re-optimised the first phase knowing the second and kept the better plan (by the
+    # the refinement pass re-optimised each foot's phase knowing the other's and kept the better plan (by the
     # criterion: random configurations and walking); the history's end is the prediction of the written motion
     # itself, recomputed from motion.csv
     number = r"([0-9.]+) mm \(criterion ([0-9.e+-]+)\)"
-    sequential = [float(x) for x in re.search(r"stance 2/2 .*?error " + number, r.stderr).groups()]
-    refined = [float(x) for x in re.search(r"refinement 1/1, phase 1/1 .*?error " + number, r.stderr).groups()]
-    assert refined[1] <= sequential[1]
+    drafts = [float(x) for x in re.search(r"both feet's phases: .*?error " + number, r.stderr).groups()]
+    refined = [float(x) for x in re.search(r"refinement 1/1: .*?error " + number, r.stderr).groups()]
+    assert refined[1] <= drafts[1]
     refined = refined[0]
     robot = Robot.load(RobotSpec.from_dir(out))
     motion = M.read_motion(out / "motion.csv", robot.joint_names)
@@ -178,6 +179,22 @@ def test_dyros_plan_predicts_more_than_a_walk_and_draws_it(dyros_plan):
     assert dsg.error_m() * 1e3 == pytest.approx(hist[-1], rel=0.02) and hist[-1] == pytest.approx(refined, abs=0.01)
     assert (out / "plan.png").stat().st_size > 20_000
     assert "the plan" in r.stdout and "simulate it: poecal simulate" in r.stdout
+
+
+@same_worker
+def test_the_plan_is_the_same_found_on_two_processes_or_one(dyros_plan):
+    """The fixture's plan found its two feet's phases on two processes (``--workers 2``); in this process, one
+    side after the other, the same options give the same motion to the last bit and the same IPOPT reports."""
+    out, r = dyros_plan
+    robot = Robot.load(RobotSpec.from_dir(out))
+    p = schedule.plan(robot, options.PlanOptions(duration_s=DURATION_S, seed=0), workers=1)
+    written = M.read_motion(out / "motion.csv", robot.joint_names)
+    np.testing.assert_array_equal(p.motion.q, written.q)
+    np.testing.assert_array_equal(p.motion.support, written.support)
+    phases = json.loads((out / "plan.json").read_text())["phases"]
+    assert [ph.to_json() for ph in p.summary.phases] == phases and len(phases) >= 2
+    with pytest.raises(InputError, match=r"^workers is 0; give 1 or more processes$"):
+        schedule.plan(robot, options.PlanOptions(duration_s=DURATION_S), workers=0)
 
 
 @same_worker
@@ -619,7 +636,7 @@ def test_each_destination_is_chosen_from_its_own_fresh_candidates(dyros, monkeyp
     monkeypatch.setattr(schedule, "next_posture", lambda *a: blocks.append((a[1].side, a[-1])) or real_next(*a))
     monkeypatch.setattr(schedule, "excite", move_alone)
     opts = options.PlanOptions(duration_s=60.0, refine_passes=0, candidates=10)
-    schedule.plan(dyros, opts)
+    schedule.plan(dyros, opts, workers=1)  # (in this process: what the patched functions record stays here)
     for side in ("left", "right"):
         mine = [b for s, b in blocks if s == side]
         n, drawn = pools[side]

@@ -28,7 +28,7 @@ FLAGS = {
     "compliance": "--compliance", "contact": "--contact", "same_tracker": "--same-tracker", "truth": "--truth",
     "deform_seed": "--deform-seed", "folds": "--folds", "out": "--out", "fresh": "--fresh",
     "odometry_scale": "--odometry-scale", "stiffness": "--stiffness", "odometry_frame": "--odometry-frame",
-    "sole_drift": "--sole-drift", "actual": "--actual", "wrenches": "--wrenches",
+    "sole_drift": "--sole-drift", "actual": "--actual", "wrenches": "--wrenches", "workers": "--workers",
 }
 
 _LENGTH = {"mm": 1e-3, "m": 1.0, "cm": 1e-2}

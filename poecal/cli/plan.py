@@ -49,6 +49,9 @@ def register(parser) -> None:
     parser.add_argument("--camera-rate", type=common.positive, default=d.camera_rate_hz,
                         help="the odometry's rate the design assumes [Hz]")
     parser.add_argument("--rate", type=common.positive, default=d.rate_hz, help="motion.csv rate [Hz] (>= 100)")
+    parser.add_argument("--workers", type=int, default=None,
+                        help="processes finding the two feet's phases at once (default: 2 where there are 2 cores; "
+                             "the plan is the same with 1)")
     parser.add_argument("--epsilon", type=common.positive, default=d.epsilon_m,
                         help="support threshold the motion keeps (paper eq. 1) [m]")
 
@@ -65,7 +68,7 @@ def plan_options(args) -> PlanOptions:
 def run(args) -> int:
     spec = common.robot_spec(args)
     opts = plan_options(args)
-    summ = plan.run(spec, opts, args.out, progress=common.say)
+    summ = plan.run(spec, opts, args.out, progress=common.say, workers=args.workers)
     pred = summ["predicted"]
     print(f"wrote {args.out}: motion.csv ({summ['duration_s']:.1f} s at {summ['rate_hz']:g} Hz), plan.json, plan.png")
     print("predicted random-configuration error (RMS; of motion.csv as a calibration will pair it, on fresh random "

@@ -16,15 +16,17 @@ from ..walking import motion as motion_mod
 __all__ = ["run"]
 
 
-def run(spec: RobotSpec, options: PlanOptions, out, progress: Callable[[str], None] | None = None) -> dict:
-    """Plan, check, predict and write the plan folder ``out`` (all or nothing; see :func:`write_files`)."""
+def run(spec: RobotSpec, options: PlanOptions, out, progress: Callable[[str], None] | None = None,
+        workers: int | None = None) -> dict:
+    """Plan (on ``workers`` processes, :func:`poecal.planning.schedule.plan`), check, predict and write the plan
+    folder ``out`` (all or nothing; see :func:`write_files`)."""
     say = progress or (lambda _m: None)
     results.check_destination(out, [spec.urdf], "plan")
     robot = Robot.load(spec)
     say(f"planning {options.duration_s:g} s for {robot.description.name}: {len(robot.joint_names)} joints on the "
         "chains" + ("" if motion_mod.has_inertials(robot.description) else
                     "; the URDF has no inertials: the pelvis stands in for the centre of mass"))
-    p = plan(robot, options, say)
+    p = plan(robot, options, say, workers)
     say("predicting the calibration from the plan and from a walk of the same duration")
     summ = plans.as_written(describe(robot, p, options))
     with results.writing(out, "plan", [spec.urdf]) as w:

@@ -16,10 +16,11 @@ two lifts, time the support chains cannot see):
   of ``candidates`` random feasible postures (:func:`posture_pool`) whose move alone lowers the criterion most
   (:func:`next_posture`): what a walk's neighbourhood cannot show, postures far apart can. Its coefficients
   ``c`` are chosen by IPOPT (CasADi) to minimise the A-optimal criterion of :mod:`poecal.estimation.design`, the
-  predicted RMS position error on random leg configurations after all the phases so far (sequential design:
-  each phase adds what the previous ones left undetermined; a phase is judged by the part of the criterion its
-  own support chain can lower, not by the other leg's), then re-optimised knowing all the other phases
-  (``refine_passes``), under the constraints of
+  predicted RMS position error on random leg configurations after all the phases so far (sequential design
+  per support side, the two sides found at once on two cores: each phase adds what its side's previous ones
+  left undetermined; a phase is judged by the part of the criterion its own support chain can lower, not by
+  the other leg's), then re-optimised knowing all the other phases (``refine_passes``; each side's in turn,
+  the other side's as the pass found them, both sides at once), under the constraints of
   :func:`poecal.walking.motion.check` at dense samples: joint limits with a margin, joint speeds and accelerations,
   the zero-moment point of the rigid bodies' masses, each with its own acceleration, over the support sole (so
   that the motion's own accelerations do not tip the robot; of one point mass where the URDF has no inertials), the swing sole above the ground with a clearance, the pelvis height

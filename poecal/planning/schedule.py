@@ -13,36 +13,62 @@ from typing import Callable
 
 import numpy as np
 
-from .. import inverse_kinematics
+from .. import inverse_kinematics, memory
 from .. import simulate as sim_mod
-from ..errors import InputError
+from ..errors import InputError, option
 from ..estimation import design, identify, kernel_cache, residual
 from ..estimation.design import Design
 from ..estimation.pipeline import prepare_logs
 from ..geometry.robot import Robot
 from ..walking import motion as motion_mod
 from ..walking.motion import Motion
+from . import parallel
 from .constraints import compiled_constraints, constraint_functions, kernel_functions
 from .excitation import ExciteReport, add_segment, excite, next_posture, walk_sensitivity
 from .options import MIN_EXCITE_S, SAMPLED_MARGIN, PlanOptions
 from .postures import Stance, footprints, lift, posture_pool, slowed, stance_postures, transfer
 
-__all__ = ['DesignedPhase', 'PlanHistory', 'PlanSummary', 'Plan', 'check_robot', 'plan', 'candidate_block', 'scheduled_options', 'refine', 'design_history', 'plan_summary',
-           'options_json', 'predicted', 'describe']
+__all__ = ['SIDES', 'DesignedPhase', 'Layout', 'PlanHistory', 'PlanSummary', 'Plan', 'check_robot', 'plan',
+           'build_kernels_ahead', 'laid_out', 'planned', 'drafted', 'refined', 'best_refinement', 'assembled',
+           'candidate_block', 'scheduled_options', 'design_history', 'plan_summary', 'options_json', 'predicted',
+           'describe']
 
 
-@dataclass(eq=False)
+#: The support sides, in the order a plan's stances take them (its first stance stands on the left foot).
+SIDES = ("left", "right")
+
+
+@dataclass(frozen=True, eq=False)
 class DesignedPhase:
-    """An excitation phase of the sequential design, as the refinement replaces it: where it is in the motion's
-    segments and the history, its stance and ends, the information it adds and how it was found."""
+    """An excitation phase of the plan: its stance (the ``stance_k``-th of the plan) and place in it (``e``), its
+    ends and joint trajectory, the information it adds and how it was found."""
 
-    segment: int
+    stance_k: int
+    e: int
     stance: Stance
     q_from: np.ndarray
     q_to: np.ndarray
+    q: np.ndarray
     F: np.ndarray
-    record: int
     report: ExciteReport
+
+
+@dataclass(frozen=True, eq=False)
+class Layout:
+    """A plan before its excitation phases: the options as scheduled (:func:`scheduled_options`), each side's
+    stance postures and its lift and lowering (the same in each of its stances), the neutral posture the plan
+    starts and ends in, the support side of each stance, the phases in a stance, and the design (``dsg``) whose
+    information is that of every lift and lowering of the plan."""
+
+    opts: PlanOptions
+    stances: dict
+    lifts: dict
+    neutral: np.ndarray
+    T_neutral: np.ndarray
+    feet: dict
+    sides: tuple[str, ...]
+    n_excite: int
+    dsg: Design
 
 
 @dataclass(frozen=True)
@@ -117,32 +143,29 @@ def check_robot(robot: Robot, options: PlanOptions) -> None:
                              "upper body: give the head camera's link as --camera")
 
 
-def plan(robot: Robot, options: PlanOptions = PlanOptions(), progress: Callable[[str], None] | None = None) -> Plan:
-    """The motion of the module docstring for ``robot``, its checks and what it is predicted to determine."""
+def plan(robot: Robot, options: PlanOptions = PlanOptions(), progress: Callable[[str], None] | None = None,
+         workers: int | None = None) -> Plan:
+    """The motion of the module docstring for ``robot``, its checks and what it is predicted to determine.
+    ``workers``: the processes that find the two support sides' phases at once (:mod:`poecal.planning.parallel`;
+    default 2 where this process may run on 2 cores); the plan is the same with any number."""
     say = progress or (lambda _m: None)
     t0 = time.perf_counter()
+    if workers is None:
+        workers = min(len(SIDES), parallel.available_workers())
+    elif isinstance(workers, bool) or not isinstance(workers, (int, np.integer)) or workers < 1:
+        raise InputError(f"{option('workers')} is {workers!r}; give 1 or more processes")
     check_robot(robot, options)
+    memory.keep_heap_top()  # MUMPS's workspace, freed and asked for again at every factorisation (poecal.memory)
     w = residual.weights(*options.noise)
-    symbolic = {s: constraint_functions(robot, s, options, compile=False) for s in ("left", "right")}
+    symbolic = {s: constraint_functions(robot, s, options, compile=False) for s in SIDES}
     background = ThreadPoolExecutor(max_workers=max(1, min(os.cpu_count() or 1, 2)))
     try:
         build_kernels_ahead(robot, symbolic, w, background)
-        # each side's constraints compiled when its first stance is planned (built, or being built, ahead)
-        return planned(robot, options, say, t0, w, Lazy(lambda side: compiled_constraints(symbolic[side])))
-    finally:  # (a failed plan does not wait for kernels it will not use)
+        lay = laid_out(robot, options, say)  # (while the kernels compile)
+    finally:  # the kernels built (a failed plan does not wait for those it will not use), no thread left to fork
         background.shutdown(wait=True, cancel_futures=True)
-
-
-class Lazy(dict):
-    """A dict whose missing entries are ``make(key)``, made when first asked for."""
-
-    def __init__(self, make: Callable):
-        super().__init__()
-        self.make = make
-
-    def __missing__(self, key):
-        self[key] = value = self.make(key)
-        return value
+    cons = {s: compiled_constraints(symbolic[s]) for s in SIDES}
+    return planned(robot, lay, cons, say, t0, int(workers))
 
 
 def build_kernels_ahead(robot: Robot, symbolic: dict, w: np.ndarray, pool: ThreadPoolExecutor) -> None:
@@ -164,83 +187,87 @@ def build_kernels_ahead(robot: Robot, symbolic: dict, w: np.ndarray, pool: Threa
             kernel_cache.compile_ahead(kernel_cache.function_kernel(f), pool)
 
 
-def planned(robot: Robot, options: PlanOptions, say: Callable[[str], None], t0: float, w: np.ndarray,
-            cons: dict) -> Plan:
-    """:func:`plan` once its kernels are being built: the postures, the design, the stances, their phases and the
-    refinement (``cons``: each side's compiled constraints)."""
-    rng = np.random.default_rng(options.seed)
+def laid_out(robot: Robot, options: PlanOptions, say: Callable[[str], None]) -> Layout:
+    """The plan's :class:`Layout`: its stance postures, schedule, lifts and design."""
     stances, neutral, feet = stance_postures(robot, options)
     limits = {k: robot.limits(c.joint_names) for k, c in robot.model.chains.items()}
     S = design.random_sensitivity(robot.model, limits, n=200, seed=options.seed)
     prior_var = design.prior_variance(robot.model.param_names, options.prior[0], options.prior[1])
+    w = residual.weights(*options.noise)
     dsg = Design(S, prior_var, w, np.zeros((robot.model.n_params,) * 2), walk_sensitivity(robot, options.seed),
                  options.walk_weight)
-    segments: list[tuple[np.ndarray, str, str]] = []  # (q, support label, kind)
     T_neutral = np.eye(4)
     T_neutral[2, 3] = options.crouch * footprints(robot)[1]
     opts, n_stances, n_excite = scheduled_options(robot, stances, neutral, feet, T_neutral, options, say)
     say(f"{n_stances} stances alternating the support foot, each {n_excite} excitation phase(s) of "
         f"{opts.excite_s:.1f} s; nominal model: predicted random-configuration error {dsg.error_m() * 1e3:.1f} mm "
         "(RMS)")
-    q_prev, T_prev = neutral, T_neutral
-    t_now = 0.0
-    half = opts.transfer_s / 2
-    # what each point of the history adds (so that the refinement can replace a phase's share) and the phases
-    times, increments, phases = [0.0], [np.zeros_like(dsg.F)], []
-    pools: dict[str, np.ndarray] = {}
-    # each destination chosen from its own fresh candidates: a side's pool holds what its phases try (TALOS's 60 s
-    # plan: 120 postures), not options.pool, which at 0.04 % of draws accepted took 11 % of the plan's time
-    sides = [("left", "right")[k % 2] for k in range(n_stances)]
-    wanted = {s: min(opts.pool, opts.candidates * (n_excite - 1) * sides.count(s)) for s in ("left", "right")}
-    tried = {"left": 0, "right": 0}
-    for k in range(n_stances):
-        side = ("left", "right")[k % 2]
-        st = stances[side]
-        dt = half if k == 0 else opts.transfer_s
-        segments.append((transfer(robot, feet, q_prev, st.down, T_prev, st.T_world_pelvis, dt, opts.rate_hz),
-                         "double", "transfer"))
-        F_start = dsg.F.copy()
-        up = lift(robot, feet, st, opts)
-        segments.append((up, side, "lift"))
-        add_segment(dsg, robot, up, side, opts)
-        here = st.up
-        for e in range(n_excite):
-            target = st.up
-            if e < n_excite - 1:
-                if side not in pools:
-                    pools[side] = posture_pool(robot, st, opts, cons[side], rng, wanted[side])
-                target = next_posture(robot, st, dsg, opts, rng, cons[side], here,
-                                      candidate_block(pools[side], tried[side], opts.candidates))
-                tried[side] += 1
-            F_before = dsg.F.copy()
-            last = k == n_stances - 1 and e == n_excite - 1
-            draft = opts.draft_iterations if opts.refine_passes and not last else None
-            q_ex, rep = excite(robot, st, dsg, opts, rng, cons[side], here, target, max_iterations=draft)
-            segments.append((q_ex, side, "excite"))
-            add_segment(dsg, robot, q_ex, side, opts)
-            phases.append(DesignedPhase(len(segments) - 1, st, here, target, dsg.F - F_before, len(times), rep))
-            here = target
-            if e == n_excite - 1:
-                down = lift(robot, feet, st, opts, down=True)
-                segments.append((down, side, "lower"))
-                add_segment(dsg, robot, down, side, opts)
-            t_now += (dt + opts.lift_s if e == 0 else 0.0) + opts.excite_s + (opts.lift_s if e == n_excite - 1 else 0.0)
-            times.append(t_now)
-            increments.append(dsg.F - F_start)
-            F_start = dsg.F.copy()
-            say(f"stance {k + 1}/{n_stances} ({side} support), phase {e + 1}/{n_excite}: predicted "
-                f"random-configuration error {dsg.error_m() * 1e3:.2f} mm (criterion {dsg.criterion():.4e}); "
-                f"{rep.ipopt} after {rep.iterations} iterations")
-        q_prev, T_prev = st.down, st.T_world_pelvis
-    refine(robot, dsg, phases, segments, increments, cons, opts, rng, say)
-    reports = [ph.report for ph in phases]
+    sides = tuple(SIDES[k % 2] for k in range(n_stances))
+    lifts = {}
+    for side in SIDES:
+        lifts[side] = (lift(robot, feet, stances[side], opts), lift(robot, feet, stances[side], opts, down=True))
+        for _ in range(sides.count(side)):
+            for q in lifts[side]:
+                add_segment(dsg, robot, q, side, opts)
+    return Layout(opts, stances, lifts, neutral, T_neutral, feet, sides, n_excite, dsg)
+
+
+def planned(robot: Robot, lay: Layout, cons: dict, say: Callable[[str], None], t0: float, workers: int) -> Plan:
+    """:func:`plan` once its kernels are built (``cons``: each side's compiled constraints): each side's phases
+    drafted (:func:`drafted`), then refined (:func:`refined`), the two sides at once on ``workers`` processes;
+    the motion, its history and summary."""
+    opts = lay.opts
+    drafts = parallel.by_key(lambda side, tell: drafted(robot, lay, cons, side, tell), SIDES, workers, say)
+    phases = sorted((ph for side in SIDES for ph in drafts[side]), key=lambda ph: (ph.stance_k, ph.e))
+    dsg = replace(lay.dsg, F=lay.dsg.F + sum(ph.F for ph in phases))
+    say(f"both feet's phases: predicted random-configuration error {dsg.error_m() * 1e3:.2f} mm (criterion "
+        f"{dsg.criterion():.4e})")
+    for r in range(opts.refine_passes):
+        new = parallel.by_key(lambda side, tell: refined(robot, lay, cons, phases, side, r, tell), SIDES, workers,
+                              say)
+        phases, dsg, which = best_refinement(lay, phases, new)
+        say(f"refinement {r + 1}/{opts.refine_passes}: predicted random-configuration error "
+            f"{dsg.error_m() * 1e3:.2f} mm (criterion {dsg.criterion():.4e}), {which}")
+    segments, times, increments = assembled(robot, lay, phases)
     history = design_history(dsg, times, increments)
-    segments.append((transfer(robot, feet, q_prev, neutral, T_prev, T_neutral, half, opts.rate_hz), "double",
-                     "transfer"))
     q = np.vstack([s[0] for s in segments])
     support = np.concatenate([np.full(s[0].shape[0], s[1]) for s in segments])
     motion = Motion(np.arange(q.shape[0]) / opts.rate_hz, robot.joint_names, q, support)
-    return Plan(motion, plan_summary(robot, motion, reports, opts, t0), history)
+    return Plan(motion, plan_summary(robot, motion, [ph.report for ph in phases], opts, t0), history)
+
+
+def drafted(robot: Robot, lay: Layout, cons: dict, side: str, say: Callable[[str], None]) -> list[DesignedPhase]:
+    """The excitation phases of ``side``'s stances in order, each found knowing every lift and lowering of the
+    plan and this side's phases before it (the other side's are found at the same time; the refinement knows
+    them all); with ``refine_passes``, at ``draft_iterations``: a phase is judged again knowing the rest."""
+    opts, st, n = lay.opts, lay.stances[side], lay.n_excite
+    rng = np.random.default_rng([opts.seed, SIDES.index(side)])
+    own = replace(lay.dsg, F=lay.dsg.F.copy())
+    mine = [k for k, s in enumerate(lay.sides) if s == side]
+    draft = opts.draft_iterations if opts.refine_passes else None
+    pool, tried, phases = None, 0, []
+    for k in mine:
+        here = st.up
+        for e in range(n):
+            target = st.up
+            if e < n - 1:
+                if pool is None:  # each destination chosen from its own fresh candidates: the pool holds what the
+                    # phases try (TALOS's 60 s plan: 120 postures), not options.pool, which at 0.04 % of draws
+                    # accepted took 11 % of the plan's time
+                    pool = posture_pool(robot, st, opts, cons[side], rng,
+                                        min(opts.pool, opts.candidates * (n - 1) * len(mine)))
+                target = next_posture(robot, st, own, opts, rng, cons[side], here,
+                                      candidate_block(pool, tried, opts.candidates))
+                tried += 1
+            F_before = own.F.copy()
+            q_ex, rep = excite(robot, st, own, opts, rng, cons[side], here, target, max_iterations=draft)
+            add_segment(own, robot, q_ex, side, opts)
+            phases.append(DesignedPhase(k, e, st, here, target, q_ex, own.F - F_before, rep))
+            here = target
+            say(f"stance {k + 1}/{len(lay.sides)} ({side} support), phase {e + 1}/{n}: {rep.ipopt} after "
+                f"{rep.iterations} iterations; predicted random-configuration error {own.error_m() * 1e3:.2f} mm "
+                "with this foot's phases so far")
+    return phases
 
 
 def candidate_block(pool: np.ndarray, j: int, candidates: int) -> np.ndarray:
@@ -285,29 +312,83 @@ def scheduled_options(robot: Robot, stances: dict, neutral: np.ndarray, feet: di
     return replace(options, excite_s=excite_s), n_stances, n_excite
 
 
-def refine(robot: Robot, dsg: Design, phases: list[DesignedPhase], segments: list, increments: list, cons: dict,
-           opts: PlanOptions, rng: np.random.Generator, say) -> None:
-    """Re-optimise the designed phases knowing all the others (``refine_passes``), in place."""
-    # the sequential design chose each phase knowing only the phases before it: each pass re-optimises every
-    # phase but the last knowing all the others (same ends, so the motion stays C2), from its own coefficients,
-    # and keeps the new one only where the whole plan's criterion drops
-    for r in range(opts.refine_passes):
-        for i, ph in enumerate(phases[:-1]):
-            side = ph.stance.side
-            rest = dsg.F - ph.F
-            trial = replace(dsg, F=rest.copy())
-            q_ex, rep = excite(robot, ph.stance, trial, opts, rng, cons[side], ph.q_from, ph.q_to,
-                               start=ph.report.coefficients)
-            add_segment(trial, robot, q_ex, side, opts)
-            kept = trial.criterion() < dsg.criterion()
-            if kept:
-                increments[ph.record] = increments[ph.record] + (trial.F - rest) - ph.F
-                segments[ph.segment] = (q_ex, side, "excite")
-                ph.F, ph.report = trial.F - rest, replace(rep, refined=r + 1)
-                dsg.F = trial.F
-            say(f"refinement {r + 1}/{opts.refine_passes}, phase {i + 1}/{len(phases) - 1} ({side} support): "
-                f"predicted random-configuration error {dsg.error_m() * 1e3:.2f} mm (criterion {dsg.criterion():.4e})"
-                + ("" if kept else "; the earlier phase kept"))
+def refined(robot: Robot, lay: Layout, cons: dict, phases: list[DesignedPhase], side: str, r: int,
+            say: Callable[[str], None]) -> list[DesignedPhase]:
+    """Refinement pass ``r`` of ``side``'s phases: each re-optimised in turn knowing all the others (the other
+    side's as the pass found them; same ends, so the motion stays C2), from its own coefficients, and kept only
+    where the plan's criterion drops; the side's phases, replaced or kept."""
+    opts = lay.opts
+    rng = np.random.default_rng([opts.seed, SIDES.index(side), r + 1])
+    now = replace(lay.dsg, F=lay.dsg.F + sum(ph.F for ph in phases))
+    mine = [ph for ph in phases if ph.stance.side == side]
+    out = []
+    for i, ph in enumerate(mine):
+        rest = now.F - ph.F
+        trial = replace(now, F=rest.copy())
+        q_ex, rep = excite(robot, ph.stance, trial, opts, rng, cons[side], ph.q_from, ph.q_to,
+                           start=ph.report.coefficients)
+        add_segment(trial, robot, q_ex, side, opts)
+        kept = trial.criterion() < now.criterion()
+        if kept:
+            ph = replace(ph, q=q_ex, F=trial.F - rest, report=replace(rep, refined=r + 1))
+            now = trial
+        out.append(ph)
+        say(f"refinement {r + 1}/{opts.refine_passes}, {side} support, phase {i + 1}/{len(mine)}: predicted "
+            f"random-configuration error {now.error_m() * 1e3:.2f} mm (criterion {now.criterion():.4e})"
+            + ("" if kept else "; the earlier phase kept"))
+    return out
+
+
+def best_refinement(lay: Layout, phases: list[DesignedPhase], new: dict) -> tuple[list, Design, str]:
+    """Of the phases with both sides' refinements (``new[side]``), with one side's alone, the plan whose criterion
+    is lowest: each side's pass kept only what lowered the criterion with the other side as it was, which both
+    together need not (they share the upper body's parameters). The phases, their design and which was kept."""
+    best = None
+    for keep in (SIDES, SIDES[:1], SIDES[1:]):
+        swap = {(ph.stance_k, ph.e): ph for side in keep for ph in new[side]}
+        trial = [swap.get((ph.stance_k, ph.e), ph) for ph in phases]
+        dsg = replace(lay.dsg, F=lay.dsg.F + sum(ph.F for ph in trial))
+        if best is None or dsg.criterion() < best[1].criterion():
+            which = "both feet's refinements kept" if len(keep) == 2 else f"the {keep[0]} foot's refinements kept"
+            best = (trial, dsg, which)
+    return best
+
+
+def assembled(robot: Robot, lay: Layout, phases: list[DesignedPhase]) -> tuple[list, list[float], list[np.ndarray]]:
+    """The plan's segments in order ``(q, support label, kind)``: per stance a transfer, the lift, the phases and
+    the lowering, and the transfer back to the neutral posture; the history's times (s) and what each point of it
+    adds (the lift with a stance's first phase, the lowering with its last)."""
+    opts, n = lay.opts, lay.n_excite
+    blank = replace(lay.dsg, F=np.zeros_like(lay.dsg.F))
+
+    def information(q: np.ndarray, side: str) -> np.ndarray:
+        part = replace(blank, F=blank.F.copy())
+        add_segment(part, robot, q, side, opts)
+        return part.F
+
+    F_lifts = {side: tuple(information(q, side) for q in lay.lifts[side]) for side in SIDES}
+    half = opts.transfer_s / 2
+    segments, times, increments = [], [0.0], [np.zeros_like(lay.dsg.F)]
+    q_prev, T_prev, t_now = lay.neutral, lay.T_neutral, 0.0
+    for k, side in enumerate(lay.sides):
+        st, (up, down) = lay.stances[side], lay.lifts[side]
+        dt = half if k == 0 else opts.transfer_s
+        segments += [(transfer(robot, lay.feet, q_prev, st.down, T_prev, st.T_world_pelvis, dt, opts.rate_hz),
+                      "double", "transfer"), (up, side, "lift")]
+        for ph in (ph for ph in phases if ph.stance_k == k):
+            segments.append((ph.q, side, "excite"))
+            inc = ph.F + (F_lifts[side][0] if ph.e == 0 else 0.0)
+            t_now += (dt + opts.lift_s if ph.e == 0 else 0.0) + opts.excite_s
+            if ph.e == n - 1:
+                segments.append((down, side, "lower"))
+                inc = inc + F_lifts[side][1]
+                t_now += opts.lift_s
+            times.append(t_now)
+            increments.append(inc)
+        q_prev, T_prev = st.down, st.T_world_pelvis
+    segments.append((transfer(robot, lay.feet, q_prev, lay.neutral, T_prev, lay.T_neutral, half, opts.rate_hz),
+                     "double", "transfer"))
+    return segments, times, increments
 
 
 def design_history(dsg: Design, times: list[float], increments: list[np.ndarray]) -> PlanHistory:
