@@ -651,6 +651,39 @@ def test_each_destination_is_chosen_from_its_own_fresh_candidates(dyros, monkeyp
     np.testing.assert_array_equal(schedule.candidate_block(short, 1, 4), short)
 
 
+def test_each_round_of_stances_knows_the_rounds_before_and_not_the_other_foot_of_its_own(dyros, monkeypatch):
+    """A 60 s plan of four 15 s stances (left, right, left, right) drafts them in two rounds of one per foot: the
+    first phase of each foot in the first round knows no phase, and in the second round exactly the four phases
+    of the first (the information each excitation phase was planned against, recorded; its excitation the move
+    alone here, in this process)."""
+    calls = []
+
+    def move_alone(robot, st, dsg, opts, rng, cons, q_from, q_to, **kwargs):
+        t = trajectory.sample_times(opts.excite_s, opts.rate_hz)
+        q = M.minimum_jerk_move(q_from, q_to, opts.excite_s, t)[0]
+        calls.append((st.side, dsg.F.copy(), q))
+        return q, excitation.ExciteReport(st.side, "the move alone", 0, np.zeros(1), "fine")
+
+    monkeypatch.setattr(schedule, "excite", move_alone)
+    opts = options.PlanOptions(duration_s=60.0, stance_s=15.0, refine_passes=0, candidates=5)
+    p = schedule.plan(dyros, opts, workers=1)
+    assert [c[0] for c in calls] == ["left"] * 2 + ["right"] * 2 + ["left"] * 2 + ["right"] * 2
+    assert [ph.side for ph in p.summary.phases] == ["left"] * 2 + ["right"] * 2 + ["left"] * 2 + ["right"] * 2
+
+    def information(side, q):
+        dsg = empty_design(dyros, opts, n=10)
+        excitation.add_segment(dsg, dyros, q, side, opts)
+        return dsg.F
+
+    F0 = calls[0][1]  # every lift and lowering of the plan
+    np.testing.assert_array_equal(calls[2][1], F0)  # the first round's right stance: none of the left's phases
+    first_round = sum(information(side, q) for side, _, q in calls[:4])
+    for i in (4, 6):
+        np.testing.assert_allclose(calls[i][1] - F0, first_round, rtol=1e-9, atol=1e-9 * np.abs(first_round).max())
+    np.testing.assert_allclose(calls[5][1] - calls[4][1], information("left", calls[4][2]), rtol=1e-9,
+                               atol=1e-9 * np.abs(first_round).max())
+
+
 def test_a_phase_that_breaks_a_bound_between_samples_is_planned_again_with_wide_margins(dyros, monkeypatch):
     """The speeds and accelerations are bounded at the samples with a margin of a few % (the phase's top
     frequency times the samples' spacing, :func:`poecal.planning.trajectory.sampled_rate_margin`); the written phase is

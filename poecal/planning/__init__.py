@@ -16,9 +16,9 @@ two lifts, time the support chains cannot see):
   of ``candidates`` random feasible postures (:func:`posture_pool`) whose move alone lowers the criterion most
   (:func:`next_posture`): what a walk's neighbourhood cannot show, postures far apart can. Its coefficients
   ``c`` are chosen by IPOPT (CasADi) to minimise the A-optimal criterion of :mod:`poecal.estimation.design`, the
-  predicted RMS position error on random leg configurations after all the phases so far (sequential design
-  per support side, the two sides found at once on two cores: each phase adds what its side's previous ones
-  left undetermined; a phase is judged by the part of the criterion its own support chain can lower, not by
+  predicted RMS position error on random leg configurations after all the phases so far (sequential design,
+  the stances in rounds of one per support side, the two sides' found at once on two cores: each phase adds
+  what the rounds before and its stance's previous phases left undetermined; a phase is judged by the part of the criterion its own support chain can lower, not by
   the other leg's), then re-optimised knowing all the other phases (``refine_passes``; each side's in turn,
   the other side's as the pass found them, both sides at once), under the constraints of
   :func:`poecal.walking.motion.check` at dense samples: joint limits with a margin, joint speeds and accelerations,

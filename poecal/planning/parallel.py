@@ -2,7 +2,7 @@
 
 A plan's excitation phases are IPOPT solves of a few seconds each, single-threaded; the phases of one support
 side do not need the other side's as they are being found (:func:`poecal.planning.schedule.planned` gives each
-side what the other had when the step began), so the two sides run as two processes. The result is the same
+side what both had when the round or the refinement pass began), so the two sides run as two processes. The result is the same
 as running them one after the other in this process (the work of a side depends only on its inputs and its
 own random stream), which is what happens with one worker, on one core, or where forking is not safe.
 """

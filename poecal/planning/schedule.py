@@ -4,6 +4,7 @@ lowering, designed in sequence and refined; its checks and what it is predicted 
 
 from __future__ import annotations
 
+import copy
 import math
 import os
 import time
@@ -29,7 +30,7 @@ from .options import MIN_EXCITE_S, SAMPLED_MARGIN, PlanOptions
 from .postures import Stance, footprints, lift, posture_pool, slowed, stance_postures, transfer
 
 __all__ = ['SIDES', 'DesignedPhase', 'Layout', 'PlanHistory', 'PlanSummary', 'Plan', 'check_robot', 'plan',
-           'build_kernels_ahead', 'laid_out', 'planned', 'drafted', 'refined', 'best_refinement', 'assembled',
+           'build_kernels_ahead', 'laid_out', 'planned', 'DraftState', 'drafted', 'refined', 'best_refinement', 'assembled',
            'candidate_block', 'scheduled_options', 'design_history', 'plan_summary', 'options_json', 'predicted',
            'describe']
 
@@ -213,12 +214,21 @@ def laid_out(robot: Robot, options: PlanOptions, say: Callable[[str], None]) -> 
 
 
 def planned(robot: Robot, lay: Layout, cons: dict, say: Callable[[str], None], t0: float, workers: int) -> Plan:
-    """:func:`plan` once its kernels are built (``cons``: each side's compiled constraints): each side's phases
-    drafted (:func:`drafted`), then refined (:func:`refined`), the two sides at once on ``workers`` processes;
-    the motion, its history and summary."""
+    """:func:`plan` once its kernels are built (``cons``: each side's compiled constraints): the stances drafted
+    in rounds of one per side (:func:`drafted`), then refined (:func:`refined`), the two sides at once on
+    ``workers`` processes; the motion, its history and summary."""
     opts = lay.opts
-    drafts = parallel.by_key(lambda side, tell: drafted(robot, lay, cons, side, tell), SIDES, workers, say)
-    phases = sorted((ph for side in SIDES for ph in drafts[side]), key=lambda ph: (ph.stance_k, ph.e))
+    phases: list[DesignedPhase] = []
+    states: dict[str, DraftState] = {
+        side: DraftState(np.random.default_rng([opts.seed, SIDES.index(side)]), None, 0) for side in SIDES}
+    for r in range(math.ceil(len(lay.sides) / len(SIDES))):
+        here = tuple(s for k, s in enumerate(lay.sides) if k // len(SIDES) == r)
+        known = list(phases)
+        drafts = parallel.by_key(lambda side, tell: drafted(robot, lay, cons, side, r, known, states[side], tell),
+                                 here, workers, say)
+        for side, (found, states[side]) in drafts.items():
+            phases += found
+    phases.sort(key=lambda ph: (ph.stance_k, ph.e))
     dsg = replace(lay.dsg, F=lay.dsg.F + sum(ph.F for ph in phases))
     say(f"both feet's phases: predicted random-configuration error {dsg.error_m() * 1e3:.2f} mm (criterion "
         f"{dsg.criterion():.4e})")
@@ -236,38 +246,49 @@ def planned(robot: Robot, lay: Layout, cons: dict, say: Callable[[str], None], t
     return Plan(motion, plan_summary(robot, motion, [ph.report for ph in phases], opts, t0), history)
 
 
-def drafted(robot: Robot, lay: Layout, cons: dict, side: str, say: Callable[[str], None]) -> list[DesignedPhase]:
-    """The excitation phases of ``side``'s stances in order, each found knowing every lift and lowering of the
-    plan and this side's phases before it (the other side's are found at the same time; the refinement knows
-    them all); with ``refine_passes``, at ``draft_iterations``: a phase is judged again knowing the rest."""
+@dataclass(frozen=True, eq=False)
+class DraftState:
+    """What a side's drafting carries from one round to its next: its random stream, its posture pool (None
+    until its first destination) and how many of the pool's blocks its destinations have tried."""
+
+    rng: np.random.Generator
+    pool: np.ndarray | None
+    tried: int
+
+
+def drafted(robot: Robot, lay: Layout, cons: dict, side: str, r: int, known: list[DesignedPhase],
+            state: DraftState, say: Callable[[str], None]) -> tuple[list[DesignedPhase], DraftState]:
+    """The excitation phases of ``side``'s stance in round ``r`` (the plan's stances taken a pair at a time, one
+    per side), each found knowing every lift and lowering of the plan, the phases of the rounds before
+    (``known``) and this stance's phases before it (the other side's stance of the round is found at the same
+    time; the refinement knows them all); with ``refine_passes``, at ``draft_iterations``: a phase is judged
+    again knowing the rest. The phases, and the state the side's next round starts from."""
     opts, st, n = lay.opts, lay.stances[side], lay.n_excite
-    rng = np.random.default_rng([opts.seed, SIDES.index(side)])
-    own = replace(lay.dsg, F=lay.dsg.F.copy())
-    mine = [k for k, s in enumerate(lay.sides) if s == side]
+    rng, pool, tried = copy.deepcopy(state.rng), state.pool, state.tried  # (the caller's state stays as it was)
+    own = replace(lay.dsg, F=lay.dsg.F + sum(ph.F for ph in known))
+    k = next(k for k, s in enumerate(lay.sides) if s == side and k // len(SIDES) == r)
     draft = opts.draft_iterations if opts.refine_passes else None
-    pool, tried, phases = None, 0, []
-    for k in mine:
-        here = st.up
-        for e in range(n):
-            target = st.up
-            if e < n - 1:
-                if pool is None:  # each destination chosen from its own fresh candidates: the pool holds what the
-                    # phases try (TALOS's 60 s plan: 120 postures), not options.pool, which at 0.04 % of draws
-                    # accepted took 11 % of the plan's time
-                    pool = posture_pool(robot, st, opts, cons[side], rng,
-                                        min(opts.pool, opts.candidates * (n - 1) * len(mine)))
-                target = next_posture(robot, st, own, opts, rng, cons[side], here,
-                                      candidate_block(pool, tried, opts.candidates))
-                tried += 1
-            F_before = own.F.copy()
-            q_ex, rep = excite(robot, st, own, opts, rng, cons[side], here, target, max_iterations=draft)
-            add_segment(own, robot, q_ex, side, opts)
-            phases.append(DesignedPhase(k, e, st, here, target, q_ex, own.F - F_before, rep))
-            here = target
-            say(f"stance {k + 1}/{len(lay.sides)} ({side} support), phase {e + 1}/{n}: {rep.ipopt} after "
-                f"{rep.iterations} iterations; predicted random-configuration error {own.error_m() * 1e3:.2f} mm "
-                "with this foot's phases so far")
-    return phases
+    phases, here = [], st.up
+    for e in range(n):
+        target = st.up
+        if e < n - 1:
+            if pool is None:  # each destination chosen from its own fresh candidates: the pool holds what the
+                # phases try (TALOS's 60 s plan: 120 postures), not options.pool, which at 0.04 % of draws
+                # accepted took 11 % of the plan's time
+                pool = posture_pool(robot, st, opts, cons[side], rng,
+                                    min(opts.pool, opts.candidates * (n - 1) * lay.sides.count(side)))
+            target = next_posture(robot, st, own, opts, rng, cons[side], here,
+                                  candidate_block(pool, tried, opts.candidates))
+            tried += 1
+        F_before = own.F.copy()
+        q_ex, rep = excite(robot, st, own, opts, rng, cons[side], here, target, max_iterations=draft)
+        add_segment(own, robot, q_ex, side, opts)
+        phases.append(DesignedPhase(k, e, st, here, target, q_ex, own.F - F_before, rep))
+        here = target
+        say(f"stance {k + 1}/{len(lay.sides)} ({side} support), phase {e + 1}/{n}: {rep.ipopt} after "
+            f"{rep.iterations} iterations; predicted random-configuration error {own.error_m() * 1e3:.2f} mm "
+            "with the phases known so far")
+    return phases, DraftState(rng, pool, tried)
 
 
 def candidate_block(pool: np.ndarray, j: int, candidates: int) -> np.ndarray:
