@@ -11,7 +11,7 @@ tilt in a median stance).
 
     python studies/physics_plans.py [--robots talos g1] [--seeds 1 2 3] [--duration 60] [--out results/physics_plans]
 
-writes ``physics_plans.parquet`` and prints the table quoted in the README (a 60 s plan takes 2-4 minutes, each
+writes ``physics_plans.parquet`` and prints the table quoted in the README (a 60 s plan takes 1-2 minutes, each
 physics run 10-20 s).
 """
 
