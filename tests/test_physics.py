@@ -239,6 +239,16 @@ def test_the_balance_controller_does_not_chatter_at_its_control_rate(talos):
     assert ripple[0] < 0.005 and ripple[0] < 0.75 * ripple[1], ripple
 
 
+def test_a_robot_the_physics_options_cannot_hold_up_is_not_blamed_on_the_motion(talos):
+    """With a 10 ms time step and no rotor inertia TALOS's servos cannot hold it up while it stands before the
+    motion: the error says so, not that the motion is one it cannot execute."""
+    pm = engine.build(talos, talos.model.nominal, engine.PhysicsOptions(timestep_s=0.01, armature_kgm2=0.0))
+    with pytest.raises(engine.FallError, match=r"fell while it stood still on both feet before the motion .*a "
+                                               r"time step of 0.01 s too long") as e:
+        standing(pm, talos, 0.5)
+    assert "\n" not in str(e.value) and "not one it can execute" not in str(e.value)
+
+
 def test_a_motion_the_robot_cannot_follow_is_a_fall_naming_its_time(talos):
     pm = engine.build(talos, talos.model.nominal)
     ref = walk.walk_reference(talos, replace_duration(SLOW, 1.0), 1)
@@ -405,7 +415,7 @@ def test_bad_physics_input_is_one_line_and_leaves_out_as_it_was(tmp_path):
                         (["--stiffness", "leg_left_44_joint=2e4"], "no such joint"),
                         (["--stiffness", "nan"], "--stiffness"),
                         (["--change-at", "1", "--change", "leg_left_4_joint.vx=0.001"], "--change-at"),
-                        (["--servo-stiffness", "0.3"], "the robot fell at t =")):
+                        (["--servo-stiffness", "0.3"], "fell while it stood still on both feet before the motion")):
         r = run_cli(*base, *extra)
         assert one_line_error(r) and said in r.stderr, (extra, r.stderr)
         assert {p.name: p.read_bytes() for p in out.iterdir()} == before

@@ -555,8 +555,14 @@ def run(pm: PhysicsModel, time_s: np.ndarray, q_ref: np.ndarray, T_world_left_so
             if tilt > o.max_tilt_rad or z < z_plan[i] - drop:
                 weak = [f"{pm.joints[k]} ({effort[k]:g} N m)" for k in
                         np.flatnonzero(saturated > t_steps[i] - SATURATION_BEFORE_FALL_S)]
-                why = (f"; {', '.join(weak[:3])} at {'their' if len(weak) > 1 else 'its'} URDF effort before it: "
-                       "the motion asks more torque than the motors have" if weak else
+                at_effort = f"{', '.join(weak[:3])} at {'their' if len(weak) > 1 else 'its'} URDF effort"
+                if i == 0:  # (before the motion: not the motion's fault)
+                    raise FallError(f"the robot fell while it stood still on both feet before the motion (base "
+                                    f"tilted {tilt:.2f} rad, at {z:.2f} m where the plan has {z_plan[i]:.2f} m): "
+                                    f"the physics options or the motors cannot hold it up ("
+                                    + (f"{at_effort}; " if weak else "") + f"a time step of {dt:g} s too long for "
+                                    "its servos, servo gains too low, or efforts too small?)")
+                why = (f"; {at_effort} before it: the motion asks more torque than the motors have" if weak else
                        "; slow it down, or check the sole size and the robot's inertials")
                 raise FallError(f"the robot fell at t = {t_steps[i]:.2f} s (base tilted {tilt:.2f} rad from its plan, at "
                                 f"{z:.2f} m where the plan has {z_plan[i]:.2f} m): the motion is not one it can "
