@@ -57,13 +57,14 @@ class DesignedPhase:
 @dataclass(frozen=True, eq=False)
 class Layout:
     """A plan before its excitation phases: the options as scheduled (:func:`scheduled_options`), each side's
-    stance postures and its lift and lowering (the same in each of its stances), the neutral posture the plan
-    starts and ends in, the support side of each stance, the phases in a stance, and the design (``dsg``) whose
-    information is that of every lift and lowering of the plan."""
+    stance postures, its lift and lowering (the same in each of its stances) and their information, the neutral
+    posture the plan starts and ends in, the support side of each stance, the phases in a stance, and the design
+    (``dsg``) whose information is that of every lift and lowering of the plan."""
 
     opts: PlanOptions
     stances: dict
     lifts: dict
+    F_lifts: dict
     neutral: np.ndarray
     T_neutral: np.ndarray
     feet: dict
@@ -162,7 +163,7 @@ def plan(robot: Robot, options: PlanOptions = PlanOptions(), progress: Callable[
     background = ThreadPoolExecutor(max_workers=max(1, min(os.cpu_count() or 1, 2)))
     try:
         build_kernels_ahead(robot, symbolic, w, background)
-        lay = laid_out(robot, options, say)  # (while the kernels compile)
+        lay = laid_out(robot, options, say, w)  # (while the kernels compile)
     finally:  # the kernels built (a failed plan does not wait for those it will not use), no thread left to fork
         background.shutdown(wait=True, cancel_futures=True)
     cons = {s: compiled_constraints(symbolic[s]) for s in SIDES}
@@ -188,13 +189,13 @@ def build_kernels_ahead(robot: Robot, symbolic: dict, w: np.ndarray, pool: Threa
             kernel_cache.compile_ahead(kernel_cache.function_kernel(f), pool)
 
 
-def laid_out(robot: Robot, options: PlanOptions, say: Callable[[str], None]) -> Layout:
-    """The plan's :class:`Layout`: its stance postures, schedule, lifts and design."""
+def laid_out(robot: Robot, options: PlanOptions, say: Callable[[str], None], w: np.ndarray) -> Layout:
+    """The plan's :class:`Layout`: its stance postures, schedule, lifts and design (``w``: the design's
+    whitening, :func:`poecal.estimation.residual.weights` of the options' noise)."""
     stances, neutral, feet = stance_postures(robot, options)
     limits = {k: robot.limits(c.joint_names) for k, c in robot.model.chains.items()}
     S = design.random_sensitivity(robot.model, limits, n=200, seed=options.seed)
     prior_var = design.prior_variance(robot.model.param_names, options.prior[0], options.prior[1])
-    w = residual.weights(*options.noise)
     dsg = Design(S, prior_var, w, np.zeros((robot.model.n_params,) * 2), walk_sensitivity(robot, options.seed),
                  options.walk_weight)
     T_neutral = np.eye(4)
@@ -204,13 +205,20 @@ def laid_out(robot: Robot, options: PlanOptions, say: Callable[[str], None]) -> 
         f"{opts.excite_s:.1f} s; nominal model: predicted random-configuration error {dsg.error_m() * 1e3:.1f} mm "
         "(RMS)")
     sides = tuple(SIDES[k % 2] for k in range(n_stances))
-    lifts = {}
+    lifts = {side: (lift(robot, feet, stances[side], opts), lift(robot, feet, stances[side], opts, down=True))
+             for side in SIDES}
+    F_lifts = {}
     for side in SIDES:
-        lifts[side] = (lift(robot, feet, stances[side], opts), lift(robot, feet, stances[side], opts, down=True))
+        F_lifts[side] = []
+        for q in lifts[side]:
+            part = replace(dsg, F=np.zeros_like(dsg.F))
+            add_segment(part, robot, q, side, opts)
+            F_lifts[side].append(part.F)
+    for side in SIDES:  # (one lift or lowering at a time, side by side: a fixed order of the floating-point sum)
         for _ in range(sides.count(side)):
-            for q in lifts[side]:
-                add_segment(dsg, robot, q, side, opts)
-    return Layout(opts, stances, lifts, neutral, T_neutral, feet, sides, n_excite, dsg)
+            for F in F_lifts[side]:
+                dsg.F = dsg.F + F
+    return Layout(opts, stances, lifts, F_lifts, neutral, T_neutral, feet, sides, n_excite, dsg)
 
 
 def planned(robot: Robot, lay: Layout, cons: dict, say: Callable[[str], None], t0: float, workers: int) -> Plan:
@@ -222,10 +230,10 @@ def planned(robot: Robot, lay: Layout, cons: dict, say: Callable[[str], None], t
     states: dict[str, DraftState] = {
         side: DraftState(np.random.default_rng([opts.seed, SIDES.index(side)]), None, 0) for side in SIDES}
     for r in range(math.ceil(len(lay.sides) / len(SIDES))):
-        here = tuple(s for k, s in enumerate(lay.sides) if k // len(SIDES) == r)
+        round_sides = tuple(s for k, s in enumerate(lay.sides) if k // len(SIDES) == r)
         known = list(phases)
         drafts = parallel.by_key(lambda side, tell: drafted(robot, lay, cons, side, r, known, states[side], tell),
-                                 here, workers, say)
+                                 round_sides, workers, say)
         for side, (found, states[side]) in drafts.items():
             phases += found
     phases.sort(key=lambda ph: (ph.stance_k, ph.e))
@@ -379,15 +387,7 @@ def assembled(robot: Robot, lay: Layout, phases: list[DesignedPhase]) -> tuple[l
     """The plan's segments in order ``(q, support label, kind)``: per stance a transfer, the lift, the phases and
     the lowering, and the transfer back to the neutral posture; the history's times (s) and what each point of it
     adds (the lift with a stance's first phase, the lowering with its last)."""
-    opts, n = lay.opts, lay.n_excite
-    blank = replace(lay.dsg, F=np.zeros_like(lay.dsg.F))
-
-    def information(q: np.ndarray, side: str) -> np.ndarray:
-        part = replace(blank, F=blank.F.copy())
-        add_segment(part, robot, q, side, opts)
-        return part.F
-
-    F_lifts = {side: tuple(information(q, side) for q in lay.lifts[side]) for side in SIDES}
+    opts, n, F_lifts = lay.opts, lay.n_excite, lay.F_lifts
     half = opts.transfer_s / 2
     segments, times, increments = [], [0.0], [np.zeros_like(lay.dsg.F)]
     q_prev, T_prev, t_now = lay.neutral, lay.T_neutral, 0.0
